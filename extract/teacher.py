@@ -1,0 +1,96 @@
+"""The teacher interface: a frozen model that maps one clip of one camera to tokens.
+
+A teacher sees a :class:`Clip` (frames of one camera view of one episode, with
+their dataset frame ids and, for simulator data, the geometry sidecar slice)
+and returns per-token features ``{name: [F, N, D]}`` on its own token grid
+(``N = rows * cols``, tokens row-major). Features may depend on the whole clip
+(Trace Anything attends across frames; trajectory fields are clip-relative),
+so the clip policy (:func:`split_clips`) is part of the cache identity.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from wam4d.configtools import build, to_dict
+
+
+@dataclass
+class ClipGeometry:
+    """Simulator geometry of a clip (frames aligned with ``Clip.frame_ids``)."""
+
+    depth: np.ndarray  # [F, H, W] float32, metric z-depth
+    segmentation: np.ndarray  # [F, H, W] int, body id, -1 = none
+    K: np.ndarray  # [3, 3]
+    T_world_cam: np.ndarray  # [F, 4, 4] camera-to-world, OpenCV axes
+    body_pos: np.ndarray  # [F, B, 3]
+    body_quat: np.ndarray  # [F, B, 4] (w, x, y, z)
+
+
+@dataclass
+class Clip:
+    """Frames of one camera view of one episode, as a teacher sees them."""
+
+    episode: int
+    camera: str
+    frame_ids: np.ndarray  # [F] int64 dataset frame indices within the episode
+    frames: np.ndarray  # [F, H, W, 3] uint8 RGB
+    geometry: ClipGeometry | None = None
+
+    def __len__(self) -> int:
+        return int(self.frames.shape[0])
+
+
+class Teacher(ABC):
+    """Base class of registered teachers (see ``wam4d.registry.TEACHERS``)."""
+
+    name: ClassVar[str]
+    Config: ClassVar[type]  # a frozen dataclass of the teacher's options
+    needs_geometry: ClassVar[bool] = False
+
+    def __init__(self, config: Any):
+        self.config = config
+
+    @classmethod
+    def from_args(cls, args: dict[str, Any] | None) -> Teacher:
+        """Build from ``extract.teacher_args``; unknown options fail naming the teacher."""
+        return cls(build(cls.Config, args or {}, f"extract.teacher_args (teacher {cls.name})"))
+
+    def fingerprint(self) -> dict[str, Any]:
+        """What makes this teacher's features what they are (name, config, weights/seed)."""
+        return {"name": self.name, "config": to_dict(self.config)}
+
+    @abstractmethod
+    def grid(self, height: int, width: int) -> tuple[int, int]:
+        """Token grid (rows, cols) for input frames of ``height`` x ``width``."""
+
+    @abstractmethod
+    def feature_dims(self) -> dict[str, int]:
+        """Feature names and their per-token dims."""
+
+    @abstractmethod
+    def encode(self, clip: Clip) -> dict[str, np.ndarray]:
+        """Features ``{name: [F, rows*cols, D] float32}`` of one clip."""
+
+
+def split_clips(length: int, clip_frames: int, stride: int = 1) -> list[np.ndarray]:
+    """The clip policy: frame ids ``0, s, 2s, ...`` cut into balanced, disjoint clips.
+
+    ``ceil(n / clip_frames)`` consecutive clips whose sizes differ by at most
+    one, so that no clip is a tiny remainder. Each id belongs to exactly one clip.
+    """
+    ids = np.arange(0, length, stride, dtype=np.int64)
+    if len(ids) == 0:
+        return []
+    n_clips = math.ceil(len(ids) / clip_frames)
+    return [part for part in np.array_split(ids, n_clips) if len(part)]
+
+
+def clip_policy(clip_frames: int, stride: int) -> dict[str, Any]:
+    """The clip policy as recorded in cache provenance."""
+    return {"kind": "balanced_disjoint", "clip_frames": int(clip_frames), "frame_stride": int(stride)}

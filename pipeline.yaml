@@ -1,0 +1,95 @@
+# wam4d pipeline: one section per stage. Every key is optional (defaults shown).
+# Override any value on the command line: wam4d train --train.steps=100
+
+collect:  # Stage 0: scripted Meta-World demonstrations written as a LeRobotDataset.
+  output: runs/default/dataset  # dataset root directory
+  repo_id: wam4d/metaworld  # LeRobot repo id recorded in the dataset
+  tasks: [reach-v3, button-press-v3, drawer-open-v3, push-v3]  # Meta-World v3 task names
+  episodes_per_task: 40  # successful demonstrations kept per task
+  seed: 0  # base seed; slot k, attempt a of a task uses seed + a * episodes_per_task + k
+  max_attempts_per_episode: 3  # attempts before a task is reported short
+  horizon: 200  # env steps per episode at most
+  image_size: 128  # rendered square image side (px)
+  cameras: [corner3]  # Meta-World camera names
+  codec: h264  # video codec; 'png' stores lossless frames (no train/test codec gap)
+  sidecar: true  # write the geometry sidecar (depth, segmentation, poses)
+  workers: 0  # parallel worker processes; 0 = one per core
+
+store:  # Feature cache layout choices (the writer is the extract stage).
+  dtype: float16  # on-disk feature dtype
+  chunk_mib: 1.0  # target inner-chunk size (MiB)
+
+extract:  # Stage 1: run a frozen teacher over the dataset into the feature cache.
+  dataset: runs/default/dataset  # LeRobotDataset root to read
+  output: runs/default/cache  # feature cache (zarr group) to write
+  teacher: geometric  # teacher name (see `wam4d extract --list-teachers`)
+  teacher_args: {}  # teacher-specific options, validated by the teacher
+  cameras: []  # camera keys to extract; empty = every camera
+  clip_frames: 32  # frames per teacher clip (features depend on the clip)
+  frame_stride: 1  # take every k-th dataset frame
+  video_backend: pyav  # lerobot video decoder
+
+train:  # Stage 2: train the world action model (baseline, cached or online).
+  dataset: runs/default/dataset  # LeRobotDataset root
+  cache: runs/default/cache  # feature cache (cached/online modes)
+  output: runs/default/train  # run directory (checkpoints, logs)
+  mode: cached  # alignment target source
+  backbone: wam_dit  # backbone name
+  preset: default  # backbone size preset
+  camera: ''  # camera key; empty = the dataset's first camera
+  image_size: 64  # model input side (px)
+  future_frames: 2  # predicted future video frames
+  frame_stride: 4  # dataset frames between video frames
+  action_chunk: 8  # actions predicted per chunk
+  steps: 2000  # optimisation steps
+  batch_size: 64  # per-process batch size
+  grad_accum: 1  # micro-batches per optimiser step
+  lr: 0.0003  # peak learning rate
+  weight_decay: 0.01
+  betas: [0.9, 0.95]
+  warmup_frac: 0.05
+  min_lr_frac: 0.01
+  grad_clip: 1.0
+  ema: 0.999  # EMA decay; 0 disables
+  precision: auto  # auto = bf16 on GPU, fp32 on CPU
+  seed: 0
+  val_fraction: 0.1
+  num_workers: 2
+  log_every: 20
+  ckpt_every: 500
+  keep_last: 2
+  align:
+    layer: -1  # 0-based block index; -1 = floor(2/3 * depth)
+    proj_dim: 256  # shared projection dim d
+    student_hidden: 256  # P_h hidden width
+    teacher_hidden: 256  # P_z hidden width (frozen, seeded)
+    projector_seed: 1234  # seed of the frozen teacher projector P_z
+    variant: paper  # loss form: the paper's equations or an official-release variant
+    tau_sim: 0.1  # destination similarity temperature
+    lambda_motion: 0.005  # weight of L_motion
+    lambda_dest: 0.01  # weight of L_dest
+
+eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
+  checkpoint: runs/default/train  # run directory or checkpoint file
+  output: runs/default/eval  # evaluation output directory
+  tasks: []  # tasks to evaluate; empty = the checkpoint's tasks
+  episodes_per_task: 20
+  seed: 100000  # first evaluation seed (disjoint from demo seeds)
+  horizon: 200
+  execute_steps: 4  # actions executed per predicted chunk
+  flow_steps: 10  # denoising steps per chunk
+  perturbations: []  # perturbation suite; empty = clean only
+  level: 2  # perturbation level
+  videos_per_condition: 2
+  workers: 0  # 0 = one per core
+
+bench:  # The cached-vs-online training cost benchmark.
+  output: runs/default/bench
+  warmup_steps: 3
+  block_steps: 5
+  blocks: 3
+  modes: [baseline, cached, online]
+
+run:  # The end-to-end job `wam4d run`.
+  root: runs/default  # where every stage writes
+  profile: quick

@@ -1,0 +1,88 @@
+"""pipeline.yaml parsing: typed sections, loud errors, overrides, CLI help."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from wam4d.cli import main, split_overrides
+from wam4d.config import ConfigError, PipelineConfig, load_pipeline
+from wam4d.registry import TEACHERS, UnknownNameError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_repository_pipeline_yaml_is_the_default():
+    assert load_pipeline(ROOT / "pipeline.yaml") == PipelineConfig()
+
+
+def test_sections_are_frozen():
+    cfg = load_pipeline(None)
+    with pytest.raises(AttributeError):
+        cfg.train.steps = 3  # type: ignore[misc]
+
+
+def test_unknown_key_lists_valid_keys(tmp_path):
+    path = tmp_path / "p.yaml"
+    path.write_text("collect:\n  episodes: 3\n")
+    with pytest.raises(ConfigError) as err:
+        load_pipeline(path)
+    msg = str(err.value)
+    assert "collect: unknown key(s) episodes" in msg and "episodes_per_task" in msg
+
+
+def test_unknown_section(tmp_path):
+    path = tmp_path / "p.yaml"
+    path.write_text("trian:\n  steps: 3\n")
+    with pytest.raises(ConfigError, match="unknown key.*trian.*valid keys are: bench, collect"):
+        load_pipeline(path)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("--train.steps=abc", "train.steps: expected an integer, got 'abc'"),
+    ("--train.steps=0", "train.steps: 0 is below the minimum 1"),
+    ("--train.mode=fancy", "train.mode: 'fancy' is not one of"),
+    ("--collect.sidecar=3", "collect.sidecar: expected true or false"),
+    ("--train.align.tau_sim=-1", "train.align.tau_sim: -1.0 is below the minimum"),
+    ("--train.betas=[0.9]", "train.betas: expected 2 values"),
+])
+def test_bad_values_name_the_field(override, message):
+    with pytest.raises(ConfigError) as err:
+        load_pipeline(None, [override])
+    assert message in str(err.value)
+
+
+def test_dotted_overrides_nested():
+    cfg = load_pipeline(None, ["--collect.episodes_per_task=5", "--train.align.layer=2",
+                               "--collect.tasks=[reach-v3]"])
+    assert cfg.collect.episodes_per_task == 5
+    assert cfg.train.align.layer == 2
+    assert cfg.collect.tasks == ("reach-v3",)
+
+
+def test_split_overrides():
+    plain, over = split_overrides(["collect", "--resume", "--collect.seed=3", "--config", "x"])
+    assert plain == ["collect", "--resume", "--config", "x"] and over == ["--collect.seed=3"]
+
+
+def test_cli_reports_config_errors(capsys):
+    assert main(["collect", "--collect.horizon=-4"]) == 2
+    assert "collect.horizon: -4 is below the minimum 1" in capsys.readouterr().err
+
+
+def test_registry_unknown_name_lists_available():
+    with pytest.raises(UnknownNameError) as err:
+        TEACHERS.get("tracee")
+    assert "unknown teacher 'tracee'" in str(err.value) and "geometric" in str(err.value)
+
+
+@pytest.mark.parametrize("cmd", [[], ["collect"], ["extract"], ["train"], ["eval"], ["cache"],
+                                 ["bench"], ["run"], ["compare"]])
+def test_help_fits_a_terminal(cmd):
+    res = subprocess.run([sys.executable, "-m", "wam4d.cli", *cmd, "--help"],
+                         capture_output=True, text=True, timeout=60,
+                         env={**__import__("os").environ, "COLUMNS": "80"})
+    assert res.returncode == 0, res.stderr
+    assert "usage: wam4d" in res.stdout
+    assert max(len(line) for line in res.stdout.splitlines()) <= 100

@@ -1,0 +1,81 @@
+"""Provenance written next to every stage's output: config, versions, host, git."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import importlib.metadata
+import json
+import os
+import platform
+import socket
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from wam4d.configtools import to_dict
+
+_PACKAGES = ("wam4d", "torch", "lerobot", "zarr", "numpy", "mujoco", "metaworld",
+             "opencv-python-headless", "pycolmap", "open3d", "diffusers")
+
+
+def package_versions() -> dict[str, str]:
+    out = {}
+    for name in _PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def git_commit() -> str:
+    here = Path(__file__).resolve().parent
+    try:
+        res = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                             text=True, timeout=5, check=False)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=5, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    commit = res.stdout.strip() or "unknown"
+    return commit + ("-dirty" if dirty.stdout.strip() else "")
+
+
+def environment() -> dict[str, Any]:
+    return {
+        "time_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "host": socket.gethostname(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpu_count": os.cpu_count(),
+        "git_commit": git_commit(),
+        "packages": package_versions(),
+    }
+
+
+def write_resolved_config(out_dir: str | Path, stage: str, section: Any,
+                          extra: dict[str, Any] | None = None) -> Path:
+    """Write ``<out_dir>/<stage>_config.yaml`` with the section and provenance."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"stage": stage, "config": to_dict(section), "environment": environment()}
+    if extra:
+        doc.update(to_dict(extra))
+    path = out / f"{stage}_config.yaml"
+    tmp = path.with_suffix(".yaml.partial")
+    tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
+    tmp.replace(path)
+    return path
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "w") as fh:
+        json.dump(to_dict(obj), fh, indent=2, sort_keys=False)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
