@@ -27,6 +27,9 @@ from typing import Any, Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from wam4d.configtools import ConfigError, field
+from wam4d.errors import Wam4dError
 from wam4d.extract.teacher import Clip, Teacher
 from wam4d.extract.trace_anything_layers import (
     PRESETS,
@@ -34,9 +37,6 @@ from wam4d.extract.trace_anything_layers import (
     build_net,
     init_random,
 )
-
-from wam4d.configtools import ConfigError, field
-from wam4d.errors import Wam4dError
 from wam4d.progress import get_logger
 
 log = get_logger("wam4d.extract.trace_anything")

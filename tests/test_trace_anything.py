@@ -8,6 +8,9 @@ import math
 import numpy as np
 import pytest
 import torch
+
+from wam4d.configtools import ConfigError
+from wam4d.errors import Wam4dError
 from wam4d.extract.teacher import Clip
 from wam4d.extract.trace_anything import TraceAnythingTeacher, state_dict_keys
 from wam4d.extract.trace_anything_layers import (
@@ -19,9 +22,6 @@ from wam4d.extract.trace_anything_layers import (
     time_indices,
     time_table,
 )
-
-from wam4d.configtools import ConfigError
-from wam4d.errors import Wam4dError
 
 TINY = {"preset": "tiny", "init": "random", "seed": 3, "height": 32, "width": 48,
         "device": "cpu"}
