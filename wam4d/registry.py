@@ -60,4 +60,12 @@ BACKBONES = Registry("backbone", {
     "wam_dit": "wam4d.train.wam_dit:build_wam_dit",
 })
 
-PERTURBATIONS = Registry("perturbation", {})
+PERTURBATIONS = Registry("perturbation", {
+    "camera": "wam4d.eval.perturb_visual:CameraPose",
+    "robot": "wam4d.eval.perturb:RobotInit",
+    "language": "wam4d.eval.perturb_language:Language",
+    "light": "wam4d.eval.perturb_visual:Lighting",
+    "background": "wam4d.eval.perturb_visual:Background",
+    "noise": "wam4d.eval.perturb:SensorNoise",
+    "layout": "wam4d.eval.perturb:Layout",
+})
