@@ -133,9 +133,14 @@ class MetaWorldTask:
         self.task = task
         self.image_size = image_size
         self.env = ALL_V3_ENVIRONMENTS[task]()
-        self.env._partially_observable = False
+        # What Meta-World's set_task() does, with our own seeded placement instead
+        # of a frozen random vector: full observation (goal visible to the expert).
+        self.env._set_task_called = True
         self.env._freeze_rand_vec = False
         self.env.seeded_rand_vec = True
+        if self.env._partially_observable:
+            self.env.__dict__.pop("sawyer_observation_space", None)
+            self.env._partially_observable = False
         self.model = self.env.model
         names = [self.model.camera(i).name for i in range(self.model.ncam)]
         bad = [c for c in cameras if c not in names]
@@ -193,19 +198,27 @@ class MetaWorldTask:
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
         return self._renderer
 
-    def render(self, camera: str) -> np.ndarray:
-        """Upright RGB image [H, W, 3] uint8."""
+    def _update_scene(self, camera: str) -> Any:
+        import mujoco
+
         r = self.renderer
         r.update_scene(self.env.data, camera=camera)
-        return np.ascontiguousarray(r.render()[::-1, ::-1])
+        # Planar reflections double the CPU render time and are not visible
+        # from Meta-World's cameras; the skybox is never in view either.
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
+        return r
+
+    def render(self, camera: str) -> np.ndarray:
+        """Upright RGB image [H, W, 3] uint8."""
+        return np.ascontiguousarray(self._update_scene(camera).render()[::-1, ::-1])
 
     def render_depth(self, camera: str) -> np.ndarray:
         """Upright metric z-depth [H, W] float32 (metres along the optical axis)."""
         r = self.renderer
         r.enable_depth_rendering()
         try:
-            r.update_scene(self.env.data, camera=camera)
-            depth = r.render()
+            depth = self._update_scene(camera).render()
         finally:
             r.disable_depth_rendering()
         return np.ascontiguousarray(depth[::-1, ::-1]).astype(np.float32)
@@ -217,8 +230,7 @@ class MetaWorldTask:
         r = self.renderer
         r.enable_segmentation_rendering()
         try:
-            r.update_scene(self.env.data, camera=camera)
-            seg = r.render()
+            seg = self._update_scene(camera).render()
         finally:
             r.disable_segmentation_rendering()
         obj_id, obj_type = seg[..., 0], seg[..., 1]

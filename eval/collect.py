@@ -1,0 +1,399 @@
+"""Stage 0, ``wam4d collect``: scripted Meta-World demonstrations as a LeRobotDataset.
+
+Work is cut into *slots*: slot ``k`` of task ``T`` is the k-th demonstration
+of T. Attempt ``a`` of that slot uses seed ``seed + a * episodes_per_task + k``
+(unique per task), so every episode is reproducible from (task, seed) and the
+seeds are recorded for evaluation to avoid. A slot is recorded by one worker
+process into its own one-episode LeRobotDataset under ``<output>.parts/``,
+with its geometry sidecar and a done marker written last. When all slots are
+settled, the parts are merged in slot order with lerobot's
+``aggregate_datasets`` into ``<output>.assembling`` which is then renamed to
+``<output>``; the sidecar episodes move beside it. An interrupted run resumed
+with ``--resume`` therefore ends with the same dataset as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wam4d.config import CollectConfig
+from wam4d.errors import Wam4dError
+from wam4d.progress import bar, get_logger
+from wam4d.provenance import environment, write_json_atomic, write_resolved_config
+from wam4d.store.dataset_meta import COLLECT_PROVENANCE
+from wam4d.store.sidecar import SIDECAR_NAME, CameraFrames, EpisodeGeometry, Sidecar, episode_key
+
+log = get_logger("wam4d.collect")
+
+STATE_KEY = "observation.state"
+ENV_STATE_KEY = "observation.environment_state"
+ACTION_KEY = "action"
+
+
+def camera_key(camera: str) -> str:
+    return f"observation.images.{camera}"
+
+
+@dataclass(frozen=True)
+class Slot:
+    index: int  # global slot order = final episode order (task-major)
+    task: str
+    k: int
+
+    def seed(self, cfg: CollectConfig, attempt: int) -> int:
+        return cfg.seed + attempt * cfg.episodes_per_task + self.k
+
+    @property
+    def name(self) -> str:
+        return f"slot_{self.index:06d}"
+
+
+def plan_slots(cfg: CollectConfig) -> list[Slot]:
+    slots = []
+    for task in cfg.tasks:
+        for k in range(cfg.episodes_per_task):
+            slots.append(Slot(len(slots), task, k))
+    return slots
+
+
+def dataset_features(cfg: CollectConfig) -> dict[str, Any]:
+    from wam4d.eval.tasks import PROPRIO_NAMES
+
+    size = cfg.image_size
+    feats: dict[str, Any] = {}
+    for cam in cfg.cameras:
+        feats[camera_key(cam)] = {"dtype": "image" if cfg.codec == "png" else "video",
+                                  "shape": (size, size, 3), "names": ["height", "width", "channels"]}
+    feats[STATE_KEY] = {"dtype": "float32", "shape": (len(PROPRIO_NAMES),), "names": PROPRIO_NAMES}
+    feats[ENV_STATE_KEY] = {"dtype": "float32", "shape": (39,), "names": None}
+    feats[ACTION_KEY] = {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "grip"]}
+    return feats
+
+
+@dataclass
+class Recording:
+    """One episode as recorded, before it is written."""
+
+    images: dict[str, list[np.ndarray]]
+    depth: dict[str, list[np.ndarray]]
+    segmentation: dict[str, list[np.ndarray]]
+    poses: dict[str, list[np.ndarray]]
+    states: list[np.ndarray]
+    env_states: list[np.ndarray]
+    actions: list[np.ndarray]
+    body_pos: list[np.ndarray]
+    body_quat: list[np.ndarray]
+    success: bool = False
+
+
+def record_episode(task: Any, seed: int, cfg: CollectConfig) -> Recording:
+    """Run the scripted expert from ``seed``; record frames until success or the horizon."""
+    from wam4d.eval.tasks import proprio
+
+    cams = cfg.cameras
+    rec = Recording({c: [] for c in cams}, {c: [] for c in cams}, {c: [] for c in cams},
+                    {c: [] for c in cams}, [], [], [], [], [])
+    obs = task.reset(seed)
+    policy = task.expert()
+    for _ in range(min(cfg.horizon, task.max_steps)):
+        for cam in cams:
+            rec.images[cam].append(task.render(cam))
+            if cfg.sidecar:
+                rec.depth[cam].append(task.render_depth(cam))
+                rec.segmentation[cam].append(task.render_segmentation(cam))
+                rec.poses[cam].append(task.camera_geometry(cam).T_world_cam)
+        pos, quat = task.body_poses()
+        rec.body_pos.append(pos)
+        rec.body_quat.append(quat)
+        action = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
+        rec.states.append(proprio(obs))
+        rec.env_states.append(obs.astype(np.float32))
+        rec.actions.append(action)
+        obs, _, info = task.step(action)
+        if info.get("success", 0.0) >= 1.0:
+            rec.success = True
+            break
+    return rec
+
+
+def write_slot(part_dir: Path, rec: Recording, task: Any, seed: int, cfg: CollectConfig) -> int:
+    """Write a recorded episode as a one-episode LeRobotDataset plus its sidecar."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if part_dir.exists():
+        shutil.rmtree(part_dir)
+    vcodec = "h264" if cfg.codec == "png" else cfg.codec
+    ds = LeRobotDataset.create(repo_id=cfg.repo_id, fps=task.fps, features=dataset_features(cfg),
+                               root=part_dir / "dataset", robot_type="sawyer", use_videos=cfg.codec != "png",
+                               vcodec=vcodec)
+    n = len(rec.actions)
+    for i in range(n):
+        frame = {camera_key(c): rec.images[c][i] for c in cfg.cameras}
+        frame.update({STATE_KEY: rec.states[i], ENV_STATE_KEY: rec.env_states[i],
+                      ACTION_KEY: rec.actions[i], "task": task.instruction})
+        ds.add_frame(frame)
+    ds.save_episode(parallel_encoding=False)
+    ds.finalize()
+    if cfg.sidecar:
+        side = Sidecar.create(part_dir / SIDECAR_NAME, cameras=list(cfg.cameras),
+                              image_size=cfg.image_size, body_names=task.body_names())
+        cams = {c: CameraFrames(depth=np.stack(rec.depth[c]), segmentation=np.stack(rec.segmentation[c]),
+                                K=task.camera_geometry(c).K, T_world_cam=np.stack(rec.poses[c]))
+                for c in cfg.cameras}
+        side.write_episode("episode", EpisodeGeometry(task.task, seed, np.stack(rec.body_pos),
+                                                      np.stack(rec.body_quat), cams))
+    return n
+
+
+def _worker(slots: list[Slot], cfg: CollectConfig, parts: str, queue: Any) -> None:
+    """Record ``slots`` in order; report each settled slot on ``queue``."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    quiet_libraries()
+    from wam4d.eval.tasks import MetaWorldTask
+
+    envs: dict[str, MetaWorldTask] = {}
+    try:
+        for slot in slots:
+            task = envs.get(slot.task) or envs.setdefault(
+                slot.task, MetaWorldTask(slot.task, cfg.image_size, cfg.cameras))
+            part = Path(parts) / slot.name
+            marker = {"slot": slot.index, "task": slot.task, "k": slot.k, "success": False,
+                      "seed": None, "attempts": 0, "length": 0}
+            for attempt in range(cfg.max_attempts_per_episode):
+                seed = slot.seed(cfg, attempt)
+                rec = record_episode(task, seed, cfg)
+                marker["attempts"] = attempt + 1
+                if rec.success:
+                    marker.update(success=True, seed=seed, length=write_slot(part, rec, task, seed, cfg))
+                    break
+            write_json_atomic(part / "done.json", marker)
+            queue.put(("slot", marker))
+    except Exception as err:  # noqa: BLE001 - reported to the parent, which fails loudly
+        queue.put(("error", f"{type(err).__name__}: {err}"))
+        raise
+    finally:
+        for env in envs.values():
+            env.close()
+
+
+def quiet_libraries() -> None:
+    """Silence per-episode chatter of the encoder and datasets libraries."""
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
+    import av
+    import datasets
+
+    datasets.disable_progress_bars()
+    av.logging.set_level(av.logging.ERROR)
+
+
+def _read_marker(parts: Path, slot: Slot) -> dict[str, Any] | None:
+    path = parts / slot.name / "done.json"
+    if not path.exists():
+        return None
+    marker = json.loads(path.read_text())
+    if marker.get("task") != slot.task or marker.get("k") != slot.k:
+        return None
+    return marker
+
+
+def _prepare_output(cfg: CollectConfig, resume: bool, overwrite: bool) -> tuple[Path, Path]:
+    out = Path(cfg.output)
+    parts = out.with_name(out.name + ".parts")
+    if overwrite:
+        for path in (out, parts, out.with_name(out.name + ".assembling")):
+            if path.exists():
+                shutil.rmtree(path)
+    elif (out.exists() or parts.exists()) and not resume:
+        raise Wam4dError(f"{out}: output already exists; pass --resume to add the missing episodes "
+                         "or --overwrite to start again")
+    if resume and parts.exists():
+        previous = parts / "collect_config.json"
+        if previous.exists():
+            old = json.loads(previous.read_text())
+            mine = asdict(cfg)
+            keys = ("image_size", "cameras", "codec", "sidecar", "seed", "horizon", "repo_id")
+            diff = [k for k in keys if json.dumps(old.get(k)) != json.dumps(mine.get(k))]
+            if diff:
+                raise Wam4dError(f"{parts}: cannot resume, collect.{diff[0]} changed "
+                                 f"({old.get(diff[0])!r} -> {mine.get(diff[0])!r}); use --overwrite")
+    parts.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(parts / "collect_config.json", asdict(cfg))
+    return out, parts
+
+
+def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str, Any]],
+             seconds: float) -> dict[str, Any]:
+    """Merge the successful parts in slot order into ``out``; write provenance last."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    quiet_libraries()
+    kept = [m for m in markers if m["success"]]
+    if not kept:
+        raise Wam4dError("no demonstration succeeded; nothing to write (check collect.horizon)")
+    tmp = out.with_name(out.name + ".assembling")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    roots = [parts / f"slot_{m['slot']:06d}" / "dataset" for m in kept]
+    aggregate_datasets([cfg.repo_id] * len(roots), cfg.repo_id, roots=roots, aggr_root=tmp)
+    episodes = []
+    if cfg.sidecar:
+        Sidecar.create(tmp / SIDECAR_NAME, cameras=list(cfg.cameras), image_size=cfg.image_size,
+                       body_names=_body_names(parts, kept[0]))
+    for i, m in enumerate(kept):
+        if cfg.sidecar:
+            src = parts / f"slot_{m['slot']:06d}" / SIDECAR_NAME / "episode"
+            shutil.copytree(src, tmp / SIDECAR_NAME / episode_key(i))
+        episodes.append({"episode_index": i, "task": m["task"], "seed": m["seed"],
+                         "attempts": m["attempts"], "length": m["length"]})
+    prov = provenance(cfg, markers, episodes, seconds)
+    write_json_atomic(tmp / COLLECT_PROVENANCE, prov)
+    write_resolved_config(tmp, "collect", cfg)
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return prov
+
+
+def _body_names(parts: Path, marker: dict[str, Any]) -> list[str]:
+    return Sidecar.open(parts / f"slot_{marker['slot']:06d}" / SIDECAR_NAME).body_names
+
+
+def provenance(cfg: CollectConfig, markers: list[dict[str, Any]], episodes: list[dict[str, Any]],
+               seconds: float) -> dict[str, Any]:
+    """What the dataset records about itself for later stages."""
+    from wam4d.eval.tasks import MetaWorldTask
+
+    probe = MetaWorldTask(cfg.tasks[0], cfg.image_size, cfg.cameras)
+    probe.reset(cfg.seed)
+    cams = {}
+    for cam in cfg.cameras:
+        geo = probe.camera_geometry(cam)
+        cams[cam] = {"key": camera_key(cam), "K": geo.K.tolist(), "T_world_cam": geo.T_world_cam.tolist()}
+    fps = probe.fps
+    probe.close()
+    demo_seeds: dict[str, list[int]] = {t: [] for t in cfg.tasks}
+    tried_seeds: dict[str, list[int]] = {t: [] for t in cfg.tasks}
+    failed = {t: 0 for t in cfg.tasks}
+    slot_of = {s.index: s for s in plan_slots(cfg)}
+    for m in markers:
+        slot = slot_of[m["slot"]]
+        tried_seeds[m["task"]] += [slot.seed(cfg, a) for a in range(m["attempts"])]
+        failed[m["task"]] += m["attempts"] - (1 if m["success"] else 0)
+        if m["success"]:
+            demo_seeds[m["task"]].append(m["seed"])
+    return {
+        "schema": 1, "source": "metaworld", "tasks": list(cfg.tasks),
+        "instructions": {t: _instruction(t) for t in cfg.tasks},
+        "cameras": cams, "image_size": cfg.image_size, "codec": cfg.codec, "fps": fps,
+        "image_orientation": "upright (rendered image rotated 180 degrees)",
+        "state": "hand xyz, gripper, previous hand xyz, previous gripper (proprioception only)",
+        "episodes": episodes, "demo_seeds": demo_seeds, "tried_seeds": tried_seeds,
+        "failed_attempts": failed, "sidecar": SIDECAR_NAME if cfg.sidecar else None,
+        "collect_seconds": round(seconds, 1), "config": asdict(cfg), "environment": environment(),
+    }
+
+
+def _instruction(task: str) -> str:
+    from wam4d.eval.tasks import instruction
+
+    return instruction(task)
+
+
+def collect(cfg: CollectConfig, *, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
+    """Run stage 0; returns the dataset provenance (also written into the dataset)."""
+    from wam4d.eval.tasks import check_tasks
+
+    check_tasks(cfg.tasks)
+    out, parts = _prepare_output(cfg, resume, overwrite)
+    slots = plan_slots(cfg)
+    markers = {s.index: m for s in slots if (m := _read_marker(parts, s)) is not None}
+    todo = [s for s in slots if s.index not in markers]
+    workers = min(cfg.workers or os.cpu_count() or 1, max(len(todo), 1))
+    start = time.time()
+    if todo:
+        log.info("recording %d episodes (%d already done) with %d worker(s)", len(todo),
+                 len(markers), workers)
+        _run_workers(todo, cfg, parts, workers, markers)
+    prov = assemble(cfg, parts, out, [markers[s.index] for s in slots], time.time() - start)
+    _print_summary(out, prov)
+    return prov
+
+
+def _run_workers(todo: list[Slot], cfg: CollectConfig, parts: Path, workers: int,
+                 markers: dict[int, dict[str, Any]]) -> None:
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    shares = [list(chunk) for chunk in np.array_split(np.array(todo, dtype=object), workers) if len(chunk)]
+    procs = [ctx.Process(target=_worker, args=(share, cfg, str(parts), queue), daemon=True)
+             for share in shares]
+    for p in procs:
+        p.start()
+    progress = bar(total=len(todo), desc="collect", unit="ep")
+    try:
+        while progress.n < len(todo):
+            try:
+                kind, payload = queue.get(timeout=1.0)
+            except Exception:  # noqa: BLE001 - queue.Empty: stop once every worker is gone
+                if not any(p.is_alive() for p in procs):
+                    break
+                continue
+            if kind == "error":
+                raise Wam4dError(f"collect worker failed: {payload}; fix it and re-run with --resume")
+            markers[payload["slot"]] = payload
+            progress.update(1)
+            progress.set_postfix(task=payload["task"], ok=payload["success"])
+    finally:
+        progress.close()
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+    missing = [s.name for s in todo if s.index not in markers]
+    if missing:
+        raise Wam4dError(f"collect workers exited before finishing {len(missing)} episode(s) "
+                         f"({missing[0]}, ...); re-run with --resume")
+
+
+def _print_summary(out: Path, prov: dict[str, Any]) -> None:
+    per_task: dict[str, int] = {}
+    frames = 0
+    for ep in prov["episodes"]:
+        per_task[ep["task"]] = per_task.get(ep["task"], 0) + 1
+        frames += ep["length"]
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    lines = [f"dataset: {out.resolve()}",
+             f"  episodes: {len(prov['episodes'])}, frames: {frames}, fps: {prov['fps']}, "
+             f"cameras: {', '.join(prov['cameras'])} at {prov['image_size']} px, codec {prov['codec']}",
+             f"  size on disk: {size / 2**20:.1f} MiB, time: {prov['collect_seconds']:.0f} s"]
+    for task, n in per_task.items():
+        lines.append(f"  {task:28s} {n:4d} episodes, {prov['failed_attempts'][task]} failed attempts")
+    for task in prov["tasks"]:
+        if task not in per_task:
+            lines.append(f"  {task:28s}    0 episodes, {prov['failed_attempts'][task]} failed attempts")
+    print("\n".join(lines))
+
+
+def cli_collect(cfg: CollectConfig, args: Any) -> int:
+    if getattr(args, "list_tasks", False):
+        from wam4d.eval.tasks import instruction, task_names
+
+        for name in task_names():
+            print(f"{name:30s} {instruction(name)}")
+        return 0
+    prov = collect(cfg, resume=args.resume, overwrite=args.overwrite)
+    short = [t for t in cfg.tasks if len(prov["demo_seeds"][t]) < cfg.episodes_per_task]
+    if short:
+        log.warning("fewer demonstrations than asked for: %s (raise collect.max_attempts_per_episode "
+                    "or collect.horizon)", ", ".join(short))
+    return 0

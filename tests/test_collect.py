@@ -1,0 +1,146 @@
+"""Stage 0: scripted Meta-World demos written as a LeRobotDataset plus sidecar."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from fixtures_collect import TINY_TASKS, tiny_collect_config
+
+from wam4d.cli import main
+from wam4d.config import CollectConfig
+from wam4d.errors import Wam4dError
+from wam4d.store.dataset_meta import read_collect_provenance
+from wam4d.store.sidecar import Sidecar
+
+CAM = "observation.images.corner3"
+
+
+def open_dataset(root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset("wam4d/metaworld", root=root, video_backend="pyav")
+
+
+def test_dataset_reopens_with_lerobot_and_decodes(tiny_dataset):
+    ds = open_dataset(tiny_dataset)
+    assert ds.meta.total_episodes == 4
+    assert ds.fps == 80
+    item = ds[0]
+    assert tuple(item[CAM].shape) == (3, 128, 128)
+    assert float(item[CAM].max()) > 0.2  # a real image, not a black frame
+    assert tuple(item["observation.state"].shape) == (8,)
+    assert tuple(item["observation.environment_state"].shape) == (39,)
+    assert tuple(item["action"].shape) == (4,)
+    assert item["task"] == "reach the goal position"
+    prov = read_collect_provenance(tiny_dataset)
+    assert [e["task"] for e in prov["episodes"]] == [t for t in TINY_TASKS for _ in range(2)]
+    assert {t: len(s) for t, s in prov["demo_seeds"].items()} == {t: 2 for t in TINY_TASKS}
+    assert prov["environment"]["packages"]["metaworld"] == "3.1.1"
+
+
+def test_state_is_proprioception_only(tiny_dataset):
+    ds = open_dataset(tiny_dataset)
+    item = ds[5]
+    state, env_state = item["observation.state"].numpy(), item["observation.environment_state"].numpy()
+    np.testing.assert_allclose(state[:4], env_state[:4], atol=1e-6)  # hand xyz + gripper
+    np.testing.assert_allclose(state[4:], env_state[18:22], atol=1e-6)  # previous hand + gripper
+    goal = env_state[36:39]
+    assert not np.isclose(state[:, None], goal[None, :], atol=1e-6).any()
+
+
+def test_sidecar_matches_dataset_frames(tiny_dataset):
+    ds = open_dataset(tiny_dataset)
+    side = Sidecar.open(tiny_dataset / "geometry.zarr")
+    assert side.episode_indices() == [0, 1, 2, 3]
+    prov = read_collect_provenance(tiny_dataset)
+    for ep in range(4):
+        geo = side.episode(ep)
+        n = ds.meta.episodes[ep]["length"]
+        assert geo.length == n == prov["episodes"][ep]["length"]
+        cam = geo.cameras["corner3"]
+        assert cam.depth.shape == (n, 128, 128) and cam.segmentation.shape == (n, 128, 128)
+        assert cam.T_world_cam.shape == (n, 4, 4) and geo.body_pos.shape[0] == n
+        assert geo.seed == prov["episodes"][ep]["seed"]
+
+
+def test_depth_unprojects_onto_the_table(tiny_dataset):
+    side = Sidecar.open(tiny_dataset / "geometry.zarr")
+    geo = side.episode(0)
+    cam = geo.cameras["corner3"]
+    table = side.body_names.index("tablelink")
+    depth, seg, K, T = cam.depth[0], cam.segmentation[0], cam.K, cam.T_world_cam[0]
+    v, u = np.nonzero(seg == table)
+    z = depth[v, u]
+    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z, np.ones_like(z)], 1)
+    world = pts @ T.T
+    top = world[:, 2] > -0.05  # the table top (not its sides)
+    assert top.mean() > 0.5
+    assert abs(np.median(world[top, 2])) < 0.01  # the table top is the plane z = 0
+
+
+def test_same_seed_same_episode_different_seed_different_scene():
+    from wam4d.eval.collect import record_episode
+    from wam4d.eval.tasks import MetaWorldTask
+
+    cfg = CollectConfig(tasks=("push-v3",), horizon=12, sidecar=False, image_size=64)
+    task = MetaWorldTask("push-v3", 64, ("corner3",))
+    try:
+        a, b, c = (record_episode(task, s, cfg) for s in (7, 7, 8))
+    finally:
+        task.close()
+    np.testing.assert_array_equal(np.stack(a.actions), np.stack(b.actions))
+    np.testing.assert_array_equal(np.stack(a.images["corner3"]), np.stack(b.images["corner3"]))
+    obj_a, obj_c = a.env_states[0][4:7], c.env_states[0][4:7]
+    assert np.linalg.norm(obj_a - obj_c) > 1e-3
+
+
+def test_images_are_upright_rotations():
+    """The upright image is the raw render rotated by 180 degrees (not mirrored)."""
+    from wam4d.eval.tasks import MetaWorldTask
+
+    task = MetaWorldTask("reach-v3", 64, ("corner3",))
+    try:
+        task.reset(0)
+        upright = task.render("corner3")
+        r = task.renderer
+        r.update_scene(task.env.data, camera="corner3")
+        raw = r.render()
+    finally:
+        task.close()
+    np.testing.assert_array_equal(upright, raw[::-1, ::-1])
+
+
+def test_existing_output_is_refused(tiny_dataset):
+    with pytest.raises(Wam4dError, match="--resume.*--overwrite"):
+        from wam4d.eval.collect import collect
+
+        collect(tiny_collect_config(tiny_dataset))
+
+
+def test_unknown_task_lists_tasks(tmp_path, capsys):
+    code = main(["collect", f"--collect.output={tmp_path / 'x'}", "--collect.tasks=[reech-v3]"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "unknown Meta-World task(s) reech-v3" in err and "reach-v3" in err
+
+
+def test_resume_after_interruption_equals_uninterrupted(tiny_dataset, tmp_path):
+    """A run that died after one episode resumes to the same dataset, nothing duplicated."""
+    from wam4d.eval.collect import collect
+
+    out = tmp_path / "dataset"
+    parts = tmp_path / "dataset.parts"
+    shutil.copytree(tiny_dataset.with_name("dataset.parts"), parts)
+    for slot in ("slot_000001", "slot_000002", "slot_000003"):
+        shutil.rmtree(parts / slot)  # never finished before the "kill"
+    collect(tiny_collect_config(out), resume=True)
+    ref, new = open_dataset(tiny_dataset), open_dataset(out)
+    assert new.meta.total_episodes == ref.meta.total_episodes == 4
+    assert new.meta.total_frames == ref.meta.total_frames
+    ref_actions = np.stack([ref.hf_dataset[i]["action"] for i in range(len(ref.hf_dataset))])
+    new_actions = np.stack([new.hf_dataset[i]["action"] for i in range(len(new.hf_dataset))])
+    np.testing.assert_array_equal(ref_actions, new_actions)
+    a = json.loads((tiny_dataset / "meta/wam4d_collect.json").read_text())["episodes"]
+    b = json.loads((out / "meta/wam4d_collect.json").read_text())["episodes"]
+    assert a == b
