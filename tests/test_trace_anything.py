@@ -236,3 +236,51 @@ def test_time_embedding_tells_identical_frames_apart(frames):
     assert not np.allclose(twin[0], twin[1], atol=1e-3)
     triple = teacher.encode(clip_of(frames[[0, 0, 0]]))["dec"]
     assert not np.allclose(triple[1], twin[1], atol=1e-3)  # t = 0.5 vs t = 1
+
+
+def _hand_block(block, x, scale, rope_pos=None):
+    """A transformer block written out with explicit softmax attention."""
+    heads = block.attn.heads
+    h = torch.nn.functional.layer_norm(x, x.shape[-1:], block.norm1.weight, block.norm1.bias, 1e-5)
+    qkv = h @ block.attn.qkv.weight.T + block.attn.qkv.bias
+    q, k, v = (t.unflatten(-1, (heads, -1)).transpose(0, 1) for t in qkv.chunk(3, dim=-1))
+    if rope_pos is not None:
+        q, k = (apply_rope_2d(t[None], rope_pos, 100.0)[0] for t in (q, k))
+    weights = torch.softmax(q @ k.transpose(-1, -2) * scale, dim=-1)
+    a = (weights @ v).transpose(0, 1).flatten(-2)
+    x = x + a @ block.attn.proj.weight.T + block.attn.proj.bias
+    h = torch.nn.functional.layer_norm(x, x.shape[-1:], block.norm2.weight, block.norm2.bias, 1e-5)
+    h = torch.nn.functional.gelu(h @ block.mlp.fc1.weight.T + block.mlp.fc1.bias)
+    return x + h @ block.mlp.fc2.weight.T + block.mlp.fc2.bias
+
+
+def test_network_matches_a_hand_written_forward(frames):
+    """Patch conv, RoPE encoder, time table, scaled joint decoder and norms, spelled out."""
+    teacher = tiny_teacher()
+    net, spec = teacher.net, teacher.spec
+    images = teacher.preprocess(frames[:3])
+    with torch.no_grad():
+        got = net(images)
+        p = spec.patch
+        patches = images.unfold(2, p, p).unfold(3, p, p)  # [T, 3, 2, 3, p, p]
+        patches = patches.permute(0, 2, 3, 1, 4, 5).reshape(3, 6, -1)
+        x = patches @ net.encoder.patch_embed.proj.weight.reshape(spec.dim, -1).T
+        x = x + net.encoder.patch_embed.proj.bias
+        pos = torch.tensor([[r, c] for r in range(2) for c in range(3)])
+        enc_scale = (spec.dim // spec.heads) ** -0.5
+        x = torch.stack([_hand_block_stack(net.encoder.enc_blocks, f, enc_scale, pos) for f in x])
+        x = torch.nn.functional.layer_norm(x, (spec.dim,), net.encoder.enc_norm.weight,
+                                           net.encoder.enc_norm.bias, 1e-6)
+        x = x @ net.decoder.decoder_embed.weight.T + net.decoder.decoder_embed.bias
+        x = x + time_table(1000, spec.dim)[[0, 499, 999]][:, None, :]
+        x = _hand_block_stack(net.decoder.dec_blocks, x.reshape(18, -1),
+                              enc_scale * math.sqrt(math.log(137) / math.log(20)), None)
+        want = torch.nn.functional.layer_norm(x, (spec.dim,), net.decoder.dec_norm.weight,
+                                              net.decoder.dec_norm.bias, 1e-6).reshape(3, 6, -1)
+    torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-4)
+
+
+def _hand_block_stack(blocks, x, scale, pos):
+    for block in blocks:
+        x = _hand_block(block, x, scale, pos)
+    return x
