@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import os
 import pickle
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass
@@ -173,12 +174,13 @@ def check_state_dict(state: Mapping[str, torch.Tensor], net: TraceAnythingNet, p
 # ----------------------------------------------------------------------------
 
 def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
+    """``auto``/``cuda`` -> this process's GPU (``LOCAL_RANK`` under torchrun), else the CPU."""
+    if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
         raise Wam4dError("extract.teacher_args.device: cuda was requested but no CUDA device is "
                          "available; use device: cpu or auto")
-    return torch.device(name)
+    return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
 
 
 class TraceAnythingTeacher(Teacher):

@@ -284,3 +284,14 @@ def _hand_block_stack(blocks, x, scale, pos):
     for block in blocks:
         x = _hand_block(block, x, scale, pos)
     return x
+
+
+def test_bf16_autocast_path_is_close_to_fp32_and_fingerprinted(frames):
+    """The CUDA precision (bf16 autocast), exercised on the CPU."""
+    fp32, bf16 = tiny_teacher(), tiny_teacher(precision="bf16")
+    a = fp32.encode(clip_of(frames))["dec"]
+    b = bf16.encode(clip_of(frames))["dec"]
+    assert b.dtype == np.float32 and not np.array_equal(a, b)
+    assert np.abs(a - b).max() < 0.1 and np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.999
+    assert (fp32.fingerprint()["precision"], bf16.fingerprint()["precision"]) == ("fp32", "bf16")
+    assert fp32.fingerprint() != tiny_teacher(height=48).fingerprint()
