@@ -32,34 +32,48 @@ extract:  # Stage 1: run a frozen teacher over the dataset into the feature cach
 train:  # Stage 2: train the world action model (baseline, cached or online).
   dataset: runs/default/dataset  # LeRobotDataset root
   cache: runs/default/cache  # feature cache (cached/online modes)
+  cache_fingerprint: ''  # expected cache fingerprint; empty = accept the cache's
   output: runs/default/train  # run directory (checkpoints, logs)
   mode: cached  # alignment target source
   backbone: wam_dit  # backbone name
-  preset: default  # backbone size preset
+  preset: default  # backbone size preset (wam_dit: tiny, small, default, base, large, xl)
+  attention: joint  # joint, or frame-causal over video frames
   camera: ''  # camera key; empty = the dataset's first camera
-  image_size: 64  # model input side (px)
+  state_key: observation.state  # dataset feature fed as proprio state
+  action_key: action  # dataset feature predicted as actions
+  image_size: 64  # model input height (px); width keeps the aspect ratio
+  patch: 8  # pixels per token side
   future_frames: 2  # predicted future video frames
   frame_stride: 4  # dataset frames between video frames
-  action_chunk: 8  # actions predicted per chunk
+  action_chunk: 8  # actions predicted per chunk (<= future_frames * frame_stride)
   steps: 2000  # optimisation steps
-  batch_size: 64  # per-process batch size
+  batch_size: 64  # per-process micro-batch size
   grad_accum: 1  # micro-batches per optimiser step
   lr: 0.0003  # peak learning rate
   weight_decay: 0.01
   betas: [0.9, 0.95]
   warmup_frac: 0.05
   min_lr_frac: 0.01
-  grad_clip: 1.0
+  grad_clip: 1.0  # max grad norm; 0 disables
   ema: 0.999  # EMA decay; 0 disables
+  latent_weight: 1.0  # weight of L_latent
+  action_weight: 1.0  # weight of L_action
   precision: auto  # auto = bf16 on GPU, fp32 on CPU
+  device: auto  # auto = cuda when available, else cpu
+  threads: 0  # torch CPU threads per process; 0 = cores / processes
   seed: 0
-  val_fraction: 0.1
+  val_fraction: 0.1  # held-out episodes (by episode)
+  val_every: 250  # steps between validation losses
+  val_windows: 256  # validation windows (evenly spaced, fixed noise)
   num_workers: 2
+  video_backend: pyav  # lerobot video decoder
   log_every: 20
   ckpt_every: 500
   keep_last: 2
   align:
     layer: -1  # 0-based block index; -1 = floor(2/3 * depth)
+    block: ''  # block module name (e.g. blocks.2); overrides layer when set
+    feature: ''  # teacher feature to align to; empty = the cache's first feature
     proj_dim: 256  # shared projection dim d
     student_hidden: 256  # P_h hidden width
     teacher_hidden: 256  # P_z hidden width (frozen, seeded)
@@ -68,20 +82,43 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
     tau_sim: 0.1  # destination similarity temperature
     lambda_motion: 0.005  # weight of L_motion
     lambda_dest: 0.01  # weight of L_dest
+    prenorm: null  # l2-normalise before frame differences; null = variant's
+    src_topk: null  # fraction of moving source tokens weighted; 0 = all; null = variant's
+    tau_src: null  # source-weight softmax temperature; null = variant's
+    dest_prior: null  # fraction of smallest-norm destination tokens in the prior; null = variant's
+    dest_prior_weight: null  # prior mixing weight; null = variant's
+    dest_scale: null  # factor on L_dest; null = variant's
 
 eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
+  policy: checkpoint  # 'expert' runs Meta-World's scripted policy through the same loop (sanity check)
   checkpoint: runs/default/train  # run directory or checkpoint file
+  dataset: ''  # training dataset root; empty = the one the checkpoint records
+  cache: ''  # feature cache for probe/similarity; empty = the checkpoint's
   output: runs/default/eval  # evaluation output directory
+  name: ''  # model name in tables; empty = the checkpoint's directory name
+  device: cpu  # torch device for policy inference
   tasks: []  # tasks to evaluate; empty = the checkpoint's tasks
-  episodes_per_task: 20
-  seed: 100000  # first evaluation seed (disjoint from demo seeds)
-  horizon: 200
+  camera: ''  # camera; empty = the checkpoint's (anything else is an error)
+  episodes_per_task: 20  # episodes per task per condition
+  seed: 100000  # first evaluation seed (checked disjoint from demo seeds)
+  horizon: 200  # env steps per episode at most
   execute_steps: 4  # actions executed per predicted chunk
   flow_steps: 10  # denoising steps per chunk
-  perturbations: []  # perturbation suite; empty = clean only
-  level: 2  # perturbation level
-  videos_per_condition: 2
-  workers: 0  # 0 = one per core
+  perturbations: []  # 'rollouts': clean plus one condition per listed perturbation
+  suite: [camera, robot, language, light, background, noise, layout]  # 'suite': the perturbation dimensions (table columns)
+  randomize: [camera, robot, language, light, background, noise, layout]  # 'clean2rand': perturbations switched on together
+  level: 2  # perturbation level (1 mild ... 5 severe)
+  perturbation_seed: 0  # seed of the perturbation draws
+  videos_per_condition: 2  # rollout mp4s written per condition
+  workers: 0  # rollout worker processes; 0 = one per core
+  videopred_episodes: 4  # 'videopred': episodes per task per condition
+  probe_layer: -1  # block probed; -1 = the checkpoint's aligned block
+  probe_hidden: 256  # probe MLP hidden width
+  probe_steps: 300  # probe optimisation steps
+  probe_lr: 0.003  # probe learning rate (Adam)
+  probe_tau: 0.1  # temperature of the teacher target distribution
+  analysis_windows: 64  # dataset windows used by probe/similarity at most
+  val_fraction: 0.25  # held-out share of episodes for probes
 
 bench:  # The cached-vs-online training cost benchmark.
   output: runs/default/bench

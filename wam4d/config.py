@@ -18,6 +18,7 @@ import yaml
 from wam4d.configtools import ConfigError, apply_override, build, field, to_dict
 
 DEFAULT_TASKS = ("reach-v3", "button-press-v3", "drawer-open-v3", "push-v3")
+PERTURBATION_NAMES = ("camera", "robot", "language", "light", "background", "noise", "layout")
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,8 @@ class AlignConfig:
     """4D-WAM alignment: which block, projectors and the two losses."""
 
     layer: int = field(-1, min=-1, doc="0-based block index; -1 = floor(2/3 * depth)")
+    block: str = field("", doc="block module name (e.g. blocks.2); overrides layer when set")
+    feature: str = field("", doc="teacher feature to align to; empty = the cache's first feature")
     proj_dim: int = field(256, min=1, doc="shared projection dim d")
     student_hidden: int = field(256, min=1, doc="P_h hidden width")
     teacher_hidden: int = field(256, min=1, doc="P_z hidden width (frozen, seeded)")
@@ -75,6 +78,14 @@ class AlignConfig:
     tau_sim: float = field(0.1, min=1e-4, doc="destination similarity temperature")
     lambda_motion: float = field(0.005, min=0.0, doc="weight of L_motion")
     lambda_dest: float = field(0.01, min=0.0, doc="weight of L_dest")
+    prenorm: bool | None = field(None, doc="l2-normalise before frame differences; null = variant's")
+    src_topk: float | None = field(None, min=0.0, max=1.0,
+                                   doc="fraction of moving source tokens weighted; 0 = all; null = variant's")
+    tau_src: float | None = field(None, min=1e-4, doc="source-weight softmax temperature; null = variant's")
+    dest_prior: float | None = field(None, min=0.0, max=1.0,
+                                     doc="fraction of smallest-norm destination tokens in the prior; null = variant's")
+    dest_prior_weight: float | None = field(None, min=0.0, max=1.0, doc="prior mixing weight; null = variant's")
+    dest_scale: float | None = field(None, min=0.0, doc="factor on L_dest; null = variant's")
 
 
 @dataclass(frozen=True)
@@ -83,29 +94,41 @@ class TrainConfig:
 
     dataset: str = field("runs/default/dataset", doc="LeRobotDataset root")
     cache: str = field("runs/default/cache", doc="feature cache (cached/online modes)")
+    cache_fingerprint: str = field("", doc="expected cache fingerprint; empty = accept the cache's")
     output: str = field("runs/default/train", doc="run directory (checkpoints, logs)")
     mode: Literal["baseline", "cached", "online"] = field("cached", doc="alignment target source")
     backbone: str = field("wam_dit", doc="backbone name")
-    preset: str = field("default", doc="backbone size preset")
+    preset: str = field("default", doc="backbone size preset (wam_dit: tiny, small, default, base, large, xl)")
+    attention: Literal["joint", "causal"] = field("joint", doc="joint, or frame-causal over video frames")
     camera: str = field("", doc="camera key; empty = the dataset's first camera")
-    image_size: int = field(64, min=8, doc="model input side (px)")
+    state_key: str = field("observation.state", doc="dataset feature fed as proprio state")
+    action_key: str = field("action", doc="dataset feature predicted as actions")
+    image_size: int = field(64, min=8, doc="model input height (px); width keeps the aspect ratio")
+    patch: int = field(8, min=1, doc="pixels per token side")
     future_frames: int = field(2, min=1, doc="predicted future video frames")
     frame_stride: int = field(4, min=1, doc="dataset frames between video frames")
-    action_chunk: int = field(8, min=1, doc="actions predicted per chunk")
+    action_chunk: int = field(8, min=1, doc="actions predicted per chunk (<= future_frames * frame_stride)")
     steps: int = field(2000, min=1, doc="optimisation steps")
-    batch_size: int = field(64, min=1, doc="per-process batch size")
+    batch_size: int = field(64, min=1, doc="per-process micro-batch size")
     grad_accum: int = field(1, min=1, doc="micro-batches per optimiser step")
     lr: float = field(3e-4, min=0.0, doc="peak learning rate")
     weight_decay: float = field(1e-2, min=0.0)
     betas: tuple[float, float] = field([0.9, 0.95])
     warmup_frac: float = field(0.05, min=0.0, max=1.0)
     min_lr_frac: float = field(0.01, min=0.0, max=1.0)
-    grad_clip: float = field(1.0, min=0.0)
+    grad_clip: float = field(1.0, min=0.0, doc="max grad norm; 0 disables")
     ema: float = field(0.999, min=0.0, max=1.0, doc="EMA decay; 0 disables")
+    latent_weight: float = field(1.0, min=0.0, doc="weight of L_latent")
+    action_weight: float = field(1.0, min=0.0, doc="weight of L_action")
     precision: Literal["auto", "fp32", "bf16"] = field("auto", doc="auto = bf16 on GPU, fp32 on CPU")
+    device: str = field("auto", doc="auto = cuda when available, else cpu")
+    threads: int = field(0, min=0, doc="torch CPU threads per process; 0 = cores / processes")
     seed: int = field(0)
-    val_fraction: float = field(0.1, min=0.0, max=0.9)
+    val_fraction: float = field(0.1, min=0.0, max=0.9, doc="held-out episodes (by episode)")
+    val_every: int = field(250, min=1, doc="steps between validation losses")
+    val_windows: int = field(256, min=1, doc="validation windows (evenly spaced, fixed noise)")
     num_workers: int = field(2, min=0)
+    video_backend: Literal["pyav", "torchcodec"] = field("pyav", doc="lerobot video decoder")
     log_every: int = field(20, min=1)
     ckpt_every: int = field(500, min=1)
     keep_last: int = field(2, min=1)
@@ -116,18 +139,39 @@ class TrainConfig:
 class EvalConfig:
     """Stage 3: closed-loop rollouts, perturbations and analyses."""
 
+    policy: Literal["checkpoint", "expert"] = field(
+        "checkpoint", doc="'expert' runs Meta-World's scripted policy through the same loop (sanity check)")
     checkpoint: str = field("runs/default/train", doc="run directory or checkpoint file")
+    dataset: str = field("", doc="training dataset root; empty = the one the checkpoint records")
+    cache: str = field("", doc="feature cache for probe/similarity; empty = the checkpoint's")
     output: str = field("runs/default/eval", doc="evaluation output directory")
+    name: str = field("", doc="model name in tables; empty = the checkpoint's directory name")
+    device: str = field("cpu", doc="torch device for policy inference")
     tasks: tuple[str, ...] = field([], doc="tasks to evaluate; empty = the checkpoint's tasks")
-    episodes_per_task: int = field(20, min=1)
-    seed: int = field(100000, min=0, doc="first evaluation seed (disjoint from demo seeds)")
-    horizon: int = field(200, min=1)
+    camera: str = field("", doc="camera; empty = the checkpoint's (anything else is an error)")
+    episodes_per_task: int = field(20, min=1, doc="episodes per task per condition")
+    seed: int = field(100000, min=0, doc="first evaluation seed (checked disjoint from demo seeds)")
+    horizon: int = field(200, min=1, doc="env steps per episode at most")
     execute_steps: int = field(4, min=1, doc="actions executed per predicted chunk")
     flow_steps: int = field(10, min=1, doc="denoising steps per chunk")
-    perturbations: tuple[str, ...] = field([], doc="perturbation suite; empty = clean only")
-    level: int = field(2, min=1, max=5, doc="perturbation level")
-    videos_per_condition: int = field(2, min=0)
-    workers: int = field(0, min=0, doc="0 = one per core")
+    perturbations: tuple[str, ...] = field(
+        [], choices=PERTURBATION_NAMES, doc="'rollouts': clean plus one condition per listed perturbation")
+    suite: tuple[str, ...] = field(list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,
+                                   doc="'suite': the perturbation dimensions (table columns)")
+    randomize: tuple[str, ...] = field(list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,
+                                       doc="'clean2rand': perturbations switched on together")
+    level: int = field(2, min=1, max=5, doc="perturbation level (1 mild ... 5 severe)")
+    perturbation_seed: int = field(0, min=0, doc="seed of the perturbation draws")
+    videos_per_condition: int = field(2, min=0, doc="rollout mp4s written per condition")
+    workers: int = field(0, min=0, doc="rollout worker processes; 0 = one per core")
+    videopred_episodes: int = field(4, min=1, doc="'videopred': episodes per task per condition")
+    probe_layer: int = field(-1, min=-1, doc="block probed; -1 = the checkpoint's aligned block")
+    probe_hidden: int = field(256, min=1, doc="probe MLP hidden width")
+    probe_steps: int = field(300, min=1, doc="probe optimisation steps")
+    probe_lr: float = field(3e-3, min=0.0, doc="probe learning rate (Adam)")
+    probe_tau: float = field(0.1, min=1e-4, doc="temperature of the teacher target distribution")
+    analysis_windows: int = field(64, min=2, doc="dataset windows used by probe/similarity at most")
+    val_fraction: float = field(0.25, min=0.05, max=0.9, doc="held-out share of episodes for probes")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,237 @@
+"""Alignment losses against hand-computed values; hooks, projectors and gradient flow."""
+
+import math
+
+import pytest
+import torch
+
+from wam4d.configtools import ConfigError
+from wam4d.errors import Wam4dError
+from wam4d.train import align as A
+from wam4d.train.wam_dit import build_wam_dit
+
+
+def t(x):
+    return torch.tensor(x, dtype=torch.float64)
+
+
+# --------------------------------------------------------------- L_motion
+
+def test_motion_loss_paper_form_by_hand():
+    # one token, two frames: h turns from +x to +y (difference at 135 deg);
+    # z goes from (1,0) to (1,1): after normalisation the difference points at 112.5 deg.
+    h = t([[[[1.0, 0.0]], [[0.0, 1.0]]]])
+    z = t([[[[1.0, 0.0]], [[1.0, 1.0]]]])
+    got = A.motion_loss(h, z, prenorm=True, eps=0.0)
+    assert got.item() == pytest.approx(1 - math.cos(math.radians(22.5)), abs=1e-12)
+
+
+def test_motion_loss_official_no_prenorm_by_hand():
+    # without pre-normalisation z's difference is (0, 1): 45 deg away from h's
+    h = t([[[[1.0, 0.0]], [[0.0, 1.0]]]])
+    z = t([[[[1.0, 0.0]], [[1.0, 1.0]]]])
+    got = A.motion_loss(h, z, prenorm=False, eps=0.0)
+    assert got.item() == pytest.approx(1 - math.cos(math.radians(45.0)), abs=1e-12)
+
+
+def test_motion_loss_means_over_batch_frames_tokens():
+    # 3 frames, 2 tokens: token 0 moves like h (loss 0 per pair); token 1 moves
+    # opposite to h in both pairs (loss 2 each) -> mean over (F-1)*N = 4 terms.
+    h = t([[[[1, 0], [1, 0]], [[0, 1], [0, 1]], [[1, 0], [1, 0]]]])
+    z = t([[[[1, 0], [0, 1]], [[0, 1], [1, 0]], [[1, 0], [0, 1]]]])
+    got = A.motion_loss(h, z, prenorm=True, eps=0.0)
+    assert got.item() == pytest.approx((0 + 0 + 2 + 2) / 4, abs=1e-12)
+    two = A.motion_loss(torch.cat([h, h]), torch.cat([z, h]), prenorm=True, eps=0.0)
+    assert two.item() == pytest.approx((1.0 + 0.0) / 2, abs=1e-12)
+
+
+# ----------------------------------------------------------------- L_dest
+
+def _dest_case():
+    # source tokens of z are e_x, e_y; destination tokens of z are e_x, e_y:
+    # q(.|0) = softmax([1, 0]/tau). The student's sources are swapped (e_y, e_x).
+    z = t([[[[1, 0], [0, 1]], [[1, 0], [0, 1]]]])
+    h = t([[[[0, 1], [1, 0]], [[5, 5], [5, 5]]]])  # frame 1 of h plays no role in L_dest
+    return h, z
+
+
+def test_destination_loss_paper_by_hand():
+    h, z = _dest_case()
+    opts = A.LossOptions(tau_sim=1.0)
+    # q0 = (s, 1-s), p0 = (1-s, s) with s = e/(1+e): KL = (2s-1) * 1 = tanh(1/2); same for token 1
+    expected = math.tanh(0.5)
+    assert A.destination_loss(h, z, opts).item() == pytest.approx(expected, abs=1e-12)
+    # a temperature of 0.5 doubles the logits: KL = tanh(1) * 2
+    sharp = A.destination_loss(h, z, A.LossOptions(tau_sim=0.5)).item()
+    assert sharp == pytest.approx(2 * math.tanh(1.0), abs=1e-12)
+
+
+def test_destination_loss_zero_when_student_matches_teacher():
+    _, z = _dest_case()
+    assert A.destination_loss(z * 3.0, z, A.LossOptions()).item() == pytest.approx(0.0, abs=1e-12)
+
+
+def test_destination_source_weighting_and_scale_by_hand():
+    # three frames so teacher motion is defined; token 1 moves, token 0 stays
+    z = t([[[[1, 0], [0, 1]], [[1, 0], [1, 1]], [[1, 0], [0, 1]]]])
+    # student: token 0 correct (KL 0), token 1 swapped
+    h = t([[[[1, 0], [1, 0]], [[0, 0], [0, 0]], [[0, 0], [0, 0]]]])
+    opts = A.LossOptions(tau_sim=1.0)
+    q1 = torch.softmax(t([0.0, 1.0]), 0)
+    p1 = torch.softmax(t([1.0, 0.0]), 0)
+    kl1 = float((q1 * (q1.log() - p1.log())).sum())
+    assert A.destination_loss(h, z, opts).item() == pytest.approx(kl1 / 2, abs=1e-12)
+    # top 50 % by motion keeps only token 1; the softmax over one token is 1; x 0.5
+    off = A.LossOptions(tau_sim=1.0, prenorm=False, src_topk=0.5, dest_scale=0.5)
+    assert A.destination_loss(h, z, off).item() == pytest.approx(0.5 * kl1, abs=1e-12)
+    # keep both: weights softmax(motion / tau_src) with motion (0, 2*1) un-normalised
+    both = A.LossOptions(tau_sim=1.0, prenorm=False, src_topk=1.0, tau_src=3.0)
+    w1 = math.exp(2 / 3) / (1 + math.exp(2 / 3))
+    assert A.destination_loss(h, z, both).item() == pytest.approx(w1 * kl1, abs=1e-12)
+
+
+def test_destination_prior_by_hand():
+    # destination token 1 has the smaller raw norm; the prior puts all its mass there
+    z = t([[[[1, 0], [0, 1]], [[2, 0], [0, 0.5]]]])
+    h = z.clone()
+    opts = A.LossOptions(tau_sim=1.0, dest_prior=0.5, dest_prior_weight=0.5)
+    q = torch.softmax(t([[1.0, 0.0], [0.0, 1.0]]), -1)
+    q = 0.5 * q + 0.5 * t([0.0, 1.0])
+    p = torch.softmax(t([[1.0, 0.0], [0.0, 1.0]]), -1)
+    expected = float((q * (q.log() - p.log())).sum(-1).mean())
+    assert A.destination_loss(h, z, opts).item() == pytest.approx(expected, abs=1e-12)
+
+
+def test_variants_resolve_and_overrides_win():
+    from wam4d.config import AlignConfig
+
+    paper = A.resolve_options(AlignConfig())
+    assert (paper.prenorm, paper.src_topk, paper.dest_scale, paper.tau_sim) == (True, 0.0, 1.0, 0.1)
+    fast = A.resolve_options(AlignConfig(variant="official_fastwam"))
+    assert (fast.prenorm, fast.src_topk, fast.dest_prior, fast.dest_scale) == (False, 0.2, 0.2, 0.5)
+    ling = A.resolve_options(AlignConfig(variant="official_lingbot", src_topk=0.5))
+    assert (ling.src_topk, ling.dest_prior, ling.tau_src) == (0.5, 0.0, 3.0)
+
+
+# ----------------------------------------------------------------- matching
+
+def test_pool_grid_whole_factors_and_errors():
+    x = torch.arange(16, dtype=torch.float32).reshape(1, 1, 16, 1)  # 4x4 grid, row-major
+    pooled = A.pool_grid(x, (4, 4), (2, 2))
+    assert pooled[0, 0, :, 0].tolist() == [2.5, 4.5, 10.5, 12.5]
+    assert A.pool_grid(x, (4, 4), (4, 4)) is x
+    with pytest.raises(Wam4dError, match="whole factors"):
+        A.pool_grid(x, (4, 4), (3, 3))
+    with pytest.raises(Wam4dError, match="do not fill"):
+        A.pool_grid(x, (2, 4), (2, 2))
+
+
+def test_latent_frame_groups_rule():
+    assert A.latent_frame_groups(3, 1) == [[0], [1], [2]]
+    assert A.latent_frame_groups(9, 4) == [[0], [1, 2, 3, 4], [5, 6, 7, 8]]
+    with pytest.raises(Wam4dError, match="1 \\+ 4\\*m"):
+        A.latent_frame_groups(6, 4)
+    x = torch.arange(5, dtype=torch.float32).reshape(1, 5, 1, 1)
+    assert A.group_frames(x, A.latent_frame_groups(5, 4)).flatten().tolist() == [0.0, 2.5]
+
+
+# ------------------------------------------------------------ projectors/grad
+
+def test_frozen_projector_is_seeded_and_independent_of_global_rng():
+    torch.manual_seed(0)
+    a = A.frozen_projector(8, 16, 4, seed=7)
+    torch.manual_seed(123)
+    b = A.frozen_projector(8, 16, 4, seed=7)
+    c = A.frozen_projector(8, 16, 4, seed=8)
+    assert A.module_hash(a) == A.module_hash(b) != A.module_hash(c)
+    assert not any(p.requires_grad for p in a.parameters())
+
+
+def test_no_gradient_reaches_teacher_tokens_or_p_z():
+    aligner = A.Aligner(6, 5, proj_dim=4, student_hidden=8, teacher_hidden=8, projector_seed=1,
+                        options=A.LossOptions())
+    h = torch.randn(2, 3, 4, 6, requires_grad=True)
+    z = torch.randn(2, 3, 4, 5, requires_grad=True)  # pretend a cache tensor did require grad
+    before = A.module_hash(aligner.p_z)
+    losses = aligner(h, z)
+    (losses["motion"] + losses["dest"]).backward()
+    assert z.grad is None
+    assert all(p.grad is None for p in aligner.p_z.parameters())
+    assert h.grad is not None and h.grad.abs().sum() > 0
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in aligner.p_h.parameters())
+    opt = torch.optim.AdamW(aligner.parameters(), lr=0.1)
+    opt.step()
+    assert A.module_hash(aligner.p_z) == before
+
+
+def _randomise(model):
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * 0.2)
+
+
+def test_alignment_gradient_reaches_blocks_up_to_layer_only_wam_dit():
+    model = build_wam_dit("tiny", image_h=16, image_w=16, patch=8, depth=4, future_frames=2,
+                          action_chunk=2, text_dim=16)
+    _randomise(model)
+    name = A.resolve_block(model, -1)
+    assert name == "blocks.2"
+    b, f, n = 2, model.cfg.video_frames, model.n_frame
+    aligner = A.Aligner(model.cfg.width, 3, proj_dim=4, student_hidden=8, teacher_hidden=8,
+                        projector_seed=0, options=A.LossOptions())
+    with A.BlockCapture(model, name, select=model.video_tokens) as cap:
+        model(torch.randn(b, n, model.patch_dim), torch.randn(b, 2, n, model.patch_dim),
+              torch.randn(b, 2, 4), torch.randn(b, 8), torch.randn(b, 16), torch.rand(b))
+        h = cap.pop()
+    assert h.shape == (b, f, n, model.cfg.width)
+    losses = aligner(h, torch.randn(b, f, n, 3))
+    (losses["motion"] + losses["dest"]).backward()
+    for i, block in enumerate(model.blocks):
+        grads = [p.grad for p in block.parameters()]
+        if i <= 2:
+            assert any(g is not None and g.abs().sum() > 0 for g in grads), f"block {i} got no grad"
+        else:
+            assert all(g is None or g.abs().sum() == 0 for g in grads), f"block {i} got grad"
+
+
+def test_invalid_block_fails_listing_valid_ones():
+    model = build_wam_dit("tiny", image_h=16, image_w=16, depth=3, text_dim=16)
+    with pytest.raises(ConfigError, match="blocks.0, blocks.1, blocks.2"):
+        A.resolve_block(model, 3)
+    with pytest.raises(ConfigError, match="blocks are: blocks.0"):
+        A.resolve_block(model, -1, "blocks.9")
+    assert A.resolve_block(model, 0) == "blocks.0"
+    assert A.resolve_block(model, -1, "blocks.1") == "blocks.1"
+
+
+def test_alignment_hook_on_tiny_diffusers_wan_transformer():
+    from diffusers import WanTransformer3DModel
+
+    torch.manual_seed(0)
+    wan = WanTransformer3DModel(patch_size=(1, 2, 2), num_attention_heads=2, attention_head_dim=16,
+                                in_channels=4, out_channels=4, text_dim=32, freq_dim=32,
+                                ffn_dim=64, num_layers=3, rope_max_seq_len=32)
+    _randomise(wan)
+    frames, rows, cols = 3, 4, 4
+    name = A.resolve_block(wan, 1)
+    assert name == "blocks.1" and A.block_names(wan) == ["blocks.0", "blocks.1", "blocks.2"]
+
+    def select(hidden):  # Wan blocks emit [B, F*(H/2)*(W/2), dim]
+        return hidden.reshape(hidden.shape[0], frames, rows * cols, hidden.shape[-1])
+
+    aligner = A.Aligner(32, 5, proj_dim=4, student_hidden=8, teacher_hidden=8, projector_seed=0,
+                        options=A.LossOptions())
+    x = torch.randn(2, 4, frames, 2 * rows, 2 * cols)
+    with A.BlockCapture(wan, name, select=select) as cap:
+        wan(hidden_states=x, timestep=torch.tensor([10, 500]),
+            encoder_hidden_states=torch.randn(2, 7, 32), return_dict=False)
+        h = cap.pop()
+    assert h.shape == (2, frames, rows * cols, 32)
+    losses = aligner(h, torch.randn(2, frames, rows * cols, 5))
+    (losses["motion"] + losses["dest"]).backward()
+    got = [any(p.grad is not None and p.grad.abs().sum() > 0 for p in b.parameters())
+           for b in wan.blocks]
+    assert got == [True, True, False]
+    with pytest.raises(ConfigError, match="blocks.0, blocks.1, blocks.2"):
+        A.resolve_block(wan, 5)

@@ -1,0 +1,327 @@
+"""4D-WAM alignment: block capture, projectors, token matching, L_motion and L_dest.
+
+Model-agnostic: :class:`BlockCapture` hooks any ``nn.Module`` block addressed by
+name and keeps its output *without detaching*, so the alignment loss trains the
+blocks up to the captured one and no block after it. The student tokens are
+projected by a trainable 2-layer GELU MLP ``P_h``, the teacher tokens by a
+frozen, seeded one ``P_z`` (stored in checkpoints, its hash recorded).
+
+Losses (paper eqs. 4-8; see ``train/README.md`` for the defaults table):
+
+* ``L_motion``: per token l2-normalise, differences of consecutive frames,
+  ``1 - cos``, mean over batch, frame pairs and tokens. The official release
+  skips the pre-normalisation (``prenorm=False``).
+* ``L_dest``: first frame = source, last frame = destination;
+  ``KL(softmax(s_z / tau) || softmax(s_h / tau))`` per source token, averaged
+  over sources. Official variants weight the sources by a softmax
+  (``tau_src``) over the top ``src_topk`` fraction of tokens by teacher motion,
+  may mix a destination prior into the target, and scale the result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from wam4d.configtools import ConfigError
+from wam4d.errors import Wam4dError
+
+# ----------------------------------------------------------------- capture
+
+
+def block_names(model: nn.Module) -> list[str]:
+    """Names of the transformer blocks of ``model`` (``get_submodule`` paths)."""
+    names = getattr(model, "block_names", None)
+    if callable(names):
+        return list(names())
+    for attr in ("blocks", "transformer_blocks", "layers"):
+        seq = getattr(model, attr, None)
+        if isinstance(seq, nn.ModuleList):
+            return [f"{attr}.{i}" for i in range(len(seq))]
+    return []
+
+
+def default_layer(depth: int) -> int:
+    """floor(2/3 * depth), 0-based (20 for 30 blocks)."""
+    return (2 * depth) // 3
+
+
+def resolve_block(model: nn.Module, layer: int = -1, block: str = "") -> str:
+    """The block name to capture: an explicit ``block`` name, else index ``layer``.
+
+    ``layer = -1`` means :func:`default_layer`. An unknown name or an index out
+    of range fails now, listing the valid ones.
+    """
+    names = block_names(model)
+    if block:
+        try:
+            model.get_submodule(block)
+        except AttributeError:
+            raise ConfigError(f"train.align.block: {block!r} is not a module of "
+                              f"{type(model).__name__}; blocks are: {', '.join(names) or '(none found)'}"
+                              ) from None
+        return block
+    if not names:
+        raise ConfigError(f"train.align: cannot find the blocks of {type(model).__name__}; "
+                          "set train.align.block to a module name")
+    index = default_layer(len(names)) if layer == -1 else layer
+    if not 0 <= index < len(names):
+        raise ConfigError(f"train.align.layer: {layer} is out of range for {len(names)} blocks; "
+                          f"valid: 0..{len(names) - 1} (or -1 = {default_layer(len(names))}), "
+                          f"i.e. {', '.join(names)}")
+    return names[index]
+
+
+class BlockCapture:
+    """Forward hook that keeps the output of one named block, graph attached.
+
+    ``select`` maps the block output to video tokens [B, F, N, D] (e.g.
+    ``WamDiT.video_tokens``); identity when None. Use as a context manager or
+    call :meth:`remove`.
+    """
+
+    def __init__(self, model: nn.Module, name: str,
+                 select: Callable[[torch.Tensor], torch.Tensor] | None = None):
+        self.name = name
+        self.select = select
+        self.output: torch.Tensor | None = None
+        self._handle = model.get_submodule(name).register_forward_hook(self._hook)
+
+    def _hook(self, _module: nn.Module, _inputs: Any, output: Any) -> None:
+        out = output[0] if isinstance(output, tuple | list) else output
+        self.output = self.select(out) if self.select is not None else out
+
+    def pop(self) -> torch.Tensor:
+        """The captured tokens of the last forward (and forget them)."""
+        if self.output is None:
+            raise RuntimeError(f"block {self.name!r} did not run in the last forward pass")
+        out, self.output = self.output, None
+        return out
+
+    def remove(self) -> None:
+        self._handle.remove()
+
+    def __enter__(self) -> BlockCapture:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.remove()
+
+
+# ------------------------------------------------------------- projectors
+
+
+def make_projector(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    """The 2-layer GELU MLP of eq. 2."""
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, out_dim))
+
+
+def frozen_projector(in_dim: int, hidden: int, out_dim: int, seed: int) -> nn.Sequential:
+    """P_z: drawn from its own seeded generator (independent of the global RNG), frozen."""
+    proj = make_projector(in_dim, hidden, out_dim)
+    gen = torch.Generator().manual_seed(int(seed))
+    with torch.no_grad():
+        for layer in (proj[0], proj[2]):
+            bound = 1.0 / math.sqrt(layer.in_features)
+            layer.weight.copy_(torch.rand(layer.weight.shape, generator=gen) * 2 * bound - bound)
+            layer.bias.copy_(torch.rand(layer.bias.shape, generator=gen) * 2 * bound - bound)
+    proj.requires_grad_(False)
+    return proj
+
+
+def module_hash(module: nn.Module) -> str:
+    """SHA-256 (16 hex) of a module's parameters and buffers, in state-dict order."""
+    h = hashlib.sha256()
+    for name, tensor in module.state_dict().items():
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+# ---------------------------------------------------------- token matching
+
+
+def pool_grid(tokens: torch.Tensor, src: tuple[int, int], dst: tuple[int, int]) -> torch.Tensor:
+    """Average-pool row-major tokens [..., rs*cs, D] on grid ``src`` onto grid ``dst``.
+
+    Only whole factors are allowed (e.g. 16x16 -> 8x8); anything else fails.
+    """
+    (rs, cs), (rd, cd) = src, dst
+    if tokens.shape[-2] != rs * cs:
+        raise Wam4dError(f"teacher tokens: {tokens.shape[-2]} tokens do not fill the recorded "
+                         f"grid {rs}x{cs}")
+    if rs % rd or cs % cd:
+        raise Wam4dError(f"teacher grid {rs}x{cs} cannot be pooled onto the WAM grid {rd}x{cd} by "
+                         "whole factors; choose train.image_size (WAM grid = image / patch) or the "
+                         "teacher input size so that the teacher grid is a multiple of the WAM grid")
+    if (rs, cs) == (rd, cd):
+        return tokens
+    lead, d = tokens.shape[:-2], tokens.shape[-1]
+    x = tokens.reshape(-1, rs, cs, d).permute(0, 3, 1, 2)
+    x = F.avg_pool2d(x, kernel_size=(rs // rd, cs // cd))
+    return x.permute(0, 2, 3, 1).reshape(*lead, rd * cd, d)
+
+
+def latent_frame_groups(n_frames: int, temporal_factor: int) -> list[list[int]]:
+    """Which window frames each latent frame stands for (the grouping rule).
+
+    Factor 1: frame ``f`` is latent ``f``. Factor ``k > 1`` (a causal video VAE,
+    e.g. Wan's 4x): latent 0 is frame 0 alone, latent ``j >= 1`` covers frames
+    ``k(j-1)+1 .. kj``; its teacher target is the mean over those frames. The
+    window must hold ``1 + k * m`` frames.
+    """
+    if temporal_factor == 1:
+        return [[f] for f in range(n_frames)]
+    if n_frames < 1 or (n_frames - 1) % temporal_factor:
+        raise Wam4dError(f"a latent encoder with temporal factor {temporal_factor} needs 1 + "
+                         f"{temporal_factor}*m frames per window, got {n_frames}; change "
+                         "train.future_frames")
+    groups = [[0]]
+    for j in range(1, 1 + (n_frames - 1) // temporal_factor):
+        groups.append(list(range(temporal_factor * (j - 1) + 1, temporal_factor * j + 1)))
+    return groups
+
+
+def group_frames(tokens: torch.Tensor, groups: list[list[int]]) -> torch.Tensor:
+    """[B, F, N, D] window frames -> [B, len(groups), N, D] by averaging each group."""
+    if all(len(g) == 1 for g in groups) and [g[0] for g in groups] == list(range(tokens.shape[1])):
+        return tokens
+    return torch.stack([tokens[:, g].mean(dim=1) for g in groups], dim=1)
+
+
+# ------------------------------------------------------------------ losses
+
+
+@dataclass(frozen=True)
+class LossOptions:
+    """The resolved loss form (see :data:`VARIANTS`)."""
+
+    prenorm: bool = True  # l2-normalise tokens before frame differences (paper)
+    src_topk: float = 0.0  # fraction of source tokens kept by teacher motion; 0 = all, uniform
+    tau_src: float = 3.0  # temperature of the source-weight softmax
+    dest_prior: float = 0.0  # fraction of smallest-norm destination tokens in the prior; 0 = off
+    dest_prior_weight: float = 0.5  # mixing weight of the prior in the target distribution
+    dest_scale: float = 1.0  # the official release multiplies L_dest by 0.5
+    tau_sim: float = 0.1
+    eps: float = 1e-8
+
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "official_fastwam": {"prenorm": False, "src_topk": 0.2, "dest_prior": 0.2, "dest_scale": 0.5},
+    "official_lingbot": {"prenorm": False, "src_topk": 0.3, "dest_scale": 0.5},
+}
+
+
+def resolve_options(align: Any) -> LossOptions:
+    """LossOptions from an AlignConfig: the variant's values, then explicit overrides."""
+    if align.variant not in VARIANTS:
+        raise ConfigError(f"train.align.variant: {align.variant!r}; choose {', '.join(VARIANTS)}")
+    values: dict[str, Any] = {**VARIANTS[align.variant], "tau_sim": align.tau_sim}
+    for f in dataclasses.fields(LossOptions):
+        override = getattr(align, f.name, None)
+        if override is not None and f.name != "tau_sim":
+            values[f.name] = override
+    return LossOptions(**values)
+
+
+def motion_loss(h: torch.Tensor, z: torch.Tensor, *, prenorm: bool = True,
+                eps: float = 1e-8) -> torch.Tensor:
+    """L_motion (eq. 5) for projected student ``h`` and teacher ``z`` tokens [B, F, N, d]."""
+    if h.shape[1] < 2:
+        raise Wam4dError("L_motion needs at least 2 frames per window; raise train.future_frames")
+    if prenorm:
+        h, z = F.normalize(h, dim=-1), F.normalize(z, dim=-1)
+    dh, dz = h[:, 1:] - h[:, :-1], z[:, 1:] - z[:, :-1]
+    cos = (dh * dz).sum(-1) / (dh.norm(dim=-1) * dz.norm(dim=-1) + eps)
+    return (1.0 - cos).mean()
+
+
+def source_weights(z: torch.Tensor, opts: LossOptions) -> torch.Tensor:
+    """Per-source weights [B, N] summing to 1: uniform, or softmax over top moving tokens.
+
+    Teacher motion of token i = sum over frame pairs of ||z_{f+1,i} - z_{f,i}||,
+    computed on the same (pre-normalised or not) features as L_motion.
+    """
+    b, _, n, _ = z.shape
+    if opts.src_topk <= 0:
+        return torch.full((b, n), 1.0 / n, dtype=z.dtype, device=z.device)
+    zz = F.normalize(z, dim=-1) if opts.prenorm else z
+    motion = (zz[:, 1:] - zz[:, :-1]).norm(dim=-1).sum(dim=1)  # [B, N]
+    k = max(1, math.ceil(opts.src_topk * n))
+    top = motion.topk(k, dim=-1)
+    logits = torch.full_like(motion, float("-inf")).scatter(-1, top.indices, top.values / opts.tau_src)
+    return logits.softmax(dim=-1)
+
+
+def destination_target(z_src: torch.Tensor, z_dest: torch.Tensor, z_dest_raw: torch.Tensor,
+                       opts: LossOptions) -> torch.Tensor:
+    """Teacher distribution q_z [B, N, N] over destination tokens for each source token."""
+    q = (z_src @ z_dest.transpose(-1, -2) / opts.tau_sim).softmax(dim=-1)
+    if opts.dest_prior > 0:
+        n = z_dest.shape[1]
+        k = max(1, math.ceil(opts.dest_prior * n))
+        small = z_dest_raw.norm(dim=-1).topk(k, dim=-1, largest=False).indices  # [B, k]
+        prior = torch.zeros(q.shape[0], n, dtype=q.dtype, device=q.device)
+        prior.scatter_(-1, small, 1.0 / k)
+        q = (1 - opts.dest_prior_weight) * q + opts.dest_prior_weight * prior[:, None, :]
+    return q
+
+
+def destination_loss(h: torch.Tensor, z: torch.Tensor, opts: LossOptions) -> torch.Tensor:
+    """L_dest (eq. 8): source = first frame, destination = last frame of [B, F, N, d]."""
+    hn, zn = F.normalize(h, dim=-1), F.normalize(z, dim=-1)
+    h_src, z_src, z_dest = hn[:, 0], zn[:, 0], zn[:, -1]
+    log_p = (h_src @ z_dest.transpose(-1, -2) / opts.tau_sim).log_softmax(dim=-1)
+    q = destination_target(z_src, z_dest, z[:, -1], opts)
+    kl = (q * (q.clamp_min(1e-30).log() - log_p)).sum(dim=-1)  # [B, N]
+    w = source_weights(z, opts)
+    return opts.dest_scale * (w * kl).sum(dim=-1).mean()
+
+
+# --------------------------------------------------------------- aligner
+
+
+class Aligner(nn.Module):
+    """P_h (trainable) and P_z (frozen) with both losses on matched tokens."""
+
+    def __init__(self, student_dim: int, teacher_dim: int, *, proj_dim: int, student_hidden: int,
+                 teacher_hidden: int, projector_seed: int, options: LossOptions):
+        super().__init__()
+        self.options = options
+        self.p_h = make_projector(student_dim, student_hidden, proj_dim)
+        self.p_z = frozen_projector(teacher_dim, teacher_hidden, proj_dim, projector_seed)
+
+    def train(self, mode: bool = True) -> Aligner:
+        super().train(mode)
+        self.p_z.eval()
+        return self
+
+    def teacher_hash(self) -> str:
+        return module_hash(self.p_z)
+
+    def forward(self, h: torch.Tensor, z: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Losses for student video tokens h [B, F, N, dh] and matched teacher z [B, F, N, dz]."""
+        if h.shape[:3] != z.shape[:3]:
+            raise Wam4dError(f"alignment: student tokens {tuple(h.shape[:3])} and teacher tokens "
+                             f"{tuple(z.shape[:3])} (batch, frames, tokens) do not match")
+        with torch.no_grad():
+            zp = self.p_z(z.to(self.p_z[0].weight.dtype).detach())
+        hp = self.p_h(h)
+        o = self.options
+        return {"motion": motion_loss(hp, zp.to(hp.dtype), prenorm=o.prenorm, eps=o.eps),
+                "dest": destination_loss(hp, zp.to(hp.dtype), o)}
+
+
+def teacher_tokens_np(arr: np.ndarray) -> torch.Tensor:
+    """A cache/teacher array as a float32 tensor that never requires grad."""
+    return torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32))
