@@ -41,6 +41,8 @@ def words(text: str) -> list[str]:
     raw = re.findall(r"[a-z0-9]+", text.lower())
     out: list[str] = []
     for w in raw:
+        if w not in CANONICAL and len(w) > 5 and w.endswith("ing"):
+            w = w[:-3]  # pushing -> push, rotating -> rotat (its trigrams stay close)
         out += CANONICAL.get(w, w).split()
     return [w for w in out if w not in STOPWORDS]
 

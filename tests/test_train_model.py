@@ -1,0 +1,139 @@
+"""wam_dit shapes, attention modes, sampling, presets; the instruction embedding."""
+
+import numpy as np
+import pytest
+import torch
+
+from wam4d.configtools import ConfigError
+from wam4d.registry import BACKBONES
+from wam4d.train import text as T
+from wam4d.train.wam_dit import PRESETS, WamDiT, WamDiTConfig, build_wam_dit
+
+
+def _inputs(model, b=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    cfg, n, p = model.cfg, model.n_frame, model.patch_dim
+    return (torch.randn(b, n, p, generator=g), torch.randn(b, cfg.future_frames, n, p, generator=g),
+            torch.randn(b, cfg.action_chunk, cfg.action_dim, generator=g),
+            torch.randn(b, cfg.state_dim, generator=g), torch.randn(b, cfg.text_dim, generator=g),
+            torch.rand(b, generator=g))
+
+
+def _randomised(**kw):
+    model = build_wam_dit("tiny", image_h=16, image_w=24, text_dim=16, action_chunk=3, **kw)
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * 0.3)
+    return model.eval()
+
+
+def test_registry_builds_wam_dit_and_token_layout():
+    model = BACKBONES.get("wam_dit")("tiny", image_h=16, image_w=24, future_frames=2, text_dim=16)
+    assert isinstance(model, WamDiT)
+    assert model.cfg.grid == (2, 3) and model.n_frame == 6
+    assert model.num_tokens == 3 * 6 + 2 + 8
+    assert model.block_names() == ["blocks.0", "blocks.1"]
+    vid, act = model(*_inputs(model))
+    assert vid.shape == (2, 2, 6, 8 * 8 * 3) and act.shape == (2, 8, 4)
+
+
+def test_patchify_roundtrip_and_row_major_order():
+    model = build_wam_dit("tiny", image_h=16, image_w=24, text_dim=16)
+    frames = torch.randn(2, 3, 3, 16, 24)
+    tokens = model.patchify(frames)
+    assert torch.equal(model.unpatchify(tokens), frames)
+    # token 1 of a frame is the patch at row 0, column 1
+    assert torch.equal(tokens[0, 0, 1].reshape(8, 8, 3).permute(2, 0, 1), frames[0, 0, :, :8, 8:16])
+
+
+def test_adaln_zero_init_outputs_zero_and_blocks_start_as_identity():
+    model = build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16)
+    vid, act = model(*_inputs(model))
+    assert vid.abs().max() == 0 and act.abs().max() == 0
+
+
+def test_causal_attention_hides_later_frames_and_actions_from_earlier_video():
+    model = _randomised(attention="causal", future_frames=2)
+    cond, video, actions, state, text, t = _inputs(model)
+    base_vid, _ = model(cond, video, actions, state, text, t)
+    video2 = video.clone()
+    video2[:, 1] += 1.0  # change the last future frame
+    vid2, act2 = model(cond, video2, actions + 1.0, state, text, t)  # and the actions
+    assert torch.allclose(vid2[:, 0], base_vid[:, 0], atol=1e-6)  # frame 1 cannot see frame 2
+    assert not torch.allclose(vid2[:, 1], base_vid[:, 1])
+    joint = _randomised(attention="joint", future_frames=2)
+    a, _ = joint(cond, video, actions, state, text, t)
+    b, _ = joint(cond, video2, actions, state, text, t)
+    assert not torch.allclose(a[:, 0], b[:, 0])  # joint: every token sees every token
+
+
+def test_causal_actions_see_the_whole_video():
+    model = _randomised(attention="causal", future_frames=2)
+    cond, video, actions, state, text, t = _inputs(model)
+    _, a = model(cond, video, actions, state, text, t)
+    video2 = video.clone()
+    video2[:, 1] += 1.0
+    _, b = model(cond, video2, actions, state, text, t)
+    assert not torch.allclose(a, b)
+
+
+def test_sampling_is_seeded_and_uses_the_step_count():
+    model = _randomised(future_frames=1)
+    cond, _, _, state, text, _ = _inputs(model, b=1)
+    v1, a1 = model.sample(cond, state, text, steps=3, generator=torch.Generator().manual_seed(5))
+    v2, a2 = model.sample(cond, state, text, steps=3, generator=torch.Generator().manual_seed(5))
+    v3, a3 = model.sample(cond, state, text, steps=1, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(a1, a2) and torch.equal(v1, v2)
+    assert a1.shape == (1, 3, 4) and v1.shape == (1, 1, model.n_frame, model.patch_dim)
+    assert not torch.allclose(a1, a3)
+    with pytest.raises(ValueError, match="flow steps"):
+        model.sample(cond, state, text, steps=0)
+
+
+def test_presets_and_bad_shapes_fail_clearly():
+    assert {"tiny", "default", "base", "large"} <= set(PRESETS)
+    assert sum(p.numel() for p in build_wam_dit("default").parameters()) > 1e6
+    with pytest.raises(ConfigError, match="multiple of the patch size"):
+        WamDiT(WamDiTConfig(image_h=60))
+    with pytest.raises(ConfigError, match="unknown wam_dit preset 'huge'"):
+        build_wam_dit("huge")
+    with pytest.raises(ConfigError, match="unknown option"):
+        build_wam_dit("tiny", widht=3)
+
+
+# ------------------------------------------------------------------ text
+
+PARAPHRASES = {
+    "reach-v3": "reach for the goal",
+    "button-press-v3": "press down on the button",
+    "drawer-open-v3": "pull the drawer open",
+    "push-v3": "push the puck toward the goal",
+    "door-open-v3": "open up the door",
+    "window-close-v3": "shut the window by pushing it",
+    "faucet-open-v3": "turn the faucet handle counterclockwise",
+    "lever-pull-v3": "pull up the lever",
+    "basketball-v3": "dunk the ball in the basket",
+    "coffee-push-v3": "push the mug beneath the coffee machine",
+}
+
+
+def test_paraphrase_lands_nearest_its_own_task():
+    from wam4d.eval.tasks import INSTRUCTIONS
+
+    tasks = list(INSTRUCTIONS)
+    table = T.embed_texts([INSTRUCTIONS[k] for k in tasks])
+    for task, text in PARAPHRASES.items():
+        assert T.embed_text(text) @ T.embed_text(INSTRUCTIONS[task]) < 0.999  # a real rewording
+        nearest = tasks[int(np.argmax(table @ T.embed_text(text)))]
+        assert nearest == task, f"{text!r} -> {nearest}"
+
+
+def test_text_embedding_is_stable_normalised_and_not_a_lookup():
+    a = T.embed_text("Press the button!")
+    assert a.dtype == np.float32 and a.shape == (512,)
+    assert np.linalg.norm(a) == pytest.approx(1.0, abs=1e-6)
+    assert np.array_equal(a, T.embed_text("press   the button"))
+    assert T.embed_text("an unseen instruction about a kettle").any()
+    assert np.linalg.norm(T.embed_text("open the drawer") - T.embed_text("close the drawer")) > 0.1
+    assert T.embed_text("", 16).tolist() == [0.0] * 16
