@@ -1,0 +1,436 @@
+"""The chunked zarr feature cache: teacher features per (view, feature, episode), crash-safe.
+
+One cache is one zarr v3 group (layout and measurements in store/README.md).
+``FeatureCache.create`` lays out every array once, from dataset metadata;
+writers then own disjoint episodes (one shard file per array and episode) and
+finish each with a done marker written atomically after the data. Readers
+index episodes from markers only: unwritten regions read back as zeros in
+zarr, so completeness never comes from the data.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import Crc32cCodec
+
+from wam4d.errors import Wam4dError
+from wam4d.store import layout as L
+from wam4d.store.identity import CacheMismatchError, canonical, diff, fingerprint
+from wam4d.store.reader import CacheReader
+from wam4d.store.shards import (
+    PARTIAL_SUFFIX,
+    first_nonfinite,
+    fsync_dir,
+    remove_partials,
+    to_storage,
+    write_shard,
+)
+
+__all__ = ["CacheMismatchError", "FeatureCache", "split_episodes"]
+
+
+class FeatureCache:
+    """A feature cache on disk; see the module docstring and store/README.md."""
+
+    def __init__(self, path: Path, meta: dict[str, Any], *, fsync: bool = True):
+        self.path = path
+        self._meta = meta
+        self.fsync = fsync
+        self.specs = {k: L.ArraySpec.from_dict(k, d) for k, d in meta["arrays"].items()}
+        self._reader: CacheReader | None = None
+
+    # ------------------------------------------------------------------ creation
+    @classmethod
+    def create(cls, path: str | Path, *, provenance: dict[str, Any], views: dict[str, dict[str, int]],
+               grids: dict[str, tuple[int, int]], episode_lengths: list[int], dtype: str = "float16",
+               chunk_mib: float = 1.0, fsync: bool = True) -> FeatureCache:
+        """Lay out a new cache, or open the existing one at ``path`` if it has the same identity.
+
+        An existing cache with another provenance or layout raises
+        :class:`CacheMismatchError` naming the differing fields.
+        """
+        path = Path(path)
+        layout = _check_layout(path, views, grids, episode_lengths, dtype, chunk_mib)
+        prov = canonical(provenance)
+        if not isinstance(prov, dict):
+            raise Wam4dError(f"{path}: provenance must be a dict, got {type(provenance).__name__}")
+        fp = fingerprint(prov, layout)
+        if not _is_cache(path):
+            if path.exists() and any(path.iterdir()):
+                raise Wam4dError(f"{path}: exists and is not a feature cache; remove it or choose "
+                                 "another output path")
+            max_frames = max(layout["episode_lengths"])
+            specs = L.plan_arrays(views, grids, max_frames, dtype, chunk_mib)
+            meta = {"schema": L.SCHEMA, "fingerprint": fp, "provenance": prov, "layout": layout,
+                    "max_frames": max_frames, "arrays": {k: s.to_dict() for k, s in specs.items()},
+                    "created_utc": _now()}
+            _build(path, meta, specs, len(layout["episode_lengths"]))
+        cache = cls.open(path, fsync=fsync)
+        problems = diff(cache.provenance, prov) + diff(cache._meta["layout"], layout, "layout")
+        if problems:
+            raise CacheMismatchError(str(path), problems)
+        return cache
+
+    @classmethod
+    def open(cls, path: str | Path, expect_fingerprint: str | None = None, *,
+             expect_provenance: dict[str, Any] | None = None, fsync: bool = True) -> FeatureCache:
+        """Open an existing cache; refuse one whose identity differs from the expectation.
+
+        ``expect_provenance`` (possibly partial: only its keys are compared)
+        names the differing fields; ``expect_fingerprint`` alone can only say
+        that something differs.
+        """
+        path = Path(path)
+        if not _is_cache(path):
+            raise Wam4dError(f"{path}: no feature cache here; build it with `wam4d extract`")
+        root = zarr.open_group(str(path), mode="r", zarr_format=3)
+        meta = dict(root.attrs[L.ROOT_ATTR])
+        if meta.get("schema") != L.SCHEMA:
+            raise CacheMismatchError(str(path), [("schema", meta.get("schema"), L.SCHEMA)])
+        cache = cls(path, meta, fsync=fsync)
+        if expect_provenance is not None:
+            problems = diff(cache.provenance, canonical(expect_provenance), subset=True)
+            if problems:
+                raise CacheMismatchError(str(path), problems)
+        if expect_fingerprint is not None and expect_fingerprint != cache.fingerprint:
+            raise CacheMismatchError(
+                str(path), [], f"fingerprint {cache.fingerprint} != expected {expect_fingerprint}; "
+                f"cache teacher: {_summary(cache.provenance.get('teacher'))}; pass the expected "
+                "provenance (expect_provenance=...) to see which field differs")
+        return cache
+
+    # ------------------------------------------------------------------ description
+    @property
+    def fingerprint(self) -> str:
+        return str(self._meta["fingerprint"])
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        return self._meta["provenance"]
+
+    @property
+    def layout(self) -> dict[str, Any]:
+        return self._meta["layout"]
+
+    @property
+    def dtype(self) -> str:
+        return str(self.layout["dtype"])
+
+    @property
+    def views(self) -> list[str]:
+        return list(self.layout["views"])
+
+    def features(self, view: str) -> dict[str, int]:
+        return {k: int(v) for k, v in self._view(view)["features"].items()}
+
+    def grid(self, view: str) -> tuple[int, int]:
+        rows, cols = self._view(view)["grid"]
+        return int(rows), int(cols)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.layout["episode_lengths"])
+
+    def episode_length(self, ep: int) -> int:
+        return int(self.layout["episode_lengths"][self._check_ep(ep)])
+
+    def spec(self, view: str, feature: str) -> L.ArraySpec:
+        if feature not in self.features(view):
+            raise KeyError(f"{self.path}: view {view!r} has no feature {feature!r} "
+                           f"(has {sorted(self.features(view))})")
+        return self.specs[L.feature_key(view, feature)]
+
+    def array(self, key: str) -> zarr.Array:
+        """The zarr array behind a spec key (generic, slower access path)."""
+        return zarr.open_array(str(self.specs[key].directory(self.path)), mode="r", zarr_format=3)
+
+    def _view(self, view: str) -> dict[str, Any]:
+        try:
+            return self.layout["views"][view]
+        except KeyError:
+            raise KeyError(f"{self.path}: no view {view!r} in the cache (views: {self.views})") from None
+
+    def _check_ep(self, ep: int) -> int:
+        if not 0 <= int(ep) < self.num_episodes:
+            raise KeyError(f"{self.path}: episode {ep} out of range (the cache holds episodes "
+                           f"0..{self.num_episodes - 1})")
+        return int(ep)
+
+    # ------------------------------------------------------------------ markers
+    def marker_path(self, ep: int) -> Path:
+        return self.path / L.DONE_GROUP / f"episode_{int(ep):06d}" / "zarr.json"
+
+    def marker(self, ep: int) -> dict[str, Any] | None:
+        """The done marker of ``ep`` as written (None when absent or unreadable)."""
+        try:
+            return json.loads(self.marker_path(ep).read_text())["attributes"][L.MARKER_ATTR]
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def _valid(self, ep: int, m: dict[str, Any] | None) -> bool:
+        return (m is not None and m.get("fingerprint") == self.fingerprint
+                and m.get("frames") == self.episode_length(ep))
+
+    def is_done(self, ep: int) -> bool:
+        return self._valid(ep, self.marker(self._check_ep(ep)))
+
+    def done_markers(self) -> dict[int, dict[str, Any]]:
+        """Valid markers by episode (one directory scan; other writers' progress included)."""
+        out = {}
+        done_dir = self.path / L.DONE_GROUP
+        for name in sorted(os.listdir(done_dir)):
+            if name.startswith("episode_") and name[8:].isdigit():
+                ep = int(name[8:])
+                if ep < self.num_episodes:
+                    m = self.marker(ep)
+                    if self._valid(ep, m):
+                        out[ep] = m
+        return out
+
+    def done_episodes(self) -> list[int]:
+        return sorted(self.done_markers())
+
+    def missing_episodes(self, rank: int = 0, world: int = 1) -> list[int]:
+        """Episodes without a valid marker (only ``ep % world == rank`` when sharding writers)."""
+        done = set(self.done_markers())
+        return [e for e in range(self.num_episodes) if e % world == rank and e not in done]
+
+    def _write_marker(self, ep: int, marker: dict[str, Any]) -> None:
+        path = self.marker_path(ep)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        doc = {"zarr_format": 3, "node_type": "group", "attributes": {L.MARKER_ATTR: marker}}
+        tmp = path.with_name(f"zarr.json.{uuid.uuid4().hex}{PARTIAL_SUFFIX}")
+        with open(tmp, "w") as fh:
+            json.dump(doc, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        fsync_dir(path.parent)
+
+    def _drop_marker(self, ep: int) -> None:
+        path = self.marker_path(ep)
+        if path.exists():
+            path.unlink()
+            fsync_dir(path.parent)
+
+    def cleanup(self, ep: int) -> list[Path]:
+        """Remove stray partial files of ``ep`` (an interrupted write); only its owner may call this."""
+        dirs = [s.shard(self.path, ep).parent for s in self.specs.values()]
+        dirs.append(self.marker_path(ep).parent)
+        return [p for d in dirs for p in remove_partials(d)]
+
+    # ------------------------------------------------------------------ writing
+    def write_episode(self, ep: int, features: dict[str, dict[str, np.ndarray]],
+                      frame_ids: np.ndarray, clip_ids: np.ndarray) -> None:
+        """Validate, write and mark one episode (its writer must own it exclusively).
+
+        Everything is checked before anything is written; the marker comes last,
+        after the shard files are renamed into place (and fsynced unless disabled).
+        """
+        ep = self._check_ep(ep)
+        where = f"{self.path}: episode {ep}"
+        n = self.episode_length(ep)
+        fids, cids = _check_ids(where, n, frame_ids, clip_ids)
+        if set(features) != set(self.views):
+            raise Wam4dError(f"{where}: got views {sorted(features)}, the cache has {sorted(self.views)}")
+        stored: dict[str, np.ndarray] = {}
+        for view in self.views:
+            want = self.features(view)
+            if set(features[view]) != set(want):
+                raise Wam4dError(f"{where}, view {view!r}: got features {sorted(features[view])}, "
+                                 f"the cache has {sorted(want)}")
+            for name in want:
+                spec = self.spec(view, name)
+                stored[spec.key] = _check_values(f"{where}, view {view!r}, feature {name!r}",
+                                                 features[view][name], (n, *spec.frame_shape), self.dtype)
+        stored[L.FRAME_IDS] = fids
+        stored[L.CLIP_IDS] = cids
+        self._drop_marker(ep)
+        self.cleanup(ep)
+        sums = {}
+        for key, data in stored.items():
+            spec = self.specs[key]
+            sums[key] = write_shard(spec.shard(self.path, ep), data, chunk_frames=spec.chunk_frames,
+                                    shard_frames=spec.shard_frames, fill=spec.fill, fsync=self.fsync)
+        if self.fsync:
+            for key in stored:
+                fsync_dir(self.specs[key].shard(self.path, ep).parent)
+        self._write_marker(ep, {"episode": ep, "frames": n, "fingerprint": self.fingerprint,
+                                "frame_ids": fids.tolist(), "checksums": sums, "time_utc": _now()})
+
+    # ------------------------------------------------------------------ reading
+    def reader(self, mode: str = "auto", max_bytes: int = 512 * 2**20) -> CacheReader:
+        """A fork-safe reader over the episodes done now (see :class:`CacheReader`)."""
+        markers = self.done_markers()
+        index = {ep: np.asarray(m["frame_ids"], dtype=np.int64) for ep, m in markers.items()}
+        return CacheReader(self.path, self.specs, self.dtype, index, mode=mode, max_bytes=max_bytes)
+
+    def _shared_reader(self) -> CacheReader:
+        if self._reader is None:
+            self._reader = CacheReader(self.path, self.specs, self.dtype, {}, mode="auto")
+        return self._reader
+
+    def _ensure_indexed(self, ep: int) -> CacheReader:
+        r = self._shared_reader()
+        ep = self._check_ep(ep)
+        if ep not in r.index:
+            m = self.marker(ep)
+            if not self._valid(ep, m):
+                raise KeyError(f"{self.path}: episode {ep} is not in the cache (no valid done marker); "
+                               "finish it with `wam4d extract --resume`")
+            r.index[ep] = np.asarray(m["frame_ids"], dtype=np.int64)
+        return r
+
+    def frame_ids(self, ep: int) -> np.ndarray:
+        """Dataset frame ids of the cached frames of ``ep`` (int64 [F])."""
+        return self._ensure_indexed(ep).index[ep].copy()
+
+    def clip_ids(self, ep: int) -> np.ndarray:
+        """Teacher clip index of each cached frame of ``ep`` (int32 [F])."""
+        r = self._ensure_indexed(ep)
+        return r.rows(L.CLIP_IDS, ep, np.arange(self.episode_length(ep)))
+
+    def read(self, view: str, feature: str, ep: int, frame_ids: np.ndarray | list[int]) -> np.ndarray:
+        """Features of dataset frames ``frame_ids`` of ``ep``: float32 [len(frame_ids), N, D]."""
+        self.spec(view, feature)
+        return self._ensure_indexed(ep).read(view, feature, ep, frame_ids)
+
+    def size_on_disk(self) -> int:
+        return sum(p.stat().st_size for p in self.path.rglob("*") if p.is_file())
+
+    def verify(self, progress=None):
+        """Re-read every episode; see :func:`wam4d.store.verify.verify_cache`."""
+        from wam4d.store.verify import verify_cache
+        return verify_cache(self, progress=progress)
+
+
+def split_episodes(episodes: list[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """Reproducible episode-level train/val split (same episodes + seed -> same split).
+
+    The input order does not matter. With ``val_fraction > 0`` and at least two
+    episodes, validation gets at least one and training keeps at least one.
+    """
+    eps = sorted({int(e) for e in episodes})
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    n_val = int(round(len(eps) * val_fraction))
+    if val_fraction > 0 and len(eps) >= 2:
+        n_val = min(max(n_val, 1), len(eps) - 1)
+    order = np.random.default_rng(seed).permutation(len(eps))
+    val = sorted(eps[i] for i in order[:n_val])
+    chosen = set(val)
+    return [e for e in eps if e not in chosen], val
+
+
+# ---------------------------------------------------------------------- helpers
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def _summary(value: Any) -> str:
+    text = json.dumps(value, sort_keys=True, default=str)
+    return text if len(text) < 200 else text[:197] + "..."
+
+
+def _is_cache(path: Path) -> bool:
+    try:
+        doc = json.loads((path / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return L.ROOT_ATTR in doc.get("attributes", {})
+
+
+def _check_layout(path: Path, views: dict[str, dict[str, int]], grids: dict[str, tuple[int, int]],
+                  lengths: list[int], dtype: str, chunk_mib: float) -> dict[str, Any]:
+    where = f"{path}: cannot create the feature cache"
+    if dtype not in L.DTYPES:
+        raise Wam4dError(f"{where}: dtype {dtype!r} is not one of {L.DTYPES}")
+    if not views:
+        raise Wam4dError(f"{where}: no views given")
+    if not lengths or any(int(n) < 1 for n in lengths):
+        raise Wam4dError(f"{where}: episode_lengths must be a non-empty list of positive frame "
+                         f"counts, got {list(lengths)[:8]}")
+    if not chunk_mib > 0:
+        raise Wam4dError(f"{where}: chunk_mib must be positive, got {chunk_mib}")
+    out: dict[str, Any] = {}
+    for view, feats in views.items():
+        try:
+            L.check_name("view", view)
+            for name in feats:
+                L.check_name("feature", name)
+        except ValueError as err:
+            raise Wam4dError(f"{where}: {err}") from None
+        if view not in grids or len(tuple(grids[view])) != 2 or min(grids[view]) < 1:
+            raise Wam4dError(f"{where}: view {view!r} needs a token grid (rows, cols) in grids")
+        if not feats or any(int(d) < 1 for d in feats.values()):
+            raise Wam4dError(f"{where}: view {view!r} needs features with positive dims, got {feats}")
+        out[view] = {"grid": [int(g) for g in grids[view]],
+                     "features": {str(k): int(v) for k, v in feats.items()}}
+    return {"dtype": dtype, "views": out, "episode_lengths": [int(n) for n in lengths]}
+
+
+def _build(path: Path, meta: dict[str, Any], specs: dict[str, L.ArraySpec], episodes: int) -> None:
+    """Write the empty hierarchy under a temporary name, then rename it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex}{PARTIAL_SUFFIX}")
+    root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+    root.create_group(L.DONE_GROUP)
+    for view, info in meta["layout"]["views"].items():
+        root.require_group(L.VIEWS_GROUP).create_group(view).attrs.update(info)
+    for spec in specs.values():
+        frame = spec.frame_shape
+        arr = root.create_array(spec.key, shape=(episodes, meta["max_frames"], *frame),
+                                dtype=spec.storage_dtype, shards=(1, spec.shard_frames, *frame),
+                                chunks=(1, spec.chunk_frames, *frame), compressors=[Crc32cCodec()],
+                                fill_value=spec.fill)
+        arr.attrs.update({"dtype": spec.dtype})
+    root.attrs[L.ROOT_ATTR] = meta
+    try:
+        os.rename(tmp, path)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not _is_cache(path):  # not a lost race with another creator: a real error
+            raise
+
+
+def _check_ids(where: str, n: int, frame_ids: np.ndarray, clip_ids: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    fids, cids = np.asarray(frame_ids), np.asarray(clip_ids)
+    for name, a in (("frame_ids", fids), ("clip_ids", cids)):
+        if a.shape != (n,) or a.dtype.kind not in "iu":
+            raise Wam4dError(f"{where}: {name} must be integers of shape ({n},), got "
+                             f"{a.dtype} {a.shape}")
+    if n and (fids.min() < 0 or np.any(np.diff(fids) <= 0)):
+        raise Wam4dError(f"{where}: frame_ids must be non-negative and strictly increasing, got "
+                         f"{fids[:10].tolist()}...")
+    return fids.astype(np.int64), cids.astype(np.int32)
+
+
+def _check_values(where: str, values: np.ndarray, shape: tuple[int, ...], dtype: str) -> np.ndarray:
+    values = np.asarray(values)
+    if values.shape != shape:
+        raise Wam4dError(f"{where}: shape {values.shape}, expected {shape} (frames, tokens, dim); "
+                         "episode not written")
+    try:
+        stored = to_storage(values, dtype)
+    except TypeError as err:
+        raise Wam4dError(f"{where}: {err}; episode not written") from None
+    bad = first_nonfinite(stored, dtype)
+    if bad is not None:
+        count, flat = bad
+        frame, token, dim = np.unravel_index(flat, shape)
+        beyond = (" (beyond the float16 range ±65504 after conversion)"
+                  if dtype == "float16" and values.dtype != np.float16 else "")
+        raise Wam4dError(f"{where}: {count} non-finite values{beyond}, first at frame {frame}, "
+                         f"token {token}, dim {dim}; episode not written")
+    return stored
+

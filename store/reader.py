@@ -1,0 +1,147 @@
+"""Fast, fork-safe window reads from a feature cache (what a DataLoader worker holds).
+
+Two strategies, chosen by measurement (store/README.md):
+
+- ``auto`` (default): memory-map each episode's shard file and gather the
+  requested frames directly. The operating system's page cache keeps whole
+  episodes in memory, shared by all workers; no zarr call per window. A shard
+  that is not in the regular layout falls back to ``zarr``.
+- ``zarr``: read a whole episode through zarr once and keep it in a per-worker
+  LRU of at most ``max_bytes``.
+
+Files are opened lazily in the process that reads (after a fork each worker
+opens its own); pickling drops open handles.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from wam4d.store.layout import ArraySpec, feature_key
+from wam4d.store.shards import ShardMap, from_storage
+
+MODES = ("auto", "zarr")
+
+
+class CacheReader:
+    """Reads windows of cached features by dataset frame id."""
+
+    def __init__(self, path: Path, specs: dict[str, ArraySpec], dtype: str,
+                 index: dict[int, np.ndarray], *, mode: str = "auto", max_bytes: int = 512 * 2**20,
+                 max_open: int = 256):
+        if mode not in MODES:
+            raise ValueError(f"reader mode {mode!r} is not one of {MODES}")
+        self.path = Path(path)
+        self.specs = specs
+        self.dtype = dtype
+        self.index = index  # episode -> dataset frame ids (from done markers)
+        self.mode = mode
+        self.max_bytes = int(max_bytes)
+        self.max_open = int(max_open)
+        self._reset()
+
+    def _reset(self) -> None:
+        self._pid = os.getpid()
+        self._maps: OrderedDict[tuple[str, int], ShardMap | None] = OrderedDict()
+        self._episodes: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
+        self._bytes = 0
+        self._arrays: dict[str, zarr.Array] = {}
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        for k in ("_maps", "_episodes", "_arrays", "_bytes", "_pid"):
+            state.pop(k, None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._reset()
+
+    @property
+    def episodes(self) -> list[int]:
+        return sorted(self.index)
+
+    def rows_of(self, ep: int, frame_ids: np.ndarray | list[int]) -> np.ndarray:
+        """Row of each dataset frame id in episode ``ep``; KeyError names unknown ids."""
+        try:
+            fids = self.index[ep]
+        except KeyError:
+            raise KeyError(f"{self.path}: episode {ep} is not in the cache (no valid done marker "
+                           "when this reader was made); finish it with `wam4d extract --resume`"
+                           ) from None
+        want = np.asarray(frame_ids, dtype=np.int64).reshape(-1)
+        rows = np.searchsorted(fids, want)
+        ok = rows < len(fids)
+        ok[ok] = fids[rows[ok]] == want[ok]
+        if not ok.all():
+            missing = want[~ok][:8].tolist()
+            raise KeyError(f"{self.path}: episode {ep} has no cached features for dataset frame(s) "
+                           f"{missing} (cached: {len(fids)} frames, ids {int(fids[0])}..{int(fids[-1])}"
+                           f"{'' if len(fids) < 2 else ', step ' + str(int(fids[1] - fids[0]))})")
+        return rows
+
+    def read(self, view: str, feature: str, ep: int, frame_ids: np.ndarray | list[int]) -> np.ndarray:
+        """float32 [len(frame_ids), N, D] features of the given dataset frames."""
+        key = feature_key(view, feature)
+        if key not in self.specs:
+            raise KeyError(f"{self.path}: no feature {feature!r} in view {view!r}")
+        rows = self.rows_of(ep, frame_ids)
+        return from_storage(self.rows(key, ep, rows), self.dtype)
+
+    def rows(self, key: str, ep: int, rows: np.ndarray) -> np.ndarray:
+        """Stored values (storage dtype) of rows ``rows`` of array ``key`` in episode ``ep``."""
+        if os.getpid() != self._pid:
+            self._reset()
+        rows = np.asarray(rows, dtype=np.int64)
+        if self.mode == "auto":
+            shard = self._map(key, ep)
+            if shard is not None:
+                return shard.frames(rows)
+        return self._episode(key, ep)[rows]
+
+    def _map(self, key: str, ep: int) -> ShardMap | None:
+        slot = (key, ep)
+        if slot in self._maps:
+            self._maps.move_to_end(slot)
+            return self._maps[slot]
+        spec = self.specs[key]
+        try:
+            shard = ShardMap.open(spec.shard(self.path, ep), dtype=spec.storage_dtype,
+                                  frame_shape=spec.frame_shape, chunk_frames=spec.chunk_frames,
+                                  shard_frames=spec.shard_frames)
+        except FileNotFoundError:
+            raise KeyError(f"{self.path}: episode {ep} has a done marker but no shard file for "
+                           f"{key}; run `wam4d cache verify {self.path}`") from None
+        self._maps[slot] = shard
+        while len(self._maps) > self.max_open:
+            _, old = self._maps.popitem(last=False)
+            if old is not None:
+                old.close()
+        return shard
+
+    def _episode(self, key: str, ep: int) -> np.ndarray:
+        slot = (key, ep)
+        if slot in self._episodes:
+            self._episodes.move_to_end(slot)
+            return self._episodes[slot]
+        if key not in self._arrays:
+            self._arrays[key] = zarr.open_array(str(self.specs[key].directory(self.path)), mode="r",
+                                                zarr_format=3)
+        data = self._arrays[key][ep, : len(self.index[ep])]
+        self._episodes[slot] = data
+        self._bytes += data.nbytes
+        while self._bytes > self.max_bytes and len(self._episodes) > 1:
+            _, old = self._episodes.popitem(last=False)
+            self._bytes -= old.nbytes
+        return data
+
+    def close(self) -> None:
+        for shard in self._maps.values():
+            if shard is not None:
+                shard.close()
+        self._reset()

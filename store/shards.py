@@ -1,0 +1,237 @@
+"""One zarr v3 shard per (array, episode): a direct encoder and a memory-mapped decoder.
+
+The cache's feature arrays use a fixed, simple codec chain (``sharding_indexed``
+with inner chunks ``bytes`` (little endian) + ``crc32c``, index ``bytes`` +
+``crc32c`` at the end of the shard). For that chain a shard file is
+
+    chunk_0 | crc_0 | chunk_1 | crc_1 | ... | index [n, 2] uint64 | crc(index)
+
+with chunks along the frame axis only, so an episode's frames lie contiguously
+in the file. Encoding it here with one buffered write per chunk runs several
+times faster than zarr-python's generic write path (see store/README.md), and
+zarr itself reads the files back (tests compare byte for byte). Reading by
+memory map skips zarr's per-call overhead for training windows; ``verify`` and
+any irregular shard go through zarr.
+
+``google_crc32c`` is zarr's own checksum implementation (its ``crc32c`` codec
+uses it; zarr 3 requires it), hardware accelerated.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import struct
+import sys
+import uuid
+from pathlib import Path
+
+import google_crc32c
+import numpy as np
+
+EMPTY = np.uint64(2**64 - 1)
+PARTIAL_SUFFIX = ".partial"
+_CRC = struct.Struct("<I")
+
+# Storage dtypes and the bit mask of an all-ones exponent (Inf/NaN) for each float kind.
+_EXPONENT_MASK = {"float16": (np.uint16, 0x7C00), "bfloat16": (np.uint16, 0x7F80),
+                  "float32": (np.uint32, 0x7F800000)}
+STORAGE_DTYPE = {"float16": np.dtype("<f2"), "bfloat16": np.dtype("<u2"), "float32": np.dtype("<f4")}
+_BLOCK = 1 << 18  # elements per block of the finite check (stays in cache)
+
+if sys.byteorder != "little":  # pragma: no cover - the shard encoder writes native bytes
+    raise ImportError("wam4d.store supports little-endian machines only")
+
+
+def crc32c(data: bytes | memoryview | np.ndarray, value: int = 0) -> int:
+    """crc32c of ``data`` (continued from ``value``)."""
+    return int(google_crc32c.extend(value, data)) if value else int(google_crc32c.value(data))
+
+
+def to_storage(array: np.ndarray, dtype: str) -> np.ndarray:
+    """Convert features to the on-disk dtype (C-contiguous).
+
+    float16/float32 storage casts. bfloat16 storage takes either uint16 bit
+    patterns (kept as they are) or floats, rounded to the nearest bfloat16
+    (ties to even); any numpy ``bfloat16`` dtype (ml_dtypes) is taken as bits.
+    """
+    array = np.asarray(array)
+    if dtype == "bfloat16":
+        if array.dtype == np.uint16 or array.dtype.name == "bfloat16":
+            return np.ascontiguousarray(array).view(np.uint16)
+        if array.dtype.kind != "f":
+            raise TypeError(f"bfloat16 features must be float or uint16 bit patterns, got {array.dtype}")
+        bits = np.ascontiguousarray(array, dtype=np.float32).view(np.uint32)
+        rounded = bits + np.uint32(0x7FFF) + ((bits >> np.uint32(16)) & np.uint32(1))
+        return (rounded >> np.uint32(16)).astype(np.uint16)
+    if array.dtype.kind not in "fiu":
+        raise TypeError(f"features must be numeric, got {array.dtype}")
+    return np.ascontiguousarray(array, dtype=STORAGE_DTYPE[dtype])
+
+
+def from_storage(stored: np.ndarray, dtype: str) -> np.ndarray:
+    """Stored values -> float32 (bfloat16 bits widened exactly)."""
+    if dtype == "bfloat16":
+        return (stored.astype(np.uint32) << np.uint32(16)).view(np.float32)
+    return stored.astype(np.float32)
+
+
+def first_nonfinite(stored: np.ndarray, dtype: str) -> tuple[int, int] | None:
+    """(count, flat index of the first) Inf/NaN values in stored features, or None."""
+    uint, mask = _EXPONENT_MASK[dtype]
+    flat = stored.reshape(-1).view(uint)
+    tmp = np.empty(min(_BLOCK, flat.size), dtype=uint)
+    mask = uint(mask)
+    for lo in range(0, flat.size, _BLOCK):
+        block = flat[lo:lo + _BLOCK]
+        out = tmp[:block.size]
+        np.bitwise_and(block, mask, out=out)
+        if out.max(initial=0) == mask:
+            bad = np.flatnonzero((flat[lo:] & mask) == mask)
+            return int(bad.size), lo + int(bad[0])
+    return None
+
+
+def shard_path(array_dir: Path, episode: int, ndim: int) -> Path:
+    """File of episode ``episode``'s shard in an array with ``ndim`` dims (default key encoding)."""
+    return array_dir.joinpath("c", str(episode), *(["0"] * (ndim - 1)))
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def remove_partials(directory: Path) -> list[Path]:
+    """Delete stray ``*.partial`` files (from an interrupted write) in ``directory``."""
+    removed = []
+    if directory.is_dir():
+        for p in directory.iterdir():
+            if p.name.endswith(PARTIAL_SUFFIX):
+                p.unlink(missing_ok=True)
+                removed.append(p)
+    return removed
+
+
+def chunk_checksum(crcs: np.ndarray) -> str:
+    """Episode checksum: crc32c over the per-chunk crc32c values (uint32, little endian)."""
+    return f"{crc32c(np.ascontiguousarray(crcs, dtype='<u4').tobytes()):08x}"
+
+
+def data_checksum(data: np.ndarray, chunk_frames: int, fill: float | int) -> str:
+    """The checksum :func:`write_shard` records, recomputed from episode data read back."""
+    crcs = [crc for crc, _ in _chunks(data, chunk_frames, fill)]
+    return chunk_checksum(np.asarray(crcs, dtype=np.uint32))
+
+
+def _chunks(data: np.ndarray, chunk_frames: int, fill: float | int):
+    """Yield (crc32c, pieces) per inner chunk; the last one is padded with ``fill``."""
+    frames = data.shape[0]
+    flat = data.reshape(frames, -1)
+    for lo in range(0, frames, chunk_frames):
+        piece = flat[lo:lo + chunk_frames]
+        pieces = [memoryview(piece).cast("B")]
+        if piece.shape[0] < chunk_frames:
+            pad = np.full((chunk_frames - piece.shape[0], flat.shape[1]), fill, dtype=data.dtype)
+            pieces.append(memoryview(pad).cast("B"))
+        crc = 0
+        for p in pieces:
+            crc = crc32c(p, crc)
+        yield crc, pieces
+
+
+def write_shard(path: Path, data: np.ndarray, *, chunk_frames: int, shard_frames: int,
+                fill: float | int, fsync: bool) -> str:
+    """Write ``data`` [F, ...] as one shard file (tmp + optional fsync + rename); return its checksum."""
+    if shard_frames % chunk_frames:
+        raise ValueError(f"shard of {shard_frames} frames is not a multiple of {chunk_frames}")
+    data = np.ascontiguousarray(data)
+    n_chunks = shard_frames // chunk_frames
+    index = np.full((n_chunks, 2), EMPTY, dtype="<u8")
+    crcs = []
+    chunk_bytes = chunk_frames * (data[0].nbytes if data.shape[0] else 0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex}{PARTIAL_SUFFIX}")
+    try:
+        with open(tmp, "wb") as fh:
+            offset = 0
+            for k, (crc, pieces) in enumerate(_chunks(data, chunk_frames, fill)):
+                for p in pieces:
+                    fh.write(p)
+                fh.write(_CRC.pack(crc))
+                index[k] = (offset, chunk_bytes + 4)
+                offset += chunk_bytes + 4
+                crcs.append(crc)
+            raw = index.tobytes()
+            fh.write(raw)
+            fh.write(_CRC.pack(crc32c(raw)))
+            if fsync:
+                fh.flush()
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return chunk_checksum(np.asarray(crcs, dtype=np.uint32))
+
+
+class ShardMap:
+    """Read-only memory map of one shard written by :func:`write_shard`.
+
+    ``frames(rows)`` gathers frames without zarr. ``None`` from :meth:`open`
+    means the shard is not in the regular layout (read it through zarr).
+    """
+
+    def __init__(self, mm: mmap.mmap, strided: np.ndarray, dtype: np.dtype,
+                 frame_shape: tuple[int, ...], chunk_frames: int):
+        self._mm = mm
+        self._strided = strided
+        self.dtype = dtype
+        self.frame_shape = frame_shape
+        self.chunk_frames = chunk_frames
+
+    @classmethod
+    def open(cls, path: Path, *, dtype: np.dtype, frame_shape: tuple[int, ...], chunk_frames: int,
+             shard_frames: int) -> ShardMap | None:
+        n_chunks = shard_frames // chunk_frames
+        frame_bytes = int(np.prod(frame_shape, dtype=np.int64)) * dtype.itemsize
+        chunk_bytes = chunk_frames * frame_bytes + 4
+        index_bytes = n_chunks * 16 + 4
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            if size < index_bytes:
+                return None
+            mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        index = np.frombuffer(mm, dtype="<u8", count=n_chunks * 2, offset=size - index_bytes)
+        index = index.reshape(n_chunks, 2)
+        written = int(np.count_nonzero(index[:, 0] != EMPTY))
+        regular = np.arange(written, dtype=np.uint64) * np.uint64(chunk_bytes)
+        if (not np.array_equal(index[:written, 0], regular)
+                or not np.all(index[:written, 1] == chunk_bytes)
+                or not np.all(index[written:] == EMPTY)
+                or written * chunk_bytes + index_bytes != size):
+            del index
+            mm.close()
+            return None
+        base = np.frombuffer(mm, dtype=np.uint8, count=written * chunk_bytes)
+        strided = np.lib.stride_tricks.as_strided(
+            base, shape=(written, chunk_frames, frame_bytes), strides=(chunk_bytes, frame_bytes, 1),
+            writeable=False)
+        del index
+        return cls(mm, strided, dtype, frame_shape, chunk_frames)
+
+    def frames(self, rows: np.ndarray) -> np.ndarray:
+        """Copy of the stored frames ``rows`` as [len(rows), *frame_shape] in the storage dtype."""
+        rows = np.asarray(rows, dtype=np.int64)
+        raw = self._strided[rows // self.chunk_frames, rows % self.chunk_frames]
+        return raw.view(self.dtype).reshape(len(rows), *self.frame_shape)
+
+    def close(self) -> None:
+        self._strided = None  # type: ignore[assignment]
+        try:
+            self._mm.close()
+        except BufferError:  # a caller still holds a view; the map closes when it is dropped
+            pass
