@@ -16,8 +16,9 @@ collect:  # Stage 0: scripted Meta-World demonstrations written as a LeRobotData
   workers: 0  # parallel worker processes; 0 = one per core
 
 store:  # Feature cache layout choices (the writer is the extract stage).
-  dtype: float16  # on-disk feature dtype
-  chunk_mib: 1.0  # target inner-chunk size (MiB)
+  dtype: float16  # on-disk feature dtype (bfloat16 is stored as uint16 bit patterns)
+  chunk_mib: 1.0  # target inner-chunk size (MiB); one shard file per episode
+  fsync: true  # fsync shard files before each done marker (power-loss safety)
 
 extract:  # Stage 1: run a frozen teacher over the dataset into the feature cache.
   dataset: runs/default/dataset  # LeRobotDataset root to read

@@ -216,7 +216,8 @@ class FeatureCache:
         os.replace(tmp, path)
         fsync_dir(path.parent)
 
-    def _drop_marker(self, ep: int) -> None:
+    def drop_marker(self, ep: int) -> None:
+        """Un-mark ``ep`` (its data is then rewritten by the next resume)."""
         path = self.marker_path(ep)
         if path.exists():
             path.unlink()
@@ -254,7 +255,7 @@ class FeatureCache:
                                                  features[view][name], (n, *spec.frame_shape), self.dtype)
         stored[L.FRAME_IDS] = fids
         stored[L.CLIP_IDS] = cids
-        self._drop_marker(ep)
+        self.drop_marker(ep)
         self.cleanup(ep)
         sums = {}
         for key, data in stored.items():

@@ -76,6 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
                        ("verify", "re-read every episode; non-zero exit on any problem")):
         c = csub.add_parser(name, help=text)
         c.add_argument("path", type=Path)
+        if name == "verify":
+            c.add_argument("--drop-corrupt", action="store_true",
+                           help="delete the done markers of corrupt episodes so that "
+                                "`wam4d extract --resume` rewrites them")
     p.set_defaults(target="wam4d.store.cli:cli_cache", section=None)
 
     p = sub.add_parser("train", help="train a world action model (baseline / cached / online)",

@@ -44,8 +44,11 @@ class CollectConfig:
 class StoreConfig:
     """Feature cache layout choices (the writer is the extract stage)."""
 
-    dtype: Literal["float16", "bfloat16", "float32"] = field("float16", doc="on-disk feature dtype")
-    chunk_mib: float = field(1.0, min=0.05, max=64.0, doc="target inner-chunk size (MiB)")
+    dtype: Literal["float16", "bfloat16", "float32"] = field(
+        "float16", doc="on-disk feature dtype (bfloat16 is stored as uint16 bit patterns)")
+    chunk_mib: float = field(1.0, min=0.05, max=64.0,
+                             doc="target inner-chunk size (MiB); one shard file per episode")
+    fsync: bool = field(True, doc="fsync shard files before each done marker (power-loss safety)")
 
 
 @dataclass(frozen=True)
