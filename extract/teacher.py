@@ -65,6 +65,10 @@ class Teacher(ABC):
         """What makes this teacher's features what they are (name, config, weights/seed)."""
         return {"name": self.name, "config": to_dict(self.config)}
 
+    def resolve(self, *, has_geometry: bool) -> Teacher:
+        """This teacher adapted to a dataset (e.g. its depth source); the default is unchanged."""
+        return self
+
     @abstractmethod
     def grid(self, height: int, width: int) -> tuple[int, int]:
         """Token grid (rows, cols) for input frames of ``height`` x ``width``."""
