@@ -28,12 +28,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from wam4d.config import PERTURBATION_NAMES
 from wam4d.errors import Wam4dError
 
 LEVELS = (1, 2, 3, 4, 5)
 
 # The paper's table order of the seven dimensions.
-DIMENSIONS = ("camera", "robot", "language", "light", "background", "noise", "layout")
+DIMENSIONS = PERTURBATION_NAMES
 
 
 class Perturbation:

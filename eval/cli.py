@@ -1,0 +1,187 @@
+"""``wam4d eval``: rollouts, the perturbation suite, clean->randomised, pictures, analyses."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wam4d.config import EvalConfig
+from wam4d.errors import Wam4dError
+from wam4d.eval.runner import Context, collect_models, prepare, run_conditions
+from wam4d.progress import get_logger
+from wam4d.provenance import write_json_atomic
+
+log = get_logger("wam4d.eval")
+
+
+def perturbation_listing() -> str:
+    from wam4d.eval.perturb import DIMENSIONS, LEVELS
+    from wam4d.registry import PERTURBATIONS
+
+    lines = [f"levels: {', '.join(map(str, LEVELS))} (1 mild ... 5 severe); draws seeded by "
+             "eval.perturbation_seed and the episode seed"]
+    for name in DIMENSIONS:
+        cls = PERTURBATIONS.get(name)
+        lines.append(f"{name:11s} changes {cls.fields}\n{'':11s} {cls.levels_doc}")
+    return "\n".join(lines)
+
+
+def clean_condition() -> Any:
+    from wam4d.eval.rollout import Condition
+
+    return Condition("clean")
+
+
+def single_conditions(cfg: EvalConfig, names: tuple[str, ...]) -> list[Any]:
+    from wam4d.eval.rollout import Condition
+
+    return [clean_condition()] + [Condition(n, (n,), cfg.level, cfg.perturbation_seed) for n in names]
+
+
+def rollouts(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]:
+    """Clean plus one condition per ``eval.perturbations`` entry."""
+    summary = run_conditions(ctx, "rollouts", single_conditions(ctx.cfg, ctx.cfg.perturbations),
+                             resume=resume, overwrite=overwrite)
+    _print(summary)
+    return summary
+
+
+def _rates(summary: dict[str, Any]) -> tuple[dict[str, float], dict[str, tuple[float, float]]]:
+    conds = summary["conditions"]
+    rates = {c: v["overall"]["success_rate"] for c, v in conds.items()}
+    cis = {c: tuple(v["overall"]["ci95"]) for c, v in conds.items()}
+    return rates, cis
+
+
+def model_tables(root: Path, analysis: str, columns: list[str], title: str,
+                 rename: dict[str, str] | None = None) -> dict[str, Any]:
+    """The table over every model evaluated into ``root`` (rows = models)."""
+    from wam4d.eval.report import bar_plot, model_table
+
+    rename = rename or {}
+    rows, errs = {}, {}
+    for model, summary in collect_models(root).items():
+        rates, cis = _rates(summary)
+        rows[model] = {rename.get(c, c): v for c, v in rates.items()}
+        errs[model] = {rename.get(c, c): v for c, v in cis.items()}
+    cols = [rename.get(c, c) for c in columns]
+    md = f"# {title}\n\nSuccess rates (%), overall across tasks.\n\n" + model_table(rows, cols)
+    (root / f"{analysis}.md").write_text(md)
+    bar_plot(rows, cols, root / f"{analysis}.png", title=title, errors=errs)
+    table = {"columns": cols, "rows": rows, "ci95": errs}
+    write_json_atomic(root / f"{analysis}.json", table)
+    return table
+
+
+def suite(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]:
+    """Every perturbation dimension at ``eval.level``: the LIBERO-Plus-style table."""
+    cfg = ctx.cfg
+    summary = run_conditions(ctx, "suite", single_conditions(cfg, cfg.suite), resume=resume,
+                             overwrite=overwrite)
+    root = Path(cfg.output) / "suite"
+    table = model_tables(root, "suite", list(cfg.suite),
+                         f"Perturbation suite (level {cfg.level}), {len(ctx.tasks)} tasks")
+    rates, _ = _rates(summary)
+    print((root / "suite.md").read_text())
+    print(f"clean success: {100 * rates['clean']:.1f} %")
+    return table
+
+
+def clean2rand(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]:
+    """Trained on clean demos; evaluated clean and with every randomisation on at once."""
+    from wam4d.eval.rollout import Condition
+
+    cfg = ctx.cfg
+    rand = Condition("rand", tuple(cfg.randomize), cfg.level, cfg.perturbation_seed)
+    run_conditions(ctx, "clean2rand", [clean_condition(), rand], resume=resume, overwrite=overwrite)
+    root = Path(cfg.output) / "clean2rand"
+    table = model_tables(root, "clean2rand", ["clean", "rand"],
+                         f"Clean -> randomised ({', '.join(cfg.randomize)} at level {cfg.level})",
+                         rename={"clean": "clean", "rand": "rand."})
+    print((root / "clean2rand.md").read_text())
+    return table
+
+
+def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
+    """One picture per dimension: rows = levels (clean first), columns = episode seeds."""
+    from wam4d.eval.perturb import DIMENSIONS, LEVELS, PerturbedTask, build
+    from wam4d.eval.report import image_grid
+    from wam4d.eval.tasks import MetaWorldTask
+
+    out = Path(ctx.cfg.output) / "viz-perturbations"
+    task = MetaWorldTask(ctx.tasks[0], ctx.info.image_size, (ctx.info.camera,))
+    ep_seeds = ctx.seeds(seeds)
+    overview: list[list[np.ndarray]] = []
+    notes: dict[str, Any] = {}
+    try:
+        clean = []
+        for s in ep_seeds:
+            PerturbedTask(task, []).reset(s)
+            clean.append(task.render(ctx.info.camera))
+        for name in DIMENSIONS:
+            rows, texts = [clean], {}
+            for level in LEVELS:
+                env = PerturbedTask(task, [build(name, level, ctx.cfg.perturbation_seed)])
+                row = []
+                for s in ep_seeds:
+                    env.reset(s)
+                    row.append(env.render(ctx.info.camera))
+                    texts.setdefault(level, env.instruction)
+                rows.append(row)
+            labels = ["clean"] + [f"level {lv}" for lv in LEVELS]
+            title = f"{name} on {ctx.tasks[0]}"
+            if name == "language":
+                title += "\n" + "\n".join(f"L{lv}: {t}" for lv, t in texts.items())
+                notes["language"] = texts
+            image_grid(rows, labels, [f"seed {s}" for s in ep_seeds], out / f"{name}.png", title=title)
+            overview.append([r[0] for r in rows])
+        image_grid(overview, list(DIMENSIONS), ["clean"] + [f"level {lv}" for lv in LEVELS],
+                   out / "all.png", title=f"perturbations on {ctx.tasks[0]} (seed {ep_seeds[0]})")
+    finally:
+        task.close()
+    write_json_atomic(out / "viz.json", {"task": ctx.tasks[0], "seeds": ep_seeds, **notes,
+                                         "pictures": sorted(p.name for p in out.glob("*.png"))})
+    print(f"pictures: {out.resolve()}")
+    return out
+
+
+def _print(summary: dict[str, Any]) -> None:
+    from wam4d.eval.report import rollout_table
+
+    print(rollout_table(summary))
+
+
+def cli_eval(section: EvalConfig, args: argparse.Namespace) -> int:
+    if getattr(args, "list_perturbations", False):
+        print(perturbation_listing())
+        return 0
+    analysis = getattr(args, "analysis", None) or "rollouts"
+    resume, overwrite = bool(getattr(args, "resume", False)), bool(getattr(args, "overwrite", False))
+    ctx = prepare(section)
+    if analysis == "rollouts":
+        rollouts(ctx, resume=resume, overwrite=overwrite)
+    elif analysis == "suite":
+        suite(ctx, resume=resume, overwrite=overwrite)
+    elif analysis == "clean2rand":
+        clean2rand(ctx, resume=resume, overwrite=overwrite)
+    elif analysis == "viz-perturbations":
+        viz_perturbations(ctx)
+    elif analysis == "videopred":
+        from wam4d.eval.videopred import run_videopred
+
+        run_videopred(ctx, resume=resume, overwrite=overwrite)
+    elif analysis == "probe":
+        from wam4d.eval.probes import run_probe
+
+        run_probe(ctx, overwrite=overwrite)
+    elif analysis == "similarity":
+        from wam4d.eval.similarity import run_similarity
+
+        run_similarity(ctx, overwrite=overwrite)
+    else:
+        raise Wam4dError(f"unknown analysis {analysis!r}; choose rollouts, suite, clean2rand, "
+                         "viz-perturbations, videopred, probe or similarity")
+    return 0

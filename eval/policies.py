@@ -1,0 +1,174 @@
+"""Policies as the rollout loop sees them, and how worker processes load them.
+
+A policy is any object with ``act(image, state, instruction, *, flow_steps, seed)
+-> np.ndarray [chunk, 4]``. Optional: ``reset(task=..., seed=...)`` called before
+each episode, ``needs_privileged = True`` to receive Meta-World's full 39-d
+observation as ``privileged=`` (only the scripted expert does), and
+``predict_video`` for video-prediction analyses.
+
+:class:`PolicySpec` is the picklable recipe a worker process uses to build
+its own copy (a checkpoint path or the scripted expert).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wam4d.errors import Wam4dError
+from wam4d.store.dataset_meta import read_collect_provenance
+
+
+class ExpertPolicy:
+    """Meta-World's scripted expert behind the policy interface.
+
+    It reads the privileged state (object and goal positions), so it is immune to
+    visual perturbations; it validates the rollout loop, not a learned model.
+    """
+
+    needs_privileged = True
+    action_chunk = 1
+
+    def __init__(self) -> None:
+        self._experts: dict[str, Any] = {}
+        self._current: Any = None
+
+    def reset(self, *, task: str, seed: int) -> None:
+        if task not in self._experts:
+            from metaworld.policies import ENV_POLICY_MAP
+
+            if task not in ENV_POLICY_MAP:
+                raise Wam4dError(f"no scripted expert for task {task!r}")
+            self._experts[task] = ENV_POLICY_MAP[task]()
+        self._current = self._experts[task]
+
+    def act(self, image: np.ndarray, state: np.ndarray, instruction: str, *,
+            privileged: np.ndarray, **_: Any) -> np.ndarray:
+        if self._current is None:
+            raise RuntimeError("ExpertPolicy.act before reset(task=...)")
+        action = np.clip(self._current.get_action(privileged), -1.0, 1.0)
+        return action.astype(np.float32)[None]
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """How to build a policy in any process: ``kind`` is 'checkpoint' or 'expert'."""
+
+    kind: str
+    path: str = ""
+    device: str = "cpu"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def load(self) -> Any:
+        if self.kind == "expert":
+            return ExpertPolicy()
+        if self.kind == "checkpoint":
+            from wam4d.train.policy import load_policy
+
+            return load_policy(self.path, device=self.device)
+        raise Wam4dError(f"unknown policy kind {self.kind!r}; use 'checkpoint' or 'expert'")
+
+
+@dataclass(frozen=True)
+class PolicyInfo:
+    """What evaluation needs to know about a policy before any rollout."""
+
+    tasks: tuple[str, ...]          # tasks it was trained on (empty = any)
+    camera: str                     # Meta-World camera name
+    camera_key: str                 # dataset feature key
+    image_size: int                 # dataset (= rendering) resolution
+    dataset_root: str               # '' when unknown
+    codec: str                      # training video codec ('' when unknown)
+    demo_seeds: dict[str, list[int]]
+    identity: dict[str, Any]        # what names the model (path, step, fingerprint)
+
+
+def _dataset_facts(root: str) -> tuple[dict[str, Any] | None, dict[str, list[int]]]:
+    if not root or not Path(root).exists():
+        return None, {}
+    prov = read_collect_provenance(root)
+    if prov is None:
+        return None, {}
+    seeds: dict[str, list[int]] = {}
+    for source in ("demo_seeds", "tried_seeds"):
+        for task, values in (prov.get(source) or {}).items():
+            seeds.setdefault(task, [])
+            seeds[task] = sorted(set(seeds[task]) | {int(v) for v in values})
+    return prov, seeds
+
+
+def camera_name(prov: dict[str, Any] | None, key: str) -> str:
+    """Meta-World camera name of dataset key ``key`` (``observation.images.corner3``)."""
+    if prov:
+        for name, cam in prov.get("cameras", {}).items():
+            if cam.get("key") == key or name == key:
+                return name
+    return key.removeprefix("observation.images.")
+
+
+def expert_info(dataset: str, camera: str, image_size: int) -> PolicyInfo:
+    """Facts for the scripted expert: rendering from ``dataset``'s provenance when given."""
+    prov, seeds = _dataset_facts(dataset)
+    if prov is not None:
+        cams = list(prov.get("cameras", {}))
+        cam = camera or (cams[0] if cams else "corner3")
+        size = int(prov.get("image_size", image_size))
+        tasks: tuple[str, ...] = tuple(prov.get("tasks", ()))
+        codec = str(prov.get("codec", ""))
+    else:
+        cam, size, tasks, codec = camera or "corner3", image_size, (), ""
+    cam = camera_name(prov, cam)
+    return PolicyInfo(tasks=tasks, camera=cam, camera_key=f"observation.images.{cam}", image_size=size,
+                      dataset_root=dataset if prov is not None else "", codec=codec, demo_seeds=seeds,
+                      identity={"kind": "expert"})
+
+
+def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> PolicyInfo:
+    """Facts about a loaded checkpoint policy, its training data read from provenance."""
+    dataset = dataset_override or str(getattr(policy, "dataset_root", "") or "")
+    prov, seeds = _dataset_facts(dataset)
+    key = str(policy.camera)
+    size = int(prov["image_size"]) if prov is not None else int(getattr(policy, "dataset_image_size", 0) or 0)
+    if not size:
+        raise Wam4dError(f"{path}: cannot tell the training image resolution (dataset {dataset!r} has no "
+                         "wam4d collect provenance); set eval.dataset to the training dataset root")
+    identity = {"kind": "checkpoint", "path": str(Path(path).resolve())}
+    for attr in ("step", "fingerprint"):
+        if getattr(policy, attr, None) is not None:
+            identity[attr] = getattr(policy, attr)
+    return PolicyInfo(tasks=tuple(policy.tasks), camera=camera_name(prov, key), camera_key=key,
+                      image_size=size, dataset_root=dataset if prov is not None else "",
+                      codec=str(prov.get("codec", "")) if prov else "", demo_seeds=seeds,
+                      identity=identity)
+
+
+def check_request(info: PolicyInfo, tasks: tuple[str, ...], camera: str, where: str) -> tuple[str, ...]:
+    """Requested tasks (empty = the policy's) and camera checked against the policy."""
+    from wam4d.eval.tasks import check_tasks
+
+    tasks = tuple(tasks) or info.tasks
+    if not tasks:
+        raise Wam4dError(f"{where}: no tasks to evaluate; set eval.tasks (e.g. [reach-v3])")
+    check_tasks(tasks)
+    if info.tasks:
+        other = [t for t in tasks if t not in info.tasks]
+        if other:
+            raise Wam4dError(f"{where}: the policy was trained on {', '.join(info.tasks)}, not on "
+                             f"{', '.join(other)}; choose eval.tasks among those")
+    if camera and camera not in (info.camera, info.camera_key):
+        raise Wam4dError(f"{where}: the policy sees camera {info.camera_key!r}, not {camera!r}; "
+                         f"leave eval.camera empty or set it to {info.camera}")
+    return tasks
+
+
+def check_seeds(info: PolicyInfo, tasks: tuple[str, ...], seeds: list[int]) -> None:
+    """Evaluation seeds must not replay a demonstration (or a tried demo seed)."""
+    for task in tasks:
+        clash = sorted(set(seeds) & set(info.demo_seeds.get(task, [])))
+        if clash:
+            raise Wam4dError(
+                f"evaluation seeds {clash[:5]} of {task} were used for demonstrations in "
+                f"{info.dataset_root}; raise eval.seed above {max(info.demo_seeds[task])}")

@@ -1,0 +1,182 @@
+"""Evaluation outputs a person reads: markdown tables, mp4 videos, picture grids, plots."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def write_mp4(path: str | Path, frames: Sequence[np.ndarray], fps: int = 80) -> Path:
+    """H.264 mp4 of uint8 [H, W, 3] frames (odd sizes are padded to even)."""
+    import av
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not frames:
+        raise ValueError(f"{path}: no frames to write")
+    h, w = frames[0].shape[:2]
+    ph, pw = h + h % 2, w + w % 2
+    tmp = path.with_name(path.name + ".partial.mp4")
+    with av.open(str(tmp), mode="w") as container:
+        stream = container.add_stream("libx264", rate=int(fps))
+        stream.width, stream.height, stream.pix_fmt = pw, ph, "yuv420p"
+        stream.options = {"crf": "18", "preset": "veryfast"}
+        for frame in frames:
+            img = np.ascontiguousarray(frame[..., :3], dtype=np.uint8)
+            if (ph, pw) != (h, w):
+                img = np.pad(img, ((0, ph - h), (0, pw - w), (0, 0)), mode="edge")
+            for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    tmp.replace(path)
+    return path
+
+
+def read_mp4(path: str | Path) -> np.ndarray:
+    """All frames of an mp4 as uint8 [F, H, W, 3]."""
+    import av
+
+    with av.open(str(path)) as container:
+        return np.stack([f.to_ndarray(format="rgb24") for f in container.decode(video=0)])
+
+
+def _fmt(value: Any, pct: bool) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    return f"{100 * value:.1f}" if pct else f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    lines = ["| " + " | ".join(map(str, header)) + " |",
+             "|" + "|".join(["---"] + [":---:"] * (len(header) - 1)) + "|"]
+    lines += ["| " + " | ".join(map(str, r)) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def rollout_table(summary: dict[str, Any]) -> str:
+    """Per-task and overall success (with 95 % Wilson interval), progress and length."""
+    rows = []
+    for cond, per in summary["conditions"].items():
+        for task, s in list(per["tasks"].items()) + [("**all**", per["overall"])]:
+            lo, hi = s["ci95"]
+            rows.append([cond, task, f"{s['successes']}/{s['episodes']}",
+                         f"{_fmt(s['success_rate'], True)} [{_fmt(lo, True)}, {_fmt(hi, True)}]",
+                         f"{_fmt(s['progress'], True)}", f"{s['mean_length']:.1f}"])
+    return markdown_table(["condition", "task", "successes", "success % [95 % CI]", "progress %",
+                           "mean length"], rows)
+
+
+def model_table(rows: dict[str, dict[str, float]], columns: Sequence[str], *, average: bool = True,
+                title: str = "Model") -> str:
+    """Rows = models, columns = conditions (success %), with an Average column."""
+    header = [title, *[c.capitalize() for c in columns]] + (["Average"] if average else [])
+    body = []
+    best = {c: max((r.get(c, float("nan")) for r in rows.values()), default=float("nan")) for c in columns}
+    for model, vals in rows.items():
+        cells = []
+        for c in columns:
+            v = vals.get(c, float("nan"))
+            cell = _fmt(v, True)
+            cells.append(f"**{cell}**" if len(rows) > 1 and not math.isnan(v) and v == best[c] else cell)
+        if average:
+            present = [vals[c] for c in columns if c in vals and not math.isnan(vals[c])]
+            cells.append(_fmt(float(np.mean(present)) if present else float("nan"), True))
+        body.append([model, *cells])
+    return markdown_table(header, body)
+
+
+def image_grid(images: Sequence[Sequence[np.ndarray]], row_labels: Sequence[str],
+               col_labels: Sequence[str], path: str | Path, title: str = "") -> Path:
+    """A labelled grid of images (rows x columns) saved as PNG with matplotlib."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    nr, nc = len(images), max(len(r) for r in images)
+    fig, axes = plt.subplots(nr, nc, figsize=(1.6 * nc + 0.8, 1.6 * nr + 0.4), squeeze=False)
+    for i, row in enumerate(images):
+        for j in range(nc):
+            ax = axes[i][j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            for side in ax.spines.values():
+                side.set_visible(False)
+            if j < len(row):
+                ax.imshow(row[j])
+            if i == 0 and j < len(col_labels):
+                ax.set_title(col_labels[j], fontsize=8)
+            if j == 0 and i < len(row_labels):
+                ax.set_ylabel(row_labels[i], fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def bar_plot(rows: dict[str, dict[str, float]], columns: Sequence[str], path: str | Path,
+             ylabel: str = "success rate (%)", title: str = "",
+             errors: dict[str, dict[str, tuple[float, float]]] | None = None) -> Path:
+    """Grouped bars: one group per column, one bar per model (with optional CI whiskers)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * len(columns) * max(1, len(rows)) + 1.5), 3.2))
+    width = 0.8 / max(1, len(rows))
+    x = np.arange(len(columns))
+    for i, (model, vals) in enumerate(rows.items()):
+        heights = [100 * vals.get(c, float("nan")) for c in columns]
+        yerr = None
+        if errors and model in errors:
+            lo = [h - 100 * errors[model].get(c, (np.nan, np.nan))[0] for h, c in zip(heights, columns, strict=True)]
+            hi = [100 * errors[model].get(c, (np.nan, np.nan))[1] - h for h, c in zip(heights, columns, strict=True)]
+            yerr = np.array([lo, hi])
+        ax.bar(x + (i - (len(rows) - 1) / 2) * width, heights, width, label=model, yerr=yerr, capsize=2)
+    ax.set_xticks(x, [c.capitalize() for c in columns], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(0, 105)
+    if title:
+        ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def line_plot(series: dict[str, tuple[Sequence[float], Sequence[float]]], path: str | Path, *,
+              xlabel: str, ylabel: str, title: str = "") -> Path:
+    """One line per named series of (x, y) values."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.8, 3.2))
+    for name, (xs, ys) in series.items():
+        ax.plot(list(xs), list(ys), marker="o", label=name)
+    ax.axhline(0.0, color="grey", lw=0.6)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,281 @@
+"""Closed-loop episodes in Meta-World, run by one worker process per core.
+
+Observation at step t: the task's own upright render of the policy's camera at
+the dataset's resolution (the same :class:`~wam4d.eval.tasks.MetaWorldTask` code
+that wrote the demonstrations; the policy resizes with the trainer's code) and
+``proprio(obs)``; the policy returns an action chunk, of which the first
+``execute_steps`` actions are executed (clipped to [-1, 1], as in collection)
+before it is asked again. An episode ends at success, at the task's own
+truncation or after ``horizon`` steps.
+
+Results are one JSON line per episode in ``<condition dir>/episodes.jsonl``,
+written by the parent as they arrive; a resumed run skips the episodes already
+there, so nothing finished is redone and nothing unfinished is marked done.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+import warnings
+import zlib
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wam4d.errors import Wam4dError
+from wam4d.eval.metrics import ProgressTracker
+from wam4d.eval.perturb import PerturbedTask, build_all
+from wam4d.eval.policies import PolicySpec
+from wam4d.progress import bar
+
+
+@dataclass(frozen=True)
+class Condition:
+    """A named set of perturbations at one level and seed ('clean' has none)."""
+
+    name: str
+    perturbations: tuple[str, ...] = ()
+    level: int = 1
+    seed: int = 0
+
+    def build(self) -> list[Any]:
+        return build_all(self.perturbations, self.level, self.seed)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """How episodes are run (the same for every condition of a run)."""
+
+    camera: str
+    image_size: int
+    horizon: int
+    execute_steps: int
+    flow_steps: int
+    videopred: bool = False
+
+
+@dataclass(frozen=True)
+class Job:
+    condition: Condition
+    task: str
+    episode: int
+    seed: int
+    video: str = ""  # mp4 path to write, '' = none
+    out_dir: str = ""
+
+
+@dataclass
+class Episode:
+    """What one episode produced (``frames`` only when asked for)."""
+
+    record: dict[str, Any]
+    frames: list[np.ndarray] = field(default_factory=list)
+    predictions: list[tuple[int, np.ndarray]] = field(default_factory=list)
+
+
+def act_seed(seed: int, step: int) -> int:
+    return zlib.crc32(f"{seed}:{step}".encode()) & 0x7FFFFFFF
+
+
+def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings: Settings, *,
+                keep_frames: bool = False) -> Episode:
+    """One closed-loop episode; returns its record (success, progress, length, ...)."""
+    from wam4d.eval.tasks import proprio
+
+    if hasattr(policy, "reset"):
+        policy.reset(task=task, seed=seed)
+    obs = env.reset(seed)
+    instruction = env.instruction
+    tracker = ProgressTracker()
+    frames: list[np.ndarray] = []
+    preds: list[tuple[int, np.ndarray]] = []
+    queue: list[np.ndarray] = []
+    privileged = bool(getattr(policy, "needs_privileged", False))
+    start, act_time, decisions, steps, ret = time.perf_counter(), 0.0, 0, 0, 0.0
+    truncated = False
+    limit = min(settings.horizon, int(getattr(env, "max_steps", settings.horizon)))
+    while steps < limit:
+        image = env.render(settings.camera)
+        if keep_frames:
+            frames.append(image)
+        if not queue:
+            state = proprio(obs)
+            kwargs: dict[str, Any] = {"flow_steps": settings.flow_steps, "seed": act_seed(seed, steps)}
+            if privileged:
+                kwargs["privileged"] = obs
+            t0 = time.perf_counter()
+            chunk = np.asarray(policy.act(image, state, instruction, **kwargs), dtype=np.float64)
+            if settings.videopred:
+                preds.append((steps, np.asarray(policy.predict_video(
+                    image, state, instruction, flow_steps=settings.flow_steps, seed=kwargs["seed"]))))
+            act_time += time.perf_counter() - t0
+            decisions += 1
+            if chunk.ndim != 2 or chunk.shape[1] != 4 or not len(chunk) or not np.isfinite(chunk).all():
+                raise Wam4dError(f"policy returned an action chunk of shape {chunk.shape} "
+                                 "(need [chunk, 4], finite) for {task} seed {seed}")
+            queue = list(chunk[: settings.execute_steps])
+        obs, reward, info = env.step(np.clip(queue.pop(0), -1.0, 1.0))
+        ret += reward
+        steps += 1
+        tracker.update(info)
+        if tracker.success:
+            break
+        if info.get("truncated"):
+            truncated = True
+            break
+    if keep_frames:
+        frames.append(env.render(settings.camera))
+    wall = time.perf_counter() - start
+    record = {
+        "task": task, "seed": int(seed), "success": tracker.success, "progress": tracker.score,
+        "subgoals": dict(tracker.reached), "length": steps, "return": round(ret, 4),
+        "truncated": truncated, "instruction": instruction, "decisions": decisions,
+        "seconds": round(wall, 4), "policy_seconds": round(act_time, 4),
+        "perturbations": env.describe(),
+    }
+    return Episode(record, frames, preds)
+
+
+# -- worker processes -------------------------------------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(spec: PolicySpec, settings: Settings) -> None:
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    _WORKER.clear()
+    _WORKER.update(policy=spec.load(), settings=settings, envs={})
+
+
+def _task_env(task: str) -> Any:
+    from wam4d.eval.tasks import MetaWorldTask
+
+    envs = _WORKER["envs"]
+    if task not in envs:
+        s: Settings = _WORKER["settings"]
+        envs[task] = MetaWorldTask(task, s.image_size, (s.camera,))
+    return envs[task]
+
+
+def _run_job(job: Job) -> dict[str, Any]:
+    """Run one job in this worker; write its video; return its record."""
+    settings: Settings = _WORKER["settings"]
+    env = PerturbedTask(_task_env(job.task), job.condition.build())
+    keep = bool(job.video) or settings.videopred
+    ep = run_episode(env, _WORKER["policy"], job.task, job.seed, settings, keep_frames=keep)
+    rec = {"condition": job.condition.name, "episode": job.episode, **ep.record}
+    if job.video:
+        from wam4d.eval.report import write_mp4
+
+        write_mp4(job.video, ep.frames, fps=int(env.fps))
+        rec["video"] = job.video
+    if settings.videopred:
+        from wam4d.eval.videopred import score_predictions
+
+        rec["videopred"] = score_predictions(ep.frames, ep.predictions, _WORKER["policy"],
+                                             out_dir=job.out_dir, name=f"{job.task}_ep{job.episode:03d}")
+    return rec
+
+
+def close_worker() -> None:
+    for env in _WORKER.get("envs", {}).values():
+        env.close()
+    _WORKER.clear()
+
+
+def _iter_results(jobs: list[Job], spec: PolicySpec, settings: Settings,
+                  workers: int) -> Iterator[dict[str, Any]]:
+    if workers <= 1:
+        _init_worker(spec, settings)
+        try:
+            for job in jobs:
+                yield _run_job(job)
+        finally:
+            close_worker()
+        return
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(spec, settings)) as pool:
+        yield from pool.imap_unordered(_run_job, jobs, chunksize=1)
+
+
+def episodes_path(cond_dir: str | Path) -> Path:
+    return Path(cond_dir) / "episodes.jsonl"
+
+
+def read_episodes(cond_dir: str | Path) -> list[dict[str, Any]]:
+    """Finished episode records of a condition (a torn last line is ignored)."""
+    path = episodes_path(cond_dir)
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def _append(path: Path, rec: dict[str, Any]) -> None:
+    with open(path, "a") as fh:
+        fh.write(json.dumps(rec) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def plan_jobs(conditions: list[Condition], tasks: tuple[str, ...], seeds: list[int],
+              cond_dirs: dict[str, Path], videos: int) -> list[Job]:
+    """Every (condition, task, episode) not yet recorded; videos for the first few per condition."""
+    jobs = []
+    for cond in conditions:
+        d = cond_dirs[cond.name]
+        done = {(r["task"], r["episode"]) for r in read_episodes(d)}
+        for k, seed in enumerate(seeds):
+            for ti, task in enumerate(tasks):
+                if (task, k) in done:
+                    continue
+                video = str(d / "videos" / f"{task}_ep{k:03d}.mp4") if k * len(tasks) + ti < videos else ""
+                jobs.append(Job(cond, task, k, seed, video, str(d)))
+    return jobs
+
+
+def run_jobs(jobs: list[Job], spec: PolicySpec, settings: Settings, cond_dirs: dict[str, Path],
+             workers: int, desc: str = "rollouts") -> None:
+    """Run ``jobs`` on ``workers`` processes, appending each record to its condition's file."""
+    if not jobs:
+        return
+    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    for d in cond_dirs.values():
+        (Path(d) / "videos").mkdir(parents=True, exist_ok=True)
+    progress = bar(total=len(jobs), desc=desc, unit="ep")
+    ok = 0
+    try:
+        for rec in _iter_results(jobs, spec, settings, workers):
+            _append(episodes_path(cond_dirs[rec["condition"]]), rec)
+            ok += rec["success"]
+            progress.update(1)
+            progress.set_postfix(cond=rec["condition"], success=f"{ok}/{progress.n}")
+    except Wam4dError:
+        raise
+    except Exception as err:
+        raise Wam4dError(f"rollout failed ({type(err).__name__}: {err}); finished episodes are kept, "
+                         "fix the cause and re-run with --resume") from err
+    finally:
+        progress.close()
+
+
+def settings_dict(settings: Settings) -> dict[str, Any]:
+    return asdict(settings)

@@ -1,0 +1,177 @@
+"""From an eval config to finished conditions: policy facts, seeds, output folders, summaries.
+
+Every analysis writes under ``<eval.output>/<analysis>/<model>/``: the resolved
+config with provenance, ``run.json`` (what the results depend on; a resumed
+run must match it), one folder per condition with ``episodes.jsonl`` and
+videos, and ``summary.json`` / ``summary.md``. Tables across models are built
+from every model folder present, so evaluating a second checkpoint into the
+same output adds a row.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from wam4d.config import EvalConfig
+from wam4d.errors import Wam4dError
+from wam4d.eval.metrics import summarize
+from wam4d.eval.policies import (
+    PolicyInfo,
+    PolicySpec,
+    check_request,
+    check_seeds,
+    checkpoint_info,
+    expert_info,
+)
+from wam4d.eval.rollout import Condition, Settings, plan_jobs, read_episodes, run_jobs
+from wam4d.progress import get_logger
+from wam4d.provenance import write_json_atomic, write_resolved_config
+
+log = get_logger("wam4d.eval")
+
+# Settings a resumed run must share with the first one (episodes may be added).
+_RESUME_KEYS = ("policy", "checkpoint", "dataset", "tasks", "camera", "seed", "horizon",
+                "execute_steps", "flow_steps", "level", "perturbation_seed")
+
+
+@dataclass
+class Context:
+    """A policy ready to be evaluated: how to load it, what it is, where results go."""
+
+    cfg: EvalConfig
+    spec: PolicySpec
+    info: PolicyInfo
+    policy: Any
+    model: str
+    tasks: tuple[str, ...]
+
+    def seeds(self, n: int | None = None) -> list[int]:
+        return [self.cfg.seed + k for k in range(n or self.cfg.episodes_per_task)]
+
+    def settings(self, videopred: bool = False) -> Settings:
+        c = self.cfg
+        return Settings(camera=self.info.camera, image_size=self.info.image_size, horizon=c.horizon,
+                        execute_steps=c.execute_steps, flow_steps=c.flow_steps, videopred=videopred)
+
+
+def model_name(cfg: EvalConfig) -> str:
+    if cfg.name:
+        return cfg.name
+    if cfg.policy == "expert":
+        return "expert"
+    path = Path(cfg.checkpoint)
+    return (path.parent.name if path.is_file() else path.name) or "model"
+
+
+def prepare(cfg: EvalConfig) -> Context:
+    """Load the policy, check tasks/camera/seeds against what it was trained on."""
+    where = f"eval ({cfg.policy} {cfg.checkpoint if cfg.policy == 'checkpoint' else ''})".replace(" )", ")")
+    if cfg.policy == "expert":
+        spec = PolicySpec("expert")
+        policy = spec.load()
+        info = expert_info(cfg.dataset, cfg.camera, 128)
+    else:
+        if not Path(cfg.checkpoint).exists():
+            raise Wam4dError(f"{cfg.checkpoint}: checkpoint not found; train one with `wam4d train` "
+                             "or set eval.checkpoint (or eval.policy=expert for the scripted expert)")
+        spec = PolicySpec("checkpoint", cfg.checkpoint, cfg.device)
+        policy = spec.load()
+        info = checkpoint_info(policy, cfg.checkpoint, cfg.dataset)
+    tasks = check_request(info, cfg.tasks, cfg.camera, where)
+    ctx = Context(cfg, spec, info, policy, model_name(cfg), tasks)
+    check_seeds(info, tasks, ctx.seeds())
+    if not info.demo_seeds and cfg.policy == "checkpoint":
+        log.warning("no collect provenance for the training data: cannot verify that evaluation "
+                    "seeds differ from demonstration seeds")
+    return ctx
+
+
+def run_dir(ctx: Context, analysis: str) -> Path:
+    return Path(ctx.cfg.output) / analysis / ctx.model
+
+
+def _fingerprint(ctx: Context, analysis: str, conditions: list[Condition]) -> dict[str, Any]:
+    c = asdict(ctx.cfg)
+    return {"analysis": analysis, "model": ctx.model, "policy_identity": ctx.info.identity,
+            **{k: c[k] for k in _RESUME_KEYS}, "tasks": list(ctx.tasks),
+            "conditions": [asdict(x) for x in conditions]}
+
+
+def open_run(ctx: Context, analysis: str, conditions: list[Condition], *, resume: bool,
+             overwrite: bool) -> Path:
+    """Create (or check, when resuming) ``<output>/<analysis>/<model>``."""
+    out = run_dir(ctx, analysis)
+    meta = out / "run.json"
+    fp = json.loads(json.dumps(_fingerprint(ctx, analysis, conditions)))
+    if out.exists() and overwrite:
+        shutil.rmtree(out)
+    elif out.exists() and any(out.iterdir()):
+        if not resume:
+            raise Wam4dError(f"{out}: results already exist; pass --resume to add the missing episodes "
+                             "or --overwrite to start again")
+        if meta.exists():
+            old = json.loads(meta.read_text())
+            diff = [k for k in fp if k in old and old[k] != fp[k] and k != "conditions"]
+            old_conds = {c["name"]: c for c in old.get("conditions", [])}
+            diff += [f"condition {c['name']}" for c in fp["conditions"]
+                     if c["name"] in old_conds and old_conds[c["name"]] != c]
+            if diff:
+                raise Wam4dError(f"{out}: cannot resume, {diff[0]} changed since the first run "
+                                 f"(was {old.get(diff[0].split()[-1], '?')!r}); use --overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(meta, fp)
+    gap = None
+    if ctx.info.codec and ctx.info.codec != "png":
+        gap = (f"training frames were {ctx.info.codec}-compressed, rollouts feed uncompressed renders; "
+               "collect with collect.codec=png for a lossless dataset")
+    write_resolved_config(out, "eval", ctx.cfg, extra={
+        "analysis": analysis, "model": ctx.model, "policy": ctx.info.identity,
+        "dataset": ctx.info.dataset_root, "camera": ctx.info.camera_key,
+        "image_size": ctx.info.image_size, "training_codec": ctx.info.codec, "codec_gap": gap,
+        "eval_seeds": ctx.seeds(), "tasks": list(ctx.tasks)})
+    return out
+
+
+def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, resume: bool = False,
+                   overwrite: bool = False, episodes: int | None = None,
+                   videopred: bool = False) -> dict[str, Any]:
+    """Run every missing episode of ``conditions``; write and return the summary."""
+    out = open_run(ctx, analysis, conditions, resume=resume, overwrite=overwrite)
+    dirs = {c.name: out / c.name for c in conditions}
+    seeds = ctx.seeds(episodes)
+    videos = 0 if videopred else ctx.cfg.videos_per_condition
+    jobs = plan_jobs(conditions, ctx.tasks, seeds, dirs, videos)
+    log.info("%s: %d episodes to run (%d conditions x %d tasks x %d seeds) into %s", analysis, len(jobs),
+             len(conditions), len(ctx.tasks), len(seeds), out)
+    run_jobs(jobs, ctx.spec, ctx.settings(videopred), dirs, ctx.cfg.workers, desc=analysis)
+    summary = summarize_run(ctx, conditions, dirs, len(seeds))
+    write_json_atomic(out / "summary.json", summary)
+    from wam4d.eval.report import rollout_table
+
+    (out / "summary.md").write_text(f"# {analysis}: {ctx.model}\n\n" + rollout_table(summary))
+    return summary
+
+
+def summarize_run(ctx: Context, conditions: list[Condition], dirs: dict[str, Path],
+                  n_seeds: int) -> dict[str, Any]:
+    conds: dict[str, Any] = {}
+    for cond in conditions:
+        eps = [e for e in read_episodes(dirs[cond.name]) if e["episode"] < n_seeds and e["task"] in ctx.tasks]
+        per_task = {t: summarize([e for e in eps if e["task"] == t]) for t in ctx.tasks}
+        conds[cond.name] = {"condition": asdict(cond), "tasks": per_task, "overall": summarize(eps),
+                            "videos": sorted(e["video"] for e in eps if e.get("video"))}
+    return {"model": ctx.model, "policy": ctx.info.identity, "tasks": list(ctx.tasks),
+            "episodes_per_task": n_seeds, "eval_seeds": ctx.seeds(n_seeds),
+            "training_codec": ctx.info.codec, "conditions": conds}
+
+
+def collect_models(root: Path) -> dict[str, dict[str, Any]]:
+    """``summary.json`` of every model evaluated into ``root`` (one analysis folder)."""
+    out = {}
+    for path in sorted(root.glob("*/summary.json")):
+        out[path.parent.name] = json.loads(path.read_text())
+    return out
