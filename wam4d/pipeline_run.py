@@ -1,0 +1,169 @@
+"""``wam4d run``: every stage in order on one pipeline.yaml, skipping finished ones.
+
+collect -> extract -> train (cached) -> eval (clean + perturbation suite) ->
+bench cost -> report. All outputs go under ``run.root``; each stage's paths
+are set from it so the stages always chain. A *profile* (``run.profile``)
+sets sizes for the budget at hand, but only for fields the configuration
+leaves at their defaults: anything set in pipeline.yaml or on the command
+line wins.
+
+A stage counts as finished when ``<root>/run_state.json`` holds its
+fingerprint: a hash of its resolved section and of the fingerprints of the
+stages before it. Changing a section therefore redoes that stage and every
+later one; ``--from STAGE`` does the same by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from wam4d.config import PipelineConfig
+from wam4d.configtools import to_dict
+from wam4d.progress import get_logger
+from wam4d.provenance import write_json_atomic, write_resolved_config
+
+log = get_logger("wam4d.run")
+
+STAGES = ("collect", "extract", "train", "eval", "bench", "report")
+
+# Sizes per profile, applied to fields left at their defaults. "quick" is the
+# README's main job (15 minutes on a 2-core CPU); "tiny" is for tests (seconds
+# per stage); "paper" uses the full counts and levels (hours; never in CI).
+PROFILES: dict[str, dict[str, dict[str, Any]]] = {
+    "tiny": {
+        "collect": {"tasks": ["reach-v3", "button-press-v3"], "episodes_per_task": 2, "horizon": 150},
+        "extract": {"clip_frames": 16},
+        "train": {"steps": 6, "batch_size": 4, "num_workers": 0, "log_every": 2, "ckpt_every": 3,
+                  "preset": "tiny"},
+        "eval": {"episodes_per_task": 1, "horizon": 20, "videos_per_condition": 1, "level": 2,
+                 "perturbations": ["camera", "robot_init", "language", "light", "background",
+                                   "sensor_noise", "layout"]},
+        "bench": {"warmup_steps": 1, "block_steps": 2, "blocks": 1},
+    },
+    "quick": {
+        "collect": {"episodes_per_task": 30},
+        "train": {"steps": 1500},
+        "eval": {"episodes_per_task": 10, "videos_per_condition": 1,
+                 "perturbations": ["camera", "robot_init", "language", "light", "background",
+                                   "sensor_noise", "layout"]},
+        "bench": {"warmup_steps": 2, "block_steps": 4, "blocks": 2},
+    },
+    "paper": {
+        "collect": {"episodes_per_task": 100},
+        "train": {"steps": 30000},
+        "eval": {"episodes_per_task": 50, "videos_per_condition": 2,
+                 "perturbations": ["camera", "robot_init", "language", "light", "background",
+                                   "sensor_noise", "layout"]},
+        "bench": {"warmup_steps": 5, "block_steps": 10, "blocks": 5},
+    },
+}
+
+
+def _with_defaults_replaced(section: Any, values: dict[str, Any]) -> Any:
+    """``section`` with ``values`` applied to the fields that still hold their defaults."""
+    default = type(section)()
+    changes = {}
+    for name, value in values.items():
+        current = getattr(section, name)
+        if current == getattr(default, name):
+            field_type = type(current)
+            changes[name] = tuple(value) if field_type is tuple else value
+    return dataclasses.replace(section, **changes) if changes else section
+
+
+def resolve(cfg: PipelineConfig) -> PipelineConfig:
+    """Apply the profile and chain every stage's paths under ``run.root``."""
+    root = Path(cfg.run.root)
+    sections = {name: getattr(cfg, name) for name in ("collect", "extract", "train", "eval", "bench")}
+    for name, values in PROFILES[cfg.run.profile].items():
+        sections[name] = _with_defaults_replaced(sections[name], values)
+    dataset, cache, train = str(root / "dataset"), str(root / "cache"), str(root / "train")
+    sections["collect"] = dataclasses.replace(sections["collect"], output=dataset)
+    sections["extract"] = dataclasses.replace(sections["extract"], dataset=dataset, output=cache)
+    sections["train"] = dataclasses.replace(sections["train"], dataset=dataset, cache=cache, output=train,
+                                            mode="cached")
+    sections["eval"] = dataclasses.replace(sections["eval"], checkpoint=train, output=str(root / "eval"))
+    sections["bench"] = dataclasses.replace(sections["bench"], output=str(root / "bench"))
+    return dataclasses.replace(cfg, **sections)
+
+
+def fingerprint(section: Any, upstream: str) -> str:
+    blob = json.dumps({"section": to_dict(section), "upstream": upstream}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _namespace(**kwargs: Any) -> argparse.Namespace:
+    base = {"resume": False, "overwrite": True, "action": None, "list_tasks": False,
+            "list_teachers": False, "list_perturbations": False}
+    base.update(kwargs)
+    return argparse.Namespace(**base)
+
+
+def _stage_runners(cfg: PipelineConfig) -> dict[str, tuple[Any, Callable[[], int]]]:
+    """Per stage: (the section that fingerprints it, a function that runs it)."""
+    from wam4d.cli import _handler
+
+    def call(target: str, section: Any, **kw: Any) -> Callable[[], int]:
+        return lambda: _handler(target)(section, _namespace(**kw))
+
+    def report() -> int:
+        from wam4d.report import write_report
+
+        path = write_report(cfg)
+        print(f"report: {path.resolve()}")
+        return 0
+
+    return {
+        "collect": (cfg.collect, call("wam4d.eval.collect:cli_collect", cfg.collect)),
+        "extract": ((cfg.extract, cfg.store), call("wam4d.extract.job:cli_extract", cfg.extract)),
+        "train": (cfg.train, call("wam4d.train.trainer:cli_train", cfg.train)),
+        "eval": (cfg.eval, call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="suite")),
+        "bench": (cfg.bench, call("wam4d.train.cost:cli_bench", cfg.bench, what="cost")),
+        "report": (cfg.run, report),
+    }
+
+
+def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None) -> dict[str, Any]:
+    """Run every unfinished stage; returns the run state (fingerprints and timings)."""
+    cfg = resolve(cfg)
+    root = Path(cfg.run.root)
+    root.mkdir(parents=True, exist_ok=True)
+    state_path = root / "run_state.json"
+    state = json.loads(state_path.read_text()) if state_path.exists() else {"stages": {}}
+    write_resolved_config(root, "run", cfg)
+    redo = STAGES.index(from_stage) if from_stage else len(STAGES)
+    upstream = ""
+    for i, (name, (section, runner)) in enumerate(_stage_runners(cfg).items()):
+        fp = fingerprint(section, upstream)
+        done = state["stages"].get(name, {})
+        if i < redo and done.get("fingerprint") == fp:
+            print(f"[run] {name:8s} up to date ({done.get('seconds', 0):.0f} s when run), skipped")
+        else:
+            print(f"[run] {name:8s} running ...", flush=True)
+            start = time.time()
+            code = runner()
+            if code:
+                raise SystemExit(f"[run] stage {name} failed with exit code {code}; "
+                                 f"fix it and re-run `wam4d run` (finished stages are kept)")
+            state["stages"][name] = {"fingerprint": fp, "seconds": round(time.time() - start, 1)}
+            # Later stages were built on the old output of this one: they must rerun.
+            for later in STAGES[i + 1:]:
+                state["stages"].pop(later, None)
+            write_json_atomic(state_path, state)
+            print(f"[run] {name:8s} done in {state['stages'][name]['seconds']:.0f} s")
+        upstream = fp
+    total = sum(s["seconds"] for s in state["stages"].values())
+    print(f"[run] all stages finished; stage time {total:.0f} s; outputs in {root.resolve()}")
+    return state
+
+
+def cli_run(cfg: PipelineConfig, args: argparse.Namespace) -> int:
+    run_pipeline(cfg, getattr(args, "from_stage", None))
+    return 0
