@@ -429,8 +429,8 @@ def _check_values(where: str, values: np.ndarray, shape: tuple[int, ...], dtype:
     if bad is not None:
         count, flat = bad
         frame, token, dim = np.unravel_index(flat, shape)
-        beyond = (" (beyond the float16 range ±65504 after conversion)"
-                  if dtype == "float16" and values.dtype != np.float16 else "")
+        overflow = values.dtype.kind == "f" and bool(np.isfinite(values.reshape(-1)[flat]))
+        beyond = " (beyond the float16 range ±65504 after conversion)" if overflow else ""
         raise Wam4dError(f"{where}: {count} non-finite values{beyond}, first at frame {frame}, "
                          f"token {token}, dim {dim}; episode not written")
     return stored

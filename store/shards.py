@@ -66,7 +66,8 @@ def to_storage(array: np.ndarray, dtype: str) -> np.ndarray:
         return (rounded >> np.uint32(16)).astype(np.uint16)
     if array.dtype.kind not in "fiu":
         raise TypeError(f"features must be numeric, got {array.dtype}")
-    return np.ascontiguousarray(array, dtype=STORAGE_DTYPE[dtype])
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported by first_nonfinite
+        return np.ascontiguousarray(array, dtype=STORAGE_DTYPE[dtype])
 
 
 def from_storage(stored: np.ndarray, dtype: str) -> np.ndarray:

@@ -1,0 +1,68 @@
+"""`wam4d cache verify` catches corrupted shards and missing markers; `info` describes a cache."""
+
+from __future__ import annotations
+
+import numpy as np
+import zarr
+
+from wam4d.cli import main
+from wam4d.store.cache import FeatureCache
+
+VIEW = "observation.images.corner3"
+
+
+def build(path) -> FeatureCache:
+    cache = FeatureCache.create(path, provenance={"teacher": {"name": "random", "config": {"seed": 0}}},
+                                views={VIEW: {"features": 16}}, grids={VIEW: (2, 2)},
+                                episode_lengths=[6, 9, 5, 8], chunk_mib=0.0005)
+    for ep in range(4):
+        n = cache.episode_length(ep)
+        rng = np.random.default_rng(ep)
+        cache.write_episode(ep, {VIEW: {"features": rng.standard_normal((n, 4, 16), dtype=np.float32)}},
+                            np.arange(n), np.zeros(n, np.int32))
+    return cache
+
+
+def test_verify_catches_corrupt_shard_and_missing_marker(tmp_path, capsys):
+    cache = build(tmp_path / "c.zarr")
+    assert cache.verify().passed
+    assert main(["cache", "verify", str(cache.path)]) == 0
+    assert "PASSED" in capsys.readouterr().out
+    # flip bytes inside the data of episode 1 (the zarr chunk checksum no longer matches)
+    shard = cache.spec(VIEW, "features").shard(cache.path, 1)
+    raw = bytearray(shard.read_bytes())
+    raw[40:44] = bytes(b ^ 0xFF for b in raw[40:44])
+    shard.write_bytes(bytes(raw))
+    cache.marker_path(2).unlink()  # episode 2: data on disk, marker gone
+    report = cache.verify()
+    assert report.ok == [0, 3]
+    assert list(report.corrupt) == [1] and "features" in report.corrupt[1]
+    assert list(report.partial) == [2] and "no done marker" in report.partial[2]
+    assert cache.done_episodes() == [0, 1, 3]  # corrupt data is only found by re-reading
+    assert main(["cache", "verify", str(cache.path)]) == 1
+    out = capsys.readouterr().out
+    assert "corrupt (1)" in out and "episode 1" in out and "partial (1)" in out and "FAILED" in out
+    assert main(["cache", "verify", str(cache.path), "--drop-corrupt"]) == 1
+    assert FeatureCache.open(cache.path).missing_episodes() == [1, 2]
+
+
+def test_verify_catches_data_replaced_after_marker(tmp_path):
+    cache = build(tmp_path / "c.zarr")
+    # a valid zarr write (chunk checksums fine) that does not match the recorded checksum
+    directory = cache.spec(VIEW, "features").directory(cache.path)
+    writable = zarr.open_array(str(directory), mode="r+")
+    writable[0, 2] = np.ones((4, 16), np.float16)
+    report = cache.verify()
+    assert list(report.corrupt) == [0] and "checksum mismatch" in report.corrupt[0]
+
+
+def test_info_describes_the_cache(tmp_path, capsys):
+    cache = build(tmp_path / "c.zarr")
+    cache.drop_marker(3)
+    assert main(["cache", "info", str(cache.path)]) == 0
+    out = capsys.readouterr().out
+    assert cache.fingerprint in out
+    assert "3 done / 4 (1 missing)" in out and "grid 2x2 = 4 tokens" in out
+    assert "features: dim 16" in out and "float16" in out and '"seed": 0' in out
+    assert main(["cache", "info", str(tmp_path / "none")]) == 2
+    assert "no feature cache here" in capsys.readouterr().err
