@@ -1,0 +1,200 @@
+"""Everything a training run is made of, built from the train section and the
+upstream artifacts' own provenance (dataset metadata, cache provenance).
+
+Checks happen here, before any step: the camera exists, the cache matches the
+expected fingerprint, covers the dataset and every episode the split needs,
+has the camera as a view and a teacher grid that pools onto the WAM grid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from torch import nn
+
+from wam4d.config import TrainConfig
+from wam4d.configtools import ConfigError
+from wam4d.errors import Wam4dError
+from wam4d.registry import BACKBONES
+from wam4d.store.cache import CacheMismatchError, FeatureCache, split_episodes
+from wam4d.train import text as text_mod
+from wam4d.train.align import Aligner, pool_grid, resolve_block, resolve_options
+from wam4d.train.data import (
+    DatasetInfo,
+    EpisodeArrays,
+    Stats,
+    WindowSpec,
+    build_windows,
+    evenly,
+    inspect_dataset,
+    load_episodes,
+    model_hw,
+)
+from wam4d.train.step import Objective, Weights
+
+TEXT_DIM = 512
+
+
+@dataclass
+class RunParts:
+    """The pieces of a run (see :func:`build_run`)."""
+
+    cfg: TrainConfig
+    info: DatasetInfo
+    hw: tuple[int, int]
+    spec: WindowSpec
+    train_eps: list[int]
+    val_eps: list[int]
+    arrays: EpisodeArrays
+    stats: Stats
+    train_windows: list[tuple[int, int]]
+    val_windows: list[tuple[int, int]]
+    model: nn.Module
+    objective: Objective
+    cache: FeatureCache | None = None
+    view: str = ""
+    feature: str = ""
+    teacher_grid: tuple[int, int] | None = None
+    block: str | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def check_section(cfg: TrainConfig) -> None:
+    if cfg.mode != "baseline" and cfg.future_frames * cfg.frame_stride < cfg.action_chunk:
+        raise ConfigError(
+            f"train: the alignment window (future_frames {cfg.future_frames} x frame_stride "
+            f"{cfg.frame_stride} = {cfg.future_frames * cfg.frame_stride} frames) must span the "
+            f"action chunk ({cfg.action_chunk}); raise train.future_frames or train.frame_stride")
+    if cfg.image_size % cfg.patch:
+        raise ConfigError(f"train.image_size {cfg.image_size} is not a multiple of train.patch {cfg.patch}")
+
+
+def open_cache(cfg: TrainConfig, info: DatasetInfo) -> FeatureCache:
+    """Open ``train.cache`` and check it against the config and the dataset."""
+    if not Path(cfg.cache).exists():
+        raise Wam4dError(f"train.cache: {cfg.cache} does not exist; build it with `wam4d extract` "
+                         "or train with --train.mode=baseline")
+    try:
+        cache = FeatureCache.open(cfg.cache, expect_fingerprint=cfg.cache_fingerprint or None)
+    except CacheMismatchError as err:
+        raise Wam4dError(f"train.cache_fingerprint {cfg.cache_fingerprint!r} does not match: {err}"
+                         ) from None
+    ds = cache.provenance.get("dataset", {})
+    lengths = ds.get("episode_lengths")
+    if lengths is not None and list(lengths) != info.episode_lengths:
+        raise Wam4dError(f"train.cache: {cfg.cache} was extracted from a dataset with episode lengths "
+                         f"{list(lengths)[:6]}..., but {info.root} has {info.episode_lengths[:6]}...; "
+                         "re-run `wam4d extract` on this dataset")
+    if info.camera not in cache.views:
+        raise Wam4dError(f"train.cache: {cfg.cache} has no features for camera {info.camera!r} "
+                         f"(views: {', '.join(cache.views)}); set train.camera or extract that view")
+    return cache
+
+
+def choose_feature(cfg: TrainConfig, cache: FeatureCache, view: str) -> str:
+    feats = cache.features(view)
+    name = cfg.align.feature or next(iter(feats))
+    if name not in feats:
+        raise ConfigError(f"train.align.feature: {name!r} is not in the cache; it has "
+                          f"{', '.join(feats)}")
+    return name
+
+
+def split(cfg: TrainConfig, info: DatasetInfo, cache: FeatureCache | None) -> tuple[list[int], list[int]]:
+    episodes = list(range(len(info.episode_lengths)))
+    train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
+    if cache is not None:
+        done = set(cache.done_episodes())
+        missing = [e for e in train_eps + val_eps if e not in done]
+        if missing:
+            raise Wam4dError(f"train.cache: {cfg.cache} lacks episode(s) {missing[:10]} that the "
+                             f"train/val split needs ({len(missing)} missing); finish it with "
+                             "`wam4d extract --resume`")
+    return train_eps, val_eps
+
+
+def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int]) -> nn.Module:
+    fields = {"image_h": hw[0], "image_w": hw[1], "patch": cfg.patch,
+              "future_frames": cfg.future_frames, "action_dim": info.action_dim,
+              "action_chunk": cfg.action_chunk, "state_dim": info.state_dim, "text_dim": TEXT_DIM,
+              "attention": cfg.attention}
+    return BACKBONES.get(cfg.backbone)(cfg.preset, **fields)
+
+
+def build_run(cfg: TrainConfig) -> RunParts:
+    """Inspect, check and load everything; no step has run yet."""
+    check_section(cfg)
+    info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key)
+    hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
+    spec = WindowSpec(cfg.future_frames, cfg.frame_stride, cfg.action_chunk)
+    cache = open_cache(cfg, info) if cfg.mode != "baseline" else None
+    model = build_model(cfg, info, hw)
+    aligner = block = teacher_grid = None
+    view = feature = ""
+    if cache is not None:
+        view, feature = info.camera, choose_feature(cfg, cache, info.camera)
+        teacher_grid = cache.grid(view)
+        pool_grid_check(teacher_grid, model.cfg.grid)
+        block = resolve_block(model, cfg.align.layer, cfg.align.block)
+        a = cfg.align
+        aligner = Aligner(model.cfg.width, cache.features(view)[feature], proj_dim=a.proj_dim,
+                          student_hidden=a.student_hidden, teacher_hidden=a.teacher_hidden,
+                          projector_seed=a.projector_seed, options=resolve_options(a))
+    train_eps, val_eps = split(cfg, info, cache)
+    arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
+    stats = Stats.compute(arrays, train_eps)
+    lengths = dict(enumerate(info.episode_lengths))
+    train_windows = build_windows(train_eps, lengths, spec, cache)
+    val_windows = evenly(build_windows(val_eps, lengths, spec, cache), cfg.val_windows)
+    if not train_windows:
+        raise Wam4dError(f"train: no training window fits ({spec.span + 1} frames"
+                         f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
+                         "train.future_frames or train.action_chunk")
+    weights = Weights(cfg.latent_weight, cfg.action_weight, cfg.align.lambda_motion,
+                      cfg.align.lambda_dest)
+    objective = Objective(model, aligner, block, weights, teacher_grid)
+    parts = RunParts(cfg, info, hw, spec, train_eps, val_eps, arrays, stats, train_windows,
+                     val_windows, model, objective, cache, view, feature, teacher_grid, block)
+    parts.meta = run_meta(parts)
+    return parts
+
+
+def pool_grid_check(teacher: tuple[int, int], wam: tuple[int, int]) -> None:
+    import torch
+
+    pool_grid(torch.zeros(1, teacher[0] * teacher[1], 1), teacher, wam)
+
+
+def run_meta(p: RunParts) -> dict[str, Any]:
+    """What a checkpoint must say about its data so a policy can be used without the config."""
+    info = p.info
+    instructions = sorted(set(p.arrays.instruction.values()))
+    meta: dict[str, Any] = {
+        "dataset": {"root": str(Path(info.root).resolve()), "repo_id": info.repo_id, "fps": info.fps,
+                    "camera": info.camera, "frame_hw": list(info.frame_hw), "codec": info.codec,
+                    "state_key": info.state_key, "action_key": info.action_key,
+                    "episodes": len(info.episode_lengths)},
+        "tasks": list(info.tasks) or instructions,
+        "instructions": instructions,
+        "split": {"train": p.train_eps, "val": p.val_eps},
+        "windows": {"train": len(p.train_windows), "val": len(p.val_windows)},
+        "stats": p.stats.to_dict(),
+        "model_hw": list(p.hw),
+        "text": text_mod.fingerprint(TEXT_DIM),
+        "mode": p.cfg.mode,
+        "backbone": p.cfg.backbone,
+        "model_config": dataclasses.asdict(p.model.cfg),
+        "params": sum(x.numel() for x in p.model.parameters()),
+    }
+    if p.cache is not None:
+        aligner = p.objective.aligner
+        meta["cache"] = {"path": str(Path(p.cfg.cache).resolve()), "fingerprint": p.cache.fingerprint,
+                         "teacher": p.cache.provenance.get("teacher"), "view": p.view,
+                         "feature": p.feature, "grid": list(p.teacher_grid), "dtype": p.cache.dtype}
+        meta["align"] = {"block": p.block, "p_z_hash": aligner.teacher_hash(),
+                         "options": dataclasses.asdict(aligner.options),
+                         "extra_params": sum(x.numel() for x in aligner.p_h.parameters())}
+    return meta

@@ -1,0 +1,115 @@
+"""Atomic, self-describing training checkpoints (loaded with ``weights_only=True``).
+
+``<run>/checkpoints/step_XXXXXXX.pt`` holds the model, its EMA copy, the
+aligner (P_h and the frozen P_z), optimiser, scheduler, RNG states, the step,
+the resolved config and the run metadata (dataset facts, normalisation
+statistics, cache fingerprint, P_z hash). Files are written under a temporary
+name, fsynced and renamed; ``checkpoints/latest.json`` then points at the
+newest one. Only the last ``keep`` are kept.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from wam4d.errors import Wam4dError
+from wam4d.provenance import write_json_atomic
+
+CKPT_DIR = "checkpoints"
+LATEST = "latest.json"
+_NAME = re.compile(r"step_(\d{7,})\.pt$")
+
+
+def rng_state() -> dict[str, Any]:
+    """Python, numpy and torch RNG states in a form ``weights_only`` loading accepts."""
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), int(np_state[2]),
+                      int(np_state[3]), float(np_state[4])],
+            "python": [py_state[0], list(py_state[1]), py_state[2]],
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n[0], n[1].numpy().astype(np.uint32), n[2], n[3], n[4]))
+    p = state["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))
+    if state.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def checkpoint_path(run_dir: str | Path, step: int) -> Path:
+    return Path(run_dir) / CKPT_DIR / f"step_{step:07d}.pt"
+
+
+def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
+    d = Path(run_dir) / CKPT_DIR
+    if not d.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _NAME.search(p.name))]
+    return sorted(found)
+
+
+def save_checkpoint(run_dir: str | Path, step: int, state: dict[str, Any], keep: int) -> Path:
+    """Write ``state`` atomically as the checkpoint of ``step``; prune to the last ``keep``."""
+    path = checkpoint_path(run_dir, step)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "wb") as fh:
+        torch.save(state, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    write_json_atomic(path.parent / LATEST, {"step": step, "file": path.name})
+    for _, old in list_checkpoints(run_dir)[:-keep]:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The newest complete checkpoint of a run (``latest.json``, else the highest step)."""
+    d = Path(run_dir) / CKPT_DIR
+    pointer = d / LATEST
+    if pointer.exists():
+        try:
+            p = d / json.loads(pointer.read_text())["file"]
+            if p.exists():
+                return p
+        except (ValueError, KeyError):
+            pass
+    found = list_checkpoints(run_dir)
+    return found[-1][1] if found else None
+
+
+def resolve(path: str | Path) -> Path:
+    """A checkpoint file from a run directory or a file path (clear error otherwise)."""
+    path = Path(path)
+    if path.is_dir():
+        ckpt = latest_checkpoint(path)
+        if ckpt is None:
+            raise Wam4dError(f"{path}: no checkpoint in {path / CKPT_DIR}; train first with "
+                             "`wam4d train` or point to a step_*.pt file")
+        return ckpt
+    if not path.exists():
+        raise Wam4dError(f"{path}: checkpoint not found")
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    path = resolve(path)
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # a truncated or foreign file
+        raise Wam4dError(f"{path}: cannot read the checkpoint ({type(err).__name__}: {err}); "
+                         "delete it to fall back to the previous one") from None

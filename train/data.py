@@ -1,0 +1,365 @@
+"""Training windows: LeRobotDataset frames, state, action chunk and instruction, plus
+the cache window of the same frame ids.
+
+A window starting at dataset frame ``t`` of an episode holds the video frames
+``t, t+s, ..., t+F*s`` (``s = train.frame_stride``, ``F = train.future_frames``;
+frame ``t`` is the clean conditioning frame), the state at ``t`` and the actions
+``t .. t+chunk-1``. With a cache, every frame id must be cached and all must
+belong to the same teacher clip (features are clip-relative; windows never
+cross clips). Frames are decoded once per episode with lerobot's own decoder
+and kept in memory at the model resolution (uint8), so loader workers only
+index arrays and read the memory-mapped cache.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from wam4d.errors import Wam4dError
+from wam4d.progress import bar
+from wam4d.store.dataset_meta import camera_keys, read_collect_provenance, read_info
+from wam4d.train.text import embed_text
+
+# ------------------------------------------------------------- preprocessing
+
+
+def model_hw(frame_hw: tuple[int, int], image_size: int, patch: int) -> tuple[int, int]:
+    """Model input (h, w): height ``image_size``, width keeping the aspect ratio, patch multiples."""
+    h0, w0 = frame_hw
+    w = max(patch, int(round(image_size * w0 / h0 / patch)) * patch)
+    return image_size, w
+
+
+def resize_frames(frames: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """uint8 [..., H, W, 3] -> uint8 [..., h, w, 3] with area interpolation (identity if equal)."""
+    if frames.shape[-3:-1] == tuple(hw):
+        return np.ascontiguousarray(frames)
+    flat = frames.reshape(-1, *frames.shape[-3:])
+    out = np.stack([cv2.resize(f, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) for f in flat])
+    return out.reshape(*frames.shape[:-3], hw[0], hw[1], 3)
+
+
+def normalise_frames(frames: torch.Tensor) -> torch.Tensor:
+    """uint8 [..., H, W, 3] -> float32 [..., 3, H, W] in [-1, 1]."""
+    x = frames.to(torch.float32).movedim(-1, -3)
+    return x / 127.5 - 1.0
+
+
+def preprocess(image: np.ndarray, hw: tuple[int, int]) -> torch.Tensor:
+    """The exact frame transform of training: resize to the model size, then normalise."""
+    return normalise_frames(torch.from_numpy(resize_frames(np.asarray(image, dtype=np.uint8), hw)))
+
+
+def to_uint8(frames: torch.Tensor) -> np.ndarray:
+    """Inverse of :func:`normalise_frames` (for predicted frames)."""
+    x = ((frames.float().clamp(-1, 1) + 1.0) * 127.5).round().to(torch.uint8)
+    return x.movedim(-3, -1).cpu().numpy()
+
+
+# ----------------------------------------------------------------- dataset
+
+
+@dataclass
+class DatasetInfo:
+    """What training needs to know about a LeRobotDataset (from its own metadata)."""
+
+    root: str
+    repo_id: str
+    fps: float
+    camera: str
+    cameras: list[str]
+    frame_hw: tuple[int, int]
+    state_key: str
+    action_key: str
+    state_dim: int
+    action_dim: int
+    episode_lengths: list[int]
+    tasks: list[str]  # task names (collect provenance) or instruction strings
+    codec: str = ""
+    collect: dict[str, Any] | None = field(default=None, repr=False)
+
+
+def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: str) -> DatasetInfo:
+    """Read ``meta/info.json`` (+ wam4d collect provenance when present); check the keys."""
+    root = Path(root)
+    try:
+        info = read_info(root)
+    except FileNotFoundError as err:
+        raise Wam4dError(f"train.dataset: {err}") from None
+    feats = info["features"]
+    cams = camera_keys(info)
+    if not cams:
+        raise Wam4dError(f"train.dataset: {root} has no image or video feature to train on")
+    cam = camera or cams[0]
+    if cam not in cams:
+        short = [c for c in cams if c.rsplit(".", 1)[-1] == cam]
+        if len(short) != 1:
+            raise Wam4dError(f"train.camera: dataset {root} has no camera {cam!r}; "
+                             f"it has {', '.join(cams)}")
+        cam = short[0]
+    for name, key in (("state_key", state_key), ("action_key", action_key)):
+        if key not in feats:
+            raise Wam4dError(f"train.{name}: dataset {root} has no feature {key!r}; features: "
+                             f"{', '.join(k for k in feats if k not in cams)}")
+    shape = feats[cam]["shape"]
+    names = feats[cam].get("names") or ["height", "width", "channels"]
+    hw = (int(shape[0]), int(shape[1])) if names[0] == "height" else (int(shape[1]), int(shape[2]))
+    prov = read_collect_provenance(root)
+    lengths = _episode_lengths(root, info)
+    tasks = list(prov["tasks"]) if prov else []
+    return DatasetInfo(root=str(root), repo_id=str((prov or {}).get("repo_id", root.name)),
+                       fps=float(info["fps"]), camera=cam, cameras=cams, frame_hw=hw,
+                       state_key=state_key, action_key=action_key,
+                       state_dim=int(np.prod(feats[state_key]["shape"])),
+                       action_dim=int(np.prod(feats[action_key]["shape"])),
+                       episode_lengths=lengths, tasks=tasks,
+                       codec=str((prov or {}).get("codec", feats[cam].get("info", {}).get("video.codec", ""))),
+                       collect=prov)
+
+
+def _episode_lengths(root: Path, info: dict[str, Any]) -> list[int]:
+    from lerobot.datasets.utils import load_episodes
+
+    eps = load_episodes(root)
+    lengths = [int(n) for n in eps["length"]]
+    if len(lengths) != int(info["total_episodes"]):
+        raise Wam4dError(f"train.dataset: {root} lists {len(lengths)} episodes in meta/episodes but "
+                         f"{info['total_episodes']} in meta/info.json; re-create or repair the dataset")
+    return lengths
+
+
+def open_lerobot(root: str | Path, backend: str):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    return LeRobotDataset(root.name, root=root, video_backend=backend)
+
+
+@dataclass
+class EpisodeArrays:
+    """In-memory data of the episodes used for training (frames at model size)."""
+
+    frames: dict[int, np.ndarray]  # ep -> uint8 [L, h, w, 3]
+    state: dict[int, np.ndarray]  # ep -> float32 [L, S]
+    action: dict[int, np.ndarray]  # ep -> float32 [L, A]
+    instruction: dict[int, str]  # ep -> lerobot task string
+
+
+def decode_episode(ds: Any, ep: int, key: str) -> np.ndarray:
+    """All frames of ``ep`` for camera ``key`` as uint8 [L, H, W, 3], via lerobot's decoder."""
+    rec = ds.meta.episodes[ep]
+    lo, hi = int(rec["dataset_from_index"]), int(rec["dataset_to_index"])
+    if key in ds.meta.video_keys:
+        from lerobot.datasets.video_utils import decode_video_frames
+
+        start = float(rec[f"videos/{key}/from_timestamp"])
+        ts = [start + i / ds.fps for i in range(hi - lo)]
+        path = ds.root / ds.meta.get_video_file_path(ep, key)
+        frames = decode_video_frames(path, ts, ds.tolerance_s, ds.video_backend)  # [L, 3, H, W] in [0, 1]
+    else:
+        ds._ensure_hf_dataset_loaded()
+        col = ds.hf_dataset.with_transform(None).select_columns([key])[lo:hi][key]
+        frames = torch.stack([torch.as_tensor(np.asarray(im)) for im in col])
+        if frames.dtype == torch.uint8:
+            return frames.numpy() if frames.shape[-1] == 3 else frames.permute(0, 2, 3, 1).numpy()
+    return (frames.float() * 255.0).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+
+
+def load_episodes(info: DatasetInfo, episodes: list[int], hw: tuple[int, int],
+                  backend: str = "pyav") -> EpisodeArrays:
+    """Decode and resize the frames of ``episodes``; read their state, action and task."""
+    ds = open_lerobot(info.root, backend)
+    ds._ensure_hf_dataset_loaded()
+    table = ds.hf_dataset.data
+    ep_col = table.column("episode_index").to_numpy()
+    cols = {k: np.stack(table.column(k).to_numpy(zero_copy_only=False)).astype(np.float32)
+            for k in (info.state_key, info.action_key)}
+    task_col = table.column("task_index").to_numpy()
+    frame_col = table.column("frame_index").to_numpy()
+    task_names = list(ds.meta.tasks.index)
+    out = EpisodeArrays({}, {}, {}, {})
+    for ep in bar(episodes, desc="decode episodes", unit="ep"):
+        rows = np.nonzero(ep_col == ep)[0]
+        rows = rows[np.argsort(frame_col[rows])]
+        if len(rows) != info.episode_lengths[ep]:
+            raise Wam4dError(f"train.dataset: episode {ep} of {info.root} has {len(rows)} rows, "
+                             f"its metadata says {info.episode_lengths[ep]}")
+        frames = decode_episode(ds, ep, info.camera)
+        if len(frames) != len(rows):
+            raise Wam4dError(f"train.dataset: episode {ep} camera {info.camera} decoded "
+                             f"{len(frames)} frames for {len(rows)} rows")
+        out.frames[ep] = resize_frames(frames, hw)
+        out.state[ep] = cols[info.state_key][rows].reshape(len(rows), -1)
+        out.action[ep] = cols[info.action_key][rows].reshape(len(rows), -1)
+        out.instruction[ep] = str(task_names[int(task_col[rows[0]])])
+    return out
+
+
+# ----------------------------------------------------------------- windows
+
+
+@dataclass(frozen=True)
+class WindowSpec:
+    future_frames: int
+    frame_stride: int
+    action_chunk: int
+
+    @property
+    def offsets(self) -> np.ndarray:
+        return np.arange(self.future_frames + 1, dtype=np.int64) * self.frame_stride
+
+    @property
+    def span(self) -> int:
+        return max(self.future_frames * self.frame_stride, self.action_chunk - 1)
+
+
+def window_starts(length: int, spec: WindowSpec, cached_ids: np.ndarray | None = None,
+                  clip_ids: np.ndarray | None = None) -> np.ndarray:
+    """Valid start frames of an episode of ``length`` frames (see the module docstring)."""
+    starts = np.arange(0, max(0, length - spec.span), dtype=np.int64)
+    if cached_ids is None:
+        return starts
+    clip_of = {int(f): int(c) for f, c in zip(cached_ids, clip_ids, strict=True)}
+    keep = []
+    for t in starts:
+        clips = {clip_of.get(int(t + o), -1) for o in spec.offsets}
+        if len(clips) == 1 and -1 not in clips:
+            keep.append(t)
+    return np.asarray(keep, dtype=np.int64)
+
+
+@dataclass
+class Stats:
+    """Per-dimension mean/std of state and action over the training split."""
+
+    state_mean: np.ndarray
+    state_std: np.ndarray
+    action_mean: np.ndarray
+    action_std: np.ndarray
+
+    @classmethod
+    def compute(cls, arrays: EpisodeArrays, episodes: list[int], min_std: float = 1e-2) -> Stats:
+        s = np.concatenate([arrays.state[e] for e in episodes]).astype(np.float64)
+        a = np.concatenate([arrays.action[e] for e in episodes]).astype(np.float64)
+        return cls(s.mean(0).astype(np.float32), np.maximum(s.std(0), min_std).astype(np.float32),
+                   a.mean(0).astype(np.float32), np.maximum(a.std(0), min_std).astype(np.float32))
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {k: getattr(self, k).tolist() for k in ("state_mean", "state_std", "action_mean", "action_std")}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Stats:
+        return cls(**{k: np.asarray(d[k], dtype=np.float32) for k in
+                      ("state_mean", "state_std", "action_mean", "action_std")})
+
+    def norm_state(self, s: np.ndarray) -> np.ndarray:
+        return ((s - self.state_mean) / self.state_std).astype(np.float32)
+
+    def norm_action(self, a: np.ndarray) -> np.ndarray:
+        return ((a - self.action_mean) / self.action_std).astype(np.float32)
+
+    def denorm_action(self, a: np.ndarray) -> np.ndarray:
+        return (a * self.action_std + self.action_mean).astype(np.float32)
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Map-style dataset of windows ``(episode, start)``; optional cached teacher tokens."""
+
+    def __init__(self, arrays: EpisodeArrays, windows: list[tuple[int, int]], spec: WindowSpec,
+                 stats: Stats, text_dim: int, cache_reader: Any = None, view: str = "",
+                 feature: str = ""):
+        self.arrays = arrays
+        self.windows = windows
+        self.spec = spec
+        self.stats = stats
+        self.reader = cache_reader
+        self.view, self.feature = view, feature
+        texts = sorted(set(arrays.instruction.values()))
+        self.text = {t: embed_text(t, text_dim) for t in texts}
+        self.clip_of: dict[int, dict[int, int]] = {}
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        ep, t = self.windows[i]
+        a, spec = self.arrays, self.spec
+        ids = t + spec.offsets
+        item = {
+            "frames": torch.from_numpy(a.frames[ep][ids]),
+            "state": torch.from_numpy(self.stats.norm_state(a.state[ep][t])),
+            "actions": torch.from_numpy(self.stats.norm_action(a.action[ep][t: t + spec.action_chunk])),
+            "text": torch.from_numpy(self.text[a.instruction[ep]]),
+            "episode": torch.tensor(ep, dtype=torch.int64),
+            "frame_ids": torch.from_numpy(ids),
+        }
+        if self.reader is not None:
+            item["teacher"] = torch.from_numpy(self.reader.read(self.view, self.feature, ep, ids))
+        return item
+
+
+def build_windows(episodes: list[int], lengths: dict[int, int], spec: WindowSpec,
+                  cache: Any = None) -> list[tuple[int, int]]:
+    """All valid windows of ``episodes`` (restricted to cached single-clip windows with a cache)."""
+    out = []
+    for ep in episodes:
+        ids = clips = None
+        if cache is not None:
+            ids, clips = cache.frame_ids(ep), cache.clip_ids(ep)
+        out += [(ep, int(t)) for t in window_starts(lengths[ep], spec, ids, clips)]
+    return out
+
+
+def evenly(items: list[Any], n: int) -> list[Any]:
+    """At most ``n`` items spread evenly over ``items`` (deterministic)."""
+    if len(items) <= n:
+        return list(items)
+    idx = np.linspace(0, len(items) - 1, n).round().astype(int)
+    return [items[i] for i in idx]
+
+
+class WindowSampler(torch.utils.data.Sampler[list[int]]):
+    """Endless, seeded batch sampler that can start mid-epoch (for exact resume).
+
+    Epoch ``e`` is a permutation drawn from ``(seed, e)``; global batches of
+    ``batch_size * world`` are cut from it (the tail is dropped) and rank ``r``
+    takes its slice. ``start`` counts the micro-batches already consumed.
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int, rank: int = 0, world: int = 1,
+                 start: int = 0):
+        if n < batch_size * world:
+            raise Wam4dError(f"train.batch_size: {n} training windows cannot fill one batch of "
+                             f"{batch_size} x {world} process(es); lower train.batch_size or add "
+                             "episodes")
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self.rank, self.world, self.start = rank, world, start
+        self.per_epoch = n // (batch_size * world)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        k = self.start
+        while True:
+            epoch, offset = divmod(k, self.per_epoch)
+            order = np.random.default_rng([self.seed, epoch]).permutation(self.n)
+            g = self.batch_size * self.world
+            lo = offset * g + self.rank * self.batch_size
+            yield order[lo: lo + self.batch_size].tolist()
+            k += 1
+
+    def __len__(self) -> int:  # one epoch (the iterator itself is endless)
+        return self.per_epoch
+
+
+def collate(items: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def worker_init(_worker_id: int) -> None:
+    torch.set_num_threads(1)

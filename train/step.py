@@ -1,0 +1,106 @@
+"""The one training objective shared by baseline, cached and online modes.
+
+``L = w_latent L_latent + w_action L_action + lambda_motion L_motion + lambda_dest L_dest``.
+The modes differ only in where the teacher tokens ``z`` come from (none, the
+cache, or the teacher run in the step); everything else — noise, forward,
+capture, projection, losses — is this module, so cost comparisons are fair.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from wam4d.train.align import Aligner, BlockCapture, group_frames, latent_frame_groups, pool_grid
+from wam4d.train.data import normalise_frames
+
+
+@dataclass(frozen=True)
+class Weights:
+    latent: float = 1.0
+    action: float = 1.0
+    motion: float = 0.005
+    dest: float = 0.01
+
+
+@dataclass
+class Noise:
+    t: torch.Tensor  # [B]
+    video: torch.Tensor  # [B, Ff, N, P]
+    action: torch.Tensor  # [B, chunk, A]
+
+
+def noise_seed(seed: int, step: int, micro: int, rank: int, stream: int = 0) -> int:
+    """A 63-bit seed for one micro-batch: resumable without saving a generator."""
+    ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, stream, step, micro, rank])
+    return int(ss.generate_state(1, np.uint64)[0]) >> 1
+
+
+def draw_noise(model: nn.Module, batch_size: int, seed: int, device: torch.device) -> Noise:
+    """Flow time t ~ U(0, 1) and Gaussian noise for both modalities, from one seed."""
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    t = torch.rand(batch_size, generator=g)
+    video = torch.randn(batch_size, cfg.future_frames, model.n_frame, model.patch_dim, generator=g)
+    action = torch.randn(batch_size, cfg.action_chunk, cfg.action_dim, generator=g)
+    return Noise(t.to(device), video.to(device), action.to(device))
+
+
+class Objective(nn.Module):
+    """Model (+ aligner) with the block capture; ``forward`` returns every loss term."""
+
+    def __init__(self, model: nn.Module, aligner: Aligner | None, block: str | None,
+                 weights: Weights, teacher_grid: tuple[int, int] | None = None):
+        super().__init__()
+        self.model = model
+        self.aligner = aligner
+        self.weights = weights
+        self.block = block
+        self.teacher_grid = teacher_grid
+        self.capture = (BlockCapture(model, block, select=model.video_tokens)
+                        if aligner is not None and block else None)
+        factor = int(getattr(model.latent, "temporal_factor", 1))
+        self.groups = latent_frame_groups(model.cfg.future_frames + 1, 1) if factor == 1 else None
+        self.temporal_factor = factor
+
+    def match_teacher(self, z: torch.Tensor) -> torch.Tensor:
+        """Teacher tokens of the window frames [B, F, Nt, D] -> the WAM's [B, F_lat, N, D]."""
+        z = pool_grid(z, self.teacher_grid, self.model.cfg.grid)
+        groups = self.groups or latent_frame_groups(z.shape[1], self.temporal_factor)
+        return group_frames(z, groups)
+
+    def forward(self, batch: dict[str, torch.Tensor], noise: Noise,
+                z: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        model = self.model
+        frames = normalise_frames(batch["frames"])  # [B, F, 3, h, w]
+        patches = model.encode_frames(frames)
+        cond, x = patches[:, 0], patches[:, 1:]
+        a = batch["actions"]
+        t = noise.t
+        tv = t.view(-1, 1, 1, 1)
+        ta = t.view(-1, 1, 1)
+        x_t = (1 - tv) * x + tv * noise.video
+        a_t = (1 - ta) * a + ta * noise.action
+        v_vid, v_act = model(cond, x_t, a_t, batch["state"], batch["text"], t)
+        out = {"latent": F.mse_loss(v_vid.float(), (noise.video - x).float()),
+               "action": F.mse_loss(v_act.float(), (noise.action - a).float())}
+        w = self.weights
+        total = w.latent * out["latent"] + w.action * out["action"]
+        if self.capture is not None:
+            h = self.capture.pop()
+            if z is None:
+                raise RuntimeError("alignment is on but no teacher tokens were given")
+            align = self.aligner(h.float(), self.match_teacher(z.to(h.device)))
+            out["motion"], out["dest"] = align["motion"], align["dest"]
+            total = total + w.motion * out["motion"] + w.dest * out["dest"]
+        out["total"] = total
+        return out
+
+
+def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}

@@ -1,0 +1,405 @@
+"""``wam4d train``: one trainer for baseline, cached and online alignment.
+
+A plain run needs no launcher; under ``torchrun`` it runs DDP (gloo on CPU,
+nccl on GPU). Rank 0 writes the run directory: resolved config, metrics
+JSONL, TensorBoard events and atomic checkpoints. Resuming restores model,
+EMA, aligner (P_z included), optimiser, scheduler, RNG and the sampler
+position, so N straight steps equal N/2 + resume + N/2 exactly on CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import itertools
+import json
+import math
+import os
+import resource
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+
+from wam4d.config import TrainConfig
+from wam4d.configtools import to_dict
+from wam4d.errors import Wam4dError
+from wam4d.progress import bar, get_logger
+from wam4d.provenance import write_resolved_config
+from wam4d.train import checkpoint as ck
+from wam4d.train.build import RunParts, build_run
+from wam4d.train.data import WindowDataset, WindowSampler, collate, worker_init
+from wam4d.train.step import draw_noise, noise_seed, to_device
+
+log = get_logger("wam4d.train")
+
+# Fields that may change between a run and its resumption.
+RESUMABLE = {"steps", "log_every", "ckpt_every", "val_every", "keep_last", "num_workers", "threads",
+             "output", "dataset", "cache", "device"}
+
+
+def lr_factor(step: int, total: int, warmup_frac: float, min_frac: float) -> float:
+    """Linear warm-up to 1, then cosine down to ``min_frac`` at ``total``."""
+    warm = max(1, int(round(warmup_frac * total))) if warmup_frac > 0 else 0
+    if step < warm:
+        return (step + 1) / warm
+    progress = min(1.0, (step - warm) / max(1, total - warm))
+    return min_frac + (1 - min_frac) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+class Trainer:
+    """One run: ``step()`` is the single optimisation step of every mode; ``fit()`` loops."""
+
+    def __init__(self, cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False,
+                 parts: RunParts | None = None):
+        self.cfg = cfg
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.device = self._device()
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // self.world))
+        self.run_dir = Path(cfg.output)
+        ckpt = self._prepare_dir(resume, overwrite)
+        torch.manual_seed(cfg.seed)
+        self.parts = parts or build_run(cfg)
+        p = self.parts
+        self.model = p.model.to(self.device)
+        self.objective = p.objective.to(self.device)
+        self.ema = copy.deepcopy(self.model).requires_grad_(False) if cfg.ema > 0 else None
+        self.trainable = [x for x in self.objective.parameters() if x.requires_grad]
+        decay = [x for x in self.trainable if x.ndim >= 2]
+        no_decay = [x for x in self.trainable if x.ndim < 2]
+        self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                                      {"params": no_decay, "weight_decay": 0.0}],
+                                     lr=cfg.lr, betas=tuple(cfg.betas))
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda s: lr_factor(s, cfg.steps, cfg.warmup_frac, cfg.min_lr_frac))
+        self.ddp = (torch.nn.parallel.DistributedDataParallel(self.objective)
+                    if self.world > 1 else self.objective)
+        self.online = None
+        if cfg.mode == "online":
+            from wam4d.train.online import OnlineTargets
+
+            self.online = OnlineTargets.from_parts(p, self.device)
+        self.step_idx = 0
+        if ckpt is not None:
+            self._restore(ckpt)
+        self.sampler = WindowSampler(len(p.train_windows), cfg.batch_size, cfg.seed, self.rank,
+                                     self.world, start=self.step_idx * cfg.grad_accum)
+        reader = p.cache.reader() if cfg.mode == "cached" else None
+        self.train_set = WindowDataset(p.arrays, p.train_windows, p.spec, p.stats,
+                                       p.model.cfg.text_dim, reader, p.view, p.feature)
+        self.val_set = WindowDataset(p.arrays, p.val_windows, p.spec, p.stats, p.model.cfg.text_dim,
+                                     reader, p.view, p.feature)
+        self.loader = torch.utils.data.DataLoader(
+            self.train_set, batch_sampler=self.sampler, num_workers=cfg.num_workers,
+            collate_fn=collate, worker_init_fn=worker_init, prefetch_factor=4 if cfg.num_workers else None,
+            persistent_workers=False)
+        self._iter = None
+        self.autocast = self._autocast()
+        self.metrics_path = self.run_dir / "metrics.jsonl"
+        self._tb = None
+
+    # ------------------------------------------------------------ setup
+    def _device(self) -> torch.device:
+        want = self.cfg.device
+        if want == "auto":
+            want = "cuda" if torch.cuda.is_available() else "cpu"
+        if want.startswith("cuda"):
+            if not torch.cuda.is_available():
+                raise Wam4dError("train.device: cuda requested but no GPU is visible; use cpu")
+            local = int(os.environ.get("LOCAL_RANK", "0"))
+            torch.cuda.set_device(local)
+            return torch.device("cuda", local)
+        return torch.device(want)
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        prec = self.cfg.precision
+        if prec == "auto":
+            prec = "bf16" if self.device.type == "cuda" else "fp32"
+        if prec == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _prepare_dir(self, resume: bool, overwrite: bool) -> Path | None:
+        d = self.run_dir
+        used = d.exists() and any(d.iterdir())
+        if used and overwrite:
+            if self.rank == 0:
+                shutil.rmtree(d)
+            self._barrier()
+            return None
+        if used and not resume:
+            raise Wam4dError(f"train.output: {d} already holds a run; pass --resume to continue it "
+                             "or --overwrite to delete it first")
+        return ck.latest_checkpoint(d) if used else None
+
+    def _barrier(self) -> None:
+        if self.world > 1 and dist.is_initialized():
+            dist.barrier()
+
+    # ------------------------------------------------------------ checkpoint
+    def state(self) -> dict[str, Any]:
+        return {"step": self.step_idx, "model": self.model.state_dict(),
+                "ema": self.ema.state_dict() if self.ema is not None else None,
+                "aligner": (self.objective.aligner.state_dict()
+                            if self.objective.aligner is not None else None),
+                "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
+                "rng": ck.rng_state(), "config": to_dict(self.cfg), "meta": self.parts.meta,
+                "format": 1}
+
+    def save(self) -> Path | None:
+        path = None
+        if self.rank == 0:
+            path = ck.save_checkpoint(self.run_dir, self.step_idx, self.state(), self.cfg.keep_last)
+        self._barrier()
+        return path
+
+    def _restore(self, path: Path) -> None:
+        state = ck.load_checkpoint(path, map_location=self.device)
+        saved, now = state["config"], to_dict(self.cfg)
+        diffs = [k for k in now if k not in RESUMABLE and saved.get(k) != now[k]]
+        if diffs:
+            raise Wam4dError(f"--resume: {path} was trained with different "
+                             + "; ".join(f"train.{k}: {saved.get(k)!r} -> {now[k]!r}" for k in diffs)
+                             + "; use the same settings or start another run (--overwrite)")
+        old_fp = (state["meta"].get("cache") or {}).get("fingerprint")
+        new_fp = (self.parts.meta.get("cache") or {}).get("fingerprint")
+        if old_fp != new_fp:
+            raise Wam4dError(f"--resume: {path} was trained on cache {old_fp}, train.cache now has "
+                             f"{new_fp}; resume with the original cache")
+        self.model.load_state_dict(state["model"])
+        if self.ema is not None:
+            self.ema.load_state_dict(state["ema"])
+        if self.objective.aligner is not None:
+            self.objective.aligner.load_state_dict(state["aligner"])
+            want = state["meta"]["align"]["p_z_hash"]
+            if self.objective.aligner.teacher_hash() != want:
+                raise Wam4dError(f"--resume: restored P_z hash differs from {want}")
+        self.opt.load_state_dict(state["optimizer"])
+        self.sched.load_state_dict(state["scheduler"])
+        ck.set_rng_state(state["rng"])
+        self.step_idx = int(state["step"])
+        log.info("resumed %s at step %d", path, self.step_idx)
+
+    # ------------------------------------------------------------ the step
+    def _next_batch(self) -> dict[str, torch.Tensor]:
+        if self._iter is None:
+            self._iter = iter(self.loader)
+        return next(self._iter)
+
+    def _targets(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor | None, int]:
+        if self.cfg.mode == "baseline":
+            return None, 0
+        if self.cfg.mode == "cached":
+            return batch["teacher"], 0
+        return self.online.targets(batch)
+
+    def step(self) -> dict[str, float]:
+        """One optimisation step (grad_accum micro-batches); returns its metrics."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        wait = 0.0
+        calls = 0
+        sums: dict[str, float] = {}
+        self.objective.train()
+        for micro in range(cfg.grad_accum):
+            w0 = time.perf_counter()
+            batch = to_device(self._next_batch(), self.device)
+            wait += time.perf_counter() - w0
+            z, n = self._targets(batch)
+            calls += n
+            noise = draw_noise(self.model, batch["frames"].shape[0],
+                               noise_seed(cfg.seed, self.step_idx, micro, self.rank), self.device)
+            sync = (self.ddp.no_sync() if self.world > 1 and micro < cfg.grad_accum - 1
+                    else contextlib.nullcontext())
+            with sync:
+                with self.autocast:
+                    losses = self.ddp(batch, noise, z)
+                self._check_finite(losses, batch)
+                (losses["total"] / cfg.grad_accum).backward()
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
+        clip = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
+        gnorm = float(torch.nn.utils.clip_grad_norm_(self.trainable, clip))
+        self.opt.step()
+        self.opt.zero_grad(set_to_none=True)
+        lr = self.sched.get_last_lr()[0]
+        self.sched.step()
+        self._update_ema()
+        self.step_idx += 1
+        dt = time.perf_counter() - t0
+        out = {f"loss/{k}": v for k, v in sums.items()}
+        out.update({"lr": lr, "grad_norm": gnorm, "time/step_s": dt, "time/data_wait_s": wait,
+                    "samples_per_s": cfg.batch_size * cfg.grad_accum * self.world / dt,
+                    "teacher_calls": calls, "memory/peak_mb": peak_memory_mb(self.device)})
+        return out
+
+    def _check_finite(self, losses: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> None:
+        bad = [k for k, v in losses.items() if not torch.isfinite(v.detach()).all()]
+        flag = torch.tensor([float(bool(bad))], device=self.device)
+        if self.world > 1:
+            dist.all_reduce(flag)
+        if flag.item() > 0:
+            eps = sorted(set(batch["episode"].tolist()))
+            raise Wam4dError(f"train: non-finite loss at step {self.step_idx} "
+                             f"({', '.join(bad) or 'on another rank'}; episodes {eps[:8]}); lower "
+                             f"train.lr (now {self.cfg.lr}) or check the data of those episodes")
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        if self.ema is None:
+            return
+        decay = min(self.cfg.ema, (1 + self.step_idx) / (10 + self.step_idx))
+        for e, p in zip(self.ema.parameters(), self.model.parameters(), strict=True):
+            e.lerp_(p.detach(), 1 - decay)
+
+    # ------------------------------------------------------------ validation
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Mean losses of the EMA (else live) model on the held-out windows, fixed noise."""
+        if not len(self.val_set):
+            return {}
+        from wam4d.train.step import Objective
+
+        model = self.ema if self.ema is not None else self.model
+        obj = Objective(model, self.objective.aligner, self.objective.block, self.objective.weights,
+                        self.objective.teacher_grid)
+        obj.eval()
+        loader = torch.utils.data.DataLoader(self.val_set, batch_size=self.cfg.batch_size,
+                                             collate_fn=collate, shuffle=False)
+        sums: dict[str, float] = {}
+        n = 0
+        try:
+            for i, batch in enumerate(loader):
+                batch = to_device(batch, self.device)
+                z, _ = self._targets(batch)
+                b = batch["frames"].shape[0]
+                noise = draw_noise(model, b, noise_seed(self.cfg.seed, 0, i, 0, stream=1), self.device)
+                with self.autocast:
+                    losses = obj(batch, noise, z)
+                for k, v in losses.items():
+                    sums[k] = sums.get(k, 0.0) + float(v) * b
+                n += b
+        finally:
+            if obj.capture is not None:
+                obj.capture.remove()
+        return {f"val/{k}": v / n for k, v in sums.items()}
+
+    # ------------------------------------------------------------ the loop
+    def fit(self) -> dict[str, float]:
+        cfg = self.cfg
+        if self.rank == 0:
+            write_resolved_config(self.run_dir, "train", cfg, extra={"run": self.parts.meta})
+            self._trim_metrics()
+        last: dict[str, float] = {}
+        pbar = bar(total=cfg.steps, initial=self.step_idx, desc=f"train ({cfg.mode})", unit="step")
+        window: list[dict[str, float]] = []
+        while self.step_idx < cfg.steps:
+            m = self.step()
+            window.append(m)
+            pbar.update(1)
+            pbar.set_postfix(loss=f"{m['loss/total']:.4f}")
+            s = self.step_idx
+            if s % cfg.log_every == 0 or s == cfg.steps:
+                last = mean_metrics(window)
+                window = []
+                if s % cfg.val_every == 0 or s == cfg.steps:
+                    last.update(self.validate())
+                self._log(s, last)
+            if s % cfg.ckpt_every == 0 or s == cfg.steps:
+                self.save()
+        pbar.close()
+        if self._tb is not None:
+            self._tb.close()
+        return last
+
+    def _trim_metrics(self) -> None:
+        """On resume drop metric lines written after the checkpoint (they will be redone)."""
+        if not self.metrics_path.exists():
+            return
+        keep = [ln for ln in self.metrics_path.read_text().splitlines()
+                if ln.strip() and json.loads(ln)["step"] <= self.step_idx]
+        self.metrics_path.write_text("".join(ln + "\n" for ln in keep))
+
+    def _log(self, step: int, metrics: dict[str, float]) -> None:
+        if self.rank != 0:
+            return
+        with open(self.metrics_path, "a") as fh:
+            fh.write(json.dumps({"step": step, **metrics}) + "\n")
+        if self._tb is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.run_dir / "tb"), purge_step=step)
+        for k, v in metrics.items():
+            self._tb.add_scalar(k, v, step)
+        self._tb.flush()
+
+
+def mean_metrics(window: list[dict[str, float]]) -> dict[str, float]:
+    keys = window[0].keys()
+    out = {k: sum(m[k] for m in window) / len(window) for k in keys}
+    out["memory/peak_mb"] = max(m["memory/peak_mb"] for m in window)
+    out["time/data_wait_share"] = (sum(m["time/data_wait_s"] for m in window)
+                                   / max(1e-9, sum(m["time/step_s"] for m in window)))
+    return out
+
+
+def peak_memory_mb(device: torch.device) -> float:
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def train(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False) -> dict[str, float]:
+    """Run (or continue) the training described by ``cfg``; returns the last logged metrics."""
+    trainer = Trainer(cfg, resume=resume, overwrite=overwrite)
+    try:
+        return trainer.fit()
+    finally:
+        if trainer.world > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def sweep_configs(cfg: TrainConfig, sweeps: list[str]) -> list[tuple[str, TrainConfig]]:
+    """``["align.layer=1,2", "align.lambda_dest=0,0.01"]`` -> one config per combination."""
+    from wam4d.config import parse_override
+    from wam4d.configtools import apply_override, build
+
+    axes = []
+    for text in sweeps:
+        key, _ = parse_override(text.split("=", 1)[0] + "=0")
+        values = [parse_override(f"{key}={v}")[1] for v in text.split("=", 1)[1].split(",")]
+        axes.append([(key.removeprefix("train."), v) for v in values])
+    out = []
+    for combo in itertools.product(*axes):
+        raw = to_dict(cfg)
+        name = "_".join(f"{k.split('.')[-1]}={v}" for k, v in combo)
+        for k, v in combo:
+            apply_override(raw, k, v)
+        raw["output"] = str(Path(cfg.output) / name)
+        out.append((name, build(TrainConfig, raw, f"train (sweep {name})")))
+    return out
+
+
+def cli_train(section: TrainConfig, args: argparse.Namespace) -> int:
+    """Handler of ``wam4d train`` (``--sweep KEY=V1,V2`` runs one run per value)."""
+    sweeps = list(getattr(args, "sweep", None) or [])
+    runs = sweep_configs(section, sweeps) if sweeps else [("", section)]
+    for name, cfg in runs:
+        if name:
+            log.info("sweep run %s -> %s", name, cfg.output)
+        last = train(cfg, resume=bool(getattr(args, "resume", False)),
+                     overwrite=bool(getattr(args, "overwrite", False)))
+        if int(os.environ.get("RANK", "0")) == 0:
+            shown = {k: round(v, 5) for k, v in last.items() if k.startswith(("loss/", "val/"))}
+            print(f"{cfg.output}: step {cfg.steps}, {json.dumps(shown)}")
+    return 0
+
+
+__all__ = ["Trainer", "cli_train", "lr_factor", "sweep_configs", "train"]
