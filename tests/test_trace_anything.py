@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 
 import numpy as np
@@ -295,3 +296,49 @@ def test_bf16_autocast_path_is_close_to_fp32_and_fingerprinted(frames):
     assert np.abs(a - b).max() < 0.1 and np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.999
     assert (fp32.fingerprint()["precision"], bf16.fingerprint()["precision"]) == ("fp32", "bf16")
     assert fp32.fingerprint() != tiny_teacher(height=48).fingerprint()
+
+
+def test_wam4d_extract_with_tiny_random_writes_a_valid_cache(tiny_dataset, tmp_path):
+    from wam4d.cli import main
+    from wam4d.extract.clips import build_clip
+    from wam4d.extract.teacher import split_clips
+    from wam4d.store.cache import FeatureCache
+
+    view = "observation.images.corner3"
+    args = {**TINY, "seed": 5}
+    out = tmp_path / "cache"
+    argv = ["extract", f"--extract.dataset={tiny_dataset}", f"--extract.output={out}",
+            "--extract.teacher=trace_anything", f"--extract.teacher_args={json.dumps(args)}",
+            "--extract.clip_frames=24", "--extract.dtype=float32"]
+    assert main(argv) == 0
+    cache = FeatureCache.open(out)
+    assert cache.views == [view] and cache.features(view) == {"dec": 64}
+    assert cache.grid(view) == (2, 3)
+    assert cache.num_episodes == 4 and cache.missing_episodes() == []
+    teacher_fp = cache.provenance["teacher"]
+    assert teacher_fp["name"] == "trace_anything" and teacher_fp["weights"] == {"init": "random",
+                                                                                "seed": 5}
+    assert cache.provenance["preprocessing"]["clip_policy"]["clip_frames"] == 24
+    ep = 1
+    length = cache.episode_length(ep)
+    clips = split_clips(length, 24)
+    np.testing.assert_array_equal(cache.frame_ids(ep), np.arange(length))
+    np.testing.assert_array_equal(cache.clip_ids(ep), np.concatenate(
+        [np.full(len(c), i) for i, c in enumerate(clips)]))
+    # the cached features are the teacher's output on the same decoded clip
+    ids = clips[1]
+    clip = build_clip(tiny_dataset, ep, view, ids, geometry=False)
+    want = TraceAnythingTeacher.from_args(args).encode(clip)["dec"]
+    np.testing.assert_allclose(cache.read(view, "dec", ep, ids), want, atol=1e-5)
+    assert main([*argv, "--resume"]) == 0  # nothing left to do
+
+    # a clip policy longer than the teacher accepts fails each episode, naming the limit
+    bad = tmp_path / "bad"
+    small = json.dumps({**args, "max_frames": 8})
+    rc = main(["extract", f"--extract.dataset={tiny_dataset}", f"--extract.output={bad}",
+               "--extract.teacher=trace_anything", f"--extract.teacher_args={small}",
+               "--extract.clip_frames=24"])
+    assert rc == 1
+    summary = json.loads((bad / "extract_summary.json").read_text())
+    assert len(summary["failed"]) == 4 and summary["done"] == []
+    assert all("max_frames=8" in f["reason"] for f in summary["failed"])
