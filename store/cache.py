@@ -28,11 +28,12 @@ from wam4d.store.identity import CacheMismatchError, canonical, diff, fingerprin
 from wam4d.store.reader import CacheReader
 from wam4d.store.shards import (
     PARTIAL_SUFFIX,
-    first_nonfinite,
+    NonFiniteError,
+    ShardJob,
     fsync_dir,
     remove_partials,
     to_storage,
-    write_shard,
+    write_shards,
 )
 
 __all__ = ["CacheMismatchError", "FeatureCache", "split_episodes"]
@@ -211,17 +212,20 @@ class FeatureCache:
         tmp = path.with_name(f"zarr.json.{uuid.uuid4().hex}{PARTIAL_SUFFIX}")
         with open(tmp, "w") as fh:
             json.dump(doc, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
+            if self.fsync:
+                fh.flush()
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
-        fsync_dir(path.parent)
+        if self.fsync:
+            fsync_dir(path.parent)
 
     def drop_marker(self, ep: int) -> None:
         """Un-mark ``ep`` (its data is then rewritten by the next resume)."""
         path = self.marker_path(ep)
         if path.exists():
             path.unlink()
-            fsync_dir(path.parent)
+            if self.fsync:
+                fsync_dir(path.parent)
 
     def cleanup(self, ep: int) -> list[Path]:
         """Remove stray partial files of ``ep`` (an interrupted write); only its owner may call this."""
@@ -243,7 +247,7 @@ class FeatureCache:
         fids, cids = _check_ids(where, n, frame_ids, clip_ids)
         if set(features) != set(self.views):
             raise Wam4dError(f"{where}: got views {sorted(features)}, the cache has {sorted(self.views)}")
-        stored: dict[str, np.ndarray] = {}
+        jobs, inputs, names = [], [], []
         for view in self.views:
             want = self.features(view)
             if set(features[view]) != set(want):
@@ -251,22 +255,25 @@ class FeatureCache:
                                  f"the cache has {sorted(want)}")
             for name in want:
                 spec = self.spec(view, name)
-                stored[spec.key] = _check_values(f"{where}, view {view!r}, feature {name!r}",
-                                                 features[view][name], (n, *spec.frame_shape), self.dtype)
-        stored[L.FRAME_IDS] = fids
-        stored[L.CLIP_IDS] = cids
+                label = f"{where}, view {view!r}, feature {name!r}"
+                values = _check_values(label, features[view][name], (n, *spec.frame_shape), self.dtype)
+                jobs.append(ShardJob(spec.shard(self.path, ep), to_storage(values, self.dtype),
+                                     spec.chunk_frames, spec.shard_frames, spec.fill, check=self.dtype))
+                inputs.append(values)
+                names.append((label, spec.key))
         self.drop_marker(ep)
         self.cleanup(ep)
-        sums = {}
-        for key, data in stored.items():
-            spec = self.specs[key]
-            sums[key] = write_shard(spec.shard(self.path, ep), data, chunk_frames=spec.chunk_frames,
-                                    shard_frames=spec.shard_frames, fill=spec.fill, fsync=self.fsync)
+        try:
+            sums = write_shards(jobs, fsync=self.fsync)
+        except NonFiniteError as err:
+            raise _nonfinite(names[err.job][0], inputs[err.job], err) from None
         if self.fsync:
-            for key in stored:
-                fsync_dir(self.specs[key].shard(self.path, ep).parent)
+            for job in jobs:
+                fsync_dir(job.path.parent)
         self._write_marker(ep, {"episode": ep, "frames": n, "fingerprint": self.fingerprint,
-                                "frame_ids": fids.tolist(), "checksums": sums, "time_utc": _now()})
+                                "frame_ids": fids.tolist(), "clip_ids": cids.tolist(),
+                                "checksums": {key: c for (_, key), c in zip(names, sums, strict=True)},
+                                "time_utc": _now()})
 
     # ------------------------------------------------------------------ reading
     def reader(self, mode: str = "auto", max_bytes: int = 512 * 2**20) -> CacheReader:
@@ -297,8 +304,8 @@ class FeatureCache:
 
     def clip_ids(self, ep: int) -> np.ndarray:
         """Teacher clip index of each cached frame of ``ep`` (int32 [F])."""
-        r = self._ensure_indexed(ep)
-        return r.rows(L.CLIP_IDS, ep, np.arange(self.episode_length(ep)))
+        self._ensure_indexed(ep)
+        return np.asarray(self.marker(ep)["clip_ids"], dtype=np.int32)
 
     def read(self, view: str, feature: str, ep: int, frame_ids: np.ndarray | list[int]) -> np.ndarray:
         """Features of dataset frames ``frame_ids`` of ``ep``: float32 [len(frame_ids), N, D]."""
@@ -421,17 +428,17 @@ def _check_values(where: str, values: np.ndarray, shape: tuple[int, ...], dtype:
     if values.shape != shape:
         raise Wam4dError(f"{where}: shape {values.shape}, expected {shape} (frames, tokens, dim); "
                          "episode not written")
-    try:
-        stored = to_storage(values, dtype)
-    except TypeError as err:
-        raise Wam4dError(f"{where}: {err}; episode not written") from None
-    bad = first_nonfinite(stored, dtype)
-    if bad is not None:
-        count, flat = bad
-        frame, token, dim = np.unravel_index(flat, shape)
-        overflow = values.dtype.kind == "f" and bool(np.isfinite(values.reshape(-1)[flat]))
-        beyond = " (beyond the float16 range ±65504 after conversion)" if overflow else ""
-        raise Wam4dError(f"{where}: {count} non-finite values{beyond}, first at frame {frame}, "
-                         f"token {token}, dim {dim}; episode not written")
-    return stored
+    ok = values.dtype.kind == "f" or (values.dtype == np.uint16 and dtype == "bfloat16")
+    if not ok and values.dtype.name != "bfloat16":
+        raise Wam4dError(f"{where}: dtype {values.dtype} is not a float array"
+                         f"{' or uint16 bfloat16 bit patterns' if dtype == 'bfloat16' else ''}; "
+                         "episode not written")
+    return values
 
+
+def _nonfinite(where: str, values: np.ndarray, err: NonFiniteError) -> Wam4dError:
+    frame, token, dim = np.unravel_index(err.first, values.shape)
+    overflow = values.dtype.kind == "f" and bool(np.isfinite(values.reshape(-1)[err.first]))
+    beyond = " (beyond the float16 range ±65504 after conversion)" if overflow else ""
+    return Wam4dError(f"{where}: {err.count} non-finite values{beyond}, first at frame {frame}, "
+                      f"token {token}, dim {dim}; episode not written")

@@ -16,8 +16,6 @@ ROOT_ATTR = "wam4d_cache"
 MARKER_ATTR = "wam4d_done"
 VIEWS_GROUP = "views"
 DONE_GROUP = "done"
-FRAME_IDS = "frame_ids"
-CLIP_IDS = "clip_ids"
 DTYPES = ("float16", "bfloat16", "float32")
 
 
@@ -71,11 +69,8 @@ def chunk_frames_for(frame_bytes: int, max_frames: int, chunk_mib: float) -> int
 
 def plan_arrays(views: dict[str, dict[str, int]], grids: dict[str, tuple[int, int]],
                 max_frames: int, dtype: str, chunk_mib: float) -> dict[str, ArraySpec]:
-    """All arrays of a cache: frame ids, clip ids and one per (view, feature)."""
-    specs = {
-        FRAME_IDS: ArraySpec(FRAME_IDS, "int64", (), max_frames, max_frames, -1),
-        CLIP_IDS: ArraySpec(CLIP_IDS, "int32", (), max_frames, max_frames, -1),
-    }
+    """One array per (view, feature); frame and clip ids live in the done markers."""
+    specs = {}
     for view, feats in views.items():
         rows, cols = grids[view]
         for name, dim in feats.items():

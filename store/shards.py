@@ -21,9 +21,12 @@ from __future__ import annotations
 
 import mmap
 import os
+import queue
 import struct
 import sys
+import threading
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
 import google_crc32c
@@ -144,39 +147,137 @@ def _chunks(data: np.ndarray, chunk_frames: int, fill: float | int):
         yield crc, pieces
 
 
+class NonFiniteError(ValueError):
+    """Inf/NaN found while writing job ``job``: ``count`` values, the first at flat index ``first``."""
+
+    def __init__(self, job: int, count: int, first: int):
+        super().__init__(f"job {job}: {count} non-finite values, first at flat index {first}")
+        self.job, self.count, self.first = job, count, first
+
+
+@dataclass
+class ShardJob:
+    """One shard to write: ``data`` [F, ...] in the storage dtype; ``check`` = float kind to validate."""
+
+    path: Path
+    data: np.ndarray
+    chunk_frames: int
+    shard_frames: int
+    fill: float | int
+    check: str | None = None
+
+
+class _FileWriter:
+    """Writes buffers in a background thread (file writes release the GIL; checksums do not)."""
+
+    def __init__(self) -> None:
+        self._queue: queue.Queue = queue.Queue(maxsize=64)
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            fh, buf = item
+            if self.error is None:
+                try:
+                    if buf is None:
+                        fh.close()
+                    else:
+                        fh.write(buf)
+                except BaseException as err:  # reported by finish()
+                    self.error = err
+
+    def put(self, fh, buf) -> None:
+        self._queue.put((fh, buf))
+
+    def finish(self) -> None:
+        self._queue.put(None)
+        self._thread.join()
+        if self.error is not None:
+            raise self.error
+
+
+def write_shards(jobs: list[ShardJob], *, fsync: bool) -> list[str]:
+    """Write shard files (tmp, then renamed into place only when every job is valid).
+
+    Checks finiteness and computes the chunk checksums while a background
+    thread writes the bytes. Any Inf/NaN raises :class:`NonFiniteError` and
+    leaves no file behind; returns each job's checksum (:func:`chunk_checksum`).
+    """
+    tmps: list[Path] = []
+    sums: list[str] = []
+    writer = _FileWriter()
+    try:
+        for k, job in enumerate(jobs):
+            if job.shard_frames % job.chunk_frames:
+                raise ValueError(f"shard of {job.shard_frames} frames is not a multiple of "
+                                 f"{job.chunk_frames}")
+            job.path.parent.mkdir(parents=True, exist_ok=True)
+            tmps.append(job.path.with_name(f"{job.path.name}.{uuid.uuid4().hex}{PARTIAL_SUFFIX}"))
+            fh = open(tmps[-1], "wb")
+            sums.append(_encode(k, job, fh, writer))
+            if fsync:
+                writer.put(_Fsync(fh), b"")
+            writer.put(fh, None)
+        writer.finish()
+        for job, tmp in zip(jobs, tmps, strict=True):
+            os.replace(tmp, job.path)
+    except BaseException:
+        try:
+            writer.finish()
+        except BaseException:  # the first error is the one to report
+            pass
+        for tmp in tmps:
+            tmp.unlink(missing_ok=True)
+        raise
+    return sums
+
+
+class _Fsync:
+    """Queued after a file's last buffer: flush and fsync it in the writer thread."""
+
+    def __init__(self, fh) -> None:
+        self.fh = fh
+
+    def write(self, _: bytes) -> None:
+        self.fh.flush()
+        os.fsync(self.fh.fileno())
+
+
+def _encode(k: int, job: ShardJob, fh, writer: _FileWriter) -> str:
+    data = np.ascontiguousarray(job.data)
+    n_chunks = job.shard_frames // job.chunk_frames
+    index = np.full((n_chunks, 2), EMPTY, dtype="<u8")
+    chunk_bytes = job.chunk_frames * (data[0].nbytes if data.shape[0] else 0)
+    per_frame = int(np.prod(data.shape[1:], dtype=np.int64))
+    crcs = []
+    offset = 0
+    for c, (crc, pieces) in enumerate(_chunks(data, job.chunk_frames, job.fill)):
+        if job.check is not None:
+            lo = c * job.chunk_frames
+            bad = first_nonfinite(data[lo:lo + job.chunk_frames], job.check)
+            if bad is not None:
+                rest = first_nonfinite(data[lo + job.chunk_frames:], job.check)
+                raise NonFiniteError(k, bad[0] + (rest[0] if rest else 0), lo * per_frame + bad[1])
+        for p in pieces:
+            writer.put(fh, p)
+        writer.put(fh, _CRC.pack(crc))
+        index[c] = (offset, chunk_bytes + 4)
+        offset += chunk_bytes + 4
+        crcs.append(crc)
+    raw = index.tobytes()
+    writer.put(fh, raw + _CRC.pack(crc32c(raw)))
+    return chunk_checksum(np.asarray(crcs, dtype=np.uint32))
+
+
 def write_shard(path: Path, data: np.ndarray, *, chunk_frames: int, shard_frames: int,
                 fill: float | int, fsync: bool) -> str:
-    """Write ``data`` [F, ...] as one shard file (tmp + optional fsync + rename); return its checksum."""
-    if shard_frames % chunk_frames:
-        raise ValueError(f"shard of {shard_frames} frames is not a multiple of {chunk_frames}")
-    data = np.ascontiguousarray(data)
-    n_chunks = shard_frames // chunk_frames
-    index = np.full((n_chunks, 2), EMPTY, dtype="<u8")
-    crcs = []
-    chunk_bytes = chunk_frames * (data[0].nbytes if data.shape[0] else 0)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex}{PARTIAL_SUFFIX}")
-    try:
-        with open(tmp, "wb") as fh:
-            offset = 0
-            for k, (crc, pieces) in enumerate(_chunks(data, chunk_frames, fill)):
-                for p in pieces:
-                    fh.write(p)
-                fh.write(_CRC.pack(crc))
-                index[k] = (offset, chunk_bytes + 4)
-                offset += chunk_bytes + 4
-                crcs.append(crc)
-            raw = index.tobytes()
-            fh.write(raw)
-            fh.write(_CRC.pack(crc32c(raw)))
-            if fsync:
-                fh.flush()
-                os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return chunk_checksum(np.asarray(crcs, dtype=np.uint32))
+    """Write one shard file; return its checksum (see :func:`write_shards`)."""
+    return write_shards([ShardJob(path, data, chunk_frames, shard_frames, fill)], fsync=fsync)[0]
 
 
 class ShardMap:

@@ -6,7 +6,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-from wam4d.store import layout as L
 from wam4d.store.shards import PARTIAL_SUFFIX, data_checksum, first_nonfinite
 
 if TYPE_CHECKING:
@@ -66,6 +65,11 @@ def check_episode(cache: FeatureCache, ep: int, marker: dict) -> str | None:
     n = cache.episode_length(ep)
     if marker.get("frames") != n:
         return f"marker says {marker.get('frames')} frames, the cache layout {n}"
+    fids, cids = marker.get("frame_ids"), marker.get("clip_ids")
+    if not isinstance(fids, list) or not isinstance(cids, list) or len(fids) != n or len(cids) != n:
+        return f"marker frame/clip ids are not {n} long"
+    if any(b <= a for a, b in zip(fids, fids[1:], strict=False)):
+        return "marker frame ids are not strictly increasing"
     sums = marker.get("checksums", {})
     for key, spec in cache.specs.items():
         try:
@@ -74,9 +78,7 @@ def check_episode(cache: FeatureCache, ep: int, marker: dict) -> str | None:
             return f"{key}: unreadable ({type(err).__name__}: {str(err)[:120]})"
         if data_checksum(data, spec.chunk_frames, spec.fill) != sums.get(key):
             return f"{key}: checksum mismatch (data changed after it was marked done)"
-        if key == L.FRAME_IDS and data.tolist() != marker.get("frame_ids"):
-            return "frame_ids differ from the marker's"
-        if spec.dtype in L.DTYPES and first_nonfinite(data, spec.dtype) is not None:
+        if first_nonfinite(data, spec.dtype) is not None:
             return f"{key}: non-finite values"
     return None
 
