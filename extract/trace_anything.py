@@ -240,8 +240,7 @@ class TraceAnythingTeacher(Teacher):
         if cfg.init == "random":
             weights = {"init": "random", "seed": cfg.seed}
         else:
-            weights = {"init": "weights", "file": Path(cfg.weights).name,
-                       "sha256": self.weights_sha256()}
+            weights = {"init": "weights", "sha256": self.weights_sha256()}
         return {
             "name": self.name,
             "preset": cfg.preset,

@@ -154,6 +154,21 @@ def test_bad_state_dict_is_rejected_naming_the_key(tmp_path, tiny_state_file, da
     assert str(path) in str(err.value)
 
 
+class _NotATensor:
+    pass
+
+
+def test_non_tensor_checkpoints_are_refused(tmp_path, tiny_state_file):
+    _, state = tiny_state_file
+    for name, obj, message in (("obj.pt", {**state, "extra": _NotATensor()}, "weights_only"),
+                               ("int.pt", {**state, "step": 3}, "'step' is a int"),
+                               ("list.pt", [1, 2], "expected a state dict")):
+        torch.save(obj, tmp_path / name)
+        teacher = tiny_teacher(init="weights", weights=str(tmp_path / name), seed=0)
+        with pytest.raises(Wam4dError, match=message):
+            teacher.net  # noqa: B018 - building the network loads the file
+
+
 def test_config_and_clip_errors(tmp_path):
     with pytest.raises(ConfigError, match="init: random"):
         TraceAnythingTeacher.from_args({"preset": "tiny"})
