@@ -1,1 +1,31 @@
-"""Session fixtures of the train stage."""
+"""Session fixtures of the train stage: a tiny trained run for the eval tests."""
+
+from pathlib import Path
+
+import pytest
+
+from wam4d.config import TrainConfig
+
+
+def tiny_train_config(output: Path, dataset: Path, cache: Path | str = "", **overrides) -> TrainConfig:
+    """A few-second training config on the tiny fixtures (32 px, 4x4 tokens, tiny DiT)."""
+    base = dict(dataset=str(dataset), cache=str(cache), output=str(output),
+                mode="cached" if cache else "baseline", preset="tiny", image_size=32, patch=8,
+                future_frames=2, frame_stride=2, action_chunk=4, steps=4, batch_size=4,
+                num_workers=0, log_every=2, val_every=2, ckpt_every=2, keep_last=2, val_windows=8,
+                ema=0.9, seed=0, threads=1, val_fraction=0.25)
+    base.update(overrides)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory, tiny_dataset, tiny_cache) -> Path:
+    """A run directory trained for 4 steps in cached mode on ``tiny_dataset`` + ``tiny_cache``.
+
+    Load it with ``wam4d.train.policy.load_policy(path)``. Treat it as read-only.
+    """
+    from wam4d.train.trainer import train
+
+    out = tmp_path_factory.mktemp("train") / "run"
+    train(tiny_train_config(out, tiny_dataset, tiny_cache))
+    return out

@@ -152,29 +152,16 @@ class EpisodeArrays:
     instruction: dict[int, str]  # ep -> lerobot task string
 
 
-def decode_episode(ds: Any, ep: int, key: str) -> np.ndarray:
-    """All frames of ``ep`` for camera ``key`` as uint8 [L, H, W, 3], via lerobot's decoder."""
-    rec = ds.meta.episodes[ep]
-    lo, hi = int(rec["dataset_from_index"]), int(rec["dataset_to_index"])
-    if key in ds.meta.video_keys:
-        from lerobot.datasets.video_utils import decode_video_frames
-
-        start = float(rec[f"videos/{key}/from_timestamp"])
-        ts = [start + i / ds.fps for i in range(hi - lo)]
-        path = ds.root / ds.meta.get_video_file_path(ep, key)
-        frames = decode_video_frames(path, ts, ds.tolerance_s, ds.video_backend)  # [L, 3, H, W] in [0, 1]
-    else:
-        ds._ensure_hf_dataset_loaded()
-        col = ds.hf_dataset.with_transform(None).select_columns([key])[lo:hi][key]
-        frames = torch.stack([torch.as_tensor(np.asarray(im)) for im in col])
-        if frames.dtype == torch.uint8:
-            return frames.numpy() if frames.shape[-1] == 3 else frames.permute(0, 2, 3, 1).numpy()
-    return (frames.float() * 255.0).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
-
-
 def load_episodes(info: DatasetInfo, episodes: list[int], hw: tuple[int, int],
                   backend: str = "pyav") -> EpisodeArrays:
-    """Decode and resize the frames of ``episodes``; read their state, action and task."""
+    """Decode and resize the frames of ``episodes``; read their state, action and task.
+
+    Frames come from the extract stage's :class:`DatasetSource` -- the decoder
+    that produced the cache -- so model inputs and teacher inputs are the same pixels.
+    """
+    from wam4d.extract.clips import DatasetSource
+
+    source = DatasetSource(info.root, backend)
     ds = open_lerobot(info.root, backend)
     ds._ensure_hf_dataset_loaded()
     table = ds.hf_dataset.data
@@ -191,7 +178,7 @@ def load_episodes(info: DatasetInfo, episodes: list[int], hw: tuple[int, int],
         if len(rows) != info.episode_lengths[ep]:
             raise Wam4dError(f"train.dataset: episode {ep} of {info.root} has {len(rows)} rows, "
                              f"its metadata says {info.episode_lengths[ep]}")
-        frames = decode_episode(ds, ep, info.camera)
+        frames = source.frames(ep, info.camera, np.arange(len(rows)))
         if len(frames) != len(rows):
             raise Wam4dError(f"train.dataset: episode {ep} camera {info.camera} decoded "
                              f"{len(frames)} frames for {len(rows)} rows")

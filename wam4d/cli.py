@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train a world action model (baseline / cached / online)",
                        epilog=EPILOG, formatter_class=fmt)
     _add_common(p, resumable=True)
+    p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
+                   help="one run per value (combinations when repeated), e.g. "
+                        "--sweep align.layer=1,2,3; runs go to <train.output>/<key>=<value>")
     p.set_defaults(target="wam4d.train.trainer:cli_train", section="train")
 
     p = sub.add_parser("eval", help="closed-loop rollouts, perturbations and analyses",
