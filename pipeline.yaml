@@ -29,6 +29,9 @@ extract:  # Stage 1: run a frozen teacher over the dataset into the feature cach
   clip_frames: 32  # frames per teacher clip (features depend on the clip)
   frame_stride: 1  # take every k-th dataset frame
   video_backend: pyav  # lerobot video decoder
+  dtype: float16  # on-disk feature dtype of the cache (bfloat16 is stored as uint16 bit patterns)
+  chunk_mib: 1.0  # target inner-chunk size of the cache (MiB)
+  fsync: true  # fsync each episode's shards before its done marker
 
 train:  # Stage 2: train the world action model (baseline, cached or online).
   dataset: runs/default/dataset  # LeRobotDataset root
@@ -122,10 +125,14 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   val_fraction: 0.25  # held-out share of episodes for probes
 
 bench:  # The cached-vs-online training cost benchmark.
-  output: runs/default/bench
-  warmup_steps: 3
-  block_steps: 5
-  blocks: 3
+  train_run: runs/default/train  # train run whose recorded config gives model, data, batch, seed
+  output: runs/default/bench  # where the cost table and JSON go
+  preset: ''  # backbone preset for the benchmark; empty = the run's
+  batch_size: 0  # micro-batch size; 0 = the run's
+  warmup_steps: 3  # steps per mode discarded before timing
+  block_steps: 5  # steps per measured block
+  blocks: 3  # interleaved rounds (baseline, cached, online, baseline, ...)
+  memory_steps: 3  # steps run in each fresh per-mode memory process
   modes: [baseline, cached, online]
 
 run:  # The end-to-end job `wam4d run`.

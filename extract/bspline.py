@@ -80,19 +80,21 @@ def fit(times: np.ndarray, points: np.ndarray, weights: np.ndarray | None = None
     if b.shape[0] != t_len:
         raise ValueError(f"{t_len} observations per trajectory but {b.shape[0]} times")
     pts = pts.reshape(-1, t_len, c)
-    penalty = smoothness * (_second_difference(NUM_CONTROL).T @ _second_difference(NUM_CONTROL))
-    if weights is None:
-        a = b.T @ b + penalty
-        ctrl = (np.linalg.inv(a) @ b.T) @ pts
-        conf = np.broadcast_to(1.0 + b.sum(0), (pts.shape[0], NUM_CONTROL)).copy()
-    else:
-        w = np.asarray(weights, dtype=np.float64).reshape(-1, t_len)
-        bw = b.T[None] * w[:, None, :]  # [M, K, T]
-        # a tiny ridge keeps fully unobserved trajectories solvable (they are flagged invalid upstream)
-        a = bw @ b + penalty + 1e-9 * np.eye(NUM_CONTROL)
-        rhs = bw @ pts
-        ctrl = np.linalg.solve(a, rhs)
-        conf = 1.0 + w @ b
+    # the penalty, plus a tiny ridge that keeps fully unobserved trajectories solvable
+    # (those are flagged invalid upstream)
+    reg = smoothness * (_second_difference(NUM_CONTROL).T @ _second_difference(NUM_CONTROL))
+    reg = reg + 1e-9 * np.eye(NUM_CONTROL)
+    w = (np.ones(pts.shape[:2]) if weights is None
+         else np.asarray(weights, dtype=np.float64).reshape(-1, t_len))
+    ctrl = np.empty((pts.shape[0], NUM_CONTROL, c))
+    full = np.all(w == 1.0, axis=1)  # fully observed: one shared solve (the common case)
+    if full.any():
+        ctrl[full] = np.linalg.solve(b.T @ b + reg, b.T) @ pts[full]
+    part = ~full
+    if part.any():
+        bw = b.T[None] * w[part][:, None, :]  # [M, K, T]
+        ctrl[part] = np.linalg.solve(bw @ b + reg, bw @ pts[part])
+    conf = 1.0 + w @ b
     return ctrl.reshape(*lead, NUM_CONTROL, c), conf.reshape(*lead, NUM_CONTROL)
 
 

@@ -61,6 +61,10 @@ class GeometricConfig(FieldConfig):
     flow_preset: Literal["ultrafast", "fast", "medium"] = field("medium", doc="OpenCV DIS flow preset")
     fb_alpha: float = field(0.01, min=0.0, doc="forward-backward check: relative tolerance")
     fb_beta: float = field(0.5, min=0.0, doc="forward-backward check: absolute tolerance (px^2)")
+    still_threshold: float = field(
+        12.0, min=0.0, doc="grey-level change that counts as motion; flow farther than still_radius "
+        "from any such change is set to zero (0 disables)")
+    still_radius: int = field(8, min=0, doc="pixels around a detected change where flow is kept")
     depth_jump: float = field(0.03, min=0.0, doc="relative depth change per frame that ends a track")
     pose_max_error: float = field(1.0, min=0.01, doc="RANSAC reprojection threshold (px)")
     max_depth: float = field(100.0, min=0.0, doc="depths at or beyond this (metres) are background")
@@ -72,6 +76,19 @@ def sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     flat = uv.reshape(-1, 1, 2).astype(np.float32)
     out = cv2.remap(image, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(*uv.shape[:-1], -1)
+
+
+def changed(a: np.ndarray, b: np.ndarray, threshold: float, radius: int) -> np.ndarray:
+    """Where anything can have moved between grey frames ``a`` and ``b`` [H, W] (float 0/1).
+
+    Pixels farther than ``radius`` from any (slightly blurred) intensity change
+    above ``threshold`` saw no motion: flow there is compression noise on
+    textureless surfaces, and chaining it would make still points drift.
+    """
+    diff = cv2.absdiff(cv2.GaussianBlur(a, (0, 0), 1.0), cv2.GaussianBlur(b, (0, 0), 1.0))
+    hit = (diff > threshold).astype(np.uint8)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    return cv2.dilate(hit, kernel).astype(np.float32)
 
 
 def consistent(flow: np.ndarray, back: np.ndarray, alpha: float, beta: float) -> np.ndarray:
@@ -178,6 +195,11 @@ class GeometricTeacher(FieldTeacher):
         gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
         fwd = [dis.calc(gray[i], gray[i + 1], None) for i in range(len(gray) - 1)]
         bwd = [dis.calc(gray[i + 1], gray[i], None) for i in range(len(gray) - 1)]
+        if self.config.still_threshold > 0:
+            for i in range(len(fwd)):
+                moved = changed(gray[i], gray[i + 1], self.config.still_threshold, self.config.still_radius)
+                fwd[i] *= moved[..., None]
+                bwd[i] *= moved[..., None]
         a, b = self.config.fb_alpha, self.config.fb_beta
         ok_f = [consistent(f, r, a, b)[..., None] for f, r in zip(fwd, bwd, strict=True)]
         ok_b = [consistent(r, f, a, b)[..., None] for f, r in zip(fwd, bwd, strict=True)]
@@ -248,7 +270,8 @@ class GeometricTeacher(FieldTeacher):
             qi = query.astype(np.int64)
             ok_query = valid_depth(depth[:, qi[:, 1], qi[:, 0]], cfg.max_depth)  # [F, Q]
             poses = self._camera_poses(uv, ok, x_cam[0, :, 0], ok_query[0], K, (h, w))
-            x0 = transform(poses[None], np.moveaxis(x_cam, 2, 1)).swapaxes(1, 2)  # [F(s), Q, F(t), 3]
+            moving = not np.allclose(poses, np.eye(4))
+            x0 = transform(poses[None], np.moveaxis(x_cam, 2, 1)).swapaxes(1, 2) if moving else x_cam
             scale, origin = scene_normalisation(depth[0], K, valid_depth(depth[0], cfg.max_depth))
             pts = x0 / scale
         else:
@@ -260,7 +283,9 @@ class GeometricTeacher(FieldTeacher):
         control, conf = bspline.fit(times, pts, ok.astype(np.float64), smoothness=cfg.smoothness)
         fitted = bspline.evaluate(control, times)  # [F(s), Q, F(t), 3]
         if metric:
-            cam = transform(np.linalg.inv(poses)[None], np.moveaxis(fitted * scale, 2, 1)).swapaxes(1, 2)
+            cam = fitted * scale
+            if moving:
+                cam = transform(np.linalg.inv(poses)[None], np.moveaxis(cam, 2, 1)).swapaxes(1, 2)
             proj, _ = project(cam, K)
         else:
             proj = fitted[..., :2] * w + centre

@@ -63,6 +63,10 @@ class ExtractConfig:
     clip_frames: int = field(32, min=2, doc="frames per teacher clip (features depend on the clip)")
     frame_stride: int = field(1, min=1, doc="take every k-th dataset frame")
     video_backend: Literal["pyav", "torchcodec"] = field("pyav", doc="lerobot video decoder")
+    dtype: Literal["float16", "bfloat16", "float32"] = field(
+        "float16", doc="on-disk feature dtype of the cache (bfloat16 is stored as uint16 bit patterns)")
+    chunk_mib: float = field(1.0, min=0.05, max=64.0, doc="target inner-chunk size of the cache (MiB)")
+    fsync: bool = field(True, doc="fsync each episode's shards before its done marker")
 
 
 @dataclass(frozen=True)
@@ -181,10 +185,14 @@ class EvalConfig:
 class BenchConfig:
     """The cached-vs-online training cost benchmark."""
 
-    output: str = field("runs/default/bench")
-    warmup_steps: int = field(3, min=0)
-    block_steps: int = field(5, min=1)
-    blocks: int = field(3, min=1)
+    train_run: str = field("runs/default/train", doc="train run whose recorded config gives model, data, batch, seed")
+    output: str = field("runs/default/bench", doc="where the cost table and JSON go")
+    preset: str = field("", doc="backbone preset for the benchmark; empty = the run's")
+    batch_size: int = field(0, min=0, doc="micro-batch size; 0 = the run's")
+    warmup_steps: int = field(3, min=0, doc="steps per mode discarded before timing")
+    block_steps: int = field(5, min=1, doc="steps per measured block")
+    blocks: int = field(3, min=1, doc="interleaved rounds (baseline, cached, online, baseline, ...)")
+    memory_steps: int = field(3, min=1, doc="steps run in each fresh per-mode memory process")
     modes: tuple[str, ...] = field(["baseline", "cached", "online"], choices=["baseline", "cached", "online"])
 
 

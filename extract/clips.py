@@ -1,0 +1,204 @@
+"""Clips as every teacher sees them: frames decoded by lerobot, plus the sidecar's geometry.
+
+:class:`DatasetSource` opens a LeRobotDataset (v3) once and builds
+:class:`~wam4d.extract.teacher.Clip` objects: video frames through lerobot's
+own ``decode_video_frames`` (pyav backend by default) at the timestamps the
+dataset records, image features from their stored PNG/JPEG bytes, and for
+simulator datasets the geometry sidecar slice of the same frames.
+:func:`build_clip` is the one-call form the trainer's online mode uses, and
+:func:`clip_of_frame` recovers, from a cache's recorded clip policy, which
+frames formed the clip of a given frame -- so that online targets are computed
+on exactly the clip the cache used.
+"""
+
+from __future__ import annotations
+
+import io
+import warnings
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wam4d.errors import Wam4dError
+from wam4d.extract.teacher import Clip, ClipGeometry, split_clips
+from wam4d.store.dataset_meta import camera_keys, read_collect_provenance, read_info
+from wam4d.store.sidecar import SIDECAR_NAME, Sidecar
+
+TOLERANCE_S = 1e-4  # lerobot's default frame-timestamp tolerance
+
+
+class DatasetSource:
+    """Read access to one LeRobotDataset for extraction (one per process)."""
+
+    def __init__(self, root: str | Path, video_backend: str = "pyav"):
+        self.root = Path(root)
+        self.info = read_info(self.root)
+        self.video_backend = video_backend
+        self.collect = read_collect_provenance(self.root)
+        self._geometry_cache: tuple[tuple[int, str], Any] | None = None
+        self._times: dict[int, np.ndarray] = {}
+
+    # -- description --------------------------------------------------------
+    @cached_property
+    def meta(self) -> Any:
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+        repo_id = (self.collect or {}).get("config", {}).get("repo_id", "local/dataset")
+        return LeRobotDatasetMetadata(repo_id, root=self.root)
+
+    @property
+    def repo_id(self) -> str:
+        return str(self.meta.repo_id)
+
+    @property
+    def camera_keys(self) -> list[str]:
+        return camera_keys(self.info)
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.info["total_episodes"])
+
+    @cached_property
+    def episode_lengths(self) -> list[int]:
+        eps = self.meta.episodes
+        order = np.argsort(np.asarray(eps["episode_index"]))
+        return [int(np.asarray(eps["length"])[i]) for i in order]
+
+    def frame_shape(self, key: str) -> tuple[int, int]:
+        """(height, width) of camera ``key`` as the dataset declares it."""
+        feat = self.info["features"][key]
+        names = feat.get("names") or ["height", "width", "channels"]
+        shape = dict(zip(names, feat["shape"], strict=False))
+        return int(shape.get("height", feat["shape"][0])), int(shape.get("width", feat["shape"][1]))
+
+    def check_cameras(self, keys: list[str] | tuple[str, ...]) -> list[str]:
+        """The camera keys to extract (all when empty); unknown keys fail naming the valid ones."""
+        have = self.camera_keys
+        if not keys:
+            if not have:
+                raise Wam4dError(f"{self.root}: the dataset has no camera (video or image) features")
+            return have
+        bad = [k for k in keys if k not in have]
+        if bad:
+            raise Wam4dError(f"{self.root}: camera key(s) {', '.join(bad)} not in the dataset "
+                             f"(meta/info.json has {', '.join(have) or 'none'}); fix extract.cameras")
+        return list(keys)
+
+    # -- geometry -----------------------------------------------------------
+    @property
+    def sidecar_path(self) -> Path:
+        return self.root / SIDECAR_NAME
+
+    @property
+    def has_geometry(self) -> bool:
+        return (self.sidecar_path / "zarr.json").exists()
+
+    @cached_property
+    def sidecar(self) -> Sidecar:
+        return Sidecar.open(self.sidecar_path)
+
+    def sidecar_camera(self, key: str) -> str:
+        """The sidecar (simulator) name of dataset camera ``key``."""
+        for name, cam in ((self.collect or {}).get("cameras") or {}).items():
+            if cam.get("key") == key:
+                return str(name)
+        return key.removeprefix("observation.images.")
+
+    def geometry(self, episode: int, key: str, frame_ids: np.ndarray) -> ClipGeometry:
+        """Sidecar geometry of ``frame_ids`` of one episode and camera (episodes read whole, kept one at a time)."""
+        cam = self.sidecar_camera(key)
+        if self._geometry_cache is None or self._geometry_cache[0] != (episode, cam):
+            if cam not in self.sidecar.cameras:
+                raise Wam4dError(f"{self.sidecar_path}: no camera {cam!r} for {key} (sidecar has "
+                                 f"{', '.join(self.sidecar.cameras)})")
+            geom = self.sidecar.episode(episode, cameras=[cam])
+            if geom.length != self.episode_lengths[episode]:
+                raise Wam4dError(f"{self.sidecar_path}: episode {episode} has {geom.length} frames, the "
+                                 f"dataset {self.episode_lengths[episode]}; re-collect the dataset")
+            self._geometry_cache = ((episode, cam), geom)
+        geom = self._geometry_cache[1]
+        frames = geom.cameras[cam]
+        ids = np.asarray(frame_ids)
+        return ClipGeometry(depth=frames.depth[ids], segmentation=frames.segmentation[ids], K=frames.K,
+                            T_world_cam=frames.T_world_cam[ids], body_pos=geom.body_pos[ids],
+                            body_quat=geom.body_quat[ids])
+
+    # -- frames -------------------------------------------------------------
+    def _episode_rows(self, episode: int, columns: list[str]) -> dict[str, list]:
+        import pyarrow.parquet as pq
+
+        path = self.root / self.meta.get_data_file_path(episode)
+        table = pq.read_table(path, columns=["episode_index", "frame_index", *columns],
+                              filters=[("episode_index", "==", episode)])
+        rows = table.to_pydict()
+        order = np.argsort(rows["frame_index"])
+        return {c: [rows[c][i] for i in order] for c in columns}
+
+    def timestamps(self, episode: int) -> np.ndarray:
+        if episode not in self._times:
+            self._times[episode] = np.asarray(self._episode_rows(episode, ["timestamp"])["timestamp"],
+                                              dtype=np.float64)
+        return self._times[episode]
+
+    def frames(self, episode: int, key: str, frame_ids: np.ndarray) -> np.ndarray:
+        """uint8 RGB ``[len(frame_ids), H, W, 3]`` of one episode and camera."""
+        ids = np.asarray(frame_ids, dtype=np.int64)
+        if self.info["features"][key]["dtype"] == "video":
+            from lerobot.datasets.video_utils import decode_video_frames
+
+            ep = self.meta.episodes[episode]
+            path = self.root / self.meta.get_video_file_path(episode, key)
+            start = float(ep[f"videos/{key}/from_timestamp"])
+            ts = [start + float(t) for t in self.timestamps(episode)[ids]]
+            try:
+                with warnings.catch_warnings():  # torchvision's notice that its video API is deprecated
+                    warnings.filterwarnings("ignore", message=".*video decoding and encoding capabilities")
+                    out = decode_video_frames(path, ts, TOLERANCE_S, self.video_backend)
+            except Exception as err:  # noqa: BLE001 - any decoder failure names the file
+                raise Wam4dError(f"{path}: cannot decode episode {episode} frames "
+                                 f"{ids[0]}..{ids[-1]} ({type(err).__name__}: {str(err)[:300]}); "
+                                 "the video file is corrupt or truncated: re-collect or restore it") from err
+            frames = (out.permute(0, 2, 3, 1).numpy() * 255.0).round().astype(np.uint8)
+        else:
+            from PIL import Image
+
+            cells = self._episode_rows(episode, [key])[key]
+            frames = np.stack([np.asarray(Image.open(io.BytesIO(cells[i]["bytes"])).convert("RGB"))
+                               for i in ids])
+        h, w = self.frame_shape(key)
+        if frames.shape != (len(ids), h, w, 3):
+            raise Wam4dError(f"{self.root}: episode {episode} {key}: decoded {list(frames.shape)}, "
+                             f"expected [{len(ids)}, {h}, {w}, 3]")
+        return frames
+
+    def clip(self, episode: int, key: str, frame_ids: np.ndarray, *, geometry: bool) -> Clip:
+        ids = np.asarray(frame_ids, dtype=np.int64)
+        if episode >= self.num_episodes or ids.max(initial=0) >= self.episode_lengths[episode]:
+            raise Wam4dError(f"{self.root}: episode {episode} frames {ids.tolist()[:4]}... do not exist")
+        geom = self.geometry(episode, key, ids) if geometry else None
+        return Clip(episode=episode, camera=key, frame_ids=ids, frames=self.frames(episode, key, ids),
+                    geometry=geom)
+
+
+def build_clip(dataset_root: str | Path, episode: int, camera_key: str, frame_ids: np.ndarray,
+               video_backend: str = "pyav", geometry: bool | None = None) -> Clip:
+    """The clip of ``frame_ids`` of one episode and camera (with sidecar geometry when present,
+    unless ``geometry`` says otherwise)."""
+    src = DatasetSource(dataset_root, video_backend)
+    src.check_cameras([camera_key])
+    return src.clip(episode, camera_key, frame_ids,
+                    geometry=src.has_geometry if geometry is None else geometry)
+
+
+def clip_of_frame(clip_policy: dict[str, Any], episode_length: int, frame_id: int) -> tuple[int, np.ndarray]:
+    """(clip index, frame ids) of the clip that holds ``frame_id`` under a recorded clip policy."""
+    if clip_policy.get("kind") != "balanced_disjoint":
+        raise Wam4dError(f"unknown clip policy {clip_policy!r}; this wam4d knows 'balanced_disjoint'")
+    clips = split_clips(episode_length, int(clip_policy["clip_frames"]), int(clip_policy["frame_stride"]))
+    for i, ids in enumerate(clips):
+        if ids[0] <= frame_id <= ids[-1] and frame_id in ids:
+            return i, ids
+    raise KeyError(f"frame {frame_id} is not in any clip of an episode of {episode_length} frames "
+                   f"(clip policy {clip_policy}); with frame_stride > 1 only every k-th frame is cached")

@@ -1,0 +1,324 @@
+"""The batch job ``wam4d extract``: a frozen teacher over every episode into the feature cache.
+
+For each episode (this rank's share: ``episode % WORLD_SIZE == RANK``), the
+clip policy cuts the episode's frames into clips; every clip of every camera
+view is decoded with lerobot, encoded by the teacher, and the whole episode is
+written through :class:`wam4d.store.cache.FeatureCache` (done marker last).
+Finished episodes are skipped on ``--resume``; a failure (undecodable video,
+teacher error, non-finite output) is recorded with its reason, the job goes on
+with the other episodes, prints a table of failures and exits non-zero.
+Everything that can be checked from metadata (dataset, camera keys, sidecar,
+teacher options, an existing cache's identity) fails before any work.
+
+Under ``torchrun`` rank 0 creates the cache, the other ranks wait for it
+(gloo barrier), each rank writes its own episodes, rank 0 shows one progress
+bar over all ranks (counting done markers) and prints the summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wam4d.config import ExtractConfig
+from wam4d.errors import Wam4dError
+from wam4d.extract.clips import TOLERANCE_S, DatasetSource
+from wam4d.extract.teacher import Teacher, clip_policy, split_clips
+from wam4d.progress import bar, get_logger
+from wam4d.provenance import write_json_atomic, write_resolved_config
+from wam4d.registry import TEACHERS
+from wam4d.store.cache import FeatureCache
+
+log = get_logger("wam4d.extract")
+
+PROVENANCE_SCHEMA = 1
+SUMMARY_FILE = "extract_summary.json"
+
+
+@dataclass
+class Failure:
+    episode: int
+    stage: str  # decode | teacher | write
+    reason: str
+
+
+@dataclass
+class Summary:
+    """What one run did (aggregated over ranks on rank 0)."""
+
+    done: list[int] = field(default_factory=list)
+    skipped: list[int] = field(default_factory=list)
+    failed: list[Failure] = field(default_factory=list)
+    frames: int = 0
+    seconds: float = 0.0
+    timings: dict[str, float] = field(default_factory=lambda: {"decode": 0.0, "teacher": 0.0, "write": 0.0})
+    world_size: int = 1
+
+    def merge(self, other: Summary) -> None:
+        self.done += other.done
+        self.skipped += other.skipped
+        self.failed += other.failed
+        self.frames += other.frames
+        self.seconds = max(self.seconds, other.seconds)
+        for k, v in other.timings.items():
+            self.timings[k] = self.timings.get(k, 0.0) + v
+
+
+@dataclass
+class Plan:
+    """Everything decided before any work: dataset, teacher, views, clips, provenance."""
+
+    source: DatasetSource
+    teacher: Teacher
+    views: dict[str, dict[str, int]]
+    grids: dict[str, tuple[int, int]]
+    clips: list[list[np.ndarray]]  # per episode
+    provenance: dict[str, Any]
+
+    @property
+    def lengths(self) -> list[int]:
+        return [sum(len(c) for c in clips) for clips in self.clips]
+
+
+def build_teacher(name: str, args: dict[str, Any], *, has_geometry: bool) -> Teacher:
+    """The registered teacher ``name`` with ``args``, adapted to the dataset."""
+    return TEACHERS.get(name).from_args(args).resolve(has_geometry=has_geometry)
+
+
+def make_plan(cfg: ExtractConfig) -> Plan:
+    """Check the dataset, cameras, sidecar and teacher; lay out clips and provenance."""
+    try:
+        source = DatasetSource(cfg.dataset, cfg.video_backend)
+    except FileNotFoundError as err:
+        raise Wam4dError(f"extract.dataset: {err}") from None
+    cameras = source.check_cameras(cfg.cameras)
+    teacher = build_teacher(cfg.teacher, cfg.teacher_args, has_geometry=source.has_geometry)
+    if teacher.needs_geometry and not source.has_geometry:
+        raise Wam4dError(f"teacher {cfg.teacher} needs the geometry sidecar {source.sidecar_path}, which "
+                         "does not exist; collect with collect.sidecar: true or choose another teacher")
+    views = {key: teacher.feature_dims() for key in cameras}
+    grids = {key: teacher.grid(*source.frame_shape(key)) for key in cameras}
+    lengths = source.episode_lengths
+    clips = [split_clips(n, cfg.clip_frames, cfg.frame_stride) for n in lengths]
+    provenance = {
+        "schema": PROVENANCE_SCHEMA,
+        "teacher": teacher.fingerprint(),
+        "preprocessing": {
+            "input_size": {key: list(source.frame_shape(key)) for key in cameras},
+            "normalisation": "uint8 RGB as decoded; any further preprocessing is the teacher's",
+            "clip_policy": clip_policy(cfg.clip_frames, cfg.frame_stride),
+            "decoder": {"video_backend": cfg.video_backend, "tolerance_s": TOLERANCE_S},
+        },
+        "dataset": {
+            "root": str(Path(cfg.dataset).resolve()),
+            "repo_id": source.repo_id,
+            "codebase_version": source.info.get("codebase_version"),
+            "num_episodes": source.num_episodes,
+            "episode_lengths": lengths,
+            "camera_keys": cameras,
+            "fps": source.info.get("fps"),
+        },
+    }
+    return Plan(source, teacher, views, grids, clips, provenance)
+
+
+# -- distribution -----------------------------------------------------------
+def _dist() -> Any:
+    """torch.distributed when running under torchrun with WORLD_SIZE > 1, else None."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return None
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        if "MASTER_ADDR" not in os.environ:
+            raise Wam4dError(f"WORLD_SIZE={world} but no MASTER_ADDR: launch multi-process extraction "
+                             "with `torchrun --nproc_per_node N -m wam4d.cli extract ...`")
+        dist.init_process_group("gloo")
+    return dist
+
+
+def _close_dist() -> None:
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        import torch.distributed as dist
+
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _rank0_first(dist: Any, rank: int, fn: Callable[[], Any]) -> None:
+    """Run ``fn`` on rank 0 while the others wait; an error there is raised on every rank."""
+    msg: list[Any] = [None]
+    error: Exception | None = None
+    if rank == 0:
+        try:
+            fn()
+        except Exception as err:  # noqa: BLE001 - raised again below, on every rank
+            msg, error = [str(err)], err
+    if dist is not None:
+        dist.broadcast_object_list(msg, src=0)
+    if error is not None:
+        raise error
+    if msg[0] is not None:
+        raise Wam4dError(f"rank 0 could not prepare the cache: {msg[0]}")
+
+
+# -- one episode --------------------------------------------------------------
+def extract_episode(plan: Plan, ep: int, timings: dict[str, float]) -> tuple[dict[str, dict[str, np.ndarray]], np.ndarray, np.ndarray]:
+    """Features of every view of episode ``ep``, its frame ids and clip ids (raises on failure)."""
+    teacher, source = plan.teacher, plan.source
+    per_view: dict[str, dict[str, list[np.ndarray]]] = {v: {f: [] for f in d} for v, d in plan.views.items()}
+    for ids in plan.clips[ep]:
+        for view, dims in plan.views.items():
+            t0 = time.perf_counter()
+            try:
+                clip = source.clip(ep, view, ids, geometry=teacher.needs_geometry)
+            except Exception as err:
+                raise _Stage("decode", err) from err
+            t1 = time.perf_counter()
+            timings["decode"] += t1 - t0
+            try:
+                out = teacher.encode(clip)
+            except Exception as err:
+                raise _Stage("teacher", err) from err
+            timings["teacher"] += time.perf_counter() - t1
+            rows, cols = plan.grids[view]
+            for name, dim in dims.items():
+                arr = out.get(name)
+                want = (len(ids), rows * cols, dim)
+                if arr is None or arr.shape != want:
+                    got = "missing" if arr is None else list(arr.shape)
+                    raise _Stage("teacher", ValueError(f"teacher {teacher.name} gave {name} {got} for "
+                                                       f"view {view}, expected {list(want)}"))
+                if not np.isfinite(arr).all():
+                    raise _Stage("teacher", ValueError(
+                        f"teacher {teacher.name} gave {int((~np.isfinite(arr)).sum())} non-finite "
+                        f"values in {name} for view {view}, frames {ids[0]}..{ids[-1]}"))
+                per_view[view][name].append(np.asarray(arr, dtype=np.float32))
+    feats = {v: {f: np.concatenate(parts) for f, parts in d.items()} for v, d in per_view.items()}
+    frame_ids = np.concatenate(plan.clips[ep]).astype(np.int64)
+    clip_ids = np.concatenate([np.full(len(c), i, np.int32) for i, c in enumerate(plan.clips[ep])])
+    return feats, frame_ids, clip_ids
+
+
+class _Stage(Exception):
+    def __init__(self, stage: str, err: Exception):
+        super().__init__(f"{type(err).__name__}: {err}" if not isinstance(err, Wam4dError) else str(err))
+        self.stage = stage
+
+
+# -- the job ----------------------------------------------------------------
+def extract(cfg: ExtractConfig, *, resume: bool = False, overwrite: bool = False) -> Summary:
+    """Run (or resume) the extraction; returns the summary over all ranks."""
+    start = time.perf_counter()
+    dist = _dist()
+    rank = int(os.environ.get("RANK", "0"))
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    plan = make_plan(cfg)
+    out = Path(cfg.output)
+
+    def prepare() -> None:
+        if out.exists() and any(out.iterdir()) and not (resume or overwrite):
+            raise Wam4dError(f"{out}: output already exists; pass --resume to finish it or "
+                             "--overwrite to start again")
+        if overwrite and out.exists():
+            shutil.rmtree(out)
+        FeatureCache.create(out, provenance=plan.provenance, views=plan.views, grids=plan.grids,
+                            episode_lengths=plan.lengths, dtype=cfg.dtype, chunk_mib=cfg.chunk_mib,
+                            fsync=cfg.fsync)
+        write_resolved_config(out, "extract", cfg, extra={"provenance": plan.provenance,
+                                                         "world_size": world})
+
+    _rank0_first(dist, rank, prepare)
+    cache = FeatureCache.open(out, expect_provenance=plan.provenance, fsync=cfg.fsync)
+    mine = [e for e in range(cache.num_episodes) if e % world == rank]
+    todo = set(cache.missing_episodes(rank, world))
+    summary = Summary(skipped=[e for e in mine if e not in todo], world_size=world)
+    progress = bar(total=cache.num_episodes, desc=f"extract {plan.teacher.name}", unit="ep",
+                   initial=len(cache.done_episodes()))
+    for ep in sorted(todo):
+        try:
+            feats, frame_ids, clip_ids = extract_episode(plan, ep, summary.timings)
+            t0 = time.perf_counter()
+            try:
+                cache.write_episode(ep, feats, frame_ids, clip_ids)
+            except Exception as err:
+                raise _Stage("write", err) from err
+            summary.timings["write"] += time.perf_counter() - t0
+            summary.done.append(ep)
+            summary.frames += len(frame_ids)
+        except _Stage as err:
+            summary.failed.append(Failure(ep, err.stage, str(err)))
+            log.warning("episode %d failed (%s): %s", ep, err.stage, err)
+        progress.n = len(cache.done_episodes())
+        progress.set_postfix(failed=len(summary.failed), refresh=False)
+        progress.refresh()
+    progress.close()
+    summary.seconds = time.perf_counter() - start
+    if dist is not None:
+        parts: list[Any] = [None] * world
+        dist.all_gather_object(parts, summary)
+        summary = Summary(world_size=world)
+        for part in parts:
+            summary.merge(part)
+    summary.done.sort()
+    summary.skipped.sort()
+    summary.failed.sort(key=lambda f: f.episode)
+    if rank == 0:
+        write_json_atomic(out / SUMMARY_FILE, asdict(summary))
+    return summary
+
+
+def report(summary: Summary, out: str | Path) -> str:
+    """Human-readable summary with the failure table."""
+    t = summary.timings
+    busy = sum(t.values()) or 1.0
+    lines = [f"extract: {len(summary.done)} episodes written, {len(summary.skipped)} already done, "
+             f"{len(summary.failed)} failed; {summary.frames} frames in {summary.seconds:.1f} s "
+             f"({summary.frames / max(summary.seconds, 1e-9):.1f} frames/s, {summary.world_size} rank(s))",
+             "  time share: " + ", ".join(f"{k} {100 * v / busy:.0f}%" for k, v in t.items()),
+             f"  cache: {Path(out).resolve()}"]
+    if summary.failed:
+        lines.append("failed episodes:")
+        lines.append(f"  {'episode':>7}  {'stage':<8} reason")
+        lines += [f"  {f.episode:>7}  {f.stage:<8} {f.reason}" for f in summary.failed]
+        lines.append("fix the cause and re-run with --resume (finished episodes are kept)")
+    return "\n".join(lines)
+
+
+def list_teachers() -> str:
+    lines = []
+    for name in TEACHERS.names():
+        try:
+            doc = (TEACHERS.get(name).__doc__ or "").strip().splitlines()[0]
+        except Exception as err:  # noqa: BLE001 - an unimportable teacher is listed with the reason
+            doc = f"(unavailable: {type(err).__name__}: {err})"
+        lines.append(f"{name:16s} {doc}")
+    return "\n".join(lines)
+
+
+def cli_extract(section: ExtractConfig, args: argparse.Namespace) -> int:
+    """Handler of ``wam4d extract`` (and ``wam4d extract viz``)."""
+    if getattr(args, "list_teachers", False):
+        print(list_teachers())
+        return 0
+    if getattr(args, "action", None) == "viz":
+        from wam4d.extract.viz import cli_viz
+
+        return cli_viz(section, args)
+    try:
+        summary = extract(section, resume=bool(getattr(args, "resume", False)),
+                          overwrite=bool(getattr(args, "overwrite", False)))
+    finally:
+        _close_dist()
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(report(summary, section.output))
+    return 1 if summary.failed else 0
