@@ -29,3 +29,15 @@ def tiny_checkpoint(tmp_path_factory, tiny_dataset, tiny_cache) -> Path:
     out = tmp_path_factory.mktemp("train") / "run"
     train(tiny_train_config(out, tiny_dataset, tiny_cache))
     return out
+
+
+@pytest.fixture(scope="session")
+def train_cache(tmp_path_factory, tiny_dataset) -> Path:
+    """A cheap cache of ``tiny_dataset`` (random teacher, 16-frame clips) for trainer tests."""
+    from wam4d.config import ExtractConfig
+    from wam4d.extract.job import extract
+
+    out = tmp_path_factory.mktemp("train_cache") / "cache"
+    extract(ExtractConfig(dataset=str(tiny_dataset), output=str(out), teacher="random",
+                          teacher_args={"patch": 16, "dim": 16}, clip_frames=16))
+    return out

@@ -292,15 +292,17 @@ class Trainer:
         return {f"val/{k}": v / n for k, v in sums.items()}
 
     # ------------------------------------------------------------ the loop
-    def fit(self) -> dict[str, float]:
+    def fit(self, until: int | None = None) -> dict[str, float]:
+        """Train to ``train.steps`` (or stop at step ``until``, checkpointing there)."""
         cfg = self.cfg
+        stop = min(cfg.steps, until if until is not None else cfg.steps)
         if self.rank == 0:
             write_resolved_config(self.run_dir, "train", cfg, extra={"run": self.parts.meta})
             self._trim_metrics()
         last: dict[str, float] = {}
         pbar = bar(total=cfg.steps, initial=self.step_idx, desc=f"train ({cfg.mode})", unit="step")
         window: list[dict[str, float]] = []
-        while self.step_idx < cfg.steps:
+        while self.step_idx < stop:
             m = self.step()
             window.append(m)
             pbar.update(1)
@@ -312,7 +314,7 @@ class Trainer:
                 if s % cfg.val_every == 0 or s == cfg.steps:
                     last.update(self.validate())
                 self._log(s, last)
-            if s % cfg.ckpt_every == 0 or s == cfg.steps:
+            if s % cfg.ckpt_every == 0 or s == stop:
                 self.save()
         pbar.close()
         if self._tb is not None:

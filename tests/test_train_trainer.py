@@ -1,0 +1,149 @@
+"""The trainer: determinism, exact resume, checkpoints, logs, bad input, sweeps."""
+
+import json
+import math
+import shutil
+
+import pytest
+import torch
+from fixtures_train import tiny_train_config
+
+from wam4d.config import AlignConfig
+from wam4d.configtools import ConfigError
+from wam4d.errors import Wam4dError
+from wam4d.store.cache import FeatureCache
+from wam4d.train import checkpoint as ck
+from wam4d.train.trainer import Trainer, lr_factor, sweep_configs, train
+
+LOSS_KEYS = ("loss/total", "loss/latent", "loss/action", "loss/motion", "loss/dest", "grad_norm")
+
+
+def curve(run_dir):
+    lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [(m["step"], tuple(m.get(k) for k in LOSS_KEYS)) for m in lines]
+
+
+@pytest.fixture(scope="module")
+def cached_run(tmp_path_factory, tiny_dataset, train_cache):
+    out = tmp_path_factory.mktemp("cached") / "run"
+    cfg = tiny_train_config(out, tiny_dataset, train_cache, steps=4, keep_last=1, log_every=2)
+    train(cfg)
+    return out, cfg
+
+
+def test_checkpoint_logs_and_provenance_of_a_cached_run(cached_run, train_cache):
+    out, cfg = cached_run
+    assert [s for s, _ in ck.list_checkpoints(out)] == [4]  # keep_last = 1 pruned step 2
+    state = ck.load_checkpoint(out)  # weights_only=True
+    assert state["step"] == 4 and state["config"]["mode"] == "cached"
+    assert {"model", "ema", "aligner", "optimizer", "scheduler", "rng", "meta"} <= set(state)
+    meta = state["meta"]
+    assert meta["cache"]["fingerprint"] == FeatureCache.open(train_cache).fingerprint
+    assert meta["align"]["block"] == "blocks.1"  # floor(2/3 * 2)
+    assert meta["cache"]["grid"] == [8, 8] and meta["model_hw"] == [32, 32]  # pooled 2x2
+    assert set(meta["split"]["val"]).isdisjoint(meta["split"]["train"]) and meta["split"]["val"]
+    assert len(meta["stats"]["action_mean"]) == 4
+    from wam4d.train.align import frozen_projector, module_hash
+
+    pz = frozen_projector(16, cfg.align.teacher_hidden, cfg.align.proj_dim, cfg.align.projector_seed)
+    assert module_hash(pz) == meta["align"]["p_z_hash"]
+    saved_pz = {k.removeprefix("p_z."): v for k, v in state["aligner"].items() if k.startswith("p_z.")}
+    assert all(torch.equal(saved_pz[k], v) for k, v in pz.state_dict().items())
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in lines] == [2, 4]
+    last = lines[-1]
+    for key in ("loss/motion", "loss/dest", "lr", "grad_norm", "time/data_wait_share",
+                "samples_per_s", "memory/peak_mb", "val/total", "val/motion"):
+        assert math.isfinite(last[key]), key
+    assert last["teacher_calls"] == 0
+    assert list((out / "tb").glob("events.out.tfevents.*"))
+    assert (out / "train_config.yaml").exists()
+
+
+def test_same_seed_same_loss_curve(tmp_path, tiny_dataset):
+    runs = []
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        cfg = tiny_train_config(tmp_path / name, tiny_dataset, steps=3, log_every=1, seed=seed)
+        train(cfg)
+        runs.append(curve(tmp_path / name))
+    assert runs[0] == runs[1] and len(runs[0]) == 3
+    assert runs[0] != runs[2]
+
+
+def test_resume_is_bit_exact_mid_epoch_with_two_workers(tmp_path, tiny_dataset, train_cache):
+    kw = dict(steps=6, num_workers=2, log_every=1, ckpt_every=3, val_every=3)
+    straight = Trainer(tiny_train_config(tmp_path / "straight", tiny_dataset, train_cache, **kw))
+    assert 6 < straight.sampler.per_epoch  # the interruption falls mid-epoch
+    straight.fit()
+    cfg = tiny_train_config(tmp_path / "split", tiny_dataset, train_cache, **kw)
+    Trainer(cfg).fit(until=3)
+    assert [s for s, _ in ck.list_checkpoints(tmp_path / "split")] == [3]
+    resumed = Trainer(cfg, resume=True)
+    assert resumed.step_idx == 3
+    resumed.fit()
+    a, b = ck.load_checkpoint(tmp_path / "straight"), ck.load_checkpoint(tmp_path / "split")
+    for part in ("model", "ema", "aligner"):
+        assert all(torch.equal(a[part][k], b[part][k]) for k in a[part]), part
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert all(torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sa)
+    assert curve(tmp_path / "straight") == curve(tmp_path / "split")
+
+
+def test_run_dir_protection_overwrite_and_nan_loss(cached_run, tmp_path, tiny_dataset):
+    out, cfg = cached_run
+    with pytest.raises(Wam4dError, match="already holds a run; pass --resume"):
+        Trainer(cfg)
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    trainer = Trainer(tiny_train_config(copy, tiny_dataset, steps=2), overwrite=True)
+    assert not (copy / "checkpoints").exists() and trainer.step_idx == 0
+    with torch.no_grad():
+        trainer.model.action_in.weight[0, 0] = float("nan")  # a diverged weight
+    with pytest.raises(Wam4dError, match="non-finite loss at step 0 \\(.*action.*lower train.lr"):
+        trainer.step()
+
+
+def test_bad_cache_inputs_fail_before_training(tmp_path, tiny_dataset, train_cache):
+    cfg = tiny_train_config(tmp_path / "r1", tiny_dataset, train_cache, cache_fingerprint="0" * 20)
+    with pytest.raises(Wam4dError, match="cache_fingerprint.*does not match"):
+        Trainer(cfg)
+    holed = tmp_path / "holed"
+    shutil.copytree(train_cache, holed)
+    FeatureCache.open(holed).marker_path(2).unlink()
+    with pytest.raises(Wam4dError, match=r"lacks episode\(s\) \[2\].*wam4d extract --resume"):
+        Trainer(tiny_train_config(tmp_path / "r2", tiny_dataset, holed))
+    with pytest.raises(Wam4dError, match="does not exist; build it with `wam4d extract`"):
+        Trainer(tiny_train_config(tmp_path / "r3", tiny_dataset, tmp_path / "nope"))
+    with pytest.raises(ConfigError, match="train.align.layer: 5 is out of range.*blocks.0, blocks.1"):
+        Trainer(tiny_train_config(tmp_path / "r4", tiny_dataset, train_cache,
+                                  align=AlignConfig(layer=5)))
+
+
+def test_lr_schedule_warms_up_then_decays_to_the_floor():
+    f = [lr_factor(s, 100, 0.05, 0.01) for s in range(100)]
+    assert f[0] == pytest.approx(0.2) and f[4] == pytest.approx(1.0)
+    assert all(a >= b for a, b in zip(f[4:], f[5:], strict=False))
+    assert lr_factor(100, 100, 0.05, 0.01) == pytest.approx(0.01)
+
+
+def test_sweeps_from_the_cli(tmp_path, tiny_dataset):
+    from wam4d.cli import main
+    from wam4d.config import TrainConfig
+
+    base = TrainConfig(output=str(tmp_path / "sw"))
+    combos = sweep_configs(base, ["align.layer=1,2", "align.lambda_dest=0,0.01"])
+    assert [n for n, _ in combos] == ["layer=1_lambda_dest=0", "layer=1_lambda_dest=0.01",
+                                      "layer=2_lambda_dest=0", "layer=2_lambda_dest=0.01"]
+    assert combos[1][1].align.lambda_dest == 0.01 and combos[2][1].align.layer == 2
+    assert combos[3][1].output == str(tmp_path / "sw" / "layer=2_lambda_dest=0.01")
+    cfg = tiny_train_config(tmp_path / "cli", tiny_dataset, steps=1)
+    args = [f"--train.{k}={v}" for k, v in (("dataset", cfg.dataset), ("output", cfg.output),
+                                              ("mode", "baseline"), ("preset", "tiny"),
+                                              ("image_size", 32), ("steps", 1), ("batch_size", 4),
+                                              ("frame_stride", 2), ("action_chunk", 4),
+                                              ("num_workers", 0), ("threads", 1))]
+    assert main(["train", "--sweep", "latent_weight=0,1", *args]) == 0
+    for name in ("latent_weight=0", "latent_weight=1"):
+        state = ck.load_checkpoint(tmp_path / "cli" / name)
+        assert state["config"]["latent_weight"] == float(name[-1])
+    assert main(["train", *args]) == 2  # the run directory exists: refused without --resume
