@@ -122,6 +122,7 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   probe_lr: 0.003  # probe learning rate (Adam)
   probe_tau: 0.1  # temperature of the teacher target distribution
   analysis_windows: 64  # dataset windows used by probe/similarity at most
+  feature_t: 0.0  # flow time of the true future frames when reading block tokens (0 = clean)
   val_fraction: 0.25  # held-out share of episodes for probes
 
 bench:  # The cached-vs-online training cost benchmark.

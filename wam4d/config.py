@@ -178,6 +178,8 @@ class EvalConfig:
     probe_lr: float = field(3e-3, min=0.0, doc="probe learning rate (Adam)")
     probe_tau: float = field(0.1, min=1e-4, doc="temperature of the teacher target distribution")
     analysis_windows: int = field(64, min=2, doc="dataset windows used by probe/similarity at most")
+    feature_t: float = field(0.0, min=0.0, max=1.0,
+                             doc="flow time of the true future frames when reading block tokens (0 = clean)")
     val_fraction: float = field(0.25, min=0.05, max=0.9, doc="held-out share of episodes for probes")
 
 

@@ -1,0 +1,257 @@
+"""``wam4d bench cost``: what alignment costs per optimisation step, by target source.
+
+The same model, data, batch and seed (read from a train run's recorded
+configuration) is trained in three modes through the one ``Trainer.step``:
+``baseline`` (no alignment), ``cached`` (targets from the feature cache) and
+``online`` (the teacher runs inside the step). Method:
+
+- warm-up steps per mode are discarded;
+- then interleaved measured blocks (baseline, cached, online, baseline, ...)
+  so that machine drift cancels; per mode the median step time with its
+  min-max, the data-wait share and, for online, the teacher's share;
+- ratios cached/baseline and online/cached are computed block by block
+  (paired), and reported as the median with the min-max over blocks;
+- peak memory per mode from a fresh process per mode (CPU: peak RSS of that
+  process; GPU: the allocator's peak), so modes cannot inherit each other's;
+- extra trainable parameters = trainable parameters beyond the backbone (P_h).
+
+Output: ``cost.md`` (the paper's table shape) and ``cost.json`` with the
+hardware, versions and full configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from wam4d.config import BenchConfig, TrainConfig
+from wam4d.configtools import build, to_dict
+from wam4d.errors import Wam4dError
+from wam4d.progress import bar, get_logger
+from wam4d.provenance import environment, write_json_atomic, write_resolved_config
+
+log = get_logger("wam4d.bench")
+
+
+def run_config(bench: BenchConfig) -> TrainConfig:
+    """The train run's recorded configuration, adjusted for benchmarking."""
+    path = Path(bench.train_run) / "train_config.yaml"
+    if not path.exists():
+        raise Wam4dError(f"bench.train_run: {path} not found; train a run first (`wam4d train`) "
+                         "or point bench.train_run at a run directory")
+    recorded = yaml.safe_load(path.read_text())["config"]
+    cfg = build(TrainConfig, recorded, f"{path} (config)")
+    changes: dict[str, Any] = {"ckpt_every": 10**9, "val_every": 10**9, "log_every": 10**9}
+    if bench.preset:
+        changes["preset"] = bench.preset
+    if bench.batch_size:
+        changes["batch_size"] = bench.batch_size
+    return dataclasses.replace(cfg, **changes)
+
+
+def _trainer(cfg: TrainConfig, mode: str, out: Path) -> Any:
+    from wam4d.train.trainer import Trainer
+
+    mode_cfg = dataclasses.replace(cfg, mode=mode, output=str(out / "runs" / mode))
+    trainer = Trainer(mode_cfg, overwrite=True)
+    trainer.teacher_seconds = 0.0
+    if trainer.online is not None:
+        inner = trainer.online.targets
+
+        def timed(batch: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return inner(batch)
+            finally:
+                trainer.teacher_seconds += time.perf_counter() - start
+
+        trainer.online.targets = timed
+    return trainer
+
+
+def _sync(trainer: Any) -> None:
+    import torch
+
+    if trainer.device.type == "cuda":
+        torch.cuda.synchronize(trainer.device)
+
+
+def time_modes(cfg: TrainConfig, bench: BenchConfig, out: Path) -> dict[str, Any]:
+    """Interleaved timing of every mode in this process."""
+    trainers = {m: _trainer(cfg, m, out) for m in bench.modes}
+    total = len(bench.modes) * (bench.warmup_steps + bench.blocks * bench.block_steps)
+    progress = bar(total=total, desc="bench cost", unit="step")
+    for trainer in trainers.values():
+        for _ in range(bench.warmup_steps):
+            trainer.step()
+            progress.update(1)
+    blocks: dict[str, list[dict[str, float]]] = {m: [] for m in bench.modes}
+    for _ in range(bench.blocks):
+        for mode, trainer in trainers.items():
+            steps, waits, calls = [], [], 0
+            trainer.teacher_seconds = 0.0
+            _sync(trainer)
+            start = time.perf_counter()
+            for _ in range(bench.block_steps):
+                m = trainer.step()
+                _sync(trainer)
+                steps.append(m["time/step_s"])
+                waits.append(m["time/data_wait_s"])
+                calls += int(m["teacher_calls"])
+                progress.update(1)
+            wall = time.perf_counter() - start
+            blocks[mode].append({"step_s": statistics.median(steps), "wall_s": wall,
+                                 "data_wait_share": sum(waits) / max(sum(steps), 1e-12),
+                                 "teacher_share": trainer.teacher_seconds / max(wall, 1e-12),
+                                 "teacher_calls_per_step": calls / bench.block_steps,
+                                 "all_step_s": steps})
+    progress.close()
+    params = {m: _param_counts(t) for m, t in trainers.items()}
+    return {"blocks": blocks, "params": params}
+
+
+def _param_counts(trainer: Any) -> dict[str, float]:
+    model = sum(p.numel() for p in trainer.model.parameters())
+    trainable = sum(p.numel() for p in trainer.trainable)
+    frozen_extra = sum(p.numel() for p in trainer.objective.parameters() if not p.requires_grad)
+    return {"model_params": model, "trainable_params": trainable,
+            "extra_trainable_params": trainable - sum(p.numel() for p in trainer.model.parameters()
+                                                       if p.requires_grad),
+            "frozen_extra_params": frozen_extra}
+
+
+def memory_probe(cfg: TrainConfig, mode: str, steps: int, out: Path) -> dict[str, float]:
+    """Peak memory of ``steps`` steps of ``mode`` in this (fresh) process."""
+    import torch
+
+    trainer = _trainer(cfg, mode, out)
+    for _ in range(steps):
+        trainer.step()
+    result = {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if trainer.device.type == "cuda":
+        result["peak_gpu_mb"] = torch.cuda.max_memory_allocated(trainer.device) / 2**20
+        result["gpu_total_mb"] = torch.cuda.get_device_properties(trainer.device).total_memory / 2**20
+    return result
+
+
+def probe_in_subprocess(cfg: TrainConfig, mode: str, steps: int, out: Path) -> dict[str, float]:
+    spec = out / f"probe_{mode}.json"
+    write_json_atomic(spec, {"config": to_dict(cfg), "mode": mode, "steps": steps, "out": str(out)})
+    res = subprocess.run([sys.executable, "-m", "wam4d.train.cost", str(spec)], capture_output=True,
+                         text=True, env={**os.environ, "WAM4D_QUIET": "1"}, check=False)
+    if res.returncode != 0:
+        raise Wam4dError(f"bench cost: memory probe for {mode} failed:\n{res.stderr[-2000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _spread(values: list[float]) -> dict[str, float]:
+    return {"median": statistics.median(values), "min": min(values), "max": max(values)}
+
+
+def summarise(timing: dict[str, Any], memory: dict[str, dict[str, float]], cfg: TrainConfig,
+              bench: BenchConfig) -> dict[str, Any]:
+    blocks = timing["blocks"]
+    modes: dict[str, Any] = {}
+    for mode, rows in blocks.items():
+        all_steps = [s for r in rows for s in r["all_step_s"]]
+        step = _spread(all_steps)
+        modes[mode] = {
+            "step_s": step,
+            "projected_total_h": step["median"] * cfg.steps / 3600,
+            "data_wait_share": statistics.median(r["data_wait_share"] for r in rows),
+            "teacher_share": statistics.median(r["teacher_share"] for r in rows),
+            "teacher_calls_per_step": statistics.median(r["teacher_calls_per_step"] for r in rows),
+            "extra_trainable_mib": timing["params"][mode]["extra_trainable_params"] * 4 / 2**20,
+            "params": timing["params"][mode],
+            "memory": memory.get(mode, {}),
+        }
+    ratios = {}
+    for num, den in (("cached", "baseline"), ("online", "cached"), ("online", "baseline")):
+        if num in blocks and den in blocks:
+            ratios[f"{num}/{den}"] = _spread([a["step_s"] / b["step_s"]
+                                              for a, b in zip(blocks[num], blocks[den], strict=True)])
+    return {"modes": modes, "ratios": ratios, "train_config": to_dict(cfg), "bench_config": to_dict(bench),
+            "hardware": _hardware(), "environment": environment()}
+
+
+def _hardware() -> dict[str, Any]:
+    import torch
+
+    hw: dict[str, Any] = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                          "torch_threads": torch.get_num_threads()}
+    if torch.cuda.is_available():
+        hw["gpu"] = torch.cuda.get_device_name(0)
+    return hw
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The cost table in the shape of the paper's appendix, plus what it lacks."""
+    modes = result["modes"]
+    mem_key = "peak_gpu_mb" if any("peak_gpu_mb" in m["memory"] for m in modes.values()) else "peak_rss_mb"
+    base_mem = modes.get("baseline", {}).get("memory", {}).get(mem_key)
+    lines = ["| mode | time / step (s) [min-max] | peak memory (MiB) | vs baseline | "
+             "projected total (h) | extra trainable (MiB) | data wait | teacher share | teacher calls / step |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, m in modes.items():
+        mem = m["memory"].get(mem_key)
+        mem_text = f"{mem:.0f}" if mem else "-"
+        rel = f"{(mem / base_mem - 1) * 100:+.1f} %" if mem and base_mem else "-"
+        s = m["step_s"]
+        lines.append(f"| {name} | {s['median']:.4f} [{s['min']:.4f}-{s['max']:.4f}] | {mem_text} | {rel} | "
+                     f"{m['projected_total_h']:.2f} | {m['extra_trainable_mib']:.2f} | "
+                     f"{m['data_wait_share'] * 100:.1f} % | {m['teacher_share'] * 100:.1f} % | "
+                     f"{m['teacher_calls_per_step']:.1f} |")
+    lines.append("")
+    lines.append("| ratio (paired over blocks) | median | min-max |")
+    lines.append("|---|---|---|")
+    for name, r in result["ratios"].items():
+        lines.append(f"| {name} step time | {r['median']:.3f} | {r['min']:.3f}-{r['max']:.3f} |")
+    cfg, hw = result["train_config"], result["hardware"]
+    params = next(iter(modes.values()))["params"]["model_params"]
+    lines += ["", f"Model: {cfg['backbone']} preset {cfg['preset']} ({params / 1e6:.2f} M parameters), "
+              f"batch {cfg['batch_size']}, {cfg['steps']} steps projected. Hardware: {hw}. "
+              f"Memory: {'GPU allocator peak' if mem_key == 'peak_gpu_mb' else 'peak RSS of a fresh process per mode'}."]
+    return "\n".join(lines) + "\n"
+
+
+def bench_cost(bench: BenchConfig, overwrite: bool = False) -> dict[str, Any]:
+    out = Path(bench.output)
+    if (out / "cost.json").exists() and not overwrite:
+        raise Wam4dError(f"{out}/cost.json exists; pass --overwrite to measure again")
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = run_config(bench)
+    write_resolved_config(out, "bench", bench, extra={"train_config": cfg})
+    memory = {m: probe_in_subprocess(cfg, m, bench.memory_steps, out) for m in bench.modes}
+    timing = time_modes(cfg, bench, out)
+    result = summarise(timing, memory, cfg, bench)
+    write_json_atomic(out / "cost.json", result)
+    (out / "cost.md").write_text(markdown(result))
+    print((out / "cost.md").read_text())
+    return result
+
+
+def cli_bench(section: BenchConfig, args: argparse.Namespace) -> int:
+    bench_cost(section, overwrite=getattr(args, "overwrite", False))
+    return 0
+
+
+def _probe_main(spec_path: str) -> None:
+    spec = json.loads(Path(spec_path).read_text())
+    cfg = build(TrainConfig, spec["config"], "bench probe")
+    print(json.dumps(memory_probe(cfg, spec["mode"], spec["steps"], Path(spec["out"]))))
+
+
+if __name__ == "__main__":
+    _probe_main(sys.argv[1])
