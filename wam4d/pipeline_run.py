@@ -42,25 +42,19 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "extract": {"clip_frames": 16},
         "train": {"steps": 6, "batch_size": 4, "num_workers": 0, "log_every": 2, "ckpt_every": 3,
                   "preset": "tiny"},
-        "eval": {"episodes_per_task": 1, "horizon": 20, "videos_per_condition": 1, "level": 2,
-                 "perturbations": ["camera", "robot_init", "language", "light", "background",
-                                   "sensor_noise", "layout"]},
+        "eval": {"episodes_per_task": 1, "horizon": 20, "videos_per_condition": 1},
         "bench": {"warmup_steps": 1, "block_steps": 2, "blocks": 1},
     },
     "quick": {
         "collect": {"episodes_per_task": 30},
         "train": {"steps": 1500},
-        "eval": {"episodes_per_task": 10, "videos_per_condition": 1,
-                 "perturbations": ["camera", "robot_init", "language", "light", "background",
-                                   "sensor_noise", "layout"]},
+        "eval": {"episodes_per_task": 10, "videos_per_condition": 1},
         "bench": {"warmup_steps": 2, "block_steps": 4, "blocks": 2},
     },
     "paper": {
         "collect": {"episodes_per_task": 100},
         "train": {"steps": 30000},
-        "eval": {"episodes_per_task": 50, "videos_per_condition": 2,
-                 "perturbations": ["camera", "robot_init", "language", "light", "background",
-                                   "sensor_noise", "layout"]},
+        "eval": {"episodes_per_task": 50, "videos_per_condition": 2},
         "bench": {"warmup_steps": 5, "block_steps": 10, "blocks": 5},
     },
 }
@@ -90,7 +84,7 @@ def resolve(cfg: PipelineConfig) -> PipelineConfig:
     sections["train"] = dataclasses.replace(sections["train"], dataset=dataset, cache=cache, output=train,
                                             mode="cached")
     sections["eval"] = dataclasses.replace(sections["eval"], checkpoint=train, output=str(root / "eval"))
-    sections["bench"] = dataclasses.replace(sections["bench"], output=str(root / "bench"))
+    sections["bench"] = dataclasses.replace(sections["bench"], train_run=train, output=str(root / "bench"))
     return dataclasses.replace(cfg, **sections)
 
 
