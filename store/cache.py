@@ -211,7 +211,7 @@ class FeatureCache:
         doc = {"zarr_format": 3, "node_type": "group", "attributes": {L.MARKER_ATTR: marker}}
         tmp = path.with_name(f"zarr.json.{uuid.uuid4().hex}{PARTIAL_SUFFIX}")
         with open(tmp, "w") as fh:
-            json.dump(doc, fh)
+            fh.write(json.dumps(doc, separators=(",", ":")))
             if self.fsync:
                 fh.flush()
                 os.fsync(fh.fileno())

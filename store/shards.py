@@ -7,9 +7,10 @@ with inner chunks ``bytes`` (little endian) + ``crc32c``, index ``bytes`` +
     chunk_0 | crc_0 | chunk_1 | crc_1 | ... | index [n, 2] uint64 | crc(index)
 
 with chunks along the frame axis only, so an episode's frames lie contiguously
-in the file. Encoding it here with one buffered write per chunk runs several
-times faster than zarr-python's generic write path (see store/README.md), and
-zarr itself reads the files back (tests compare byte for byte). Reading by
+in the file. Encoding it here (chunk views written as they are, checksums
+computed while a thread checks and writes) runs several times faster than
+zarr-python's generic write path (see store/README.md); zarr itself reads the
+files back, and the bytes equal what zarr writes (tested). Reading by
 memory map skips zarr's per-call overhead for training windows; ``verify`` and
 any irregular shard go through zarr.
 
@@ -26,6 +27,7 @@ import struct
 import sys
 import threading
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,7 +68,10 @@ def to_storage(array: np.ndarray, dtype: str) -> np.ndarray:
             raise TypeError(f"bfloat16 features must be float or uint16 bit patterns, got {array.dtype}")
         bits = np.ascontiguousarray(array, dtype=np.float32).view(np.uint32)
         rounded = bits + np.uint32(0x7FFF) + ((bits >> np.uint32(16)) & np.uint32(1))
-        return (rounded >> np.uint32(16)).astype(np.uint16)
+        out = (rounded >> np.uint32(16)).astype(np.uint16)
+        nan = (bits & np.uint32(0x7FFFFFFF)) > np.uint32(0x7F800000)  # rounding could wrap a NaN
+        out[nan] = 0x7FC0
+        return out
     if array.dtype.kind not in "fiu":
         raise TypeError(f"features must be numeric, got {array.dtype}")
     with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported by first_nonfinite
@@ -167,8 +172,12 @@ class ShardJob:
     check: str | None = None
 
 
-class _FileWriter:
-    """Writes buffers in a background thread (file writes release the GIL; checksums do not)."""
+class _Worker:
+    """Runs tasks in a background thread, in order; the first error is kept and raised by finish().
+
+    File writes and numpy's finite checks release the GIL, crc32c does not:
+    the caller computes checksums while this thread checks and writes.
+    """
 
     def __init__(self) -> None:
         self._queue: queue.Queue = queue.Queue(maxsize=64)
@@ -177,22 +186,17 @@ class _FileWriter:
         self._thread.start()
 
     def _run(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            fh, buf = item
+        while (task := self._queue.get()) is not None:
             if self.error is None:
                 try:
-                    if buf is None:
-                        fh.close()
-                    else:
-                        fh.write(buf)
+                    task()
                 except BaseException as err:  # reported by finish()
                     self.error = err
 
-    def put(self, fh, buf) -> None:
-        self._queue.put((fh, buf))
+    def put(self, task: Callable[[], object]) -> None:
+        if self.error is not None:
+            raise self.error
+        self._queue.put(task)
 
     def finish(self) -> None:
         self._queue.put(None)
@@ -201,16 +205,29 @@ class _FileWriter:
             raise self.error
 
 
+class _Inline:
+    """Same interface, running at once: for small episodes a thread costs more than it saves."""
+
+    def put(self, task: Callable[[], object]) -> None:
+        task()
+
+    def finish(self) -> None:
+        pass
+
+
+THREADED_BYTES = 8 * 2**20  # episodes at least this large overlap checksums with checks + writes
+
+
 def write_shards(jobs: list[ShardJob], *, fsync: bool) -> list[str]:
     """Write shard files (tmp, then renamed into place only when every job is valid).
 
-    Checks finiteness and computes the chunk checksums while a background
-    thread writes the bytes. Any Inf/NaN raises :class:`NonFiniteError` and
-    leaves no file behind; returns each job's checksum (:func:`chunk_checksum`).
+    Any Inf/NaN raises :class:`NonFiniteError` and leaves no file behind;
+    returns each job's checksum (:func:`chunk_checksum`).
     """
     tmps: list[Path] = []
     sums: list[str] = []
-    writer = _FileWriter()
+    total = sum(job.data.nbytes for job in jobs)
+    worker: _Worker | _Inline = _Worker() if total >= THREADED_BYTES else _Inline()
     try:
         for k, job in enumerate(jobs):
             if job.shard_frames % job.chunk_frames:
@@ -219,16 +236,16 @@ def write_shards(jobs: list[ShardJob], *, fsync: bool) -> list[str]:
             job.path.parent.mkdir(parents=True, exist_ok=True)
             tmps.append(job.path.with_name(f"{job.path.name}.{uuid.uuid4().hex}{PARTIAL_SUFFIX}"))
             fh = open(tmps[-1], "wb")
-            sums.append(_encode(k, job, fh, writer))
+            sums.append(_encode(k, job, fh, worker))
             if fsync:
-                writer.put(_Fsync(fh), b"")
-            writer.put(fh, None)
-        writer.finish()
+                worker.put(lambda fh=fh: (fh.flush(), os.fsync(fh.fileno())))
+            worker.put(fh.close)
+        worker.finish()
         for job, tmp in zip(jobs, tmps, strict=True):
             os.replace(tmp, job.path)
     except BaseException:
         try:
-            writer.finish()
+            worker.finish()
         except BaseException:  # the first error is the one to report
             pass
         for tmp in tmps:
@@ -237,40 +254,33 @@ def write_shards(jobs: list[ShardJob], *, fsync: bool) -> list[str]:
     return sums
 
 
-class _Fsync:
-    """Queued after a file's last buffer: flush and fsync it in the writer thread."""
-
-    def __init__(self, fh) -> None:
-        self.fh = fh
-
-    def write(self, _: bytes) -> None:
-        self.fh.flush()
-        os.fsync(self.fh.fileno())
+def _check(k: int, data: np.ndarray, lo: int, hi: int, kind: str) -> None:
+    bad = first_nonfinite(data[lo:hi], kind)
+    if bad is not None:
+        rest = first_nonfinite(data[hi:], kind)
+        per_frame = int(np.prod(data.shape[1:], dtype=np.int64))
+        raise NonFiniteError(k, bad[0] + (rest[0] if rest else 0), lo * per_frame + bad[1])
 
 
-def _encode(k: int, job: ShardJob, fh, writer: _FileWriter) -> str:
+def _encode(k: int, job: ShardJob, fh, worker: _Worker | _Inline) -> str:
     data = np.ascontiguousarray(job.data)
     n_chunks = job.shard_frames // job.chunk_frames
     index = np.full((n_chunks, 2), EMPTY, dtype="<u8")
     chunk_bytes = job.chunk_frames * (data[0].nbytes if data.shape[0] else 0)
-    per_frame = int(np.prod(data.shape[1:], dtype=np.int64))
     crcs = []
     offset = 0
     for c, (crc, pieces) in enumerate(_chunks(data, job.chunk_frames, job.fill)):
         if job.check is not None:
             lo = c * job.chunk_frames
-            bad = first_nonfinite(data[lo:lo + job.chunk_frames], job.check)
-            if bad is not None:
-                rest = first_nonfinite(data[lo + job.chunk_frames:], job.check)
-                raise NonFiniteError(k, bad[0] + (rest[0] if rest else 0), lo * per_frame + bad[1])
+            worker.put(lambda lo=lo: _check(k, data, lo, lo + job.chunk_frames, job.check))
         for p in pieces:
-            writer.put(fh, p)
-        writer.put(fh, _CRC.pack(crc))
+            worker.put(lambda p=p: fh.write(p))
+        worker.put(lambda crc=crc: fh.write(_CRC.pack(crc)))
         index[c] = (offset, chunk_bytes + 4)
         offset += chunk_bytes + 4
         crcs.append(crc)
     raw = index.tobytes()
-    writer.put(fh, raw + _CRC.pack(crc32c(raw)))
+    worker.put(lambda: fh.write(raw + _CRC.pack(crc32c(raw))))
     return chunk_checksum(np.asarray(crcs, dtype=np.uint32))
 
 

@@ -218,3 +218,26 @@ def test_reader_in_forked_dataloader_workers(tmp_path):
     want = np.concatenate([data[ep][0]["observation.images.corner3"]["trace"]
                            [[i, min(i + 2, LENGTHS[ep] - 1)]] for ep, i in windows])
     np.testing.assert_array_equal(got.reshape(want.shape), want.astype(np.float16).astype(np.float32))
+
+
+def test_large_episode_threaded_writer_validates_and_round_trips(tmp_path):
+    """Episodes over THREADED_BYTES overlap checksums with checks and writes in a thread."""
+    from wam4d.store import shards
+
+    view = "observation.images.corner3"
+    cache = FeatureCache.create(tmp_path / "c.zarr", provenance=PROV, views={view: {"f": 256}},
+                                grids={view: (8, 16)}, episode_lengths=[140, 130], dtype="bfloat16")
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((140, 128, 256), dtype=np.float32)
+    assert x.size * 2 >= shards.THREADED_BYTES
+    x[97, 3, 5] = np.float32(np.uint32(0x7FFFFFFF).view(np.float32))  # NaN whose rounding would wrap
+    with pytest.raises(Wam4dError, match="episode 0, view .*: 1 non-finite values, first at frame 97, "
+                                         "token 3, dim 5"):
+        cache.write_episode(0, {view: {"f": x}}, np.arange(140), np.zeros(140, np.int32))
+    assert not any(cache.path.rglob("*.partial")) and not cache.spec(view, "f").shard(cache.path, 0).exists()
+    x[97, 3, 5] = 0.5
+    cache.write_episode(0, {view: {"f": x}}, np.arange(140), np.zeros(140, np.int32))
+    got = cache.read(view, "f", 0, [0, 97, 139])
+    bits = (x[[0, 97, 139]].view(np.uint32) + 0x7FFF + ((x[[0, 97, 139]].view(np.uint32) >> 16) & 1)) >> 16
+    np.testing.assert_array_equal(got.view(np.uint32) >> 16, bits)
+    assert cache.verify().ok == [0]
