@@ -119,7 +119,7 @@ def closest_depth(depth: np.ndarray, uv: np.ndarray, prior: np.ndarray) -> np.nd
 
 
 def chain_tracks(flows: list[np.ndarray], masks: list[np.ndarray], query: np.ndarray, forward: bool,
-                 depth: np.ndarray | None = None, depth_jump: float = 0.03
+                 depth: np.ndarray | None = None, depth_jump: float = 0.03, first_only: bool = False
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Tracks of every frame's query points through the clip in one direction.
 
@@ -130,25 +130,28 @@ def chain_tracks(flows: list[np.ndarray], masks: list[np.ndarray], query: np.nda
     onto another surface. Returns positions ``[F(s), Q, F(t), 2]``, an
     observed flag ``[F(s), Q, F(t)]`` and depths ``[F(s), Q, F(t)]`` (NaN
     without depth), filled for t >= s (forward) or t <= s (backward).
+    ``first_only`` (forward only) tracks just the first frame's points (F(s) = 1).
     """
     n, q = len(flows) + 1, len(query)
-    uv = np.zeros((n, q, n, 2), np.float32)
-    seen = np.zeros((n, q, n), bool)
-    dep = np.full((n, q, n), np.nan)
-    pos = np.zeros((n, q, 2), np.float32)
-    cur = np.full((n, q), np.nan)  # current depth of each track
-    alive = np.zeros((n, q), bool)
+    m = 1 if first_only else n
+    uv = np.zeros((m, q, n, 2), np.float32)
+    seen = np.zeros((m, q, n), bool)
+    dep = np.full((m, q, n), np.nan)
+    pos = np.zeros((m, q, 2), np.float32)
+    cur = np.full((m, q), np.nan)  # current depth of each track
+    alive = np.zeros((m, q), bool)
     h, w = flows[0].shape[:2] if flows else (0, 0)
     qi = query.astype(np.int64)
     for t in (range(n) if forward else range(n - 1, -1, -1)):
-        pos[t], alive[t] = query, True
-        uv[t, :, t], seen[t, :, t] = query, True
-        if depth is not None:
-            cur[t] = dep[t, :, t] = depth[t, qi[:, 1], qi[:, 0]]
+        if t < m:
+            pos[t], alive[t] = query, True
+            uv[t, :, t], seen[t, :, t] = query, True
+            if depth is not None:
+                cur[t] = dep[t, :, t] = depth[t, qi[:, 1], qi[:, 0]]
         nxt = t + 1 if forward else t - 1
         if not 0 <= nxt < n:
             break
-        rows = slice(0, t + 1) if forward else slice(t, n)
+        rows = slice(0, min(t + 1, m)) if forward else slice(t, n)
         step = t if forward else t - 1
         p = pos[rows]
         ok = sample(masks[step], p)[..., 0] > 0.5
@@ -190,20 +193,26 @@ class GeometricTeacher(FieldTeacher):
         return fp
 
     # -- flow and tracks ----------------------------------------------------
-    def _flows(self, frames: np.ndarray) -> tuple[list[np.ndarray], ...]:
+    def _flows(self, gray: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """DIS flows between consecutive grey frames, forward and backward."""
         dis = cv2.DISOpticalFlow_create(_PRESETS[self.config.flow_preset])
-        gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
         fwd = [dis.calc(gray[i], gray[i + 1], None) for i in range(len(gray) - 1)]
         bwd = [dis.calc(gray[i + 1], gray[i], None) for i in range(len(gray) - 1)]
-        if self.config.still_threshold > 0:
-            for i in range(len(fwd)):
-                moved = changed(gray[i], gray[i + 1], self.config.still_threshold, self.config.still_radius)
-                fwd[i] *= moved[..., None]
-                bwd[i] *= moved[..., None]
+        return fwd, bwd
+
+    def _gate(self, gray: list[np.ndarray], fwd: list[np.ndarray], bwd: list[np.ndarray]) -> None:
+        """Zero the flow far from any intensity change (still camera only)."""
+        for i in range(len(fwd)):
+            moved = changed(gray[i], gray[i + 1], self.config.still_threshold, self.config.still_radius)
+            fwd[i] = fwd[i] * moved[..., None]
+            bwd[i] = bwd[i] * moved[..., None]
+
+    def _masks(self, fwd: list[np.ndarray], bwd: list[np.ndarray]) -> tuple[list[np.ndarray], ...]:
+        """Forward-backward consistency masks of both directions."""
         a, b = self.config.fb_alpha, self.config.fb_beta
         ok_f = [consistent(f, r, a, b)[..., None] for f, r in zip(fwd, bwd, strict=True)]
         ok_b = [consistent(r, f, a, b)[..., None] for f, r in zip(fwd, bwd, strict=True)]
-        return fwd, bwd, ok_f, ok_b
+        return ok_f, ok_b
 
     def _camera_poses(self, uv: np.ndarray, seen: np.ndarray, x0: np.ndarray, ok0: np.ndarray,
                       K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -213,7 +222,7 @@ class GeometricTeacher(FieldTeacher):
         threshold (median) keeps the identity: such a motion cannot be told
         from a still camera, and the static case stays exact.
         """
-        n = uv.shape[0]
+        n = uv.shape[2]
         poses = np.tile(np.eye(4), (n, 1, 1))
         if self.config.camera_motion == "static":
             return poses
@@ -254,8 +263,25 @@ class GeometricTeacher(FieldTeacher):
                              "collect with collect.sidecar: true or set extract.teacher_args.depth: none")
         metric = cfg.depth != "none" and g is not None
         query = query_grid(h, w, cfg.query_stride).astype(np.float32)
-        fwd, bwd, ok_f, ok_b = self._flows(frames) if n > 1 else ([], [], [], [])
+        gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
+        fwd, bwd = self._flows(gray)
         depth = np.asarray(g.depth) if metric else None
+        poses = np.tile(np.eye(4), (n, 1, 1))
+        if metric:
+            K = np.asarray(g.K, dtype=np.float64)
+            qi = query.astype(np.int64)
+            ok_query = valid_depth(depth[:, qi[:, 1], qi[:, 0]], cfg.max_depth)  # [F, Q]
+            if n > 1 and cfg.camera_motion == "estimate":
+                # camera poses from the first frame's tracks on the ungated flow
+                uv0, seen0, d0 = chain_tracks(fwd, self._masks(fwd, bwd)[0], query, True, depth,
+                                              cfg.depth_jump, first_only=True)
+                x_first = rays(query, K) * np.where(ok_query[0], depth[0, qi[:, 1], qi[:, 0]], 1.0)[:, None]
+                poses = self._camera_poses(uv0, seen0 & valid_depth(d0, cfg.max_depth), x_first,
+                                           ok_query[0], K, (h, w))
+        moving = not np.allclose(poses, np.eye(4))
+        if not moving and cfg.still_threshold > 0 and n > 1:
+            self._gate(gray, fwd, bwd)
+        ok_f, ok_b = self._masks(fwd, bwd)
         uv_f, seen_f, d_f = chain_tracks(fwd, ok_f, query, True, depth, cfg.depth_jump)
         uv_b, seen_b, d_b = chain_tracks(bwd, ok_b, query, False, depth, cfg.depth_jump)
         later = np.arange(n)[None, None, :] >= np.arange(n)[:, None, None]  # t >= s
@@ -264,13 +290,8 @@ class GeometricTeacher(FieldTeacher):
         d = np.where(later, d_f, d_b)
         times = bspline.clip_times(n)
         if metric:
-            K = np.asarray(g.K, dtype=np.float64)
             ok = seen & valid_depth(d, cfg.max_depth)
             x_cam = rays(uv, K) * np.where(ok, d, 1.0)[..., None]  # in camera t
-            qi = query.astype(np.int64)
-            ok_query = valid_depth(depth[:, qi[:, 1], qi[:, 0]], cfg.max_depth)  # [F, Q]
-            poses = self._camera_poses(uv, ok, x_cam[0, :, 0], ok_query[0], K, (h, w))
-            moving = not np.allclose(poses, np.eye(4))
             x0 = transform(poses[None], np.moveaxis(x_cam, 2, 1)).swapaxes(1, 2) if moving else x_cam
             scale, origin = scene_normalisation(depth[0], K, valid_depth(depth[0], cfg.max_depth))
             pts = x0 / scale
