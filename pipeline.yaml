@@ -108,7 +108,7 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   horizon: 200  # env steps per episode at most
   execute_steps: 4  # actions executed per predicted chunk
   flow_steps: 10  # denoising steps per chunk
-  perturbations: []  # 'rollouts': clean plus one condition per listed perturbation
+  perturbations: [camera, robot, language, light, background, noise, layout]  # 'rollouts': clean plus one condition per listed perturbation ([] = clean only)
   suite: [camera, robot, language, light, background, noise, layout]  # 'suite': the perturbation dimensions (table columns)
   randomize: [camera, robot, language, light, background, noise, layout]  # 'clean2rand': perturbations switched on together
   level: 2  # perturbation level (1 mild ... 5 severe)

@@ -43,9 +43,13 @@ def single_conditions(cfg: EvalConfig, names: tuple[str, ...]) -> list[Any]:
 
 def rollouts(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     """Clean plus one condition per ``eval.perturbations`` entry."""
-    summary = run_conditions(ctx, "rollouts", single_conditions(ctx.cfg, ctx.cfg.perturbations),
+    cfg = ctx.cfg
+    summary = run_conditions(ctx, "rollouts", single_conditions(cfg, cfg.perturbations),
                              resume=resume, overwrite=overwrite)
     _print(summary)
+    model_tables(Path(cfg.output) / "rollouts", "rollouts", ["clean", *cfg.perturbations],
+                 f"Rollouts: clean and perturbed (level {cfg.level}), {len(ctx.tasks)} tasks",
+                 average=False)
     return summary
 
 
@@ -57,7 +61,7 @@ def _rates(summary: dict[str, Any]) -> tuple[dict[str, float], dict[str, tuple[f
 
 
 def model_tables(root: Path, analysis: str, columns: list[str], title: str,
-                 rename: dict[str, str] | None = None) -> dict[str, Any]:
+                 rename: dict[str, str] | None = None, average: bool = True) -> dict[str, Any]:
     """The table over every model evaluated into ``root`` (rows = models)."""
     from wam4d.eval.report import bar_plot, model_table
 
@@ -68,7 +72,7 @@ def model_tables(root: Path, analysis: str, columns: list[str], title: str,
         rows[model] = {rename.get(c, c): v for c, v in rates.items()}
         errs[model] = {rename.get(c, c): v for c, v in cis.items()}
     cols = [rename.get(c, c) for c in columns]
-    md = f"# {title}\n\nSuccess rates (%), overall across tasks.\n\n" + model_table(rows, cols)
+    md = f"# {title}\n\nSuccess rates (%), overall across tasks.\n\n" + model_table(rows, cols, average=average)
     (root / f"{analysis}.md").write_text(md)
     bar_plot(rows, cols, root / f"{analysis}.png", title=title, errors=errs)
     table = {"columns": cols, "rows": rows, "ci95": errs}
@@ -108,7 +112,7 @@ def clean2rand(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]
 def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
     """One picture per dimension: rows = levels (clean first), columns = episode seeds."""
     from wam4d.eval.perturb import DIMENSIONS, LEVELS, PerturbedTask, build
-    from wam4d.eval.report import image_grid
+    from wam4d.eval.report import image_grid, text_tile
     from wam4d.eval.tasks import MetaWorldTask
 
     out = Path(ctx.cfg.output) / "viz-perturbations"
@@ -128,15 +132,18 @@ def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
                 row = []
                 for s in ep_seeds:
                     env.reset(s)
-                    row.append(env.render(ctx.info.camera))
+                    image = env.render(ctx.info.camera)
+                    if name == "language":  # show what changes: the words
+                        image = text_tile(env.instruction, image.shape[0])
+                    row.append(image)
                     texts.setdefault(level, env.instruction)
                 rows.append(row)
-            labels = ["clean"] + [f"level {lv}" for lv in LEVELS]
-            title = f"{name} on {ctx.tasks[0]}"
             if name == "language":
-                title += "\n" + "\n".join(f"L{lv}: {t}" for lv, t in texts.items())
+                rows[0] = [text_tile(task.instruction, clean[0].shape[0]) for _ in ep_seeds]
                 notes["language"] = texts
-            image_grid(rows, labels, [f"seed {s}" for s in ep_seeds], out / f"{name}.png", title=title)
+            labels = ["clean"] + [f"level {lv}" for lv in LEVELS]
+            image_grid(rows, labels, [f"seed {s}" for s in ep_seeds], out / f"{name}.png",
+                       title=f"{name} on {ctx.tasks[0]}")
             overview.append([r[0] for r in rows])
         image_grid(overview, list(DIMENSIONS), ["clean"] + [f"level {lv}" for lv in LEVELS],
                    out / "all.png", title=f"perturbations on {ctx.tasks[0]} (seed {ep_seeds[0]})")
@@ -176,11 +183,11 @@ def cli_eval(section: EvalConfig, args: argparse.Namespace) -> int:
     elif analysis == "probe":
         from wam4d.eval.probes import run_probe
 
-        run_probe(ctx, overwrite=overwrite)
+        run_probe(ctx, resume=resume, overwrite=overwrite)
     elif analysis == "similarity":
         from wam4d.eval.similarity import run_similarity
 
-        run_similarity(ctx, overwrite=overwrite)
+        run_similarity(ctx, resume=resume, overwrite=overwrite)
     else:
         raise Wam4dError(f"unknown analysis {analysis!r}; choose rollouts, suite, clean2rand, "
                          "viz-perturbations, videopred, probe or similarity")

@@ -127,17 +127,26 @@ def background_parts(model: Any) -> tuple[list[int], list[int], list[int]]:
 
 
 def _pattern(h: int, w: int, kind: int, period: float, angle: float, rng: np.random.Generator) -> np.ndarray:
-    """A procedural texture in [0, 1]: checkerboard, stripes or smooth noise."""
-    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
-    if kind == 0:
-        return ((np.floor(x / period) + np.floor(y / period)) % 2).astype(np.float32)
-    if kind == 1:
-        u = x * np.cos(angle) + y * np.sin(angle)
-        return (0.5 + 0.5 * np.sin(2 * np.pi * u / (2 * period))).astype(np.float32)
+    """A procedural texture in [0, 1]: checkerboard, stripes or smooth noise.
+
+    Drawn on a grid of at most 256 px a side and resized (textures are up to 1024 px).
+    """
     import cv2
 
-    coarse = rng.uniform(0, 1, size=(max(2, int(h / period)), max(2, int(w / period)))).astype(np.float32)
-    return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC).clip(0, 1)
+    f = max(1.0, max(h, w) / 256.0)
+    sh, sw, p = max(2, int(round(h / f))), max(2, int(round(w / f))), period / f
+    y, x = np.mgrid[0:sh, 0:sw].astype(np.float32)
+    if kind == 0:
+        small = ((np.floor(x / p) + np.floor(y / p)) % 2).astype(np.float32)
+    elif kind == 1:
+        u = x * np.cos(angle) + y * np.sin(angle)
+        small = (0.5 + 0.5 * np.sin(2 * np.pi * u / (2 * p))).astype(np.float32)
+    else:
+        coarse = rng.uniform(0, 1, size=(max(2, int(sh / p)), max(2, int(sw / p)))).astype(np.float32)
+        small = cv2.resize(coarse, (sw, sh), interpolation=cv2.INTER_CUBIC).clip(0, 1)
+    if (sh, sw) == (h, w):
+        return small
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 class Background(Perturbation):
@@ -168,8 +177,8 @@ class Background(Perturbation):
             orig = snap.model["tex_data"][start:start + n].reshape(h, w, c).astype(np.float32)
             pat = _pattern(h, w, kind, period, angle, np.random.default_rng([pattern_seed, tid]))
             target = 255.0 * colour[None, None, :c] * (0.55 + 0.45 * pat[..., None])
-            new = (1 - alpha) * orig + alpha * target
-            m.tex_data[start:start + n] = np.clip(np.rint(new), 0, 255).astype(np.uint8).reshape(-1)
+            new = (1 - alpha) * orig + alpha * target.astype(np.float32)
+            m.tex_data[start:start + n] = np.clip(new + 0.5, 0, 255).astype(np.uint8).reshape(-1)
             snap.dirty_textures.add(tid)
         upload_textures(task, textures)
         self.applied = {"alpha": alpha, "colour": colour, "pattern": ["checker", "stripes", "noise"][kind],

@@ -114,7 +114,8 @@ def expert_info(dataset: str, camera: str, image_size: int) -> PolicyInfo:
     prov, seeds = _dataset_facts(dataset)
     if prov is not None:
         cams = list(prov.get("cameras", {}))
-        cam = camera or (cams[0] if cams else "corner3")
+        wanted = camera.removeprefix("observation.images.")
+        cam = wanted if wanted in cams else (cams[0] if cams else "corner3")
         size = int(prov.get("image_size", image_size))
         tasks: tuple[str, ...] = tuple(prov.get("tasks", ()))
         codec = str(prov.get("codec", ""))
@@ -131,18 +132,25 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
     dataset = dataset_override or str(getattr(policy, "dataset_root", "") or "")
     prov, seeds = _dataset_facts(dataset)
     key = str(policy.camera)
-    size = int(prov["image_size"]) if prov is not None else int(getattr(policy, "dataset_image_size", 0) or 0)
+    hw = tuple(getattr(policy, "dataset_hw", ()) or ())
+    if len(hw) == 2 and hw[0] != hw[1]:
+        raise Wam4dError(f"{path}: trained on {hw[0]}x{hw[1]} frames; Meta-World rendering is square")
+    size = int(hw[0]) if hw else int(prov["image_size"]) if prov is not None else 0
     if not size:
-        raise Wam4dError(f"{path}: cannot tell the training image resolution (dataset {dataset!r} has no "
-                         "wam4d collect provenance); set eval.dataset to the training dataset root")
-    identity = {"kind": "checkpoint", "path": str(Path(path).resolve())}
-    for attr in ("step", "fingerprint"):
+        raise Wam4dError(f"{path}: cannot tell the training image resolution; set eval.dataset to the "
+                         "training dataset root")
+    if prov is not None and int(prov.get("image_size", size)) != size:
+        raise Wam4dError(f"{path}: trained on {size} px frames but dataset {dataset} holds "
+                         f"{prov['image_size']} px; set eval.dataset to the training dataset")
+    meta_ds = (getattr(policy, "meta", None) or {}).get("dataset", {})
+    codec = str(meta_ds.get("codec") or (prov or {}).get("codec", ""))
+    identity = {"kind": "checkpoint", "path": str(Path(getattr(policy, "path", path)).resolve())}
+    for attr in ("step", "fingerprint", "mode"):
         if getattr(policy, attr, None) is not None:
             identity[attr] = getattr(policy, attr)
     return PolicyInfo(tasks=tuple(policy.tasks), camera=camera_name(prov, key), camera_key=key,
                       image_size=size, dataset_root=dataset if prov is not None else "",
-                      codec=str(prov.get("codec", "")) if prov else "", demo_seeds=seeds,
-                      identity=identity)
+                      codec=codec, demo_seeds=seeds, identity=identity)
 
 
 def check_request(info: PolicyInfo, tasks: tuple[str, ...], camera: str, where: str) -> tuple[str, ...]:

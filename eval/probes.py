@@ -110,3 +110,63 @@ def run_probes(h_train: np.ndarray, z_train: np.ndarray, h_val: np.ndarray, z_va
         x_va, t_va = probe_pairs(h_val, z_val, kind, tau)
         out[kind] = train_probe(x_tr, t_tr, x_va, t_va, settings)
     return out
+
+
+def run_probe(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
+    """Both probes on the aligned block of a checkpoint; JSON, markdown table, plot."""
+    from wam4d.errors import Wam4dError
+    from wam4d.eval.runner import aligned_block, collect_models, open_analysis
+    from wam4d.eval.windows import load_window_tokens
+    from wam4d.provenance import write_json_atomic
+    from wam4d.store.cache import split_episodes
+
+    cfg = ctx.cfg
+    out, done = open_analysis(ctx, "probe", "summary.json", resume=resume, overwrite=overwrite)
+    if done is not None:
+        return done
+    block = aligned_block(ctx, cfg.probe_layer)
+    tokens = load_window_tokens(ctx, [block], max_windows=cfg.analysis_windows, t_flow=cfg.feature_t,
+                                seed=cfg.seed)
+    eps = tokens.episodes()
+    train_eps, val_eps = split_episodes(sorted({int(e) for e in eps}), cfg.val_fraction, cfg.seed)
+    if not train_eps or not val_eps:
+        raise Wam4dError(f"probe: windows come from {len(set(eps.tolist()))} episode(s); at least two "
+                         "are needed to hold some out (extract more episodes)")
+    tr, va = np.isin(eps, train_eps), np.isin(eps, val_eps)
+    h = tokens.h[block]
+    settings = ProbeSettings(hidden=cfg.probe_hidden, steps=cfg.probe_steps, lr=cfg.probe_lr, seed=cfg.seed)
+    result = run_probes(h[tr], tokens.z[tr], h[va], tokens.z[va], cfg.probe_tau, settings)
+    summary = {"model": ctx.model, "block": block, "tau": cfg.probe_tau, "train_episodes": train_eps,
+               "val_episodes": val_eps, "source": tokens.source, "probes": result}
+    write_json_atomic(out / "summary.json", summary)
+    _probe_plot(result, out / "probe.png", f"{ctx.model}, block {block}")
+    root = out.parent
+    models = {m: s for m, s in collect_models(root).items() if "probes" in s}
+    (root / "probe.md").write_text(probe_table(models))
+    write_json_atomic(root / "probe.json", {m: s["probes"] for m, s in models.items()})
+    print((root / "probe.md").read_text())
+    return summary
+
+
+def probe_table(models: dict[str, dict[str, Any]]) -> str:
+    """The paper's probe table: one section per probe, rows = models."""
+    from wam4d.eval.report import markdown_table
+
+    text = "# Trajectory probes (held-out episodes)\n"
+    for kind, title in (("f2f", "Frame-to-frame position prediction"), ("dest", "Destination prediction")):
+        rows = []
+        for model, s in models.items():
+            r = s["probes"][kind]
+            rows.append([model, s["block"], f"{r['kl']:.4f}", f"{r['ce']:.4f}", f"{r['top1']:.4f}",
+                         f"{r['top5']:.4f}", f"{r['top10']:.4f}", f"{r['rank']:.2f}",
+                         f"{r['chance']['top1']:.4f}"])
+        text += f"\n## {title}\n\n" + markdown_table(
+            ["Model", "block", "KL", "CE", "Top-1", "Top-5", "Top-10", "Rank", "chance Top-1"], rows)
+    return text
+
+
+def _probe_plot(result: dict[str, Any], path: Any, title: str) -> None:
+    from wam4d.eval.report import bar_plot
+
+    rows = {kind: {k: result[kind][k] for k in ("top1", "top5", "top10")} for kind in PROBE_KINDS}
+    bar_plot(rows, ["top1", "top5", "top10"], path, ylabel="held-out accuracy (%)", title=title)

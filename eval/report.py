@@ -90,31 +90,57 @@ def model_table(rows: dict[str, dict[str, float]], columns: Sequence[str], *, av
     return markdown_table(header, body)
 
 
+def mosaic(images: Sequence[Sequence[np.ndarray]], gap: int = 2) -> np.ndarray:
+    """Tile rows of equally sized uint8 images into one image with white gaps."""
+    h, w = images[0][0].shape[:2]
+    nr, nc = len(images), max(len(r) for r in images)
+    out = np.full((nr * (h + gap) - gap, nc * (w + gap) - gap, 3), 255, np.uint8)
+    for i, row in enumerate(images):
+        for j, img in enumerate(row):
+            out[i * (h + gap):i * (h + gap) + h, j * (w + gap):j * (w + gap) + w] = img[..., :3]
+    return out
+
+
+def text_tile(text: str, size: int, width_chars: int = 0) -> np.ndarray:
+    """A white square uint8 tile with ``text`` word-wrapped on it (for instruction grids)."""
+    import textwrap
+
+    import cv2
+
+    tile = np.full((size, size, 3), 255, np.uint8)
+    scale = max(0.25, size / 400)
+    chars = width_chars or max(8, int(size / (22 * scale)))
+    y = int(14 * scale / 0.3)
+    for line in textwrap.wrap(text, chars):
+        cv2.putText(tile, line, (3, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (20, 20, 20), 1, cv2.LINE_AA)
+        y += int(12 * scale / 0.3)
+        if y > size:
+            break
+    return tile
+
+
 def image_grid(images: Sequence[Sequence[np.ndarray]], row_labels: Sequence[str],
                col_labels: Sequence[str], path: str | Path, title: str = "") -> Path:
-    """A labelled grid of images (rows x columns) saved as PNG with matplotlib."""
+    """A labelled grid of images (rows x columns) saved as PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    nr, nc = len(images), max(len(r) for r in images)
-    fig, axes = plt.subplots(nr, nc, figsize=(1.6 * nc + 0.8, 1.6 * nr + 0.4), squeeze=False)
-    for i, row in enumerate(images):
-        for j in range(nc):
-            ax = axes[i][j]
-            ax.set_xticks([])
-            ax.set_yticks([])
-            for side in ax.spines.values():
-                side.set_visible(False)
-            if j < len(row):
-                ax.imshow(row[j])
-            if i == 0 and j < len(col_labels):
-                ax.set_title(col_labels[j], fontsize=8)
-            if j == 0 and i < len(row_labels):
-                ax.set_ylabel(row_labels[i], fontsize=8)
+    gap = 2
+    big = mosaic(images, gap)
+    h, w = images[0][0].shape[:2]
+    scale = 1.3 / max(h, 1) * 1.0
+    fig, ax = plt.subplots(figsize=(big.shape[1] * scale + 1.2, big.shape[0] * scale + 0.4 + 0.15 * title.count("\n")))
+    ax.imshow(big)
+    ax.set_xticks([j * (w + gap) + w / 2 for j in range(len(col_labels))], list(col_labels), fontsize=7)
+    ax.set_yticks([i * (h + gap) + h / 2 for i in range(len(row_labels))], list(row_labels), fontsize=7)
+    ax.xaxis.tick_top()
+    ax.tick_params(length=0)
+    for side in ax.spines.values():
+        side.set_visible(False)
     if title:
-        fig.suptitle(title, fontsize=9)
+        ax.set_xlabel(title, fontsize=7)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

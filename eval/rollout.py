@@ -76,6 +76,7 @@ class Episode:
 
     record: dict[str, Any]
     frames: list[np.ndarray] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)
     predictions: list[tuple[int, np.ndarray]] = field(default_factory=list)
 
 
@@ -94,6 +95,7 @@ def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings:
     instruction = env.instruction
     tracker = ProgressTracker()
     frames: list[np.ndarray] = []
+    states: list[np.ndarray] = []
     preds: list[tuple[int, np.ndarray]] = []
     queue: list[np.ndarray] = []
     privileged = bool(getattr(policy, "needs_privileged", False))
@@ -104,6 +106,7 @@ def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings:
         image = env.render(settings.camera)
         if keep_frames:
             frames.append(image)
+            states.append(proprio(obs))
         if not queue:
             state = proprio(obs)
             kwargs: dict[str, Any] = {"flow_steps": settings.flow_steps, "seed": act_seed(seed, steps)}
@@ -139,7 +142,7 @@ def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings:
         "seconds": round(wall, 4), "policy_seconds": round(act_time, 4),
         "perturbations": env.describe(),
     }
-    return Episode(record, frames, preds)
+    return Episode(record, frames, states, preds)
 
 
 # -- worker processes -------------------------------------------------------------
@@ -185,8 +188,9 @@ def _run_job(job: Job) -> dict[str, Any]:
     if settings.videopred:
         from wam4d.eval.videopred import score_predictions
 
-        rec["videopred"] = score_predictions(ep.frames, ep.predictions, _WORKER["policy"],
-                                             out_dir=job.out_dir, name=f"{job.task}_ep{job.episode:03d}")
+        rec["videopred"] = score_predictions(
+            ep.frames, ep.predictions, _WORKER["policy"], out_dir=job.out_dir if job.episode == 0 else "",
+            name=f"{job.task}_ep{job.episode:03d}")
     return rec
 
 
@@ -259,7 +263,7 @@ def run_jobs(jobs: list[Job], spec: PolicySpec, settings: Settings, cond_dirs: d
         return
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
     for d in cond_dirs.values():
-        (Path(d) / "videos").mkdir(parents=True, exist_ok=True)
+        Path(d).mkdir(parents=True, exist_ok=True)
     progress = bar(total=len(jobs), desc=desc, unit="ep")
     ok = 0
     try:

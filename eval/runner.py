@@ -175,3 +175,36 @@ def collect_models(root: Path) -> dict[str, dict[str, Any]]:
     for path in sorted(root.glob("*/summary.json")):
         out[path.parent.name] = json.loads(path.read_text())
     return out
+
+
+def open_analysis(ctx: Context, analysis: str, result: str, *, resume: bool,
+                  overwrite: bool) -> tuple[Path, dict[str, Any] | None]:
+    """Output folder of a one-shot analysis; with --resume a finished result is returned as is."""
+    out = run_dir(ctx, analysis)
+    done = out / result
+    if out.exists() and overwrite:
+        shutil.rmtree(out)
+    elif done.exists():
+        if resume:
+            return out, json.loads(done.read_text())
+        raise Wam4dError(f"{done}: already computed; pass --overwrite to compute it again "
+                         "(or --resume to keep it)")
+    out.mkdir(parents=True, exist_ok=True)
+    write_resolved_config(out, "eval", ctx.cfg, extra={"analysis": analysis, "model": ctx.model,
+                                                       "policy": ctx.info.identity})
+    return out, None
+
+
+def aligned_block(ctx: Context, requested: int) -> int:
+    """The block to probe: ``requested`` or the checkpoint's aligned block (or the default)."""
+    from wam4d.train.align import default_layer
+
+    depth = len(ctx.policy.model.blocks)
+    if requested >= 0:
+        if requested >= depth:
+            raise Wam4dError(f"eval.probe_layer={requested}: the model has blocks 0..{depth - 1}")
+        return requested
+    name = ((getattr(ctx.policy, "meta", {}) or {}).get("align") or {}).get("block", "")
+    if name.startswith("blocks."):
+        return int(name.split(".")[1])
+    return default_layer(depth)

@@ -16,6 +16,8 @@ loss aligns), as in the paper's Fig. 2.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 
@@ -61,3 +63,41 @@ def layer_similarity(h: np.ndarray, z: np.ndarray) -> dict[str, float]:
     else:
         out["difference"] = float("nan")
     return out
+
+
+def run_similarity(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
+    """Similarity of every block's video tokens to the teacher's; JSON, table, line plot."""
+    from wam4d.eval.report import line_plot, markdown_table
+    from wam4d.eval.runner import collect_models, open_analysis
+    from wam4d.eval.windows import load_window_tokens
+    from wam4d.provenance import write_json_atomic
+
+    cfg = ctx.cfg
+    out, done = open_analysis(ctx, "similarity", "summary.json", resume=resume, overwrite=overwrite)
+    if done is not None:
+        return done
+    blocks = list(range(len(ctx.policy.model.blocks)))
+    tokens = load_window_tokens(ctx, blocks, max_windows=cfg.analysis_windows, t_flow=cfg.feature_t,
+                                seed=cfg.seed)
+    layers = {b: layer_similarity(tokens.h[b], tokens.z) for b in blocks}
+    summary = {"model": ctx.model, "measure": "token-similarity-structure correlation",
+               "source": tokens.source, "layers": layers}
+    write_json_atomic(out / "summary.json", summary)
+    root = out.parent
+    models = {m: s for m, s in collect_models(root).items() if "layers" in s}
+    series = {}
+    rows = []
+    for model, s in models.items():
+        ls = sorted((int(b), v) for b, v in s["layers"].items())
+        xs = [b for b, _ in ls]
+        series[f"{model}: features"] = (xs, [v["absolute"] for _, v in ls])
+        series[f"{model}: frame differences"] = (xs, [v["difference"] for _, v in ls])
+        rows += [[model, b, f"{v['absolute']:.4f}", f"{v['difference']:.4f}"] for b, v in ls]
+    line_plot(series, root / "similarity.png", xlabel="DiT block", ylabel="similarity to teacher",
+              title="WAM vs teacher representations by layer")
+    (root / "similarity.md").write_text("# Representation similarity to the teacher by layer\n\n"
+                                        + markdown_table(["Model", "block", "features", "frame differences"],
+                                                         rows))
+    write_json_atomic(root / "similarity.json", {m: s["layers"] for m, s in models.items()})
+    print((root / "similarity.md").read_text())
+    return summary

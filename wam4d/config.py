@@ -162,7 +162,8 @@ class EvalConfig:
     execute_steps: int = field(4, min=1, doc="actions executed per predicted chunk")
     flow_steps: int = field(10, min=1, doc="denoising steps per chunk")
     perturbations: tuple[str, ...] = field(
-        [], choices=PERTURBATION_NAMES, doc="'rollouts': clean plus one condition per listed perturbation")
+        list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,
+        doc="'rollouts': clean plus one condition per listed perturbation ([] = clean only)")
     suite: tuple[str, ...] = field(list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,
                                    doc="'suite': the perturbation dimensions (table columns)")
     randomize: tuple[str, ...] = field(list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,

@@ -1,0 +1,107 @@
+"""A tiny trained checkpoint through every eval analysis: the perturbation suite,
+clean->randomised, video prediction, probes and layer similarity."""
+
+import json
+
+import numpy as np
+import pytest
+
+from wam4d.config import EvalConfig
+from wam4d.errors import Wam4dError
+from wam4d.eval.cli import clean2rand, suite
+from wam4d.eval.perturb import DIMENSIONS
+from wam4d.eval.probes import run_probe
+from wam4d.eval.rollout import read_episodes
+from wam4d.eval.runner import prepare
+from wam4d.eval.similarity import run_similarity
+from wam4d.eval.videopred import run_videopred
+from wam4d.store.dataset_meta import read_collect_provenance
+
+
+def ckpt_cfg(tmp_path, ckpt, **kw):
+    base = dict(checkpoint=str(ckpt), output=str(tmp_path / "eval"), episodes_per_task=2, horizon=12,
+                workers=1, videos_per_condition=1, name="tiny", analysis_windows=8, probe_steps=30,
+                probe_hidden=32)
+    base.update(kw)
+    return EvalConfig(**base)
+
+
+def test_suite_runs_clean_and_every_perturbation(tmp_path, tiny_checkpoint, tiny_dataset):
+    ctx = prepare(ckpt_cfg(tmp_path, tiny_checkpoint))
+    assert ctx.tasks == ("reach-v3", "button-press-v3") and ctx.info.image_size == 128
+    assert ctx.info.dataset_root and ctx.info.codec  # found through the checkpoint's provenance
+    table = suite(ctx, resume=False, overwrite=False)
+    assert table["columns"] == list(DIMENSIONS) and list(table["rows"]) == ["tiny"]
+    root = tmp_path / "eval" / "suite"
+    md = (root / "suite.md").read_text()
+    assert "| Model | Camera | Robot | Language | Light | Background | Noise | Layout | Average |" in md
+    assert (root / "suite.png").stat().st_size > 0
+    demo = read_collect_provenance(tiny_dataset)["demo_seeds"]
+    clean = read_episodes(root / "tiny" / "clean")
+    for cond in ("clean", *DIMENSIONS):
+        eps = read_episodes(root / "tiny" / cond)
+        assert sorted((e["task"], e["episode"]) for e in eps) == sorted(
+            (t, k) for t in ctx.tasks for k in range(2))
+        assert all(0 < e["length"] <= 12 and 0.0 <= e["progress"] <= 1.0 for e in eps)
+        assert not {e["seed"] for e in eps} & {s for v in demo.values() for s in v}
+        assert [e["seed"] for e in eps] == [e["seed"] for e in clean]  # paired across conditions
+        if cond != "clean":
+            assert eps[0]["perturbations"][0]["name"] == cond and eps[0]["perturbations"][0]["level"] == 2
+    lang = read_episodes(root / "tiny" / "language")
+    assert all(a["instruction"] != b["instruction"] for a, b in zip(lang, clean, strict=True))
+    assert any(e.get("video") for e in read_episodes(root / "tiny" / "camera"))
+    cfg_text = (root / "tiny" / "eval_config.yaml").read_text()
+    assert "codec_gap" in cfg_text and "eval_seeds" in cfg_text
+
+    table = clean2rand(ctx, resume=False, overwrite=False)
+    assert table["columns"] == ["clean", "rand."]
+    rand = read_episodes(tmp_path / "eval" / "clean2rand" / "tiny" / "rand")
+    assert [p["name"] for p in rand[0]["perturbations"]] == list(DIMENSIONS)
+
+
+def test_checkpoint_mismatches_are_clear_errors(tmp_path, tiny_checkpoint):
+    with pytest.raises(Wam4dError, match="trained on reach-v3, button-press-v3, not on push-v3"):
+        prepare(ckpt_cfg(tmp_path, tiny_checkpoint, tasks=("push-v3",)))
+    with pytest.raises(Wam4dError, match="sees camera 'observation.images.corner3', not 'corner2'"):
+        prepare(ckpt_cfg(tmp_path, tiny_checkpoint, camera="corner2"))
+    with pytest.raises(Wam4dError, match="checkpoint not found"):
+        prepare(ckpt_cfg(tmp_path, tmp_path / "nowhere"))
+    with pytest.raises(Wam4dError, match="needs a policy that predicts video"):
+        run_videopred(prepare(EvalConfig(policy="expert", tasks=("reach-v3",), output=str(tmp_path))),
+                      resume=False, overwrite=False)
+
+
+def test_video_prediction_scores(tmp_path, tiny_checkpoint):
+    ctx = prepare(ckpt_cfg(tmp_path, tiny_checkpoint, suite=("noise",), videopred_episodes=1))
+    doc = run_videopred(ctx, resume=False, overwrite=False)
+    assert set(doc["conditions"]) == {"clean", "noise"}
+    for res in doc["conditions"].values():
+        assert sum(res["pairs"]) > 0 and len(res["pairs"]) == 2  # two predicted frames
+        assert 0.0 < res["psnr"] < 100.0 and -1.0 <= res["ssim"] <= 1.0
+    out = tmp_path / "eval" / "videopred"
+    assert (out / "tiny" / "psnr_by_horizon.png").exists() and "| tiny |" in (out / "videopred.md").read_text()
+    assert list((out / "tiny" / "clean" / "pictures").glob("*.png"))
+
+
+def test_probes_and_similarity_from_checkpoint_and_cache(tmp_path, tiny_checkpoint, tiny_cache):
+    ctx = prepare(ckpt_cfg(tmp_path, tiny_checkpoint))
+    summary = run_probe(ctx)
+    assert summary["source"]["cache"] == str(tiny_cache.resolve())
+    assert summary["block"] == int(ctx.policy.meta["align"]["block"].split(".")[1])
+    assert summary["val_episodes"] and not set(summary["val_episodes"]) & set(summary["train_episodes"])
+    for kind in ("f2f", "dest"):
+        r = summary["probes"][kind]
+        assert r["kl"] >= 0 and r["ce"] >= r["kl"] and 1.0 <= r["rank"] <= 16
+        assert 0 <= r["top1"] <= r["top5"] <= r["top10"] <= 1
+    assert "Destination prediction" in (tmp_path / "eval" / "probe" / "probe.md").read_text()
+    with pytest.raises(Wam4dError, match="--overwrite"):
+        run_probe(ctx)
+    assert run_probe(ctx, resume=True) == json.loads(
+        (tmp_path / "eval" / "probe" / "tiny" / "summary.json").read_text())
+
+    sim = run_similarity(ctx)
+    depth = len(ctx.policy.model.blocks)
+    assert sorted(int(b) for b in sim["layers"]) == list(range(depth))
+    vals = np.array([[v["absolute"], v["difference"]] for v in sim["layers"].values()])
+    assert np.isfinite(vals).all() and (np.abs(vals) <= 1 + 1e-9).all()
+    assert (tmp_path / "eval" / "similarity" / "similarity.png").exists()

@@ -1,0 +1,121 @@
+"""The rollout loop: observations as in collection, the scripted expert as a policy,
+worker processes, resume, seeds disjoint from demos, clear errors, pictures."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from wam4d.cli import main
+from wam4d.config import ConfigError, EvalConfig, build
+from wam4d.errors import Wam4dError
+from wam4d.eval.cli import rollouts, viz_perturbations
+from wam4d.eval.perturb import DIMENSIONS, PerturbedTask
+from wam4d.eval.policies import ExpertPolicy
+from wam4d.eval.report import read_mp4
+from wam4d.eval.rollout import Settings, read_episodes, run_episode
+from wam4d.eval.runner import prepare
+from wam4d.store.dataset_meta import read_collect_provenance
+
+CAM = "observation.images.corner3"
+
+
+def expert_cfg(tmp_path, dataset, **kw):
+    base = dict(policy="expert", dataset=str(dataset), tasks=("reach-v3",), episodes_per_task=10,
+                horizon=150, workers=2, output=str(tmp_path / "eval"), videos_per_condition=1,
+                perturbations=())
+    base.update(kw)
+    return EvalConfig(**base)
+
+
+def test_rollout_observations_match_the_collected_demo(tiny_dataset):
+    """Replaying a demo seed, the loop sees the images and states the dataset recorded."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from wam4d.eval.tasks import MetaWorldTask
+
+    prov = read_collect_provenance(tiny_dataset)
+    ep = prov["episodes"][0]
+    task = MetaWorldTask(ep["task"], prov["image_size"], ("corner3",))
+    try:
+        settings = Settings("corner3", prov["image_size"], horizon=200, execute_steps=1, flow_steps=1)
+        out = run_episode(PerturbedTask(task, []), ExpertPolicy(), ep["task"], ep["seed"], settings,
+                          keep_frames=True)
+    finally:
+        task.close()
+    assert out.record["success"] and out.record["length"] == ep["length"]
+    ds = LeRobotDataset("wam4d/metaworld", root=tiny_dataset, video_backend="pyav")
+    frames = np.stack(out.frames).astype(float)
+    for i in (ep["length"] // 4, ep["length"] // 2, ep["length"] - 1):
+        item = ds[i]
+        stored = (item[CAM].permute(1, 2, 0).numpy() * 255).round()
+        err = np.abs(frames - stored).mean(axis=(1, 2, 3))
+        # the same frame up to the training codec's loss; frames 10+ steps away differ more
+        far = np.abs(np.arange(len(err)) - i) >= 10
+        assert abs(int(err.argmin()) - i) <= 1 and err[i] < 10.0, (i, err.argmin(), err[i])
+        assert err[i] < err[far].min(), (i, err[i], err[far].min())
+        np.testing.assert_allclose(item["observation.state"].numpy(), out.states[i], atol=1e-6)
+    assert item["task"] == out.record["instruction"]
+
+
+def test_expert_policy_succeeds_through_the_rollout_loop(tmp_path, tiny_dataset):
+    cfg = expert_cfg(tmp_path, tiny_dataset)
+    ctx = prepare(cfg)
+    summary = rollouts(ctx, resume=False, overwrite=False)
+    overall = summary["conditions"]["clean"]["overall"]
+    assert overall["episodes"] == 10 and overall["success_rate"] >= 0.9
+    lo, hi = overall["ci95"]
+    assert lo < overall["success_rate"] <= hi
+    out = tmp_path / "eval" / "rollouts" / "expert"
+    eps = read_episodes(out / "clean")
+    assert sorted(e["seed"] for e in eps) == list(range(100000, 100010))
+    assert all(e["progress"] == 1.0 for e in eps if e["success"])
+    video = [e for e in eps if e.get("video")]
+    assert len(video) == 1
+    frames = read_mp4(video[0]["video"])
+    assert frames.shape == (video[0]["length"] + 1, 128, 128, 3)
+    assert (out / "summary.md").read_text().count("reach-v3") == 1
+    assert (out / "eval_config.yaml").exists()
+    assert "| Model | Clean |\n" in (out.parent / "rollouts.md").read_text()
+    # an existing result is neither overwritten nor silently reused
+    with pytest.raises(Wam4dError, match="--resume"):
+        rollouts(ctx, resume=False, overwrite=False)
+    again = rollouts(ctx, resume=True, overwrite=False)
+    assert len(read_episodes(out / "clean")) == 10 and again["conditions"] == summary["conditions"]
+    changed = prepare(dataclasses.replace(cfg, horizon=120))
+    with pytest.raises(Wam4dError, match="horizon changed"):
+        rollouts(changed, resume=True, overwrite=False)
+
+
+def test_eval_seeds_must_differ_from_demo_seeds(tmp_path, tiny_dataset):
+    demo = read_collect_provenance(tiny_dataset)["demo_seeds"]["reach-v3"]
+    with pytest.raises(Wam4dError, match="used for demonstrations"):
+        prepare(expert_cfg(tmp_path, tiny_dataset, seed=min(demo)))
+
+
+def test_bad_requests_name_the_valid_choices(tmp_path, tiny_dataset, capsys):
+    with pytest.raises(Wam4dError, match="available: .*reach-v3"):
+        prepare(expert_cfg(tmp_path, tiny_dataset, tasks=("reech-v3",)))
+    with pytest.raises(Wam4dError, match="trained on reach-v3, button-press-v3, not on push-v3"):
+        prepare(expert_cfg(tmp_path, tiny_dataset, tasks=("push-v3",)))
+    with pytest.raises(Wam4dError, match="camera 'observation.images.corner3', not 'corner'"):
+        prepare(expert_cfg(tmp_path, tiny_dataset, camera="corner"))
+    with pytest.raises(ConfigError, match="'fog' is not one of camera, robot"):
+        build(EvalConfig, {"perturbations": ["fog"]}, "eval")
+    with pytest.raises(ConfigError, match="above the maximum 5"):
+        build(EvalConfig, {"level": 6}, "eval")
+    assert main(["eval", "--eval.policy=expert", "--eval.tasks=[reech-v3]"]) == 2
+    assert "unknown Meta-World task(s) reech-v3" in capsys.readouterr().err
+    assert main(["eval", "--list-perturbations"]) == 0
+    listing = capsys.readouterr().out
+    assert all(f"\n{name}" in listing for name in DIMENSIONS)
+
+
+def test_perturbation_pictures(tmp_path, tiny_dataset):
+    ctx = prepare(expert_cfg(tmp_path, tiny_dataset))
+    out = viz_perturbations(ctx, seeds=1)
+    assert sorted(p.name for p in out.glob("*.png")) == sorted([f"{d}.png" for d in DIMENSIONS] + ["all.png"])
+    meta = json.loads((out / "viz.json").read_text())
+    assert len(set(meta["language"].values())) == 5  # five different rewordings
+    assert (tmp_path / "eval" / "rollouts").exists() is False  # pictures only, no rollouts
