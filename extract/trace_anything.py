@@ -184,7 +184,7 @@ def resolve_device(name: str) -> torch.device:
 
 
 class TraceAnythingTeacher(Teacher):
-    """Trace Anything features (``dec``), computed jointly over each clip."""
+    """Trace Anything (the released 4D trajectory-field model): decoder features per clip."""
 
     name = "trace_anything"
     Config = TraceAnythingConfig
