@@ -1,0 +1,74 @@
+"""The Policy API on the tiny trained checkpoint (what evaluation codes against)."""
+
+import numpy as np
+import pytest
+import torch
+
+from wam4d.errors import Wam4dError
+from wam4d.train import checkpoint as ck
+from wam4d.train.policy import load_policy
+
+
+@pytest.fixture(scope="module")
+def policy(tiny_checkpoint):
+    return load_policy(tiny_checkpoint)
+
+
+def _obs(tiny_dataset):
+    from wam4d.extract.clips import DatasetSource
+
+    src = DatasetSource(tiny_dataset)
+    image = src.frames(2, src.camera_keys[0], np.array([0]))[0]
+    return image, np.zeros(8, np.float32)
+
+
+def test_policy_describes_itself(policy, tiny_checkpoint):
+    assert policy.tasks == ["reach-v3", "button-press-v3"]
+    assert policy.camera == "observation.images.corner3"
+    assert policy.image_size == 128 and policy.model_hw == (32, 32)
+    assert (policy.action_chunk, policy.future_frames, policy.frame_stride) == (4, 2, 2)
+    assert policy.dataset_fps == 80 and policy.state_dim == 8 and policy.step == 4
+    assert policy.instructions == ["press the button", "reach the goal position"]
+    state = ck.load_checkpoint(tiny_checkpoint)
+    ema = state["ema"]
+    assert all(torch.equal(policy.model.state_dict()[k], ema[k]) for k in ema)  # EMA weights
+    assert not all(torch.equal(ema[k], state["model"][k]) for k in ema)
+
+
+def test_act_is_seeded_unnormalised_and_batched(policy, tiny_dataset):
+    image, state = _obs(tiny_dataset)
+    a = policy.act(image, state, "press the button", flow_steps=3, seed=1)
+    b = policy.act(image, state, "press the button", flow_steps=3, seed=1)
+    c = policy.act(image, state, "press the button", flow_steps=3, seed=2)
+    assert a.shape == (4, 4) and a.dtype == np.float32 and np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    batch = policy.act_batch(np.stack([image, image]), np.stack([state, state]),
+                             ["press the button", "press the button"], flow_steps=3, seed=1)
+    assert batch.shape == (2, 4, 4)
+    with pytest.raises(ValueError, match="128x128"):
+        policy.act(image[:64], state, "press the button")
+
+
+def test_video_prediction_and_block_features(policy, tiny_dataset):
+    image, state = _obs(tiny_dataset)
+    video = policy.predict_video(image, state, "reach the goal position", flow_steps=2)
+    assert video.shape == (2, 32, 32, 3) and video.dtype == np.uint8
+    feats = policy.block_features(image, state, "reach the goal position", [0, 1])
+    assert set(feats) == {0, 1} and feats[1].shape == (3, 16, 32)
+    future = np.stack([image, image])
+    clean = policy.block_features(image, state, "reach", [1], future=future, t=0.0)
+    assert not torch.allclose(clean[1][1:], feats[1][1:])  # future tokens follow the frames given
+    assert torch.allclose(clean[1][0], policy.block_features(image, state, "reach", [1],
+                                                             future=future, t=0.0)[1][0])
+    with pytest.raises(ValueError, match="out of range"):
+        policy.block_features(image, state, "reach", [2])
+    assert torch.equal(policy.preprocess(image), policy.preprocess(image))
+
+
+def test_load_policy_errors_name_the_path(tmp_path):
+    with pytest.raises(Wam4dError, match="no checkpoint in"):
+        load_policy(tmp_path)
+    bad = tmp_path / "step_0000001.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(Wam4dError, match="cannot read the checkpoint"):
+        load_policy(bad)
