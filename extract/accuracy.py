@@ -36,25 +36,31 @@ def _stats(err: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(err)), "p90": float(np.percentile(err, 90)), "count": int(err.size)}
 
 
-def compare(est: TrajectoryField, ref: TrajectoryField, moving_threshold: float = 0.01) -> dict:
-    """3D end-point and 2D track errors of ``est`` against ``ref`` (all and moving samples)."""
+def sample_errors(est: TrajectoryField, ref: TrajectoryField, moving_threshold: float = 0.01
+                  ) -> dict[str, np.ndarray]:
+    """Every sample's error: ``epe3d_{all,moving}`` (scene units; metric fields only) and
+    ``track2d_{all,moving}`` (px), flattened."""
     if est.control.shape != ref.control.shape:
         raise ValueError(f"fields differ in shape: {est.control.shape} vs {ref.control.shape}")
     n = ref.num_frames
     p_ref = ref.positions()
-    if est.metric and ref.metric:
-        p_est = est.positions() * (est.scale / ref.scale)
-    else:
-        p_est = None
     here = p_ref[np.arange(n), :, np.arange(n)]  # [F(s), Q, 3]
     moving = np.linalg.norm(p_ref - here[:, :, None], axis=-1).max(-1) > moving_threshold  # [F(s), Q]
     both = est.valid & ref.valid
-    out: dict = {"moving_fraction": float(moving[both].mean()) if both.any() else 0.0}
     err2d = np.linalg.norm(est.tracks_uv - ref.tracks_uv, axis=-1)  # [F(s), Q, F(t)]
     vis = ref.visible & both[..., None]
+    out = {"moving_fraction": np.array([moving[both].mean() if both.any() else 0.0])}
     for name, sel in (("all", both), ("moving", both & moving)):
-        if p_est is not None:
-            err3d = np.linalg.norm(p_est - p_ref, axis=-1)
-            out[f"epe3d_{name}"] = _stats(err3d[sel])
-        out[f"track2d_{name}"] = _stats(err2d[vis & sel[..., None]])
+        if est.metric and ref.metric:
+            err3d = np.linalg.norm(est.positions() * (est.scale / ref.scale) - p_ref, axis=-1)
+            out[f"epe3d_{name}"] = err3d[sel].ravel()
+        out[f"track2d_{name}"] = err2d[vis & sel[..., None]].ravel()
+    return out
+
+
+def compare(est: TrajectoryField, ref: TrajectoryField, moving_threshold: float = 0.01) -> dict:
+    """Median / p90 of the 3D end-point and 2D track errors of ``est`` against ``ref``."""
+    errs = sample_errors(est, ref, moving_threshold)
+    out: dict = {"moving_fraction": float(errs.pop("moving_fraction")[0])}
+    out.update({k: _stats(v) for k, v in errs.items()})
     return out

@@ -94,12 +94,13 @@ def changed(a: np.ndarray, b: np.ndarray, threshold: float, radius: int) -> np.n
 def consistent(flow: np.ndarray, back: np.ndarray, alpha: float, beta: float) -> np.ndarray:
     """Pixels of ``flow``'s source frame whose flow the reverse flow undoes [H, W] (float 0/1)."""
     h, w = flow.shape[:2]
-    gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
-    target = np.stack([gx + flow[..., 0], gy + flow[..., 1]], axis=-1)
-    b = sample(back, target)
-    err = ((flow + b) ** 2).sum(-1)
-    bound = alpha * ((flow**2).sum(-1) + (b**2).sum(-1)) + beta
-    inside = (target[..., 0] >= 0) & (target[..., 0] <= w - 1) & (target[..., 1] >= 0) & (target[..., 1] <= h - 1)
+    gx = np.arange(w, dtype=np.float32)[None, :] + flow[..., 0]
+    gy = np.arange(h, dtype=np.float32)[:, None] + flow[..., 1]
+    b = cv2.remap(back, gx, gy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    fx, fy, bx, by = flow[..., 0], flow[..., 1], b[..., 0], b[..., 1]
+    err = (fx + bx) ** 2 + (fy + by) ** 2
+    bound = alpha * (fx * fx + fy * fy + bx * bx + by * by) + beta
+    inside = (gx >= 0) & (gx <= w - 1) & (gy >= 0) & (gy <= h - 1)
     return ((err < bound) & inside).astype(np.float32)
 
 
@@ -207,11 +208,12 @@ class GeometricTeacher(FieldTeacher):
             fwd[i] = fwd[i] * moved[..., None]
             bwd[i] = bwd[i] * moved[..., None]
 
-    def _masks(self, fwd: list[np.ndarray], bwd: list[np.ndarray]) -> tuple[list[np.ndarray], ...]:
-        """Forward-backward consistency masks of both directions."""
+    def _masks(self, fwd: list[np.ndarray], bwd: list[np.ndarray], backward: bool = True
+               ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Forward-backward consistency masks of the forward (and backward) flows."""
         a, b = self.config.fb_alpha, self.config.fb_beta
         ok_f = [consistent(f, r, a, b)[..., None] for f, r in zip(fwd, bwd, strict=True)]
-        ok_b = [consistent(r, f, a, b)[..., None] for f, r in zip(fwd, bwd, strict=True)]
+        ok_b = [consistent(r, f, a, b)[..., None] for f, r in zip(fwd, bwd, strict=True)] if backward else []
         return ok_f, ok_b
 
     def _camera_poses(self, uv: np.ndarray, seen: np.ndarray, x0: np.ndarray, ok0: np.ndarray,
@@ -273,7 +275,7 @@ class GeometricTeacher(FieldTeacher):
             ok_query = valid_depth(depth[:, qi[:, 1], qi[:, 0]], cfg.max_depth)  # [F, Q]
             if n > 1 and cfg.camera_motion == "estimate":
                 # camera poses from the first frame's tracks on the ungated flow
-                uv0, seen0, d0 = chain_tracks(fwd, self._masks(fwd, bwd)[0], query, True, depth,
+                uv0, seen0, d0 = chain_tracks(fwd, self._masks(fwd, bwd, backward=False)[0], query, True, depth,
                                               cfg.depth_jump, first_only=True)
                 x_first = rays(query, K) * np.where(ok_query[0], depth[0, qi[:, 1], qi[:, 0]], 1.0)[:, None]
                 poses = self._camera_poses(uv0, seen0 & valid_depth(d0, cfg.max_depth), x_first,

@@ -1,0 +1,205 @@
+"""The batch job `wam4d extract`: caches, resume, torchrun ranks, failures, viz."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fixtures_extract import TINY_CLIP_FRAMES, tiny_extract_config
+
+from wam4d.cli import main
+from wam4d.extract.clips import build_clip, clip_of_frame
+from wam4d.extract.geometric import GeometricTeacher
+from wam4d.extract.job import SUMMARY_FILE, extract
+from wam4d.extract.teacher import split_clips
+from wam4d.store.cache import FeatureCache
+
+VIEW = "observation.images.corner3"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "WAM4D_QUIET": "1", "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+
+
+def _args(dataset: Path, out: Path, *extra: str) -> list[str]:
+    return ["extract", f"--extract.dataset={dataset}", f"--extract.output={out}",
+            f"--extract.clip_frames={TINY_CLIP_FRAMES}", "--extract.fsync=false", *extra]
+
+
+def assert_same_cache(a: Path, b: Path) -> None:
+    ca, cb = FeatureCache.open(a), FeatureCache.open(b)
+    assert ca.fingerprint == cb.fingerprint
+    assert ca.done_episodes() == cb.done_episodes() == list(range(ca.num_episodes))
+    for ep in range(ca.num_episodes):
+        ids = ca.frame_ids(ep)
+        np.testing.assert_array_equal(ids, cb.frame_ids(ep))
+        np.testing.assert_array_equal(ca.clip_ids(ep), cb.clip_ids(ep))
+        for feature in ca.features(VIEW):
+            np.testing.assert_array_equal(ca.read(VIEW, feature, ep, ids), cb.read(VIEW, feature, ep, ids))
+
+
+def test_tiny_cache_verifies_and_holds_the_clip_policy(tiny_cache, tiny_dataset):
+    cache = FeatureCache.open(tiny_cache)
+    assert cache.verify().passed
+    assert cache.views == [VIEW] and cache.features(VIEW) == {"trajectory": 56}
+    assert cache.grid(VIEW) == (8, 8) and cache.num_episodes == 4
+    prov = cache.provenance
+    assert prov["teacher"]["name"] == "geometric" and prov["teacher"]["depth_source"] == "sidecar"
+    assert prov["preprocessing"]["clip_policy"] == {"kind": "balanced_disjoint",
+                                                    "clip_frames": TINY_CLIP_FRAMES, "frame_stride": 1}
+    lengths = prov["dataset"]["episode_lengths"]
+    assert [cache.episode_length(e) for e in range(4)] == lengths and min(lengths) >= 30
+    for ep, n in enumerate(lengths):
+        clips = split_clips(n, TINY_CLIP_FRAMES)
+        np.testing.assert_array_equal(cache.frame_ids(ep), np.arange(n))
+        np.testing.assert_array_equal(cache.clip_ids(ep), np.concatenate(
+            [np.full(len(c), i) for i, c in enumerate(clips)]))
+    config = (tiny_cache / "extract_config.yaml").read_text()
+    assert "teacher: geometric" in config and "provenance:" in config
+    summary = json.loads((tiny_cache / SUMMARY_FILE).read_text())
+    assert summary["done"] == [0, 1, 2, 3] and summary["failed"] == []
+
+
+def test_clip_of_a_frame_rebuilds_the_cached_features(tiny_cache, tiny_dataset):
+    """What the trainer's online mode does: find a frame's clip, decode it, encode it."""
+    cache = FeatureCache.open(tiny_cache)
+    ep, frame = 2, 40
+    index, ids = clip_of_frame(cache.provenance["preprocessing"]["clip_policy"], cache.episode_length(ep),
+                               frame)
+    assert index == cache.clip_ids(ep)[frame] and frame in ids
+    teacher = GeometricTeacher.from_args(cache.provenance["teacher"]["config"])
+    assert teacher.fingerprint() == cache.provenance["teacher"]
+    online = teacher.encode(build_clip(tiny_dataset, ep, VIEW, ids))["trajectory"]
+    cached = cache.read(VIEW, "trajectory", ep, ids)
+    np.testing.assert_allclose(cached, online, rtol=2e-3, atol=2e-3)  # float16 storage
+    with pytest.raises(KeyError, match="frame 99 is not in any clip"):
+        clip_of_frame(cache.provenance["preprocessing"]["clip_policy"], 62, 99)
+
+
+def test_oracle_cache_agrees_with_the_geometric_cache(tiny_oracle_cache, tiny_cache):
+    oracle, geo = FeatureCache.open(tiny_oracle_cache), FeatureCache.open(tiny_cache)
+    assert oracle.verify().passed and oracle.provenance["teacher"]["name"] == "oracle"
+    assert oracle.fingerprint != geo.fingerprint
+    ids = oracle.frame_ids(3)
+    a, b = oracle.read(VIEW, "trajectory", 3, ids), geo.read(VIEW, "trajectory", 3, ids)
+    assert a.shape == b.shape == (len(ids), 64, 56)
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.95
+
+
+def test_missing_camera_key_fails_before_any_work(tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "cache"
+    rc = main(_args(tiny_dataset, out, "--extract.cameras=[observation.images.wrist]"))
+    assert rc == 2 and not out.exists()
+    err = capsys.readouterr().err
+    assert "observation.images.wrist not in the dataset" in err and VIEW in err
+
+
+def test_existing_cache_resume_and_mismatch(tiny_cache, tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "cache"
+    shutil.copytree(tiny_cache, out)
+    assert main(_args(tiny_dataset, out)) == 2
+    assert "already exists; pass --resume" in capsys.readouterr().err
+    summary = extract(tiny_extract_config(tiny_dataset, out), resume=True)
+    assert summary.done == [] and summary.skipped == [0, 1, 2, 3] and not summary.failed
+    rc = main(_args(tiny_dataset, out, "--resume", '--extract.teacher_args={"freqs": [2.0]}'))
+    assert rc == 2 and "teacher.config.freqs" in capsys.readouterr().err
+
+
+def test_two_ranks_write_the_same_cache_as_one(tiny_oracle_cache, tiny_dataset, tmp_path):
+    out = tmp_path / "cache"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "wam4d.cli", *_args(tiny_dataset, out, "--extract.teacher=oracle")]
+    res = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "4 episodes written" in res.stdout and "2 rank(s)" in res.stdout
+    summary = json.loads((out / SUMMARY_FILE).read_text())
+    assert summary["world_size"] == 2 and summary["done"] == [0, 1, 2, 3]
+    assert_same_cache(out, tiny_oracle_cache)
+
+
+def test_killed_run_resumed_equals_uninterrupted(tiny_oracle_cache, tiny_dataset, tmp_path):
+    out = tmp_path / "cache"
+    args = _args(tiny_dataset, out, "--extract.teacher=oracle")
+    proc = subprocess.Popen([sys.executable, "-m", "wam4d.cli", *args], cwd=ROOT,
+                            env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    try:
+        while not list(out.glob("done/episode_*/zarr.json")):
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            assert time.time() < deadline
+            time.sleep(0.05)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    killed = FeatureCache.open(out)
+    assert 1 <= len(killed.done_episodes()) < 4  # interrupted mid-run
+    summary = extract(tiny_extract_config(tiny_dataset, out, teacher="oracle"), resume=True)
+    assert summary.skipped and not summary.failed
+    assert sorted(summary.done + summary.skipped) == [0, 1, 2, 3]
+    assert_same_cache(out, tiny_oracle_cache)
+
+
+def _one_file_per_episode(tiny_dataset: Path, root: Path) -> Path:
+    """The tiny dataset re-aggregated by lerobot with a video file per episode."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    parts = sorted(Path(f"{tiny_dataset}.parts").glob("slot_*/dataset"))
+    assert len(parts) == 4
+    aggregate_datasets([f"part{i}" for i in range(4)], "wam4d/split", roots=parts, aggr_root=root,
+                       video_files_size_in_mb=1e-6, data_files_size_in_mb=1e-6)
+    return root
+
+
+def test_corrupt_video_fails_its_episode_only(tiny_dataset, tmp_path, capsys):
+    data = _one_file_per_episode(tiny_dataset, tmp_path / "dataset")
+    video = data / "videos" / VIEW / "chunk-000" / "file-002.mp4"
+    good = video.read_bytes()
+    video.write_bytes(good[:len(good) // 3])  # truncated
+    out = tmp_path / "cache"
+    rc = main(_args(data, out, "--extract.teacher=random"))
+    text = capsys.readouterr().out
+    assert rc == 1
+    assert "failed episodes:" in text and "decode" in text and "file-002.mp4" in text
+    summary = json.loads((out / SUMMARY_FILE).read_text())
+    assert summary["done"] == [0, 1, 3] and [f["episode"] for f in summary["failed"]] == [2]
+    cache = FeatureCache.open(out)
+    assert cache.done_episodes() == [0, 1, 3] and not cache.verify().passed
+    video.write_bytes(good)  # restored: a resume finishes only the failed episode
+    assert main(_args(data, out, "--extract.teacher=random", "--resume")) == 0
+    assert "1 episodes written, 3 already done, 0 failed" in capsys.readouterr().out
+    assert FeatureCache.open(out).verify().passed
+
+
+def test_viz_draws_tracks_and_exports_ply(tiny_dataset, tmp_path, capsys):
+    import matplotlib.image as mpimg
+    import open3d as o3d
+
+    out = tmp_path / "viz"
+    assert main(["extract", "viz", "--episode", "1", "--out", str(out),
+                 f"--extract.dataset={tiny_dataset}", f"--extract.clip_frames={TINY_CLIP_FRAMES}"]) == 0
+    tag = VIEW
+    png = mpimg.imread(out / f"tracks_{tag}.png")
+    assert png.ndim == 3 and png.shape[1] > 2 * png.shape[0]
+    lines = o3d.io.read_line_set(str(out / f"trajectories_{tag}.ply"))
+    frames = len(split_clips(51, TINY_CLIP_FRAMES)[0])  # episode 1: 51 frames
+    assert len(lines.points) % frames == 0 and len(lines.points) // frames > 900  # valid query points
+    assert len(lines.lines) == (frames - 1) * len(lines.points) // frames
+    cloud = o3d.io.read_point_cloud(str(out / f"scene_{tag}.ply"))
+    assert len(cloud.points) > 0.9 * 128 * 128 and cloud.has_colors()
+    assert str(out / f"tracks_{tag}.png") in capsys.readouterr().out
+    assert main(["extract", "viz", "--episode", "0", "--out", str(out), f"--extract.dataset={tiny_dataset}",
+                 "--extract.teacher=random"]) == 2
+
+
+def test_list_teachers(capsys):
+    assert main(["extract", "--list-teachers"]) == 0
+    text = capsys.readouterr().out
+    for name in ("geometric", "oracle", "random", "trace_anything"):
+        assert name in text
