@@ -213,11 +213,11 @@ def _figure(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
+    fig, axes = plt.subplots(2, 2, figsize=(14, 8))
     for col, (case, res) in enumerate(results["cases"].items()):
         w = {k: v for k, v in res["write_mb_s"].items() if not k.endswith(" [best]")}
         axes[0, col].barh(list(w), list(w.values()), color="tab:blue")
-        axes[0, col].set_title(f"write, {case} (MB/s, higher is better)")
+        axes[0, col].set_title(f"write MB/s, {case}")
         r = res["read"]
         names = list(r)
         y = np.arange(len(names))
@@ -226,7 +226,7 @@ def _figure(results: dict, path: Path) -> None:
                               label=f"{workers} workers")
         axes[1, col].set_yticks(y + 0.2, names)
         axes[1, col].set_xscale("log")
-        axes[1, col].set_title(f"read, {case} (windows/s, batch 32)")
+        axes[1, col].set_title(f"read windows/s (batch 32), {case}")
         axes[1, col].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 import zarr
@@ -64,7 +66,7 @@ def test_round_trip_ragged_episodes_and_views(tmp_path, dtype):
                 np.testing.assert_array_equal(raw[: len(fids)].astype(np.float32), want)
                 assert not raw[len(fids):].any()
     for mode in ("auto", "zarr"):
-        r = again.reader(mode=mode)
+        r = pickle.loads(pickle.dumps(again.reader(mode=mode)))  # as a spawned worker gets it
         assert r.episodes == [0, 1, 3]
         np.testing.assert_array_equal(r.read("observation.images.gripper", "trace", 1, data[1][1][[4, 2]]),
                                       again.read("observation.images.gripper", "trace", 1, data[1][1][[4, 2]]))
