@@ -116,6 +116,7 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   videos_per_condition: 2  # rollout mp4s written per condition
   workers: 0  # rollout worker processes; 0 = one per core
   videopred_episodes: 4  # 'videopred': episodes per task per condition
+  videopred_source: sim  # 'videopred' targets: simulator frames in closed loop, or held-out demo frames
   probe_layer: -1  # block probed; -1 = the checkpoint's aligned block
   probe_hidden: 256  # probe MLP hidden width
   probe_steps: 300  # probe optimisation steps

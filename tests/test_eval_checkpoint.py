@@ -81,6 +81,11 @@ def test_video_prediction_scores(tmp_path, tiny_checkpoint):
     out = tmp_path / "eval" / "videopred"
     assert (out / "tiny" / "psnr_by_horizon.png").exists() and "| tiny |" in (out / "videopred.md").read_text()
     assert list((out / "tiny" / "clean" / "pictures").glob("*.png"))
+    demos = run_videopred(prepare(ckpt_cfg(tmp_path, tiny_checkpoint, videopred_source="dataset")),
+                          resume=False, overwrite=False)
+    res = demos["conditions"]["held-out demos"]
+    assert sum(res["pairs"]) > 0 and 0.0 < res["psnr"] < 100.0
+    assert "| tiny | dataset |" in (tmp_path / "eval" / "videopred-demos" / "videopred.md").read_text()
 
 
 def test_probes_and_similarity_from_checkpoint_and_cache(tmp_path, tiny_checkpoint, tiny_cache):

@@ -173,6 +173,8 @@ class EvalConfig:
     videos_per_condition: int = field(2, min=0, doc="rollout mp4s written per condition")
     workers: int = field(0, min=0, doc="rollout worker processes; 0 = one per core")
     videopred_episodes: int = field(4, min=1, doc="'videopred': episodes per task per condition")
+    videopred_source: Literal["sim", "dataset"] = field(
+        "sim", doc="'videopred' targets: simulator frames in closed loop, or held-out demo frames")
     probe_layer: int = field(-1, min=-1, doc="block probed; -1 = the checkpoint's aligned block")
     probe_hidden: int = field(256, min=1, doc="probe MLP hidden width")
     probe_steps: int = field(300, min=1, doc="probe optimisation steps")

@@ -1,0 +1,131 @@
+"""Rollout loop overhead: closed-loop steps/s vs raw MuJoCo step + render at the same size.
+
+    .venv/bin/python benchmarks/bench_eval.py [--checkpoint RUN_DIR] [--steps 300] [--rounds 3]
+
+In one process (evaluation runs one such process per core), per task:
+
+* ``raw``: ``env.step`` + one upright render per step, nothing else;
+* ``loop``: the evaluation loop (:func:`wam4d.eval.rollout.run_episode`) with a
+  policy that returns a zero action chunk instantly, so its cost is the loop's
+  own (perturbation wrapper, proprio, chunk queue, progress tracking);
+* ``loop+noise`` / ``loop+background``: the same under a perturbation;
+* ``checkpoint`` (with ``--checkpoint``): the trained policy; its inference time
+  (measured inside the loop) is reported and subtracted for the overhead figure.
+
+Overhead = 1 - (loop steps/s excluding policy time) / (raw steps/s). Prints a
+table and writes JSON (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import warnings
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from wam4d.eval.perturb import PerturbedTask, build  # noqa: E402
+from wam4d.eval.rollout import Settings, run_episode  # noqa: E402
+from wam4d.eval.tasks import MetaWorldTask  # noqa: E402
+
+
+class ZeroPolicy:
+    """Returns a zero action chunk at no cost (isolates the loop's own cost)."""
+
+    def act(self, image: np.ndarray, state: np.ndarray, instruction: str, **_: object) -> np.ndarray:
+        return np.zeros((8, 4), np.float32)
+
+
+def raw_rate(task: MetaWorldTask, steps: int, cam: str, horizon: int = 200) -> float:
+    """Steps/s of step + render in episodes of ``horizon`` (resets not timed)."""
+    done, wall = 0, 0.0
+    while done < steps:
+        task.reset(done)
+        start = time.perf_counter()
+        for _ in range(min(horizon, steps - done)):
+            task.step(np.zeros(4))
+            task.render(cam)
+            done += 1
+        wall += time.perf_counter() - start
+    return done / wall
+
+
+def loop_rate(task: MetaWorldTask, policy: object, steps: int, cam: str, size: int,
+              perturbation: str = "") -> tuple[float, float, float]:
+    """(steps/s, steps/s without policy time, policy share) over episodes of ``steps`` total."""
+    env = PerturbedTask(task, [build(perturbation, 3)] if perturbation else [])
+    settings = Settings(cam, size, horizon=min(steps, 200), execute_steps=4, flow_steps=10)
+    n, wall, pol, seed = 0, 0.0, 0.0, 1000
+    while n < steps:
+        rec = run_episode(env, policy, task.task, seed, settings).record
+        wall += rec["seconds"]  # the stepping loop; resets are timed by neither side
+        pol += rec["policy_seconds"]
+        n += rec["length"]
+        seed += 1
+    return n / wall, n / (wall - pol), pol / wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--tasks", nargs="+", default=["reach-v3", "push-v3"])
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--checkpoint", default="")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--out", default="runs/bench_eval.json")
+    args = ap.parse_args()
+    warnings.filterwarnings("ignore")
+    import torch
+
+    torch.set_num_threads(1)
+    policy = None
+    if args.checkpoint:
+        from wam4d.train.policy import load_policy
+
+        policy = load_policy(args.checkpoint)
+        args.size = int(policy.dataset_hw[0])
+    cam = "corner3"
+    rows = []
+    for name in args.tasks:
+        task = MetaWorldTask(name, args.size, (cam,))
+        task.reset(0)
+        task.render(cam)  # create the renderer outside the timings
+        best: dict[str, tuple[float, float, float]] = {}
+        for _ in range(args.rounds):  # interleaved rounds, best of each (robust to other load)
+            runs = {"raw": (raw_rate(task, args.steps, cam), 0.0, 0.0)}
+            for label, pert in (("loop", ""), ("loop+noise", "noise"), ("loop+background", "background")):
+                runs[label] = loop_rate(task, ZeroPolicy(), args.steps, cam, args.size, pert)
+            if policy is not None:
+                runs["checkpoint"] = loop_rate(task, policy, args.steps, cam, args.size)
+            for k, v in runs.items():
+                if k not in best or v[0] > best[k][0]:
+                    best[k] = v
+        raw = best["raw"][0]
+        row = {"task": name, "size": args.size, "raw_steps_s": raw}
+        for label in ("loop", "loop+noise", "loop+background"):
+            row[f"{label}_steps_s"] = best[label][0]
+            row[f"{label}_overhead"] = 1 - best[label][0] / raw
+        if policy is not None:
+            rate, no_policy, share = best["checkpoint"]
+            row.update(checkpoint_steps_s=rate, checkpoint_steps_s_excl_policy=no_policy,
+                       checkpoint_policy_share=share, checkpoint_overhead=1 - no_policy / raw)
+        task.close()
+        rows.append(row)
+    cols = [k for k in rows[0] if k not in ("task", "size")]
+    print(f"{'task':12s} " + " ".join(f"{c:>22s}" for c in cols))
+    for r in rows:
+        print(f"{r['task']:12s} " + " ".join(f"{r[c]:22.3f}" for c in cols))
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w") as fh:
+        json.dump({"rows": rows, "steps": args.steps, "checkpoint": args.checkpoint,
+                   "cpu_count": os.cpu_count()}, fh, indent=2)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
