@@ -12,7 +12,8 @@ configuration) is trained in three modes through the one ``Trainer.step``:
 - ratios cached/baseline and online/cached are computed block by block
   (paired), and reported as the median with the min-max over blocks;
 - peak memory per mode from a fresh process per mode (CPU: peak RSS of that
-  process; GPU: the allocator's peak), so modes cannot inherit each other's;
+  process; GPU: the allocator's peak), so modes cannot inherit each other's
+  (the probes run side by side: peaks are per process, so they do not mix);
 - extra trainable parameters = trainable parameters beyond the backbone (P_h).
 
 Output: ``cost.md`` (the paper's table shape) and ``cost.json`` with the
@@ -146,14 +147,32 @@ def memory_probe(cfg: TrainConfig, mode: str, steps: int, out: Path) -> dict[str
     return result
 
 
-def probe_in_subprocess(cfg: TrainConfig, mode: str, steps: int, out: Path) -> dict[str, float]:
-    spec = out / f"probe_{mode}.json"
-    write_json_atomic(spec, {"config": to_dict(cfg), "mode": mode, "steps": steps, "out": str(out)})
-    res = subprocess.run([sys.executable, "-m", "wam4d.train.cost", str(spec)], capture_output=True,
-                         text=True, env={**os.environ, "WAM4D_QUIET": "1"}, check=False)
-    if res.returncode != 0:
-        raise Wam4dError(f"bench cost: memory probe for {mode} failed:\n{res.stderr[-2000:]}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
+def probe_in_subprocesses(cfg: TrainConfig, modes: tuple[str, ...], steps: int,
+                          out: Path) -> dict[str, dict[str, float]]:
+    """Peak memory of each mode, each from its own fresh process.
+
+    On CPU the probes run side by side (peak RSS is per process); on GPU one
+    after the other, so that one probe's allocations cannot starve another's.
+    """
+    import torch
+
+    side_by_side = not torch.cuda.is_available()
+    procs, outputs = {}, {}
+    for mode in modes:
+        spec = out / f"probe_{mode}.json"
+        write_json_atomic(spec, {"config": to_dict(cfg), "mode": mode, "steps": steps, "out": str(out)})
+        procs[mode] = subprocess.Popen([sys.executable, "-m", "wam4d.train.cost", str(spec)],
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                       env={**os.environ, "WAM4D_QUIET": "1"})
+        if not side_by_side:
+            outputs[mode] = procs[mode].communicate()
+    results = {}
+    for mode, proc in procs.items():
+        stdout, stderr = outputs.get(mode) or proc.communicate()
+        if proc.returncode != 0:
+            raise Wam4dError(f"bench cost: memory probe for {mode} failed:\n{stderr[-2000:]}")
+        results[mode] = json.loads(stdout.strip().splitlines()[-1])
+    return results
 
 
 def _spread(values: list[float]) -> dict[str, float]:
@@ -233,7 +252,7 @@ def bench_cost(bench: BenchConfig, overwrite: bool = False) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     cfg = run_config(bench)
     write_resolved_config(out, "bench", bench, extra={"train_config": cfg})
-    memory = {m: probe_in_subprocess(cfg, m, bench.memory_steps, out) for m in bench.modes}
+    memory = probe_in_subprocesses(cfg, bench.modes, bench.memory_steps, out)
     timing = time_modes(cfg, bench, out)
     result = summarise(timing, memory, cfg, bench)
     write_json_atomic(out / "cost.json", result)
