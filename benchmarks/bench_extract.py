@@ -4,8 +4,9 @@ Measures, on a collected dataset (``--dataset``; or a small one collected
 into ``--work`` when omitted):
 
 1. frames/s of each teacher (oracle, geometric, random) at the dataset's
-   resolution on one core (process pinned to one CPU, one thread), and the
-   peak memory of encoding one clip of ``--clip-frames`` frames;
+   resolution on one core (process pinned to one CPU, one thread) -- wall
+   clock, and per CPU-second, which other load on the machine barely
+   changes -- and the peak memory (tracemalloc) of encoding one clip;
 2. the job's share of time in decode / teacher / write (one process);
 3. episodes/s of ``wam4d extract`` under torchrun with 1 and 2 ranks (and
    whether both caches are identical);
@@ -76,20 +77,22 @@ def teacher_throughput(dataset: Path, clip_frames: int, max_clips: int) -> dict:
     for name in ("random", "oracle", "geometric"):
         teacher = build_teacher(name, {}, has_geometry=True)
         teacher.encode(decoded[0])  # warm-up (imports, allocations)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         frames = 0
         for clip in decoded:
             teacher.encode(clip)
             frames += len(clip)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         tracemalloc.start()
         teacher.encode(decoded[0])
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
         out[name] = {"frames": frames, "seconds": round(dt, 2), "frames_per_s": round(frames / dt, 1),
+                     "cpu_seconds": round(cpu, 2), "frames_per_cpu_s": round(frames / cpu, 1),
                      "peak_mib_per_clip": round(peak / 2**20, 1), "clip_frames": len(decoded[0])}
-        print(f"  {name:10s} {frames / dt:7.1f} frames/s (one core), peak {peak / 2**20:6.1f} MiB "
-              f"per {len(decoded[0])}-frame clip", flush=True)
+        print(f"  {name:10s} {frames / dt:7.1f} frames/s wall, {frames / cpu:7.1f} frames per CPU-second "
+              f"(one core, one thread), peak {peak / 2**20:6.1f} MiB per {len(decoded[0])}-frame clip",
+              flush=True)
     return out
 
 
@@ -168,25 +171,32 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "bench_extract")
     ap.add_argument("--clip-frames", type=int, default=32)
     ap.add_argument("--max-clips", type=int, default=12, help="clips for the throughput measurement")
-    ap.add_argument("--skip-ranks", action="store_true")
+    ap.add_argument("--parts", default="ranks,job,accuracy,throughput",
+                    help="comma-separated subset of: ranks, job, accuracy, throughput")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("WAM4D_QUIET", "1")
     args.work.mkdir(parents=True, exist_ok=True)
     dataset = args.dataset or collect_small(args.work)
-    results: dict = {"dataset": str(dataset), "clip_frames": args.clip_frames, "cpus": os.cpu_count()}
-    if not args.skip_ranks:
+    parts = set(args.parts.split(","))
+    results: dict = {"dataset": str(dataset), "clip_frames": args.clip_frames, "cpus": os.cpu_count(),
+                     "load_average_before": os.getloadavg()}
+    if "ranks" in parts:
         print("1 vs 2 ranks (torchrun, geometric):", flush=True)
         results["ranks"] = ranks(dataset, args.work, args.clip_frames)
-    print("job time shares:", flush=True)
-    results["job"] = job_shares(dataset, args.work, args.clip_frames)
-    print("accuracy, geometric vs oracle (3D in scene units, 2D in px):", flush=True)
-    results["accuracy"] = accuracy(dataset, args.clip_frames)
-    print("teacher throughput:", flush=True)
-    one_core()
-    results["throughput"] = teacher_throughput(dataset, args.clip_frames, args.max_clips)
-    path = args.work / "results.json"
+    if "job" in parts:
+        print("job time shares:", flush=True)
+        results["job"] = job_shares(dataset, args.work, args.clip_frames)
+    if "accuracy" in parts:
+        print("accuracy, geometric vs oracle (3D in scene units, 2D in px):", flush=True)
+        results["accuracy"] = accuracy(dataset, args.clip_frames)
+    if "throughput" in parts:
+        print("teacher throughput:", flush=True)
+        one_core()
+        results["throughput"] = teacher_throughput(dataset, args.clip_frames, args.max_clips)
+    results["load_average_after"] = os.getloadavg()
+    path = args.work / f"results_{'_'.join(sorted(parts))}.json"
     path.write_text(json.dumps(results, indent=2))
     print(f"results: {path}")
 

@@ -46,4 +46,5 @@ class RandomTeacher(Teacher):
         tokens = tokens.reshape(f, rows * cols, p * p * 3).astype(np.float32) / 255.0 - 0.5
         proj = np.random.default_rng(self.config.seed).standard_normal((p * p * 3, self.config.dim))
         proj = (proj / np.sqrt(p * p * 3)).astype(np.float32)
-        return {"random": tokens @ proj}
+        # one 2D product: a stacked (F, N, P) @ (P, D) matmul is far slower in numpy
+        return {"random": (tokens.reshape(-1, p * p * 3) @ proj).reshape(f, rows * cols, -1)}
