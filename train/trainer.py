@@ -204,7 +204,7 @@ class Trainer:
         """One optimisation step (grad_accum micro-batches); returns its metrics."""
         cfg = self.cfg
         t0 = time.perf_counter()
-        wait = 0.0
+        wait = targets_s = 0.0
         calls = 0
         sums: dict[str, float] = {}
         self.objective.train()
@@ -212,7 +212,9 @@ class Trainer:
             w0 = time.perf_counter()
             batch = to_device(self._next_batch(), self.device)
             wait += time.perf_counter() - w0
+            w1 = time.perf_counter()
             z, n = self._targets(batch)
+            targets_s += time.perf_counter() - w1
             calls += n
             noise = draw_noise(self.model, batch["frames"].shape[0],
                                noise_seed(cfg.seed, self.step_idx, micro, self.rank), self.device)
@@ -236,6 +238,7 @@ class Trainer:
         dt = time.perf_counter() - t0
         out = {f"loss/{k}": v for k, v in sums.items()}
         out.update({"lr": lr, "grad_norm": gnorm, "time/step_s": dt, "time/data_wait_s": wait,
+                    "time/targets_s": targets_s,
                     "samples_per_s": cfg.batch_size * cfg.grad_accum * self.world / dt,
                     "teacher_calls": calls, "memory/peak_mb": peak_memory_mb(self.device)})
         return out
