@@ -104,8 +104,10 @@ def job_shares(dataset: Path, work: Path, clip_frames: int) -> dict:
     s = extract(cfg, overwrite=True)
     busy = sum(s.timings.values())
     shares = {k: round(v / busy, 3) for k, v in s.timings.items()}
-    print(f"  job (1 process, geometric): {s.frames} frames in {s.seconds:.1f} s; shares {shares}")
-    return {"frames": s.frames, "seconds": round(s.seconds, 1), "shares": shares}
+    print(f"  job (1 process, geometric): {s.frames} frames in {s.work_seconds:.1f} s "
+          f"({s.seconds:.1f} s with start-up); shares {shares}")
+    return {"frames": s.frames, "seconds": round(s.work_seconds, 1), "seconds_with_startup": round(s.seconds, 1),
+            "frames_per_s": round(s.frames / s.work_seconds, 1), "shares": shares}
 
 
 def ranks(dataset: Path, work: Path, clip_frames: int) -> dict:

@@ -58,7 +58,8 @@ class Summary:
     skipped: list[int] = field(default_factory=list)
     failed: list[Failure] = field(default_factory=list)
     frames: int = 0
-    seconds: float = 0.0
+    seconds: float = 0.0  # the whole run
+    work_seconds: float = 0.0  # from the first episode on (start-up excluded)
     timings: dict[str, float] = field(default_factory=lambda: {"decode": 0.0, "teacher": 0.0, "write": 0.0})
     world_size: int = 1
 
@@ -68,6 +69,7 @@ class Summary:
         self.failed += other.failed
         self.frames += other.frames
         self.seconds = max(self.seconds, other.seconds)
+        self.work_seconds = max(self.work_seconds, other.work_seconds)
         for k, v in other.timings.items():
             self.timings[k] = self.timings.get(k, 0.0) + v
 
@@ -244,6 +246,7 @@ def extract(cfg: ExtractConfig, *, resume: bool = False, overwrite: bool = False
     summary = Summary(skipped=[e for e in mine if e not in todo], world_size=world)
     progress = bar(total=cache.num_episodes, desc=f"extract {plan.teacher.name}", unit="ep",
                    initial=len(cache.done_episodes()))
+    work_start = time.perf_counter()
     for ep in sorted(todo):
         try:
             feats, frame_ids, clip_ids = extract_episode(plan, ep, summary.timings)
@@ -261,8 +264,17 @@ def extract(cfg: ExtractConfig, *, resume: bool = False, overwrite: bool = False
         progress.n = len(cache.done_episodes())
         progress.set_postfix(failed=len(summary.failed), refresh=False)
         progress.refresh()
-    progress.close()
+    summary.work_seconds = time.perf_counter() - work_start
     summary.seconds = time.perf_counter() - start
+    if dist is not None:  # rank 0's bar follows the other ranks until all are through
+        waiting = dist.barrier(async_op=True)
+        while rank == 0 and not waiting.is_completed():
+            progress.n = len(cache.done_episodes())
+            progress.refresh()
+            time.sleep(0.5)
+        waiting.wait()
+    progress.n = len(cache.done_episodes())
+    progress.close()
     if dist is not None:
         parts: list[Any] = [None] * world
         dist.all_gather_object(parts, summary)
@@ -282,8 +294,9 @@ def report(summary: Summary, out: str | Path) -> str:
     t = summary.timings
     busy = sum(t.values()) or 1.0
     lines = [f"extract: {len(summary.done)} episodes written, {len(summary.skipped)} already done, "
-             f"{len(summary.failed)} failed; {summary.frames} frames in {summary.seconds:.1f} s "
-             f"({summary.frames / max(summary.seconds, 1e-9):.1f} frames/s, {summary.world_size} rank(s))",
+             f"{len(summary.failed)} failed; {summary.frames} frames in {summary.work_seconds:.1f} s "
+             f"({summary.frames / max(summary.work_seconds, 1e-9):.1f} frames/s, "
+             f"{summary.world_size} rank(s)); {summary.seconds:.1f} s with start-up",
              "  time share: " + ", ".join(f"{k} {100 * v / busy:.0f}%" for k, v in t.items()),
              f"  cache: {Path(out).resolve()}"]
     if summary.failed:
