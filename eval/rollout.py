@@ -150,17 +150,16 @@ def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(spec: PolicySpec, settings: Settings) -> None:
-    os.environ.setdefault("LP_NUM_THREADS", "1")
+def _init_worker(spec: PolicySpec, settings: Settings, policy: Any = None, process: bool = True) -> None:
+    """Set up this process (a spawned worker, or the caller itself when ``process`` is False)."""
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
-    try:
+    if process:  # one core per worker: single-threaded rendering and inference
+        os.environ.setdefault("LP_NUM_THREADS", "1")
         import torch
 
         torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover - torch is a dependency
-        pass
     _WORKER.clear()
-    _WORKER.update(policy=spec.load(), settings=settings, envs={})
+    _WORKER.update(policy=policy if policy is not None else spec.load(), settings=settings, envs={})
 
 
 def _task_env(task: str) -> Any:
@@ -200,10 +199,10 @@ def close_worker() -> None:
     _WORKER.clear()
 
 
-def _iter_results(jobs: list[Job], spec: PolicySpec, settings: Settings,
-                  workers: int) -> Iterator[dict[str, Any]]:
+def _iter_results(jobs: list[Job], spec: PolicySpec, settings: Settings, workers: int,
+                  policy: Any = None) -> Iterator[dict[str, Any]]:
     if workers <= 1:
-        _init_worker(spec, settings)
+        _init_worker(spec, settings, policy, process=False)
         try:
             for job in jobs:
                 yield _run_job(job)
@@ -257,8 +256,12 @@ def plan_jobs(conditions: list[Condition], tasks: tuple[str, ...], seeds: list[i
 
 
 def run_jobs(jobs: list[Job], spec: PolicySpec, settings: Settings, cond_dirs: dict[str, Path],
-             workers: int, desc: str = "rollouts") -> None:
-    """Run ``jobs`` on ``workers`` processes, appending each record to its condition's file."""
+             workers: int, desc: str = "rollouts", policy: Any = None) -> None:
+    """Run ``jobs`` on ``workers`` processes, appending each record to its condition's file.
+
+    With one worker the jobs run in this process, on ``policy`` when given (else
+    ``spec`` is loaded); worker processes always load their own copy from ``spec``.
+    """
     if not jobs:
         return
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
@@ -267,7 +270,7 @@ def run_jobs(jobs: list[Job], spec: PolicySpec, settings: Settings, cond_dirs: d
     progress = bar(total=len(jobs), desc=desc, unit="ep")
     ok = 0
     try:
-        for rec in _iter_results(jobs, spec, settings, workers):
+        for rec in _iter_results(jobs, spec, settings, workers, policy):
             _append(episodes_path(cond_dirs[rec["condition"]]), rec)
             ok += rec["success"]
             progress.update(1)

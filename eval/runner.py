@@ -147,7 +147,8 @@ def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, 
     jobs = plan_jobs(conditions, ctx.tasks, seeds, dirs, videos)
     log.info("%s: %d episodes to run (%d conditions x %d tasks x %d seeds) into %s", analysis, len(jobs),
              len(conditions), len(ctx.tasks), len(seeds), out)
-    run_jobs(jobs, ctx.spec, ctx.settings(videopred), dirs, ctx.cfg.workers, desc=analysis)
+    run_jobs(jobs, ctx.spec, ctx.settings(videopred), dirs, ctx.cfg.workers, desc=analysis,
+             policy=ctx.policy)
     summary = summarize_run(ctx, conditions, dirs, len(seeds))
     write_json_atomic(out / "summary.json", summary)
     from wam4d.eval.report import rollout_table

@@ -19,7 +19,7 @@ from wam4d.store.dataset_meta import read_collect_provenance
 
 
 def ckpt_cfg(tmp_path, ckpt, **kw):
-    base = dict(checkpoint=str(ckpt), output=str(tmp_path / "eval"), episodes_per_task=2, horizon=12,
+    base = dict(checkpoint=str(ckpt), output=str(tmp_path / "eval"), episodes_per_task=2, horizon=8,
                 workers=1, videos_per_condition=1, name="tiny", analysis_windows=8, probe_steps=30,
                 probe_hidden=32)
     base.update(kw)
@@ -42,7 +42,7 @@ def test_suite_runs_clean_and_every_perturbation(tmp_path, tiny_checkpoint, tiny
         eps = read_episodes(root / "tiny" / cond)
         assert sorted((e["task"], e["episode"]) for e in eps) == sorted(
             (t, k) for t in ctx.tasks for k in range(2))
-        assert all(0 < e["length"] <= 12 and 0.0 <= e["progress"] <= 1.0 for e in eps)
+        assert all(0 < e["length"] <= 8 and 0.0 <= e["progress"] <= 1.0 for e in eps)
         assert not {e["seed"] for e in eps} & {s for v in demo.values() for s in v}
         assert [e["seed"] for e in eps] == [e["seed"] for e in clean]  # paired across conditions
         if cond != "clean":
@@ -72,7 +72,8 @@ def test_checkpoint_mismatches_are_clear_errors(tmp_path, tiny_checkpoint):
 
 
 def test_video_prediction_scores(tmp_path, tiny_checkpoint):
-    ctx = prepare(ckpt_cfg(tmp_path, tiny_checkpoint, suite=("noise",), videopred_episodes=1))
+    ctx = prepare(ckpt_cfg(tmp_path, tiny_checkpoint, suite=("noise",), videopred_episodes=1,
+                            horizon=12))
     doc = run_videopred(ctx, resume=False, overwrite=False)
     assert set(doc["conditions"]) == {"clean", "noise"}
     for res in doc["conditions"].values():
