@@ -168,6 +168,7 @@ def _fetchers(cache: FeatureCache, npy_dir: Path) -> dict:
         return arr[ep, int(rows[0]):int(rows[-1]) + 1][rows - rows[0]].astype(np.float32)
 
     return {"cache reader (mmap)": lambda ep, r: mm.read(VIEW, "features", ep, r),
+            "cache reader (mmap, raw float16)": lambda ep, r: mm.read(VIEW, "features", ep, r, raw=True),
             "cache reader (zarr episodes)": lambda ep, r: lru.read(VIEW, "features", ep, r),
             "zarr getitem per window": zarr_get,
             "np.load(mmap_mode='r')": np_mmap}
@@ -186,7 +187,7 @@ def bench_read(tmp: Path, n_eps: int, frames: int, grid: tuple[int, int], dim: i
     for name, fetch in _fetchers(c, npy).items():
         ds = Windows(fetch, n_eps, frames, windows)
         ref = Windows(_fetchers(c, npy)["np.load(mmap_mode='r')"], n_eps, frames, 4)
-        assert torch.equal(ds[0], ref[0]), name  # every path returns the same numbers
+        assert torch.equal(ds[0].float(), ref[0]), name  # every path returns the same numbers
         first = time.perf_counter()
         ds[0]
         first = time.perf_counter() - first
@@ -263,13 +264,13 @@ def main() -> None:
     for case, res in results["cases"].items():
         print(f"\n## {case}  ({res['params']['n_eps']} episodes x {res['params']['frames']} frames)")
         w = res["write_mb_s"]
-        print(f"write  {'(median of ' + str(args.reps) + ' / best)':30s}")
+        print(f"write  {'(median of ' + str(args.reps) + ' / best)':34s}")
         for name in [k for k in w if not k.endswith(" [best]")]:
-            print(f"write  {name:30s} {w[name]:7.0f} / {w[name + ' [best]']:5.0f} MB/s  "
+            print(f"write  {name:34s} {w[name]:7.0f} / {w[name + ' [best]']:5.0f} MB/s  "
                   f"({w[name] / w['np.save']:4.0%} / {w[name + ' [best]'] / w['np.save [best]']:4.0%} "
                   "of np.save)")
         for name, r in res["read"].items():
-            print(f"read   {name:30s} first {r['first_ms']:7.2f} ms  median {r['median_ms']:6.3f} ms  "
+            print(f"read   {name:34s} first {r['first_ms']:7.2f} ms  median {r['median_ms']:6.3f} ms  "
                   f"p95 {r['p95_ms']:6.3f} ms  {r['windows_per_s_0w']:8.0f} win/s (0 workers)  "
                   f"{r['windows_per_s_2w']:8.0f} win/s (2 workers)")
     print(f"\nwrote {args.out / 'results.json'} and {args.out / 'bench_store.png'}")

@@ -307,10 +307,12 @@ class FeatureCache:
         self._ensure_indexed(ep)
         return np.asarray(self.marker(ep)["clip_ids"], dtype=np.int32)
 
-    def read(self, view: str, feature: str, ep: int, frame_ids: np.ndarray | list[int]) -> np.ndarray:
-        """Features of dataset frames ``frame_ids`` of ``ep``: float32 [len(frame_ids), N, D]."""
+    def read(self, view: str, feature: str, ep: int, frame_ids: np.ndarray | list[int], *,
+             raw: bool = False) -> np.ndarray:
+        """Features of dataset frames ``frame_ids`` of ``ep``: float32 [len(frame_ids), N, D]
+        (``raw=True``: the stored dtype, see :meth:`CacheReader.read`)."""
         self.spec(view, feature)
-        return self._ensure_indexed(ep).read(view, feature, ep, frame_ids)
+        return self._ensure_indexed(ep).read(view, feature, ep, frame_ids, raw=raw)
 
     def size_on_disk(self) -> int:
         return sum(p.stat().st_size for p in self.path.rglob("*") if p.is_file())

@@ -85,13 +85,19 @@ class CacheReader:
                            f"{'' if len(fids) < 2 else ', step ' + str(int(fids[1] - fids[0]))})")
         return rows
 
-    def read(self, view: str, feature: str, ep: int, frame_ids: np.ndarray | list[int]) -> np.ndarray:
-        """float32 [len(frame_ids), N, D] features of the given dataset frames."""
+    def read(self, view: str, feature: str, ep: int, frame_ids: np.ndarray | list[int], *,
+             raw: bool = False) -> np.ndarray:
+        """float32 [len(frame_ids), N, D] features of the given dataset frames.
+
+        ``raw=True`` returns the stored values instead (float16, uint16 bfloat16
+        bits or float32): numpy's float16 -> float32 cast costs most of a large
+        window's read time, and a GPU does it for free.
+        """
         key = feature_key(view, feature)
         if key not in self.specs:
             raise KeyError(f"{self.path}: no feature {feature!r} in view {view!r}")
-        rows = self.rows_of(ep, frame_ids)
-        return from_storage(self.rows(key, ep, rows), self.dtype)
+        stored = self.rows(key, ep, self.rows_of(ep, frame_ids))
+        return stored if raw else from_storage(stored, self.dtype)
 
     def rows(self, key: str, ep: int, rows: np.ndarray) -> np.ndarray:
         """Stored values (storage dtype) of rows ``rows`` of array ``key`` in episode ``ep``."""

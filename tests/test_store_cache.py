@@ -60,6 +60,8 @@ def test_round_trip_ragged_episodes_and_views(tmp_path, dtype):
                 pick = fids[[-1, 0, len(fids) // 2]]
                 got = again.read(view, name, ep, pick)
                 assert got.dtype == np.float32
+                raw = again.read(view, name, ep, pick, raw=True)
+                assert raw.dtype == np.dtype(dtype) and np.array_equal(raw.astype(np.float32), got)
                 np.testing.assert_array_equal(got, want[[-1, 0, len(fids) // 2]])
                 # zarr itself reads the directly written shards, padding beyond the episode = 0
                 raw = again.array(again.spec(view, name).key)[ep]
