@@ -37,7 +37,7 @@ def info_lines(cache: FeatureCache) -> list[str]:
         for name, dim in cache.features(view).items():
             spec = cache.spec(view, name)
             out.append(f"    {name}: dim {dim}, chunk {spec.chunk_frames} frames "
-                       f"({spec.chunk_frames * spec.frame_bytes / 2**20:.2f} MiB)")
+                       f"({_size(spec.chunk_frames * spec.frame_bytes)}), one shard file per episode")
     if missing:
         out.append(f"missing:      {missing[:20]}{' ...' if len(missing) > 20 else ''}")
     out.append("provenance:")
