@@ -38,12 +38,13 @@ STAGES = ("collect", "extract", "train", "eval", "bench", "report")
 # per stage); "paper" uses the full counts and levels (hours; never in CI).
 PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "tiny": {
-        "collect": {"tasks": ["reach-v3", "button-press-v3"], "episodes_per_task": 2, "horizon": 150},
+        "collect": {"tasks": ["reach-v3"], "episodes_per_task": 2, "horizon": 100, "image_size": 64},
         "extract": {"clip_frames": 16},
         "train": {"steps": 6, "batch_size": 4, "num_workers": 0, "log_every": 2, "ckpt_every": 3,
-                  "preset": "tiny"},
-        "eval": {"episodes_per_task": 1, "horizon": 20, "videos_per_condition": 1},
-        "bench": {"warmup_steps": 1, "block_steps": 2, "blocks": 1},
+                  "val_every": 3, "val_windows": 8, "preset": "tiny", "image_size": 32,
+                  "frame_stride": 2, "action_chunk": 4, "ema": 0.9, "val_fraction": 0.5},
+        "eval": {"episodes_per_task": 1, "horizon": 20, "videos_per_condition": 1, "workers": 1},
+        "bench": {"warmup_steps": 1, "block_steps": 2, "blocks": 1, "memory_steps": 1},
     },
     "quick": {
         "collect": {"episodes_per_task": 30},

@@ -1,0 +1,88 @@
+"""`wam4d run` end to end (tiny profile), stage skipping, --from, the cost table, the HTML report."""
+
+import json
+import re
+import shutil
+import subprocess
+
+import pytest
+
+from wam4d.cli import main
+
+STAGES = ["collect", "extract", "train", "eval", "bench", "report"]
+
+
+def run(root, *extra):
+    return main(["run", f"--run.root={root}", "--run.profile=tiny", *extra])
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("run") / "default"
+    assert run(root) == 0
+    return root
+
+
+def state(root):
+    return json.loads((root / "run_state.json").read_text())["stages"]
+
+
+def test_every_stage_ran_and_wrote_its_output(tiny_run):
+    assert list(state(tiny_run)) == STAGES
+    assert (tiny_run / "dataset" / "meta" / "wam4d_collect.json").exists()
+    assert (tiny_run / "cache" / "zarr.json").exists()
+    assert list((tiny_run / "train" / "checkpoints").glob("*"))
+    assert (tiny_run / "eval" / "suite" / "suite.md").exists()
+    assert (tiny_run / "bench" / "cost.md").exists()
+    assert (tiny_run / "report.md").exists() and (tiny_run / "run_config.yaml").exists()
+
+
+def test_cost_table_has_three_modes_and_paired_ratios(tiny_run):
+    cost = json.loads((tiny_run / "bench" / "cost.json").read_text())
+    assert set(cost["modes"]) == {"baseline", "cached", "online"}
+    assert set(cost["ratios"]) >= {"cached/baseline", "online/cached"}
+    assert cost["modes"]["online"]["teacher_calls_per_step"] > 0
+    assert cost["modes"]["cached"]["teacher_calls_per_step"] == 0
+    assert cost["modes"]["cached"]["extra_trainable_mib"] > 0 == cost["modes"]["baseline"]["extra_trainable_mib"]
+    for mode in cost["modes"].values():
+        assert mode["memory"]["peak_rss_mb"] > 0 and mode["step_s"]["median"] > 0
+
+
+def test_html_report_loads_in_chromium(tiny_run):
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    assert chromium, "chromium is installed by scripts/setup.sh"
+    res = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu",
+                          "--virtual-time-budget=10000", "--dump-dom",
+                          (tiny_run / "report.html").resolve().as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    dom = res.stdout
+    status = re.search(r'id="load-status">([^<]*)<', dom)
+    assert status, dom[:500]
+    match = re.fullmatch(r"ok: (\d+) images, (\d+) videos", status.group(1))
+    assert match, status.group(1)
+    assert int(match.group(1)) >= 3 and int(match.group(2)) >= 1
+    cost_table = re.search(r'<table id="cost">(.*?)</table>', dom, re.S).group(1)
+    assert [m for m in ("baseline", "cached", "online") if f"<td>{m}</td>" in cost_table] == \
+        ["baseline", "cached", "online"]
+
+
+def test_rerun_skips_every_stage(tiny_run, capsys):
+    before = state(tiny_run)
+    assert run(tiny_run) == 0
+    out = capsys.readouterr().out
+    assert all(re.search(rf"\[run\] {s}\s+up to date", out) for s in STAGES), out
+    assert state(tiny_run) == before
+
+
+def test_from_train_redoes_train_and_later(tiny_run, capsys):
+    ckpts = {p.name: p.stat().st_mtime_ns for p in (tiny_run / "train" / "checkpoints").glob("*")}
+    dataset_mtime = (tiny_run / "dataset" / "meta" / "wam4d_collect.json").stat().st_mtime_ns
+    assert run(tiny_run, "--from", "train") == 0
+    out = capsys.readouterr().out
+    for s in ("collect", "extract"):
+        assert re.search(rf"\[run\] {s}\s+up to date", out)
+    for s in ("train", "eval", "bench", "report"):
+        assert re.search(rf"\[run\] {s}\s+done in", out), s
+    new = {p.name: p.stat().st_mtime_ns for p in (tiny_run / "train" / "checkpoints").glob("*")}
+    assert any(new.get(k) != v for k, v in ckpts.items())
+    assert (tiny_run / "dataset" / "meta" / "wam4d_collect.json").stat().st_mtime_ns == dataset_mtime
