@@ -203,3 +203,22 @@ def test_list_teachers(capsys):
     text = capsys.readouterr().out
     for name in ("geometric", "oracle", "random", "trace_anything"):
         assert name in text
+
+
+def test_frame_stride_caches_every_kth_frame(tiny_dataset, tmp_path):
+    out = tmp_path / "cache"
+    summary = extract(tiny_extract_config(tiny_dataset, out, teacher="random", frame_stride=3, clip_frames=8,
+                                          teacher_args={"dim": 4}))
+    assert summary.done == [0, 1, 2, 3]
+    cache = FeatureCache.open(out)
+    policy = cache.provenance["preprocessing"]["clip_policy"]
+    assert policy == {"kind": "balanced_disjoint", "clip_frames": 8, "frame_stride": 3}
+    n = cache.provenance["dataset"]["episode_lengths"][1]
+    np.testing.assert_array_equal(cache.frame_ids(1), np.arange(0, n, 3))
+    index, ids = clip_of_frame(policy, n, 27)
+    assert 27 in ids and np.all(np.diff(ids) == 3) and len(ids) <= 8
+    assert np.all(cache.clip_ids(1)[np.isin(cache.frame_ids(1), ids)] == index)
+    with pytest.raises(KeyError, match="frame 28 is not in any clip"):
+        clip_of_frame(policy, n, 28)
+    with pytest.raises(KeyError, match="28"):
+        cache.read(VIEW, "random", 1, [28])
