@@ -15,7 +15,7 @@ collect:  # Stage 0: scripted Meta-World demonstrations written as a LeRobotData
   sidecar: true  # write the geometry sidecar (depth, segmentation, poses)
   workers: 0  # parallel worker processes; 0 = one per core
 
-store:  # Feature cache layout choices (the writer is the extract stage).
+store:  # Feature cache layout: how `wam4d extract` writes the cache (it receives this section too).
   dtype: float16  # on-disk feature dtype (bfloat16 is stored as uint16 bit patterns)
   chunk_mib: 1.0  # target inner-chunk size (MiB); one shard file per episode
   fsync: true  # fsync shard files before each done marker (power-loss safety)
@@ -29,9 +29,6 @@ extract:  # Stage 1: run a frozen teacher over the dataset into the feature cach
   clip_frames: 32  # frames per teacher clip (features depend on the clip)
   frame_stride: 1  # take every k-th dataset frame
   video_backend: pyav  # lerobot video decoder
-  dtype: float16  # on-disk feature dtype of the cache (bfloat16 is stored as uint16 bit patterns)
-  chunk_mib: 1.0  # target inner-chunk size of the cache (MiB)
-  fsync: true  # fsync each episode's shards before its done marker
 
 train:  # Stage 2: train the world action model (baseline, cached or online).
   dataset: runs/default/dataset  # LeRobotDataset root

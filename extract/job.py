@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from wam4d.config import ExtractConfig
+from wam4d.config import ExtractConfig, StoreConfig
 from wam4d.errors import Wam4dError
 from wam4d.extract.clips import TOLERANCE_S, DatasetSource
 from wam4d.extract.teacher import Teacher, clip_policy, split_clips
@@ -218,8 +218,10 @@ class _Stage(Exception):
 
 
 # -- the job ----------------------------------------------------------------
-def extract(cfg: ExtractConfig, *, resume: bool = False, overwrite: bool = False) -> Summary:
+def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: bool = False,
+            overwrite: bool = False) -> Summary:
     """Run (or resume) the extraction; returns the summary over all ranks."""
+    store = store or StoreConfig()
     start = time.perf_counter()
     dist = _dist()
     rank = int(os.environ.get("RANK", "0"))
@@ -234,13 +236,13 @@ def extract(cfg: ExtractConfig, *, resume: bool = False, overwrite: bool = False
         if overwrite and out.exists():
             shutil.rmtree(out)
         FeatureCache.create(out, provenance=plan.provenance, views=plan.views, grids=plan.grids,
-                            episode_lengths=plan.lengths, dtype=cfg.dtype, chunk_mib=cfg.chunk_mib,
-                            fsync=cfg.fsync)
+                            episode_lengths=plan.lengths, dtype=store.dtype, chunk_mib=store.chunk_mib,
+                            fsync=store.fsync)
         write_resolved_config(out, "extract", cfg, extra={"provenance": plan.provenance,
                                                          "world_size": world})
 
     _rank0_first(dist, rank, prepare)
-    cache = FeatureCache.open(out, expect_provenance=plan.provenance, fsync=cfg.fsync)
+    cache = FeatureCache.open(out, expect_provenance=plan.provenance, fsync=store.fsync)
     mine = [e for e in range(cache.num_episodes) if e % world == rank]
     todo = set(cache.missing_episodes(rank, world))
     summary = Summary(skipped=[e for e in mine if e not in todo], world_size=world)
@@ -318,8 +320,8 @@ def list_teachers() -> str:
     return "\n".join(lines)
 
 
-def cli_extract(section: ExtractConfig, args: argparse.Namespace) -> int:
-    """Handler of ``wam4d extract`` (and ``wam4d extract viz``)."""
+def cli_extract(section: ExtractConfig, store: StoreConfig, args: argparse.Namespace) -> int:
+    """Handler of ``wam4d extract`` (and ``wam4d extract viz``); ``store`` sets the cache layout."""
     if getattr(args, "list_teachers", False):
         print(list_teachers())
         return 0
@@ -328,7 +330,7 @@ def cli_extract(section: ExtractConfig, args: argparse.Namespace) -> int:
 
         return cli_viz(section, args)
     try:
-        summary = extract(section, resume=bool(getattr(args, "resume", False)),
+        summary = extract(section, store=store, resume=bool(getattr(args, "resume", False)),
                           overwrite=bool(getattr(args, "overwrite", False)))
     finally:
         _close_dist()

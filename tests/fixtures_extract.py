@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from wam4d.config import ExtractConfig
+from wam4d.config import ExtractConfig, StoreConfig
 
 TINY_CLIP_FRAMES = 16
 
@@ -19,7 +19,7 @@ TINY_CLIP_FRAMES = 16
 def tiny_extract_config(dataset: Path, output: Path, **overrides) -> ExtractConfig:
     """The extraction config of the tiny caches (overrides for variants)."""
     base = dict(dataset=str(dataset), output=str(output), teacher="geometric",
-                clip_frames=TINY_CLIP_FRAMES, fsync=False)
+                clip_frames=TINY_CLIP_FRAMES)
     base.update(overrides)
     return ExtractConfig(**base)
 
@@ -27,7 +27,7 @@ def tiny_extract_config(dataset: Path, output: Path, **overrides) -> ExtractConf
 def _extract(dataset: Path, out: Path, **overrides) -> Path:
     from wam4d.extract.job import extract
 
-    summary = extract(tiny_extract_config(dataset, out, **overrides))
+    summary = extract(tiny_extract_config(dataset, out, **overrides), store=StoreConfig(fsync=False))
     assert not summary.failed, summary.failed
     return out
 

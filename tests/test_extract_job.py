@@ -30,7 +30,7 @@ def _env() -> dict[str, str]:
 
 def _args(dataset: Path, out: Path, *extra: str) -> list[str]:
     return ["extract", f"--extract.dataset={dataset}", f"--extract.output={out}",
-            f"--extract.clip_frames={TINY_CLIP_FRAMES}", "--extract.fsync=false", *extra]
+            f"--extract.clip_frames={TINY_CLIP_FRAMES}", "--store.fsync=false", *extra]
 
 
 def assert_same_cache(a: Path, b: Path) -> None:

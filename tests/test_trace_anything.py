@@ -324,7 +324,7 @@ def test_wam4d_extract_with_tiny_random_writes_a_valid_cache(tiny_dataset, tmp_p
     out = tmp_path / "cache"
     argv = ["extract", f"--extract.dataset={tiny_dataset}", f"--extract.output={out}",
             "--extract.teacher=trace_anything", f"--extract.teacher_args={json.dumps(args)}",
-            "--extract.clip_frames=24", "--extract.dtype=float32"]
+            "--extract.clip_frames=24", "--store.dtype=float32"]
     assert main(argv) == 0
     cache = FeatureCache.open(out)
     assert cache.views == [view] and cache.features(view) == {"dec": 64}

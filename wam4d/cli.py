@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(v)
     v.add_argument("--episode", type=int, default=0)
     v.add_argument("--out", type=Path, default=None, help="output directory")
-    p.set_defaults(target="wam4d.extract.job:cli_extract", section="extract")
+    p.set_defaults(target="wam4d.extract.job:cli_extract", section=("extract", "store"))
 
     p = sub.add_parser("cache", help="inspect or verify a feature cache")
     csub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
@@ -116,7 +116,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="train and evaluate the arms of an experiment; one report")
     p.add_argument("experiment", type=Path, help="EXPERIMENT.yaml")
-    p.add_argument("--out", type=Path, default=None, help="output directory")
+    p.add_argument("--out", type=Path, default=None,
+                   help="results folder (report, plots, data); default: the experiment's results_dir")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--dry-run", action="store_true",
+                   help="list every step and whether it is finished; run nothing")
+    g.add_argument("--report-only", action="store_true",
+                   help="rebuild the report from the finished steps; run nothing")
+    p.add_argument("--commit", action="store_true",
+                   help="git-commit the results folder after every finished evaluation step")
     p.set_defaults(target="wam4d.compare:cli_compare", section=None)
     return parser
 
@@ -142,14 +150,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        section: Any = None
+        sections: list[Any] = [None]
         if args.section is not None:
             path = getattr(args, "config", None) or default_config_path()
             cfg: PipelineConfig = load_pipeline(path, overrides)
-            section = cfg if args.section == "*" else getattr(cfg, args.section)
+            names = args.section if isinstance(args.section, tuple) else (args.section,)
+            sections = [cfg] if args.section == "*" else [getattr(cfg, n) for n in names]
         elif overrides:
             raise ConfigError(f"'wam4d {args.command}' takes no config overrides: {overrides}")
-        result = _handler(args.target)(section, args)
+        result = _handler(args.target)(*sections, args)
     except (ConfigError, UnknownNameError, Wam4dError) as err:
         print(f"wam4d {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -42,7 +42,7 @@ class CollectConfig:
 
 @dataclass(frozen=True)
 class StoreConfig:
-    """Feature cache layout choices (the writer is the extract stage)."""
+    """Feature cache layout: how `wam4d extract` writes the cache (it receives this section too)."""
 
     dtype: Literal["float16", "bfloat16", "float32"] = field(
         "float16", doc="on-disk feature dtype (bfloat16 is stored as uint16 bit patterns)")
@@ -63,10 +63,6 @@ class ExtractConfig:
     clip_frames: int = field(32, min=2, doc="frames per teacher clip (features depend on the clip)")
     frame_stride: int = field(1, min=1, doc="take every k-th dataset frame")
     video_backend: Literal["pyav", "torchcodec"] = field("pyav", doc="lerobot video decoder")
-    dtype: Literal["float16", "bfloat16", "float32"] = field(
-        "float16", doc="on-disk feature dtype of the cache (bfloat16 is stored as uint16 bit patterns)")
-    chunk_mib: float = field(1.0, min=0.05, max=64.0, doc="target inner-chunk size of the cache (MiB)")
-    fsync: bool = field(True, doc="fsync each episode's shards before its done marker")
 
 
 @dataclass(frozen=True)

@@ -117,7 +117,8 @@ def _stage_runners(cfg: PipelineConfig) -> dict[str, tuple[Any, Callable[[], int
 
     return {
         "collect": (cfg.collect, call("wam4d.eval.collect:cli_collect", cfg.collect)),
-        "extract": ((cfg.extract, cfg.store), call("wam4d.extract.job:cli_extract", cfg.extract)),
+        "extract": ((cfg.extract, cfg.store), lambda: _handler("wam4d.extract.job:cli_extract")(
+            cfg.extract, cfg.store, _namespace())),
         "train": (cfg.train, call("wam4d.train.trainer:cli_train", cfg.train)),
         "eval": (cfg.eval, lambda: call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="suite")()
                  or call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="viz-perturbations")()),
