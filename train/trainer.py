@@ -76,7 +76,7 @@ class Trainer:
         no_decay = [x for x in self.trainable if x.ndim < 2]
         self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                                       {"params": no_decay, "weight_decay": 0.0}],
-                                     lr=cfg.lr, betas=tuple(cfg.betas))
+                                     lr=cfg.lr, betas=tuple(cfg.betas), fused=True)
         self.sched = torch.optim.lr_scheduler.LambdaLR(
             self.opt, lambda s: lr_factor(s, cfg.steps, cfg.warmup_frac, cfg.min_lr_frac))
         self.ddp = (torch.nn.parallel.DistributedDataParallel(self.objective)

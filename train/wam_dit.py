@@ -119,7 +119,7 @@ def sincos_2d(rows: int, cols: int, dim: int) -> torch.Tensor:
 
 
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    return x * (1.0 + scale) + shift
+    return torch.addcmul(shift, x, 1.0 + scale)
 
 
 class Mlp(nn.Sequential):
@@ -128,7 +128,12 @@ class Mlp(nn.Sequential):
 
 
 class Block(nn.Module):
-    """Shared attention; per-modality adaLN-zero modulation and MLP (video | rest)."""
+    """Shared attention; per-modality adaLN-zero modulation and MLP (video | rest).
+
+    Takes and returns the two token groups separately (video tokens first), so
+    that only the attention input is concatenated; a hook on the block sees
+    the video tokens as the first output.
+    """
 
     def __init__(self, width: int, heads: int, mlp_ratio: float):
         super().__init__()
@@ -145,22 +150,22 @@ class Block(nn.Module):
             nn.init.zeros_(ada.weight)
             nn.init.zeros_(ada.bias)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, n_video: int,
-                mask: torch.Tensor | None) -> torch.Tensor:
+    def forward(self, xv: torch.Tensor, xr: torch.Tensor, c: torch.Tensor,
+                mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         mv = self.ada_video(c).unsqueeze(1).chunk(6, dim=-1)
         mr = self.ada_rest(c).unsqueeze(1).chunk(6, dim=-1)
-        h = self.norm(x)
-        h = torch.cat([_modulate(h[:, :n_video], mv[0], mv[1]),
-                       _modulate(h[:, n_video:], mr[0], mr[1])], dim=1)
+        n_video = xv.shape[1]
+        h = torch.cat([_modulate(self.norm(xv), mv[0], mv[1]),
+                       _modulate(self.norm(xr), mr[0], mr[1])], dim=1)
         b, n, d = h.shape
         q, k, v = self.qkv(h).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         a = self.proj(a.transpose(1, 2).reshape(b, n, d))
-        xv = x[:, :n_video] + mv[2] * a[:, :n_video]
-        xr = x[:, n_video:] + mr[2] * a[:, n_video:]
-        xv = xv + mv[5] * self.mlp_video(_modulate(self.norm(xv), mv[3], mv[4]))
-        xr = xr + mr[5] * self.mlp_rest(_modulate(self.norm(xr), mr[3], mr[4]))
-        return torch.cat([xv, xr], dim=1)
+        xv = torch.addcmul(xv, mv[2], a[:, :n_video])
+        xr = torch.addcmul(xr, mr[2], a[:, n_video:])
+        xv = torch.addcmul(xv, mv[5], self.mlp_video(_modulate(self.norm(xv), mv[3], mv[4])))
+        xr = torch.addcmul(xr, mr[5], self.mlp_rest(_modulate(self.norm(xr), mr[3], mr[4])))
+        return xv, xr
 
 
 class FinalLayer(nn.Module):
@@ -225,7 +230,8 @@ class WamDiT(nn.Module):
         return [f"blocks.{i}" for i in range(len(self.blocks))]
 
     def video_tokens(self, hidden: torch.Tensor) -> torch.Tensor:
-        """Video tokens of a block output [B, T, D] as [B, F_video, N, D] (no copy, no detach)."""
+        """Video tokens of a block output ([B, T, D], or the block's first output
+        [B, n_video, D]) as [B, F_video, N, D] (no copy, no detach)."""
         b, _, d = hidden.shape
         return hidden[:, : self.n_video].reshape(b, self.cfg.video_frames, self.n_frame, d)
 
@@ -271,12 +277,12 @@ class WamDiT(nn.Module):
         xv = self.patch_in(frames) + self.pos_frame + self.pos_spatial
         rest = torch.cat([self.text_in(text)[:, None], self.state_in(state)[:, None],
                           self.action_in(actions_t)], dim=1) + self.pos_rest
-        x = torch.cat([xv.reshape(b, self.n_video, -1), rest], dim=1)
+        xv = xv.reshape(b, self.n_video, -1)
         c = self.time_mlp(timestep_embedding(t, self.cfg.width)) + self.text_cond(text)
         for block in self.blocks:
-            x = block(x, c, self.n_video, self.attn_mask)
-        video = self.video_out(x[:, self.n_frame: self.n_video], c)
-        action = self.action_out(x[:, self.n_video + 2:], c)
+            xv, rest = block(xv, rest, c, self.attn_mask)
+        video = self.video_out(xv[:, self.n_frame:], c)
+        action = self.action_out(rest[:, 2:], c)
         return video.reshape(video_t.shape), action
 
     @torch.no_grad()
