@@ -70,16 +70,19 @@ def test_same_seed_same_loss_curve(tmp_path, tiny_dataset):
     assert runs[0] != runs[2]
 
 
-def test_resume_is_bit_exact_mid_epoch_with_two_workers(tmp_path, tiny_dataset, train_cache):
-    kw = dict(steps=6, num_workers=2, log_every=1, ckpt_every=3, val_every=3)
+@pytest.mark.parametrize("workers,accum,steps", [(2, 1, 6), (0, 2, 4)])
+def test_resume_is_bit_exact_mid_epoch(tmp_path, tiny_dataset, train_cache, workers, accum, steps):
+    half = steps // 2
+    kw = dict(steps=steps, num_workers=workers, grad_accum=accum, log_every=1, ckpt_every=half,
+              val_every=half)
     straight = Trainer(tiny_train_config(tmp_path / "straight", tiny_dataset, train_cache, **kw))
-    assert 6 < straight.sampler.per_epoch  # the interruption falls mid-epoch
+    assert steps * accum < straight.sampler.per_epoch  # the interruption falls mid-epoch
     straight.fit()
     cfg = tiny_train_config(tmp_path / "split", tiny_dataset, train_cache, **kw)
-    Trainer(cfg).fit(until=3)
-    assert [s for s, _ in ck.list_checkpoints(tmp_path / "split")] == [3]
+    Trainer(cfg).fit(until=half)
+    assert [s for s, _ in ck.list_checkpoints(tmp_path / "split")] == [half]
     resumed = Trainer(cfg, resume=True)
-    assert resumed.step_idx == 3
+    assert resumed.step_idx == half and resumed.sampler.start == half * accum
     resumed.fit()
     a, b = ck.load_checkpoint(tmp_path / "straight"), ck.load_checkpoint(tmp_path / "split")
     for part in ("model", "ema", "aligner"):
