@@ -12,8 +12,11 @@ In one process (evaluation runs one such process per core), per task:
 * ``checkpoint`` (with ``--checkpoint``): the trained policy; its inference time
   (measured inside the loop) is reported and subtracted for the overhead figure.
 
-Overhead = 1 - (loop steps/s excluding policy time) / (raw steps/s). Prints a
-table and writes JSON (``--out``).
+Overhead = 1 - (loop steps/s excluding policy time) / (raw steps/s). Because
+whole-loop rates are noisy on a shared machine, the loop's own bookkeeping is
+also timed against an environment whose step and render cost nothing
+(``loop_bookkeeping_us`` per step; ``bookkeeping_share`` = that time over the
+raw step+render time). Prints a table and writes JSON (``--out``).
 """
 
 from __future__ import annotations
@@ -39,6 +42,36 @@ class ZeroPolicy:
 
     def act(self, image: np.ndarray, state: np.ndarray, instruction: str, **_: object) -> np.ndarray:
         return np.zeros((8, 4), np.float32)
+
+
+class NullEnv:
+    """An environment whose step and render cost nothing: times the loop's bookkeeping alone."""
+
+    instruction, max_steps, fps = "reach the goal position", 10**9, 80
+
+    def __init__(self, size: int):
+        self.image = np.zeros((size, size, 3), np.uint8)
+        self.obs = np.zeros(39)
+        self.info = {"success": 0.0, "near_object": 0.0, "obj_to_target": 1.0, "truncated": False}
+
+    def reset(self, seed: int) -> np.ndarray:
+        return self.obs
+
+    def render(self, camera: str) -> np.ndarray:
+        return self.image
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, dict]:
+        return self.obs, 0.0, self.info
+
+    def describe(self) -> list:
+        return []
+
+
+def bookkeeping_us(size: int, steps: int = 20000) -> float:
+    """Microseconds per step the loop spends outside env step, render and the policy."""
+    settings = Settings("corner3", size, horizon=steps, execute_steps=4, flow_steps=10)
+    rec = run_episode(NullEnv(size), ZeroPolicy(), "reach-v3", 0, settings).record
+    return 1e6 * (rec["seconds"] - rec["policy_seconds"]) / rec["length"]
 
 
 def raw_rate(task: MetaWorldTask, steps: int, cam: str, horizon: int = 200) -> float:
@@ -106,7 +139,9 @@ def main() -> None:
                 if k not in best or v[0] > best[k][0]:
                     best[k] = v
         raw = best["raw"][0]
-        row = {"task": name, "size": args.size, "raw_steps_s": raw}
+        book = min(bookkeeping_us(args.size) for _ in range(args.rounds))
+        row = {"task": name, "size": args.size, "raw_steps_s": raw, "loop_bookkeeping_us": book,
+               "bookkeeping_share": book * 1e-6 * raw}
         for label in ("loop", "loop+noise", "loop+background"):
             row[f"{label}_steps_s"] = best[label][0]
             row[f"{label}_overhead"] = 1 - best[label][0] / raw
