@@ -150,3 +150,35 @@ def test_sweeps_from_the_cli(tmp_path, tiny_dataset):
         state = ck.load_checkpoint(tmp_path / "cli" / name)
         assert state["config"]["latent_weight"] == float(name[-1])
     assert main(["train", *args]) == 2  # the run directory exists: refused without --resume
+
+
+def test_interrupted_run_checkpoints_and_resumes(tmp_path, tiny_dataset):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "wam4d.cli", "train", f"--train.dataset={tiny_dataset}",
+            f"--train.output={out}", "--train.mode=baseline", "--train.preset=tiny",
+            "--train.image_size=32", "--train.frame_stride=2", "--train.action_chunk=4",
+            "--train.batch_size=4", "--train.num_workers=0", "--train.threads=1",
+            "--train.log_every=1", "--train.ckpt_every=100000", "--train.val_every=100000"]
+    env = {**os.environ, "WAM4D_QUIET": "1"}
+    proc = subprocess.Popen([*args, "--train.steps=100000"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    metrics = out / "metrics.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and (not metrics.exists() or len(metrics.read_text().splitlines()) < 2):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    assert "re-run with --resume" in err
+    (step, _), = ck.list_checkpoints(out)
+    assert step >= 2
+    res = subprocess.run([*args, f"--train.steps={step + 1}", "--resume"], env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert ck.load_checkpoint(out)["step"] == step + 1

@@ -305,23 +305,34 @@ class Trainer:
         last: dict[str, float] = {}
         pbar = bar(total=cfg.steps, initial=self.step_idx, desc=f"train ({cfg.mode})", unit="step")
         window: list[dict[str, float]] = []
-        while self.step_idx < stop:
-            m = self.step()
-            window.append(m)
-            pbar.update(1)
-            pbar.set_postfix(loss=f"{m['loss/total']:.4f}")
-            s = self.step_idx
-            if s % cfg.log_every == 0 or s == cfg.steps:
-                last = mean_metrics(window)
-                window = []
-                if s % cfg.val_every == 0 or s == cfg.steps:
-                    last.update(self.validate())
-                self._log(s, last)
-            if s % cfg.ckpt_every == 0 or s == stop:
+        saved = self.step_idx
+        try:
+            while self.step_idx < stop:
+                m = self.step()
+                window.append(m)
+                pbar.update(1)
+                pbar.set_postfix(loss=f"{m['loss/total']:.4f}")
+                s = self.step_idx
+                val_due = s % cfg.val_every == 0 or s == cfg.steps
+                if s % cfg.log_every == 0 or s == cfg.steps or val_due:
+                    last = mean_metrics(window)  # a validation step also closes the window
+                    window = []
+                    if val_due:
+                        last.update(self.validate())
+                    self._log(s, last)
+                if s % cfg.ckpt_every == 0 or s == stop:
+                    self.save()
+                    saved = s
+        except KeyboardInterrupt:
+            if self.world == 1 and self.rank == 0 and self.step_idx > saved:
+                log.info("interrupted at step %d: writing a checkpoint", self.step_idx)
                 self.save()
-        pbar.close()
-        if self._tb is not None:
-            self._tb.close()
+            raise
+        finally:
+            pbar.close()
+            if self._tb is not None:
+                self._tb.close()
+                self._tb = None
         return last
 
     def _trim_metrics(self) -> None:
