@@ -74,7 +74,7 @@ class WamDiTConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {"width": 32, "depth": 2, "heads": 2, "mlp_ratio": 2.0},
     "small": {"width": 96, "depth": 3, "heads": 3},
-    "default": {"width": 128, "depth": 4, "heads": 4},
+    "default": {"width": 128, "depth": 4, "heads": 2},
     "base": {"width": 384, "depth": 12, "heads": 6},
     "large": {"width": 768, "depth": 24, "heads": 12},
     "xl": {"width": 1536, "depth": 30, "heads": 24},
@@ -124,7 +124,7 @@ def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torc
 
 class Mlp(nn.Sequential):
     def __init__(self, width: int, hidden: int):
-        super().__init__(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
+        super().__init__(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, width))
 
 
 class Block(nn.Module):
