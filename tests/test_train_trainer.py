@@ -182,3 +182,12 @@ def test_interrupted_run_checkpoints_and_resumes(tmp_path, tiny_dataset):
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     assert ck.load_checkpoint(out)["step"] == step + 1
+
+
+def test_bf16_autocast_path(tmp_path, tiny_dataset, train_cache):
+    # the GPU default (precision auto -> bf16) exercised on CPU: finite losses, fp32 alignment terms
+    trainer = Trainer(tiny_train_config(tmp_path / "bf16", tiny_dataset, train_cache, steps=1,
+                                        precision="bf16"))
+    m = trainer.step()
+    assert all(math.isfinite(m[k]) for k in LOSS_KEYS)
+    assert trainer.model.blocks[0].qkv.weight.dtype == torch.float32  # master weights stay fp32

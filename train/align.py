@@ -314,12 +314,14 @@ class Aligner(nn.Module):
         if h.shape[:3] != z.shape[:3]:
             raise Wam4dError(f"alignment: student tokens {tuple(h.shape[:3])} and teacher tokens "
                              f"{tuple(z.shape[:3])} (batch, frames, tokens) do not match")
-        with torch.no_grad():
-            zp = self.p_z(z.to(self.p_z[0].weight.dtype).detach())
-        hp = self.p_h(h)
-        o = self.options
-        return {"motion": motion_loss(hp, zp.to(hp.dtype), prenorm=o.prenorm, eps=o.eps),
-                "dest": destination_loss(hp, zp.to(hp.dtype), o)}
+        # projections and losses in float32 even under bf16 autocast (small, precision-sensitive)
+        with torch.autocast(h.device.type, enabled=False):
+            with torch.no_grad():
+                zp = self.p_z(z.detach().to(self.p_z[0].weight.dtype))
+            hp = self.p_h(h.to(self.p_h[0].weight.dtype))
+            o = self.options
+            return {"motion": motion_loss(hp, zp, prenorm=o.prenorm, eps=o.eps),
+                    "dest": destination_loss(hp, zp, o)}
 
 
 def teacher_tokens_np(arr: np.ndarray) -> torch.Tensor:
