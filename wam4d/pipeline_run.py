@@ -47,10 +47,10 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "bench": {"warmup_steps": 1, "block_steps": 2, "blocks": 1, "memory_steps": 1},
     },
     "quick": {
-        "collect": {"episodes_per_task": 30},
-        "train": {"steps": 1500},
-        "eval": {"episodes_per_task": 10, "videos_per_condition": 1},
-        "bench": {"warmup_steps": 2, "block_steps": 4, "blocks": 2},
+        "collect": {"episodes_per_task": 20},
+        "train": {"steps": 500},
+        "eval": {"episodes_per_task": 5, "videos_per_condition": 1},
+        "bench": {"warmup_steps": 2, "block_steps": 4, "blocks": 2, "memory_steps": 2},
     },
     "paper": {
         "collect": {"episodes_per_task": 100},
