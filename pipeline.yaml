@@ -75,9 +75,9 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
     layer: -1  # 0-based block index; -1 = floor(2/3 * depth)
     block: ''  # block module name (e.g. blocks.2); overrides layer when set
     feature: ''  # teacher feature to align to; empty = the cache's first feature
-    proj_dim: 256  # shared projection dim d
-    student_hidden: 256  # P_h hidden width
-    teacher_hidden: 256  # P_z hidden width (frozen, seeded)
+    proj_dim: 128  # shared projection dim d (official: 2048 for width 3072)
+    student_hidden: 128  # P_h hidden width
+    teacher_hidden: 128  # P_z hidden width (frozen, seeded)
     projector_seed: 1234  # seed of the frozen teacher projector P_z
     variant: paper  # loss form: the paper's equations or an official-release variant
     tau_sim: 0.1  # destination similarity temperature

@@ -72,9 +72,9 @@ class AlignConfig:
     layer: int = field(-1, min=-1, doc="0-based block index; -1 = floor(2/3 * depth)")
     block: str = field("", doc="block module name (e.g. blocks.2); overrides layer when set")
     feature: str = field("", doc="teacher feature to align to; empty = the cache's first feature")
-    proj_dim: int = field(256, min=1, doc="shared projection dim d")
-    student_hidden: int = field(256, min=1, doc="P_h hidden width")
-    teacher_hidden: int = field(256, min=1, doc="P_z hidden width (frozen, seeded)")
+    proj_dim: int = field(128, min=1, doc="shared projection dim d (official: 2048 for width 3072)")
+    student_hidden: int = field(128, min=1, doc="P_h hidden width")
+    teacher_hidden: int = field(128, min=1, doc="P_z hidden width (frozen, seeded)")
     projector_seed: int = field(1234, doc="seed of the frozen teacher projector P_z")
     variant: Literal["paper", "official_fastwam", "official_lingbot"] = field(
         "paper", doc="loss form: the paper's equations or an official-release variant")
