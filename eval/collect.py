@@ -195,6 +195,7 @@ def quiet_libraries() -> None:
 
     datasets.disable_progress_bars()
     av.logging.set_level(av.logging.ERROR)
+    av.logging.set_libav_level(av.logging.ERROR)  # ffmpeg's own printing (encoder stats)
 
 
 def _read_marker(parts: Path, slot: Slot) -> dict[str, Any] | None:
