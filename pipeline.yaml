@@ -136,4 +136,5 @@ bench:  # The cached-vs-online training cost benchmark.
 
 run:  # The end-to-end job `wam4d run`.
   root: runs/default  # where every stage writes
-  profile: quick
+  profile: quick  # sizes for fields left at defaults
+  extract_ranks: 0  # extraction processes (torchrun); 0 = one per core

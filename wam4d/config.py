@@ -202,7 +202,8 @@ class RunConfig:
     """The end-to-end job `wam4d run`."""
 
     root: str = field("runs/default", doc="where every stage writes")
-    profile: Literal["quick", "paper", "tiny"] = field("quick")
+    profile: Literal["quick", "paper", "tiny"] = field("quick", doc="sizes for fields left at defaults")
+    extract_ranks: int = field(0, min=0, doc="extraction processes (torchrun); 0 = one per core")
 
 
 @dataclass(frozen=True)

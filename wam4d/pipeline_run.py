@@ -19,10 +19,15 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import os
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import yaml
 
 from wam4d.config import PipelineConfig
 from wam4d.configtools import to_dict
@@ -40,6 +45,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "tiny": {
         "collect": {"tasks": ["reach-v3"], "episodes_per_task": 2, "horizon": 100, "image_size": 64},
         "extract": {"clip_frames": 16},
+        "run": {"extract_ranks": 1},
         "train": {"steps": 6, "batch_size": 4, "num_workers": 0, "log_every": 2, "ckpt_every": 3,
                   "val_every": 3, "val_windows": 8, "preset": "tiny", "image_size": 32,
                   "frame_stride": 2, "action_chunk": 4, "ema": 0.9, "val_fraction": 0.5},
@@ -76,7 +82,7 @@ def _with_defaults_replaced(section: Any, values: dict[str, Any]) -> Any:
 def resolve(cfg: PipelineConfig) -> PipelineConfig:
     """Apply the profile and chain every stage's paths under ``run.root``."""
     root = Path(cfg.run.root)
-    sections = {name: getattr(cfg, name) for name in ("collect", "extract", "train", "eval", "bench")}
+    sections = {name: getattr(cfg, name) for name in ("collect", "extract", "train", "eval", "bench", "run")}
     for name, values in PROFILES[cfg.run.profile].items():
         sections[name] = _with_defaults_replaced(sections[name], values)
     dataset, cache, train = str(root / "dataset"), str(root / "cache"), str(root / "train")
@@ -101,6 +107,20 @@ def _namespace(**kwargs: Any) -> argparse.Namespace:
     return argparse.Namespace(**base)
 
 
+def extract_stage(cfg: PipelineConfig) -> int:
+    """Extraction, over one torchrun rank per core (``run.extract_ranks``) when that is > 1."""
+    from wam4d.cli import _handler
+
+    ranks = cfg.run.extract_ranks or os.cpu_count() or 1
+    if ranks <= 1:
+        return _handler("wam4d.extract.job:cli_extract")(cfg.extract, cfg.store, _namespace())
+    spec = Path(cfg.run.root) / "extract_pipeline.yaml"
+    spec.write_text(yaml.safe_dump({"extract": to_dict(cfg.extract), "store": to_dict(cfg.store)}))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}",
+           "-m", "wam4d.cli", "extract", "--config", str(spec), "--overwrite"]
+    return subprocess.run(cmd, check=False, env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
+
+
 def _stage_runners(cfg: PipelineConfig) -> dict[str, tuple[Any, Callable[[], int]]]:
     """Per stage: (the section that fingerprints it, a function that runs it)."""
     from wam4d.cli import _handler
@@ -117,8 +137,7 @@ def _stage_runners(cfg: PipelineConfig) -> dict[str, tuple[Any, Callable[[], int
 
     return {
         "collect": (cfg.collect, call("wam4d.eval.collect:cli_collect", cfg.collect)),
-        "extract": ((cfg.extract, cfg.store), lambda: _handler("wam4d.extract.job:cli_extract")(
-            cfg.extract, cfg.store, _namespace())),
+        "extract": ((cfg.extract, cfg.store), lambda: extract_stage(cfg)),
         "train": (cfg.train, call("wam4d.train.trainer:cli_train", cfg.train)),
         "eval": (cfg.eval, lambda: call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="suite")()
                  or call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="viz-perturbations")()),
