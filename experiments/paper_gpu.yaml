@@ -1,0 +1,114 @@
+# The paper-sized comparison, for a GPU machine (documented here, never run in CI or on a CPU).
+#
+#   wam4d compare experiments/paper_gpu.yaml            # run / continue (one GPU; steps in order)
+#   wam4d compare experiments/paper_gpu.yaml --dry-run  # the plan and what is finished
+#
+# Sizes follow the paper (sections 4.1-4.3 and its appendix) and the official FastWAM recipe:
+# 100 demonstrations per task (LIBERO has 100 per task), 50 evaluation episodes per task per
+# condition (the LIBERO protocol), seven perturbation dimensions, alignment at block 20 of a
+# 30-block DiT, Trace Anything as the teacher, AdamW (0.9, 0.95), lr 1e-4, weight decay 1e-2,
+# cosine with 5 % warm-up to 1 %, grad-clip 1, bf16, lambda_motion 0.005 and lambda_dest 0.01
+# (the official 0.01 * (1.0 L_dest + 0.5 L_motion)), projectors 2048 wide (P_h hidden 2048,
+# P_z hidden 3072). The benchmark is Meta-World's 50 v3 tasks rendered at 256 px (LIBERO's
+# assets cannot be installed here; swap `dataset:` for a LIBERO LeRobotDataset root and set
+# train.camera to its key to run the same comparison on LIBERO).
+#
+# Cost, estimated from the CPU experiment (not measured on a GPU): 5 arms x 3 seeds = 15
+# trainings of 30k steps at the xl preset, plus 15 x 50 tasks x 8 conditions x 50 episodes =
+# 300k evaluation episodes. Expect days on one GPU; split the plan across machines by giving
+# each its own copy of the work folder and the same experiment file (finished steps are
+# recognised by fingerprint, so merging the work folders' compare_state.json is a union).
+#
+# Trace Anything's weights (trace_anything.pt, CC BY-NC 4.0) are the user's: set the path.
+name: paper_gpu
+description: >
+  Paper-sized replication of 4D-WAM's claims on Meta-World (50 tasks, 256 px): the
+  xl WAM without alignment against 4D-WAM aligned to Trace Anything (the paper's
+  teacher), to the simulator's exact trajectory fields (oracle), to the geometric
+  teacher, and to a random teacher of Trace Anything's shape (the regularisation
+  control); 3 training seeds each, 50 episodes per task clean and under each of the
+  seven perturbation dimensions at level 2.
+work_dir: runs/compare/paper_gpu
+results_dir: results/paper_gpu
+base:
+  collect:
+    tasks: [assembly-v3, basketball-v3, bin-picking-v3, box-close-v3, button-press-topdown-v3,
+            button-press-topdown-wall-v3, button-press-v3, button-press-wall-v3, coffee-button-v3,
+            coffee-pull-v3, coffee-push-v3, dial-turn-v3, disassemble-v3, door-close-v3,
+            door-lock-v3, door-open-v3, door-unlock-v3, drawer-close-v3, drawer-open-v3,
+            faucet-close-v3, faucet-open-v3, hammer-v3, hand-insert-v3, handle-press-side-v3,
+            handle-press-v3, handle-pull-side-v3, handle-pull-v3, lever-pull-v3,
+            peg-insert-side-v3, peg-unplug-side-v3, pick-out-of-hole-v3, pick-place-v3,
+            pick-place-wall-v3, plate-slide-back-side-v3, plate-slide-back-v3,
+            plate-slide-side-v3, plate-slide-v3, push-back-v3, push-v3, push-wall-v3, reach-v3,
+            reach-wall-v3, shelf-place-v3, soccer-v3, stick-pull-v3, stick-push-v3,
+            sweep-into-v3, sweep-v3, window-close-v3, window-open-v3]
+    episodes_per_task: 100
+    image_size: 256
+    horizon: 300
+    codec: png            # lossless: no train/test codec gap
+  extract:
+    teacher: trace_anything
+    teacher_args: {preset: full, weights: /data/trace_anything.pt, height: 256, width: 256}
+    clip_frames: 40       # the authors' inference script: <= 40 frames a call
+  train:
+    preset: xl            # 1536 wide, 30 blocks
+    image_size: 256
+    patch: 32             # 8 x 8 video tokens; Trace Anything's 16 x 16 grid pooled 2 x 2
+    future_frames: 4
+    frame_stride: 4
+    action_chunk: 16
+    steps: 30000
+    batch_size: 32
+    lr: 1.0e-4
+    weight_decay: 1.0e-2
+    warmup_frac: 0.05
+    min_lr_frac: 0.01
+    grad_clip: 1.0
+    precision: bf16
+    device: cuda
+    num_workers: 8
+    ckpt_every: 2000
+    val_every: 1000
+    align:
+      layer: 20
+      proj_dim: 2048
+      student_hidden: 2048
+      teacher_hidden: 3072
+      lambda_motion: 0.005
+      lambda_dest: 0.01
+  eval:
+    episodes_per_task: 50
+    horizon: 300
+    device: cuda
+    workers: 8
+    videos_per_condition: 2
+    videopred_episodes: 10
+    analysis_windows: 512
+    probe_steps: 2000
+    probe_hidden: 1024
+arms:
+  - name: baseline
+    about: the WAM without alignment (L_latent + L_action)
+    overrides: {train.mode: baseline}
+  - name: trace_anything
+    about: 4D-WAM, paper losses, aligned to Trace Anything
+    overrides: {}
+  - name: trace_anything_official
+    about: 4D-WAM with the official FastWAM loss variant (source weights, destination prior)
+    overrides: {train.align.variant: official_fastwam}
+  - name: oracle
+    about: 4D-WAM aligned to the simulator's exact trajectory fields
+    overrides: {extract: {teacher: oracle, teacher_args: {patch: 16}}}
+  - name: random
+    about: control - a random projection of the pixels, Trace Anything's shape (16 x 16 x 1024)
+    overrides: {extract: {teacher: random, teacher_args: {patch: 16, dim: 1024}}}
+control: baseline
+roles: {method: trace_anything, random_control: random}
+seeds: [0, 1, 2]
+conditions:
+  perturbations: [camera, robot, language, light, background, noise, layout]
+  level: 2
+analyses: [probe, similarity, videopred]
+reference: {teacher: trace_anything}
+statistics: {bootstrap: 4000, seed: 0}

@@ -1,0 +1,139 @@
+"""``wam4d compare`` end to end on a tiny experiment (2 arms x 2 training seeds, a few steps, a
+few episodes): interrupted twice (between runs, then inside an evaluation), re-run, and only
+the missing work is done; the report holds every table and its numbers match the kept data."""
+
+import csv
+import json
+
+import pytest
+import yaml
+
+import wam4d.compare as compare
+import wam4d.eval.rollout as rollout
+from wam4d.cli import main
+from wam4d.compare_plan import load_experiment
+from wam4d.errors import Wam4dError
+
+
+def tiny_experiment(tmp_path, dataset):
+    doc = {
+        "name": "tiny", "description": "Two arms, two seeds, a few steps.",
+        "work_dir": str(tmp_path / "work"), "results_dir": str(tmp_path / "results"),
+        "dataset": str(dataset),
+        "base": {
+            "store": {"fsync": False},
+            "extract": {"clip_frames": 16},
+            "train": {"preset": "tiny", "image_size": 32, "patch": 8, "future_frames": 2,
+                      "frame_stride": 2, "action_chunk": 4, "steps": 4, "batch_size": 4,
+                      "num_workers": 0, "log_every": 2, "val_every": 2, "ckpt_every": 2,
+                      "val_windows": 8, "ema": 0.9, "threads": 1, "val_fraction": 0.25},
+            "eval": {"episodes_per_task": 2, "horizon": 8, "workers": 1, "videos_per_condition": 0,
+                     "tasks": ["reach-v3"], "videopred_episodes": 1, "analysis_windows": 12,
+                     "probe_steps": 10, "probe_hidden": 16, "flow_steps": 2}},
+        "arms": [{"name": "baseline", "about": "no alignment", "overrides": {"train.mode": "baseline"}},
+                 {"name": "rand", "about": "random teacher",
+                  "overrides": {"extract": {"teacher": "random", "teacher_args": {"patch": 16, "dim": 16}}}}],
+        "control": "baseline", "roles": {"method": "rand"}, "seeds": [0, 1],
+        "conditions": {"perturbations": ["noise"], "level": 2},
+        "analyses": ["probe", "similarity", "videopred"],
+        "reference": {"teacher": "random", "teacher_args": {"patch": 16, "dim": 16}},
+        "statistics": {"bootstrap": 300},
+    }
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+class Counter:
+    """Wraps a function: counts calls, raises once the call number reaches ``fail_at``."""
+
+    def __init__(self, fn, fail_at=None, error=RuntimeError):
+        self.fn, self.fail_at, self.error, self.calls = fn, fail_at, error, []
+
+    def __call__(self, *args, **kw):
+        self.calls.append(args)
+        if self.fail_at is not None and len(self.calls) >= self.fail_at:
+            raise self.error("injected failure")
+        return self.fn(*args, **kw)
+
+
+def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, tiny_dataset,
+                                                                   monkeypatch, capsys):
+    path = tiny_experiment(tmp_path, tiny_dataset)
+    exp = load_experiment(path)
+    results, work = tmp_path / "results", tmp_path / "work"
+
+    # 1) killed between runs: the third training (baseline, seed 1) fails at its start
+    train = Counter(compare._train, fail_at=3)
+    monkeypatch.setattr(compare, "_train", train)
+    with pytest.raises(RuntimeError, match="injected"):
+        compare.run_experiment(exp, command="wam4d compare tiny.yaml")
+    state = json.loads((work / "compare_state.json").read_text())
+    finished = set(state["steps"])
+    assert {"train/baseline/s0", "videopred/rand/s0", "probe/rand/s0"} <= finished
+    assert not any(k.endswith("/s1") for k in finished)
+    report = (results / "report.md").read_text()
+    assert "PARTIAL" in report and "2 of 4 runs" in report and "`suite/rand/s1`" in report
+    ckpt = sorted((work / "train" / "rand" / "s0").glob("**/*.pt"))
+    stamps = {p: p.stat().st_mtime_ns for p in ckpt}
+    assert stamps
+
+    # 2) killed inside an evaluation: the third episode of baseline seed 1's suite fails
+    monkeypatch.setattr(compare, "_train", Counter(train.fn))
+    episodes = Counter(rollout.run_episode, fail_at=3)
+    monkeypatch.setattr(rollout, "run_episode", episodes)
+    with pytest.raises(Wam4dError, match="injected"):
+        compare.run_experiment(exp, command="wam4d compare tiny.yaml")
+    kept = rollout.read_episodes(work / "eval" / "suite" / "baseline-s1" / "clean")
+    assert len(kept) == 2  # the two finished episodes are on disk
+
+    # 3) the re-run does only what is missing: 2 suite episodes, then the other runs
+    train3 = Counter(train.fn)
+    episodes3 = Counter(episodes.fn)
+    monkeypatch.setattr(compare, "_train", train3)
+    monkeypatch.setattr(rollout, "run_episode", episodes3)
+    compare.run_experiment(exp, command="wam4d compare tiny.yaml")
+    assert [c[0].output for c in train3.calls] == [str(work / "train" / "rand" / "s1")]
+    # baseline-s1: 2 missing suite episodes + 2 videopred; rand-s1: 4 suite + 2 videopred
+    assert len(episodes3.calls) == 2 + 2 + 4 + 2
+    assert {p: p.stat().st_mtime_ns for p in ckpt} == stamps
+    state = json.loads((work / "compare_state.json").read_text())
+    assert len(state["steps"]) == 1 + 4 * 5
+
+    # everything is finished: another run does nothing; --dry-run says so
+    monkeypatch.setattr(compare, "_train", Counter(train.fn, fail_at=1))
+    compare.run_experiment(exp, command="wam4d compare tiny.yaml")
+    capsys.readouterr()
+    assert main(["compare", str(path), "--dry-run"]) == 0
+    assert "21 of 21 steps finished" in capsys.readouterr().out
+
+    report = (results / "report.md").read_text()
+    for heading in ("Status: complete", "### In distribution (clean)", "### Under perturbation (level 2)",
+                    "#### Frame-to-frame position prediction", "#### Destination prediction",
+                    "## Video prediction", "## Layer similarity to the teacher", "## The paper's claims",
+                    "wam4d compare tiny.yaml"):
+        assert heading in report, heading
+    for name in ("success", "differences", "similarity", "training"):
+        assert (results / "plots" / f"{name}.png").stat().st_size > 1000
+    # the report's counts are those of the kept per-episode data
+    for arm in ("baseline", "rand"):
+        rows = []
+        for s in (0, 1):
+            with open(results / "data" / "runs" / f"{arm}-s{s}" / "suite.csv") as fh:
+                rows += [r for r in csv.DictReader(fh) if r["condition"] == "clean"]
+        k = sum(int(r["success"]) for r in rows)
+        line = next(x for x in report.splitlines() if x.startswith(f"| `{arm}` |") and "/" in x)
+        assert f"| {k}/{len(rows)} |" in line
+    status = json.loads((results / "status.json").read_text())
+    assert status["complete"] and status["finished_steps"] == 21
+    env = json.loads((results / "environment.json").read_text())
+    assert env["packages"]["torch"] and env["cpu_count"]
+    assert yaml.safe_load((results / "resolved.yaml").read_text())["runs"]["rand-s1"]["train"]["seed"] == 1
+
+    # the report is rebuilt from the kept data alone (work folder gone)
+    (results / "report.md").unlink()
+    import shutil
+
+    shutil.rmtree(work)
+    assert main(["compare", str(path), "--report-only"]) == 0
+    assert "Status: complete" in (results / "report.md").read_text()

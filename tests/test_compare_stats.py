@@ -1,0 +1,203 @@
+"""Statistics of ``wam4d compare`` on synthetic outcomes with a known difference, and the
+experiment file: validation errors, shared caches, fingerprints that redo only what changed."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from wam4d import stats
+from wam4d.compare import build_plan, load_state, step_status
+from wam4d.compare_claims import CLAIMS, verdict
+from wam4d.compare_plan import load_experiment
+from wam4d.configtools import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def synthetic(rng, p_control, p_arm, seeds=3, tasks=4, per_task=100, seed_sd=0.0):
+    """Paired Bernoulli outcomes: a shared per-episode difficulty makes the pairing matter."""
+    e = tasks * per_task
+    difficulty = rng.normal(0, 1.0, size=e)
+    strata = np.repeat(np.arange(tasks), per_task)
+
+    def draw(p):
+        shift = rng.normal(0, seed_sd, size=(seeds, 1))
+        logit = math.log(p / (1 - p)) + difficulty[None] + shift
+        return (rng.random((seeds, e)) < 1 / (1 + np.exp(-logit))).astype(float)
+
+    return draw(p_arm), draw(p_control), strata
+
+
+def true_difference(p_control, p_arm, rng, n=400_000):
+    d = rng.normal(0, 1.0, size=n)
+
+    def rate(p):
+        return float(np.mean(1 / (1 + np.exp(-(math.log(p / (1 - p)) + d)))))
+
+    return rate(p_arm) - rate(p_control)
+
+
+def test_paired_bootstrap_interval_contains_the_known_difference():
+    rng = np.random.default_rng(0)
+    truth = true_difference(0.35, 0.6, rng)
+    arm, control, strata = synthetic(rng, 0.35, 0.6)
+    d = stats.paired_bootstrap(arm, control, strata, n_boot=2000, seed=1)
+    assert d.lo < truth < d.hi, (d, truth)
+    assert d.distinguishable and d.verdict() == "higher" and d.p < 0.01
+    # no difference: the interval holds zero and the verdict says so
+    arm, control, strata = synthetic(rng, 0.5, 0.5)
+    d0 = stats.paired_bootstrap(arm, control, strata, n_boot=2000, seed=1)
+    assert d0.lo < 0 < d0.hi and d0.verdict() == "not distinguishable from 0"
+
+
+def test_paired_bootstrap_coverage_is_near_nominal():
+    rng = np.random.default_rng(5)
+    truth = true_difference(0.4, 0.5, rng)
+    hits = 0
+    reps = 120
+    for i in range(reps):
+        arm, control, strata = synthetic(rng, 0.4, 0.5, per_task=40)
+        d = stats.paired_bootstrap(arm, control, strata, n_boot=400, seed=i)
+        hits += d.lo <= truth <= d.hi
+    assert 0.86 <= hits / reps <= 1.0, hits / reps
+
+
+def test_seed_variance_widens_the_interval():
+    """Resampling training seeds: a seed-level effect on the arm widens the interval."""
+    rng = np.random.default_rng(2)
+    a0, c0, s0 = synthetic(rng, 0.4, 0.5, seed_sd=0.0)
+    a1, c1, s1 = synthetic(rng, 0.4, 0.5, seed_sd=1.0)
+    w0 = stats.paired_bootstrap(a0, c0, s0, n_boot=1000).hi - stats.paired_bootstrap(a0, c0, s0, n_boot=1000).lo
+    w1 = stats.paired_bootstrap(a1, c1, s1, n_boot=1000).hi - stats.paired_bootstrap(a1, c1, s1, n_boot=1000).lo
+    assert w1 > 1.5 * w0, (w0, w1)
+
+
+def test_missing_episodes_are_ignored_and_shapes_checked():
+    arm = np.array([[1.0, 1.0, np.nan, 0.0]])
+    control = np.array([[0.0, 1.0, 1.0, 0.0]])
+    d = stats.paired_bootstrap(arm, control, n_boot=300)
+    assert d.mean == pytest.approx(1 / 3)
+    with pytest.raises(ValueError, match="seeds, episodes"):
+        stats.paired_bootstrap(np.zeros((2, 3)), np.zeros((3, 2)))
+
+
+def test_t_interval_and_holm():
+    assert stats.t_quantile(0.975, 2) == pytest.approx(4.302652729749464, abs=1e-6)
+    assert stats.t_cdf(1.0, 1) == pytest.approx(0.75, abs=1e-9)  # Cauchy: 1/2 + atan(1)/pi
+    d = stats.paired_t(np.array([0.5, 0.6, 0.7]), np.array([0.4, 0.4, 0.4]))
+    assert d.mean == pytest.approx(0.2)
+    half = 4.302652729749464 * 0.1 / math.sqrt(3)
+    assert (d.lo, d.hi) == pytest.approx((0.2 - half, 0.2 + half))
+    assert not d.distinguishable  # three seeds: half-width 0.248 > 0.2
+    tight = stats.paired_t(np.array([0.52, 0.5, 0.54]), np.array([0.4, 0.4, 0.4]))
+    assert tight.distinguishable and tight.lo > 0 and tight.p < 0.05
+    one = stats.paired_t(np.array([0.5]), np.array([0.4]))
+    assert not one.distinguishable and math.isnan(one.lo)
+    assert stats.holm([0.01, 0.04, 0.03, 0.5]) == [True, False, False, False]
+    assert stats.holm([0.001, 0.01, float("nan")]) == [True, True, False]
+
+
+def test_claim_verdicts_read_the_interval():
+    claim = next(c for c in CLAIMS if c.key == "shift_average")  # paper: +8.8 points
+    up = stats.Difference(0.05, 0.01, 0.09, 0.01, 3, 200, "x")
+    down = stats.Difference(-0.05, -0.09, -0.01, 0.01, 3, 200, "x")
+    small = stats.Difference(0.0, -0.03, 0.04, 0.8, 3, 200, "x")
+    wide = stats.Difference(0.0, -0.2, 0.2, 0.8, 3, 200, "x")
+    assert verdict(up, claim).startswith("**supports**")
+    assert verdict(down, claim).startswith("**contradicts**")
+    assert "excludes an effect as large as the paper's" in verdict(small, claim)
+    assert "is inside it too" in verdict(wide, claim)
+    assert verdict(None, claim) == "not measured yet"
+
+
+# -- the experiment file -------------------------------------------------------------
+
+BASE = {"name": "t", "work_dir": "W", "results_dir": "R",
+        "arms": [{"name": "baseline", "overrides": {"train.mode": "baseline"}},
+                 {"name": "geo", "overrides": {"extract.teacher": "geometric"}},
+                 {"name": "geo_official", "overrides": {"train": {"align": {"variant": "official_fastwam"}}}},
+                 {"name": "oracle", "overrides": {"extract": {"teacher": "oracle"}}}],
+        "control": "baseline", "seeds": [0, 1], "conditions": {"perturbations": ["camera"], "level": 2},
+        "analyses": ["probe"], "reference": {"teacher": "oracle"}}
+
+
+def write(tmp_path, doc, name="exp.yaml"):
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"colour": 1}, "unknown key(s) colour"),
+    ({"arms": [{"name": "a"}]}, "at least two arms"),
+    ({"control": "nope"}, "control: 'nope' is not an arm"),
+    ({"seeds": [0, 0]}, "distinct non-negative integers"),
+    ({"conditions": {"perturbations": ["wind"]}}, "'wind' is not one of"),
+    ({"base": {"train": {"seed": 3}}}, "train.seed is set by the experiment plan"),
+    ({"base": {"train": {"output": "x"}}}, "train.output is set by the experiment plan"),
+    ({"base": {"eval": {"suite": ["camera"]}}}, "eval.suite is set by the experiment plan"),
+    ({"arms": [{"name": "a"}, {"name": "b", "overrides": {"collect.episodes_per_task": 3}}]},
+     "arms[1] (b): collect.episodes_per_task is shared by every arm"),
+    ({"arms": [{"name": "a"}, {"name": "b", "overrides": {"eval": {"seed": 7}}}]},
+     "eval.seed is shared by every arm"),
+    ({"arms": [{"name": "a"}, {"name": "b", "overrides": {"train.stepz": 3}}]}, "unknown key(s) stepz"),
+    ({"arms": [{"name": "a"}, {"name": "b", "overrides": {"trian.steps": 3}}]}, "'trian' is not a section"),
+    ({"arms": [{"name": "a"}, {"name": "b", "overrides": {"bench.blocks": 3}}]}, "section(s) bench cannot"),
+    ({"arms": [{"name": "a"}, {"name": "b b"}]}, "use letters, digits and '_'"),
+])
+def test_bad_experiment_files_name_the_field(tmp_path, change, message):
+    doc = {**BASE, **change}
+    if "control" not in change and doc["arms"] is not BASE["arms"]:
+        doc["control"] = doc["arms"][0]["name"]
+    path = write(tmp_path, doc)
+    with pytest.raises(ConfigError) as err:
+        load_experiment(path)
+    assert message in str(err.value) and str(path) in str(err.value)
+
+
+def test_plan_shares_caches_and_redoes_only_what_changed(tmp_path, tiny_dataset):
+    doc = {**BASE, "dataset": str(tiny_dataset), "work_dir": str(tmp_path / "w")}
+    exp = load_experiment(write(tmp_path, doc))
+    plan = build_plan(exp)
+    extracts = [s for s in plan.steps if s.kind == "extract"]
+    # geo and geo_official share the geometric cache; the oracle cache is also the reference
+    assert sorted(s.section.teacher for s in extracts) == ["geometric", "oracle"]
+    trains = {(s.arm, s.seed): s for s in plan.steps if s.kind == "train"}
+    assert trains[("baseline", 0)].section.cache == ""
+    assert trains[("geo", 0)].section.cache == trains[("geo_official", 0)].section.cache
+    assert trains[("geo", 1)].section.seed == 1
+    assert len(plan.steps) == 2 + 4 * 2 * 3  # extracts + arms x seeds x (train, suite, probe)
+    evals = [s.section for s in plan.steps if s.kind == "suite"]
+    assert len({(e.seed, e.episodes_per_task, e.suite, e.level) for e in evals}) == 1
+
+    # pretend every step finished, then change one arm and the episode count
+    state = load_state(tmp_path / "w")
+    for s in plan.steps:
+        state["started"][s.key] = s.full
+        state["steps"][s.key] = {"fingerprint": s.fingerprint, "grow": s.grow, "seconds": 1.0}
+    assert all(step_status(s, state) == "done" for s in plan.steps)
+    doc["arms"][1] = {"name": "geo", "overrides": {"extract.teacher": "geometric",
+                                                   "train.align.lambda_dest": 0.05}}
+    doc["base"] = {"eval": {"episodes_per_task": 30}}
+    changed = build_plan(load_experiment(write(tmp_path, doc)))
+    status = {s.key: step_status(s, state) for s in changed.steps}
+    assert status["train/geo/s0"] == "fresh" and status["probe/geo/s1"] == "fresh"
+    assert status["train/baseline/s0"] == status["train/oracle/s1"] == "done"
+    assert status["probe/oracle/s0"] == "done"  # probes do not depend on the episode count
+    # more evaluation episodes: a resume that adds episodes, not a fresh evaluation
+    assert status["suite/baseline/s0"] == status["suite/oracle/s1"] == "resume"
+    assert {k for k, v in status.items() if k.startswith("extract")} and all(
+        v == "done" for k, v in status.items() if k.startswith("extract"))
+
+
+@pytest.mark.parametrize("name", ["metaworld_cpu.yaml", "paper_gpu.yaml"])
+def test_shipped_experiments_resolve(name, tmp_path):
+    exp = load_experiment(ROOT / "experiments" / name)
+    assert len(exp.seeds) >= 3 and exp.control in [a.name for a in exp.arms]
+    assert {"method", "random_control"} <= set(exp.roles)
+    assert len(exp.perturbations) == 7
+    doc = yaml.safe_load((ROOT / "experiments" / name).read_text())
+    assert doc["base"]["eval"]["episodes_per_task"] >= 50

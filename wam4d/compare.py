@@ -1,0 +1,396 @@
+"""``wam4d compare EXPERIMENT.yaml``: arms x training seeds, the same demos and evaluation, one report.
+
+The experiment (see :mod:`wam4d.compare_plan` for the file) expands to a plan
+of steps: collect the demos once, extract every distinct feature cache once,
+then for every training seed and arm: train, evaluate clean + every
+perturbation dimension, and run the analyses (probes, layer similarity,
+video prediction). Seeds are the outer loop, so after the first seed every arm
+has a finished, paired run.
+
+Resumable: ``<work_dir>/compare_state.json`` records each finished step with
+its fingerprint. A re-run skips the finished steps, continues an interrupted
+one from what it left (training from its last checkpoint, evaluation from its
+finished episodes, extraction from its done markers) and redoes a step whose
+settings changed. Raising the episode counts of a finished evaluation only
+runs the added episodes.
+
+After every step the step's results are copied into ``<results_dir>/data`` and
+the report is rebuilt from that folder alone, so it always shows exactly the
+finished runs and lists the missing ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from wam4d.compare_plan import (
+    Experiment,
+    arm_config,
+    digest,
+    load_experiment,
+    reference_extract,
+    step_fingerprint,
+)
+from wam4d.configtools import to_dict
+from wam4d.errors import Wam4dError
+from wam4d.progress import get_logger
+from wam4d.provenance import write_json_atomic
+
+log = get_logger("wam4d.compare")
+
+STATE_FILE = "compare_state.json"
+
+
+@dataclass
+class Step:
+    """One unit of work of the plan."""
+
+    key: str                      # e.g. "train/geometric/s0"
+    kind: str                     # collect | extract | train | suite | probe | similarity | videopred
+    fingerprint: str              # identity of the result
+    full: str                     # identity of the exact invocation (resume only when equal)
+    action: Callable[[bool, bool], None]  # (resume, overwrite)
+    section: Any = None
+    grow: dict[str, int] = field(default_factory=dict)
+    arm: str = ""
+    seed: int | None = None
+    output: str = ""
+
+
+@dataclass
+class Plan:
+    exp: Experiment
+    steps: list[Step]
+    dataset: str
+    caches: dict[str, str]        # cache path -> its step key
+    reference_cache: str
+    runs: list[tuple[str, int]]   # (arm, seed) in plan order
+    sections: dict[str, dict[str, Any]]  # "arm/seed" -> resolved sections (for the record)
+
+    def step(self, key: str) -> Step:
+        return next(s for s in self.steps if s.key == key)
+
+
+def run_key(arm: str, seed: int) -> str:
+    return f"{arm}-s{seed}"
+
+
+# -- stage calls ---------------------------------------------------------------------
+
+def _collect(cfg: Any, resume: bool, overwrite: bool) -> None:
+    from wam4d.eval.collect import collect
+
+    collect(cfg, resume=resume, overwrite=overwrite)
+
+
+def _extract(cfg: Any, store: Any, resume: bool, overwrite: bool) -> None:
+    from wam4d.extract.job import extract, report
+
+    summary = extract(cfg, store=store, resume=resume, overwrite=overwrite)
+    if summary.failed:
+        raise Wam4dError(f"extraction into {cfg.output} failed for {len(summary.failed)} episode(s):\n"
+                         + report(summary, cfg.output))
+
+
+def _train(cfg: Any, resume: bool, overwrite: bool) -> None:
+    from wam4d.train.trainer import train
+
+    train(cfg, resume=resume, overwrite=overwrite)
+
+
+def _evaluate(kind: str, cfg: Any, resume: bool, overwrite: bool) -> None:
+    from wam4d.eval.cli import cli_eval
+
+    if kind in ("suite", "videopred"):
+        ns = argparse.Namespace(analysis=kind, resume=resume, overwrite=overwrite,
+                                list_perturbations=False)
+        cli_eval(cfg, ns)
+        return
+    from wam4d.eval.probes import run_probe
+    from wam4d.eval.runner import prepare
+    from wam4d.eval.similarity import run_similarity
+
+    ctx = prepare(cfg)
+    use_reference_feature(ctx)
+    (run_probe if kind == "probe" else run_similarity)(ctx, resume=resume, overwrite=overwrite)
+
+
+def use_reference_feature(ctx: Any) -> None:
+    """Make the analyses read the reference cache's own feature.
+
+    The analyses take the cache from ``eval.cache`` but the feature name from
+    the checkpoint's record of its training cache; an arm trained on another
+    teacher (e.g. ``random``) names a feature the reference cache lacks. The
+    record's feature is dropped so that the reference cache's first feature is
+    used, for every arm alike.
+    """
+    from wam4d.store.cache import FeatureCache
+
+    meta = dict(getattr(ctx.policy, "meta", {}) or {})
+    record = dict(meta.get("cache") or {})
+    if not ctx.cfg.cache or not record.get("feature"):
+        return
+    view = record.get("view") or ctx.policy.camera
+    cache = FeatureCache.open(ctx.cfg.cache)
+    if view in cache.views and record["feature"] not in cache.features(view):
+        record.pop("feature")
+        meta["cache"] = record
+        ctx.policy.meta = meta
+
+
+# -- the plan ------------------------------------------------------------------------
+
+def dataset_identity(root: Path) -> str:
+    """Fingerprint of an existing dataset: its metadata (layout, episodes, provenance)."""
+    meta = root / "meta"
+    if not (meta / "info.json").exists():
+        raise Wam4dError(f"dataset {root}: no meta/info.json; give the root of a LeRobotDataset v3")
+    parts = {p.name: p.read_text() for p in sorted(meta.glob("*.json"))}
+    return digest({"dataset": parts})
+
+
+def _full(*sections: Any, drop: tuple[str, ...] = ()) -> str:
+    docs = []
+    for s in sections:
+        d = to_dict(s)
+        docs.append({k: v for k, v in d.items() if k not in drop} if isinstance(d, dict) else d)
+    return digest(docs)
+
+
+def build_plan(exp: Experiment) -> Plan:
+    """Every step of the experiment, in execution order, with its fingerprint."""
+    work = exp.work_dir
+    cfgs = {a.name: arm_config(exp, a) for a in exp.arms}
+    control = cfgs[exp.control]
+    steps: list[Step] = []
+    if exp.dataset:
+        root = Path(exp.dataset)
+        ds_fp = dataset_identity(root)
+    else:
+        root = work / "dataset"
+        col = dataclasses.replace(control.collect, output=str(root))
+        ds_fp = step_fingerprint("collect", [col], [])
+        steps.append(Step("collect", "collect", ds_fp, _full(col),
+                          lambda r, o, c=col: _collect(c, r, o), col, output=str(root)))
+    caches: dict[str, str] = {}
+    cache_fp: dict[str, str] = {}
+
+    def cache_for(extract: Any, store: Any) -> str:
+        fp = step_fingerprint("extract", [extract, store], [ds_fp])
+        path = str(work / "caches" / f"{extract.teacher}-{fp[:8]}")
+        if path not in caches:
+            ex = dataclasses.replace(extract, dataset=str(root), output=path)
+            key = f"extract/{extract.teacher}-{fp[:8]}"
+            steps.append(Step(key, "extract", fp, _full(ex, store),
+                              lambda r, o, c=ex, st=store: _extract(c, st, r, o), ex, output=path))
+            caches[path], cache_fp[path] = key, fp
+        return path
+
+    arm_cache = {n: cache_for(c.extract, c.store) for n, c in cfgs.items() if c.train.mode != "baseline"}
+    ref = ""
+    if {"probe", "similarity"} & set(exp.analyses):
+        ref = cache_for(reference_extract(exp, control), control.store)
+    runs, sections = [], {}
+    for seed in exp.seeds:
+        for arm in exp.arms:
+            cfg = cfgs[arm.name]
+            name = run_key(arm.name, seed)
+            cache = arm_cache.get(arm.name, "")
+            tr = dataclasses.replace(cfg.train, dataset=str(root), cache=cache, seed=seed,
+                                     output=str(work / "train" / arm.name / f"s{seed}"))
+            tr_fp = step_fingerprint("train", [tr], [ds_fp, cache_fp.get(cache, "")])
+            steps.append(Step(f"train/{arm.name}/s{seed}", "train", tr_fp, _full(tr),
+                              lambda r, o, c=tr: _train(c, r, o), tr, arm=arm.name, seed=seed,
+                              output=tr.output))
+            ev = dataclasses.replace(cfg.eval, checkpoint=tr.output, output=str(work / "eval"),
+                                     name=name, dataset="", cache="")
+            kinds = ["suite"] + [a for a in ("probe", "similarity", "videopred") if a in exp.analyses]
+            for kind in kinds:
+                e = dataclasses.replace(ev, cache=ref) if kind in ("probe", "similarity") else ev
+                up = [tr_fp, cache_fp[ref]] if kind in ("probe", "similarity") else [tr_fp]
+                grow = {"suite": {"episodes_per_task": e.episodes_per_task},
+                        "videopred": {"videopred_episodes": e.videopred_episodes}}.get(kind, {})
+                steps.append(Step(f"{kind}/{arm.name}/s{seed}", kind, step_fingerprint(kind, [e], up),
+                                  _full(e, drop=tuple(grow)) + digest(up),
+                                  lambda r, o, k=kind, c=e: _evaluate(k, c, r, o), e, grow,
+                                  arm.name, seed, str(work / "eval" / kind / name)))
+            runs.append((arm.name, seed))
+            sections[name] = {"train": to_dict(tr), "eval": to_dict(ev),
+                              "extract": to_dict(cfg.extract) if cache else None,
+                              "cache": cache}
+    return Plan(exp, steps, str(root), caches, ref, runs, sections)
+
+
+# -- state ---------------------------------------------------------------------------
+
+def load_state(work: Path) -> dict[str, Any]:
+    path = work / STATE_FILE
+    state = json.loads(path.read_text()) if path.exists() else {}
+    state.setdefault("steps", {})
+    state.setdefault("started", {})
+    return state
+
+
+def save_state(work: Path, state: dict[str, Any]) -> None:
+    write_json_atomic(work / STATE_FILE, state)
+
+
+def step_status(step: Step, state: dict[str, Any]) -> str:
+    """'done', 'resume' (same invocation started before) or 'fresh'."""
+    rec = state["steps"].get(step.key)
+    if rec and rec.get("fingerprint") == step.fingerprint and rec.get("grow", {}) == step.grow:
+        return "done"
+    if state["started"].get(step.key) == step.full:
+        return "resume"
+    return "fresh"
+
+
+def run_finished(plan: Plan, state: dict[str, Any], step: Step) -> bool:
+    """True when ``step`` completes its (arm, seed) run, or is a shared step (data, caches)."""
+    if not step.arm:
+        return True
+    return all(step_status(s, state) == "done" for s in plan.steps
+               if s.arm == step.arm and s.seed == step.seed)
+
+
+def finished_keys(plan: Plan, state: dict[str, Any]) -> set[str]:
+    return {s.key for s in plan.steps if step_status(s, state) == "done"}
+
+
+# -- running -------------------------------------------------------------------------
+
+def cpu_seconds() -> float:
+    """CPU time of this process and of its finished children (worker pools), user + system."""
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def commit_results(results: Path, message: str) -> None:
+    """Commit the results folder alone (other staged files are left out of the commit)."""
+    for attempt in range(10):
+        add = subprocess.run(["git", "add", "--", str(results)], capture_output=True, text=True)
+        if add.returncode == 0:
+            done = subprocess.run(["git", "commit", "-q", "-m", message, "--", str(results)],
+                                  capture_output=True, text=True)
+            if done.returncode == 0 or "nothing" in (done.stdout + done.stderr):
+                return
+            err = done.stderr
+        else:
+            err = add.stderr
+        if "index.lock" not in err:
+            log.warning("could not commit %s: %s", results, err.strip())
+            return
+        time.sleep(3 + attempt)
+    log.warning("could not commit %s: git index stayed locked", results)
+
+
+def run_experiment(exp: Experiment, *, command: str, commit: bool = False) -> dict[str, Any]:
+    """Run every unfinished step; after each, harvest its data and rebuild the report."""
+    from wam4d.compare_data import harvest
+    from wam4d.compare_report import write_report
+
+    plan = build_plan(exp)
+    work = exp.work_dir
+    work.mkdir(parents=True, exist_ok=True)
+    state = load_state(work)
+    state["command"] = command
+    todo = [s for s in plan.steps if step_status(s, state) != "done"]
+    print(f"[compare] {exp.name}: {len(plan.steps) - len(todo)} of {len(plan.steps)} steps finished; "
+          f"{len(todo)} to run", flush=True)
+    for s in plan.steps:  # data of steps finished earlier (e.g. a results folder started afresh)
+        if s not in todo:
+            harvest(plan, s, state)
+    write_report(plan, state)
+    for i, step in enumerate(todo):
+        status = step_status(step, state)
+        print(f"[compare] ({i + 1}/{len(todo)}) {step.key}: {'resuming' if status == 'resume' else 'running'}",
+              flush=True)
+        state["started"][step.key] = step.full
+        save_state(work, state)
+        start, cpu0 = time.time(), cpu_seconds()
+        step.action(status == "resume", status == "fresh")
+        seconds, cpu = time.time() - start, cpu_seconds() - cpu0
+        prev = state["steps"].get(step.key, {})
+        if status == "resume" and prev.get("fingerprint") == step.fingerprint:
+            seconds += float(prev.get("seconds", 0.0))  # grown evaluation: time of both sittings
+            cpu += float(prev.get("cpu_seconds", 0.0))
+        state["steps"][step.key] = {"fingerprint": step.fingerprint, "grow": step.grow,
+                                    "seconds": round(seconds, 1), "cpu_seconds": round(cpu, 1),
+                                    "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        save_state(work, state)
+        harvest(plan, step, state)
+        print(f"[compare] {step.key} done in {seconds:.0f} s", flush=True)
+        if run_finished(plan, state, step):  # the report follows every finished run
+            report = write_report(plan, state)
+            print(f"[compare] report {report}", flush=True)
+            if commit and step.arm:
+                done = len(finished_keys(plan, state))
+                commit_results(exp.results_dir, f"results: {exp.name}: run {step.arm}-s{step.seed} "
+                                                f"finished ({done}/{len(plan.steps)} steps)")
+    if todo:
+        write_report(plan, state)
+        if commit:
+            commit_results(exp.results_dir, f"results: {exp.name}: all {len(plan.steps)} steps finished")
+    print(f"[compare] {exp.name}: every step finished; report {exp.results_dir / 'report.md'}")
+    return state
+
+
+def print_plan(plan: Plan, state: dict[str, Any]) -> None:
+    for s in plan.steps:
+        rec = state["steps"].get(s.key, {})
+        status = step_status(s, state)
+        took = f" ({rec['seconds']:.0f} s)" if status == "done" else ""
+        print(f"{status:7s} {s.key}{took}")
+    done = finished_keys(plan, state)
+    print(f"{len(done)} of {len(plan.steps)} steps finished")
+
+
+def command_line(args: argparse.Namespace) -> str:
+    parts = ["wam4d", "compare", str(args.experiment)]
+    if getattr(args, "out", None):
+        parts += ["--out", str(args.out)]
+    return " ".join(parts)
+
+
+def cli_compare(section: Any, args: argparse.Namespace) -> int:
+    """Handler of ``wam4d compare EXPERIMENT.yaml [--out DIR] [--dry-run | --report-only]``."""
+    from wam4d.compare_data import harvest
+    from wam4d.compare_report import write_report
+
+    exp = load_experiment(args.experiment, getattr(args, "out", None))
+    command = command_line(args)
+    if getattr(args, "dry_run", False):
+        print_plan(build_plan(exp), load_state(exp.work_dir))
+        return 0
+    if getattr(args, "report_only", False):
+        plan = build_plan(exp)
+        if (exp.work_dir / STATE_FILE).exists():
+            state = load_state(exp.work_dir)
+            for s in plan.steps:
+                if step_status(s, state) == "done":
+                    harvest(plan, s, state)
+        else:  # no work folder: the kept data and its record of finished steps
+            kept = exp.results_dir / "data" / "state.json"
+            if not kept.exists():
+                raise Wam4dError(f"{exp.work_dir / STATE_FILE} and {kept} are missing: nothing "
+                                 f"to report; run `{command}` first")
+            state = {"started": {}, **json.loads(kept.read_text())}
+        state.setdefault("command", command)
+        print(f"report: {write_report(plan, state)}")
+        return 0
+    run_experiment(exp, command=command, commit=bool(getattr(args, "commit", False)))
+    return 0
+
+
+__all__ = ["Plan", "Step", "build_plan", "cli_compare", "load_state", "run_experiment",
+           "step_status"]

@@ -1,0 +1,318 @@
+"""The experiment file of ``wam4d compare`` and the plan of steps it expands to.
+
+An experiment is a YAML file::
+
+    name: metaworld_cpu
+    description: what is compared and why
+    work_dir: runs/compare/metaworld_cpu   # dataset, caches, checkpoints, rollouts (large)
+    results_dir: results/metaworld_cpu     # report, plots, per-run data (small, kept)
+    dataset: ""            # an existing LeRobotDataset root instead of collecting one
+    base:                  # pipeline.yaml sections shared by every arm
+      collect: {episodes_per_task: 40}
+      train: {steps: 1500}
+      eval: {episodes_per_task: 50}
+    arms:                  # each arm: its own overrides (dotted or nested keys)
+      - {name: baseline, about: no alignment, overrides: {train.mode: baseline}}
+      - {name: geometric, overrides: {extract.teacher: geometric}}
+    control: baseline      # the arm every other arm is compared with
+    roles: {method: geometric, random_control: random}   # for the claims of the report
+    seeds: [0, 1, 2]       # training seeds (train.seed), the same for every arm
+    conditions: {perturbations: [camera, noise], level: 2}   # clean is always evaluated
+    analyses: [probe, similarity, videopred]
+    reference: {teacher: oracle}   # extract overrides of the cache probes/similarity read
+    statistics: {bootstrap: 4000, seed: 0}
+    notes: free text copied into the report (e.g. the budget arithmetic)
+
+Arms share the dataset (they may not override ``collect``) and the evaluation
+(seeds, episodes, tasks and conditions are not arm settings); they share a
+feature cache wherever their ``extract`` and ``store`` sections agree.
+Paths and seeds are set by the plan and may not be given.
+
+Each step's *fingerprint* hashes the settings its result depends on (paths
+and speed-only settings excluded) and the fingerprints of the steps it reads,
+so a changed setting redoes exactly the steps it affects.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from wam4d.config import PERTURBATION_NAMES, PipelineConfig
+from wam4d.configtools import ConfigError, build, to_dict
+
+ANALYSES = ("probe", "similarity", "videopred")
+SECTIONS = ("collect", "store", "extract", "train", "eval")
+TOP_KEYS = {"name", "description", "work_dir", "results_dir", "dataset", "base", "arms", "control",
+            "roles", "seeds", "conditions", "analyses", "reference", "statistics", "notes"}
+# Set by the plan: an experiment that sets them is refused.
+PLANNED = {"collect.output", "extract.dataset", "extract.output", "train.dataset", "train.cache",
+           "train.output", "train.seed", "eval.checkpoint", "eval.output", "eval.cache",
+           "eval.dataset", "eval.name", "eval.suite", "eval.level", "eval.policy"}
+# What the arms must share with each other (the comparison is paired on these).
+SHARED_EVAL = {"eval.seed", "eval.episodes_per_task", "eval.tasks", "eval.camera", "eval.horizon",
+               "eval.perturbation_seed", "eval.videopred_episodes", "eval.analysis_windows",
+               "eval.val_fraction"}
+# Fields of each step's section that its result depends on (None = all but the excluded).
+EXCLUDED = {"collect": {"output", "workers"}, "store": {"fsync"},
+            "extract": {"dataset", "output"},
+            "train": {"dataset", "cache", "output", "num_workers", "threads", "log_every",
+                      "ckpt_every", "keep_last", "cache_fingerprint"}}
+EVAL_FIELDS = {
+    "suite": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps", "suite",
+              "level", "perturbation_seed", "device"),
+    "videopred": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps",
+                  "suite", "level", "perturbation_seed", "device"),
+    "probe": ("probe_layer", "probe_hidden", "probe_steps", "probe_lr", "probe_tau", "analysis_windows",
+              "feature_t", "val_fraction", "seed", "device"),
+    "similarity": ("analysis_windows", "feature_t", "seed", "device"),
+}
+# Counts a finished step may grow on resume (episode k never depends on the count).
+GROW = {"suite": "episodes_per_task", "videopred": "videopred_episodes"}
+
+
+@dataclass(frozen=True)
+class Arm:
+    name: str
+    about: str
+    overrides: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A parsed, validated experiment file."""
+
+    path: Path
+    name: str
+    description: str
+    work_dir: Path
+    results_dir: Path
+    dataset: str
+    base: dict[str, Any]
+    arms: tuple[Arm, ...]
+    control: str
+    roles: dict[str, str]
+    seeds: tuple[int, ...]
+    perturbations: tuple[str, ...]
+    level: int
+    analyses: tuple[str, ...]
+    reference: dict[str, Any]
+    bootstrap: int = 4000
+    stats_seed: int = 0
+    notes: str = ""
+    raw: dict[str, Any] = field(default_factory=dict)
+
+    def arm(self, name: str) -> Arm:
+        return next(a for a in self.arms if a.name == name)
+
+
+def _merge(raw: dict[str, Any], overrides: dict[str, Any], cls: type, where: str) -> None:
+    """Apply ``overrides`` (dotted or nested keys) to ``raw`` following the dataclass ``cls``:
+    nested sections merge, every other value (lists, dicts such as teacher_args) is replaced."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    for key, value in overrides.items():
+        if not isinstance(key, str) or not key:
+            raise ConfigError(f"{where}: keys must be names, got {key!r}")
+        head, _, rest = key.partition(".")
+        sub = _section_type(cls, head) if head in names else None
+        if rest:
+            if sub is None:
+                raise ConfigError(f"{where}: {head!r} is not a section (in {key!r}); "
+                                  f"sections are {', '.join(n for n in names if _section_type(cls, n))}")
+            _merge(raw.setdefault(head, {}), {rest: value}, sub, f"{where}.{head}")
+        elif sub is not None and isinstance(value, dict):
+            _merge(raw.setdefault(head, {}), value, sub, f"{where}.{head}")
+        else:
+            raw[head] = copy.deepcopy(value)
+
+
+def _section_type(cls: type, name: str) -> type | None:
+    for f in dataclasses.fields(cls):
+        if f.name == name:
+            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+            return type(default) if dataclasses.is_dataclass(default) else None
+    return None
+
+
+def _dotted(raw: dict[str, Any], cls: type, prefix: str = "") -> set[str]:
+    """Every field path set in ``raw`` (to the depth of the nested sections)."""
+    out = set()
+    for key, value in raw.items():
+        sub = _section_type(cls, key)
+        path = f"{prefix}{key}"
+        if sub is not None and isinstance(value, dict):
+            out |= _dotted(value, sub, path + ".")
+        else:
+            out.add(path)
+    return out
+
+
+def _mapping(value: Any, where: str) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+    return value
+
+
+def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> Experiment:
+    """Read and check an experiment file; every error names the file and the field."""
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"{path}: experiment file not found")
+    doc = yaml.safe_load(path.read_text()) or {}
+    where = str(path)
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{where}: expected a mapping at the top level")
+    unknown = sorted(set(doc) - TOP_KEYS)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; valid: {', '.join(sorted(TOP_KEYS))}")
+    name = str(doc.get("name") or path.stem)
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+        raise ConfigError(f"{where}: name {name!r} may only hold letters, digits, '_', '-', '.'")
+    base: dict[str, Any] = {}
+    _merge(base, _mapping(doc.get("base"), f"{where}: base"), PipelineConfig, f"{where}: base")
+    bad = sorted(set(base) - set(SECTIONS))
+    if bad:
+        raise ConfigError(f"{where}: base: section(s) {', '.join(bad)} cannot be set here; "
+                          f"use {', '.join(SECTIONS)}")
+    arms_doc = doc.get("arms")
+    if not isinstance(arms_doc, list) or len(arms_doc) < 2:
+        raise ConfigError(f"{where}: arms: need a list of at least two arms (a control and one more)")
+    arms = []
+    for i, a in enumerate(arms_doc):
+        w = f"{where}: arms[{i}]"
+        a = _mapping(a, w)
+        extra = sorted(set(a) - {"name", "about", "overrides"})
+        if extra:
+            raise ConfigError(f"{w}: unknown key(s) {', '.join(extra)}; an arm has name, about, overrides")
+        arm_name = str(a.get("name", ""))
+        if not re.fullmatch(r"[A-Za-z0-9_]+", arm_name):
+            raise ConfigError(f"{w}: name {arm_name!r}: use letters, digits and '_'")
+        over: dict[str, Any] = {}
+        _merge(over, _mapping(a.get("overrides"), f"{w}.overrides"), PipelineConfig, f"{w}.overrides")
+        wrong = sorted(set(over) - set(SECTIONS))
+        if wrong:
+            raise ConfigError(f"{w} ({arm_name}): section(s) {', '.join(wrong)} cannot be set for "
+                              f"an arm; use {', '.join(SECTIONS)}")
+        keys = _dotted(over, PipelineConfig)
+        shared = sorted(k for k in keys if k.startswith("collect.") or k in SHARED_EVAL)
+        if shared:
+            raise ConfigError(f"{w} ({arm_name}): {shared[0]} is shared by every arm (same demos, same "
+                              "evaluation); set it under base")
+        arms.append(Arm(arm_name, str(a.get("about", "")), over))
+    names = [a.name for a in arms]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{where}: arms: names must be unique, got {names}")
+    for label, keys in [("base", _dotted(base, PipelineConfig))] + [
+            (f"arm {a.name}", _dotted(a.overrides, PipelineConfig)) for a in arms]:
+        planned = sorted(keys & PLANNED)
+        if planned:
+            raise ConfigError(f"{where}: {label}: {planned[0]} is set by the experiment plan "
+                              "(paths from work_dir, train.seed from seeds, eval.suite/level from "
+                              "conditions); remove it")
+    control = str(doc.get("control") or names[0])
+    if control not in names:
+        raise ConfigError(f"{where}: control: {control!r} is not an arm ({', '.join(names)})")
+    roles = {str(k): str(v) for k, v in _mapping(doc.get("roles"), f"{where}: roles").items()}
+    for role, arm_name in roles.items():
+        if role not in ("method", "random_control"):
+            raise ConfigError(f"{where}: roles: unknown role {role!r}; use method, random_control")
+        if arm_name not in names:
+            raise ConfigError(f"{where}: roles.{role}: {arm_name!r} is not an arm")
+    seeds = doc.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds) \
+            or len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{where}: seeds: need a list of distinct non-negative integers, got {seeds!r}")
+    cond = _mapping(doc.get("conditions"), f"{where}: conditions")
+    extra = sorted(set(cond) - {"perturbations", "level"})
+    if extra:
+        raise ConfigError(f"{where}: conditions: unknown key(s) {', '.join(extra)}; use perturbations, level")
+    perts = tuple(cond.get("perturbations", list(PERTURBATION_NAMES)) or ())
+    wrong = [p for p in perts if p not in PERTURBATION_NAMES]
+    if wrong:
+        raise ConfigError(f"{where}: conditions.perturbations: {wrong[0]!r} is not one of "
+                          f"{', '.join(PERTURBATION_NAMES)}")
+    level = cond.get("level", 2)
+    if not isinstance(level, int) or not 1 <= level <= 5:
+        raise ConfigError(f"{where}: conditions.level: need an integer 1..5, got {level!r}")
+    analyses = tuple(doc.get("analyses", list(ANALYSES)) or ())
+    wrong = [a for a in analyses if a not in ANALYSES]
+    if wrong:
+        raise ConfigError(f"{where}: analyses: {wrong[0]!r} is not one of {', '.join(ANALYSES)}")
+    reference: dict[str, Any] = {}
+    _merge(reference, _mapping(doc.get("reference"), f"{where}: reference"),
+           type(PipelineConfig().extract), f"{where}: reference")
+    st = _mapping(doc.get("statistics"), f"{where}: statistics")
+    extra = sorted(set(st) - {"bootstrap", "seed"})
+    if extra:
+        raise ConfigError(f"{where}: statistics: unknown key(s) {', '.join(extra)}; use bootstrap, seed")
+    boot = st.get("bootstrap", 4000)
+    if not isinstance(boot, int) or boot < 200:
+        raise ConfigError(f"{where}: statistics.bootstrap: need an integer >= 200, got {boot!r}")
+    work = Path(doc.get("work_dir") or f"runs/compare/{name}")
+    results = Path(results_dir or doc.get("results_dir") or f"results/{name}")
+    exp = Experiment(path=path, name=name, description=str(doc.get("description", "")).strip(),
+                     work_dir=work, results_dir=results, dataset=str(doc.get("dataset") or ""),
+                     base=base, arms=tuple(arms), control=control, roles=roles,
+                     seeds=tuple(int(s) for s in seeds), perturbations=perts, level=level,
+                     analyses=analyses, reference=reference, bootstrap=boot,
+                     stats_seed=int(st.get("seed", 0)), notes=str(doc.get("notes", "")).strip(),
+                     raw=doc)
+    for a in exp.arms:  # every arm must build: fail now, not after hours of other runs
+        arm_config(exp, a)
+    return exp
+
+
+def arm_config(exp: Experiment, arm: Arm) -> PipelineConfig:
+    """The arm's pipeline configuration (base + its overrides), paths not yet set."""
+    raw = copy.deepcopy(exp.base)
+    _merge(raw, arm.overrides, PipelineConfig, f"{exp.path}: arm {arm.name}")
+    cfg = build(PipelineConfig, raw, f"{exp.path}: arm {arm.name}")
+    ev = dataclasses.replace(cfg.eval, suite=exp.perturbations, level=exp.level, policy="checkpoint")
+    return dataclasses.replace(cfg, eval=ev)
+
+
+def reference_extract(exp: Experiment, cfg: PipelineConfig) -> Any:
+    """The extract section of the cache that probes and similarity read (base + reference)."""
+    raw = to_dict(cfg.extract)
+    _merge(raw, exp.reference, type(cfg.extract), f"{exp.path}: reference")
+    return build(type(cfg.extract), raw, f"{exp.path}: reference")
+
+
+# -- fingerprints -------------------------------------------------------------------
+
+def section_identity(kind: str, section: Any) -> dict[str, Any]:
+    """The part of a step's section its result depends on."""
+    d = to_dict(section)
+    if kind in EVAL_FIELDS:
+        return {k: d[k] for k in EVAL_FIELDS[kind]}
+    if kind == "train" and d.get("mode") == "baseline":
+        d.pop("align", None)  # alignment settings are unused without a teacher
+    return {k: v for k, v in d.items() if k not in EXCLUDED.get(kind, set())}
+
+
+def digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def step_fingerprint(kind: str, sections: list[Any], upstream: list[str]) -> str:
+    return digest({"kind": kind, "sections": [section_identity(k, s) for k, s in
+                                              zip(_kinds(kind, sections), sections, strict=True)],
+                   "upstream": upstream})
+
+
+def _kinds(kind: str, sections: list[Any]) -> list[str]:
+    return ["extract", "store"] if kind == "extract" else [kind] * len(sections)
+
+
+__all__ = ["ANALYSES", "Arm", "Experiment", "arm_config", "digest", "load_experiment",
+           "reference_extract", "section_identity", "step_fingerprint"]

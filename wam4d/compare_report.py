@@ -1,0 +1,446 @@
+"""The report of ``wam4d compare``: the paper's table shapes, paired statistics, claims.
+
+Built from ``<results_dir>/data`` only (see :mod:`wam4d.compare_data`), after
+every finished step, so it always says exactly which runs its numbers come
+from and which are still missing. Tables: in-distribution success, the
+perturbation suite (+ average), trajectory probes, video prediction,
+layer similarity, and the paper's claims with a verdict each.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from wam4d import stats
+from wam4d.compare_data import Results, data_dir, load_results, outcome_matrix, units_of
+from wam4d.compare_plots import difference_plot, similarity_plot, success_plot, training_plot
+from wam4d.configtools import to_dict
+from wam4d.provenance import environment, write_json_atomic
+
+AVERAGE = "average"  # the perturbed-average pseudo condition
+
+
+def _pct(x: float) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{100 * x:.1f}"
+
+
+def _num(x: float, digits: int = 3) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> str:
+    from wam4d.eval.report import markdown_table
+
+    return markdown_table(header, rows) if rows else "_no finished runs yet_\n"
+
+
+def _diff_cell(d: stats.Difference | None, scale: float = 100.0, digits: int = 1) -> str:
+    if d is None or not np.isfinite(d.mean):
+        return "–"
+    lo = "–" if not np.isfinite(d.lo) else f"{scale * d.lo:+.{digits}f}"
+    hi = "–" if not np.isfinite(d.hi) else f"{scale * d.hi:+.{digits}f}"
+    mark = " **\\***" if d.distinguishable else ""
+    return f"{scale * d.mean:+.{digits}f} [{lo}, {hi}]{mark}"
+
+
+class Analysis:
+    """Statistics of the finished runs of one plan."""
+
+    def __init__(self, plan: Any, res: Results):
+        self.plan, self.exp, self.res = plan, plan.exp, res
+        self.arms = [a.name for a in self.exp.arms]
+        self.others = [a for a in self.arms if a != self.exp.control]
+        self.conditions = ["clean", *self.exp.perturbations]
+        self.diffs: dict[tuple[str, str, str], stats.Difference] = {}
+
+    def seeds(self, table: dict[str, Any], *arms: str) -> list[int]:
+        """Training seeds with a finished run for every one of ``arms``."""
+        return [s for s in self.exp.seeds if all(f"{a}-s{s}" in table for a in arms)]
+
+    # -- success -------------------------------------------------------------------
+    def rate(self, arm: str, condition: str) -> tuple[int, int, list[float]]:
+        seeds = self.seeds(self.res.suite, arm)
+        k = n = 0
+        per_seed = []
+        for s in seeds:
+            rows = [r for r in self.res.suite[f"{arm}-s{s}"] if r["condition"] == condition]
+            k += sum(r["success"] for r in rows)
+            n += len(rows)
+            per_seed.append(sum(r["success"] for r in rows) / len(rows) if rows else float("nan"))
+        return k, n, per_seed
+
+    def matrix(self, table: dict[str, Any], arm: str, other: str, condition: str, value: str
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
+        """Paired [seeds, units] arrays of ``arm`` and ``other`` and the task of each unit."""
+        seeds = self.seeds(table, arm, other)
+        conds = list(self.exp.perturbations) if condition == AVERAGE else [condition]
+        names = [f"{a}-s{s}" for a in (arm, other) for s in seeds]
+        mats_a, mats_b = [], []
+        units = units_of(table, names, conds[0]) if conds else []
+        for c in conds:
+            units = [u for u in units if u in set(units_of(table, names, c))]
+        self._check_pairing(table, names, conds, units)
+        for c in conds:
+            mats_a.append(outcome_matrix(table, arm, seeds, c, value, units))
+            mats_b.append(outcome_matrix(table, other, seeds, c, value, units))
+        if not mats_a:
+            return np.zeros((0, 0)), np.zeros((0, 0)), np.zeros(0), seeds
+        a, b = np.mean(mats_a, axis=0), np.mean(mats_b, axis=0)
+        return a, b, np.array([t for t, _ in units]), seeds
+
+    def _check_pairing(self, table: dict[str, Any], names: list[str], conds: list[str],
+                       units: list[tuple[str, int]]) -> None:
+        want = set(units)
+        seen: dict[tuple[str, str, int], int] = {}
+        for n in names:
+            for r in table.get(n, []):
+                key = (r["condition"], r["task"], r["episode"])
+                if r["condition"] in conds and (r["task"], r["episode"]) in want:
+                    if seen.setdefault(key, r["seed"]) != r["seed"]:
+                        raise ValueError(f"{n}: episode {key} started from seed {r['seed']}, another "
+                                         f"run from {seen[key]}: the runs are not paired")
+
+    def difference(self, arm: str, other: str, condition: str, table: str = "suite",
+                   value: str = "success") -> stats.Difference | None:
+        key = (arm, other, f"{table}:{condition}:{value}")
+        if key not in self.diffs:
+            a, b, strata, seeds = self.matrix(getattr(self.res, table), arm, other, condition, value)
+            if not a.size:
+                return None
+            self.diffs[key] = stats.paired_bootstrap(a, b, strata, n_boot=self.exp.bootstrap,
+                                                     seed=self.exp.stats_seed)
+        return self.diffs[key]
+
+    # -- per-run metrics ---------------------------------------------------------------
+    def per_seed(self, table: str, arm: str, getter: Any) -> dict[int, float]:
+        data = getattr(self.res, table)
+        out = {}
+        for s in self.seeds(data, arm):
+            try:
+                out[s] = float(getter(data[f"{arm}-s{s}"]))
+            except (KeyError, TypeError, ValueError):
+                continue
+        return out
+
+    def seed_difference(self, table: str, arm: str, other: str, getter: Any) -> stats.Difference | None:
+        a, b = self.per_seed(table, arm, getter), self.per_seed(table, other, getter)
+        common = [s for s in a if s in b]
+        if not common:
+            return None
+        return stats.paired_t(np.array([a[s] for s in common]), np.array([b[s] for s in common]))
+
+
+# -- sections ------------------------------------------------------------------------
+
+def status_section(plan: Any, state: dict[str, Any], done: set[str]) -> tuple[str, bool]:
+    missing = [s.key for s in plan.steps if s.key not in done]
+    runs_done = [f"{a}-s{s}" for a, s in plan.runs
+                 if all(st.key in done for st in plan.steps if st.arm == a and st.seed == s)]
+    seconds: dict[str, list[float]] = {}
+    cpu: dict[str, list[float]] = {}
+    for s in plan.steps:
+        if s.key in done:
+            rec = state["steps"][s.key]
+            seconds.setdefault(s.kind, []).append(float(rec["seconds"]))
+            cpu.setdefault(s.kind, []).append(float(rec.get("cpu_seconds", float("nan"))))
+    total = sum(sum(v) for v in seconds.values())
+    lines = [f"**Status: {'complete' if not missing else 'PARTIAL'}** — {len(runs_done)} of "
+             f"{len(plan.runs)} runs (arm x training seed) finished, {len(done)} of {len(plan.steps)} "
+             f"steps. Every number below comes from the finished steps only."]
+    if missing:
+        lines.append(f"\nMissing steps ({len(missing)}): " + ", ".join(f"`{k}`" for k in missing[:40])
+                     + (" ..." if len(missing) > 40 else ""))
+    rows = [[k, len(v), f"{np.mean(v) / 60:.1f}", f"{np.mean(cpu[k]) / 60:.1f}", f"{sum(v) / 3600:.2f}"]
+            for k, v in seconds.items()]
+    lines.append("\nMeasured time of the finished steps on this machine (wall clock, and CPU time of "
+                 "the process and its workers; the machine may have been shared):\n")
+    lines.append(_table(["step", "finished", "mean wall (min)", "mean CPU (min)", "total wall (h)"], rows))
+    lines.append(f"Total wall time: {total / 3600:.2f} h.\n")
+    return "\n".join(lines), not missing
+
+
+def setup_section(a: Analysis) -> str:
+    exp, res = a.exp, a.res
+    rows = []
+    for arm in exp.arms:
+        over = json.dumps(arm.overrides, sort_keys=True) if arm.overrides else "(base)"
+        role = "control" if arm.name == exp.control else ", ".join(
+            r for r, n in exp.roles.items() if n == arm.name)
+        rows.append([f"`{arm.name}`", role, arm.about, f"`{over}`"])
+    ds = res.dataset
+    ev = a.plan.sections[next(iter(a.plan.sections))]["eval"]
+    tr = {n: a.plan.sections[f"{n}-s{exp.seeds[0]}"]["train"] for n in a.arms}
+    t0 = tr[exp.control]
+    text = [_table(["arm", "role", "what it is", "overrides of the base"], rows)]
+    text.append(f"- Training seeds: {list(exp.seeds)} (every arm; seed s also fixes initialisation, "
+                "data order and noise, so arms with the same seed differ only by their settings).")
+    if ds:
+        text.append(f"- Demonstrations: {ds.get('episodes')} episodes, {ds.get('frames')} frames, "
+                    f"tasks {', '.join(ds.get('tasks', []))}, {ds.get('image_size')} px, camera "
+                    f"{', '.join(ds.get('cameras', []))}, codec {ds.get('codec')}.")
+    text.append(f"- Model: `{t0['backbone']}` preset `{t0['preset']}`, {t0['image_size']} px, "
+                f"{t0['future_frames']} future frames (stride {t0['frame_stride']}), action chunk "
+                f"{t0['action_chunk']}; {t0['steps']} steps of batch {t0['batch_size']}, lr {t0['lr']}.")
+    text.append(f"- Evaluation: {ev['episodes_per_task']} episodes per task per condition (seeds "
+                f"{ev['seed']}..{ev['seed'] + ev['episodes_per_task'] - 1}, the same for every arm and "
+                f"training seed), horizon {ev['horizon']}, {ev['flow_steps']} flow steps, "
+                f"{ev['execute_steps']} actions executed per chunk; conditions: clean + "
+                f"{', '.join(exp.perturbations) or 'none'} at level {exp.level}.")
+    for name, c in res.caches.items():
+        t = c.get("teacher") or {}
+        text.append(f"- Cache `{name}`: teacher `{t.get('name')}`, features {c.get('features')}, grid "
+                    f"{c.get('grid')}, {c.get('frames')} frames.")
+    if a.plan.reference_cache:
+        text.append(f"- Probes and layer similarity of every arm read the reference cache "
+                    f"`{Path(a.plan.reference_cache).name}` (experiment `reference`: "
+                    f"`{json.dumps(exp.reference)}`).")
+    return "\n".join(text) + "\n"
+
+
+def success_section(a: Analysis) -> str:
+    exp = a.exp
+    out = ["### In distribution (clean)\n",
+           "Success rate over all finished training seeds and episodes, 95 % Wilson interval "
+           "(episodes treated as independent); per-seed rates; the paired difference to the "
+           f"control `{exp.control}` with its crossed-bootstrap 95 % interval (training seeds x "
+           "episodes); **\\*** = distinguishable from zero.\n"]
+    rows = []
+    tasks = sorted({r["task"] for rs in a.res.suite.values() for r in rs})
+    for arm in a.arms:
+        k, n, per_seed = a.rate(arm, "clean")
+        if not n:
+            continue
+        lo, hi = stats.rate_interval(k, n)
+        task_cells = []
+        for t in tasks:
+            kt = nt = 0
+            for s in a.seeds(a.res.suite, arm):
+                rs = [r for r in a.res.suite[f"{arm}-s{s}"] if r["condition"] == "clean" and r["task"] == t]
+                kt += sum(r["success"] for r in rs)
+                nt += len(rs)
+            task_cells.append(_pct(kt / nt) if nt else "–")
+        d = a.difference(arm, exp.control, "clean") if arm != exp.control else None
+        rows.append([f"`{arm}`", f"{_pct(k / n)} [{_pct(lo)}, {_pct(hi)}]", f"{k}/{n}", *task_cells,
+                     " / ".join(_pct(x) for x in per_seed), _diff_cell(d) if d else "—"])
+    out.append(_table(["arm", "success % [95 % CI]", "successes", *tasks, "per seed", "Δ vs control (points)"],
+                      rows))
+    if exp.perturbations:
+        out.append(f"\n### Under perturbation (level {exp.level})\n")
+        out.append("Success % per perturbation dimension (all finished seeds); Average = mean of the "
+                   "dimensions.\n")
+        rows = []
+        for arm in a.arms:
+            cells, vals = [], []
+            for c in exp.perturbations:
+                k, n, _ = a.rate(arm, c)
+                vals.append(k / n if n else float("nan"))
+                cells.append(_pct(vals[-1]))
+            if all(not np.isfinite(v) for v in vals):
+                continue
+            rows.append([f"`{arm}`", *cells, _pct(float(np.nanmean(vals)))])
+        out.append(_table(["arm", *[c.capitalize() for c in exp.perturbations], "Average"], rows))
+        out.append("\nPaired differences to the control (points, 95 % crossed-bootstrap interval):\n")
+        rows, pvals, cells_at = [], [], []
+        for arm in a.others:
+            row = [f"`{arm}` − `{exp.control}`"]
+            for c in ["clean", *exp.perturbations, AVERAGE]:
+                d = a.difference(arm, exp.control, c)
+                row.append(_diff_cell(d))
+                if d is not None and c != AVERAGE:
+                    pvals.append(d.p)
+                    cells_at.append((arm, c))
+            rows.append(row)
+        out.append(_table(["comparison", "Clean", *[c.capitalize() for c in exp.perturbations], "Average"],
+                          rows))
+        keep = stats.holm(pvals)
+        hits = [f"`{arm}` {c}" for (arm, c), k in zip(cells_at, keep, strict=True) if k]
+        out.append(f"\nAfter Holm's adjustment over these {len(pvals)} comparisons, distinguishable from "
+                   f"zero: {', '.join(hits) if hits else 'none'}.\n")
+    return "\n".join(out)
+
+
+PROBE_METRICS = (("kl", "KL ↓", 4), ("ce", "CE ↓", 4), ("top1", "Top-1 ↑", 4), ("top5", "Top-5 ↑", 4),
+                 ("top10", "Top-10 ↑", 4), ("rank", "Rank ↓", 2))
+
+
+def probe_section(a: Analysis) -> str:
+    if not a.res.probe:
+        return "_no finished probe runs yet_\n"
+    out = ["Frozen WAM, probe MLP trained on held-out-split tokens of the probed block; targets from "
+           "the reference cache. Mean ± sd over training seeds; Δ Top-1 to the control with the paired "
+           "t interval over seeds.\n"]
+    for kind, title in (("f2f", "Frame-to-frame position prediction"), ("dest", "Destination prediction")):
+        rows = []
+        for arm in a.arms:
+            vals = {m: a.per_seed("probe", arm, lambda r, k=kind, m=m: r["probes"][k][m])
+                    for m, _, _ in PROBE_METRICS}
+            if not vals["top1"]:
+                continue
+            block = {r.get("block") for s, r in a.res.probe.items() if s.startswith(arm + "-s")}
+            cells = []
+            for m, _, digits in PROBE_METRICS:
+                mu, sd = stats.mean_sd(list(vals[m].values()))
+                cells.append(f"{_num(mu, digits)} ± {_num(sd, digits)}")
+            d = a.seed_difference("probe", arm, a.exp.control,
+                                  lambda r, k=kind: r["probes"][k]["top1"]) if arm != a.exp.control else None
+            rows.append([f"`{arm}`", ",".join(map(str, sorted(block))), len(vals["top1"]), *cells,
+                         _diff_cell(d, 1.0, 4) if d else "—"])
+        out.append(f"\n#### {title}\n")
+        out.append(_table(["arm", "block", "seeds", *[h for _, h, _ in PROBE_METRICS], "Δ Top-1"], rows))
+    chance = next(iter(a.res.probe.values()))["probes"]["dest"].get("chance", {})
+    out.append(f"\nChance level: Top-1 {_num(chance.get('top1', float('nan')), 4)}, rank "
+               f"{_num(chance.get('rank', float('nan')), 1)}.\n")
+    return "\n".join(out)
+
+
+def videopred_section(a: Analysis) -> str:
+    if not a.res.videopred:
+        return "_no finished video-prediction runs yet_\n"
+    rows = []
+    perturbed = list(a.exp.perturbations)
+    for arm in a.arms:
+        seeds = a.seeds(a.res.videopred, arm)
+        if not seeds:
+            continue
+        cells = []
+        for conds in (["clean"], perturbed):
+            for metric, digits in (("psnr", 2), ("ssim", 3)):
+                per = []
+                for s in seeds:
+                    rs = [r for r in a.res.videopred[f"{arm}-s{s}"] if r["condition"] in conds and r["pairs"]]
+                    w = sum(r["pairs"] for r in rs)
+                    per.append(sum(r[metric] * r["pairs"] for r in rs) / w if w else float("nan"))
+                mu, sd = stats.mean_sd(per)
+                cells.append(f"{_num(mu, digits)} ± {_num(sd, digits)}")
+        d = (a.difference(arm, a.exp.control, AVERAGE if perturbed else "clean", "videopred", "psnr")
+             if arm != a.exp.control else None)
+        rows.append([f"`{arm}`", len(seeds), *cells, _diff_cell(d, 1.0, 2) if d else "—"])
+    return ("Predicted future frames against the frames the simulator then rendered (closed loop). "
+            "Mean ± sd over training seeds; Δ PSNR (perturbed) paired over training seeds and "
+            "episodes (crossed bootstrap).\n\n"
+            + _table(["arm", "seeds", "PSNR clean", "SSIM clean", "PSNR perturbed", "SSIM perturbed",
+                      "Δ PSNR perturbed (dB)"], rows))
+
+
+def similarity_curves(a: Analysis) -> dict[str, dict[str, list[float]]]:
+    """arm -> {"blocks", "absolute", "difference"} averaged over finished seeds."""
+    out = {}
+    for arm in a.arms:
+        runs = [a.res.similarity[f"{arm}-s{s}"] for s in a.seeds(a.res.similarity, arm)]
+        if not runs:
+            continue
+        blocks = sorted(int(b) for b in runs[0]["layers"])
+        out[arm] = {"blocks": blocks, "seeds": len(runs)}
+        for m in ("absolute", "difference"):
+            out[arm][m] = [float(np.mean([r["layers"][str(b)][m] if str(b) in r["layers"] else r["layers"][b][m]
+                                          for r in runs])) for b in blocks]
+    return out
+
+
+def similarity_section(a: Analysis, curves: dict[str, Any]) -> str:
+    if not curves:
+        return "_no finished similarity runs yet_\n"
+    blocks = next(iter(curves.values()))["blocks"]
+    rows = [[f"`{arm}`", c["seeds"], *[f"{x:+.3f} / {y:+.3f}" for x, y in zip(c["absolute"], c["difference"],
+                                                                             strict=True)]]
+            for arm, c in curves.items()]
+    return ("Correlation of the token-similarity structure of each DiT block with the reference "
+            "teacher's (features / frame-to-frame differences), mean over training seeds. See "
+            "`plots/similarity.png`.\n\n"
+            + _table(["arm", "seeds", *[f"block {b}" for b in blocks]], rows))
+
+
+def write_report(plan: Any, state: dict[str, Any]) -> Path:
+    """Rebuild ``<results_dir>/report.md`` (+ plots, status, environment) from the data folder."""
+    from wam4d.compare import finished_keys
+    from wam4d.compare_claims import claims_section
+
+    exp = plan.exp
+    results = Path(exp.results_dir)
+    results.mkdir(parents=True, exist_ok=True)
+    done = finished_keys(plan, state)
+    res = load_results(plan, done)
+    a = Analysis(plan, res)
+    status, complete = status_section(plan, state, done)
+    curves = similarity_curves(a)
+    plots = results / "plots"
+    success_plot(a, plots / "success.png")
+    difference_plot(a, plots / "differences.png")
+    similarity_plot(curves, plots / "similarity.png")
+    training_plot(res.train, plots / "training.png")
+    command = state.get("command") or f"wam4d compare {exp.path}"
+    parts = [f"# {exp.name}: does the 4D-WAM alignment help?\n", exp.description + "\n", status,
+             "\n## Reproduce / continue\n",
+             f"```bash\n{command}\n```\n",
+             "The same command continues an interrupted experiment: finished steps are recognised by "
+             f"their fingerprints and skipped. `{command} --report-only` rebuilds this report from "
+             f"`{results}/data`; `{command} --dry-run` lists every step and whether it is finished. "
+             "Experiment file: `experiment.yaml` (a copy), resolved sections of every run: "
+             "`resolved.yaml`, software and hardware: `environment.json`.\n",
+             "\n## Setup\n", setup_section(a),
+             "\n## Success rates\n", success_section(a),
+             "\n![success](plots/success.png)\n\n![differences](plots/differences.png)\n",
+             "\n## Trajectory probes\n", probe_section(a),
+             "\n## Video prediction\n", videopred_section(a),
+             "\n## Layer similarity to the teacher\n", similarity_section(a, curves),
+             "\n![similarity](plots/similarity.png)\n",
+             "\n## Training\n", "Loss curves of every finished run: `plots/training.png`.\n",
+             "\n![training](plots/training.png)\n",
+             "\n## The paper's claims\n", claims_section(a, complete)]
+    if exp.notes:
+        parts += ["\n## Budget and notes\n", exp.notes + "\n"]
+    discussion = results / "discussion.md"
+    if discussion.exists():
+        parts += ["\n## Discussion\n", discussion.read_text()]
+    (results / "report.md").write_text("\n".join(parts))
+    _write_records(plan, state, done, results)
+    return results / "report.md"
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _write_records(plan: Any, state: dict[str, Any], done: set[str], results: Path) -> None:
+    exp = plan.exp
+    (results / "experiment.yaml").write_text(Path(exp.path).read_text())
+    resolved = {"experiment": str(exp.path), "work_dir": str(exp.work_dir), "dataset": plan.dataset,
+                "reference_cache": plan.reference_cache, "runs": plan.sections,
+                "caches": {Path(p).name: to_dict(plan.step(k).section) for p, k in plan.caches.items()}}
+    (results / "resolved.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
+    env_path = results / "environment.json"
+    env = environment()
+    env["cpu_model"] = _cpu_model()
+    try:
+        mem = next(x for x in Path("/proc/meminfo").read_text().splitlines() if x.startswith("MemTotal"))
+        env["memory_gib"] = round(int(mem.split()[1]) / 2**20, 1)
+    except (OSError, StopIteration):
+        pass
+    write_json_atomic(env_path, env)
+    steps = {s.key: {"done": s.key in done, "fingerprint": s.fingerprint,
+                     **({"seconds": state["steps"][s.key]["seconds"]} if s.key in done else {})}
+             for s in plan.steps}
+    total = sum(v.get("seconds", 0.0) for v in steps.values())
+    write_json_atomic(results / "status.json", {
+        "command": state.get("command", ""), "complete": all(v["done"] for v in steps.values()),
+        "finished_steps": sum(v["done"] for v in steps.values()), "steps_total": len(steps),
+        "wall_time_h": round(total / 3600, 3), "steps": steps})
+
+
+def fmt_interval(d: stats.Difference | None, scale: float, digits: int) -> str:
+    return _diff_cell(d, scale, digits)
+
+
+__all__ = ["AVERAGE", "Analysis", "data_dir", "fmt_interval", "write_report"]
