@@ -57,19 +57,20 @@ analyses: [probe, similarity, videopred]
 reference: {teacher: oracle}   # probes and similarity of every arm read the exact trajectories
 statistics: {bootstrap: 4000, seed: 0}
 notes: |
-  **How the sizes were chosen** (measured on this 2-core machine with `/tmp`-free scripts
-  calling the stage functions, `runs/measure/`; the machine was shared, load average 2-7):
+  **How the sizes were chosen.** Single-run costs were measured on this 2-core machine
+  with `benchmarks/bench_compare.py` (defaults: 40 training steps, 5 episodes per task,
+  horizon 150) on a 4-task, 160-demonstration dataset; figures in
+  `results/metaworld_cpu/sizing.json`. The machine was shared (load average 2-7), so CPU
+  seconds are the reliable figures; wall times assume an idle machine.
 
-  - Training, preset `default`, batch 64, 40 steps: 1.0 s/step cached (alignment on),
-    0.77 s/step baseline (load ~2.5; 99.9 and 72.7 CPU-s incl. set-up).
+  - Training, preset `default`, batch 64: 1.0 s/step cached (alignment on), 0.77 s/step
+    baseline (load ~2.5 while measured).
   - Rollouts with an untrained policy (every episode runs to the horizon), 150 steps,
-    10 flow steps, 4 actions per chunk, 2 worker processes: 6.5 CPU-s per episode
+    10 flow steps, 4 actions per chunk, 2 worker processes: 6.5-6.9 CPU-s per episode
     (policy 3.8 s = 38 decisions x 10 flow steps x 10 ms; environment step + 128 px
-    render 2.7 s = 18 ms a step); video prediction episodes 12 CPU-s.
+    render 2.7 s = 18 ms a step); video-prediction episodes 12 CPU-s.
   - Probe 75 CPU-s, layer similarity 18 CPU-s (64 windows, 300 probe steps).
-  - Extraction of 10,257 frames (4 tasks x 40 demos): geometric 557 s, oracle 276 s,
-    random 67 s wall (loaded machine); collection of those 160 demos 35 min on the
-    loaded machine.
+  - Collection and extraction are measured by this experiment itself (status table).
 
   **Choices**: the minimum the question needs is 4 arms x 3 seeds = 12 runs and
   50 episodes per task for clean and for each of 7 perturbation dimensions = 400
@@ -87,7 +88,7 @@ notes: |
   | suite: 2 tasks x 8 conditions x 50 episodes = 800 x 3.1 CPU-s / 2 | 21 min | 12 | 4.1 h |
   | video prediction: 2 x 8 x 2 = 32 episodes x 6 CPU-s / 2 | 1.6 min | 12 | 0.3 h |
   | probe + similarity | 1 min | 12 | 0.2 h |
-  | collection (80 demos) + 3 extractions | | once | 0.3 h |
+  | collection (80 demos) + 3 extractions (estimate) | | once | 0.3 h |
   | **total** | | | **≈ 6.8 h** |
 
   That is more than one sitting on a 2-core CPU: the experiment is resumable and runs
