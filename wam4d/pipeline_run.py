@@ -54,7 +54,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     },
     "quick": {
         "collect": {"episodes_per_task": 20},
-        "train": {"steps": 500},
+        "train": {"steps": 400, "batch_size": 32},
         "eval": {"episodes_per_task": 5, "videos_per_condition": 1},
         "bench": {"warmup_steps": 2, "block_steps": 4, "blocks": 2, "memory_steps": 2},
     },
