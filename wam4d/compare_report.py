@@ -159,7 +159,8 @@ def status_section(plan: Any, state: dict[str, Any], done: set[str]) -> tuple[st
     rows = [[k, len(v), f"{np.mean(v) / 60:.1f}", f"{np.mean(cpu[k]) / 60:.1f}", f"{sum(v) / 3600:.2f}"]
             for k, v in seconds.items()]
     lines.append("\nMeasured time of the finished steps on this machine (wall clock, and CPU time of "
-                 "the process and its workers; the machine may have been shared):\n")
+                 "the process and its workers, of the sitting that finished each step; the machine "
+                 "may have been shared):\n")
     lines.append(_table(["step", "finished", "mean wall (min)", "mean CPU (min)", "total wall (h)"], rows))
     lines.append(f"Total wall time: {total / 3600:.2f} h.\n")
     return "\n".join(lines), not missing
