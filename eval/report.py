@@ -172,15 +172,7 @@ def bar_plot(rows: dict[str, dict[str, float]], columns: Sequence[str], path: st
     ax.set_xticks(x, [c.capitalize() for c in columns], rotation=30, ha="right", fontsize=8)
     ax.set_ylabel(ylabel)
     ax.set_ylim(0, 105)
-    if title:
-        ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, title)
 
 
 def line_plot(series: dict[str, tuple[Sequence[float], Sequence[float]]], path: str | Path, *,
@@ -197,6 +189,13 @@ def line_plot(series: dict[str, tuple[Sequence[float], Sequence[float]]], path: 
     ax.axhline(0.0, color="grey", lw=0.6)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
+    return _finish(fig, ax, path, title)
+
+
+def _finish(fig: Any, ax: Any, path: str | Path, title: str) -> Path:
+    """Title, legend, layout; save as PNG and close the figure."""
+    import matplotlib.pyplot as plt
+
     if title:
         ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
