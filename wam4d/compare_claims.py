@@ -129,7 +129,12 @@ def _why(a: Any, claim: Claim, d: stats.Difference | None) -> str:
         return (f"{d.n_seeds} seed(s) x {e} paired episodes; interval half-width "
                 f"{50 * (d.hi - d.lo):.1f} points; smallest difference this size detects "
                 f"(80 % power, independent episodes) ≈ {100 * mde:.0f} points")
-    return f"{d.n_seeds} seed(s); {d.method}"
+    text = f"{d.n_seeds} seed(s); {d.method}"
+    if claim.kind == "probe":
+        top = [r["probes"][claim.condition]["top1"] for r in a.res.probe.values()]
+        if top and min(top) >= 0.95:
+            text += "; the probe saturates (Top-1 ≥ 0.95 in every run): uninformative here"
+    return text
 
 
 def claims_section(a: Any, complete: bool) -> str:

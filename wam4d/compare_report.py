@@ -24,6 +24,7 @@ from wam4d.configtools import to_dict
 from wam4d.provenance import environment, write_json_atomic
 
 AVERAGE = "average"  # the perturbed-average pseudo condition
+SATURATED = 0.95     # probe Top-1 at or above which the probe task is called saturated
 
 
 def _pct(x: float) -> str:
@@ -261,8 +262,12 @@ def success_section(a: Analysis) -> str:
                           rows))
         keep = stats.holm(pvals)
         hits = [f"`{arm}` {c}" for (arm, c), k in zip(cells_at, keep, strict=True) if k]
-        out.append(f"\nAfter Holm's adjustment over these {len(pvals)} comparisons, distinguishable from "
-                   f"zero: {', '.join(hits) if hits else 'none'}.\n")
+        if pvals:
+            out.append(f"\nAfter Holm's adjustment over these {len(pvals)} comparisons, distinguishable "
+                       f"from zero: {', '.join(hits) if hits else 'none'}.\n")
+        else:
+            out.append("\nNo paired comparison yet (an arm needs a finished run with the same training "
+                       "seed as the control).\n")
     return "\n".join(out)
 
 
@@ -297,6 +302,11 @@ def probe_section(a: Analysis) -> str:
     chance = next(iter(a.res.probe.values()))["probes"]["dest"].get("chance", {})
     out.append(f"\nChance level: Top-1 {_num(chance.get('top1', float('nan')), 4)}, rank "
                f"{_num(chance.get('rank', float('nan')), 1)}.\n")
+    top = [r["probes"][k]["top1"] for r in a.res.probe.values() for k in ("f2f", "dest")]
+    if top and min(top) >= SATURATED:
+        out.append(f"\n**Every run's probe Top-1 is ≥ {SATURATED}**: the probe task saturates here (most "
+                   "tokens' best match is their own position, which any block encodes), so differences "
+                   "between arms in this table carry little information.\n")
     return "\n".join(out)
 
 
