@@ -4,6 +4,9 @@ the missing work is done; the report holds every table and its numbers match the
 
 import csv
 import json
+import shutil
+import subprocess
+from pathlib import Path
 
 import pytest
 import yaml
@@ -13,6 +16,8 @@ import wam4d.eval.rollout as rollout
 from wam4d.cli import main
 from wam4d.compare_plan import load_experiment
 from wam4d.errors import Wam4dError
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def tiny_experiment(tmp_path, dataset):
@@ -119,7 +124,7 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     for arm in ("baseline", "rand"):
         rows = []
         for s in (0, 1):
-            with open(results / "data" / "runs" / f"{arm}-s{s}" / "suite.csv") as fh:
+            with open(results / "data" / "per_run" / f"{arm}-s{s}" / "suite.csv") as fh:
                 rows += [r for r in csv.DictReader(fh) if r["condition"] == "clean"]
         k = sum(int(r["success"]) for r in rows)
         line = next(x for x in report.splitlines() if x.startswith(f"| `{arm}` |") and "/" in x)
@@ -130,10 +135,13 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     assert env["packages"]["torch"] and env["cpu_count"]
     assert yaml.safe_load((results / "resolved.yaml").read_text())["runs"]["rand-s1"]["train"]["seed"] == 1
 
-    # the report is rebuilt from the kept data alone (work folder gone)
-    (results / "report.md").unlink()
-    import shutil
+    # the kept data is not git-ignored (it must be committable), and rebuilds the report alone
+    kept = [str(Path("results/tiny") / p.relative_to(results)) for p in results.rglob("*") if p.is_file()]
+    ignored = subprocess.run(["git", "check-ignore", "--no-index", *kept], cwd=ROOT,
+                             capture_output=True, text=True)
+    assert ignored.returncode == 1 and not ignored.stdout, ignored.stdout  # 1 = none ignored
 
+    (results / "report.md").unlink()
     shutil.rmtree(work)
     assert main(["compare", str(path), "--report-only"]) == 0
     assert "Status: complete" in (results / "report.md").read_text()

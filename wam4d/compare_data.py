@@ -19,6 +19,7 @@ import numpy as np
 
 from wam4d.provenance import write_json_atomic
 
+RUN_DIR = "per_run"  # not "runs": that name is git-ignored everywhere in this repository
 SUITE_COLUMNS = ("condition", "task", "episode", "seed", "success", "progress", "length")
 VIDEO_COLUMNS = ("condition", "task", "episode", "seed", "psnr", "ssim", "pairs")
 
@@ -55,7 +56,7 @@ def harvest(plan: Any, step: Any, state: dict[str, Any]) -> None:
     """Copy the results of a finished ``step`` into the data folder."""
     data = data_dir(plan)
     run = f"{step.arm}-s{step.seed}" if step.arm else ""
-    out = data / "runs" / run
+    out = data / RUN_DIR / run
     known = (Path(plan.dataset) / "meta" / "info.json").exists()
     if step.kind == "collect" or (known and not (data / "dataset.json").exists()):
         _harvest_dataset(plan, data)
@@ -175,7 +176,7 @@ def load_results(plan: Any, done: set[str]) -> Results:
     for step in plan.steps:
         if not ok(step):
             continue
-        run = data / "runs" / f"{step.arm}-s{step.seed}"
+        run = data / RUN_DIR / f"{step.arm}-s{step.seed}"
         name = f"{step.arm}-s{step.seed}"
         if step.kind == "extract":
             p = data / "caches" / f"{Path(step.output).name}.json"
