@@ -5,8 +5,10 @@ the dataset's resolution (the same :class:`~wam4d.eval.tasks.MetaWorldTask` code
 that wrote the demonstrations; the policy resizes with the trainer's code) and
 ``proprio(obs)``; the policy returns an action chunk, of which the first
 ``execute_steps`` actions are executed (clipped to [-1, 1], as in collection)
-before it is asked again. An episode ends at success, at the task's own
-truncation or after ``horizon`` steps.
+before it is asked again. The camera is rendered only at these decisions (and
+for every step of an episode whose frames are kept), because rendering costs
+more than the simulation step and the policy sees nothing in between. An
+episode ends at success, at the task's own truncation or after ``horizon`` steps.
 
 Results are one JSON line per episode in ``<condition dir>/episodes.jsonl``,
 written by the parent as they arrive; a resumed run skips the episodes already
@@ -103,7 +105,9 @@ def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings:
     truncated = False
     limit = min(settings.horizon, int(getattr(env, "max_steps", settings.horizon)))
     while steps < limit:
-        image = env.render(settings.camera)
+        # Render only where the image is used: at a decision, or for a kept frame.
+        # Rendering is the dearest part of a step and leaves the simulation untouched.
+        image = env.render(settings.camera) if keep_frames or not queue else None
         if keep_frames:
             frames.append(image)
             states.append(proprio(obs))

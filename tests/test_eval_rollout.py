@@ -59,6 +59,40 @@ def test_rollout_observations_match_the_collected_demo(tiny_dataset):
     assert item["task"] == out.record["instruction"]
 
 
+class ChunkedExpert(ExpertPolicy):
+    """The scripted expert's action repeated into a chunk of 4 (so decisions are 4 steps apart)."""
+
+    def act(self, *args, **kwargs):
+        return np.repeat(np.asarray(super().act(*args, **kwargs))[:1], 4, axis=0)
+
+
+def test_camera_is_rendered_only_at_decisions(tiny_dataset):
+    """Without kept frames the camera renders once per decision, and the episode is the same."""
+    from wam4d.eval.tasks import MetaWorldTask
+
+    prov = read_collect_provenance(tiny_dataset)
+    ep = prov["episodes"][0]
+    task = MetaWorldTask(ep["task"], prov["image_size"], ("corner3",))
+    renders = []
+    real_render = task.render
+    task.render = lambda camera: renders.append(camera) or real_render(camera)
+    try:
+        settings = Settings("corner3", prov["image_size"], horizon=200, execute_steps=4, flow_steps=1)
+        records = {}
+        for keep in (False, True):
+            renders.clear()
+            out = run_episode(PerturbedTask(task, []), ChunkedExpert(), ep["task"], ep["seed"], settings,
+                              keep_frames=keep)
+            records[keep] = (out.record, len(renders))
+    finally:
+        task.close()
+    (lean, lean_renders), (full, full_renders) = records[False], records[True]
+    assert lean_renders == lean["decisions"] == -(-lean["length"] // 4)
+    assert full_renders == full["length"] + 1  # every step, and the last frame
+    for key in ("success", "length", "return", "decisions", "progress"):
+        assert lean[key] == full[key], key
+
+
 def test_expert_policy_succeeds_through_the_rollout_loop(tmp_path, tiny_dataset):
     cfg = expert_cfg(tmp_path, tiny_dataset)
     ctx = prepare(cfg)

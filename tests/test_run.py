@@ -46,6 +46,23 @@ def test_cost_table_has_three_modes_and_paired_ratios(tiny_run):
     assert cost["modes"]["cached"]["extra_trainable_mib"] > 0 == cost["modes"]["baseline"]["extra_trainable_mib"]
     for mode in cost["modes"].values():
         assert mode["memory"]["peak_rss_mb"] > 0 and mode["step_s"]["median"] > 0
+        # the peak is of the training steps, not of start-up (which is the same for every mode)
+        assert mode["memory"]["peak_rss_scope"] == "training steps"
+
+
+def test_peak_rss_reset_measures_only_what_follows():
+    from wam4d.train.cost import _reset_peak_rss, _rss_mb
+
+    block = bytearray(300 * 2**20)
+    block[:: 4096] = b"\1" * len(block[:: 4096])  # touch every page
+    del block
+    assert _rss_mb("VmHWM") - _rss_mb("VmRSS") > 250
+    assert _reset_peak_rss()
+    assert _rss_mb("VmHWM") - _rss_mb("VmRSS") < 50
+    small = bytearray(80 * 2**20)
+    small[:: 4096] = b"\1" * len(small[:: 4096])
+    del small
+    assert 60 < _rss_mb("VmHWM") - _rss_mb("VmRSS") < 200
 
 
 def test_html_report_loads_in_chromium(tiny_run):

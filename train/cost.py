@@ -12,8 +12,11 @@ configuration) is trained in three modes through the one ``Trainer.step``:
 - ratios cached/baseline and online/cached are computed block by block
   (paired), and reported as the median with the min-max over blocks;
 - peak memory per mode from a fresh process per mode (CPU: peak RSS of that
-  process; GPU: the allocator's peak), so modes cannot inherit each other's
-  (the probes run side by side: peaks are per process, so they do not mix);
+  process while it trains, GPU: the allocator's peak), so modes cannot inherit
+  each other's (the probes run side by side: peaks are per process, so they do
+  not mix). On CPU the kernel's high-water mark is reset once the trainer is
+  built: a transient peak of start-up (imports, reading the dataset) would
+  otherwise hide every difference between the modes' steps;
 - extra trainable parameters = trainable parameters beyond the backbone (P_h).
 
 Output: ``cost.md`` (the paper's table shape) and ``cost.json`` with the
@@ -133,14 +136,41 @@ def _param_counts(trainer: Any) -> dict[str, float]:
             "frozen_extra_params": frozen_extra}
 
 
+def _rss_mb(field: str) -> float | None:
+    """``VmRSS`` / ``VmHWM`` (peak) of this process in MiB, from /proc (None elsewhere)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's peak RSS to its current RSS (Linux >= 4.0); False if impossible."""
+    import gc
+
+    gc.collect()
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return False
+    return _rss_mb("VmHWM") is not None
+
+
 def memory_probe(cfg: TrainConfig, mode: str, steps: int, out: Path) -> dict[str, float]:
     """Peak memory of ``steps`` steps of ``mode`` in this (fresh) process."""
     import torch
 
     trainer = _trainer(cfg, mode, out)
+    result = {"setup_rss_mb": _rss_mb("VmRSS") or 0.0, "setup_peak_rss_mb": _rss_mb("VmHWM") or 0.0}
+    reset = _reset_peak_rss()
     for _ in range(steps):
         trainer.step()
-    result = {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    peak = _rss_mb("VmHWM") if reset else None
+    result["peak_rss_mb"] = peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result["peak_rss_scope"] = "training steps" if reset else "whole process (start-up included)"
     if trainer.device.type == "cuda":
         result["peak_gpu_mb"] = torch.cuda.max_memory_allocated(trainer.device) / 2**20
         result["gpu_total_mb"] = torch.cuda.get_device_properties(trainer.device).total_memory / 2**20
@@ -241,8 +271,15 @@ def markdown(result: dict[str, Any]) -> str:
     params = next(iter(modes.values()))["params"]["model_params"]
     lines += ["", f"Model: {cfg['backbone']} preset {cfg['preset']} ({params / 1e6:.2f} M parameters), "
               f"batch {cfg['batch_size']}, {cfg['steps']} steps projected. Hardware: {hw}. "
-              f"Memory: {'GPU allocator peak' if mem_key == 'peak_gpu_mb' else 'peak RSS of a fresh process per mode'}."]
+              f"Memory: {_memory_note(modes, mem_key)}."]
     return "\n".join(lines) + "\n"
+
+
+def _memory_note(modes: dict[str, Any], mem_key: str) -> str:
+    if mem_key == "peak_gpu_mb":
+        return "GPU allocator peak of a fresh process per mode"
+    scopes = {m["memory"].get("peak_rss_scope", "whole process") for m in modes.values()}
+    return f"peak RSS of a fresh process per mode, over its {' / '.join(sorted(scopes))}"
 
 
 def bench_cost(bench: BenchConfig, overwrite: bool = False) -> dict[str, Any]:

@@ -33,4 +33,5 @@ def get_logger(name: str) -> logging.Logger:
         root = logging.getLogger("wam4d")
         root.addHandler(handler)
         root.setLevel(logging.INFO if is_main_process() else logging.WARNING)
+        root.propagate = False  # a library that configures the root logger would print twice
     return logger
