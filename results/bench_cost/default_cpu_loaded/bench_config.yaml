@@ -1,0 +1,94 @@
+stage: bench
+config:
+  train_run: runs/default/train
+  output: runs/bench_default
+  preset: ''
+  batch_size: 0
+  warmup_steps: 2
+  block_steps: 4
+  blocks: 2
+  memory_steps: 2
+  modes:
+  - baseline
+  - cached
+  - online
+environment:
+  time_utc: '2026-12-14T18:37:28+00:00'
+  host: vm
+  platform: Linux-6.18.44-fc-v1782-x86_64-with-glibc2.36
+  python: 3.11.7
+  cpu_count: 2
+  git_commit: 3767cb863b276c96d7a5e5586cf2022ff074cbd7-dirty
+  packages:
+    wam4d: 0.1.0
+    torch: 2.10.0
+    lerobot: 0.4.4
+    zarr: 3.1.6
+    numpy: 2.2.6
+    mujoco: 3.3.0
+    metaworld: 3.1.1
+    opencv-python-headless: 4.12.0.88
+    pycolmap: 4.2.1
+    open3d: 0.20.0
+    diffusers: 0.35.2
+train_config:
+  dataset: runs/default/dataset
+  cache: runs/default/cache
+  cache_fingerprint: ''
+  output: runs/default/train
+  mode: cached
+  backbone: wam_dit
+  preset: default
+  attention: joint
+  camera: ''
+  state_key: observation.state
+  action_key: action
+  image_size: 64
+  patch: 8
+  future_frames: 2
+  frame_stride: 4
+  action_chunk: 8
+  steps: 400
+  batch_size: 32
+  grad_accum: 1
+  lr: 0.0003
+  weight_decay: 0.01
+  betas:
+  - 0.9
+  - 0.95
+  warmup_frac: 0.05
+  min_lr_frac: 0.01
+  grad_clip: 1.0
+  ema: 0.999
+  latent_weight: 1.0
+  action_weight: 1.0
+  precision: auto
+  device: auto
+  threads: 0
+  seed: 0
+  val_fraction: 0.1
+  val_every: 1000000000
+  val_windows: 256
+  num_workers: 2
+  video_backend: pyav
+  log_every: 1000000000
+  ckpt_every: 1000000000
+  keep_last: 2
+  align:
+    layer: -1
+    block: ''
+    feature: ''
+    proj_dim: 128
+    student_hidden: 128
+    teacher_hidden: 128
+    projector_seed: 1234
+    variant: paper
+    tau_sim: 0.1
+    lambda_motion: 0.005
+    lambda_dest: 0.01
+    prenorm: null
+    src_topk: null
+    tau_src: null
+    dest_prior: null
+    dest_prior_weight: null
+    dest_scale: null
