@@ -145,3 +145,19 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     shutil.rmtree(work)
     assert main(["compare", str(path), "--report-only"]) == 0
     assert "Status: complete" in (results / "report.md").read_text()
+
+    # a later sitting without the work folder (a fresh clone) keeps the runs the results
+    # folder holds and redoes only the one whose data is missing, with the cache it needs
+    shutil.rmtree(results / "data" / "per_run" / "rand-s1")
+    train4, episodes4 = Counter(train.fn), Counter(episodes.fn)
+    monkeypatch.setattr(compare, "_train", train4)
+    monkeypatch.setattr(rollout, "run_episode", episodes4)
+    compare.run_experiment(exp, command="wam4d compare tiny.yaml")
+    assert [c[0].output for c in train4.calls] == [str(work / "train" / "rand" / "s1")]
+    assert len(episodes4.calls) == 4 + 2  # rand-s1's suite and video prediction
+    assert not (work / "train" / "baseline").exists()
+    state = json.loads((work / "compare_state.json").read_text())
+    assert len(state["steps"]) == 21 and sum(bool(r.get("kept")) for r in state["steps"].values()) == 15
+    report = (results / "report.md").read_text()
+    assert "Status: complete" in report
+    assert (results / "data" / "per_run" / "rand-s1" / "suite.csv").exists()

@@ -16,7 +16,11 @@ runs the added episodes.
 
 After every step the step's results are copied into ``<results_dir>/data`` and
 the report is rebuilt from that folder alone, so it always shows exactly the
-finished runs and lists the missing ones.
+finished runs and lists the missing ones. That folder also lets an experiment
+continue on a machine without the work folder (a fresh clone): a run whose
+every step is recorded there with the current fingerprint, data included, is
+not redone; the dataset and caches are rebuilt (they are deterministic) only
+when a run still needs them.
 """
 
 from __future__ import annotations
@@ -265,6 +269,50 @@ def finished_keys(plan: Plan, state: dict[str, Any]) -> set[str]:
     return {s.key for s in plan.steps if step_status(s, state) == "done"}
 
 
+# Per-run data file each kind of step leaves in ``<results_dir>/data/per_run/<run>``.
+KEPT_FILES = {"train": "train.json", "suite": "suite.csv", "probe": "probe.json",
+              "similarity": "similarity.json", "videopred": "videopred.csv"}
+
+
+def adopt_kept_runs(plan: Plan, state: dict[str, Any]) -> list[str]:
+    """Mark as done the runs finished in an earlier sitting whose work folder is gone.
+
+    A run is adopted when none of its steps is in the work state and every one is
+    recorded in the results folder with the current fingerprint and its data file
+    present. Shared steps (dataset, caches) are adopted only when no run is left
+    that needs them. Returns the adopted step keys.
+    """
+    from wam4d.compare_data import RUN_DIR, data_dir
+
+    data = data_dir(plan)
+    kept_path, manifest_path = data / "state.json", data / "manifest.json"
+    if not kept_path.exists() or not manifest_path.exists():
+        return []
+    kept = json.loads(kept_path.read_text()).get("steps", {})
+    manifest = json.loads(manifest_path.read_text())
+
+    def keepable(step: Step) -> bool:
+        rec = kept.get(step.key) or {}
+        return (rec.get("fingerprint") == step.fingerprint == manifest.get(step.key)
+                and rec.get("grow", {}) == step.grow)
+
+    adopted: list[str] = []
+    for arm, seed in plan.runs:
+        steps = [s for s in plan.steps if s.arm == arm and s.seed == seed]
+        if any(s.key in state["steps"] for s in steps):
+            continue
+        folder = data / RUN_DIR / run_key(arm, seed)
+        if all(keepable(s) and (folder / KEPT_FILES[s.kind]).exists() for s in steps):
+            adopted += [s.key for s in steps]
+    shared = [s for s in plan.steps if not s.arm]
+    runs_left = any(s.key not in state["steps"] and s.key not in adopted for s in plan.steps if s.arm)
+    if not runs_left:
+        adopted += [s.key for s in shared if s.key not in state["steps"] and keepable(s)]
+    for key in adopted:
+        state["steps"][key] = {**kept[key], "kept": True}
+    return adopted
+
+
 # -- running -------------------------------------------------------------------------
 
 def cpu_seconds() -> float:
@@ -304,11 +352,16 @@ def run_experiment(exp: Experiment, *, command: str, commit: bool = False) -> di
     work.mkdir(parents=True, exist_ok=True)
     state = load_state(work)
     state["command"] = command
+    adopted = adopt_kept_runs(plan, state)
+    if adopted:
+        save_state(work, state)
+        print(f"[compare] {len(adopted)} steps of runs finished in an earlier sitting are taken from "
+              f"{exp.results_dir / 'data'}", flush=True)
     todo = [s for s in plan.steps if step_status(s, state) != "done"]
     print(f"[compare] {exp.name}: {len(plan.steps) - len(todo)} of {len(plan.steps)} steps finished; "
           f"{len(todo)} to run", flush=True)
     for s in plan.steps:  # data of steps finished earlier (e.g. a results folder started afresh)
-        if s not in todo:
+        if s not in todo and not state["steps"][s.key].get("kept"):
             harvest(plan, s, state)
     write_report(plan, state)
     for i, step in enumerate(todo):
@@ -377,7 +430,7 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
         if (exp.work_dir / STATE_FILE).exists():
             state = load_state(exp.work_dir)
             for s in plan.steps:
-                if step_status(s, state) == "done":
+                if step_status(s, state) == "done" and not state["steps"][s.key].get("kept"):
                     harvest(plan, s, state)
         else:  # no work folder: the kept data and its record of finished steps
             kept = exp.results_dir / "data" / "state.json"
