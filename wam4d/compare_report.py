@@ -390,7 +390,9 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
              "\n## Reproduce / continue\n",
              f"```bash\n{command}\n```\n",
              "The same command continues an interrupted experiment: finished steps are recognised by "
-             f"their fingerprints and skipped. `{command} --report-only` rebuilds this report from "
+             "their fingerprints and skipped. In a fresh clone (no work folder) the runs kept in "
+             f"`{results}/data` are not redone; the demonstrations and caches the missing runs need are "
+             f"rebuilt first (deterministically). `{command} --report-only` rebuilds this report from "
              f"`{results}/data`; `{command} --dry-run` lists every step and whether it is finished. "
              "Experiment file: `experiment.yaml` (a copy), resolved sections of every run: "
              "`resolved.yaml`, software and hardware: `environment.json`.\n",
