@@ -57,42 +57,45 @@ analyses: [probe, similarity, videopred]
 reference: {teacher: oracle}   # probes and similarity of every arm read the exact trajectories
 statistics: {bootstrap: 4000, seed: 0}
 notes: |
-  **How the sizes were chosen.** Single-run costs were measured on this 2-core machine
-  with `benchmarks/bench_compare.py` (defaults: 40 training steps, 5 episodes per task,
-  horizon 150) on a 4-task, 160-demonstration dataset; figures in
-  `results/metaworld_cpu/sizing.json`. The machine was shared (load average 2-7), so CPU
-  seconds are the reliable figures; wall times assume an idle machine.
+  **How the sizes were chosen.** The minimum the question needs is 4 arms x 3 seeds = 12
+  runs and 50 episodes per task for clean and for each of 7 perturbation dimensions = 400
+  episodes per task per run. Rollouts were the dominant cost, so: 2 tasks (the two the
+  default WAM learns best: button-press, drawer-open), horizon 120 (1.3 x the longest
+  demonstration), 5 flow steps, 600 training steps at batch 64.
 
-  - Training, preset `default`, batch 64: 1.0 s/step cached (alignment on), 0.77 s/step
-    baseline (load ~2.5 while measured).
-  - Rollouts with an untrained policy (every episode runs to the horizon), 150 steps,
-    10 flow steps, 4 actions per chunk, 2 worker processes: 6.5-6.9 CPU-s per episode
-    (policy 3.8 s = 38 decisions x 10 flow steps x 10 ms; environment step + 128 px
-    render 2.7 s = 18 ms a step); video-prediction episodes 12 CPU-s.
-  - Probe 75 CPU-s, layer similarity 18 CPU-s (64 windows, 300 probe steps).
-  - Collection and extraction are measured by this experiment itself (status table).
+  **Measured single-run cost** (2-core machine, this experiment's own status table, run
+  `baseline-s0` of the sitting that started 2026-12-14 18:33 UTC):
 
-  **Choices**: the minimum the question needs is 4 arms x 3 seeds = 12 runs and
-  50 episodes per task for clean and for each of 7 perturbation dimensions = 400
-  episodes per task per run. Rollouts are the dominant cost, so: 2 tasks (the two the
-  default WAM learns best: button-press, drawer-open), horizon 120, 5 flow steps
-  (policy 30 decisions x 5 x 10 ms = 1.5 s, environment 120 x 18 ms = 2.2 s: 3.7 CPU-s
-  for a failed episode, ~3.1 s on average with successes ending early), 600 training
-  steps (10 min).
+  - training, 600 steps of batch 64: 0.61 s/step when the machine is idle (the recorded
+    842 s includes minutes shared with other jobs); aligned arms add the heads and losses;
+  - suite, 2 tasks x 8 conditions x 50 episodes = 800 rollouts on 2 worker processes:
+    578 s (0.72 s wall, 1.39 CPU-s per episode). The camera is rendered only when the
+    policy decides (every 4th step): a 128 px render costs ~11-19 ms on this CPU and a
+    simulation step 0.3 ms, so rendering every step had cost 2.5x more (1408 s for the
+    same 800 episodes in an earlier sitting). The 700 episodes of every condition but
+    `noise` came out identical, episode by episode, to that earlier sitting (same
+    successes, same lengths); `noise` draws its sensor noise per rendered frame, so 10 of
+    its 100 episodes differ;
+  - video prediction (32 episodes) 58 s, probe 7 s, layer similarity 4 s;
+  - once: collection of 80 demonstrations 157 s, extraction 126 s (geometric), 80 s
+    (oracle), 27 s (random).
 
-  **Arithmetic** (idle 2-core machine; rollouts on 2 workers):
+  The first estimate, before any run, came from `benchmarks/bench_compare.py` (figures in
+  `results/metaworld_cpu/sizing.json`, measured on a shared machine and with a camera
+  render on every step; it projected 6.8 h).
+
+  **Arithmetic** (idle machine):
 
   | item | per run | runs | total |
   |---|---|---|---|
-  | training, 600 steps | 10.3 min (aligned) / 8 min (baseline) + 0.3 min set-up | 9 + 3 | 1.9 h |
-  | suite: 2 tasks x 8 conditions x 50 episodes = 800 x 3.1 CPU-s / 2 | 21 min | 12 | 4.1 h |
-  | video prediction: 2 x 8 x 2 = 32 episodes x 6 CPU-s / 2 | 1.6 min | 12 | 0.3 h |
-  | probe + similarity | 1 min | 12 | 0.2 h |
-  | collection (80 demos) + 3 extractions (estimate) | | once | 0.3 h |
-  | **total** | | | **≈ 6.8 h** |
+  | training, 600 steps | 6-7 min + 0.3 min set-up | 12 | 1.4 h |
+  | suite, 800 rollouts | 9.6 min | 12 | 1.9 h |
+  | video prediction, probe, similarity | 1.2 min | 12 | 0.25 h |
+  | collection + 3 extractions | | once | 0.1 h |
+  | **total** | | | **≈ 3.7 h** |
 
   That is more than one sitting on a 2-core CPU: the experiment is resumable and runs
-  seed by seed, so after the first seed (4 runs, ≈ 2.3 h) every arm has one finished,
+  seed by seed, so after the first seed (4 runs, ≈ 1.3 h) every arm has one finished,
   paired run and the report already compares them; each further seed narrows the
   intervals. Smallest success difference 3 seeds x 100 paired episodes detect (80 %
   power, independent episodes, rates near 50 %): ≈ 11 points per condition; the paper's
