@@ -51,17 +51,21 @@ def test_cost_table_has_three_modes_and_paired_ratios(tiny_run):
 
 
 def test_peak_rss_reset_measures_only_what_follows():
+    import mmap
+
     from wam4d.train.cost import _reset_peak_rss, _rss_mb
 
-    block = bytearray(300 * 2**20)
-    block[:: 4096] = b"\1" * len(block[:: 4096])  # touch every page
-    del block
+    def resident(mib):  # fresh anonymous pages, every one touched (malloc's reuse cannot hide them)
+        block = mmap.mmap(-1, mib * 2**20)
+        for offset in range(0, len(block), mmap.PAGESIZE):
+            block[offset] = 1
+        return block
+
+    resident(300).close()
     assert _rss_mb("VmHWM") - _rss_mb("VmRSS") > 250
     assert _reset_peak_rss()
     assert _rss_mb("VmHWM") - _rss_mb("VmRSS") < 50
-    small = bytearray(80 * 2**20)
-    small[:: 4096] = b"\1" * len(small[:: 4096])
-    del small
+    resident(80).close()
     assert 60 < _rss_mb("VmHWM") - _rss_mb("VmRSS") < 200
 
 
