@@ -149,6 +149,10 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     # a later sitting without the work folder (a fresh clone) keeps the runs the results
     # folder holds and redoes only the one whose data is missing, with the cache it needs
     shutil.rmtree(results / "data" / "per_run" / "rand-s1")
+    capsys.readouterr()
+    assert main(["compare", str(path), "--dry-run"]) == 0
+    plan = capsys.readouterr().out
+    assert plan.count(", kept)") == 15 and "fresh   train/rand/s1" in plan
     train4, episodes4 = Counter(train.fn), Counter(episodes.fn)
     monkeypatch.setattr(compare, "_train", train4)
     monkeypatch.setattr(rollout, "run_episode", episodes4)

@@ -402,7 +402,7 @@ def print_plan(plan: Plan, state: dict[str, Any]) -> None:
     for s in plan.steps:
         rec = state["steps"].get(s.key, {})
         status = step_status(s, state)
-        took = f" ({rec['seconds']:.0f} s)" if status == "done" else ""
+        took = f" ({rec['seconds']:.0f} s{', kept' if rec.get('kept') else ''})" if status == "done" else ""
         print(f"{status:7s} {s.key}{took}")
     done = finished_keys(plan, state)
     print(f"{len(done)} of {len(plan.steps)} steps finished")
@@ -423,7 +423,9 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
     exp = load_experiment(args.experiment, getattr(args, "out", None))
     command = command_line(args)
     if getattr(args, "dry_run", False):
-        print_plan(build_plan(exp), load_state(exp.work_dir))
+        plan, state = build_plan(exp), load_state(exp.work_dir)
+        adopt_kept_runs(plan, state)  # what a run would take from the results folder (nothing saved)
+        print_plan(plan, state)
         return 0
     if getattr(args, "report_only", False):
         plan = build_plan(exp)
