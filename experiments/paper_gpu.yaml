@@ -89,8 +89,12 @@ base:
     probe_hidden: 1024
 arms:
   - name: baseline
-    about: the WAM without alignment (L_latent + L_action)
-    overrides: {train.mode: baseline}
+    about: >
+      the WAM without alignment (L_latent + L_action: lambda_motion = lambda_dest = 0), on
+      the same training windows and batches as the aligned arms
+    # Not train.mode=baseline: that mode trains on every window, the aligned arms only on
+    # windows inside one teacher clip (different batches, so not a paired control).
+    overrides: {train.align.lambda_motion: 0.0, train.align.lambda_dest: 0.0}
   - name: trace_anything
     about: 4D-WAM, paper losses, aligned to Trace Anything
     overrides: {}

@@ -116,7 +116,7 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     for heading in ("Status: complete", "### In distribution (clean)", "### Under perturbation (level 2)",
                     "#### Frame-to-frame position prediction", "#### Destination prediction",
                     "## Video prediction", "## Layer similarity to the teacher", "## The paper's claims",
-                    "wam4d compare tiny.yaml"):
+                    "wam4d compare tiny.yaml", "**Caution:** the control `baseline` uses `train.mode: baseline`"):
         assert heading in report, heading
     for name in ("success", "differences", "similarity", "training"):
         assert (results / "plots" / f"{name}.png").stat().st_size > 1000
@@ -165,3 +165,22 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     report = (results / "report.md").read_text()
     assert "Status: complete" in report
     assert (results / "data" / "per_run" / "rand-s1" / "suite.csv").exists()
+
+
+def test_control_caveat_flags_a_control_on_other_batches(tmp_path, tiny_dataset):
+    """A `train.mode: baseline` control trains on other windows than cached arms; a cached
+    control with zero alignment weights sees the same batches and is not flagged."""
+    from wam4d.compare_plan import control_caveat
+
+    path = tiny_experiment(tmp_path, tiny_dataset)
+
+    def caveat():
+        exp = load_experiment(path)
+        plan = compare.build_plan(exp)
+        return control_caveat(exp, {a.name: plan.sections[f"{a.name}-s0"]["train"] for a in exp.arms})
+
+    assert "different batches" in caveat() and "`rand`" in caveat()
+    doc = yaml.safe_load(path.read_text())
+    doc["arms"][0]["overrides"] = {"train.align.lambda_motion": 0.0, "train.align.lambda_dest": 0.0}
+    path.write_text(yaml.safe_dump(doc))
+    assert caveat() == ""

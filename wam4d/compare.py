@@ -38,6 +38,7 @@ from typing import Any
 from wam4d.compare_plan import (
     Experiment,
     arm_config,
+    control_caveat,
     digest,
     load_experiment,
     reference_extract,
@@ -348,6 +349,10 @@ def run_experiment(exp: Experiment, *, command: str, commit: bool = False) -> di
     from wam4d.compare_report import write_report
 
     plan = build_plan(exp)
+    caveat = control_caveat(exp, {a: plan.sections[run_key(a, exp.seeds[0])]["train"] for a in
+                                  (arm.name for arm in exp.arms)})
+    if caveat:
+        log.warning("%s: %s", exp.path, caveat)
     work = exp.work_dir
     work.mkdir(parents=True, exist_ok=True)
     state = load_state(work)

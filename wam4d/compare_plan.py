@@ -288,6 +288,26 @@ def reference_extract(exp: Experiment, cfg: PipelineConfig) -> Any:
     return build(type(cfg.extract), raw, f"{exp.path}: reference")
 
 
+def control_caveat(exp: Experiment, train_sections: dict[str, dict[str, Any]]) -> str:
+    """Why the control's batches differ from the other arms' ('' when they do not).
+
+    ``train.mode: baseline`` trains on every window of the dataset, a cached or
+    online arm only on the windows inside one teacher clip: the two see different
+    batches, so their difference is not the alignment's alone.
+    """
+    modes = {name: d.get("mode") for name, d in train_sections.items()}
+    if modes.get(exp.control) != "baseline":
+        return ""
+    aligned = sorted(n for n, m in modes.items() if m != "baseline")
+    if not aligned:
+        return ""
+    return (f"the control `{exp.control}` uses `train.mode: baseline`, which trains on every window "
+            f"of the dataset, while {', '.join(f'`{n}`' for n in aligned)} train only on windows inside "
+            "one teacher clip: the arms see different batches, so a difference is not the alignment's "
+            "alone. For a paired control, keep the aligned arms' mode and set "
+            "`train.align.lambda_motion: 0` and `train.align.lambda_dest: 0`.")
+
+
 # -- fingerprints -------------------------------------------------------------------
 
 def section_identity(kind: str, section: Any) -> dict[str, Any]:
@@ -314,5 +334,5 @@ def _kinds(kind: str, sections: list[Any]) -> list[str]:
     return ["extract", "store"] if kind == "extract" else [kind] * len(sections)
 
 
-__all__ = ["ANALYSES", "Arm", "Experiment", "arm_config", "digest", "load_experiment",
+__all__ = ["ANALYSES", "Arm", "Experiment", "arm_config", "control_caveat", "digest", "load_experiment",
            "reference_extract", "section_identity", "step_fingerprint"]

@@ -19,6 +19,7 @@ import yaml
 
 from wam4d import stats
 from wam4d.compare_data import Results, data_dir, load_results, outcome_matrix, units_of
+from wam4d.compare_plan import control_caveat
 from wam4d.compare_plots import difference_plot, similarity_plot, success_plot, training_plot
 from wam4d.configtools import to_dict
 from wam4d.provenance import environment, write_json_atomic
@@ -182,6 +183,9 @@ def setup_section(a: Analysis) -> str:
     text = [_table(["arm", "role", "what it is", "overrides of the base"], rows)]
     text.append(f"- Training seeds: {list(exp.seeds)} (every arm; seed s also fixes initialisation, "
                 "data order and noise, so arms with the same seed differ only by their settings).")
+    caveat = control_caveat(exp, tr)
+    if caveat:
+        text.append(f"- **Caution:** {caveat}")
     if ds:
         text.append(f"- Demonstrations: {ds.get('episodes')} episodes, {ds.get('frames')} frames, "
                     f"tasks {', '.join(ds.get('tasks', []))}, {ds.get('image_size')} px, camera "
