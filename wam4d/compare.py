@@ -270,11 +270,6 @@ def finished_keys(plan: Plan, state: dict[str, Any]) -> set[str]:
     return {s.key for s in plan.steps if step_status(s, state) == "done"}
 
 
-# Per-run data file each kind of step leaves in ``<results_dir>/data/per_run/<run>``.
-KEPT_FILES = {"train": "train.json", "suite": "suite.csv", "probe": "probe.json",
-              "similarity": "similarity.json", "videopred": "videopred.csv"}
-
-
 def adopt_kept_runs(plan: Plan, state: dict[str, Any]) -> list[str]:
     """Mark as done the runs finished in an earlier sitting whose work folder is gone.
 
@@ -283,7 +278,7 @@ def adopt_kept_runs(plan: Plan, state: dict[str, Any]) -> list[str]:
     present. Shared steps (dataset, caches) are adopted only when no run is left
     that needs them. Returns the adopted step keys.
     """
-    from wam4d.compare_data import RUN_DIR, data_dir
+    from wam4d.compare_data import KEPT_FILES, RUN_DIR, data_dir
 
     data = data_dir(plan)
     kept_path, manifest_path = data / "state.json", data / "manifest.json"
@@ -349,8 +344,8 @@ def run_experiment(exp: Experiment, *, command: str, commit: bool = False) -> di
     from wam4d.compare_report import write_report
 
     plan = build_plan(exp)
-    caveat = control_caveat(exp, {a: plan.sections[run_key(a, exp.seeds[0])]["train"] for a in
-                                  (arm.name for arm in exp.arms)})
+    caveat = control_caveat(exp, {arm.name: plan.sections[run_key(arm.name, exp.seeds[0])]["train"]
+                                  for arm in exp.arms})
     if caveat:
         log.warning("%s: %s", exp.path, caveat)
     work = exp.work_dir

@@ -20,6 +20,9 @@ import numpy as np
 from wam4d.provenance import write_json_atomic
 
 RUN_DIR = "per_run"  # not "runs": that name is git-ignored everywhere in this repository
+# The file each kind of run step leaves in ``<data>/per_run/<run>``.
+KEPT_FILES = {"train": "train.json", "suite": "suite.csv", "probe": "probe.json",
+              "similarity": "similarity.json", "videopred": "videopred.csv"}
 SUITE_COLUMNS = ("condition", "task", "episode", "seed", "success", "progress", "length")
 VIDEO_COLUMNS = ("condition", "task", "episode", "seed", "psnr", "ssim", "pairs")
 
@@ -67,7 +70,7 @@ def harvest(plan: Any, step: Any, state: dict[str, Any]) -> None:
     elif step.kind == "suite":
         rows = [{**e, "success": int(bool(e["success"]))}
                 for e in _episodes(Path(step.output), step.grow["episodes_per_task"])]
-        _write_csv(out / "suite.csv", SUITE_COLUMNS, rows)
+        _write_csv(out / KEPT_FILES["suite"], SUITE_COLUMNS, rows)
     elif step.kind == "videopred":
         rows = []
         for e in _episodes(Path(step.output), step.grow["videopred_episodes"]):
@@ -76,13 +79,13 @@ def harvest(plan: Any, step: Any, state: dict[str, Any]) -> None:
             rows.append({**e, "pairs": pairs,
                          "psnr": sum(v.get("psnr_sum", [])) / pairs if pairs else "",
                          "ssim": sum(v.get("ssim_sum", [])) / pairs if pairs else ""})
-        _write_csv(out / "videopred.csv", VIDEO_COLUMNS, rows)
+        _write_csv(out / KEPT_FILES["videopred"], VIDEO_COLUMNS, rows)
     elif step.kind in ("probe", "similarity"):
         summary = json.loads((Path(step.output) / "summary.json").read_text())
         if step.kind == "probe":
             for r in summary.get("probes", {}).values():
                 r.pop("loss_curve", None)
-        write_json_atomic(out / f"{step.kind}.json", summary)
+        write_json_atomic(out / KEPT_FILES[step.kind], summary)
     manifest_path = data / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
     manifest[step.key] = step.fingerprint
@@ -132,9 +135,9 @@ def _harvest_train(step: Any, out: Path) -> None:
     curve = [{"step": m["step"], **{k: m[k] for k in keep if k in m}} for m in lines]
     final = curve[-1] if curve else {}
     val = [c for c in curve if "val/total" in c]
-    write_json_atomic(out / "train.json", {"steps": step.section.steps, "mode": step.section.mode,
-                                           "final": final, "last_val": val[-1] if val else {},
-                                           "curve": curve})
+    write_json_atomic(out / KEPT_FILES["train"], {
+        "steps": step.section.steps, "mode": step.section.mode, "final": final,
+        "last_val": val[-1] if val else {}, "curve": curve})
 
 
 @dataclass
@@ -183,11 +186,11 @@ def load_results(plan: Any, done: set[str]) -> Results:
             if p.exists():
                 res.caches[Path(step.output).name] = json.loads(p.read_text())
         elif step.kind == "suite":
-            res.suite[name] = [_typed(r) for r in _read_csv(run / "suite.csv")]
+            res.suite[name] = [_typed(r) for r in _read_csv(run / KEPT_FILES["suite"])]
         elif step.kind == "videopred":
-            res.videopred[name] = [_typed(r) for r in _read_csv(run / "videopred.csv")]
+            res.videopred[name] = [_typed(r) for r in _read_csv(run / KEPT_FILES["videopred"])]
         elif step.kind in ("probe", "similarity", "train"):
-            getattr(res, step.kind)[name] = json.loads((run / f"{step.kind}.json").read_text())
+            getattr(res, step.kind)[name] = json.loads((run / KEPT_FILES[step.kind]).read_text())
     return res
 
 
