@@ -9,7 +9,8 @@ description: >
   Does aligning a WAM's intermediate block to a 4D trajectory-field teacher help, at CPU
   scale? The default WAM (wam_dit preset `default`: width 128, 4 blocks, 64 px, two future
   frames) is trained on scripted Meta-World demonstrations of two tasks without alignment
-  (baseline), with 4D-WAM's paper losses on the geometric teacher (the paper's method: a
+  (baseline: the alignment weights set to zero, so that it sees exactly the batches of the
+  aligned arms), with 4D-WAM's paper losses on the geometric teacher (the paper's method: a
   trajectory field estimated from RGB + depth), on the oracle teacher (the simulator's
   exact trajectory fields: the best a teacher can be), and on a random teacher of the
   same shape (a fixed random projection of each token's pixels, 56 dims on the same 8 x 8
@@ -36,8 +37,13 @@ base:
     videopred_episodes: 2
 arms:
   - name: baseline
-    about: the WAM without alignment (L_latent + L_action)
-    overrides: {train.mode: baseline}
+    about: >
+      the WAM without alignment (L_latent + L_action: lambda_motion = lambda_dest = 0), on
+      the same training windows and batches as the aligned arms
+    # Not train.mode=baseline: that mode trains on every window of the dataset, the aligned
+    # arms only on windows inside one teacher clip, so the two would see different batches
+    # and a difference between them would not be the alignment's alone.
+    overrides: {train.align.lambda_motion: 0.0, train.align.lambda_dest: 0.0}
   - name: geometric
     about: 4D-WAM (paper losses) aligned to the geometric teacher
     overrides: {extract.teacher: geometric}

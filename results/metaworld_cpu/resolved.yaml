@@ -6,10 +6,10 @@ runs:
   baseline-s0:
     train:
       dataset: runs/compare/metaworld_cpu/dataset
-      cache: ''
+      cache: runs/compare/metaworld_cpu/caches/geometric-53f7162c
       cache_fingerprint: ''
       output: runs/compare/metaworld_cpu/train/baseline/s0
-      mode: baseline
+      mode: cached
       backbone: wam_dit
       preset: default
       attention: joint
@@ -57,8 +57,8 @@ runs:
         projector_seed: 1234
         variant: paper
         tau_sim: 0.1
-        lambda_motion: 0.005
-        lambda_dest: 0.01
+        lambda_motion: 0.0
+        lambda_dest: 0.0
         prenorm: null
         src_topk: null
         tau_src: null
@@ -118,8 +118,16 @@ runs:
       analysis_windows: 64
       feature_t: 0.0
       val_fraction: 0.25
-    extract: null
-    cache: ''
+    extract:
+      dataset: runs/default/dataset
+      output: runs/default/cache
+      teacher: geometric
+      teacher_args: {}
+      cameras: []
+      clip_frames: 32
+      frame_stride: 1
+      video_backend: pyav
+    cache: runs/compare/metaworld_cpu/caches/geometric-53f7162c
   geometric-s0:
     train:
       dataset: runs/compare/metaworld_cpu/dataset
@@ -500,10 +508,10 @@ runs:
   baseline-s1:
     train:
       dataset: runs/compare/metaworld_cpu/dataset
-      cache: ''
+      cache: runs/compare/metaworld_cpu/caches/geometric-53f7162c
       cache_fingerprint: ''
       output: runs/compare/metaworld_cpu/train/baseline/s1
-      mode: baseline
+      mode: cached
       backbone: wam_dit
       preset: default
       attention: joint
@@ -551,8 +559,8 @@ runs:
         projector_seed: 1234
         variant: paper
         tau_sim: 0.1
-        lambda_motion: 0.005
-        lambda_dest: 0.01
+        lambda_motion: 0.0
+        lambda_dest: 0.0
         prenorm: null
         src_topk: null
         tau_src: null
@@ -612,8 +620,16 @@ runs:
       analysis_windows: 64
       feature_t: 0.0
       val_fraction: 0.25
-    extract: null
-    cache: ''
+    extract:
+      dataset: runs/default/dataset
+      output: runs/default/cache
+      teacher: geometric
+      teacher_args: {}
+      cameras: []
+      clip_frames: 32
+      frame_stride: 1
+      video_backend: pyav
+    cache: runs/compare/metaworld_cpu/caches/geometric-53f7162c
   geometric-s1:
     train:
       dataset: runs/compare/metaworld_cpu/dataset
@@ -994,10 +1010,10 @@ runs:
   baseline-s2:
     train:
       dataset: runs/compare/metaworld_cpu/dataset
-      cache: ''
+      cache: runs/compare/metaworld_cpu/caches/geometric-53f7162c
       cache_fingerprint: ''
       output: runs/compare/metaworld_cpu/train/baseline/s2
-      mode: baseline
+      mode: cached
       backbone: wam_dit
       preset: default
       attention: joint
@@ -1045,8 +1061,8 @@ runs:
         projector_seed: 1234
         variant: paper
         tau_sim: 0.1
-        lambda_motion: 0.005
-        lambda_dest: 0.01
+        lambda_motion: 0.0
+        lambda_dest: 0.0
         prenorm: null
         src_topk: null
         tau_src: null
@@ -1106,8 +1122,16 @@ runs:
       analysis_windows: 64
       feature_t: 0.0
       val_fraction: 0.25
-    extract: null
-    cache: ''
+    extract:
+      dataset: runs/default/dataset
+      output: runs/default/cache
+      teacher: geometric
+      teacher_args: {}
+      cameras: []
+      clip_frames: 32
+      frame_stride: 1
+      video_backend: pyav
+    cache: runs/compare/metaworld_cpu/caches/geometric-53f7162c
   geometric-s2:
     train:
       dataset: runs/compare/metaworld_cpu/dataset
