@@ -12,7 +12,8 @@ An experiment is a YAML file::
       train: {steps: 1500}
       eval: {episodes_per_task: 50}
     arms:                  # each arm: its own overrides (dotted or nested keys)
-      - {name: baseline, about: no alignment, overrides: {train.mode: baseline}}
+      - {name: baseline, about: no alignment (same batches),
+         overrides: {train.align.lambda_motion: 0, train.align.lambda_dest: 0}}
       - {name: geometric, overrides: {extract.teacher: geometric}}
     control: baseline      # the arm every other arm is compared with
     roles: {method: geometric, random_control: random}   # for the claims of the report
