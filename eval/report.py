@@ -51,10 +51,16 @@ def _fmt(value: Any, pct: bool) -> str:
     return f"{100 * value:.1f}" if pct else f"{value:.3g}" if isinstance(value, float) else str(value)
 
 
+def _cell(value: Any) -> str:
+    """One table cell: line breaks (e.g. from a folded YAML string) would end the row, and a
+    bare pipe would split the cell, so whitespace is collapsed and pipes are escaped."""
+    return " ".join(str(value).split()).replace("|", "\\|")
+
+
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    lines = ["| " + " | ".join(map(str, header)) + " |",
+    lines = ["| " + " | ".join(map(_cell, header)) + " |",
              "|" + "|".join(["---"] + [":---:"] * (len(header) - 1)) + "|"]
-    lines += ["| " + " | ".join(map(str, r)) + " |" for r in rows]
+    lines += ["| " + " | ".join(map(_cell, r)) + " |" for r in rows]
     return "\n".join(lines) + "\n"
 
 

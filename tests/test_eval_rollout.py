@@ -13,7 +13,7 @@ from wam4d.errors import Wam4dError
 from wam4d.eval.cli import rollouts, viz_perturbations
 from wam4d.eval.perturb import DIMENSIONS, PerturbedTask
 from wam4d.eval.policies import ExpertPolicy
-from wam4d.eval.report import read_mp4
+from wam4d.eval.report import markdown_table, read_mp4
 from wam4d.eval.rollout import Settings, read_episodes, run_episode
 from wam4d.eval.runner import prepare
 from wam4d.store.dataset_meta import read_collect_provenance
@@ -153,3 +153,13 @@ def test_perturbation_pictures(tmp_path, tiny_dataset):
     meta = json.loads((out / "viz.json").read_text())
     assert len(set(meta["language"].values())) == 5  # five different rewordings
     assert (tmp_path / "eval" / "rollouts").exists() is False  # pictures only, no rollouts
+
+
+def test_markdown_table_keeps_one_row_per_record():
+    """A folded YAML description ends in a newline and may hold a pipe; neither may break the row."""
+    table = markdown_table(["arm", "what it is"], [["`a`", "no alignment,\non the same batches\n"],
+                                                   ["`b`", "x | y"]])
+    lines = table.strip().split("\n")
+    assert len(lines) == 4
+    assert lines[2] == "| `a` | no alignment, on the same batches |"
+    assert lines[3] == "| `b` | x \\| y |"
