@@ -13,7 +13,7 @@ from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
 from wam4d.store.cache import FeatureCache
 from wam4d.train import checkpoint as ck
-from wam4d.train.trainer import Trainer, lr_factor, sweep_configs, train
+from wam4d.train.trainer import Trainer, interrupts_deferred, lr_factor, sweep_configs, train
 
 LOSS_KEYS = ("loss/total", "loss/latent", "loss/action", "loss/motion", "loss/dest", "grad_norm")
 
@@ -150,6 +150,23 @@ def test_sweeps_from_the_cli(tmp_path, tiny_dataset):
         state = ck.load_checkpoint(tmp_path / "cli" / name)
         assert state["config"]["latent_weight"] == float(name[-1])
     assert main(["train", *args]) == 2  # the run directory exists: refused without --resume
+
+
+def test_ctrl_c_during_logging_is_held_until_the_log_is_written():
+    # a KeyboardInterrupt inside TensorBoard's writer leaves its close() hanging forever
+    import os
+    import signal
+
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            done.append("logged")
+    assert done == ["logged"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with interrupts_deferred():  # no interrupt: nothing raised
+        done.append("again")
+    assert done == ["logged", "again"]
 
 
 def test_interrupted_run_checkpoints_and_resumes(tmp_path, tiny_dataset):

@@ -18,7 +18,10 @@ import math
 import os
 import resource
 import shutil
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -331,7 +334,8 @@ class Trainer:
         finally:
             pbar.close()
             if self._tb is not None:
-                self._tb.close()
+                with interrupts_deferred():
+                    self._tb.close()
                 self._tb = None
         return last
 
@@ -346,6 +350,10 @@ class Trainer:
     def _log(self, step: int, metrics: dict[str, float]) -> None:
         if self.rank != 0:
             return
+        with interrupts_deferred():
+            self._write_metrics(step, metrics)
+
+    def _write_metrics(self, step: int, metrics: dict[str, float]) -> None:
         with open(self.metrics_path, "a") as fh:
             fh.write(json.dumps({"step": step, **metrics}) + "\n")
         if self._tb is None:
@@ -355,6 +363,27 @@ class Trainer:
         for k, v in metrics.items():
             self._tb.add_scalar(k, v, step)
         self._tb.flush()
+
+
+@contextlib.contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """Hold Ctrl-C (SIGINT) until the block has run, then raise it.
+
+    A KeyboardInterrupt raised inside TensorBoard's writer leaves its background thread
+    waiting forever, and the writer's close() then hangs the interrupted run.
+    """
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+    caught: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, _frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if caught:
+        raise KeyboardInterrupt
 
 
 def mean_metrics(window: list[dict[str, float]]) -> dict[str, float]:
