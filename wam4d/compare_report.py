@@ -377,6 +377,7 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
     from wam4d.compare_claims import claims_section
 
     exp = plan.exp
+    env = environment()  # before any output is rewritten, so the commit reads clean when it is
     results = Path(exp.results_dir)
     results.mkdir(parents=True, exist_ok=True)
     done = finished_keys(plan, state)
@@ -416,7 +417,7 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
     if discussion.exists():
         parts += ["\n## Discussion\n", discussion.read_text()]
     (results / "report.md").write_text("\n".join(parts))
-    _write_records(plan, state, done, results)
+    _write_records(plan, state, done, results, env)
     return results / "report.md"
 
 
@@ -430,7 +431,8 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def _write_records(plan: Any, state: dict[str, Any], done: set[str], results: Path) -> None:
+def _write_records(plan: Any, state: dict[str, Any], done: set[str], results: Path,
+                   env: dict[str, Any]) -> None:
     exp = plan.exp
     (results / "experiment.yaml").write_text(Path(exp.path).read_text())
     resolved = {"experiment": str(exp.path), "work_dir": str(exp.work_dir), "dataset": plan.dataset,
@@ -438,7 +440,6 @@ def _write_records(plan: Any, state: dict[str, Any], done: set[str], results: Pa
                 "caches": {Path(p).name: to_dict(plan.step(k).section) for p, k in plan.caches.items()}}
     (results / "resolved.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
     env_path = results / "environment.json"
-    env = environment()
     env["cpu_model"] = _cpu_model()
     try:
         mem = next(x for x in Path("/proc/meminfo").read_text().splitlines() if x.startswith("MemTotal"))
