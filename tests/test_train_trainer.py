@@ -158,15 +158,19 @@ def test_ctrl_c_during_logging_is_held_until_the_log_is_written():
     import signal
 
     done = []
-    with pytest.raises(KeyboardInterrupt):
-        with interrupts_deferred():
-            os.kill(os.getpid(), signal.SIGINT)
-            done.append("logged")
-    assert done == ["logged"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    with interrupts_deferred():  # no interrupt: nothing raised
-        done.append("again")
-    assert done == ["logged", "again"]
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # even if SIGINT is ignored
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts_deferred():
+                os.kill(os.getpid(), signal.SIGINT)
+                done.append("logged")
+        assert done == ["logged"]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        with interrupts_deferred():  # no interrupt: nothing raised
+            done.append("again")
+        assert done == ["logged", "again"]
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def test_interrupted_run_checkpoints_and_resumes(tmp_path, tiny_dataset):
@@ -183,7 +187,10 @@ def test_interrupted_run_checkpoints_and_resumes(tmp_path, tiny_dataset):
             "--train.batch_size=4", "--train.num_workers=0", "--train.threads=1",
             "--train.log_every=1", "--train.ckpt_every=100000", "--train.val_every=100000"]
     env = {**os.environ, "WAM4D_QUIET": "1"}
+    # A suite started in the background by a non-interactive shell has SIGINT ignored, and a
+    # child inherits that: start the trainer as an interactive shell would, SIGINT at default.
     proc = subprocess.Popen([*args, "--train.steps=100000"], env=env, stdout=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
                             stderr=subprocess.PIPE, text=True)
     metrics = out / "metrics.jsonl"
     deadline = time.time() + 120

@@ -372,8 +372,8 @@ def interrupts_deferred() -> Iterator[None]:
     A KeyboardInterrupt raised inside TensorBoard's writer leaves its background thread
     waiting forever, and the writer's close() then hangs the interrupted run.
     """
-    if (threading.current_thread() is not threading.main_thread()
-            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or previous in (signal.SIG_IGN, None):
         yield
         return
     caught: list[int] = []
@@ -381,9 +381,9 @@ def interrupts_deferred() -> Iterator[None]:
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, previous)
     if caught:
-        raise KeyboardInterrupt
+        signal.raise_signal(signal.SIGINT)  # delivered to whichever handler was in place
 
 
 def mean_metrics(window: list[dict[str, float]]) -> dict[str, float]:
