@@ -367,7 +367,7 @@ class Trainer:
 
 @contextlib.contextmanager
 def interrupts_deferred() -> Iterator[None]:
-    """Hold Ctrl-C (SIGINT) until the block has run, then raise it.
+    """Hold Ctrl-C (SIGINT) until the block has run, then deliver it.
 
     A KeyboardInterrupt raised inside TensorBoard's writer leaves its background thread
     waiting forever, and the writer's close() then hangs the interrupted run.
