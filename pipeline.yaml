@@ -39,13 +39,16 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   backbone: wam_dit  # backbone name
   preset: default  # backbone size preset (wam_dit: tiny, small, default, base, large, xl)
   attention: joint  # joint, or frame-causal over video frames
+  pos_embed: rope  # 3-D rotary positions in attention, or absolute sin-cos codes on the tokens
+  video_target: residual  # generate each future frame as its change from the current one, or whole
+  video_prediction: x  # the video head predicts the clean target (velocity derived) or the velocity
   camera: ''  # camera key; empty = the dataset's first camera
   state_key: observation.state  # dataset feature fed as proprio state
   action_key: action  # dataset feature predicted as actions
   image_size: 64  # model input height (px); width keeps the aspect ratio
   patch: 8  # pixels per token side
   future_frames: 2  # predicted future video frames
-  frame_stride: 4  # dataset frames between video frames
+  frame_stride: 8  # dataset frames between video frames (window: future_frames * frame_stride)
   action_chunk: 8  # actions predicted per chunk (<= future_frames * frame_stride)
   steps: 2000  # optimisation steps
   batch_size: 64  # per-process micro-batch size
@@ -87,8 +90,10 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
     src_topk: null  # fraction of moving source tokens weighted; 0 = all; null = variant's
     tau_src: null  # source-weight softmax temperature; null = variant's
     dest_prior: null  # fraction of smallest-norm destination tokens in the prior; null = variant's
-    dest_prior_weight: null  # prior mixing weight; null = variant's
+    tau_dest: null  # destination-prior softmax temperature; null = variant's
     dest_scale: null  # factor on L_dest; null = variant's
+    motion_mask: null  # average L_motion over moving teacher entries only; null = on for teachers whose static tokens are exact (oracle, geometric)
+    motion_threshold: null  # relative teacher motion ||dz|| / ||z|| above which an entry moves; null = 1e-3
 
 eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   policy: checkpoint  # 'expert' runs Meta-World's scripted policy through the same loop (sanity check)

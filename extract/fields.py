@@ -195,6 +195,7 @@ class FieldTeacher(Teacher):
     """A teacher whose features come from a trajectory field of the clip."""
 
     Config = FieldConfig
+    exact_static = True
 
     def grid(self, height: int, width: int) -> tuple[int, int]:
         p = self.config.patch

@@ -52,6 +52,9 @@ class Teacher(ABC):
     name: ClassVar[str]
     Config: ClassVar[type]  # a frozen dataclass of the teacher's options
     needs_geometry: ClassVar[bool] = False
+    # A static token's features are exactly equal in every frame (trajectory
+    # fields of fixed points); training then masks L_motion to moving tokens.
+    exact_static: ClassVar[bool] = False
 
     def __init__(self, config: Any):
         self.config = config

@@ -1,9 +1,12 @@
 """Alignment losses against hand-computed values; hooks, projectors and gradient flow."""
 
+import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
@@ -83,23 +86,97 @@ def test_destination_source_weighting_and_scale_by_hand():
     assert A.destination_loss(h, z, opts).item() == pytest.approx(kl1 / 2, abs=1e-12)
     # top 50 % by motion keeps only token 1; the softmax over one token is 1; x 0.5
     off = A.LossOptions(tau_sim=1.0, prenorm=False, src_topk=0.5, dest_scale=0.5)
-    assert A.destination_loss(h, z, off).item() == pytest.approx(0.5 * kl1, abs=1e-12)
-    # keep both: weights softmax(motion / tau_src) with motion (0, 2*1) un-normalised
+    assert A.destination_loss(h, z, off).item() == pytest.approx(0.5 * kl1, abs=1e-7)
+    # keep both: weights softmax(motion / tau_src), motion = mean over the two frame pairs
+    # of the un-normalised differences = (0, 1)
     both = A.LossOptions(tau_sim=1.0, prenorm=False, src_topk=1.0, tau_src=3.0)
-    w1 = math.exp(2 / 3) / (1 + math.exp(2 / 3))
-    assert A.destination_loss(h, z, both).item() == pytest.approx(w1 * kl1, abs=1e-12)
+    w1 = math.exp(1 / 3) / (1 + math.exp(1 / 3))
+    assert A.destination_loss(h, z, both).item() == pytest.approx(w1 * kl1, abs=1e-7)
+    # the paper form takes the same source weighting when asked for it
+    from wam4d.config import AlignConfig
+
+    paper_topk = A.resolve_options(AlignConfig(src_topk=0.5))
+    assert (paper_topk.prenorm, paper_topk.src_topk) == (True, 0.5)
 
 
-def test_destination_prior_by_hand():
-    # destination token 1 has the smaller raw norm; the prior puts all its mass there
-    z = t([[[[1, 0], [0, 1]], [[2, 0], [0, 0.5]]]])
-    h = z.clone()
-    opts = A.LossOptions(tau_sim=1.0, dest_prior=0.5, dest_prior_weight=0.5)
-    q = torch.softmax(t([[1.0, 0.0], [0.0, 1.0]]), -1)
-    q = 0.5 * q + 0.5 * t([0.0, 1.0])
-    p = torch.softmax(t([[1.0, 0.0], [0.0, 1.0]]), -1)
-    expected = float((q * (q.log() - p.log())).sum(-1).mean())
-    assert A.destination_loss(h, z, opts).item() == pytest.approx(expected, abs=1e-12)
+def _np_softmax(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def _np_topk_prob(score: np.ndarray, k: int, tau: float, largest: bool, eps: float) -> np.ndarray:
+    order = np.argsort(-score if largest else score, kind="stable")[:k]
+    logits = np.full_like(score, -np.inf)
+    logits[order] = score[order] / tau
+    p = _np_softmax(logits)
+    return p / (p.sum() + eps)
+
+
+def test_official_fastwam_equals_the_released_destination_loss_by_hand():
+    """The release: source weights = softmax(tau_src 3) over the top 20 % tokens by the MEAN
+    frame-pair motion; prior = softmax(tau_dest 3) over the 20 % smallest-norm destination
+    tokens, added to the target logits as log(prior + 1e-6); sum(w KL) / (sum w + eps) * 0.5."""
+    rng = np.random.default_rng(3)
+    b, f, n, d = 2, 3, 5, 4
+    h = rng.normal(size=(b, f, n, d))
+    z = rng.normal(size=(b, f, n, d))
+    eps, tau = 1e-6, 0.1
+    unit = lambda x: x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), eps)  # noqa: E731
+    num = den = 0.0
+    for i in range(b):
+        motion = np.linalg.norm(z[i, 1:] - z[i, :-1], axis=-1).mean(axis=0)
+        w = _np_topk_prob(motion, 1, 3.0, True, eps)  # ceil(0.2 * 5) = 1 token
+        prior = _np_topk_prob(np.linalg.norm(z[i, -1], axis=-1), 1, 3.0, False, eps)
+        log_p = np.log(_np_softmax(unit(h[i, 0]) @ unit(z[i, -1]).T / tau))
+        q = _np_softmax(unit(z[i, 0]) @ unit(z[i, -1]).T / tau + np.log(prior + 1e-6)[None])
+        kl = (np.where(q > 0, q * (np.log(np.where(q > 0, q, 1)) - log_p), 0)).sum(-1)
+        num += (w * kl).sum()
+        den += w.sum()
+    expected = 0.5 * num / (den + eps)
+    from wam4d.config import AlignConfig
+
+    opts = A.resolve_options(AlignConfig(variant="official_fastwam"))
+    got = A.destination_loss(torch.tensor(h), torch.tensor(z), opts).item()
+    assert got == pytest.approx(expected, rel=1e-9)
+    # the previous reading (a 50/50 mixture with a uniform prior) gives another number
+    assert abs(A.destination_loss(torch.tensor(h), torch.tensor(z),
+                                  dataclasses.replace(opts, dest_prior=0.0)).item() - expected) > 1e-3
+
+
+def test_official_motion_loss_by_hand():
+    # no pre-normalisation: 1 - cos of the raw differences; a zero difference has cos 0
+    h = t([[[[1, 0], [0, 0]], [[2, 0], [0, 0]]]])
+    z = t([[[[0, 0], [0, 0]], [[3, 4], [0, 0]]]])
+    # token 0: dh = (1, 0), dz = (3, 4): cos 0.6; token 1: both zero: cos 0
+    assert A.motion_loss(h, z, prenorm=False, eps=1e-6).item() == pytest.approx(1 - 0.3, abs=1e-6)
+
+
+def test_motion_mask_excludes_exactly_the_static_tokens_of_a_synthetic_field():
+    # a field of 6 tokens over 3 frames: tokens 0, 2 and 5 move (in one or both pairs)
+    rng = np.random.default_rng(0)
+    z = np.repeat(rng.normal(size=(1, 1, 6, 8)), 3, axis=1)
+    z[0, 1, 0] += 0.5
+    z[0, 2, 0] += 0.5  # token 0 moves in pair 0 only
+    z[0, 2, 2] -= 0.3  # token 2 moves in pair 1 only
+    z[0, 1:, 5] *= 1.1  # token 5 moves in pair 0 (scaled)
+    moving = A.moving_entries(torch.tensor(z), 1e-3)
+    expected = np.zeros((1, 2, 6), bool)
+    expected[0, 0, 0] = expected[0, 1, 2] = expected[0, 0, 5] = True
+    assert np.array_equal(moving.numpy(), expected)
+    # the masked loss is the mean over exactly those entries
+    h = torch.tensor(rng.normal(size=(1, 3, 6, 8)))
+    zt = torch.tensor(z)
+    dh, dz = F.normalize(h, dim=-1).diff(dim=1), F.normalize(zt, dim=-1).diff(dim=1)
+    per = 1 - (dh * dz).sum(-1) / (dh.norm(dim=-1) * dz.norm(dim=-1) + 1e-8)
+    got = A.motion_loss(h, zt, moving=moving).item()
+    assert got == pytest.approx(per[moving].mean().item(), rel=1e-9)
+    assert A.motion_loss(h, zt).item() == pytest.approx(per.mean().item(), rel=1e-9)
+    # on for exact-static teachers by default, off otherwise, and explicit settings win
+    from wam4d.config import AlignConfig
+
+    assert A.resolve_options(AlignConfig(), exact_static=True).motion_mask
+    assert not A.resolve_options(AlignConfig(), exact_static=False).motion_mask
+    assert not A.resolve_options(AlignConfig(motion_mask=False), exact_static=True).motion_mask
 
 
 def test_variants_resolve_and_overrides_win():

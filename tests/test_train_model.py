@@ -48,9 +48,53 @@ def test_patchify_roundtrip_and_row_major_order():
 
 
 def test_adaln_zero_init_outputs_zero_and_blocks_start_as_identity():
-    model = build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16)
+    model = build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16, video_prediction="velocity")
     vid, act = model(*_inputs(model))
     assert vid.abs().max() == 0 and act.abs().max() == 0
+
+
+def test_x_head_at_init_predicts_no_change_so_sampling_copies_the_current_frame():
+    model = build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16)  # residual target, x-head
+    cond, video_t, actions, state, text, t = _inputs(model)
+    vid, _ = model(cond, video_t, actions, state, text, t)
+    # the zero-initialised head predicts x = 0, so the velocity is x_t / t
+    assert torch.allclose(vid, video_t / t.clamp_min(0.05).view(-1, 1, 1, 1), atol=1e-5)
+    future, _ = model.sample(cond, state, text, steps=4, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(future, cond[:, None].expand_as(future), atol=1e-5)
+
+
+def test_residual_target_round_trips_and_frame_target_is_identity():
+    cond, future = torch.randn(2, 4, 192), torch.randn(2, 3, 4, 192)
+    res = build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16)
+    assert torch.allclose(res.future_target(cond, future), future - cond[:, None])
+    assert torch.allclose(res.future_from_target(cond, res.future_target(cond, future)), future, atol=1e-6)
+    whole = build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16, video_target="frame")
+    assert torch.equal(whole.future_target(cond, future), future)
+
+
+def test_rope_angles_cover_frame_row_col_and_leave_the_other_tokens_unrotated():
+    from wam4d.train.wam_dit import rope_angles
+
+    ang = rope_angles(frames=2, rows=2, cols=3, n_extra=4, head_dim=16)  # 8 pairs: 2 time, 3 + 3
+    assert ang.shape == (2 * 6 + 4, 8)
+    assert torch.all(ang[12:] == 0)  # task, state, actions: no position
+    tok = lambda f, r, c: f * 6 + r * 3 + c  # noqa: E731  (row-major per frame)
+    assert torch.allclose(ang[tok(1, 0, 0), :2], torch.tensor([1.0, 0.1]))  # time axis, base 100
+    assert torch.all(ang[tok(1, 0, 0), 2:] == 0)
+    assert torch.allclose(ang[tok(0, 1, 2), 2:5], torch.tensor([1.0, 100 ** (-1 / 3), 100 ** (-2 / 3)]))
+    assert torch.allclose(ang[tok(0, 1, 2), 5:], 2 * torch.tensor([1.0, 100 ** (-1 / 3), 100 ** (-2 / 3)]))
+    rope = build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16)
+    assert not hasattr(rope, "pos_spatial") and "pos_frame" not in dict(rope.named_parameters())
+    old = build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16, pos_embed="sincos")
+    assert "pos_frame" in dict(old.named_parameters())
+
+
+def test_checkpoint_configs_from_before_the_new_fields_keep_their_behaviour():
+    from wam4d.train.wam_dit import config_from_checkpoint
+
+    cfg = config_from_checkpoint({"image_h": 16, "image_w": 16, "text_dim": 16})
+    assert (cfg.pos_embed, cfg.video_target, cfg.video_prediction) == ("sincos", "frame", "velocity")
+    assert config_from_checkpoint({"pos_embed": "rope"}).pos_embed == "rope"
 
 
 def test_causal_attention_hides_later_frames_and_actions_from_earlier_video():

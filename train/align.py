@@ -209,24 +209,33 @@ class LossOptions:
     src_topk: float = 0.0  # fraction of source tokens kept by teacher motion; 0 = all, uniform
     tau_src: float = 3.0  # temperature of the source-weight softmax
     dest_prior: float = 0.0  # fraction of smallest-norm destination tokens in the prior; 0 = off
-    dest_prior_weight: float = 0.5  # mixing weight of the prior in the target distribution
+    tau_dest: float = 3.0  # temperature of the destination-prior softmax
     dest_scale: float = 1.0  # the official release multiplies L_dest by 0.5
     tau_sim: float = 0.1
+    motion_mask: bool = False  # L_motion only over entries where the teacher moves
+    motion_threshold: float = 1e-3  # relative teacher motion below which an entry is static
     eps: float = 1e-8
 
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "paper": {},
-    "official_fastwam": {"prenorm": False, "src_topk": 0.2, "dest_prior": 0.2, "dest_scale": 0.5},
+    "official_fastwam": {"prenorm": False, "src_topk": 0.2, "dest_prior": 0.2, "dest_scale": 0.5,
+                         "eps": 1e-6},
     "official_lingbot": {"prenorm": False, "src_topk": 0.3, "dest_scale": 0.5},
 }
 
 
-def resolve_options(align: Any) -> LossOptions:
-    """LossOptions from an AlignConfig: the variant's values, then explicit overrides."""
+def resolve_options(align: Any, *, exact_static: bool = False) -> LossOptions:
+    """LossOptions from an AlignConfig: the variant's values, then explicit overrides.
+
+    ``motion_mask: null`` switches the mask on for teachers whose static tokens
+    are exactly constant (``exact_static``), where ``1 - cos`` of a zero
+    difference is a constant without gradient.
+    """
     if align.variant not in VARIANTS:
         raise ConfigError(f"train.align.variant: {align.variant!r}; choose {', '.join(VARIANTS)}")
-    values: dict[str, Any] = {**VARIANTS[align.variant], "tau_sim": align.tau_sim}
+    values: dict[str, Any] = {**VARIANTS[align.variant], "tau_sim": align.tau_sim,
+                              "motion_mask": bool(exact_static)}
     for f in dataclasses.fields(LossOptions):
         override = getattr(align, f.name, None)
         if override is not None and f.name != "tau_sim":
@@ -234,58 +243,91 @@ def resolve_options(align: Any) -> LossOptions:
     return LossOptions(**values)
 
 
+def moving_entries(z: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Bool [B, F-1, N]: the teacher token moves between consecutive frames.
+
+    Moving means ``||z_{f+1} - z_f|| > threshold * (||z_f|| + ||z_{f+1}||) / 2``
+    on the raw (unprojected) teacher tokens: a static token of an exact teacher
+    has a difference of exactly zero, so any positive threshold excludes it.
+    """
+    diff = (z[:, 1:] - z[:, :-1]).norm(dim=-1)
+    scale = 0.5 * (z[:, 1:].norm(dim=-1) + z[:, :-1].norm(dim=-1))
+    return diff > threshold * scale
+
+
 def motion_loss(h: torch.Tensor, z: torch.Tensor, *, prenorm: bool = True,
-                eps: float = 1e-8) -> torch.Tensor:
-    """L_motion (eq. 5) for projected student ``h`` and teacher ``z`` tokens [B, F, N, d]."""
+                eps: float = 1e-8, moving: torch.Tensor | None = None) -> torch.Tensor:
+    """L_motion (eq. 5) for projected student ``h`` and teacher ``z`` tokens [B, F, N, d].
+
+    With ``moving`` (bool [B, F-1, N]) the mean runs over the moving entries only
+    (zero, with the graph kept, when none moves).
+    """
     if h.shape[1] < 2:
         raise Wam4dError("L_motion needs at least 2 frames per window; raise train.future_frames")
     if prenorm:
         h, z = F.normalize(h, dim=-1), F.normalize(z, dim=-1)
     dh, dz = h[:, 1:] - h[:, :-1], z[:, 1:] - z[:, :-1]
     cos = (dh * dz).sum(-1) / (dh.norm(dim=-1) * dz.norm(dim=-1) + eps)
-    return (1.0 - cos).mean()
+    if moving is None:
+        return (1.0 - cos).mean()
+    m = moving.to(cos.dtype)
+    return ((1.0 - cos) * m).sum() / m.sum().clamp_min(1.0)
+
+
+def topk_softmax(score: torch.Tensor, fraction: float, tau: float, *, largest: bool,
+                 eps: float) -> torch.Tensor:
+    """[B, N] probabilities: a softmax of ``score / tau`` over the top (or bottom)
+    ``ceil(fraction * N)`` tokens, zero elsewhere, renormalised with ``eps``
+    (the official release's form)."""
+    n = score.shape[-1]
+    k = max(1, min(n, math.ceil(fraction * n)))
+    idx = score.topk(k, dim=-1, largest=largest).indices
+    logits = torch.full_like(score, float("-inf")).scatter(-1, idx, score.gather(-1, idx) / tau)
+    prob = logits.softmax(dim=-1)
+    return prob / (prob.sum(dim=-1, keepdim=True) + eps)
 
 
 def source_weights(z: torch.Tensor, opts: LossOptions) -> torch.Tensor:
-    """Per-source weights [B, N] summing to 1: uniform, or softmax over top moving tokens.
+    """Per-source weights [B, N]: uniform, or a softmax over the top moving tokens.
 
-    Teacher motion of token i = sum over frame pairs of ||z_{f+1,i} - z_{f,i}||,
-    computed on the same (pre-normalised or not) features as L_motion.
+    Teacher motion of token i = mean over frame pairs of ``||z_{f+1,i} - z_{f,i}||``,
+    on the same (pre-normalised or not) features as L_motion.
     """
     b, _, n, _ = z.shape
     if opts.src_topk <= 0:
         return torch.full((b, n), 1.0 / n, dtype=z.dtype, device=z.device)
     zz = F.normalize(z, dim=-1) if opts.prenorm else z
-    motion = (zz[:, 1:] - zz[:, :-1]).norm(dim=-1).sum(dim=1)  # [B, N]
-    k = max(1, math.ceil(opts.src_topk * n))
-    top = motion.topk(k, dim=-1)
-    logits = torch.full_like(motion, float("-inf")).scatter(-1, top.indices, top.values / opts.tau_src)
-    return logits.softmax(dim=-1)
+    motion = (zz[:, 1:] - zz[:, :-1]).norm(dim=-1).mean(dim=1)  # [B, N]
+    return topk_softmax(motion, opts.src_topk, opts.tau_src, largest=True, eps=opts.eps)
 
 
 def destination_target(z_src: torch.Tensor, z_dest: torch.Tensor, z_dest_raw: torch.Tensor,
                        opts: LossOptions) -> torch.Tensor:
-    """Teacher distribution q_z [B, N, N] over destination tokens for each source token."""
-    q = (z_src @ z_dest.transpose(-1, -2) / opts.tau_sim).softmax(dim=-1)
+    """Teacher distribution q_z [B, N, N] over destination tokens for each source token.
+
+    With ``dest_prior`` the prior (a softmax at ``tau_dest`` over the smallest-norm
+    raw destination tokens) enters the logits as ``log(prior + 1e-6)``.
+    """
+    logits = z_src @ z_dest.transpose(-1, -2) / opts.tau_sim
     if opts.dest_prior > 0:
-        n = z_dest.shape[1]
-        k = max(1, math.ceil(opts.dest_prior * n))
-        small = z_dest_raw.norm(dim=-1).topk(k, dim=-1, largest=False).indices  # [B, k]
-        prior = torch.zeros(q.shape[0], n, dtype=q.dtype, device=q.device)
-        prior.scatter_(-1, small, 1.0 / k)
-        q = (1 - opts.dest_prior_weight) * q + opts.dest_prior_weight * prior[:, None, :]
-    return q
+        prior = topk_softmax(z_dest_raw.norm(dim=-1), opts.dest_prior, opts.tau_dest,
+                             largest=False, eps=opts.eps)
+        logits = logits + torch.log(prior + 1e-6)[:, None, :]
+    return logits.softmax(dim=-1)
 
 
 def destination_loss(h: torch.Tensor, z: torch.Tensor, opts: LossOptions) -> torch.Tensor:
     """L_dest (eq. 8): source = first frame, destination = last frame of [B, F, N, d]."""
-    hn, zn = F.normalize(h, dim=-1), F.normalize(z, dim=-1)
+    hn, zn = F.normalize(h, dim=-1, eps=opts.eps), F.normalize(z, dim=-1, eps=opts.eps)
     h_src, z_src, z_dest = hn[:, 0], zn[:, 0], zn[:, -1]
     log_p = (h_src @ z_dest.transpose(-1, -2) / opts.tau_sim).log_softmax(dim=-1)
     q = destination_target(z_src, z_dest, z[:, -1], opts)
     kl = (q * (q.clamp_min(1e-30).log() - log_p)).sum(dim=-1)  # [B, N]
     w = source_weights(z, opts)
-    return opts.dest_scale * (w * kl).sum(dim=-1).mean()
+    # sum over batch and sources over the total weight (the release's form; exactly the
+    # batch mean of per-sample averages for uniform weights)
+    norm = w.sum() + (opts.eps if opts.src_topk > 0 else 0.0)
+    return opts.dest_scale * (w * kl).sum() / norm
 
 
 # --------------------------------------------------------------- aligner
@@ -320,8 +362,12 @@ class Aligner(nn.Module):
                 zp = self.p_z(z.detach().to(self.p_z[0].weight.dtype))
             hp = self.p_h(h.to(self.p_h[0].weight.dtype))
             o = self.options
-            return {"motion": motion_loss(hp, zp, prenorm=o.prenorm, eps=o.eps),
-                    "dest": destination_loss(hp, zp, o)}
+            moving = moving_entries(z.detach().float(), o.motion_threshold) if o.motion_mask else None
+            out = {"motion": motion_loss(hp, zp, prenorm=o.prenorm, eps=o.eps, moving=moving),
+                   "dest": destination_loss(hp, zp, o)}
+            if moving is not None:
+                out["motion_moving"] = moving.float().mean()  # share of entries L_motion averages
+            return out
 
 
 def teacher_tokens_np(arr: np.ndarray) -> torch.Tensor:

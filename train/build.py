@@ -120,7 +120,8 @@ def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int]) -> nn.
     fields = {"image_h": hw[0], "image_w": hw[1], "patch": cfg.patch,
               "future_frames": cfg.future_frames, "action_dim": info.action_dim,
               "action_chunk": cfg.action_chunk, "state_dim": info.state_dim, "text_dim": TEXT_DIM,
-              "attention": cfg.attention}
+              "attention": cfg.attention, "pos_embed": cfg.pos_embed,
+              "video_target": cfg.video_target, "video_prediction": cfg.video_prediction}
     return BACKBONES.get(cfg.backbone)(cfg.preset, **fields)
 
 
@@ -142,7 +143,8 @@ def build_run(cfg: TrainConfig) -> RunParts:
         a = cfg.align
         aligner = Aligner(model.cfg.width, cache.features(view)[feature], proj_dim=a.proj_dim,
                           student_hidden=a.student_hidden, teacher_hidden=a.teacher_hidden,
-                          projector_seed=a.projector_seed, options=resolve_options(a))
+                          projector_seed=a.projector_seed,
+                          options=resolve_options(a, exact_static=exact_static_teacher(cache)))
     train_eps, val_eps = split(cfg, info, cache)
     arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
     stats = Stats.compute(arrays, train_eps)
@@ -153,13 +155,25 @@ def build_run(cfg: TrainConfig) -> RunParts:
         raise Wam4dError(f"train: no training window fits ({spec.span + 1} frames"
                          f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
                          "train.future_frames or train.action_chunk")
-    weights = Weights(cfg.latent_weight, cfg.action_weight, cfg.align.lambda_motion,
-                      cfg.align.lambda_dest)
+    weights = Weights.from_config(cfg)
     objective = Objective(model, aligner, block, weights, teacher_grid)
     parts = RunParts(cfg, info, hw, spec, train_eps, val_eps, arrays, stats, train_windows,
                      val_windows, model, objective, cache, view, feature, teacher_grid, block)
     parts.meta = run_meta(parts)
     return parts
+
+
+def exact_static_teacher(cache: FeatureCache) -> bool:
+    """Whether the cache's teacher writes exactly constant features for static tokens."""
+    from wam4d.registry import TEACHERS, UnknownNameError
+
+    teacher = cache.provenance.get("teacher") or {}
+    if "exact_static" in teacher:
+        return bool(teacher["exact_static"])
+    try:
+        return bool(getattr(TEACHERS.get(str(teacher.get("name", ""))), "exact_static", False))
+    except UnknownNameError:
+        return False
 
 
 def pool_grid_check(teacher: tuple[int, int], wam: tuple[int, int]) -> None:

@@ -9,6 +9,7 @@ the very transform of the training data pipeline.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -21,7 +22,7 @@ from wam4d.registry import BACKBONES
 from wam4d.train.checkpoint import load_checkpoint, resolve
 from wam4d.train.data import Stats, normalise_frames, preprocess, resize_frames, to_uint8
 from wam4d.train.text import embed_text
-from wam4d.train.wam_dit import WamDiTConfig
+from wam4d.train.wam_dit import config_from_checkpoint
 
 
 class Policy:
@@ -32,8 +33,8 @@ class Policy:
         self.path = path
         self.meta = meta
         self.device = torch.device(device)
-        mcfg = WamDiTConfig(**meta["model_config"])
-        fields = {k: v for k, v in meta["model_config"].items()}
+        mcfg = config_from_checkpoint(meta["model_config"])
+        fields = dataclasses.asdict(mcfg)
         self.model = BACKBONES.get(meta.get("backbone", "wam_dit"))("default", **fields)
         weights = state["ema"] if state.get("ema") is not None else state["model"]
         self.model.load_state_dict(weights)
@@ -140,7 +141,7 @@ class Policy:
         noise = torch.randn(shape, generator=gen).to(self.device)
         if future is not None:
             fut = normalise_frames(torch.from_numpy(self.resize(future)))[None].to(self.device)
-            x = self.model.encode_frames(fut)
+            x = self.model.future_target(cond, self.model.encode_frames(fut))
             video = (1 - t) * x + t * noise
         else:
             video = noise

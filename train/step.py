@@ -27,6 +27,12 @@ class Weights:
     motion: float = 0.005
     dest: float = 0.01
 
+    @classmethod
+    def from_config(cls, cfg: Any) -> Weights:
+        """The loss weights a TrainConfig sets."""
+        return cls(cfg.latent_weight, cfg.action_weight, cfg.align.lambda_motion,
+                   cfg.align.lambda_dest)
+
 
 @dataclass
 class Noise:
@@ -79,7 +85,8 @@ class Objective(nn.Module):
         model = self.model
         frames = normalise_frames(batch["frames"])  # [B, F, 3, h, w]
         patches = model.encode_frames(frames)
-        cond, x = patches[:, 0], patches[:, 1:]
+        cond = patches[:, 0]
+        x = model.future_target(cond, patches[:, 1:])
         a = batch["actions"]
         t = noise.t
         tv = t.view(-1, 1, 1, 1)
@@ -96,10 +103,44 @@ class Objective(nn.Module):
             if z is None:
                 raise RuntimeError("alignment is on but no teacher tokens were given")
             align = self.aligner(h.float(), self.match_teacher(z.to(h.device)))
-            out["motion"], out["dest"] = align["motion"], align["dest"]
+            out.update(align)
             total = total + w.motion * out["motion"] + w.dest * out["dest"]
         out["total"] = total
         return out
+
+
+def aligned_block_params(model: nn.Module, block: str) -> list[nn.Parameter]:
+    """Trainable parameters of the blocks up to and including the aligned ``block``."""
+    from wam4d.train.align import block_names
+
+    names = block_names(model)
+    upto = names[: names.index(block) + 1] if block in names else [block]
+    return [p for name in upto for p in model.get_submodule(name).parameters() if p.requires_grad]
+
+
+def gradient_norms(losses: dict[str, torch.Tensor], weights: Weights,
+                   params: list[nn.Parameter]) -> dict[str, float]:
+    """Gradient norms over ``params`` of the main objective and of each alignment term.
+
+    ``grad/align_ratio`` is ``||grad(lambda_m L_motion + lambda_d L_dest)|| /
+    ||grad(w_l L_latent + w_a L_action)||``, the number to calibrate the
+    lambdas by; ``grad/motion`` and ``grad/dest`` are the unweighted terms'
+    norms, so that the ratio at any other lambda can be read off. Keeps the
+    graph for the step's own backward pass.
+    """
+    def grads(loss: torch.Tensor) -> list[torch.Tensor]:
+        got = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+        return [torch.zeros_like(p) if g is None else g.detach() for p, g in zip(params, got, strict=True)]
+
+    def norm(gs: list[torch.Tensor]) -> float:
+        return float(torch.sqrt(sum((g.float() ** 2).sum() for g in gs)))
+
+    main = grads(weights.latent * losses["latent"] + weights.action * losses["action"])
+    motion, dest = grads(losses["motion"]), grads(losses["dest"])
+    align = [weights.motion * m + weights.dest * d for m, d in zip(motion, dest, strict=True)]
+    n_main = norm(main)
+    return {"grad/main": n_main, "grad/motion": norm(motion), "grad/dest": norm(dest),
+            "grad/align_ratio": norm(align) / max(n_main, 1e-12)}
 
 
 def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:

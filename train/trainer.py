@@ -36,7 +36,7 @@ from wam4d.provenance import write_resolved_config
 from wam4d.train import checkpoint as ck
 from wam4d.train.build import RunParts, build_run
 from wam4d.train.data import WindowDataset, WindowSampler, collate, worker_init
-from wam4d.train.step import draw_noise, noise_seed, to_device
+from wam4d.train.step import aligned_block_params, draw_noise, gradient_norms, noise_seed, to_device
 
 log = get_logger("wam4d.train")
 
@@ -104,6 +104,9 @@ class Trainer:
             collate_fn=collate, worker_init_fn=worker_init, prefetch_factor=4 if cfg.num_workers else None,
             persistent_workers=False)
         self._iter = None
+        obj = self.objective
+        self._ratio_params = (aligned_block_params(self.model, obj.block)
+                              if obj.aligner is not None and obj.block else [])
         self.autocast = self._autocast()
         self.metrics_path = self.run_dir / "metrics.jsonl"
         self._tb = None
@@ -210,6 +213,7 @@ class Trainer:
         wait = targets_s = 0.0
         calls = 0
         sums: dict[str, float] = {}
+        ratio: dict[str, float] = {}
         self.objective.train()
         for micro in range(cfg.grad_accum):
             w0 = time.perf_counter()
@@ -227,6 +231,8 @@ class Trainer:
                 with self.autocast:
                     losses = self.ddp(batch, noise, z)
                 self._check_finite(losses, batch)
+                if micro == 0 and self._ratio_params and (self.step_idx + 1) % cfg.log_every == 0:
+                    ratio = gradient_norms(losses, self.objective.weights, self._ratio_params)
                 (losses["total"] / cfg.grad_accum).backward()
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
@@ -239,7 +245,8 @@ class Trainer:
         self._update_ema()
         self.step_idx += 1
         dt = time.perf_counter() - t0
-        out = {f"loss/{k}": v for k, v in sums.items()}
+        out = {(f"align/{k}" if k == "motion_moving" else f"loss/{k}"): v for k, v in sums.items()}
+        out.update(ratio)
         out.update({"lr": lr, "grad_norm": gnorm, "time/step_s": dt, "time/data_wait_s": wait,
                     "time/targets_s": targets_s,
                     "samples_per_s": cfg.batch_size * cfg.grad_accum * self.world / dt,
@@ -387,8 +394,13 @@ def interrupts_deferred() -> Iterator[None]:
 
 
 def mean_metrics(window: list[dict[str, float]]) -> dict[str, float]:
-    keys = window[0].keys()
-    out = {k: sum(m[k] for m in window) / len(window) for k in keys}
+    """Means over a logging window; a metric measured on some steps only (the
+    gradient norms) is averaged over the steps that have it."""
+    keys = dict.fromkeys(k for m in window for k in m)
+    out = {}
+    for k in keys:
+        vals = [m[k] for m in window if k in m]
+        out[k] = sum(vals) / len(vals)
     out["memory/peak_mb"] = max(m["memory/peak_mb"] for m in window)
     out["time/data_wait_share"] = (sum(m["time/data_wait_s"] for m in window)
                                    / max(1e-9, sum(m["time/step_s"] for m in window)))

@@ -9,8 +9,17 @@ action/conditioning tokens have their own modulation and MLP weights (the
 attention is shared), in the spirit of a mixture-of-transformers WAM.
 
 Training is rectified flow on both modalities with one time ``t`` per sample:
-``x_t = (1 - t) x + t eps`` and the network predicts the velocity ``eps - x``
-(``L_latent`` on future-frame patches, ``L_action`` on the action chunk).
+``x_t = (1 - t) x + t eps`` and the losses are on the velocity ``eps - x``
+(``L_latent`` on the future-frame targets, ``L_action`` on the action chunk).
+By default the video target ``x`` is the change of each future frame from the
+current one (``video_target: residual``) and the video head predicts that
+clean target, the velocity following from ``x_t`` (``video_prediction: x``):
+a velocity head would have to carry the noise of 192-d pixel patches through
+a 128-wide network, which it cannot, while an x-head that outputs zero already
+predicts "nothing moves". Positions are 3-D rotary angles over (frame, row,
+col) inside attention (``pos_embed: rope``, as in Wan) rather than an absolute
+code added to every token (``sincos``), so that a block's tokens do not carry
+their grid position for free.
 
 Attention is ``joint`` (all tokens see all tokens) or ``causal`` (frame-causal:
 video frame ``f`` sees frames ``<= f``; task and state tokens belong to frame 0;
@@ -54,6 +63,9 @@ class WamDiTConfig:
     heads: int = 4
     mlp_ratio: float = 4.0
     attention: Literal["joint", "causal"] = "joint"
+    pos_embed: Literal["rope", "sincos"] = "rope"
+    video_target: Literal["residual", "frame"] = "residual"
+    video_prediction: Literal["x", "velocity"] = "x"
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -69,6 +81,14 @@ class WamDiTConfig:
         """Video frames in the sequence: the clean current one plus the future ones."""
         return 1 + self.future_frames
 
+
+# What a checkpoint written before a field existed was trained with.
+LEGACY_FIELDS: dict[str, Any] = {"pos_embed": "sincos", "video_target": "frame",
+                                 "video_prediction": "velocity"}
+
+# Smallest flow time used to turn a predicted clean target into a velocity
+# (x-prediction: v = (x_t - x) / max(t, T_MIN)); avoids dividing by ~0.
+T_MIN = 0.05
 
 # Width, depth and heads of the size presets; everything else comes from the data.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -118,6 +138,37 @@ def sincos_2d(rows: int, cols: int, dim: int) -> torch.Tensor:
     return F.pad(table, (0, dim - table.shape[1]))
 
 
+def rope_angles(frames: int, rows: int, cols: int, n_extra: int, head_dim: int,
+                base: float = 100.0) -> torch.Tensor:
+    """Rotary angles [T, head_dim / 2] for 3-D RoPE over (frame, row, col).
+
+    The rotation pairs of a head are split between the three axes (a quarter
+    to time, the rest shared by rows and columns); the video tokens come first,
+    row-major per frame, then ``n_extra`` tokens (task, state, actions) with
+    angle 0, i.e. no position.
+    """
+    pairs = head_dim // 2
+    n_f = max(1, pairs // 4)
+    n_r = (pairs - n_f) // 2
+    n_c = pairs - n_f - n_r
+    ff, rr, cc = torch.meshgrid(torch.arange(frames, dtype=torch.float32),
+                                torch.arange(rows, dtype=torch.float32),
+                                torch.arange(cols, dtype=torch.float32), indexing="ij")
+    parts = []
+    for pos, n in ((ff, n_f), (rr, n_r), (cc, n_c)):
+        if n:
+            inv = base ** (-torch.arange(n, dtype=torch.float32) / n)
+            parts.append(pos.reshape(-1, 1) * inv[None])
+    video = torch.cat(parts, dim=1)
+    return torch.cat([video, torch.zeros(n_extra, pairs)], dim=0)
+
+
+def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotate [B, H, T, hd] queries or keys by angles given as cos/sin [T, hd / 2]."""
+    x1, x2 = x.chunk(2, dim=-1)
+    return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1)
+
+
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     return torch.addcmul(shift, x, 1.0 + scale)
 
@@ -151,7 +202,9 @@ class Block(nn.Module):
             nn.init.zeros_(ada.bias)
 
     def forward(self, xv: torch.Tensor, xr: torch.Tensor, c: torch.Tensor,
-                mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+                mask: torch.Tensor | None,
+                rope: tuple[torch.Tensor, torch.Tensor] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
         mv = self.ada_video(c).unsqueeze(1).chunk(6, dim=-1)
         mr = self.ada_rest(c).unsqueeze(1).chunk(6, dim=-1)
         n_video = xv.shape[1]
@@ -159,6 +212,8 @@ class Block(nn.Module):
                        _modulate(self.norm(xr), mr[0], mr[1])], dim=1)
         b, n, d = h.shape
         q, k, v = self.qkv(h).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        if rope is not None:
+            q, k = apply_rope(q, *rope), apply_rope(k, *rope)
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         a = self.proj(a.transpose(1, 2).reshape(b, n, d))
         xv = torch.addcmul(xv, mv[2], a[:, :n_video])
@@ -202,11 +257,17 @@ class WamDiT(nn.Module):
         self.text_in = nn.Linear(cfg.text_dim, d)
         self.text_cond = nn.Linear(cfg.text_dim, d)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
-        self.register_buffer("pos_spatial", sincos_2d(self.rows, self.cols, d), persistent=False)
-        self.pos_frame = nn.Parameter(torch.zeros(cfg.video_frames, 1, d))
         self.pos_rest = nn.Parameter(torch.zeros(2 + cfg.action_chunk, d))
-        nn.init.normal_(self.pos_frame, std=0.02)
         nn.init.normal_(self.pos_rest, std=0.02)
+        if cfg.pos_embed == "sincos":  # absolute position added to every video token
+            self.register_buffer("pos_spatial", sincos_2d(self.rows, self.cols, d), persistent=False)
+            self.pos_frame = nn.Parameter(torch.zeros(cfg.video_frames, 1, d))
+            nn.init.normal_(self.pos_frame, std=0.02)
+        else:  # rotary positions inside attention only (as in Wan): no absolute code in the tokens
+            angles = rope_angles(cfg.video_frames, self.rows, self.cols, 2 + cfg.action_chunk,
+                                 d // cfg.heads)
+            self.register_buffer("rope_cos", angles.cos(), persistent=False)
+            self.register_buffer("rope_sin", angles.sin(), persistent=False)
         self.blocks = nn.ModuleList(Block(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
         self.video_out = FinalLayer(d, self.patch_dim)
         self.action_out = FinalLayer(d, cfg.action_dim)
@@ -261,29 +322,47 @@ class WamDiT(nn.Module):
     def decode_frames(self, patches: torch.Tensor) -> torch.Tensor:
         return self.latent.decode(self.unpatchify(patches))
 
+    def future_target(self, cond: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+        """What the flow generates for future patches [B, Ff, N, P] given the current
+        frame's cond [B, N, P]: the change from the current frame (``residual``) or
+        the frames themselves (``frame``)."""
+        return future - cond[:, None] if self.cfg.video_target == "residual" else future
+
+    def future_from_target(self, cond: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`future_target`: future patches from a generated target."""
+        return target + cond[:, None] if self.cfg.video_target == "residual" else target
+
     # ---------------------------------------------------------------- forward
     def forward(self, cond: torch.Tensor, video_t: torch.Tensor, actions_t: torch.Tensor,
                 state: torch.Tensor, text: torch.Tensor, t: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Velocities for noisy future patches and actions.
+        """Velocities for noisy future targets and actions.
 
         cond [B, N, P] clean current-frame patches; video_t [B, Ff, N, P] noisy
-        future patches; actions_t [B, chunk, A] noisy (normalised) actions;
+        future targets (:meth:`future_target`); actions_t [B, chunk, A] noisy (normalised) actions;
         state [B, S] normalised proprio; text [B, text_dim]; t [B] in [0, 1].
         Returns (video velocity [B, Ff, N, P], action velocity [B, chunk, A]).
         """
         b = cond.shape[0]
         frames = torch.cat([cond[:, None], video_t], dim=1)  # [B, F, N, P]
-        xv = self.patch_in(frames) + self.pos_frame + self.pos_spatial
+        xv = self.patch_in(frames)
+        rope = None
+        if self.cfg.pos_embed == "sincos":
+            xv = xv + self.pos_frame + self.pos_spatial
+        else:
+            rope = (self.rope_cos, self.rope_sin)
         rest = torch.cat([self.text_in(text)[:, None], self.state_in(state)[:, None],
                           self.action_in(actions_t)], dim=1) + self.pos_rest
         xv = xv.reshape(b, self.n_video, -1)
         c = self.time_mlp(timestep_embedding(t, self.cfg.width)) + self.text_cond(text)
         for block in self.blocks:
-            xv, rest = block(xv, rest, c, self.attn_mask)
-        video = self.video_out(xv[:, self.n_frame:], c)
+            xv, rest = block(xv, rest, c, self.attn_mask, rope)
+        video = self.video_out(xv[:, self.n_frame:], c).reshape(video_t.shape)
+        if self.cfg.video_prediction == "x":
+            # the head predicts the clean target; the velocity follows from x_t = (1-t) x + t eps
+            video = (video_t - video) / t.clamp_min(T_MIN).view(-1, 1, 1, 1).to(video.dtype)
         action = self.action_out(rest[:, 2:], c)
-        return video.reshape(video_t.shape), action
+        return video, action
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, state: torch.Tensor, text: torch.Tensor, *,
@@ -291,7 +370,8 @@ class WamDiT(nn.Module):
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Euler integration from noise (t = 1) to data (t = 0) for ``steps`` steps.
 
-        Returns (future patches [B, Ff, N, P], normalised actions [B, chunk, A]).
+        Returns (future patches [B, Ff, N, P], normalised actions [B, chunk, A]);
+        a residual target is added back to the current frame.
         """
         if steps < 1:
             raise ValueError(f"flow steps must be >= 1, got {steps}")
@@ -307,7 +387,7 @@ class WamDiT(nn.Module):
             v_vid, v_act = self(cond, video, act, state, text, t)
             h = times[i + 1] - times[i]
             video, act = video + h * v_vid, act + h * v_act
-        return video, act
+        return self.future_from_target(cond, video), act
 
 
 def check_config(cfg: WamDiTConfig) -> None:
@@ -320,6 +400,11 @@ def check_config(cfg: WamDiTConfig) -> None:
         raise ConfigError(f"{where}: width {cfg.width} must split into {cfg.heads} heads of even size")
     if cfg.attention not in ("joint", "causal"):
         raise ConfigError(f"{where}: attention {cfg.attention!r} is not 'joint' or 'causal'")
+    choices = {"pos_embed": ("rope", "sincos"), "video_target": ("residual", "frame"),
+               "video_prediction": ("x", "velocity")}
+    for name, valid in choices.items():
+        if getattr(cfg, name) not in valid:
+            raise ConfigError(f"{where}: {name} {getattr(cfg, name)!r} is not one of {valid}")
 
 
 def build_wam_dit(preset: str = "default", **overrides: Any) -> WamDiT:
@@ -334,5 +419,6 @@ def build_wam_dit(preset: str = "default", **overrides: Any) -> WamDiT:
     return WamDiT(WamDiTConfig(**{**PRESETS[preset], **overrides}))
 
 
-def config_from_dict(data: dict[str, Any]) -> WamDiTConfig:
-    return WamDiTConfig(**data)
+def config_from_checkpoint(data: dict[str, Any]) -> WamDiTConfig:
+    """The config a checkpoint recorded; fields it predates take their old behaviour."""
+    return WamDiTConfig(**{**LEGACY_FIELDS, **data})

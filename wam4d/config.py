@@ -87,8 +87,13 @@ class AlignConfig:
     tau_src: float | None = field(None, min=1e-4, doc="source-weight softmax temperature; null = variant's")
     dest_prior: float | None = field(None, min=0.0, max=1.0,
                                      doc="fraction of smallest-norm destination tokens in the prior; null = variant's")
-    dest_prior_weight: float | None = field(None, min=0.0, max=1.0, doc="prior mixing weight; null = variant's")
+    tau_dest: float | None = field(None, min=1e-4, doc="destination-prior softmax temperature; null = variant's")
     dest_scale: float | None = field(None, min=0.0, doc="factor on L_dest; null = variant's")
+    motion_mask: bool | None = field(
+        None, doc="average L_motion over moving teacher entries only; null = on for teachers "
+        "whose static tokens are exact (oracle, geometric)")
+    motion_threshold: float | None = field(
+        None, min=0.0, doc="relative teacher motion ||dz|| / ||z|| above which an entry moves; null = 1e-3")
 
 
 @dataclass(frozen=True)
@@ -103,13 +108,19 @@ class TrainConfig:
     backbone: str = field("wam_dit", doc="backbone name")
     preset: str = field("default", doc="backbone size preset (wam_dit: tiny, small, default, base, large, xl)")
     attention: Literal["joint", "causal"] = field("joint", doc="joint, or frame-causal over video frames")
+    pos_embed: Literal["rope", "sincos"] = field(
+        "rope", doc="3-D rotary positions in attention, or absolute sin-cos codes on the tokens")
+    video_target: Literal["residual", "frame"] = field(
+        "residual", doc="generate each future frame as its change from the current one, or whole")
+    video_prediction: Literal["x", "velocity"] = field(
+        "x", doc="the video head predicts the clean target (velocity derived) or the velocity")
     camera: str = field("", doc="camera key; empty = the dataset's first camera")
     state_key: str = field("observation.state", doc="dataset feature fed as proprio state")
     action_key: str = field("action", doc="dataset feature predicted as actions")
     image_size: int = field(64, min=8, doc="model input height (px); width keeps the aspect ratio")
     patch: int = field(8, min=1, doc="pixels per token side")
     future_frames: int = field(2, min=1, doc="predicted future video frames")
-    frame_stride: int = field(4, min=1, doc="dataset frames between video frames")
+    frame_stride: int = field(8, min=1, doc="dataset frames between video frames (window: future_frames * frame_stride)")
     action_chunk: int = field(8, min=1, doc="actions predicted per chunk (<= future_frames * frame_stride)")
     steps: int = field(2000, min=1, doc="optimisation steps")
     batch_size: int = field(64, min=1, doc="per-process micro-batch size")
