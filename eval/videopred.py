@@ -8,6 +8,11 @@ perturbed image, resized with the policy's own training resize): PSNR and SSIM
 per horizon ``k`` (:mod:`wam4d.eval.metrics`). Predictions whose target lies
 beyond the episode's end are skipped. Conditions: clean plus every suite
 perturbation, ``eval.videopred_episodes`` episodes per task each.
+
+Every score comes with two trivial predictors on the same pairs: *copy the
+current frame* (no motion at all) and *the per-pixel mean of the training
+frames* (recorded in the checkpoint). A model that does not beat the first
+at a horizon has learnt nothing about motion there.
 """
 
 from __future__ import annotations
@@ -22,23 +27,33 @@ from wam4d.errors import Wam4dError
 from wam4d.eval.metrics import PSNR_CAP_DB, psnr, ssim
 from wam4d.provenance import write_json_atomic
 
+# The predictors every model row is shown beside, as (key, label).
+BASELINES = (("copy", "copy current frame"), ("mean", "training mean frame"))
+
 
 def score_predictions(frames: list[np.ndarray], predictions: list[tuple[int, np.ndarray]], policy: Any,
                       *, out_dir: str = "", name: str = "") -> dict[str, Any]:
-    """PSNR / SSIM per horizon of one episode's predictions (and a picture if ``out_dir``)."""
+    """PSNR / SSIM per horizon of one episode's predictions and of the baselines on the same
+    pairs (``copy_*``: the frame at the decision step; ``mean_*``: the training mean frame,
+    when the checkpoint has one); a picture if ``out_dir``."""
     stride = int(policy.frame_stride)
     horizons = max((len(p) for _, p in predictions), default=0)
-    ps: list[list[float]] = [[] for _ in range(horizons)]
-    ss: list[list[float]] = [[] for _ in range(horizons)]
+    mean_frame = getattr(policy, "mean_frame", None)
+    keys = ["", "copy_"] + (["mean_"] if mean_frame is not None else [])
+    ps = {k: [[] for _ in range(horizons)] for k in keys}
+    ss = {k: [[] for _ in range(horizons)] for k in keys}
     shown: list[tuple[int, np.ndarray]] = []  # predictions whose every target was observed
     for step, pred in predictions:
         targets = [step + (k + 1) * stride for k in range(len(pred))]
+        now = policy.resize(frames[step])
         for k, j in enumerate(targets):
             if j >= len(frames):
                 break
             gt = policy.resize(frames[j])
-            ps[k].append(min(psnr(pred[k], gt), PSNR_CAP_DB))
-            ss[k].append(ssim(pred[k], gt))
+            for key, guess in (("", pred[k]), ("copy_", now), ("mean_", mean_frame)):
+                if key in ps:
+                    ps[key][k].append(min(psnr(guess, gt), PSNR_CAP_DB))
+                    ss[key][k].append(ssim(guess, gt))
         if targets and targets[-1] < len(frames):
             shown.append((step, pred))
     if out_dir and name and shown:
@@ -50,17 +65,19 @@ def score_predictions(frames: list[np.ndarray], predictions: list[tuple[int, np.
         image_grid([[now, *pred], [now, *gts]], ["predicted", "observed"],
                    ["now"] + [f"+{(k + 1) * stride}" for k in range(len(pred))],
                    Path(out_dir) / "pictures" / f"{name}.png", title=f"{name}, step {step}")
-    return {"psnr_sum": [float(np.sum(v)) for v in ps], "ssim_sum": [float(np.sum(v)) for v in ss],
-            "pairs": [len(v) for v in ps]}
+    out: dict[str, Any] = {"pairs": [len(v) for v in ps[""]]}
+    for key in keys:
+        out[f"{key}psnr_sum"] = [float(np.sum(v)) for v in ps[key]]
+        out[f"{key}ssim_sum"] = [float(np.sum(v)) for v in ss[key]]
+    return out
 
 
-def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
-    """Pair-weighted mean PSNR / SSIM per horizon and overall over episode scores."""
-    scores = [e["videopred"] for e in episodes if e.get("videopred")]
+def _pooled(scores: list[dict[str, Any]], prefix: str) -> dict[str, Any]:
+    """Pair-weighted PSNR / SSIM per horizon and overall of one predictor."""
     h = max((len(s["pairs"]) for s in scores), default=0)
     pairs = [sum(s["pairs"][k] for s in scores if k < len(s["pairs"])) for k in range(h)]
-    ps = [sum(s["psnr_sum"][k] for s in scores if k < len(s["pairs"])) for k in range(h)]
-    ss = [sum(s["ssim_sum"][k] for s in scores if k < len(s["pairs"])) for k in range(h)]
+    ps = [sum(s[f"{prefix}psnr_sum"][k] for s in scores if k < len(s["pairs"])) for k in range(h)]
+    ss = [sum(s[f"{prefix}ssim_sum"][k] for s in scores if k < len(s["pairs"])) for k in range(h)]
     total = sum(pairs)
     return {"pairs": pairs,
             "psnr_by_horizon": [p / n if n else float("nan") for p, n in zip(ps, pairs, strict=True)],
@@ -69,10 +86,25 @@ def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
             "ssim": sum(ss) / total if total else float("nan")}
 
 
+def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """Pair-weighted mean PSNR / SSIM per horizon and overall over episode scores, with the
+    baselines on the same pairs under ``baselines`` and the model's margin over copying
+    the current frame per horizon (``margin_vs_copy_db``)."""
+    scores = [e["videopred"] for e in episodes if e.get("videopred")]
+    out = _pooled(scores, "")
+    out["baselines"] = {key: _pooled(scores, f"{key}_") for key, _ in BASELINES
+                        if scores and all(f"{key}_psnr_sum" in s for s in scores)}
+    copy = out["baselines"].get("copy")
+    if copy:
+        out["margin_vs_copy_db"] = [m - c for m, c in zip(out["psnr_by_horizon"],
+                                                          copy["psnr_by_horizon"], strict=True)]
+    return out
+
+
 def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     """Rollouts with predictions under clean + every suite perturbation; JSON, table, plot."""
     from wam4d.eval.cli import single_conditions
-    from wam4d.eval.report import line_plot, markdown_table
+    from wam4d.eval.report import line_plot
     from wam4d.eval.rollout import read_episodes
     from wam4d.eval.runner import open_analysis, run_conditions, run_dir
 
@@ -84,27 +116,27 @@ def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
                                   overwrite=overwrite)
         if done is not None:
             return done
-        result = {"held-out demos": aggregate(demo_predictions(ctx, out))}
+        episodes = {"held-out demos": demo_predictions(ctx, out)}
         success: dict[str, float] = {}
     else:
         conds = single_conditions(ctx.cfg, ctx.cfg.suite)
         summary = run_conditions(ctx, "videopred", conds, resume=resume, overwrite=overwrite,
                                  episodes=ctx.cfg.videopred_episodes, videopred=True)
         out = run_dir(ctx, "videopred")
-        result = {c.name: aggregate(read_episodes(out / c.name)) for c in conds}
+        episodes = {c.name: read_episodes(out / c.name) for c in conds}
         success = {c: v["overall"]["success_rate"] for c, v in summary["conditions"].items()}
-    valid = [r for r in result.values() if sum(r["pairs"])]
-    pairs = sum(sum(r["pairs"]) for r in valid)
-    overall = {
-        "psnr": sum(r["psnr"] * sum(r["pairs"]) for r in valid) / pairs if pairs else float("nan"),
-        "ssim": sum(r["ssim"] * sum(r["pairs"]) for r in valid) / pairs if pairs else float("nan"),
-        "pairs": pairs}
-    perturbed = [r for name, r in result.items() if name not in ("clean", "held-out demos")
-                 and sum(r["pairs"])]
-    n_pert = sum(sum(r["pairs"]) for r in perturbed)
-    if n_pert:
-        overall["perturbed_psnr"] = sum(r["psnr"] * sum(r["pairs"]) for r in perturbed) / n_pert
-        overall["perturbed_ssim"] = sum(r["ssim"] * sum(r["pairs"]) for r in perturbed) / n_pert
+    result = {name: aggregate(eps) for name, eps in episodes.items()}
+    every = [e for eps in episodes.values() for e in eps]
+    overall = aggregate(every)
+    overall["pairs"] = sum(overall["pairs"])
+    perturbed = [e for name, eps in episodes.items() if name not in ("clean", "held-out demos")
+                 for e in eps]
+    pert = aggregate(perturbed)
+    if sum(pert["pairs"]):
+        overall["perturbed_psnr"], overall["perturbed_ssim"] = pert["psnr"], pert["ssim"]
+        for key, b in pert["baselines"].items():
+            overall["baselines"][key]["perturbed_psnr"] = b["psnr"]
+            overall["baselines"][key]["perturbed_ssim"] = b["ssim"]
     doc = {"model": ctx.model, "source": ctx.cfg.videopred_source,
            "frame_stride": int(ctx.policy.frame_stride), "conditions": result, "overall": overall,
            "success": success}
@@ -113,21 +145,41 @@ def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     for metric in ("psnr", "ssim"):
         series = {c: ([(k + 1) * stride for k in range(len(r["pairs"]))], r[f"{metric}_by_horizon"])
                   for c, r in result.items() if sum(r["pairs"])}
+        for key, label in BASELINES:
+            b = overall["baselines"].get(key)
+            if b and sum(b["pairs"]):
+                series[f"{label} (all conditions)"] = (
+                    [(k + 1) * stride for k in range(len(b["pairs"]))], b[f"{metric}_by_horizon"])
         line_plot(series, out / f"{metric}_by_horizon.png", xlabel="frames ahead",
                   ylabel=metric.upper(), title=f"{ctx.model}: predicted vs simulated frames")
-    root = out.parent
+    write_table(out.parent)
+    print((out.parent / "videopred.md").read_text())
+    return doc
+
+
+def write_table(root: Path) -> None:
+    """``videopred.md``: every model of ``root`` with its two baseline rows, per horizon."""
+    from wam4d.eval.report import markdown_table
+
     rows = []
     for path in sorted(root.glob("*/videopred.json")):
         d = json.loads(path.read_text())
-        o = d["overall"]
-        rows.append([path.parent.name, d.get("source", "sim"), f"{o['psnr']:.2f}", f"{o['ssim']:.3f}",
-                     f"{o.get('perturbed_psnr', float('nan')):.2f}",
-                     f"{o.get('perturbed_ssim', float('nan')):.3f}", o["pairs"]])
+        o, stride = d["overall"], int(d.get("frame_stride", 1))
+        predictors = [(path.parent.name, o)] + [
+            (f"↳ {label}", o["baselines"][key]) for key, label in BASELINES
+            if key in o.get("baselines", {})]
+        for name, r in predictors:
+            by_h = " / ".join(f"+{(k + 1) * stride}: {v:.2f}" for k, v in enumerate(r["psnr_by_horizon"]))
+            margin = " / ".join(f"{m:+.2f}" for m in r.get("margin_vs_copy_db", []))
+            rows.append([name, d.get("source", "sim"), by_h, f"{r['psnr']:.2f}", f"{r['ssim']:.3f}",
+                         f"{r.get('perturbed_psnr', float('nan')):.2f}", margin or "",
+                         o["pairs"]])
     (root / "videopred.md").write_text(
-        "# Video prediction\n\n" + markdown_table(
-            ["Model", "targets", "PSNR", "SSIM", "PSNR (perturbed)", "SSIM (perturbed)", "pairs"], rows))
-    print((root / "videopred.md").read_text())
-    return doc
+        "# Video prediction\n\nEach model is followed by the trivial predictors on the same "
+        "frame pairs; the margin is the model's PSNR minus copying the current frame, per "
+        "horizon.\n\n" + markdown_table(
+            ["Predictor", "targets", "PSNR by horizon (dB)", "PSNR", "SSIM", "PSNR (perturbed)",
+             "margin vs copy (dB)", "pairs"], rows))
 
 
 def demo_predictions(ctx: Any, out: Path) -> list[dict[str, Any]]:

@@ -2,6 +2,7 @@
 clean->randomised, video prediction, probes and layer similarity."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,7 +87,56 @@ def test_video_prediction_scores(tmp_path, tiny_checkpoint):
                           resume=False, overwrite=False)
     res = demos["conditions"]["held-out demos"]
     assert sum(res["pairs"]) > 0 and 0.0 < res["psnr"] < 100.0
-    assert "| tiny | dataset |" in (tmp_path / "eval" / "videopred-demos" / "videopred.md").read_text()
+    table = (tmp_path / "eval" / "videopred-demos" / "videopred.md").read_text()
+    assert "| tiny | dataset |" in table and "| ↳ copy current frame | dataset |" in table
+    assert "| ↳ training mean frame | dataset |" in table
+    # the copy-current-frame row equals an independent computation on the same frames
+    copy = res["baselines"]["copy"]
+    expected = _copy_frame_psnr(ctx.policy, ckpt_cfg(tmp_path, tiny_checkpoint).analysis_windows)
+    assert copy["pairs"] == res["pairs"] == [len(v) for v in expected]
+    for k, values in enumerate(expected):
+        assert copy["psnr_by_horizon"][k] == pytest.approx(np.mean(values), abs=1e-9)
+    assert res["margin_vs_copy_db"] == pytest.approx(
+        [m - c for m, c in zip(res["psnr_by_horizon"], copy["psnr_by_horizon"], strict=True)])
+    mean = res["baselines"]["mean"]
+    assert sum(mean["pairs"]) == sum(res["pairs"]) and 0.0 < mean["psnr"] < 100.0
+
+
+def _copy_frame_psnr(policy, max_windows: int) -> list[list[float]]:
+    """PSNR of "the frame now" against the frame k strides later, on the held-out windows,
+    with its own decoding, resizing and PSNR formula."""
+    import av
+    import cv2
+    import pandas as pd
+
+    from wam4d.train.data import WindowSpec, build_windows, evenly, inspect_dataset
+
+    info = inspect_dataset(policy.dataset_root, policy.camera, "observation.state", "action")
+    spec = WindowSpec(policy.future_frames, policy.frame_stride, policy.action_chunk)
+    windows = evenly(build_windows(policy.meta["split"]["val"], dict(enumerate(info.episode_lengths)),
+                                   spec), max_windows)
+    # every episode's frames, decoded straight from the dataset's video files
+    root, key = Path(info.root), policy.camera
+    eps = pd.concat([pd.read_parquet(f) for f in sorted((root / "meta" / "episodes").rglob("*.parquet"))])
+    frames: dict[int, list[np.ndarray]] = {}
+    for ep in sorted({e for e, _ in windows}):
+        row = eps[eps["episode_index"] == ep].iloc[0]
+        col = f"videos/{key}/"
+        path = (root / "videos" / key / f"chunk-{int(row[col + 'chunk_index']):03d}"
+                / f"file-{int(row[col + 'file_index']):03d}.mp4")
+        t0, t1 = float(row[col + "from_timestamp"]), float(row[col + "to_timestamp"])
+        with av.open(str(path)) as container:
+            decoded = [(f.time, f.to_ndarray(format="rgb24")) for f in container.decode(video=0)]
+        frames[ep] = [img for t, img in decoded if t0 - 1e-4 <= t < t1 - 1e-4]
+    h, w = policy.model_hw
+    out: list[list[float]] = [[] for _ in range(policy.future_frames)]
+    for ep, t in windows:
+        small = [cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
+                 for f in frames[ep][t: t + spec.span + 1]]
+        for k in range(policy.future_frames):
+            mse = np.mean((small[0] - small[(k + 1) * policy.frame_stride]) ** 2)
+            out[k].append(100.0 if mse == 0 else min(100.0, 10 * np.log10(255.0 ** 2 / mse)))
+    return out
 
 
 def test_probes_and_similarity_from_checkpoint_and_cache(tmp_path, tiny_checkpoint, tiny_cache):

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from torch import nn
 
 from wam4d.config import TrainConfig
@@ -60,6 +61,17 @@ class RunParts:
     teacher_grid: tuple[int, int] | None = None
     block: str | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+
+    def mean_frame(self) -> np.ndarray:
+        """The per-pixel mean of the training episodes' frames (uint8 at the model size):
+        the trivial video predictor every video score is shown beside."""
+        total = np.zeros((*self.hw, 3), np.float64)
+        count = 0
+        for ep in self.train_eps:
+            frames = self.arrays.frames[ep]
+            total += frames.sum(axis=0, dtype=np.float64)
+            count += len(frames)
+        return np.round(total / max(count, 1)).astype(np.uint8)
 
 
 def check_section(cfg: TrainConfig) -> None:

@@ -40,6 +40,8 @@ class Policy:
         self.model.load_state_dict(weights)
         self.model.to(self.device).eval()
         self.cfg = mcfg
+        mean = state.get("mean_frame")  # absent in checkpoints written before it was recorded
+        self.mean_frame: np.ndarray | None = None if mean is None else mean.numpy()
         self.stats = Stats.from_dict(meta["stats"])
         self.text_dim = int(meta["text"]["dim"])
         ds = meta["dataset"]

@@ -104,6 +104,7 @@ class Trainer:
             collate_fn=collate, worker_init_fn=worker_init, prefetch_factor=4 if cfg.num_workers else None,
             persistent_workers=False)
         self._iter = None
+        self._mean_frame = torch.from_numpy(p.mean_frame())
         obj = self.objective
         self._ratio_params = (aligned_block_params(self.model, obj.block)
                               if obj.aligner is not None and obj.block else [])
@@ -157,7 +158,7 @@ class Trainer:
                             if self.objective.aligner is not None else None),
                 "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
                 "rng": ck.rng_state(), "config": to_dict(self.cfg), "meta": self.parts.meta,
-                "format": 1}
+                "mean_frame": self._mean_frame, "format": 1}
 
     def save(self) -> Path | None:
         path = None

@@ -24,7 +24,8 @@ RUN_DIR = "per_run"  # not "runs": that name is git-ignored everywhere in this r
 KEPT_FILES = {"train": "train.json", "suite": "suite.csv", "probe": "probe.json",
               "similarity": "similarity.json", "videopred": "videopred.csv"}
 SUITE_COLUMNS = ("condition", "task", "episode", "seed", "success", "progress", "length")
-VIDEO_COLUMNS = ("condition", "task", "episode", "seed", "psnr", "ssim", "pairs")
+VIDEO_COLUMNS = ("condition", "task", "episode", "seed", "psnr", "ssim", "pairs",
+                 "copy_psnr", "copy_ssim", "mean_psnr", "mean_ssim")
 
 
 def data_dir(plan: Any) -> Path:
@@ -76,9 +77,12 @@ def harvest(plan: Any, step: Any, state: dict[str, Any]) -> None:
         for e in _episodes(Path(step.output), step.grow["videopred_episodes"]):
             v = e.get("videopred") or {}
             pairs = int(sum(v.get("pairs", [])))
-            rows.append({**e, "pairs": pairs,
-                         "psnr": sum(v.get("psnr_sum", [])) / pairs if pairs else "",
-                         "ssim": sum(v.get("ssim_sum", [])) / pairs if pairs else ""})
+            row = {**e, "pairs": pairs}
+            for prefix in ("", "copy_", "mean_"):  # the model, then its trivial baselines
+                for metric in ("psnr", "ssim"):
+                    total = v.get(f"{prefix}{metric}_sum")
+                    row[prefix + metric] = sum(total) / pairs if pairs and total is not None else ""
+            rows.append(row)
         _write_csv(out / KEPT_FILES["videopred"], VIDEO_COLUMNS, rows)
     elif step.kind in ("probe", "similarity"):
         summary = json.loads((Path(step.output) / "summary.json").read_text())
@@ -159,7 +163,7 @@ def _typed(row: dict[str, str]) -> dict[str, Any]:
     for k in ("episode", "seed", "length", "pairs", "success"):
         if k in out and out[k] != "":
             out[k] = int(out[k])
-    for k in ("progress", "psnr", "ssim"):
+    for k in ("progress", "psnr", "ssim", "copy_psnr", "copy_ssim", "mean_psnr", "mean_ssim"):
         if k in out:
             out[k] = float(out[k]) if out[k] != "" else float("nan")
     return out

@@ -10,6 +10,7 @@ layer similarity, and the paper's claims with a verdict each.
 from __future__ import annotations
 
 import json
+import math
 import platform
 from pathlib import Path
 from typing import Any
@@ -325,10 +326,12 @@ def videopred_section(a: Analysis) -> str:
             continue
         cells = []
         for conds in (["clean"], perturbed):
-            for metric, digits in (("psnr", 2), ("ssim", 3)):
+            for metric, digits in (("psnr", 2), ("copy_psnr", 2), ("ssim", 3), ("copy_ssim", 3)):
                 per = []
                 for s in seeds:
-                    rs = [r for r in a.res.videopred[f"{arm}-s{s}"] if r["condition"] in conds and r["pairs"]]
+                    rs = [r for r in a.res.videopred[f"{arm}-s{s}"]
+                          if r["condition"] in conds and r["pairs"]
+                          and not math.isnan(float(r.get(metric, "nan")))]
                     w = sum(r["pairs"] for r in rs)
                     per.append(sum(r[metric] * r["pairs"] for r in rs) / w if w else float("nan"))
                 mu, sd = stats.mean_sd(per)
@@ -336,10 +339,12 @@ def videopred_section(a: Analysis) -> str:
         d = (a.difference(arm, a.exp.control, AVERAGE if perturbed else "clean", "videopred", "psnr")
              if arm != a.exp.control else None)
         rows.append([f"`{arm}`", len(seeds), *cells, _diff_cell(d, 1.0, 2) if d else "—"])
-    return ("Predicted future frames against the frames the simulator then rendered (closed loop). "
-            "Mean ± sd over training seeds; Δ PSNR (perturbed) paired over training seeds and "
-            "episodes (crossed bootstrap).\n\n"
-            + _table(["arm", "seeds", "PSNR clean", "SSIM clean", "PSNR perturbed", "SSIM perturbed",
+    return ("Predicted future frames against the frames the simulator then rendered (closed loop), "
+            "each beside *copy the current frame* on the same frame pairs (a model below it has "
+            "learnt no motion). Mean ± sd over training seeds; Δ PSNR (perturbed) paired over "
+            "training seeds and episodes (crossed bootstrap).\n\n"
+            + _table(["arm", "seeds", "PSNR clean", "copy PSNR clean", "SSIM clean", "copy SSIM clean",
+                      "PSNR perturbed", "copy PSNR perturbed", "SSIM perturbed", "copy SSIM perturbed",
                       "Δ PSNR perturbed (dB)"], rows))
 
 
