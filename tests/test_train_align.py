@@ -312,3 +312,13 @@ def test_alignment_hook_on_tiny_diffusers_wan_transformer():
     assert got == [True, True, False]
     with pytest.raises(ConfigError, match="blocks.0, blocks.1, blocks.2"):
         A.resolve_block(wan, 5)
+
+
+def test_exact_static_teachers_are_known_from_the_cache_record():
+    from wam4d.train.build import exact_static_teacher
+
+    assert exact_static_teacher({"name": "oracle"}) and exact_static_teacher({"name": "geometric"})
+    assert not exact_static_teacher({"name": "random"}) and not exact_static_teacher({"name": "nope"})
+    # a null made of another cache's features keeps its source's static tokens
+    assert exact_static_teacher({"name": "shuffled", "source": {"teacher": {"name": "oracle"}}})
+    assert not exact_static_teacher({"name": "shuffled", "source": {"teacher": {"name": "random"}}})

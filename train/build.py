@@ -156,7 +156,8 @@ def build_run(cfg: TrainConfig) -> RunParts:
         aligner = Aligner(model.cfg.width, cache.features(view)[feature], proj_dim=a.proj_dim,
                           student_hidden=a.student_hidden, teacher_hidden=a.teacher_hidden,
                           projector_seed=a.projector_seed,
-                          options=resolve_options(a, exact_static=exact_static_teacher(cache)))
+                          options=resolve_options(
+                              a, exact_static=exact_static_teacher(cache.provenance.get("teacher"))))
     train_eps, val_eps = split(cfg, info, cache)
     arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
     stats = Stats.compute(arrays, train_eps)
@@ -175,13 +176,18 @@ def build_run(cfg: TrainConfig) -> RunParts:
     return parts
 
 
-def exact_static_teacher(cache: FeatureCache) -> bool:
-    """Whether the cache's teacher writes exactly constant features for static tokens."""
+def exact_static_teacher(teacher: dict[str, Any] | None) -> bool:
+    """Whether a cache's teacher (its recorded fingerprint) writes exactly constant features
+    for static tokens; a teacher that reassigns another cache's features (``shuffled``)
+    inherits its source's."""
     from wam4d.registry import TEACHERS, UnknownNameError
 
-    teacher = cache.provenance.get("teacher") or {}
+    teacher = teacher or {}
     if "exact_static" in teacher:
         return bool(teacher["exact_static"])
+    source = (teacher.get("source") or {}).get("teacher") if isinstance(teacher.get("source"), dict) else None
+    if isinstance(source, dict):
+        return exact_static_teacher(source)
     try:
         return bool(getattr(TEACHERS.get(str(teacher.get("name", ""))), "exact_static", False))
     except UnknownNameError:
