@@ -84,8 +84,8 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
     projector_seed: 1234  # seed of the frozen teacher projector P_z
     variant: paper  # loss form: the paper's equations or an official-release variant
     tau_sim: 0.1  # destination similarity temperature
-    lambda_motion: 0.005  # weight of L_motion
-    lambda_dest: 0.01  # weight of L_dest
+    lambda_motion: 2.0  # weight of L_motion (calibrated: gradient ratio ~0.1 at the default preset; official 0.005)
+    lambda_dest: 0.1  # weight of L_dest (calibrated: gradient ratio ~0.17 at the default preset; official 0.01)
     prenorm: null  # l2-normalise before frame differences; null = variant's
     src_topk: null  # fraction of moving source tokens weighted; 0 = all; null = variant's
     tau_src: null  # source-weight softmax temperature; null = variant's

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from wam4d.config import AlignConfig
 from wam4d.train.align import Aligner, BlockCapture, group_frames, latent_frame_groups, pool_grid
 from wam4d.train.data import normalise_frames
 
@@ -24,8 +25,8 @@ from wam4d.train.data import normalise_frames
 class Weights:
     latent: float = 1.0
     action: float = 1.0
-    motion: float = 0.005
-    dest: float = 0.01
+    motion: float = AlignConfig().lambda_motion
+    dest: float = AlignConfig().lambda_dest
 
     @classmethod
     def from_config(cls, cfg: Any) -> Weights:

@@ -79,8 +79,8 @@ class AlignConfig:
     variant: Literal["paper", "official_fastwam", "official_lingbot"] = field(
         "paper", doc="loss form: the paper's equations or an official-release variant")
     tau_sim: float = field(0.1, min=1e-4, doc="destination similarity temperature")
-    lambda_motion: float = field(0.005, min=0.0, doc="weight of L_motion")
-    lambda_dest: float = field(0.01, min=0.0, doc="weight of L_dest")
+    lambda_motion: float = field(2.0, min=0.0, doc="weight of L_motion (calibrated: gradient ratio ~0.1 at the default preset; official 0.005)")
+    lambda_dest: float = field(0.1, min=0.0, doc="weight of L_dest (calibrated: gradient ratio ~0.17 at the default preset; official 0.01)")
     prenorm: bool | None = field(None, doc="l2-normalise before frame differences; null = variant's")
     src_topk: float | None = field(None, min=0.0, max=1.0,
                                    doc="fraction of moving source tokens weighted; 0 = all; null = variant's")
