@@ -61,6 +61,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   grad_clip: 1.0  # max grad norm; 0 disables
   ema: 0.999  # EMA decay; 0 disables
   latent_weight: 1.0  # weight of L_latent
+  latent_loss: velocity  # L_latent on the velocity, or on the predicted clean target (x head only)
   action_weight: 1.0  # weight of L_action
   precision: auto  # auto = bf16 on GPU, fp32 on CPU
   device: auto  # auto = cuda when available, else cpu

@@ -80,6 +80,9 @@ def check_section(cfg: TrainConfig) -> None:
             f"train: the alignment window (future_frames {cfg.future_frames} x frame_stride "
             f"{cfg.frame_stride} = {cfg.future_frames * cfg.frame_stride} frames) must span the "
             f"action chunk ({cfg.action_chunk}); raise train.future_frames or train.frame_stride")
+    if cfg.latent_loss == "x" and cfg.video_prediction != "x":
+        raise ConfigError("train.latent_loss: 'x' needs train.video_prediction: x (a velocity head "
+                          "has no clean-target prediction to score)")
     if cfg.image_size % cfg.patch:
         raise ConfigError(f"train.image_size {cfg.image_size} is not a multiple of train.patch {cfg.patch}")
 

@@ -19,6 +19,7 @@ from torch import nn
 from wam4d.config import AlignConfig
 from wam4d.train.align import Aligner, BlockCapture, group_frames, latent_frame_groups, pool_grid
 from wam4d.train.data import normalise_frames
+from wam4d.train.wam_dit import T_MIN
 
 
 @dataclass(frozen=True)
@@ -27,12 +28,13 @@ class Weights:
     action: float = 1.0
     motion: float = AlignConfig().lambda_motion
     dest: float = AlignConfig().lambda_dest
+    latent_space: str = "velocity"  # L_latent on the velocity, or on the clean target (x-head only)
 
     @classmethod
     def from_config(cls, cfg: Any) -> Weights:
         """The loss weights a TrainConfig sets."""
         return cls(cfg.latent_weight, cfg.action_weight, cfg.align.lambda_motion,
-                   cfg.align.lambda_dest)
+                   cfg.align.lambda_dest, cfg.latent_loss)
 
 
 @dataclass
@@ -95,7 +97,13 @@ class Objective(nn.Module):
         x_t = (1 - tv) * x + tv * noise.video
         a_t = (1 - ta) * a + ta * noise.action
         v_vid, v_act = model(cond, x_t, a_t, batch["state"], batch["text"], t)
-        out = {"latent": F.mse_loss(v_vid.float(), (noise.video - x).float()),
+        if self.weights.latent_space == "x":
+            # the clean target the head predicted: x_t - max(t, T_MIN) * v (exact for an x-head)
+            x_hat = x_t - t.clamp_min(T_MIN).view(-1, 1, 1, 1) * v_vid
+            latent = F.mse_loss(x_hat.float(), x.float())
+        else:
+            latent = F.mse_loss(v_vid.float(), (noise.video - x).float())
+        out = {"latent": latent,
                "action": F.mse_loss(v_act.float(), (noise.action - a).float())}
         w = self.weights
         total = w.latent * out["latent"] + w.action * out["action"]

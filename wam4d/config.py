@@ -133,6 +133,8 @@ class TrainConfig:
     grad_clip: float = field(1.0, min=0.0, doc="max grad norm; 0 disables")
     ema: float = field(0.999, min=0.0, max=1.0, doc="EMA decay; 0 disables")
     latent_weight: float = field(1.0, min=0.0, doc="weight of L_latent")
+    latent_loss: Literal["velocity", "x"] = field(
+        "velocity", doc="L_latent on the velocity, or on the predicted clean target (x head only)")
     action_weight: float = field(1.0, min=0.0, doc="weight of L_action")
     precision: Literal["auto", "fp32", "bf16"] = field("auto", doc="auto = bf16 on GPU, fp32 on CPU")
     device: str = field("auto", doc="auto = cuda when available, else cpu")
