@@ -36,6 +36,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   cache_fingerprint: ''  # expected cache fingerprint; empty = accept the cache's
   output: runs/default/train  # run directory (checkpoints, logs)
   mode: cached  # alignment target source
+  teacher_weights: ''  # online mode: the teacher's weights file if it moved since extraction (loaded only if its sha256 is the cache's); empty = extract.teacher_args.weights if extract.output is train.cache, else the cache's path
   backbone: wam_dit  # backbone name
   preset: default  # backbone size preset (wam_dit: tiny, small, default, base, large, xl)
   attention: joint  # joint, or frame-causal over video frames
@@ -132,6 +133,7 @@ bench:  # The cached-vs-online training cost benchmark.
   block_steps: 5  # steps per measured block
   blocks: 3  # interleaved rounds (baseline, cached, online, baseline, ...)
   memory_steps: 3  # steps run in each fresh per-mode memory process
+  teacher_weights: ''  # online mode: the teacher's weights file if it moved (see train.teacher_weights); empty = the train run's
   modes: [baseline, cached, online]
 
 run:  # The end-to-end job `wam4d run`.

@@ -62,8 +62,17 @@ class Teacher(ABC):
         return cls(build(cls.Config, args or {}, f"extract.teacher_args (teacher {cls.name})"))
 
     def fingerprint(self) -> dict[str, Any]:
-        """What makes this teacher's features what they are (name, config, weights/seed)."""
-        return {"name": self.name, "config": to_dict(self.config)}
+        """The teacher's recorded identity: its name, its full arguments and what checks them.
+
+        ``args`` holds every option (``extract.teacher_args`` with the defaults
+        filled in, after :meth:`resolve`), so online training can build the same
+        teacher again; subclasses add what checks those arguments (library
+        versions, sizes, precision). A teacher that reads a weights file takes
+        its path as the option ``weights`` and records the file's sha256 under
+        ``fingerprint()["weights"]["sha256"]``: a moved file is accepted only
+        if its hash is the recorded one.
+        """
+        return {"name": self.name, "args": to_dict(self.config)}
 
     def resolve(self, *, has_geometry: bool) -> Teacher:
         """This teacher adapted to a dataset (e.g. its depth source); the default is unchanged."""

@@ -11,7 +11,9 @@ cache identity.
 Weights are the user's copy of ``trace_anything.pt`` (``weights: PATH``); a
 bare state dict, a ``{"state_dict": ...}`` wrapper and a ``net.`` prefix are
 accepted, prediction-head keys are ignored. ``init: random`` (seeded) runs the
-same network without weights, for cost benchmarks and tests.
+same network without weights, for cost benchmarks and tests. The fingerprint
+records every option (the weights path made absolute) and the file's sha256,
+so online training can rebuild the teacher and check a moved file.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import hashlib
 import os
 import pickle
 from collections.abc import Iterator, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -191,6 +193,8 @@ class TraceAnythingTeacher(Teacher):
     needs_geometry = False
 
     def __init__(self, config: TraceAnythingConfig):
+        if config.weights:  # recorded absolute, so that a run from another directory finds it
+            config = replace(config, weights=str(Path(config.weights).absolute()))
         super().__init__(config)
         self.spec = PRESETS[config.preset]
         self.device = resolve_device(config.device)
@@ -242,7 +246,7 @@ class TraceAnythingTeacher(Teacher):
         else:
             weights = {"init": "weights", "sha256": self.weights_sha256()}
         return {
-            "name": self.name,
+            **super().fingerprint(),
             "preset": cfg.preset,
             "architecture": asdict(self.spec),
             "weights": weights,

@@ -74,7 +74,7 @@ def test_clip_of_a_frame_rebuilds_the_cached_features(tiny_cache, tiny_dataset):
     index, ids = clip_of_frame(cache.provenance["preprocessing"]["clip_policy"], cache.episode_length(ep),
                                frame)
     assert index == cache.clip_ids(ep)[frame] and frame in ids
-    teacher = GeometricTeacher.from_args(cache.provenance["teacher"]["config"])
+    teacher = GeometricTeacher.from_args(cache.provenance["teacher"]["args"])
     assert teacher.fingerprint() == cache.provenance["teacher"]
     online = teacher.encode(build_clip(tiny_dataset, ep, VIEW, ids))["trajectory"]
     cached = cache.read(VIEW, "trajectory", ep, ids)
@@ -109,7 +109,7 @@ def test_existing_cache_resume_and_mismatch(tiny_cache, tiny_dataset, tmp_path, 
     summary = extract(tiny_extract_config(tiny_dataset, out), resume=True)
     assert summary.done == [] and summary.skipped == [0, 1, 2, 3] and not summary.failed
     rc = main(_args(tiny_dataset, out, "--resume", '--extract.teacher_args={"freqs": [2.0]}'))
-    assert rc == 2 and "teacher.config.freqs" in capsys.readouterr().err
+    assert rc == 2 and "teacher.args.freqs" in capsys.readouterr().err
 
 
 def test_two_ranks_write_the_same_cache_as_one(tiny_oracle_cache, tiny_dataset, tmp_path):

@@ -58,10 +58,13 @@ def test_online_training_step_runs_the_teacher_and_logs_calls(tmp_path, tiny_dat
 
 
 def test_rebuilt_teacher_must_reproduce_the_recorded_fingerprint():
-    ok = rebuild_teacher({"name": "random", "config": {"patch": 16, "dim": 8, "seed": 0}}, False)
+    ok = rebuild_teacher({"name": "random", "args": {"patch": 16, "dim": 8, "seed": 0}}, False)
     assert ok.config.dim == 8
     with pytest.raises(Wam4dError, match="does not reproduce the cache's fingerprint.*weights"):
-        rebuild_teacher({"name": "random", "config": {"patch": 16, "dim": 8, "seed": 0},
+        rebuild_teacher({"name": "random", "args": {"patch": 16, "dim": 8, "seed": 0},
                          "weights": "abc"}, False)
     with pytest.raises(Wam4dError, match="records no teacher fingerprint"):
         rebuild_teacher({}, False)
+    with pytest.raises(Wam4dError, match="recorded arguments of teacher random do not build.*"
+                                         "re-extract"):
+        rebuild_teacher({"name": "random", "args": {"patch": 16, "colour": 1}}, False)

@@ -3,7 +3,8 @@
 The same model, data, batch and seed (read from a train run's recorded
 configuration) is trained in three modes through the one ``Trainer.step``:
 ``baseline`` (no alignment), ``cached`` (targets from the feature cache) and
-``online`` (the teacher runs inside the step). Method:
+``online`` (the teacher runs inside the step: the cache's teacher, Trace
+Anything included, rebuilt from the arguments the cache records). Method:
 
 - warm-up steps per mode are discarded;
 - then interleaved measured blocks (baseline, cached, online, baseline, ...)
@@ -62,6 +63,8 @@ def run_config(bench: BenchConfig) -> TrainConfig:
         changes["preset"] = bench.preset
     if bench.batch_size:
         changes["batch_size"] = bench.batch_size
+    if bench.teacher_weights:
+        changes["teacher_weights"] = bench.teacher_weights
     return dataclasses.replace(cfg, **changes)
 
 
@@ -123,7 +126,8 @@ def time_modes(cfg: TrainConfig, bench: BenchConfig, out: Path) -> dict[str, Any
                                  "all_step_s": steps})
     progress.close()
     params = {m: _param_counts(t) for m, t in trainers.items()}
-    return {"blocks": blocks, "params": params}
+    teacher = next((t.online.teacher.fingerprint() for t in trainers.values() if t.online), None)
+    return {"blocks": blocks, "params": params, "teacher": teacher}
 
 
 def _param_counts(trainer: Any) -> dict[str, float]:
@@ -231,7 +235,8 @@ def summarise(timing: dict[str, Any], memory: dict[str, dict[str, float]], cfg: 
         if num in blocks and den in blocks:
             ratios[f"{num}/{den}"] = _spread([a["step_s"] / b["step_s"]
                                               for a, b in zip(blocks[num], blocks[den], strict=True)])
-    return {"modes": modes, "ratios": ratios, "train_config": to_dict(cfg), "bench_config": to_dict(bench),
+    return {"modes": modes, "ratios": ratios, "teacher": timing.get("teacher"),
+            "train_config": to_dict(cfg), "bench_config": to_dict(bench),
             "hardware": _hardware(), "environment": environment()}
 
 
@@ -270,9 +275,20 @@ def markdown(result: dict[str, Any]) -> str:
     cfg, hw = result["train_config"], result["hardware"]
     params = next(iter(modes.values()))["params"]["model_params"]
     lines += ["", f"Model: {cfg['backbone']} preset {cfg['preset']} ({params / 1e6:.2f} M parameters), "
-              f"batch {cfg['batch_size']}, {cfg['steps']} steps projected. Hardware: {hw}. "
-              f"Memory: {_memory_note(modes, mem_key)}."]
+              f"batch {cfg['batch_size']}, {cfg['steps']} steps projected.{_teacher_note(result)} "
+              f"Hardware: {hw}. Memory: {_memory_note(modes, mem_key)}."]
     return "\n".join(lines) + "\n"
+
+
+def _teacher_note(result: dict[str, Any]) -> str:
+    """Which teacher the online mode ran (the cache's, rebuilt from its recorded arguments)."""
+    fp = result.get("teacher")
+    if not fp:
+        return ""
+    args = fp.get("args", {})
+    shown = ", ".join(f"{k} {args[k]}" for k in ("preset", "init", "height", "width") if k in args)
+    precision = f", {fp['precision']}" if "precision" in fp else ""
+    return f" Online teacher: {fp['name']}{f' ({shown}{precision})' if shown else ''}."
 
 
 def _memory_note(modes: dict[str, Any], mem_key: str) -> str:

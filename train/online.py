@@ -1,42 +1,109 @@
 """Online alignment targets: the teacher runs inside the training step.
 
-The teacher is rebuilt from the cache's recorded fingerprint (name + config,
-via ``wam4d.registry.TEACHERS``) and must reproduce that fingerprint. For each
-window it encodes exactly the clip the cache used for those frames (the clip
-index and clip frame ids come from the cache's own record), decoded by the
-extract stage's :class:`~wam4d.extract.clips.DatasetSource`, and takes the
-window's frames out of the clip's features. Windows of one clip in a batch
-share one teacher call. Online and cached targets therefore agree to the
-cache's storage precision.
+The teacher is rebuilt from the arguments the cache records for it
+(``provenance.teacher.args``, via ``wam4d.registry.TEACHERS``) and must
+reproduce the rest of the recorded fingerprint (versions, sizes, precision,
+weights sha256). A weights file that moved since extraction is given as
+``train.teacher_weights``; it is used only if its sha256 is the recorded one.
+For each window the teacher encodes exactly the clip the cache used for those
+frames (the clip index and clip frame ids come from the cache's own record),
+decoded by the extract stage's :class:`~wam4d.extract.clips.DatasetSource`,
+and the window's frames are taken out of the clip's features. Windows of one
+clip in a batch share one teacher call. Online and cached targets therefore
+agree to the cache's storage precision.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
 from wam4d.extract.teacher import Teacher
+from wam4d.progress import get_logger
 from wam4d.registry import TEACHERS
 from wam4d.store.identity import canonical, diff
 
+log = get_logger("wam4d.train.online")
 
-def rebuild_teacher(recorded: dict[str, Any], has_geometry: bool) -> Teacher:
-    """The teacher a cache was built with, from its recorded fingerprint (checked)."""
+MOVED_HINT = ("give its new path with --train.teacher_weights=PATH (or extract.teacher_args.weights, "
+              "or bench.teacher_weights for `wam4d bench cost`)")
+
+
+def recorded_args(recorded: Any, where: str) -> tuple[str, dict[str, Any]]:
+    """(teacher name, recorded arguments) of a cache's teacher record, or a clear error."""
     if not isinstance(recorded, dict) or "name" not in recorded:
-        raise Wam4dError(f"train (online): the cache provenance records no teacher fingerprint "
-                         f"({recorded!r}); re-extract the cache with this wam4d")
-    teacher = TEACHERS.get(recorded["name"]).from_args(recorded.get("config") or {})
-    teacher = teacher.resolve(has_geometry=has_geometry)
-    problems = diff(canonical(teacher.fingerprint()), canonical(recorded), "teacher")
+        raise Wam4dError(f"train (online): {where}: the cache provenance records no teacher "
+                         f"fingerprint ({recorded!r}); re-extract the cache with this wam4d")
+    if not isinstance(recorded.get("args"), dict):
+        raise Wam4dError(
+            f"train (online): {where}: the cache records no arguments for its teacher "
+            f"{recorded['name']} (it was written by an older wam4d), so online mode cannot rebuild "
+            "the teacher. Re-extract it with this wam4d (`wam4d extract --overwrite` with the same "
+            "extract options), or train on it as it is with --train.mode=cached")
+    return str(recorded["name"]), dict(recorded["args"])
+
+
+def _weights_path(args: dict[str, Any], given: str, where: str) -> str:
+    """The weights file to load: ``given`` (a moved file) or the recorded one; it must exist."""
+    recorded = args.get("weights")
+    if not isinstance(recorded, str) or not recorded:
+        if given:
+            log.warning("train.teacher_weights %s is not used: the cache's teacher reads no "
+                        "weights file", given)
+        return ""
+    path = str(Path(given).absolute()) if given else recorded
+    if not Path(path).is_file():
+        origin = "given as train.teacher_weights" if given else f"recorded in the cache {where}"
+        raise Wam4dError(f"train (online): teacher weights {path} ({origin}) do not exist; if the "
+                         f"file moved, {MOVED_HINT}")
+    return path
+
+
+def rebuild_teacher(recorded: Any, has_geometry: bool, weights: str = "",
+                    where: str = "the cache") -> Teacher:
+    """The teacher a cache was built with, from its recorded arguments (fingerprint checked).
+
+    ``weights`` replaces the recorded weights path (a moved file); nothing is
+    loaded here, and the file's sha256 must be the recorded one.
+    """
+    name, args = recorded_args(recorded, where)
+    path = _weights_path(args, weights, where)
+    if path:
+        args["weights"] = path
+    try:
+        teacher = TEACHERS.get(name).from_args(args).resolve(has_geometry=has_geometry)
+    except ConfigError as err:
+        raise Wam4dError(f"train (online): {where}: the recorded arguments of teacher {name} do "
+                         f"not build it with this wam4d ({err}); re-extract the cache") from None
+    here = canonical(teacher.fingerprint())
+    want = canonical(recorded)
+    if path:
+        _check_hash(here, want, path)
+        here["args"]["weights"] = want["args"]["weights"]  # the path may move, the content may not
+    problems = diff(here, want, "teacher")
     if problems:
         lines = "; ".join(f"{k}: cache {a!r}, here {b!r}" for k, b, a in problems[:6])
-        raise Wam4dError(f"train (online): the rebuilt teacher {recorded['name']} does not reproduce "
+        raise Wam4dError(f"train (online): the rebuilt teacher {name} does not reproduce "
                          f"the cache's fingerprint ({lines}); install the versions the cache was "
                          "built with or re-extract the cache")
     return teacher
+
+
+def _check_hash(here: dict[str, Any], want: dict[str, Any], path: str) -> None:
+    """Refuse a weights file whose sha256 is not the one the cache records."""
+    have = (here.get("weights") or {}).get("sha256")
+    cache = (want.get("weights") or {}).get("sha256")
+    if have != cache:
+        raise Wam4dError(
+            f"train (online): teacher weights {path} have sha256 {have}, but the cache was "
+            f"extracted with weights of sha256 {cache} ({want['args']['weights']}); the file is "
+            "not loaded. Give the file the cache was built with, or re-extract the cache with "
+            "these weights")
 
 
 class OnlineTargets:
@@ -55,7 +122,8 @@ class OnlineTargets:
         from wam4d.extract.clips import DatasetSource
 
         source = DatasetSource(parts.info.root, parts.cfg.video_backend)
-        teacher = rebuild_teacher(parts.cache.provenance.get("teacher"), source.has_geometry)
+        teacher = rebuild_teacher(parts.cache.provenance.get("teacher"), source.has_geometry,
+                                  parts.cfg.teacher_weights, str(parts.cfg.cache))
         return cls(teacher, source, parts.cache, parts.view, parts.feature)
 
     def clip_frames(self, ep: int, frame_ids: np.ndarray) -> tuple[int, np.ndarray]:

@@ -42,7 +42,7 @@ log = get_logger("wam4d.train")
 
 # Fields that may change between a run and its resumption.
 RESUMABLE = {"steps", "log_every", "ckpt_every", "val_every", "keep_last", "num_workers", "threads",
-             "output", "dataset", "cache", "device"}
+             "output", "dataset", "cache", "device", "teacher_weights"}
 
 
 def lr_factor(step: int, total: int, warmup_frac: float, min_frac: float) -> float:

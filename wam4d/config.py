@@ -9,7 +9,7 @@ Paths in a section are relative to the working directory unless absolute.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -100,6 +100,10 @@ class TrainConfig:
     cache_fingerprint: str = field("", doc="expected cache fingerprint; empty = accept the cache's")
     output: str = field("runs/default/train", doc="run directory (checkpoints, logs)")
     mode: Literal["baseline", "cached", "online"] = field("cached", doc="alignment target source")
+    teacher_weights: str = field(
+        "", doc="online mode: the teacher's weights file if it moved since extraction (loaded only if "
+        "its sha256 is the cache's); empty = extract.teacher_args.weights if extract.output is "
+        "train.cache, else the cache's path")
     backbone: str = field("wam_dit", doc="backbone name")
     preset: str = field("default", doc="backbone size preset (wam_dit: tiny, small, default, base, large, xl)")
     attention: Literal["joint", "causal"] = field("joint", doc="joint, or frame-causal over video frames")
@@ -194,6 +198,8 @@ class BenchConfig:
     block_steps: int = field(5, min=1, doc="steps per measured block")
     blocks: int = field(3, min=1, doc="interleaved rounds (baseline, cached, online, baseline, ...)")
     memory_steps: int = field(3, min=1, doc="steps run in each fresh per-mode memory process")
+    teacher_weights: str = field("", doc="online mode: the teacher's weights file if it moved "
+                                 "(see train.teacher_weights); empty = the train run's")
     modes: tuple[str, ...] = field(["baseline", "cached", "online"], choices=["baseline", "cached", "online"])
 
 
@@ -239,7 +245,18 @@ def load_pipeline(path: str | Path | None = None, overrides: list[str] | tuple[s
     for text in overrides:
         key, value = parse_override(text)
         apply_override(raw, key, value)
-    return build(PipelineConfig, raw, str(path) if path else "pipeline")
+    return with_extract_weights(build(PipelineConfig, raw, str(path) if path else "pipeline"))
+
+
+def with_extract_weights(cfg: PipelineConfig) -> PipelineConfig:
+    """``train.teacher_weights`` defaults to ``extract.teacher_args.weights`` when the extract
+    section describes the training cache (``extract.output`` is ``train.cache``): a weights
+    file that moved is then given once, where the teacher is configured."""
+    weights = cfg.extract.teacher_args.get("weights")
+    same = Path(cfg.extract.output).absolute() == Path(cfg.train.cache).absolute()
+    if cfg.train.teacher_weights or not weights or not isinstance(weights, str) or not same:
+        return cfg
+    return replace(cfg, train=replace(cfg.train, teacher_weights=weights))
 
 
 def section_dict(section: Any) -> dict[str, Any]:
