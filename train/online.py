@@ -96,8 +96,8 @@ def rebuild_teacher(recorded: Any, has_geometry: bool, weights: str = "",
 
 def _check_hash(here: dict[str, Any], want: dict[str, Any], path: str) -> None:
     """Refuse a weights file whose sha256 is not the one the cache records."""
-    have = (here.get("weights") or {}).get("sha256")
-    cache = (want.get("weights") or {}).get("sha256")
+    have, cache = (fp["weights"].get("sha256") if isinstance(fp.get("weights"), dict) else None
+                   for fp in (here, want))
     if have != cache:
         raise Wam4dError(
             f"train (online): teacher weights {path} have sha256 {have}, but the cache was "

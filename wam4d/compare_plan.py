@@ -66,7 +66,7 @@ SHARED_EVAL = {"eval.seed", "eval.episodes_per_task", "eval.tasks", "eval.camera
 EXCLUDED = {"collect": {"output", "workers"}, "store": {"fsync"},
             "extract": {"dataset", "output"},
             "train": {"dataset", "cache", "output", "num_workers", "threads", "log_every",
-                      "ckpt_every", "keep_last", "cache_fingerprint"}}
+                      "ckpt_every", "keep_last", "cache_fingerprint", "teacher_weights"}}
 EVAL_FIELDS = {
     "suite": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps", "suite",
               "level", "perturbation_seed", "device"),
