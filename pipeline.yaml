@@ -62,6 +62,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   grad_clip: 1.0  # max grad norm; 0 disables
   ema: 0.999  # EMA decay; 0 disables
   latent_weight: 1.0  # weight of L_latent
+  time_shift: 1.0  # flow times drawn as s*u/(1+(s-1)*u), u uniform; > 1 trains more at high noise
   latent_loss: velocity  # L_latent on the velocity, or on the predicted clean target (x head only)
   action_weight: 1.0  # weight of L_action
   precision: auto  # auto = bf16 on GPU, fp32 on CPU
@@ -120,6 +121,7 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   videos_per_condition: 2  # rollout mp4s written per condition
   workers: 0  # rollout worker processes; 0 = one per core
   videopred_episodes: 4  # 'videopred': episodes per task per condition
+  videopred_flow_steps: 1  # 'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)
   videopred_source: sim  # 'videopred' targets: simulator frames in closed loop, or held-out demo frames
   probe_layer: -1  # block probed; -1 = the checkpoint's aligned block
   probe_hidden: 256  # probe MLP hidden width

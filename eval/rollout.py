@@ -60,6 +60,7 @@ class Settings:
     execute_steps: int
     flow_steps: int
     videopred: bool = False
+    videopred_flow_steps: int = 1  # denoising steps of the predicted frames (1 = the mean prediction)
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,8 @@ def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings:
             chunk = np.asarray(policy.act(image, state, instruction, **kwargs), dtype=np.float64)
             if settings.videopred:
                 preds.append((steps, np.asarray(policy.predict_video(
-                    image, state, instruction, flow_steps=settings.flow_steps, seed=kwargs["seed"]))))
+                    image, state, instruction, flow_steps=settings.videopred_flow_steps,
+                    seed=kwargs["seed"]))))
             act_time += time.perf_counter() - t0
             decisions += 1
             if chunk.ndim != 2 or chunk.shape[1] != 4 or not len(chunk) or not np.isfinite(chunk).all():

@@ -55,7 +55,8 @@ class Context:
     def settings(self, videopred: bool = False) -> Settings:
         c = self.cfg
         return Settings(camera=self.info.camera, image_size=self.info.image_size, horizon=c.horizon,
-                        execute_steps=c.execute_steps, flow_steps=c.flow_steps, videopred=videopred)
+                        execute_steps=c.execute_steps, flow_steps=c.flow_steps, videopred=videopred,
+                        videopred_flow_steps=c.videopred_flow_steps or c.flow_steps)
 
 
 def model_name(cfg: EvalConfig) -> str:

@@ -9,7 +9,10 @@ per horizon ``k`` (:mod:`wam4d.eval.metrics`). Predictions whose target lies
 beyond the episode's end are skipped. Conditions: clean plus every suite
 perturbation, ``eval.videopred_episodes`` episodes per task each.
 
-Every score comes with two trivial predictors on the same pairs: *copy the
+Predicted frames take ``eval.videopred_flow_steps`` denoising steps (default 1:
+one Euler step from pure noise is the model's mean prediction ``E[x | now]``
+for an x-head, the predictor PSNR rewards; more steps draw a sample, sharper
+and farther from the mean). Every score comes with two trivial predictors on the same pairs: *copy the
 current frame* (no motion at all) and *the per-pixel mean of the training
 frames* (recorded in the checkpoint). A model that does not beat the first
 at a horizon has learnt nothing about motion there.
@@ -204,7 +207,8 @@ def demo_predictions(ctx: Any, out: Path) -> list[dict[str, Any]]:
     for i, (ep, t) in enumerate(windows):
         frames = arrays.frames[ep]
         pred = policy.predict_video(frames[t], arrays.state[ep][t], arrays.instruction[ep],
-                                    flow_steps=ctx.cfg.flow_steps, seed=ctx.cfg.seed + i)
+                                    flow_steps=ctx.cfg.videopred_flow_steps or ctx.cfg.flow_steps,
+                                    seed=ctx.cfg.seed + i)
         clip = list(frames[t: t + spec.span + 1])
         records.append({"videopred": score_predictions(
             clip, [(0, pred)], policy, out_dir=str(out) if i == 0 else "", name=f"episode{ep}_t{t}")})

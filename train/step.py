@@ -50,11 +50,19 @@ def noise_seed(seed: int, step: int, micro: int, rank: int, stream: int = 0) -> 
     return int(ss.generate_state(1, np.uint64)[0]) >> 1
 
 
-def draw_noise(model: nn.Module, batch_size: int, seed: int, device: torch.device) -> Noise:
-    """Flow time t ~ U(0, 1) and Gaussian noise for both modalities, from one seed."""
+def shift_time(u: torch.Tensor, shift: float) -> torch.Tensor:
+    """``s u / (1 + (s - 1) u)``: uniform times moved towards the noise end for ``s > 1``
+    (the timestep shift of SD3), identity for ``s = 1``."""
+    return u if shift == 1.0 else shift * u / (1.0 + (shift - 1.0) * u)
+
+
+def draw_noise(model: nn.Module, batch_size: int, seed: int, device: torch.device,
+               time_shift: float = 1.0) -> Noise:
+    """Flow time t (uniform, optionally shifted) and Gaussian noise for both modalities,
+    from one seed."""
     cfg = model.cfg
     g = torch.Generator().manual_seed(seed)
-    t = torch.rand(batch_size, generator=g)
+    t = shift_time(torch.rand(batch_size, generator=g), time_shift)
     video = torch.randn(batch_size, cfg.future_frames, model.n_frame, model.patch_dim, generator=g)
     action = torch.randn(batch_size, cfg.action_chunk, cfg.action_dim, generator=g)
     return Noise(t.to(device), video.to(device), action.to(device))

@@ -225,7 +225,8 @@ class Trainer:
             targets_s += time.perf_counter() - w1
             calls += n
             noise = draw_noise(self.model, batch["frames"].shape[0],
-                               noise_seed(cfg.seed, self.step_idx, micro, self.rank), self.device)
+                               noise_seed(cfg.seed, self.step_idx, micro, self.rank), self.device,
+                               cfg.time_shift)
             sync = (self.ddp.no_sync() if self.world > 1 and micro < cfg.grad_accum - 1
                     else contextlib.nullcontext())
             with sync:
@@ -294,7 +295,8 @@ class Trainer:
                 batch = to_device(batch, self.device)
                 z, _ = self._targets(batch)
                 b = batch["frames"].shape[0]
-                noise = draw_noise(model, b, noise_seed(self.cfg.seed, 0, i, 0, stream=1), self.device)
+                noise = draw_noise(model, b, noise_seed(self.cfg.seed, 0, i, 0, stream=1), self.device,
+                                   self.cfg.time_shift)
                 with self.autocast:
                     losses = obj(batch, noise, z)
                 for k, v in losses.items():

@@ -70,7 +70,7 @@ EXCLUDED = {"collect": {"output", "workers"}, "store": {"fsync"},
 EVAL_FIELDS = {
     "suite": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps", "suite",
               "level", "perturbation_seed", "device"),
-    "videopred": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps",
+    "videopred": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps", "videopred_flow_steps",
                   "suite", "level", "perturbation_seed", "device"),
     "probe": ("probe_layer", "probe_hidden", "probe_steps", "probe_lr", "probe_tau", "analysis_windows",
               "feature_t", "val_fraction", "seed", "device"),

@@ -137,6 +137,8 @@ class TrainConfig:
     grad_clip: float = field(1.0, min=0.0, doc="max grad norm; 0 disables")
     ema: float = field(0.999, min=0.0, max=1.0, doc="EMA decay; 0 disables")
     latent_weight: float = field(1.0, min=0.0, doc="weight of L_latent")
+    time_shift: float = field(1.0, min=0.1, max=20.0,
+                              doc="flow times drawn as s*u/(1+(s-1)*u), u uniform; > 1 trains more at high noise")
     latent_loss: Literal["velocity", "x"] = field(
         "velocity", doc="L_latent on the velocity, or on the predicted clean target (x head only)")
     action_weight: float = field(1.0, min=0.0, doc="weight of L_action")
@@ -186,6 +188,8 @@ class EvalConfig:
     videos_per_condition: int = field(2, min=0, doc="rollout mp4s written per condition")
     workers: int = field(0, min=0, doc="rollout worker processes; 0 = one per core")
     videopred_episodes: int = field(4, min=1, doc="'videopred': episodes per task per condition")
+    videopred_flow_steps: int = field(
+        1, min=0, doc="'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)")
     videopred_source: Literal["sim", "dataset"] = field(
         "sim", doc="'videopred' targets: simulator frames in closed loop, or held-out demo frames")
     probe_layer: int = field(-1, min=-1, doc="block probed; -1 = the checkpoint's aligned block")
