@@ -28,6 +28,7 @@ import numpy as np
 
 from wam4d.config import CollectConfig
 from wam4d.errors import Wam4dError
+from wam4d.outputs import check_removable, claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import environment, write_json_atomic, write_resolved_config
 from wam4d.store.dataset_meta import COLLECT_PROVENANCE
@@ -212,9 +213,7 @@ def _prepare_output(cfg: CollectConfig, resume: bool, overwrite: bool) -> tuple[
     out = Path(cfg.output)
     parts = out.with_name(out.name + ".parts")
     if overwrite:
-        for path in (out, parts, out.with_name(out.name + ".assembling")):
-            if path.exists():
-                shutil.rmtree(path)
+        remove_outputs(cfg)
     elif (out.exists() or parts.exists()) and not resume:
         raise Wam4dError(f"{out}: output already exists; pass --resume to add the missing episodes "
                          "or --overwrite to start again")
@@ -228,9 +227,28 @@ def _prepare_output(cfg: CollectConfig, resume: bool, overwrite: bool) -> tuple[
             if diff:
                 raise Wam4dError(f"{parts}: cannot resume, collect.{diff[0]} changed "
                                  f"({old.get(diff[0])!r} -> {mine.get(diff[0])!r}); use --overwrite")
-    parts.mkdir(parents=True, exist_ok=True)
+    if not has_content(parts):
+        claim_output(parts, "collect")
     write_json_atomic(parts / "collect_config.json", asdict(cfg))
     return out, parts
+
+
+def remove_outputs(cfg: CollectConfig) -> None:
+    """Delete what collect wrote (``--overwrite``): the dataset and its ``.parts`` folder.
+
+    Both must carry collect's output marker (nothing else is deleted);
+    ``<output>.assembling`` is scratch that lerobot creates and a complete merge
+    renames to the dataset, so a leftover of an interrupted merge just goes.
+    """
+    out = Path(cfg.output)
+    marked = (out, out.with_name(out.name + ".parts"))
+    for path in marked:
+        check_removable(path, "collect")
+    for path in marked:
+        remove_output(path, "collect")
+    scratch = out.with_name(out.name + ".assembling")
+    if scratch.exists():
+        shutil.rmtree(scratch)
 
 
 def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str, Any]],
@@ -260,8 +278,8 @@ def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str,
     prov = provenance(cfg, markers, episodes, seconds)
     write_json_atomic(tmp / COLLECT_PROVENANCE, prov)
     write_resolved_config(tmp, "collect", cfg)
-    if out.exists():
-        shutil.rmtree(out)
+    claim_output(tmp, "collect")
+    remove_output(out, "collect")  # a dataset assembled before, from fewer parts
     os.replace(tmp, out)
     return prov
 

@@ -11,7 +11,6 @@ same output adds a row.
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from wam4d.eval.policies import (
     expert_info,
 )
 from wam4d.eval.rollout import Condition, Settings, plan_jobs, read_episodes, run_jobs
+from wam4d.outputs import claim_output, has_content, remove_output
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
 
@@ -94,6 +94,13 @@ def run_dir(ctx: Context, analysis: str) -> Path:
     return Path(ctx.cfg.output) / analysis / ctx.model
 
 
+def _inputs(ctx: Context) -> list[str]:
+    """What an evaluation reads: an ``--overwrite`` of its output must never delete these."""
+    c = ctx.cfg
+    paths = [c.dataset, c.cache, ctx.info.dataset_root]
+    return [p for p in paths + ([c.checkpoint] if c.policy == "checkpoint" else []) if p]
+
+
 def _fingerprint(ctx: Context, analysis: str, conditions: list[Condition]) -> dict[str, Any]:
     c = asdict(ctx.cfg)
     return {"analysis": analysis, "model": ctx.model, "policy_identity": ctx.info.identity,
@@ -107,9 +114,9 @@ def open_run(ctx: Context, analysis: str, conditions: list[Condition], *, resume
     out = run_dir(ctx, analysis)
     meta = out / "run.json"
     fp = json.loads(json.dumps(_fingerprint(ctx, analysis, conditions)))
-    if out.exists() and overwrite:
-        shutil.rmtree(out)
-    elif out.exists() and any(out.iterdir()):
+    if overwrite:
+        remove_output(out, "eval", _inputs(ctx))
+    elif has_content(out):
         if not resume:
             raise Wam4dError(f"{out}: results already exist; pass --resume to add the missing episodes "
                              "or --overwrite to start again")
@@ -122,7 +129,8 @@ def open_run(ctx: Context, analysis: str, conditions: list[Condition], *, resume
             if diff:
                 raise Wam4dError(f"{out}: cannot resume, {diff[0]} changed since the first run "
                                  f"(was {old.get(diff[0].split()[-1], '?')!r}); use --overwrite")
-    out.mkdir(parents=True, exist_ok=True)
+    if not has_content(out):
+        claim_output(out, "eval")
     write_json_atomic(meta, fp)
     gap = None
     if ctx.info.codec and ctx.info.codec != "png":
@@ -183,14 +191,15 @@ def open_analysis(ctx: Context, analysis: str, result: str, *, resume: bool,
     """Output folder of a one-shot analysis; with --resume a finished result is returned as is."""
     out = run_dir(ctx, analysis)
     done = out / result
-    if out.exists() and overwrite:
-        shutil.rmtree(out)
+    if overwrite:
+        remove_output(out, "eval", _inputs(ctx))
     elif done.exists():
         if resume:
             return out, json.loads(done.read_text())
         raise Wam4dError(f"{done}: already computed; pass --overwrite to compute it again "
                          "(or --resume to keep it)")
-    out.mkdir(parents=True, exist_ok=True)
+    if not has_content(out):
+        claim_output(out, "eval")
     write_resolved_config(out, "eval", ctx.cfg, extra={"analysis": analysis, "model": ctx.model,
                                                        "policy": ctx.info.identity})
     return out, None

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -32,6 +31,7 @@ from wam4d.config import ExtractConfig, StoreConfig
 from wam4d.errors import Wam4dError
 from wam4d.extract.clips import TOLERANCE_S, DatasetSource
 from wam4d.extract.teacher import Teacher, clip_policy, split_clips
+from wam4d.outputs import claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
 from wam4d.registry import TEACHERS
@@ -230,14 +230,17 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
     out = Path(cfg.output)
 
     def prepare() -> None:
-        if out.exists() and any(out.iterdir()) and not (resume or overwrite):
+        if has_content(out) and not (resume or overwrite):
             raise Wam4dError(f"{out}: output already exists; pass --resume to finish it or "
                              "--overwrite to start again")
-        if overwrite and out.exists():
-            shutil.rmtree(out)
+        if overwrite:
+            remove_output(out, "extract", inputs=[cfg.dataset])
+        fresh = not has_content(out)
         FeatureCache.create(out, provenance=plan.provenance, views=plan.views, grids=plan.grids,
                             episode_lengths=plan.lengths, dtype=store.dtype, chunk_mib=store.chunk_mib,
                             fsync=store.fsync)
+        if fresh:
+            claim_output(out, "extract")
         write_resolved_config(out, "extract", cfg, extra={"provenance": plan.provenance,
                                                          "world_size": world})
 

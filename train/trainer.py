@@ -17,7 +17,6 @@ import json
 import math
 import os
 import resource
-import shutil
 import signal
 import threading
 import time
@@ -31,6 +30,7 @@ import torch.distributed as dist
 from wam4d.config import TrainConfig
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
+from wam4d.outputs import check_removable, claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_resolved_config
 from wam4d.train import checkpoint as ck
@@ -130,11 +130,13 @@ class Trainer:
         return contextlib.nullcontext()
 
     def _prepare_dir(self, resume: bool, overwrite: bool) -> Path | None:
-        d = self.run_dir
-        used = d.exists() and any(d.iterdir())
+        d, inputs = self.run_dir, [self.cfg.dataset, self.cfg.cache]
+        used = has_content(d)
         if used and overwrite:
+            check_removable(d, "train", inputs)  # on every rank, so that all of them stop alike
+            self._barrier()
             if self.rank == 0:
-                shutil.rmtree(d)
+                remove_output(d, "train", inputs)
             self._barrier()
             return None
         if used and not resume:
@@ -303,6 +305,8 @@ class Trainer:
         cfg = self.cfg
         stop = min(cfg.steps, until if until is not None else cfg.steps)
         if self.rank == 0:
+            if not has_content(self.run_dir):
+                claim_output(self.run_dir, "train")
             write_resolved_config(self.run_dir, "train", cfg, extra={"run": self.parts.meta})
             self._trim_metrics()
         last: dict[str, float] = {}
