@@ -72,6 +72,10 @@ def check_episode(cache: FeatureCache, ep: int, marker: dict) -> str | None:
         return "marker frame ids are not strictly increasing"
     sums = marker.get("checksums", {})
     for key, spec in cache.specs.items():
+        shard = spec.shard(cache.path, ep)
+        if not shard.exists():  # zarr would read the fill value instead
+            return (f"{key}: shard file {shard.relative_to(cache.path)} missing "
+                    "(deleted after the episode was marked done)")
         try:
             data = cache.array(key)[ep, :n]
         except Exception as err:  # zarr raises ValueError/OSError/... on damaged shards

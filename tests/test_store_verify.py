@@ -56,6 +56,17 @@ def test_verify_catches_data_replaced_after_marker(tmp_path):
     assert list(report.corrupt) == [0] and "checksum mismatch" in report.corrupt[0]
 
 
+def test_verify_calls_a_deleted_shard_missing(tmp_path):
+    cache = build(tmp_path / "c.zarr")
+    shard = cache.spec(VIEW, "features").shard(cache.path, 3)
+    shard.unlink()  # the episode's marker stays: only re-reading can tell
+    report = cache.verify()
+    assert report.ok == [0, 1, 2] and list(report.corrupt) == [3]
+    assert "shard file" in report.corrupt[3] and "missing" in report.corrupt[3]
+    assert str(shard.relative_to(cache.path)) in report.corrupt[3]
+    assert "checksum" not in report.corrupt[3]
+
+
 def test_info_describes_the_cache(tmp_path, capsys):
     cache = build(tmp_path / "c.zarr")
     cache.drop_marker(3)
