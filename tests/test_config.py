@@ -53,6 +53,38 @@ def test_bad_values_name_the_field(override, message):
     assert message in str(err.value)
 
 
+@pytest.mark.parametrize("override", ["--train.lr=.inf", "--train.lr=.nan", "--train.align.tau_sim=-.inf",
+                                      "--train.betas=[0.9, .inf]"])
+def test_non_finite_numbers_are_refused(override):
+    with pytest.raises(ConfigError, match="expected a finite number"):
+        load_pipeline(None, [override])
+
+
+@pytest.mark.parametrize("text, message", [
+    ("train:\n  steps: 3\n  lr: [1, 2\ncollect: {}\n", "line 4, column 8: invalid YAML"),
+    ("train:\n  steps: 3\n  log_every: 1\n  steps: 4\n",
+     "line 4, column 3: invalid YAML: key 'steps' given twice (first on line 2)"),
+    ("collect: {seed: 1, seed: 2}\n", "line 1, column 20: invalid YAML: key 'seed' given twice"),
+])
+def test_malformed_file_names_the_file_and_line(tmp_path, text, message):
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_pipeline(path)
+    assert str(err.value).startswith(f"{path}, {message}"), str(err.value)
+
+
+def test_a_plain_value_for_a_section_is_an_error_in_the_file(tmp_path):
+    path = tmp_path / "pipeline.yaml"
+    path.write_text("train: 5\n")
+    with pytest.raises(ConfigError) as err:
+        load_pipeline(path, ["--train.steps=3"])
+    assert str(err.value) == f"{path}: train: expected a section (a mapping of keys to values), got 5"
+    path.write_text("train:\n  align: [1]\n")
+    with pytest.raises(ConfigError, match="pipeline.yaml: train: align: expected a section"):
+        load_pipeline(path, ["--train.align.layer=1"])
+
+
 def test_dotted_overrides_nested():
     cfg = load_pipeline(None, ["--collect.episodes_per_task=5", "--train.align.layer=2",
                                "--collect.tasks=[reach-v3]"])

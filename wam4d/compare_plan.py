@@ -45,10 +45,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from wam4d.config import PERTURBATION_NAMES, PipelineConfig
-from wam4d.configtools import ConfigError, build, to_dict
+from wam4d.configtools import ConfigError, build, load_yaml, to_dict
 
 ANALYSES = ("probe", "similarity", "videopred")
 SECTIONS = ("collect", "store", "extract", "train", "eval")
@@ -169,7 +167,7 @@ def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> 
     path = Path(path)
     if not path.exists():
         raise ConfigError(f"{path}: experiment file not found")
-    doc = yaml.safe_load(path.read_text()) or {}
+    doc = load_yaml(path.read_text(), str(path)) or {}
     where = str(path)
     if not isinstance(doc, dict):
         raise ConfigError(f"{where}: expected a mapping at the top level")

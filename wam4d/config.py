@@ -13,9 +13,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
-
-from wam4d.configtools import ConfigError, apply_override, build, field, to_dict
+from wam4d.configtools import (
+    ConfigError,
+    apply_override,
+    build,
+    check_sections,
+    field,
+    load_yaml,
+    to_dict,
+)
 
 DEFAULT_TASKS = ("reach-v3", "button-press-v3", "drawer-open-v3", "push-v3")
 PERTURBATION_NAMES = ("camera", "robot", "language", "light", "background", "noise", "layout")
@@ -222,7 +228,7 @@ def parse_override(text: str) -> tuple[str, Any]:
     key, sep, value = text.removeprefix("--").partition("=")
     if not sep or not key:
         raise ConfigError(f"override {text!r}: expected --section.key=value")
-    return key, yaml.safe_load(value) if value != "" else ""
+    return key, load_yaml(value, f"override {text!r}") if value != "" else ""
 
 
 def load_pipeline(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> PipelineConfig:
@@ -232,9 +238,10 @@ def load_pipeline(path: str | Path | None = None, overrides: list[str] | tuple[s
         path = Path(path)
         if not path.exists():
             raise ConfigError(f"{path}: config file not found")
-        loaded = yaml.safe_load(path.read_text()) or {}
+        loaded = load_yaml(path.read_text(), str(path)) or {}
         if not isinstance(loaded, dict):
             raise ConfigError(f"{path}: expected a mapping of sections at the top level")
+        check_sections(PipelineConfig, loaded, str(path))
         raw = loaded
     for text in overrides:
         key, value = parse_override(text)

@@ -3,17 +3,22 @@
 Every section of ``pipeline.yaml`` is a frozen dataclass. :func:`build` turns a
 mapping into one, failing loudly on unknown keys (listing the valid ones), on
 values of the wrong type and on values outside the range a field declares in
-its metadata (``min``, ``max``, ``choices``). Nested dataclasses, tuples,
-``Literal`` and optional fields are supported; that is all the pipeline needs.
+its metadata (``min``, ``max``, ``choices``); a float must be finite. Nested
+dataclasses, tuples, ``Literal`` and optional fields are supported; that is all
+the pipeline needs. :func:`load_yaml` reads a config file strictly: a syntax
+error or a key given twice names the file and the line.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
+
+import yaml
 
 T = TypeVar("T")
 
@@ -98,6 +103,8 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -162,3 +169,58 @@ def apply_override(raw: dict[str, Any], dotted: str, value: Any) -> None:
             raise ConfigError(f"override {dotted}: {key} is not a section")
         node = nxt
     node[keys[-1]] = value
+
+
+def check_sections(cls: type, data: Any, where: str) -> None:
+    """Refuse a plain value where ``cls`` has a section, e.g. ``train: 5`` in a file.
+
+    Run on a file's contents before command-line overrides are merged in, so the
+    error names the file rather than the override that would trip over it.
+    """
+    if not isinstance(data, Mapping):
+        return
+    hints = get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp, value = hints[f.name], data.get(f.name)
+        if f.name not in data or not dataclasses.is_dataclass(tp) or value is None:
+            continue
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{where}: {f.name}: expected a section (a mapping of keys to "
+                              f"values), got {value!r}")
+        check_sections(tp, value, f"{where}: {f.name}")
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a mapping that gives one key twice."""
+
+
+def _unique_mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict[Any, Any]:
+    first: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            seen = key in first
+        except TypeError:  # an unhashable key: construct_mapping reports it
+            continue
+        if seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"key {key!r} given twice (first on line {first[key] + 1}); give it once",
+                key_node.start_mark)
+        first[key] = key_node.start_mark.line
+    return loader.construct_mapping(node, deep=True)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
+def load_yaml(text: str, where: str) -> Any:
+    """Parse YAML ``text`` (from ``where``, a file name); errors name it and the line."""
+    try:
+        return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.MarkedYAMLError as err:
+        mark = err.problem_mark or err.context_mark
+        at = f", line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        what = " ".join(x for x in (err.context, err.problem) if x)
+        raise ConfigError(f"{where}{at}: invalid YAML: {what}") from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{where}: invalid YAML: {err}") from None
