@@ -1,5 +1,7 @@
 """The Policy API on the tiny trained checkpoint (what evaluation codes against)."""
 
+import shutil
+
 import numpy as np
 import pytest
 import torch
@@ -72,3 +74,32 @@ def test_load_policy_errors_name_the_path(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(Wam4dError, match="cannot read the checkpoint"):
         load_policy(bad)
+
+
+def test_corrupt_checkpoint_is_refused_naming_the_file(tiny_checkpoint, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_checkpoint, run)
+    path = ck.latest_checkpoint(run)
+    recorded = ck.hash_path(path)
+    assert recorded.read_text().split() == [ck.file_sha256(path), path.name]
+    raw = bytearray(path.read_bytes())
+    middle = len(raw) // 2  # inside the tensor data: torch.load itself reads it without complaint
+    raw[middle:middle + 64] = bytes(b ^ 0xFF for b in raw[middle:middle + 64])
+    path.write_bytes(bytes(raw))
+    for load in (ck.load_checkpoint, load_policy):
+        with pytest.raises(Wam4dError) as err:
+            load(run)
+        msg = str(err.value)
+        assert msg.startswith(f"{path}: checkpoint is corrupt") and recorded.name in msg
+        assert "delete both files to fall back to the previous checkpoint" in msg
+    path.unlink()
+    recorded.unlink()  # as the message says: the previous checkpoint takes over
+    assert ck.load_checkpoint(run)["step"] < int(path.stem.split("_")[1])
+
+
+def test_checkpoint_without_a_recorded_hash_still_loads(tiny_checkpoint, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_checkpoint, run)
+    path = ck.latest_checkpoint(run)
+    ck.hash_path(path).unlink()  # as written before checkpoints carried one
+    assert ck.load_checkpoint(path)["step"] == 4

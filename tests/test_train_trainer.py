@@ -1,6 +1,8 @@
 """The trainer: determinism, exact resume, checkpoints, logs, bad input, sweeps."""
 
+import dataclasses
 import json
+import logging
 import math
 import shutil
 
@@ -104,6 +106,27 @@ def test_run_dir_protection_overwrite_and_nan_loss(cached_run, tmp_path, tiny_da
         trainer.model.action_in.weight[0, 0] = float("nan")  # a diverged weight
     with pytest.raises(Wam4dError, match="non-finite loss at step 0 \\(.*action.*lower train.lr"):
         trainer.step()
+
+
+def test_resume_drops_a_torn_last_metrics_line(cached_run, tmp_path, caplog):
+    out, cfg = cached_run
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    metrics = run / "metrics.jsonl"
+    whole = metrics.read_text()
+    metrics.write_text(whole + '{"step": 6, "loss/tot')  # the run was killed while writing it
+    trainer = Trainer(dataclasses.replace(cfg, output=str(run)), resume=True)
+    logger = logging.getLogger("wam4d")
+    logger.addHandler(caplog.handler)
+    try:
+        trainer.fit(until=trainer.step_idx)  # the resume bookkeeping, no step
+    finally:
+        logger.removeHandler(caplog.handler)
+    assert metrics.read_text() == whole
+    assert "dropped its torn last line 3" in caplog.text
+    metrics.write_text('{"step": 2}\n{"step": 3, "lo\n{"step": 4}\n')  # damage before the end
+    with pytest.raises(Wam4dError, match=r"metrics.jsonl: line 2 is not a metrics record.*delete that line"):
+        ck.trim_metrics(metrics, 4)
 
 
 def test_bad_cache_inputs_fail_before_training(tmp_path, tiny_dataset, train_cache):

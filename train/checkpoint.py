@@ -4,12 +4,15 @@
 aligner (P_h and the frozen P_z), optimiser, scheduler, RNG states, the step,
 the resolved config and the run metadata (dataset facts, normalisation
 statistics, cache fingerprint, P_z hash). Files are written under a temporary
-name, fsynced and renamed; ``checkpoints/latest.json`` then points at the
-newest one. Only the last ``keep`` are kept.
+name, fsynced and renamed; the file's SHA-256 goes beside it
+(``step_XXXXXXX.pt.sha256``) and is checked on every load, so a damaged file is
+refused instead of being trained or evaluated on; ``checkpoints/latest.json``
+then points at the newest one. Only the last ``keep`` are kept.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import random
@@ -21,10 +24,14 @@ import numpy as np
 import torch
 
 from wam4d.errors import Wam4dError
+from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic
+
+log = get_logger("wam4d.train")
 
 CKPT_DIR = "checkpoints"
 LATEST = "latest.json"
+HASH_SUFFIX = ".sha256"
 _NAME = re.compile(r"step_(\d{7,})\.pt$")
 
 
@@ -70,11 +77,49 @@ def save_checkpoint(run_dir: str | Path, step: int, state: dict[str, Any], keep:
         torch.save(state, fh)
         fh.flush()
         os.fsync(fh.fileno())
+    digest = file_sha256(tmp)
     os.replace(tmp, path)
+    _write_text_atomic(hash_path(path), f"{digest}  {path.name}\n")
     write_json_atomic(path.parent / LATEST, {"step": step, "file": path.name})
     for _, old in list_checkpoints(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
+        hash_path(old).unlink(missing_ok=True)
     return path
+
+
+def hash_path(path: Path) -> Path:
+    """Where the SHA-256 of checkpoint ``path`` is kept (``sha256sum`` format)."""
+    return path.with_name(path.name + HASH_SUFFIX)
+
+
+def file_sha256(path: Path) -> str:
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def verify_checkpoint(path: Path) -> None:
+    """Refuse a checkpoint whose bytes differ from the SHA-256 recorded beside it."""
+    recorded = hash_path(path)
+    if not recorded.exists():
+        log.warning("%s: no %s beside it (written before checkpoints carried a checksum); "
+                    "loading it unverified", path, recorded.name)
+        return
+    want = recorded.read_text().split()[:1]
+    got = file_sha256(path)
+    if want != [got]:
+        raise Wam4dError(f"{path}: checkpoint is corrupt: its SHA-256 {got[:16]}... differs from "
+                         f"the one recorded in {recorded.name} when it was written "
+                         f"({(want or ['nothing'])[0][:16]}...); delete both files to fall back to "
+                         "the previous checkpoint, or retrain")
 
 
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
@@ -108,8 +153,34 @@ def resolve(path: str | Path) -> Path:
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     path = resolve(path)
+    verify_checkpoint(path)
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # a truncated or foreign file
         raise Wam4dError(f"{path}: cannot read the checkpoint ({type(err).__name__}: {err}); "
                          "delete it to fall back to the previous one") from None
+
+
+def trim_metrics(path: Path, step: int) -> None:
+    """On resume keep the lines of ``metrics.jsonl`` up to ``step`` (later ones are redone).
+
+    A torn last line (the run was killed while writing it) is dropped with a
+    warning; an unreadable line elsewhere is an error naming it.
+    """
+    if not path.exists():
+        return
+    lines = [(i + 1, ln) for i, ln in enumerate(path.read_text(errors="replace").splitlines()) if ln.strip()]
+    keep = []
+    for lineno, line in lines:
+        try:
+            record_step = int(json.loads(line)["step"])
+        except (ValueError, KeyError, TypeError) as err:
+            if lineno == lines[-1][0]:
+                log.warning("%s: dropped its torn last line %d (%r): the run was stopped while "
+                            "writing it", path, lineno, line[:60])
+                continue
+            raise Wam4dError(f"{path}: line {lineno} is not a metrics record ({type(err).__name__}: "
+                             f"{err}); delete that line, then resume") from None
+        if record_step <= step:
+            keep.append(line)
+    _write_text_atomic(path, "".join(ln + "\n" for ln in keep))

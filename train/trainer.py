@@ -308,7 +308,7 @@ class Trainer:
             if not has_content(self.run_dir):
                 claim_output(self.run_dir, "train")
             write_resolved_config(self.run_dir, "train", cfg, extra={"run": self.parts.meta})
-            self._trim_metrics()
+            ck.trim_metrics(self.metrics_path, self.step_idx)
         last: dict[str, float] = {}
         pbar = bar(total=cfg.steps, initial=self.step_idx, desc=f"train ({cfg.mode})", unit="step")
         window: list[dict[str, float]] = []
@@ -342,14 +342,6 @@ class Trainer:
                     self._tb.close()
                 self._tb = None
         return last
-
-    def _trim_metrics(self) -> None:
-        """On resume drop metric lines written after the checkpoint (they will be redone)."""
-        if not self.metrics_path.exists():
-            return
-        keep = [ln for ln in self.metrics_path.read_text().splitlines()
-                if ln.strip() and json.loads(ln)["step"] <= self.step_idx]
-        self.metrics_path.write_text("".join(ln + "\n" for ln in keep))
 
     def _log(self, step: int, metrics: dict[str, float]) -> None:
         if self.rank != 0:
