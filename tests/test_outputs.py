@@ -7,7 +7,14 @@ import pytest
 
 from wam4d.cli import main
 from wam4d.errors import Wam4dError
-from wam4d.outputs import MARKER, TRASH_SUFFIX, claim_output, has_content, output_stage, remove_output
+from wam4d.outputs import (
+    MARKER,
+    TRASH_SUFFIX,
+    claim_output,
+    has_content,
+    output_stage,
+    remove_output,
+)
 
 
 def foreign_folder(path):
