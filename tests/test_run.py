@@ -1,9 +1,16 @@
-"""`wam4d run` end to end (tiny profile), stage skipping, --from, the cost table, the HTML report."""
+"""`wam4d run` end to end (tiny profile), resuming after a kill, stage skipping, --from, the cost
+table, the HTML report."""
 
+import contextlib
+import io
 import json
+import os
 import re
 import shutil
+import signal
 import subprocess
+import sys
+import time
 
 import pytest
 
@@ -16,11 +23,40 @@ def run(root, *extra):
     return main(["run", f"--run.root={root}", "--run.profile=tiny", *extra])
 
 
+def kill_during_collect(root):
+    """Start `wam4d run` and SIGKILL it, workers included, once collect has finished a demonstration.
+
+    Returns the finished slots with the modification times of their files.
+    """
+    proc = subprocess.Popen([sys.executable, "-m", "wam4d.cli", "run", f"--run.root={root}",
+                             "--run.profile=tiny"], start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "WAM4D_QUIET": "1"})
+    parts = root / "dataset.parts"
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline and not list(parts.glob("slot_*/done.json")):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = sorted(p.parent for p in parts.glob("slot_*/done.json"))
+    assert done, "collect finished no demonstration before the kill"
+    return {d.name: {str(f): f.stat().st_mtime_ns for f in d.rglob("*")} for d in done}
+
+
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
+def resumed_run(tmp_path_factory):
+    """The tiny pipeline killed during collect, then run again to the end."""
     root = tmp_path_factory.mktemp("run") / "default"
-    assert run(root) == 0
-    return root
+    kept = kill_during_collect(root)
+    killed_state = state(root)
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert run(root) == 0
+    return root, kept, killed_state, printed.getvalue()
+
+
+@pytest.fixture(scope="module")
+def tiny_run(resumed_run):
+    return resumed_run[0]
 
 
 def state(root):
@@ -35,6 +71,16 @@ def test_every_stage_ran_and_wrote_its_output(tiny_run):
     assert (tiny_run / "eval" / "suite" / "suite.md").exists()
     assert (tiny_run / "bench" / "cost.md").exists()
     assert (tiny_run / "report.md").exists() and (tiny_run / "run_config.yaml").exists()
+
+
+def test_an_interrupted_stage_resumes_keeping_what_it_had_written(resumed_run):
+    root, kept, killed_state, printed = resumed_run
+    assert killed_state == {"collect": {"fingerprint": state(root)["collect"]["fingerprint"],
+                                        "status": "started"}}
+    assert re.search(r"\[run\] collect\s+resuming the interrupted run", printed), printed
+    for slot, files in kept.items():  # the demonstrations finished before the kill were not redone
+        assert {str(f): f.stat().st_mtime_ns for f in (root / "dataset.parts" / slot).rglob("*")} == files
+    assert all(s["status"] == "done" for s in state(root).values())
 
 
 def test_cost_table_has_three_modes_and_paired_ratios(tiny_run):

@@ -8,9 +8,13 @@ leaves at their defaults: anything set in pipeline.yaml or on the command
 line wins.
 
 A stage counts as finished when ``<root>/run_state.json`` holds its
-fingerprint: a hash of its resolved section and of the fingerprints of the
-stages before it. Changing a section therefore redoes that stage and every
-later one; ``--from STAGE`` does the same by hand.
+fingerprint (a hash of its resolved section and of the fingerprints of the
+stages before it) marked done. A stage that was started with the same
+fingerprint but not finished (the run was interrupted) is resumed, keeping
+what it had written. A stage whose fingerprint changed has its old output
+deleted first (only folders that wam4d marked as that stage's output; see
+:mod:`wam4d.outputs`) and runs afresh, and so does every later one; ``--from
+STAGE`` does the same by hand.
 """
 
 from __future__ import annotations
@@ -101,48 +105,73 @@ def fingerprint(section: Any, upstream: str) -> str:
 
 
 def _namespace(**kwargs: Any) -> argparse.Namespace:
-    base = {"resume": False, "overwrite": True, "action": None, "list_tasks": False,
+    base = {"resume": False, "overwrite": False, "action": None, "list_tasks": False,
             "list_teachers": False, "list_perturbations": False}
     base.update(kwargs)
     return argparse.Namespace(**base)
 
 
-def extract_stage(cfg: PipelineConfig) -> int:
+def extract_stage(cfg: PipelineConfig, resume: bool) -> int:
     """Extraction, over one torchrun rank per core (``run.extract_ranks``) when that is > 1."""
     from wam4d.cli import _handler
 
     ranks = cfg.run.extract_ranks or os.cpu_count() or 1
     if ranks <= 1:
-        return _handler("wam4d.extract.job:cli_extract")(cfg.extract, cfg.store, _namespace())
+        return _handler("wam4d.extract.job:cli_extract")(cfg.extract, cfg.store, _namespace(resume=resume))
     spec = Path(cfg.run.root) / "extract_pipeline.yaml"
     spec.write_text(yaml.safe_dump({"extract": to_dict(cfg.extract), "store": to_dict(cfg.store)}))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}",
-           "-m", "wam4d.cli", "extract", "--config", str(spec), "--overwrite"]
+           "-m", "wam4d.cli", "extract", "--config", str(spec), *(["--resume"] if resume else [])]
     return subprocess.run(cmd, check=False, env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
 
 
-def _stage_runners(cfg: PipelineConfig) -> dict[str, tuple[Any, Callable[[], int]]]:
-    """Per stage: (the section that fingerprints it, a function that runs it)."""
+@dataclasses.dataclass
+class Stage:
+    """One stage of the run: what fingerprints it, how it runs, how its old output goes."""
+
+    section: Any
+    run: Callable[[bool], int]  # (resume) -> exit code
+    clear: Callable[[], None] = lambda: None  # delete the output of an outdated run
+
+
+def _stages(cfg: PipelineConfig) -> dict[str, Stage]:
     from wam4d.cli import _handler
+    from wam4d.outputs import remove_output
 
-    def call(target: str, section: Any, **kw: Any) -> Callable[[], int]:
-        return lambda: _handler(target)(section, _namespace(**kw))
+    def call(target: str, section: Any, **kw: Any) -> Callable[[bool], int]:
+        return lambda resume: _handler(target)(section, _namespace(resume=resume, **kw))
 
-    def report() -> int:
+    def report(_resume: bool) -> int:
         from wam4d.report import write_report
 
         path = write_report(cfg)
         print(f"report: {path.resolve()}")
         return 0
 
+    def clear_collect() -> None:
+        from wam4d.eval.collect import remove_outputs
+
+        remove_outputs(cfg.collect)
+
+    def clear_eval() -> None:
+        from wam4d.eval.runner import model_name
+
+        remove_output(Path(cfg.eval.output) / "suite" / model_name(cfg.eval), "eval", [cfg.eval.checkpoint])
+
+    def run_eval(resume: bool) -> int:
+        return (call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="suite")(resume)
+                or call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="viz-perturbations")(resume))
+
+    bench = call("wam4d.train.cost:cli_bench", cfg.bench, what="cost", overwrite=True)
     return {
-        "collect": (cfg.collect, call("wam4d.eval.collect:cli_collect", cfg.collect)),
-        "extract": ((cfg.extract, cfg.store), lambda: extract_stage(cfg)),
-        "train": (cfg.train, call("wam4d.train.trainer:cli_train", cfg.train)),
-        "eval": (cfg.eval, lambda: call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="suite")()
-                 or call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="viz-perturbations")()),
-        "bench": (cfg.bench, call("wam4d.train.cost:cli_bench", cfg.bench, what="cost")),
-        "report": (cfg.run, report),
+        "collect": Stage(cfg.collect, call("wam4d.eval.collect:cli_collect", cfg.collect), clear_collect),
+        "extract": Stage((cfg.extract, cfg.store), lambda resume: extract_stage(cfg, resume),
+                         lambda: remove_output(cfg.extract.output, "extract", [cfg.extract.dataset])),
+        "train": Stage(cfg.train, call("wam4d.train.trainer:cli_train", cfg.train),
+                       lambda: remove_output(cfg.train.output, "train", [cfg.train.dataset, cfg.train.cache])),
+        "eval": Stage(cfg.eval, run_eval, clear_eval),
+        "bench": Stage(cfg.bench, lambda _resume: bench(False)),  # measures afresh every time
+        "report": Stage(cfg.run, report),
     }
 
 
@@ -156,26 +185,34 @@ def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None) -> dict[str
     write_resolved_config(root, "run", cfg)
     redo = STAGES.index(from_stage) if from_stage else len(STAGES)
     upstream = ""
-    for i, (name, (section, runner)) in enumerate(_stage_runners(cfg).items()):
-        fp = fingerprint(section, upstream)
-        done = state["stages"].get(name, {})
-        if i < redo and done.get("fingerprint") == fp:
-            print(f"[run] {name:8s} up to date ({done.get('seconds', 0):.0f} s when run), skipped")
+    for i, (name, stage) in enumerate(_stages(cfg).items()):
+        fp = fingerprint(stage.section, upstream)
+        record = state["stages"].get(name, {})
+        same = i < redo and record.get("fingerprint") == fp
+        if same and record.get("status", "done") == "done":
+            print(f"[run] {name:8s} up to date ({record.get('seconds', 0):.0f} s when run), skipped")
+            upstream = fp
+            continue
+        if same:
+            print(f"[run] {name:8s} resuming the interrupted run ...", flush=True)
         else:
+            stage.clear()  # before the start is recorded: an interrupted clear is redone
             print(f"[run] {name:8s} running ...", flush=True)
-            start = time.time()
-            code = runner()
-            if code:
-                raise SystemExit(f"[run] stage {name} failed with exit code {code}; "
-                                 f"fix it and re-run `wam4d run` (finished stages are kept)")
-            state["stages"][name] = {"fingerprint": fp, "seconds": round(time.time() - start, 1)}
-            # Later stages were built on the old output of this one: they must rerun.
-            for later in STAGES[i + 1:]:
-                state["stages"].pop(later, None)
-            write_json_atomic(state_path, state)
-            print(f"[run] {name:8s} done in {state['stages'][name]['seconds']:.0f} s")
+        # This stage's output changes from here on, and later stages were built on it: they must rerun.
+        state["stages"][name] = {"fingerprint": fp, "status": "started"}
+        for later in STAGES[i + 1:]:
+            state["stages"].pop(later, None)
+        write_json_atomic(state_path, state)
+        start = time.time()
+        code = stage.run(True)
+        if code:
+            raise SystemExit(f"[run] stage {name} failed with exit code {code}; "
+                             f"fix it and re-run `wam4d run` (finished stages are kept, this one resumes)")
+        state["stages"][name] = {"fingerprint": fp, "status": "done", "seconds": round(time.time() - start, 1)}
+        write_json_atomic(state_path, state)
+        print(f"[run] {name:8s} done in {state['stages'][name]['seconds']:.0f} s")
         upstream = fp
-    total = sum(s["seconds"] for s in state["stages"].values())
+    total = sum(s.get("seconds", 0) for s in state["stages"].values())
     print(f"[run] all stages finished; stage time {total:.0f} s; outputs in {root.resolve()}")
     return state
 
