@@ -52,6 +52,12 @@ def test_unmarked_folder_is_refused_with_what_to_do(tmp_path):
     a_file.write_text("x")
     with pytest.raises(Wam4dError, match="it is a file"):
         remove_output(a_file, "train")
+    run = tmp_path / "run"
+    claim_output(run, "train")
+    (tmp_path / "alias").symlink_to(run)
+    with pytest.raises(Wam4dError, match="it is a symbolic link"):
+        remove_output(tmp_path / "alias", "train")
+    assert run.is_dir()
 
 
 def test_an_input_of_the_command_is_never_deleted_even_when_marked(tmp_path):
@@ -80,7 +86,7 @@ def test_train_overwrite_refuses_a_foreign_folder(tmp_path, capsys):
     thesis = foreign_folder(tmp_path / "thesis")
     code = main(["train", "--overwrite", f"--train.output={thesis}", f"--train.dataset={tmp_path / 'none'}"])
     assert code == 2
-    assert "refusing to delete it for --overwrite" in capsys.readouterr().err
+    assert "refusing to delete it: " in capsys.readouterr().err
     assert (thesis / "thesis.tex").read_text() == "\\chapter{Results}\n"
 
 

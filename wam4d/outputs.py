@@ -51,6 +51,9 @@ def has_content(path: str | Path) -> bool:
 
 def check_removable(path: str | Path, stage: str, inputs: Iterable[str | Path] = ()) -> None:
     """Raise unless :func:`remove_output` may delete ``path`` (it does not delete anything)."""
+    if Path(path).is_symlink():
+        raise Wam4dError(f"{path}: refusing to delete it: it is a symbolic link; give the output "
+                         "folder's own path")
     target = Path(path).resolve()
     if not target.exists():
         return
@@ -59,10 +62,10 @@ def check_removable(path: str | Path, stage: str, inputs: Iterable[str | Path] =
             continue
         src = Path(item).resolve()
         if target == src or target in src.parents:
-            raise Wam4dError(f"{path}: refusing to delete it for --overwrite: it is or contains "
+            raise Wam4dError(f"{path}: refusing to delete it: it is or contains "
                              f"{src}, an input of this `wam4d {stage}`; choose another output path")
     if not target.is_dir():
-        raise Wam4dError(f"{path}: refusing to delete it for --overwrite: it is a file, not a "
+        raise Wam4dError(f"{path}: refusing to delete it: it is a file, not a "
                          f"`wam4d {stage}` output folder; choose another output path")
     if not has_content(target):
         return
@@ -70,9 +73,9 @@ def check_removable(path: str | Path, stage: str, inputs: Iterable[str | Path] =
     if found == stage:
         return
     if found is not None:
-        raise Wam4dError(f"{path}: refusing to delete it for --overwrite: it is the output of "
+        raise Wam4dError(f"{path}: refusing to delete it: it is the output of "
                          f"`wam4d {found}`, not of `wam4d {stage}`; choose another output path")
-    raise Wam4dError(f"{path}: refusing to delete it for --overwrite: it has no {MARKER} naming it "
+    raise Wam4dError(f"{path}: refusing to delete it: it has no {MARKER} naming it "
                      f"a `wam4d {stage}` output (it is another folder, or one written before wam4d "
                      "marked its outputs); choose another output path, or delete the folder "
                      "yourself if you are sure it is disposable")
