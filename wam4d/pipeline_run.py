@@ -193,15 +193,16 @@ def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None) -> dict[str
             print(f"[run] {name:8s} up to date ({record.get('seconds', 0):.0f} s when run), skipped")
             upstream = fp
             continue
+        # This stage's output changes from here on, and later stages were built on it: they must rerun.
+        for later in STAGES[i + (1 if same else 0):]:
+            state["stages"].pop(later, None)
+        write_json_atomic(state_path, state)
         if same:
             print(f"[run] {name:8s} resuming the interrupted run ...", flush=True)
         else:
-            stage.clear()  # before the start is recorded: an interrupted clear is redone
+            stage.clear()  # not yet recorded as started: an interrupted clear is redone
             print(f"[run] {name:8s} running ...", flush=True)
-        # This stage's output changes from here on, and later stages were built on it: they must rerun.
         state["stages"][name] = {"fingerprint": fp, "status": "started"}
-        for later in STAGES[i + 1:]:
-            state["stages"].pop(later, None)
         write_json_atomic(state_path, state)
         start = time.time()
         code = stage.run(True)
