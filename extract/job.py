@@ -129,6 +129,7 @@ def make_plan(cfg: ExtractConfig) -> Plan:
             "fps": source.info.get("fps"),
         },
     }
+    teacher.check_plan(provenance)
     return Plan(source, teacher, views, grids, clips, provenance)
 
 

@@ -69,6 +69,11 @@ class Teacher(ABC):
         """This teacher adapted to a dataset (e.g. its depth source); the default is unchanged."""
         return self
 
+    def check_plan(self, provenance: dict[str, Any]) -> None:
+        """Refuse, before any work, a job this teacher cannot serve (given the job's provenance:
+        dataset, cameras, clip policy); the default accepts every job."""
+        return None
+
     @abstractmethod
     def grid(self, height: int, width: int) -> tuple[int, int]:
         """Token grid (rows, cols) for input frames of ``height`` x ``width``."""

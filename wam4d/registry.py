@@ -53,6 +53,7 @@ TEACHERS = Registry("teacher", {
     "oracle": "wam4d.extract.oracle:OracleTeacher",
     "geometric": "wam4d.extract.geometric:GeometricTeacher",
     "random": "wam4d.extract.random_teacher:RandomTeacher",
+    "shuffled": "wam4d.extract.shuffled:ShuffledTeacher",
     "trace_anything": "wam4d.extract.trace_anything:TraceAnythingTeacher",
 })
 
