@@ -201,3 +201,30 @@ def test_shipped_experiments_resolve(name, tmp_path):
     assert len(exp.perturbations) == 7
     doc = yaml.safe_load((ROOT / "experiments" / name).read_text())
     assert doc["base"]["eval"]["episodes_per_task"] >= 50
+
+
+def test_a_shuffled_arm_reads_its_sibling_teachers_cache(tmp_path, tiny_dataset):
+    shuffled = {"name": "null", "overrides": {"extract": {"teacher": "shuffled", "clip_frames": 16, "teacher_args": {
+        "source_teacher": "oracle", "mode": "episode", "seed": 0}}}}
+    oracle = {"name": "oracle", "overrides": {"extract": {"teacher": "oracle", "clip_frames": 16}}}
+    doc = {**BASE, "dataset": str(tiny_dataset), "work_dir": str(tmp_path / "w"),
+           "arms": [BASE["arms"][0], shuffled, oracle], "reference": {"teacher": "oracle", "clip_frames": 16}}
+    plan = build_plan(load_experiment(write(tmp_path, doc)))
+    extracts = [s for s in plan.steps if s.kind == "extract"]
+    assert [s.section.teacher for s in extracts] == ["oracle", "shuffled"]  # the source first, once
+    source = extracts[0].output
+    assert extracts[1].section.teacher_args == {"source": source, "mode": "episode", "seed": 0}
+    trains = {s.arm: s.section.cache for s in plan.steps if s.kind == "train" and s.seed == 0}
+    assert trains["oracle"] == source and trains["null"] == extracts[1].output
+    for step in extracts:  # the steps run as the plan has them
+        step.action(False, False)
+    from wam4d.store.cache import FeatureCache
+
+    null = FeatureCache.open(extracts[1].output)
+    assert null.provenance["teacher"]["source"]["fingerprint"] == FeatureCache.open(source).fingerprint
+    # a changed source setting changes the null's fingerprint too
+    doc["arms"][2]["overrides"]["extract"]["teacher_args"] = {"max_depth": 50.0}
+    shuffled["overrides"]["extract"]["teacher_args"]["source_teacher_args"] = {"max_depth": 50.0}
+    again = build_plan(load_experiment(write(tmp_path, doc)))
+    redone = [s for s in again.steps if s.kind == "extract"]
+    assert redone[1].fingerprint != extracts[1].fingerprint and redone[1].output != extracts[1].output

@@ -42,7 +42,9 @@ from wam4d.compare_plan import (
     digest,
     load_experiment,
     reference_extract,
+    shuffled_source,
     step_fingerprint,
+    with_source,
 )
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
@@ -189,10 +191,14 @@ def build_plan(exp: Experiment) -> Plan:
     cache_fp: dict[str, str] = {}
 
     def cache_for(extract: Any, store: Any) -> str:
-        fp = step_fingerprint("extract", [extract, store], [ds_fp])
+        upstream, run_extract, source = [ds_fp], extract, shuffled_source(extract)
+        if source is not None:  # a null arm reading a sibling cache: that cache comes first
+            src = cache_for(source, store)
+            upstream, run_extract = [ds_fp, cache_fp[src]], with_source(extract, src)
+        fp = step_fingerprint("extract", [extract, store], upstream)
         path = str(work / "caches" / f"{extract.teacher}-{fp[:8]}")
         if path not in caches:
-            ex = dataclasses.replace(extract, dataset=str(root), output=path)
+            ex = dataclasses.replace(run_extract, dataset=str(root), output=path)
             key = f"extract/{extract.teacher}-{fp[:8]}"
             steps.append(Step(key, "extract", fp, _full(ex, store),
                               lambda r, o, c=ex, st=store: _extract(c, st, r, o), ex, output=path))

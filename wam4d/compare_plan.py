@@ -289,6 +289,30 @@ def reference_extract(exp: Experiment, cfg: PipelineConfig) -> Any:
     return build(type(cfg.extract), raw, f"{exp.path}: reference")
 
 
+def shuffled_source(extract: Any) -> Any | None:
+    """The source cache's extract section of a ``shuffled`` arm that names it by teacher.
+
+    ``{teacher: shuffled, teacher_args: {source_teacher: oracle, source_teacher_args: {...},
+    mode: episode, seed: 0}}`` reads the cache the arm's extract section would build with the
+    source teacher (same clips, cameras and store), which the plan extracts first and may share
+    with an arm of that teacher. None for every other extract section.
+    """
+    args = dict(extract.teacher_args or {})
+    if extract.teacher != "shuffled" or "source_teacher" not in args:
+        return None
+    if args.get("source"):
+        raise ConfigError(f"extract.teacher_args: give source (a cache path) or source_teacher (a sibling "
+                          f"cache), not both (got {args})")
+    return dataclasses.replace(extract, teacher=str(args["source_teacher"]),
+                               teacher_args=dict(args.get("source_teacher_args") or {}))
+
+
+def with_source(extract: Any, path: str) -> Any:
+    """A ``shuffled`` extract section with its sibling source resolved to the cache at ``path``."""
+    args = {k: v for k, v in extract.teacher_args.items() if k not in ("source_teacher", "source_teacher_args")}
+    return dataclasses.replace(extract, teacher_args={**args, "source": path})
+
+
 def control_caveat(exp: Experiment, train_sections: dict[str, dict[str, Any]]) -> str:
     """Why the control's batches differ from the other arms' ('' when they do not).
 
@@ -336,4 +360,4 @@ def _kinds(kind: str, sections: list[Any]) -> list[str]:
 
 
 __all__ = ["ANALYSES", "Arm", "Experiment", "arm_config", "control_caveat", "digest", "load_experiment",
-           "reference_extract", "section_identity", "step_fingerprint"]
+           "reference_extract", "section_identity", "shuffled_source", "step_fingerprint", "with_source"]
