@@ -8,12 +8,16 @@ block (the WAM stays frozen; only the probe is trained):
 * ``dest`` (source-to-destination): from the token of position i in the first
   frame, predict a distribution over the N positions of the last frame.
 
-The target for source i is the teacher's correspondence distribution
-``softmax_j(cos(z_src,i, z_dst,j) / tau)`` computed from the cached teacher
-features on the same token grid. The probe is a small MLP
+Targets (:mod:`wam4d.eval.probe_targets`): for the trajectory-field teachers,
+where the source token's points land (the fraction in each cell); otherwise
+the paper's softmax of teacher-feature cosines. The probe is a small MLP
 (LayerNorm -> Linear -> GELU -> Linear to N scores) trained with the soft
 cross-entropy on training episodes and scored on held-out episodes with
-:func:`wam4d.eval.metrics.distribution_metrics` (KL, CE, Top-1/5/10, mean rank).
+:func:`wam4d.eval.metrics.distribution_metrics` (KL, CE, Top-1/5/10, mean
+rank), over all sources and over the moving ones. Beside every model the
+summary holds the baselines of :mod:`wam4d.eval.probe_baselines` on the same
+held-out sources: position only (own cell; train prior), the untrained WAM and
+chance.
 """
 
 from __future__ import annotations
@@ -23,38 +27,38 @@ from typing import Any
 
 import numpy as np
 
-from wam4d.eval.metrics import distribution_metrics
+from wam4d.eval.probe_baselines import (
+    BASELINES,
+    LABELS,
+    ProbeSet,
+    position_baselines,
+    scored,
+    untrained_policy,
+)
+from wam4d.eval.probe_targets import (
+    PROBE_KINDS,
+    Targets,
+    choose_form,
+    correspondence,
+    cosine_targets,
+    frame_pairs,
+    window_targets,
+)
 
-PROBE_KINDS = ("f2f", "dest")
+__all__ = ["PROBE_KINDS", "ProbeSettings", "correspondence", "cosine_targets", "probe_set", "run_probe",
+           "run_probes", "train_probe"]
 
 
-def _unit(x: np.ndarray) -> np.ndarray:
-    return x / (np.linalg.norm(x, axis=-1, keepdims=True) + 1e-12)
-
-
-def correspondence(z_src: np.ndarray, z_dst: np.ndarray, tau: float) -> np.ndarray:
-    """Teacher target distributions [..., N_src, N_dst] from features [..., N, D]."""
-    s = _unit(np.asarray(z_src, np.float64)) @ np.swapaxes(_unit(np.asarray(z_dst, np.float64)), -1, -2)
-    s = s / tau
-    s -= s.max(axis=-1, keepdims=True)
-    e = np.exp(s)
-    return e / e.sum(axis=-1, keepdims=True)
-
-
-def probe_pairs(h: np.ndarray, z: np.ndarray, kind: str, tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """Inputs [M, Dh] and targets [M, N] of probe ``kind`` from windows h [W, F, N, Dh], z [W, F, N, Dz]."""
-    if kind not in PROBE_KINDS:
-        raise ValueError(f"probe kind {kind!r}; choose {', '.join(PROBE_KINDS)}")
-    if h.shape[:3] != z.shape[:3] or h.shape[1] < 2:
-        raise ValueError(f"need windows of >= 2 frames on the same grid, got {h.shape} and {z.shape}")
-    if kind == "f2f":
-        src, dst = list(range(h.shape[1] - 1)), list(range(1, h.shape[1]))
-    else:
-        src, dst = [0], [h.shape[1] - 1]
-    xs = np.concatenate([h[:, s] for s in src], axis=0)  # [W*P, N, Dh]
-    ts = np.concatenate([correspondence(z[:, s], z[:, d], tau) for s, d in zip(src, dst, strict=True)])
-    n = h.shape[2]
-    return xs.reshape(-1, xs.shape[-1]).astype(np.float32), ts.reshape(-1, n).astype(np.float64)
+def probe_set(h: np.ndarray, targets: Targets, kind: str) -> ProbeSet:
+    """Probe pairs of ``kind`` from windows h [W, F, N, Dh] and their targets (sources with a target)."""
+    w, f, n = h.shape[:3]
+    if targets.dist.shape[:3] != (w, len(frame_pairs(f, kind)), n):
+        raise ValueError(f"targets {targets.dist.shape} do not match the {kind} pairs of tokens {h.shape}")
+    x = np.stack([h[:, s] for s, _ in frame_pairs(f, kind)], axis=1)  # [W, P, N, Dh]
+    cells = np.broadcast_to(np.arange(n), targets.keep.shape)
+    keep = targets.keep
+    return ProbeSet(x[keep].astype(np.float32), targets.dist[keep].astype(np.float64), cells[keep],
+                    targets.moving[keep])
 
 
 @dataclass(frozen=True)
@@ -67,19 +71,35 @@ class ProbeSettings:
     seed: int = 0
 
 
-def train_probe(x_train: np.ndarray, t_train: np.ndarray, x_val: np.ndarray, t_val: np.ndarray,
-                settings: ProbeSettings) -> dict[str, Any]:
-    """Fit the probe MLP on (inputs, target distributions); metrics on the held-out pairs."""
+def train_probe(train: ProbeSet, val: ProbeSet, settings: ProbeSettings) -> dict[str, Any]:
+    """Fit the probe MLP on the training pairs; metrics on the held-out pairs.
+
+    Runs on one CPU thread: the probe's matrices are small, and on a busy 2-core
+    machine two threads made 200 steps 7x slower (34 s vs 4.6 s).
+    """
+    import torch
+
+    if not len(train) or not len(val):
+        raise ValueError(f"probe: {len(train)} training and {len(val)} held-out sources have a target")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _fit(train, val, settings)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _fit(train: ProbeSet, val: ProbeSet, settings: ProbeSettings) -> dict[str, Any]:
     import torch
     from torch import nn
 
     torch.manual_seed(settings.seed)
     gen = torch.Generator().manual_seed(settings.seed)
-    n = t_train.shape[1]
-    probe = nn.Sequential(nn.LayerNorm(x_train.shape[1]), nn.Linear(x_train.shape[1], settings.hidden),
-                          nn.GELU(), nn.Linear(settings.hidden, n))
+    n, d = train.target.shape[1], train.x.shape[1]
+    probe = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, settings.hidden), nn.GELU(),
+                          nn.Linear(settings.hidden, n))
     opt = torch.optim.AdamW(probe.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
-    xt, tt = torch.from_numpy(x_train).float(), torch.from_numpy(t_train).float()
+    xt, tt = torch.from_numpy(train.x).float(), torch.from_numpy(train.target).float()
     losses = []
     for _ in range(settings.steps):
         idx = torch.randint(0, len(xt), (min(settings.batch, len(xt)),), generator=gen)
@@ -91,29 +111,43 @@ def train_probe(x_train: np.ndarray, t_train: np.ndarray, x_val: np.ndarray, t_v
         losses.append(float(loss.detach()))
     probe.eval()
     with torch.no_grad():
-        val_logits = probe(torch.from_numpy(x_val).float()).double().numpy()
-        train_logits = probe(xt[: len(x_val) or 1]).double().numpy()
-    out = distribution_metrics(t_val, val_logits)
-    out["train"] = distribution_metrics(t_train[: len(train_logits)], train_logits)
+        val_logits = probe(torch.from_numpy(val.x).float()).double().numpy()
+        train_logits = probe(xt[: len(val)]).double().numpy()
+    out = scored(val.target, val_logits, val.moving)
+    out["train"] = scored(train.target[: len(train_logits)], train_logits, train.moving[: len(train_logits)])
     out["loss_curve"] = [losses[i] for i in np.linspace(0, len(losses) - 1, min(20, len(losses))).astype(int)]
-    out["pairs"] = {"train": int(len(x_train)), "val": int(len(x_val))}
+    out["pairs"] = {"train": int(len(train)), "val": int(len(val))}
     out["chance"] = {"top1": 1.0 / n, "rank": (n + 1) / 2}
     return out
 
 
-def run_probes(h_train: np.ndarray, z_train: np.ndarray, h_val: np.ndarray, z_val: np.ndarray,
-               tau: float, settings: ProbeSettings) -> dict[str, Any]:
-    """Both probe tasks on one block's tokens (train / held-out windows)."""
-    out = {}
+def run_probes(h_train: np.ndarray, t_train: dict[str, Targets], h_val: np.ndarray, t_val: dict[str, Targets],
+               settings: ProbeSettings, grid: tuple[int, int] | None = None,
+               untrained: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+    """Both probe tasks on one block's tokens (train / held-out windows), with the baselines.
+
+    ``grid`` (rows, cols) of the tokens enables the position baselines (default:
+    square); ``untrained`` = (train, held-out) tokens of the untrained WAM.
+    Returns ``{"probes": {kind: metrics}, "baselines": {name: {kind: metrics}}}``.
+    """
+    n = h_train.shape[2]
+    grid = grid or (int(round(np.sqrt(n))), n // int(round(np.sqrt(n))))
+    probes: dict[str, Any] = {}
+    baselines: dict[str, dict[str, Any]] = {name: {} for name in BASELINES if untrained or name != "untrained"}
     for kind in PROBE_KINDS:
-        x_tr, t_tr = probe_pairs(h_train, z_train, kind, tau)
-        x_va, t_va = probe_pairs(h_val, z_val, kind, tau)
-        out[kind] = train_probe(x_tr, t_tr, x_va, t_va, settings)
-    return out
+        tr, va = probe_set(h_train, t_train[kind], kind), probe_set(h_val, t_val[kind], kind)
+        probes[kind] = train_probe(tr, va, settings)
+        for name, res in position_baselines(tr, va, grid).items():
+            baselines[name][kind] = res
+        if untrained is not None:
+            res = train_probe(probe_set(untrained[0], t_train[kind], kind),
+                              probe_set(untrained[1], t_val[kind], kind), settings)
+            baselines["untrained"][kind] = {k: v for k, v in res.items() if k not in ("loss_curve", "train")}
+    return {"probes": probes, "baselines": baselines}
 
 
 def run_probe(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
-    """Both probes on the aligned block of a checkpoint; JSON, markdown table, plot."""
+    """Both probes on the aligned block of a checkpoint, with baselines; JSON, markdown table, plot."""
     from wam4d.errors import Wam4dError
     from wam4d.eval.runner import aligned_block, collect_models, open_analysis
     from wam4d.eval.windows import load_window_tokens
@@ -125,48 +159,92 @@ def run_probe(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dic
     if done is not None:
         return done
     block = aligned_block(ctx, cfg.probe_layer)
+    init, init_seed = untrained_policy(ctx.policy)
     tokens = load_window_tokens(ctx, [block], max_windows=cfg.analysis_windows, t_flow=cfg.feature_t,
-                                seed=cfg.seed)
+                                seed=cfg.seed, others={"untrained": init})
     eps = tokens.episodes()
     train_eps, val_eps = split_episodes(sorted({int(e) for e in eps}), cfg.val_fraction, cfg.seed)
     if not train_eps or not val_eps:
         raise Wam4dError(f"probe: windows come from {len(set(eps.tolist()))} episode(s); at least two "
                          "are needed to hold some out (extract more episodes)")
+    form = choose_form(cfg.probe_target, tokens.source.get("teacher"))
+    grid = tuple(int(g) for g in ctx.policy.model.cfg.grid)
+    targets = window_targets(tokens, form, cfg.probe_tau, grid)
     tr, va = np.isin(eps, train_eps), np.isin(eps, val_eps)
-    h = tokens.h[block]
+    h, hu = tokens.h[block], tokens.others["untrained"][block]
     settings = ProbeSettings(hidden=cfg.probe_hidden, steps=cfg.probe_steps, lr=cfg.probe_lr, seed=cfg.seed)
-    result = run_probes(h[tr], tokens.z[tr], h[va], tokens.z[va], cfg.probe_tau, settings)
-    summary = {"model": ctx.model, "block": block, "tau": cfg.probe_tau, "train_episodes": train_eps,
-               "val_episodes": val_eps, "source": tokens.source, "probes": result}
+    result = run_probes(h[tr], {k: t.select(tr) for k, t in targets.items()}, h[va],
+                        {k: t.select(va) for k, t in targets.items()}, settings, grid, (hu[tr], hu[va]))
+    about = {"form": form, "teacher": tokens.source.get("teacher"), "tau": cfg.probe_tau if form == "cosine" else None,
+             "counts": {k: t.counts for k, t in targets.items()},
+             "moving_share": {k: float(t.moving[t.keep].mean()) for k, t in targets.items()}}
+    summary = {"model": ctx.model, "block": block, "tau": cfg.probe_tau, "target": about,
+               "train_episodes": train_eps, "val_episodes": val_eps, "source": tokens.source,
+               "untrained_seed": init_seed, **result}
     write_json_atomic(out / "summary.json", summary)
-    _probe_plot(result, out / "probe.png", f"{ctx.model}, block {block}")
+    _probe_plot(summary, out / "probe.png", f"{ctx.model}, block {block}")
     root = out.parent
     models = {m: s for m, s in collect_models(root).items() if "probes" in s}
     (root / "probe.md").write_text(probe_table(models))
-    write_json_atomic(root / "probe.json", {m: s["probes"] for m, s in models.items()})
+    write_json_atomic(root / "probe.json", {m: {"probes": s["probes"], "baselines": s.get("baselines", {})}
+                                            for m, s in models.items()})
     print((root / "probe.md").read_text())
     return summary
 
 
+METRICS = (("kl", "KL", 4), ("ce", "CE", 4), ("top1", "Top-1", 4), ("top5", "Top-5", 4),
+           ("top10", "Top-10", 4), ("rank", "Rank", 2))
+
+
+def _cells(r: dict[str, Any] | None) -> list[str]:
+    return [f"{r[k]:.{digits}f}" for k, _, digits in METRICS] if r else ["—"] * len(METRICS)
+
+
+def _baseline_rows(models: dict[str, dict[str, Any]], kind: str, subset: str) -> list[list[Any]]:
+    """One row per baseline and distinct value (shared by models with the same windows and seed)."""
+    rows, seen = [], {}
+    for name in BASELINES:
+        for model, s in models.items():
+            r = (s.get("baselines") or {}).get(name, {}).get(kind)
+            if r is None:
+                continue
+            r = r if subset == "all" else r.get("moving")
+            key = (name, repr(r))
+            if key in seen:
+                continue
+            seen[key] = model
+            label = LABELS[name] + (f", seed {s.get('untrained_seed')}" if name == "untrained" else "")
+            rows.append([f"_{label}_ ({model})" if len(models) > 1 else f"_{label}_", "", *_cells(r)])
+    return rows
+
+
 def probe_table(models: dict[str, dict[str, Any]]) -> str:
-    """The paper's probe table: one section per probe, rows = models."""
+    """The paper's probe table, all sources and moving sources, with the baselines as extra rows."""
     from wam4d.eval.report import markdown_table
 
     text = "# Trajectory probes (held-out episodes)\n"
+    forms = sorted({str((s.get("target") or {}).get("form", "cosine")) for s in models.values()})
+    text += ("\nTargets: " + ", ".join(forms) + " (landing: the fraction of a source token's points in "
+             "each destination cell; cosine: softmax of teacher-feature cosines). Moving sources: at least "
+             "half of their points moved by one cell or more (cosine: arg-max not the own position).\n")
     for kind, title in (("f2f", "Frame-to-frame position prediction"), ("dest", "Destination prediction")):
-        rows = []
-        for model, s in models.items():
-            r = s["probes"][kind]
-            rows.append([model, s["block"], f"{r['kl']:.4f}", f"{r['ce']:.4f}", f"{r['top1']:.4f}",
-                         f"{r['top5']:.4f}", f"{r['top10']:.4f}", f"{r['rank']:.2f}",
-                         f"{r['chance']['top1']:.4f}"])
-        text += f"\n## {title}\n\n" + markdown_table(
-            ["Model", "block", "KL", "CE", "Top-1", "Top-5", "Top-10", "Rank", "chance Top-1"], rows)
+        for subset, what in (("all", "all sources"), ("moving", "moving sources")):
+            rows = []
+            for model, s in models.items():
+                r = s["probes"][kind]
+                rows.append([model, s["block"], *_cells(r if subset == "all" else r.get("moving"))])
+            rows += _baseline_rows(models, kind, subset)
+            counts = {f"{s['probes'][kind].get('sources', {}).get(subset, '?')}" for s in models.values()}
+            text += f"\n## {title}, {what} ({'/'.join(sorted(counts))} held-out sources)\n\n" + markdown_table(
+                ["Model", "block", *[h for _, h, _ in METRICS]], rows)
     return text
 
 
-def _probe_plot(result: dict[str, Any], path: Any, title: str) -> None:
+def _probe_plot(summary: dict[str, Any], path: Any, title: str) -> None:
     from wam4d.eval.report import bar_plot
 
-    rows = {kind: {k: result[kind][k] for k in ("top1", "top5", "top10")} for kind in PROBE_KINDS}
+    rows = {kind: {k: summary["probes"][kind][k] for k in ("top1", "top5", "top10")} for kind in PROBE_KINDS}
+    for name in ("position_prior", "untrained"):
+        for kind, r in (summary.get("baselines") or {}).get(name, {}).items():
+            rows[f"{kind}: {LABELS[name]}"] = {k: r[k] for k in ("top1", "top5", "top10")}
     bar_plot(rows, ["top1", "top5", "top10"], path, ylabel="held-out accuracy (%)", title=title)

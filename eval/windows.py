@@ -13,7 +13,7 @@ from the trainer's own loader at the dataset resolution.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,12 +25,15 @@ from wam4d.progress import bar
 
 @dataclass
 class WindowTokens:
-    """Tokens of W windows: ``h[block]`` [W, F, N, Dh], ``z`` [W, F, N, Dz]."""
+    """Tokens of W windows: ``h[block]`` [W, F, N, Dh], ``z`` [W, F, N, Dz], the dataset frame ids
+    ``frame_ids`` [W, F]; ``others[name][block]`` are the tokens of further models (same windows)."""
 
     h: dict[int, np.ndarray]
     z: np.ndarray
     windows: list[tuple[int, int]]
     source: dict[str, Any]
+    frame_ids: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.int64))
+    others: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
 
     def episodes(self) -> np.ndarray:
         return np.array([ep for ep, _ in self.windows])
@@ -61,8 +64,9 @@ def open_cache(ctx: Any) -> tuple[Any, str, str, str]:
 
 
 def load_window_tokens(ctx: Any, blocks: list[int], *, max_windows: int, t_flow: float = 0.0,
-                       seed: int = 0) -> WindowTokens:
-    """WAM tokens of ``blocks`` and pooled teacher tokens for up to ``max_windows`` windows."""
+                       seed: int = 0, others: dict[str, Any] | None = None) -> WindowTokens:
+    """WAM tokens of ``blocks`` and pooled teacher tokens for up to ``max_windows`` windows
+    (and the tokens of the policies ``others``, e.g. the untrained model, on the same inputs)."""
     import torch
 
     from wam4d.train.align import pool_grid
@@ -88,15 +92,17 @@ def load_window_tokens(ctx: Any, blocks: list[int], *, max_windows: int, t_flow:
     arrays = load_episodes(info, sorted({ep for ep, _ in windows}), info.frame_hw)
     reader = cache.reader()
     grid_t, grid_h = cache.grid(view), tuple(policy.model.cfg.grid)
-    hs: dict[int, list[np.ndarray]] = {b: [] for b in blocks}
+    models = {"": policy, **(others or {})}
+    hs: dict[str, dict[int, list[np.ndarray]]] = {m: {b: [] for b in blocks} for m in models}
     zs = []
     for i, (ep, t) in enumerate(bar(windows, desc="window tokens", unit="win")):
         ids = t + spec.offsets
         frames = arrays.frames[ep]
-        feats = policy.block_features(frames[t], arrays.state[ep][t], arrays.instruction[ep], blocks,
-                                      future=frames[ids[1:]], t=t_flow, seed=seed + i)
-        for b in blocks:
-            hs[b].append(feats[b].float().numpy())
+        for name, model in models.items():
+            feats = model.block_features(frames[t], arrays.state[ep][t], arrays.instruction[ep], blocks,
+                                         future=frames[ids[1:]], t=t_flow, seed=seed + i)
+            for b in blocks:
+                hs[name][b].append(feats[b].float().numpy())
         z = torch.from_numpy(np.asarray(reader.read(view, feature, ep, ids), np.float32))
         zs.append(pool_grid(z, grid_t, grid_h).numpy())
     source = {"cache": str(Path(cache_path).resolve()),
@@ -105,4 +111,6 @@ def load_window_tokens(ctx: Any, blocks: list[int], *, max_windows: int, t_flow:
               "teacher_grid": list(grid_t), "wam_grid": list(grid_h), "dataset": str(root),
               "windows": len(windows), "frames_per_window": len(spec.offsets),
               "frame_stride": spec.frame_stride, "flow_time": t_flow}
-    return WindowTokens({b: np.stack(v) for b, v in hs.items()}, np.stack(zs), windows, source)
+    stacked = {m: {b: np.stack(v) for b, v in per.items()} for m, per in hs.items()}
+    ids = np.stack([t + spec.offsets for _, t in windows])
+    return WindowTokens(stacked.pop(""), np.stack(zs), windows, source, ids, stacked)

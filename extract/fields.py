@@ -71,6 +71,8 @@ class TrajectoryField:
     scale: float  # scene scale: metres per field unit
     origin: np.ndarray  # [3] scene centroid of the first frame, field units
     metric: bool  # False: image-plane field (x, y in image widths, z = 0)
+    K: np.ndarray | None = None  # [3, 3] intrinsics of a metric field
+    cam_from_first: np.ndarray | None = None  # [F, 4, 4] first-frame camera -> camera of frame t
 
     @property
     def num_frames(self) -> int:
@@ -79,6 +81,26 @@ class TrajectoryField:
     def positions(self, times: np.ndarray | None = None) -> np.ndarray:
         """Trajectory positions ``[F, Q, T, 3]`` (field units) at ``times`` (default: the frames)."""
         return bspline.evaluate(self.control, self.times if times is None else times)
+
+    def image_positions(self, source: int, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Where the query points of frame ``source`` are at frame ``frame``, per the splines:
+        pixel (x, y) ``[Q, 2]`` in that frame's camera, and whether in front of it ``[Q]``.
+
+        Metric fields are scaled back to metres, moved into the camera of ``frame``
+        (``cam_from_first``; a still camera when absent) and projected with ``K``;
+        image-plane fields map back to pixels directly.
+        """
+        p = bspline.evaluate(self.control[source], self.times[frame])[:, 0].astype(np.float64)
+        if not self.metric:
+            h, w = self.image_size
+            return p[:, :2] * self.scale + np.array([w / 2.0, h / 2.0]), np.ones(len(p), bool)
+        if self.K is None:
+            raise ValueError("a metric trajectory field needs its intrinsics K to project")
+        cam = p * self.scale
+        if self.cam_from_first is not None:
+            cam = transform(np.asarray(self.cam_from_first[frame], np.float64), cam)
+        uv, z = project(cam, np.asarray(self.K, np.float64))
+        return uv, z > 1e-9
 
 
 def query_grid(height: int, width: int, stride: int) -> np.ndarray:

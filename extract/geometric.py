@@ -316,4 +316,5 @@ class GeometricTeacher(FieldTeacher):
         return TrajectoryField(times=times, query_uv=query.astype(np.int64), image_size=(h, w),
                                control=control.astype(np.float32), confidence=conf.astype(np.float32),
                                valid=ok_query, visible=ok & ok_query[..., None], tracks_uv=tracks,
-                               scale=scale, origin=origin, metric=metric)
+                               scale=scale, origin=origin, metric=metric, K=K if metric else None,
+                               cam_from_first=np.linalg.inv(poses) if metric else None)

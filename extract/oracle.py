@@ -114,4 +114,4 @@ class OracleTeacher(FieldTeacher):
             tracks[s] = np.moveaxis(pix, 0, 1)
         return TrajectoryField(times=times, query_uv=uv, image_size=(h, w), control=control,
                                confidence=conf, valid=valid, visible=visible, tracks_uv=tracks,
-                               scale=scale, origin=origin, metric=True)
+                               scale=scale, origin=origin, metric=True, K=K, cam_from_first=T_cw @ T_wc[0])

@@ -95,11 +95,22 @@ def test_probes_and_similarity_from_checkpoint_and_cache(tmp_path, tiny_checkpoi
     assert summary["source"]["cache"] == str(tiny_cache.resolve())
     assert summary["block"] == int(ctx.policy.meta["align"]["block"].split(".")[1])
     assert summary["val_episodes"] and not set(summary["val_episodes"]) & set(summary["train_episodes"])
+    # the geometric cache: targets are where each source token's points land
+    assert summary["target"]["form"] == "landing" and summary["target"]["teacher"] == "geometric"
+    assert summary["untrained_seed"] == 0
     for kind in ("f2f", "dest"):
         r = summary["probes"][kind]
-        assert r["kl"] >= 0 and r["ce"] >= r["kl"] and 1.0 <= r["rank"] <= 16
+        assert r["kl"] >= 0 and r["ce"] >= r["kl"] - 1e-9 and 1.0 <= r["rank"] <= 16
         assert 0 <= r["top1"] <= r["top5"] <= r["top10"] <= 1
-    assert "Destination prediction" in (tmp_path / "eval" / "probe" / "probe.md").read_text()
+        assert r["sources"]["all"] == r["pairs"]["val"] >= r["sources"]["moving"]
+        base = {name: summary["baselines"][name][kind] for name in
+                ("position_own", "position_prior", "untrained", "chance")}
+        assert base["chance"]["top1"] == 1 / 16 and base["chance"]["rank"] == 8.5
+        assert base["untrained"]["sources"] == r["sources"]
+        assert base["untrained"]["top1"] != r["top1"] or base["untrained"]["kl"] != r["kl"]
+    table = (tmp_path / "eval" / "probe" / "probe.md").read_text()
+    assert "Destination prediction, moving sources" in table and "position only: train prior" in table
+    assert "untrained WAM (initialisation), seed 0" in table and "_chance_" in table
     with pytest.raises(Wam4dError, match="--overwrite"):
         run_probe(ctx)
     assert run_probe(ctx, resume=True) == json.loads(

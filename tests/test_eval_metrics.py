@@ -15,7 +15,7 @@ from wam4d.eval.metrics import (
     summarize,
     wilson_interval,
 )
-from wam4d.eval.probes import ProbeSettings, correspondence, run_probes
+from wam4d.eval.probes import PROBE_KINDS, ProbeSettings, correspondence, cosine_targets, run_probes
 from wam4d.eval.similarity import layer_similarity
 
 
@@ -96,10 +96,15 @@ def test_probes_recover_a_known_correspondence_and_fail_on_noise():
     target = correspondence(z[:, 0], z[:, 1], 0.05)
     assert np.all(target.argmax(-1) == (np.arange(16) + 1) % 16)  # the shift, as constructed
     settings = ProbeSettings(hidden=64, steps=150)
-    good = run_probes(h, z, hv, zv, 0.05, settings)
+
+    def targets(z):
+        return {k: cosine_targets(z, k, 0.05) for k in PROBE_KINDS}
+
+    good = run_probes(h, targets(z), hv, targets(zv), settings)["probes"]
     for kind in ("f2f", "dest"):
         assert good[kind]["top1"] == 1.0 and good[kind]["rank"] == 1.0 and good[kind]["kl"] < 0.05
-    noise = run_probes(rng.normal(size=h.shape), z, rng.normal(size=hv.shape), zv, 0.05, settings)
+    noise = run_probes(rng.normal(size=h.shape), targets(z), rng.normal(size=hv.shape), targets(zv),
+                       settings)["probes"]
     for kind in ("f2f", "dest"):
         assert noise[kind]["top1"] < 0.4 and noise[kind]["rank"] > 3 and noise[kind]["kl"] > 1.0
 

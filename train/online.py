@@ -23,17 +23,18 @@ from wam4d.registry import TEACHERS
 from wam4d.store.identity import canonical, diff
 
 
-def rebuild_teacher(recorded: dict[str, Any], has_geometry: bool) -> Teacher:
-    """The teacher a cache was built with, from its recorded fingerprint (checked)."""
+def rebuild_teacher(recorded: dict[str, Any], has_geometry: bool, where: str = "train (online)") -> Teacher:
+    """The teacher a cache was built with, from its recorded fingerprint (checked); ``where``
+    names the caller in errors."""
     if not isinstance(recorded, dict) or "name" not in recorded:
-        raise Wam4dError(f"train (online): the cache provenance records no teacher fingerprint "
+        raise Wam4dError(f"{where}: the cache provenance records no teacher fingerprint "
                          f"({recorded!r}); re-extract the cache with this wam4d")
     teacher = TEACHERS.get(recorded["name"]).from_args(recorded.get("config") or {})
     teacher = teacher.resolve(has_geometry=has_geometry)
     problems = diff(canonical(teacher.fingerprint()), canonical(recorded), "teacher")
     if problems:
         lines = "; ".join(f"{k}: cache {a!r}, here {b!r}" for k, b, a in problems[:6])
-        raise Wam4dError(f"train (online): the rebuilt teacher {recorded['name']} does not reproduce "
+        raise Wam4dError(f"{where}: the rebuilt teacher {recorded['name']} does not reproduce "
                          f"the cache's fingerprint ({lines}); install the versions the cache was "
                          "built with or re-extract the cache")
     return teacher

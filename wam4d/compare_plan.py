@@ -72,8 +72,8 @@ EVAL_FIELDS = {
               "level", "perturbation_seed", "device"),
     "videopred": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps",
                   "suite", "level", "perturbation_seed", "device"),
-    "probe": ("probe_layer", "probe_hidden", "probe_steps", "probe_lr", "probe_tau", "analysis_windows",
-              "feature_t", "val_fraction", "seed", "device"),
+    "probe": ("probe_layer", "probe_hidden", "probe_steps", "probe_lr", "probe_tau", "probe_target",
+              "analysis_windows", "feature_t", "val_fraction", "seed", "device"),
     "similarity": ("analysis_windows", "feature_t", "seed", "device"),
 }
 # Counts a finished step may grow on resume (episode k never depends on the count).

@@ -176,6 +176,9 @@ class EvalConfig:
     probe_steps: int = field(300, min=1, doc="probe optimisation steps")
     probe_lr: float = field(3e-3, min=0.0, doc="probe learning rate (Adam)")
     probe_tau: float = field(0.1, min=1e-4, doc="temperature of the teacher target distribution")
+    probe_target: Literal["auto", "landing", "cosine"] = field(
+        "auto", doc="probe targets: landing = where a token's points land (oracle/geometric caches), "
+        "cosine = softmax of teacher-feature cosines; auto = landing where possible")
     analysis_windows: int = field(64, min=2, doc="dataset windows used by probe/similarity at most")
     feature_t: float = field(0.0, min=0.0, max=1.0,
                              doc="flow time of the true future frames when reading block tokens (0 = clean)")
