@@ -144,6 +144,8 @@ def field_targets(windows: Iterable[tuple[Any, np.ndarray]], grid: tuple[int, in
                 per_pair.append((dist, keep, moving))
             for i in range(3):
                 parts[kind][i].append(np.stack([p[i] for p in per_pair]))
+    if not parts[kinds[0]][0]:
+        raise ValueError("probe targets: no windows given")
     out = {}
     for kind in kinds:
         dist, keep, moving = (np.stack(a) for a in parts[kind])

@@ -279,38 +279,56 @@ PROBE_METRICS = (("kl", "KL ↓", 4), ("ce", "CE ↓", 4), ("top1", "Top-1 ↑",
                  ("top10", "Top-10 ↑", 4), ("rank", "Rank ↓", 2))
 
 
+def _probe_result(r: dict[str, Any], kind: str, subset: str, baseline: str = "") -> dict[str, Any]:
+    x = r["probes"][kind] if not baseline else r["baselines"][baseline][kind]
+    return x if subset == "all" else x["moving"]
+
+
+def _mean_cells(values: list[dict[str, Any]]) -> list[str]:
+    return [f"{_num(mu, d)} ± {_num(sd, d)}" for mu, sd, d in
+            ((*stats.mean_sd([v[m] for v in values]), d) for m, _, d in PROBE_METRICS)]
+
+
 def probe_section(a: Analysis) -> str:
+    from wam4d.eval.probe_baselines import BASELINES, LABELS
+
     if not a.res.probe:
         return "_no finished probe runs yet_\n"
+    forms = sorted({str((r.get("target") or {}).get("form", "cosine")) for r in a.res.probe.values()})
     out = ["Frozen WAM, probe MLP trained on held-out-split tokens of the probed block; targets from "
-           "the reference cache. Mean ± sd over training seeds; Δ Top-1 to the control with the paired "
-           "t interval over seeds.\n"]
+           f"the reference cache ({', '.join(forms)}: see eval/README.md). Mean ± sd over training seeds; "
+           "Δ Top-1 to the control with the paired t interval over seeds. Moving sources: at least half of "
+           "their points moved one cell or more. Baseline rows (italic) pool every finished run.\n"]
     for kind, title in (("f2f", "Frame-to-frame position prediction"), ("dest", "Destination prediction")):
-        rows = []
-        for arm in a.arms:
-            vals = {m: a.per_seed("probe", arm, lambda r, k=kind, m=m: r["probes"][k][m])
-                    for m, _, _ in PROBE_METRICS}
-            if not vals["top1"]:
-                continue
-            block = {r.get("block") for s, r in a.res.probe.items() if s.startswith(arm + "-s")}
-            cells = []
-            for m, _, digits in PROBE_METRICS:
-                mu, sd = stats.mean_sd(list(vals[m].values()))
-                cells.append(f"{_num(mu, digits)} ± {_num(sd, digits)}")
-            d = a.seed_difference("probe", arm, a.exp.control,
-                                  lambda r, k=kind: r["probes"][k]["top1"]) if arm != a.exp.control else None
-            rows.append([f"`{arm}`", ",".join(map(str, sorted(block))), len(vals["top1"]), *cells,
-                         _diff_cell(d, 1.0, 4) if d else "—"])
-        out.append(f"\n#### {title}\n")
-        out.append(_table(["arm", "block", "seeds", *[h for _, h, _ in PROBE_METRICS], "Δ Top-1"], rows))
-    chance = next(iter(a.res.probe.values()))["probes"]["dest"].get("chance", {})
-    out.append(f"\nChance level: Top-1 {_num(chance.get('top1', float('nan')), 4)}, rank "
-               f"{_num(chance.get('rank', float('nan')), 1)}.\n")
+        for subset in ("all", "moving"):
+            rows = []
+            for arm in a.arms:
+                seeds = a.per_seed("probe", arm, lambda r, k=kind, s=subset: _probe_result(r, k, s)["top1"])
+                runs = [a.res.probe[f"{arm}-s{seed}"] for seed in seeds]
+                if not runs:
+                    continue
+                d = a.seed_difference("probe", arm, a.exp.control, lambda r, k=kind, s=subset:
+                                      _probe_result(r, k, s)["top1"]) if arm != a.exp.control else None
+                rows.append([f"`{arm}`", ",".join(map(str, sorted({r.get("block") for r in runs}))), len(runs),
+                             *_mean_cells([_probe_result(r, kind, subset) for r in runs]),
+                             _diff_cell(d, 1.0, 4) if d else "—"])
+            for name in BASELINES:
+                vals_b = []
+                for r in a.res.probe.values():
+                    try:
+                        vals_b.append(_probe_result(r, kind, subset, name))
+                    except (KeyError, TypeError):
+                        continue
+                if vals_b and all(v is not None for v in vals_b):
+                    rows.append([f"_{LABELS[name]}_", "", len(vals_b), *_mean_cells(vals_b), ""])
+            out.append(f"\n#### {title}, {'all' if subset == 'all' else 'moving'} sources\n")
+            out.append(_table(["arm", "block", "runs", *[h for _, h, _ in PROBE_METRICS], "Δ Top-1"], rows))
     top = [r["probes"][k]["top1"] for r in a.res.probe.values() for k in ("f2f", "dest")]
     if top and min(top) >= SATURATED:
         out.append(f"\n**Every run's probe Top-1 is ≥ {SATURATED}**: the probe task saturates here (most "
                    "tokens' best match is their own position, which any block encodes), so differences "
-                   "between arms in this table carry little information.\n")
+                   "between arms in this table carry little information; compare with the position-only "
+                   "rows and the moving sources.\n")
     return "\n".join(out)
 
 
