@@ -164,6 +164,10 @@ class ClipFields:
         backend = ((prov.get("preprocessing") or {}).get("decoder") or {}).get("video_backend", "pyav")
         self.source = DatasetSource(dataset_root, backend)
         self.teacher = rebuild_teacher(prov.get("teacher"), self.source.has_geometry, where="probe")
+        if self.teacher.needs_geometry and not self.source.has_geometry:
+            raise Wam4dError(f"probe: landing targets of the {self.teacher.name} teacher need the geometry "
+                             f"sidecar {self.source.sidecar_path}, which does not exist; set eval.dataset to "
+                             "the dataset the cache was made from, or eval.probe_target=cosine")
         self.cache, self.view = cache, view
         self._last: tuple[tuple[int, int], Any] | None = None
 

@@ -150,7 +150,7 @@ def run_probe(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dic
     """Both probes on the aligned block of a checkpoint, with baselines; JSON, markdown table, plot."""
     from wam4d.errors import Wam4dError
     from wam4d.eval.runner import aligned_block, collect_models, open_analysis
-    from wam4d.eval.windows import load_window_tokens
+    from wam4d.eval.windows import load_window_tokens, open_cache
     from wam4d.provenance import write_json_atomic
     from wam4d.store.cache import split_episodes
 
@@ -159,6 +159,8 @@ def run_probe(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dic
     if done is not None:
         return done
     block = aligned_block(ctx, cfg.probe_layer)
+    cache = open_cache(ctx)[0]  # the target form is checked before the slow part
+    form = choose_form(cfg.probe_target, ((cache.provenance or {}).get("teacher") or {}).get("name"))
     init, init_seed = untrained_policy(ctx.policy)
     tokens = load_window_tokens(ctx, [block], max_windows=cfg.analysis_windows, t_flow=cfg.feature_t,
                                 seed=cfg.seed, others={"untrained": init})
@@ -167,7 +169,6 @@ def run_probe(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dic
     if not train_eps or not val_eps:
         raise Wam4dError(f"probe: windows come from {len(set(eps.tolist()))} episode(s); at least two "
                          "are needed to hold some out (extract more episodes)")
-    form = choose_form(cfg.probe_target, tokens.source.get("teacher"))
     grid = tuple(int(g) for g in ctx.policy.model.cfg.grid)
     targets = window_targets(tokens, form, cfg.probe_tau, grid)
     tr, va = np.isin(eps, train_eps), np.isin(eps, val_eps)

@@ -132,3 +132,14 @@ def test_a_probe_needs_motion_in_the_tokens_to_pass_on_moving_sources():
         assert blind["probes"][kind]["moving"]["top1"] < 0.8
         prior = blind["baselines"]["position_prior"][kind]["moving"]["top1"]
         assert prior < 0.8 and seeing["probes"][kind]["moving"]["top1"] > prior
+
+
+def test_the_target_form_follows_the_teacher():
+    from wam4d.errors import Wam4dError
+    from wam4d.eval.probe_targets import choose_form
+
+    assert choose_form("auto", "oracle") == choose_form("auto", "geometric") == "landing"
+    assert choose_form("auto", "trace_anything") == choose_form("auto", "shuffled") == "cosine"
+    assert choose_form("cosine", "oracle") == "cosine"
+    with pytest.raises(Wam4dError, match="trajectory-field teacher"):
+        choose_form("landing", "trace_anything")
