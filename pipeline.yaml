@@ -36,16 +36,20 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   cache_fingerprint: ''  # expected cache fingerprint; empty = accept the cache's
   output: runs/default/train  # run directory (checkpoints, logs)
   mode: cached  # alignment target source
+  teacher_weights: ''  # online mode: the teacher's weights file if it moved since extraction (loaded only if its sha256 is the cache's); empty = extract.teacher_args.weights if extract.output is train.cache, else the cache's path
   backbone: wam_dit  # backbone name
   preset: default  # backbone size preset (wam_dit: tiny, small, default, base, large, xl)
   attention: joint  # joint, or frame-causal over video frames
+  pos_embed: rope  # 3-D rotary positions in attention, or absolute sin-cos codes on the tokens
+  video_target: residual  # generate each future frame as its change from the current one, or whole
+  video_prediction: x  # the video head predicts the clean target (velocity derived) or the velocity
   camera: ''  # camera key; empty = the dataset's first camera
   state_key: observation.state  # dataset feature fed as proprio state
   action_key: action  # dataset feature predicted as actions
   image_size: 64  # model input height (px); width keeps the aspect ratio
   patch: 8  # pixels per token side
   future_frames: 2  # predicted future video frames
-  frame_stride: 4  # dataset frames between video frames
+  frame_stride: 8  # dataset frames between video frames (window: future_frames * frame_stride)
   action_chunk: 8  # actions predicted per chunk (<= future_frames * frame_stride)
   steps: 2000  # optimisation steps
   batch_size: 64  # per-process micro-batch size
@@ -58,6 +62,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   grad_clip: 1.0  # max grad norm; 0 disables
   ema: 0.999  # EMA decay; 0 disables
   latent_weight: 1.0  # weight of L_latent
+  latent_loss: velocity  # L_latent on the velocity, or on the predicted clean target (x head only)
   action_weight: 1.0  # weight of L_action
   precision: auto  # auto = bf16 on GPU, fp32 on CPU
   device: auto  # auto = cuda when available, else cpu
@@ -81,14 +86,16 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
     projector_seed: 1234  # seed of the frozen teacher projector P_z
     variant: paper  # loss form: the paper's equations or an official-release variant
     tau_sim: 0.1  # destination similarity temperature
-    lambda_motion: 0.005  # weight of L_motion
-    lambda_dest: 0.01  # weight of L_dest
+    lambda_motion: 2.0  # weight of L_motion (calibrated: gradient ratio ~0.1 at the default preset; official 0.005)
+    lambda_dest: 0.1  # weight of L_dest (calibrated: gradient ratio ~0.17 at the default preset; official 0.01)
     prenorm: null  # l2-normalise before frame differences; null = variant's
     src_topk: null  # fraction of moving source tokens weighted; 0 = all; null = variant's
     tau_src: null  # source-weight softmax temperature; null = variant's
     dest_prior: null  # fraction of smallest-norm destination tokens in the prior; null = variant's
-    dest_prior_weight: null  # prior mixing weight; null = variant's
+    tau_dest: null  # destination-prior softmax temperature; null = variant's
     dest_scale: null  # factor on L_dest; null = variant's
+    motion_mask: null  # average L_motion over moving teacher entries only; null = on for teachers whose static tokens are exact (oracle, geometric)
+    motion_threshold: null  # relative teacher motion ||dz|| / ||z|| above which an entry moves; null = 1e-3
 
 eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   policy: checkpoint  # 'expert' runs Meta-World's scripted policy through the same loop (sanity check)
@@ -133,6 +140,7 @@ bench:  # The cached-vs-online training cost benchmark.
   block_steps: 5  # steps per measured block
   blocks: 3  # interleaved rounds (baseline, cached, online, baseline, ...)
   memory_steps: 3  # steps run in each fresh per-mode memory process
+  teacher_weights: ''  # online mode: the teacher's weights file if it moved (see train.teacher_weights); empty = the train run's
   modes: [baseline, cached, online]
 
 run:  # The end-to-end job `wam4d run`.

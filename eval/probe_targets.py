@@ -163,7 +163,12 @@ class ClipFields:
         prov = cache.provenance or {}
         backend = ((prov.get("preprocessing") or {}).get("decoder") or {}).get("video_backend", "pyav")
         self.source = DatasetSource(dataset_root, backend)
-        self.teacher = rebuild_teacher(prov.get("teacher"), self.source.has_geometry, where="probe")
+        try:
+            self.teacher = rebuild_teacher(prov.get("teacher"), self.source.has_geometry,
+                                           where=f"cache {cache.path}")
+        except Wam4dError as err:
+            raise Wam4dError(f"probe: landing targets rebuild the cache's teacher, which failed ({err}); "
+                             "or set eval.probe_target=cosine") from None
         if self.teacher.needs_geometry and not self.source.has_geometry:
             raise Wam4dError(f"probe: landing targets of the {self.teacher.name} teacher need the geometry "
                              f"sidecar {self.source.sidecar_path}, which does not exist; set eval.dataset to "

@@ -69,7 +69,7 @@ def test_episode_mode_keeps_marginals_and_breaks_the_correspondence(episode_shuf
         assert not np.array_equal(mine, own[relative_rows(len(mine), len(own))])
         assert np.abs(mine - own).mean() > 0.01  # nothing of the episode's own features is kept
     fp = out.provenance["teacher"]
-    assert fp["name"] == "shuffled" and fp["config"]["mode"] == "episode" and fp["config"]["seed"] == 0
+    assert fp["name"] == "shuffled" and fp["args"]["mode"] == "episode" and fp["args"]["seed"] == 0
     assert fp["source"]["fingerprint"] == src.fingerprint and fp["source"]["teacher"]["name"] == "oracle"
 
 
@@ -97,7 +97,7 @@ def test_token_mode_permutes_positions_with_one_permutation_per_episode(tiny_dat
     other = build_teacher("shuffled", {"source": str(tiny_oracle_cache), "mode": "tokens", "seed": 4},
                           has_geometry=True)
     assert not np.array_equal(other.token_permutation(0, n_tok), perms[0])
-    assert out.provenance["teacher"]["config"]["seed"] == 3
+    assert out.provenance["teacher"]["args"]["seed"] == 3
 
 
 def test_shuffled_is_reproducible_and_serves_online_clips(episode_shuffled, tiny_oracle_cache, tiny_dataset,

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from torch import nn
 
 from wam4d.config import TrainConfig
@@ -61,6 +62,17 @@ class RunParts:
     block: str | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
+    def mean_frame(self) -> np.ndarray:
+        """The per-pixel mean of the training episodes' frames (uint8 at the model size):
+        the trivial video predictor every video score is shown beside."""
+        total = np.zeros((*self.hw, 3), np.float64)
+        count = 0
+        for ep in self.train_eps:
+            frames = self.arrays.frames[ep]
+            total += frames.sum(axis=0, dtype=np.float64)
+            count += len(frames)
+        return np.round(total / max(count, 1)).astype(np.uint8)
+
 
 def check_section(cfg: TrainConfig) -> None:
     if cfg.mode != "baseline" and cfg.future_frames * cfg.frame_stride < cfg.action_chunk:
@@ -68,6 +80,9 @@ def check_section(cfg: TrainConfig) -> None:
             f"train: the alignment window (future_frames {cfg.future_frames} x frame_stride "
             f"{cfg.frame_stride} = {cfg.future_frames * cfg.frame_stride} frames) must span the "
             f"action chunk ({cfg.action_chunk}); raise train.future_frames or train.frame_stride")
+    if cfg.latent_loss == "x" and cfg.video_prediction != "x":
+        raise ConfigError("train.latent_loss: 'x' needs train.video_prediction: x (a velocity head "
+                          "has no clean-target prediction to score)")
     if cfg.image_size % cfg.patch:
         raise ConfigError(f"train.image_size {cfg.image_size} is not a multiple of train.patch {cfg.patch}")
 
@@ -120,7 +135,8 @@ def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int]) -> nn.
     fields = {"image_h": hw[0], "image_w": hw[1], "patch": cfg.patch,
               "future_frames": cfg.future_frames, "action_dim": info.action_dim,
               "action_chunk": cfg.action_chunk, "state_dim": info.state_dim, "text_dim": TEXT_DIM,
-              "attention": cfg.attention}
+              "attention": cfg.attention, "pos_embed": cfg.pos_embed,
+              "video_target": cfg.video_target, "video_prediction": cfg.video_prediction}
     return BACKBONES.get(cfg.backbone)(cfg.preset, **fields)
 
 
@@ -142,7 +158,9 @@ def build_run(cfg: TrainConfig) -> RunParts:
         a = cfg.align
         aligner = Aligner(model.cfg.width, cache.features(view)[feature], proj_dim=a.proj_dim,
                           student_hidden=a.student_hidden, teacher_hidden=a.teacher_hidden,
-                          projector_seed=a.projector_seed, options=resolve_options(a))
+                          projector_seed=a.projector_seed,
+                          options=resolve_options(
+                              a, exact_static=exact_static_teacher(cache.provenance.get("teacher"))))
     train_eps, val_eps = split(cfg, info, cache)
     arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
     stats = Stats.compute(arrays, train_eps)
@@ -153,13 +171,30 @@ def build_run(cfg: TrainConfig) -> RunParts:
         raise Wam4dError(f"train: no training window fits ({spec.span + 1} frames"
                          f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
                          "train.future_frames or train.action_chunk")
-    weights = Weights(cfg.latent_weight, cfg.action_weight, cfg.align.lambda_motion,
-                      cfg.align.lambda_dest)
+    weights = Weights.from_config(cfg)
     objective = Objective(model, aligner, block, weights, teacher_grid)
     parts = RunParts(cfg, info, hw, spec, train_eps, val_eps, arrays, stats, train_windows,
                      val_windows, model, objective, cache, view, feature, teacher_grid, block)
     parts.meta = run_meta(parts)
     return parts
+
+
+def exact_static_teacher(teacher: dict[str, Any] | None) -> bool:
+    """Whether a cache's teacher (its recorded fingerprint) writes exactly constant features
+    for static tokens; a teacher that reassigns another cache's features (``shuffled``)
+    inherits its source's."""
+    from wam4d.registry import TEACHERS, UnknownNameError
+
+    teacher = teacher or {}
+    if "exact_static" in teacher:
+        return bool(teacher["exact_static"])
+    source = (teacher.get("source") or {}).get("teacher") if isinstance(teacher.get("source"), dict) else None
+    if isinstance(source, dict):
+        return exact_static_teacher(source)
+    try:
+        return bool(getattr(TEACHERS.get(str(teacher.get("name", ""))), "exact_static", False))
+    except UnknownNameError:
+        return False
 
 
 def pool_grid_check(teacher: tuple[int, int], wam: tuple[int, int]) -> None:

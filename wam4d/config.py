@@ -9,7 +9,7 @@ Paths in a section are relative to the working directory unless absolute.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -79,16 +79,21 @@ class AlignConfig:
     variant: Literal["paper", "official_fastwam", "official_lingbot"] = field(
         "paper", doc="loss form: the paper's equations or an official-release variant")
     tau_sim: float = field(0.1, min=1e-4, doc="destination similarity temperature")
-    lambda_motion: float = field(0.005, min=0.0, doc="weight of L_motion")
-    lambda_dest: float = field(0.01, min=0.0, doc="weight of L_dest")
+    lambda_motion: float = field(2.0, min=0.0, doc="weight of L_motion (calibrated: gradient ratio ~0.1 at the default preset; official 0.005)")
+    lambda_dest: float = field(0.1, min=0.0, doc="weight of L_dest (calibrated: gradient ratio ~0.17 at the default preset; official 0.01)")
     prenorm: bool | None = field(None, doc="l2-normalise before frame differences; null = variant's")
     src_topk: float | None = field(None, min=0.0, max=1.0,
                                    doc="fraction of moving source tokens weighted; 0 = all; null = variant's")
     tau_src: float | None = field(None, min=1e-4, doc="source-weight softmax temperature; null = variant's")
     dest_prior: float | None = field(None, min=0.0, max=1.0,
                                      doc="fraction of smallest-norm destination tokens in the prior; null = variant's")
-    dest_prior_weight: float | None = field(None, min=0.0, max=1.0, doc="prior mixing weight; null = variant's")
+    tau_dest: float | None = field(None, min=1e-4, doc="destination-prior softmax temperature; null = variant's")
     dest_scale: float | None = field(None, min=0.0, doc="factor on L_dest; null = variant's")
+    motion_mask: bool | None = field(
+        None, doc="average L_motion over moving teacher entries only; null = on for teachers "
+        "whose static tokens are exact (oracle, geometric)")
+    motion_threshold: float | None = field(
+        None, min=0.0, doc="relative teacher motion ||dz|| / ||z|| above which an entry moves; null = 1e-3")
 
 
 @dataclass(frozen=True)
@@ -100,16 +105,26 @@ class TrainConfig:
     cache_fingerprint: str = field("", doc="expected cache fingerprint; empty = accept the cache's")
     output: str = field("runs/default/train", doc="run directory (checkpoints, logs)")
     mode: Literal["baseline", "cached", "online"] = field("cached", doc="alignment target source")
+    teacher_weights: str = field(
+        "", doc="online mode: the teacher's weights file if it moved since extraction (loaded only if "
+        "its sha256 is the cache's); empty = extract.teacher_args.weights if extract.output is "
+        "train.cache, else the cache's path")
     backbone: str = field("wam_dit", doc="backbone name")
     preset: str = field("default", doc="backbone size preset (wam_dit: tiny, small, default, base, large, xl)")
     attention: Literal["joint", "causal"] = field("joint", doc="joint, or frame-causal over video frames")
+    pos_embed: Literal["rope", "sincos"] = field(
+        "rope", doc="3-D rotary positions in attention, or absolute sin-cos codes on the tokens")
+    video_target: Literal["residual", "frame"] = field(
+        "residual", doc="generate each future frame as its change from the current one, or whole")
+    video_prediction: Literal["x", "velocity"] = field(
+        "x", doc="the video head predicts the clean target (velocity derived) or the velocity")
     camera: str = field("", doc="camera key; empty = the dataset's first camera")
     state_key: str = field("observation.state", doc="dataset feature fed as proprio state")
     action_key: str = field("action", doc="dataset feature predicted as actions")
     image_size: int = field(64, min=8, doc="model input height (px); width keeps the aspect ratio")
     patch: int = field(8, min=1, doc="pixels per token side")
     future_frames: int = field(2, min=1, doc="predicted future video frames")
-    frame_stride: int = field(4, min=1, doc="dataset frames between video frames")
+    frame_stride: int = field(8, min=1, doc="dataset frames between video frames (window: future_frames * frame_stride)")
     action_chunk: int = field(8, min=1, doc="actions predicted per chunk (<= future_frames * frame_stride)")
     steps: int = field(2000, min=1, doc="optimisation steps")
     batch_size: int = field(64, min=1, doc="per-process micro-batch size")
@@ -122,6 +137,8 @@ class TrainConfig:
     grad_clip: float = field(1.0, min=0.0, doc="max grad norm; 0 disables")
     ema: float = field(0.999, min=0.0, max=1.0, doc="EMA decay; 0 disables")
     latent_weight: float = field(1.0, min=0.0, doc="weight of L_latent")
+    latent_loss: Literal["velocity", "x"] = field(
+        "velocity", doc="L_latent on the velocity, or on the predicted clean target (x head only)")
     action_weight: float = field(1.0, min=0.0, doc="weight of L_action")
     precision: Literal["auto", "fp32", "bf16"] = field("auto", doc="auto = bf16 on GPU, fp32 on CPU")
     device: str = field("auto", doc="auto = cuda when available, else cpu")
@@ -197,6 +214,8 @@ class BenchConfig:
     block_steps: int = field(5, min=1, doc="steps per measured block")
     blocks: int = field(3, min=1, doc="interleaved rounds (baseline, cached, online, baseline, ...)")
     memory_steps: int = field(3, min=1, doc="steps run in each fresh per-mode memory process")
+    teacher_weights: str = field("", doc="online mode: the teacher's weights file if it moved "
+                                 "(see train.teacher_weights); empty = the train run's")
     modes: tuple[str, ...] = field(["baseline", "cached", "online"], choices=["baseline", "cached", "online"])
 
 
@@ -242,7 +261,18 @@ def load_pipeline(path: str | Path | None = None, overrides: list[str] | tuple[s
     for text in overrides:
         key, value = parse_override(text)
         apply_override(raw, key, value)
-    return build(PipelineConfig, raw, str(path) if path else "pipeline")
+    return with_extract_weights(build(PipelineConfig, raw, str(path) if path else "pipeline"))
+
+
+def with_extract_weights(cfg: PipelineConfig) -> PipelineConfig:
+    """``train.teacher_weights`` defaults to ``extract.teacher_args.weights`` when the extract
+    section describes the training cache (``extract.output`` is ``train.cache``): a weights
+    file that moved is then given once, where the teacher is configured."""
+    weights = cfg.extract.teacher_args.get("weights")
+    same = Path(cfg.extract.output).absolute() == Path(cfg.train.cache).absolute()
+    if cfg.train.teacher_weights or not weights or not isinstance(weights, str) or not same:
+        return cfg
+    return replace(cfg, train=replace(cfg.train, teacher_weights=weights))
 
 
 def section_dict(section: Any) -> dict[str, Any]:
