@@ -135,7 +135,8 @@ def _harvest_train(step: Any, out: Path) -> None:
     run = Path(step.output)
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
     keep = ("loss/total", "loss/latent", "loss/action", "loss/motion", "loss/dest", "val/total",
-            "val/latent", "val/action", "time/step_s", "samples_per_s")
+            "val/latent", "val/action", "time/step_s", "samples_per_s", "grad/main", "grad/motion",
+            "grad/dest", "grad/align_ratio", "align/motion_moving")
     curve = [{"step": m["step"], **{k: m[k] for k in keep if k in m}} for m in lines]
     final = curve[-1] if curve else {}
     val = [c for c in curve if "val/total" in c]

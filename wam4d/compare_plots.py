@@ -109,7 +109,7 @@ def training_plot(train: dict[str, dict[str, Any]], path: Path) -> Path:
     if not train:
         return _empty(path, "no finished training run yet")
     plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(8, 3.2))
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
     arms = sorted({name.rsplit("-s", 1)[0] for name in train})
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for name, run in sorted(train.items()):
@@ -123,12 +123,20 @@ def training_plot(train: dict[str, dict[str, Any]], path: Path) -> Path:
         axes[1].plot([c["step"] for c in val], [c["val/latent"] + c["val/action"] if "val/latent" in c
                                                 else c["val/total"] for c in val], "o-", color=col,
                      alpha=0.7, label=label)
+        ratio = [c for c in curve if c.get("grad/align_ratio", 0) > 0]
+        if ratio:
+            axes[2].plot([c["step"] for c in ratio], [c["grad/align_ratio"] for c in ratio],
+                         color=col, alpha=0.7, label=label)
     axes[0].set_title("training loss (total, incl. alignment)", fontsize=9)
     axes[1].set_title("validation loss (latent + action)", fontsize=9)
+    axes[2].set_title("gradient ratio ||grad(lambda L_align)|| / ||grad(L_latent + L_action)||",
+                      fontsize=8)
+    axes[2].axhspan(0.1, 0.3, color="grey", alpha=0.15, lw=0)
     for ax in axes:
         ax.set_xlabel("step")
         ax.set_yscale("log")
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     return _save(fig, path)
 
 

@@ -1,0 +1,67 @@
+# The pilot of the study on the fixed instrument: one training seed of the control, the
+# oracle-aligned WAM at the calibrated lambda, and the shuffled null.
+#
+#   wam4d compare experiments/metaworld_cpu_v2_pilot.yaml   # run, or continue where it stopped
+#
+# Results: results/metaworld_cpu_v2/pilot/report.md. What the pilot is for (can the instrument
+# resolve an effect of the paper's size under perturbation, and what the full study needs) is
+# answered in results/metaworld_cpu_v2/pilot/discussion.md.
+name: metaworld_cpu_v2_pilot
+description: >
+  Pilot on the fixed instrument. The default WAM (wam_dit preset `default`: width 128, 4 blocks,
+  64 px; residual video target with an x-prediction head and 3-D RoPE; two future frames 8
+  dataset frames apart, so that a window spans 16 frames) is trained on scripted Meta-World
+  demonstrations of two tasks without alignment (baseline: alignment weights 0, the same
+  batches as the aligned arms), with 4D-WAM's paper losses on the oracle teacher (the
+  simulator's exact trajectory fields) at the lambdas calibrated by the gradient-norm ratio,
+  and with the same losses and lambdas on the shuffled null (the oracle cache's own features,
+  each episode given another episode's at the same relative time: the statistics of a 4D
+  target, the correspondence to nothing). One training seed; every run is evaluated on the
+  same 50 episodes per task, clean and under the four perturbation dimensions where the paper
+  reports its largest gains.
+work_dir: runs/compare/metaworld_cpu_v2_pilot
+results_dir: results/metaworld_cpu_v2/pilot
+base:
+  collect:
+    tasks: [button-press-v3, drawer-open-v3]
+    episodes_per_task: 40
+  train:
+    preset: default
+    steps: 600
+    ckpt_every: 200
+    val_every: 200
+    align:
+      lambda_motion: 2.0
+      lambda_dest: 0.1
+  eval:
+    episodes_per_task: 50
+    horizon: 120          # 1.3 x the longest demonstration (drawer-open: 86-93 steps)
+    flow_steps: 5
+    execute_steps: 4
+    videos_per_condition: 1
+    videopred_episodes: 2
+arms:
+  - name: baseline
+    about: >
+      the WAM without alignment (lambda_motion = lambda_dest = 0), on the same training windows
+      and batches as the aligned arms
+    overrides: {train.align.lambda_motion: 0.0, train.align.lambda_dest: 0.0, extract.teacher: oracle}
+  - name: oracle
+    about: 4D-WAM (paper losses, calibrated lambdas) aligned to the simulator's exact trajectory fields
+    overrides: {extract.teacher: oracle}
+  - name: shuffled
+    about: >
+      the null - the same losses and lambdas on the oracle cache's features reassigned to other
+      episodes at the same relative time (same marginal statistics, no correspondence)
+    overrides: {extract: {teacher: shuffled, teacher_args: {source_teacher: oracle, mode: episode, seed: 0}}}
+control: baseline
+roles: {method: oracle, random_control: shuffled}
+seeds: [0]
+conditions:
+  perturbations: [camera, light, noise, layout]
+  level: 2
+analyses: [probe, similarity, videopred]
+reference: {teacher: oracle}
+statistics: {bootstrap: 4000, seed: 0}
+notes: |
+  NOTES
