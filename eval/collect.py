@@ -30,6 +30,7 @@ from wam4d.config import CollectConfig
 from wam4d.errors import Wam4dError
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import environment, write_json_atomic, write_resolved_config
+from wam4d.store import dataset_id
 from wam4d.store.dataset_meta import COLLECT_PROVENANCE
 from wam4d.store.sidecar import SIDECAR_NAME, CameraFrames, EpisodeGeometry, Sidecar, episode_key
 
@@ -258,6 +259,7 @@ def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str,
         episodes.append({"episode_index": i, "task": m["task"], "seed": m["seed"],
                          "attempts": m["attempts"], "length": m["length"]})
     prov = provenance(cfg, markers, episodes, seconds)
+    prov["identity"] = dataset_id.summary(dataset_id.record(tmp))  # what caches are checked against
     write_json_atomic(tmp / COLLECT_PROVENANCE, prov)
     write_resolved_config(tmp, "collect", cfg)
     if out.exists():

@@ -29,12 +29,60 @@ from wam4d.store.sidecar import SIDECAR_NAME, Sidecar
 TOLERANCE_S = 1e-4  # lerobot's default frame-timestamp tolerance
 
 
+def check_layout(root: str | Path) -> dict[str, Any]:
+    """Refuse a directory that is not a complete local LeRobot v3 dataset, naming what is
+    missing; returns its ``meta/info.json``.
+
+    Checked before lerobot is called: lerobot fetches missing metadata, frame
+    or video files from the Hugging Face Hub, taking the path for a repo id.
+    wam4d never downloads.
+    """
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    fix = ("wam4d reads datasets from disk only and never downloads: copy the complete dataset "
+           "there, point to its root, or re-create it with `wam4d collect`")
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such dataset directory; {fix}")
+    info = read_info(root)
+    version = str(info.get("codebase_version", "?"))
+    if not version.startswith("v3"):
+        raise FileNotFoundError(f"{root}: a LeRobot {version} dataset; wam4d reads v3.0 (convert it "
+                                "with `python -m lerobot.datasets.v30.convert_dataset_v21_to_v30`)")
+    episodes = sorted((root / "meta" / "episodes").glob("chunk-*/*.parquet"))
+    missing = [rel for rel in ("meta/tasks.parquet",) if not (root / rel).is_file()]
+    if not episodes:
+        missing.append("meta/episodes/ (the episode index)")
+    videos = [k for k, f in info["features"].items() if f.get("dtype") == "video"]
+    for top, needed in (("data", True), ("videos", bool(videos))):
+        if needed and not (root / top).is_dir():
+            missing.append(f"{top}/ (the {'frame parquet' if top == 'data' else 'video'} files)")
+    if not missing:
+        files = set()
+        names = ["episode_index", "data/chunk_index", "data/file_index"]
+        names += [f"videos/{k}/{c}" for k in videos for c in ("chunk_index", "file_index")]
+        for path in episodes:
+            cols = pq.read_table(path, columns=names).to_pydict()
+            for row in range(len(cols["episode_index"])):
+                files.add(info["data_path"].format(chunk_index=cols["data/chunk_index"][row],
+                                                   file_index=cols["data/file_index"][row]))
+                files.update(info["video_path"].format(
+                    video_key=k, chunk_index=cols[f"videos/{k}/chunk_index"][row],
+                    file_index=cols[f"videos/{k}/file_index"][row]) for k in videos)
+        absent = sorted(f for f in files if not (root / f).is_file())
+        missing += absent[:5] + ([f"... ({len(absent)} files in all)"] if len(absent) > 5 else [])
+    if missing:
+        raise FileNotFoundError(f"{root}: not a complete LeRobot v3 dataset, missing: "
+                                f"{', '.join(missing)}; {fix}")
+    return info
+
+
 class DatasetSource:
     """Read access to one LeRobotDataset for extraction (one per process)."""
 
     def __init__(self, root: str | Path, video_backend: str = "pyav"):
         self.root = Path(root)
-        self.info = read_info(self.root)
+        self.info = check_layout(self.root)
         self.video_backend = video_backend
         self.collect = read_collect_provenance(self.root)
         self._geometry_cache: tuple[tuple[int, str], Any] | None = None

@@ -35,6 +35,7 @@ from wam4d.extract.teacher import Teacher, clip_policy, split_clips
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
 from wam4d.registry import TEACHERS
+from wam4d.store import claims, dataset_id
 from wam4d.store.cache import FeatureCache
 
 log = get_logger("wam4d.extract")
@@ -84,6 +85,7 @@ class Plan:
     grids: dict[str, tuple[int, int]]
     clips: list[list[np.ndarray]]  # per episode
     provenance: dict[str, Any]
+    identity: dict[str, Any] = field(default_factory=dict)  # the dataset's (store/dataset_id.py)
 
     @property
     def lengths(self) -> list[int]:
@@ -110,6 +112,7 @@ def make_plan(cfg: ExtractConfig) -> Plan:
     grids = {key: teacher.grid(*source.frame_shape(key)) for key in cameras}
     lengths = source.episode_lengths
     clips = [split_clips(n, cfg.clip_frames, cfg.frame_stride) for n in lengths]
+    ident = dataset_id.identity(cfg.dataset, Path(cfg.output) / dataset_id.CACHE_RECORD)
     provenance = {
         "schema": PROVENANCE_SCHEMA,
         "teacher": teacher.fingerprint(),
@@ -127,9 +130,32 @@ def make_plan(cfg: ExtractConfig) -> Plan:
             "episode_lengths": lengths,
             "camera_keys": cameras,
             "fps": source.info.get("fps"),
+            "identity": dataset_id.summary(ident),
         },
     }
-    return Plan(source, teacher, views, grids, clips, provenance)
+    return Plan(source, teacher, views, grids, clips, provenance, ident)
+
+
+def match_dataset(plan: Plan, out: Path) -> None:
+    """On resume: refuse a cache extracted from another dataset. A cache from before dataset
+    identities were recorded is resumed with a warning (its provenance stays as it was)."""
+    try:
+        old = FeatureCache.open(out)
+    except Wam4dError:
+        return  # no cache yet (or not one: prepare() says so)
+    had = old.provenance.get("dataset", {})
+    now = plan.provenance["dataset"]
+    if "identity" not in had:
+        log.warning("%s was extracted before wam4d recorded dataset identities: it cannot be checked "
+                    "against %s (only the episode lengths are); rebuild it with --overwrite to "
+                    "have it checked", out, now["root"])
+        del now["identity"]
+    elif had["identity"].get("digest") != now["identity"]["digest"]:
+        raise Wam4dError(
+            f"{out}: --resume cannot mix datasets: the cache was extracted from "
+            f"{dataset_id.describe(had.get('root'), had['identity'])}, extract.dataset is "
+            f"{dataset_id.describe(now['root'], now['identity'])}; point extract.dataset to the "
+            "original dataset, extract.output to another cache, or rebuild with --overwrite")
 
 
 # -- distribution -----------------------------------------------------------
@@ -211,6 +237,23 @@ def extract_episode(plan: Plan, ep: int, timings: dict[str, float]) -> tuple[dic
     return feats, frame_ids, clip_ids
 
 
+def _write_one(plan: Plan, cache: FeatureCache, ep: int, summary: Summary) -> None:
+    """Extract and write one episode (its claim held); a failure is recorded in ``summary``."""
+    try:
+        feats, frame_ids, clip_ids = extract_episode(plan, ep, summary.timings)
+        t0 = time.perf_counter()
+        try:
+            cache.write_episode(ep, feats, frame_ids, clip_ids)
+        except Exception as err:
+            raise _Stage("write", err) from err
+        summary.timings["write"] += time.perf_counter() - t0
+        summary.done.append(ep)
+        summary.frames += len(frame_ids)
+    except _Stage as err:
+        summary.failed.append(Failure(ep, err.stage, str(err)))
+        log.warning("episode %d failed (%s): %s", ep, err.stage, err)
+
+
 class _Stage(Exception):
     def __init__(self, stage: str, err: Exception):
         super().__init__(f"{type(err).__name__}: {err}" if not isinstance(err, Wam4dError) else str(err))
@@ -228,6 +271,8 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
     world = int(os.environ.get("WORLD_SIZE", "1"))
     plan = make_plan(cfg)
     out = Path(cfg.output)
+    if resume:
+        match_dataset(plan, out)
 
     def prepare() -> None:
         if out.exists() and any(out.iterdir()) and not (resume or overwrite):
@@ -242,6 +287,8 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
                                                          "world_size": world})
 
     _rank0_first(dist, rank, prepare)
+    if rank == 0:  # lets `wam4d train` skip re-hashing unchanged dataset files
+        dataset_id.write_record(out / dataset_id.CACHE_RECORD, plan.identity)
     cache = FeatureCache.open(out, expect_provenance=plan.provenance, fsync=store.fsync)
     mine = [e for e in range(cache.num_episodes) if e % world == rank]
     todo = set(cache.missing_episodes(rank, world))
@@ -249,20 +296,17 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
     progress = bar(total=cache.num_episodes, desc=f"extract {plan.teacher.name}", unit="ep",
                    initial=len(cache.done_episodes()))
     work_start = time.perf_counter()
-    for ep in sorted(todo):
-        try:
-            feats, frame_ids, clip_ids = extract_episode(plan, ep, summary.timings)
-            t0 = time.perf_counter()
-            try:
-                cache.write_episode(ep, feats, frame_ids, clip_ids)
-            except Exception as err:
-                raise _Stage("write", err) from err
-            summary.timings["write"] += time.perf_counter() - t0
-            summary.done.append(ep)
-            summary.frames += len(frame_ids)
-        except _Stage as err:
-            summary.failed.append(Failure(ep, err.stage, str(err)))
-            log.warning("episode %d failed (%s): %s", ep, err.stage, err)
+    queue = [(ep, False) for ep in sorted(todo)]
+    while queue:
+        ep, wait = queue.pop(0)
+        with claims.claimed(out, ep, wait=wait) as got:
+            if not got:  # another process is writing it: come back to it (and wait) at the end
+                queue.append((ep, True))
+                continue
+            if cache.is_done(ep):  # finished by another process meanwhile
+                summary.skipped.append(ep)
+            else:
+                _write_one(plan, cache, ep, summary)
         progress.n = len(cache.done_episodes())
         progress.set_postfix(failed=len(summary.failed), refresh=False)
         progress.refresh()

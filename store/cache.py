@@ -23,6 +23,7 @@ import zarr
 from zarr.codecs import Crc32cCodec
 
 from wam4d.errors import Wam4dError
+from wam4d.store import claims
 from wam4d.store import layout as L
 from wam4d.store.identity import CacheMismatchError, canonical, diff, fingerprint
 from wam4d.store.reader import CacheReader
@@ -30,6 +31,7 @@ from wam4d.store.shards import (
     PARTIAL_SUFFIX,
     NonFiniteError,
     ShardJob,
+    file_signature,
     fsync_dir,
     remove_partials,
     to_storage,
@@ -48,6 +50,7 @@ class FeatureCache:
         self.fsync = fsync
         self.specs = {k: L.ArraySpec.from_dict(k, d) for k, d in meta["arrays"].items()}
         self._reader: CacheReader | None = None
+        self._verified: dict[tuple[str, int], tuple[int, ...]] = {}  # shared by its readers
 
     # ------------------------------------------------------------------ creation
     @classmethod
@@ -60,7 +63,7 @@ class FeatureCache:
         :class:`CacheMismatchError` naming the differing fields.
         """
         path = Path(path)
-        layout = _check_layout(path, views, grids, episode_lengths, dtype, chunk_mib)
+        layout = L.check_layout(path, views, grids, episode_lengths, dtype, chunk_mib)
         prov = canonical(provenance)
         if not isinstance(prov, dict):
             raise Wam4dError(f"{path}: provenance must be a dict, got {type(provenance).__name__}")
@@ -240,6 +243,8 @@ class FeatureCache:
 
         Everything is checked before anything is written; the marker comes last,
         after the shard files are renamed into place (and fsynced unless disabled).
+        The episode's claim (:mod:`wam4d.store.claims`) is held throughout: an episode
+        another process is writing is refused.
         """
         ep = self._check_ep(ep)
         where = f"{self.path}: episode {ep}"
@@ -261,30 +266,48 @@ class FeatureCache:
                                      spec.chunk_frames, spec.shard_frames, spec.fill, check=self.dtype))
                 inputs.append(values)
                 names.append((label, spec.key))
-        self.drop_marker(ep)
-        self.cleanup(ep)
-        try:
-            sums = write_shards(jobs, fsync=self.fsync)
-        except NonFiniteError as err:
-            raise _nonfinite(names[err.job][0], inputs[err.job], err) from None
-        if self.fsync:
-            for job in jobs:
-                fsync_dir(job.path.parent)
-        self._write_marker(ep, {"episode": ep, "frames": n, "fingerprint": self.fingerprint,
-                                "frame_ids": fids.tolist(), "clip_ids": cids.tolist(),
-                                "checksums": {key: c for (_, key), c in zip(names, sums, strict=True)},
-                                "time_utc": _now()})
+        with claims.required(self.path, ep):
+            self.drop_marker(ep)
+            self.cleanup(ep)
+            try:
+                sums = write_shards(jobs, fsync=self.fsync)
+            except NonFiniteError as err:
+                raise _nonfinite(names[err.job][0], inputs[err.job], err) from None
+            if self.fsync:
+                for job in jobs:
+                    fsync_dir(job.path.parent)
+            self._write_marker(ep, {"episode": ep, "frames": n, "fingerprint": self.fingerprint,
+                                    "frame_ids": fids.tolist(), "clip_ids": cids.tolist(),
+                                    "checksums": dict(zip([k for _, k in names], sums, strict=True)),
+                                    "time_utc": _now()})
 
     # ------------------------------------------------------------------ reading
     def reader(self, mode: str = "auto", max_bytes: int = 512 * 2**20) -> CacheReader:
         """A fork-safe reader over the episodes done now (see :class:`CacheReader`)."""
         markers = self.done_markers()
         index = {ep: np.asarray(m["frame_ids"], dtype=np.int64) for ep, m in markers.items()}
-        return CacheReader(self.path, self.specs, self.dtype, index, mode=mode, max_bytes=max_bytes)
+        return CacheReader(self.path, self.specs, self.dtype, index, mode=mode, max_bytes=max_bytes,
+                           checksums={ep: m.get("checksums", {}) for ep, m in markers.items()},
+                           verified=self._verified)
+
+    def verify_shards(self, episodes: list[int], progress=None) -> list[tuple[int, str, Path, str]]:
+        """Check the checksums of every shard of ``episodes`` (done ones) now; the problems.
+
+        The readers this cache makes later do not read a verified shard again.
+        """
+        return self.reader().verify(episodes, progress)
+
+    def trust_shards(self, episodes: list[int]) -> None:
+        """Count the shards of ``episodes`` as verified as they are now (another process just
+        verified them: ranks of one job share the work)."""
+        for ep in episodes:
+            for key, spec in self.specs.items():
+                self._verified[(key, ep)] = file_signature(spec.shard(self.path, ep).stat())
 
     def _shared_reader(self) -> CacheReader:
         if self._reader is None:
-            self._reader = CacheReader(self.path, self.specs, self.dtype, {}, mode="auto")
+            self._reader = CacheReader(self.path, self.specs, self.dtype, {}, mode="auto",
+                                       verified=self._verified)
         return self._reader
 
     def _ensure_indexed(self, ep: int) -> CacheReader:
@@ -296,6 +319,7 @@ class FeatureCache:
                 raise KeyError(f"{self.path}: episode {ep} is not in the cache (no valid done marker); "
                                "finish it with `wam4d extract --resume`")
             r.index[ep] = np.asarray(m["frame_ids"], dtype=np.int64)
+            r.checksums[ep] = m.get("checksums", {})
         return r
 
     def frame_ids(self, ep: int) -> np.ndarray:
@@ -357,35 +381,6 @@ def _is_cache(path: Path) -> bool:
     except (OSError, ValueError):
         return False
     return L.ROOT_ATTR in doc.get("attributes", {})
-
-
-def _check_layout(path: Path, views: dict[str, dict[str, int]], grids: dict[str, tuple[int, int]],
-                  lengths: list[int], dtype: str, chunk_mib: float) -> dict[str, Any]:
-    where = f"{path}: cannot create the feature cache"
-    if dtype not in L.DTYPES:
-        raise Wam4dError(f"{where}: dtype {dtype!r} is not one of {L.DTYPES}")
-    if not views:
-        raise Wam4dError(f"{where}: no views given")
-    if not lengths or any(int(n) < 1 for n in lengths):
-        raise Wam4dError(f"{where}: episode_lengths must be a non-empty list of positive frame "
-                         f"counts, got {list(lengths)[:8]}")
-    if not chunk_mib > 0:
-        raise Wam4dError(f"{where}: chunk_mib must be positive, got {chunk_mib}")
-    out: dict[str, Any] = {}
-    for view, feats in views.items():
-        try:
-            L.check_name("view", view)
-            for name in feats:
-                L.check_name("feature", name)
-        except ValueError as err:
-            raise Wam4dError(f"{where}: {err}") from None
-        if view not in grids or len(tuple(grids[view])) != 2 or min(grids[view]) < 1:
-            raise Wam4dError(f"{where}: view {view!r} needs a token grid (rows, cols) in grids")
-        if not feats or any(int(d) < 1 for d in feats.values()):
-            raise Wam4dError(f"{where}: view {view!r} needs features with positive dims, got {feats}")
-        out[view] = {"grid": [int(g) for g in grids[view]],
-                     "features": {str(k): int(v) for k, v in feats.items()}}
-    return {"dtype": dtype, "views": out, "episode_lengths": [int(n) for n in lengths]}
 
 
 def _build(path: Path, meta: dict[str, Any], specs: dict[str, L.ArraySpec], episodes: int) -> None:

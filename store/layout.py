@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from wam4d.errors import Wam4dError
 from wam4d.store.shards import STORAGE_DTYPE, shard_path
 
 SCHEMA = 1
@@ -87,3 +88,34 @@ def check_name(kind: str, name: str) -> None:
     if not isinstance(name, str) or not name or "/" in name or name in (".", "..") or name.startswith("__"):
         raise ValueError(f"{kind} name {name!r} cannot be used as a zarr node name "
                          "(empty, contains '/', is '.'/'..' or starts with '__')")
+
+
+def check_layout(path: Path, views: dict[str, dict[str, int]], grids: dict[str, tuple[int, int]],
+                 lengths: list[int], dtype: str, chunk_mib: float) -> dict[str, Any]:
+    """The layout record of a new cache (dtype, views with grids and dims, episode lengths);
+    refuses impossible values naming them."""
+    where = f"{path}: cannot create the feature cache"
+    if dtype not in DTYPES:
+        raise Wam4dError(f"{where}: dtype {dtype!r} is not one of {DTYPES}")
+    if not views:
+        raise Wam4dError(f"{where}: no views given")
+    if not lengths or any(int(n) < 1 for n in lengths):
+        raise Wam4dError(f"{where}: episode_lengths must be a non-empty list of positive frame "
+                         f"counts, got {list(lengths)[:8]}")
+    if not chunk_mib > 0:
+        raise Wam4dError(f"{where}: chunk_mib must be positive, got {chunk_mib}")
+    out: dict[str, Any] = {}
+    for view, feats in views.items():
+        try:
+            check_name("view", view)
+            for name in feats:
+                check_name("feature", name)
+        except ValueError as err:
+            raise Wam4dError(f"{where}: {err}") from None
+        if view not in grids or len(tuple(grids[view])) != 2 or min(grids[view]) < 1:
+            raise Wam4dError(f"{where}: view {view!r} needs a token grid (rows, cols) in grids")
+        if not feats or any(int(d) < 1 for d in feats.values()):
+            raise Wam4dError(f"{where}: view {view!r} needs features with positive dims, got {feats}")
+        out[view] = {"grid": [int(g) for g in grids[view]],
+                     "features": {str(k): int(v) for k, v in feats.items()}}
+    return {"dtype": dtype, "views": out, "episode_lengths": [int(n) for n in lengths]}

@@ -11,6 +11,13 @@ Two strategies, chosen by measurement (store/README.md):
 
 Files are opened lazily in the process that reads (after a fork each worker
 opens its own); pickling drops open handles.
+
+Nothing is returned from a shard that does not match its checksums: the first
+time a process opens a shard it checks every chunk's crc32c and the episode
+checksum of the done marker (:meth:`ShardMap.check`; zarr checks the chunks
+of the ``zarr`` mode and the marker checksum is compared after). A shard
+already verified in this process -- or before a fork, or by :meth:`verify` --
+is not read twice while its file stays the same (inode, size, mtime).
 """
 
 from __future__ import annotations
@@ -22,10 +29,35 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from wam4d.errors import Wam4dError
 from wam4d.store.layout import ArraySpec, feature_key
-from wam4d.store.shards import ShardMap, from_storage
+from wam4d.store.shards import ShardMap, data_checksum, file_signature, from_storage
 
 MODES = ("auto", "zarr")
+
+
+class CorruptCacheError(Wam4dError):
+    """Cached bytes that do not match their checksums: names each episode, array and file.
+
+    Built from one message alone it keeps that message (how a DataLoader worker's error
+    is raised again in the main process).
+    """
+
+    def __init__(self, path: Path | str, problems: list[tuple[int, str, Path, str]] | None = None):
+        if problems is None:
+            self.problems = []
+            super().__init__(str(path))
+            return
+        self.problems = sorted(problems)
+        eps = sorted({ep for ep, *_ in self.problems})
+        lines = [f"  episode {ep}, {key}: {file}: {why}" for ep, key, file, why in self.problems[:10]]
+        if len(self.problems) > 10:
+            lines.append(f"  ... and {len(self.problems) - 10} more")
+        super().__init__(
+            f"{path}: corrupt feature cache, episode(s) {', '.join(map(str, eps))} do not match "
+            "their stored checksums; nothing was read from them:\n" + "\n".join(lines)
+            + f"\nrun `wam4d cache verify {path} --drop-corrupt`, then `wam4d extract --resume` "
+            "(same configuration) to rewrite them")
 
 
 class CacheReader:
@@ -33,13 +65,16 @@ class CacheReader:
 
     def __init__(self, path: Path, specs: dict[str, ArraySpec], dtype: str,
                  index: dict[int, np.ndarray], *, mode: str = "auto", max_bytes: int = 512 * 2**20,
-                 max_open: int = 256):
+                 max_open: int = 256, checksums: dict[int, dict[str, str]] | None = None,
+                 verified: dict[tuple[str, int], tuple[int, ...]] | None = None):
         if mode not in MODES:
             raise ValueError(f"reader mode {mode!r} is not one of {MODES}")
         self.path = Path(path)
         self.specs = specs
         self.dtype = dtype
         self.index = index  # episode -> dataset frame ids (from done markers)
+        self.checksums = {} if checksums is None else checksums  # episode -> {array: checksum}
+        self.verified = {} if verified is None else verified  # (array, episode) -> file signature
         self.mode = mode
         self.max_bytes = int(max_bytes)
         self.max_open = int(max_open)
@@ -110,6 +145,25 @@ class CacheReader:
                 return shard.frames(rows)
         return self._episode(key, ep)[rows]
 
+    def verify(self, episodes: list[int], progress=None) -> list[tuple[int, str, Path, str]]:
+        """Check every shard of ``episodes`` now (see the module docstring); the problems found."""
+        if os.getpid() != self._pid:
+            self._reset()
+        problems = []
+        for ep in episodes:
+            for key in self.specs:
+                try:
+                    if self.mode != "auto" or self._map(key, ep) is None:
+                        self._episode(key, ep)
+                except CorruptCacheError as err:
+                    problems += err.problems
+            if progress is not None:
+                progress(1)
+        return problems
+
+    def _corrupt(self, key: str, ep: int, why: str) -> CorruptCacheError:
+        return CorruptCacheError(self.path, [(ep, key, self.specs[key].shard(self.path, ep), why)])
+
     def _map(self, key: str, ep: int) -> ShardMap | None:
         slot = (key, ep)
         if slot in self._maps:
@@ -121,8 +175,14 @@ class CacheReader:
                                   frame_shape=spec.frame_shape, chunk_frames=spec.chunk_frames,
                                   shard_frames=spec.shard_frames)
         except FileNotFoundError:
-            raise KeyError(f"{self.path}: episode {ep} has a done marker but no shard file for "
-                           f"{key}; run `wam4d cache verify {self.path}`") from None
+            raise self._corrupt(key, ep, "missing (the episode has a done marker but no shard "
+                                "file)") from None
+        if shard is not None and self.verified.get(slot) != shard.signature:
+            problem = shard.check(self.checksums.get(ep, {}).get(key))
+            if problem is not None:
+                shard.close()
+                raise self._corrupt(key, ep, problem)
+            self.verified[slot] = shard.signature
         self._maps[slot] = shard
         while len(self._maps) > self.max_open:
             _, old = self._maps.popitem(last=False)
@@ -138,7 +198,22 @@ class CacheReader:
         if key not in self._arrays:
             self._arrays[key] = zarr.open_array(str(self.specs[key].directory(self.path)), mode="r",
                                                 zarr_format=3)
-        data = self._arrays[key][ep, : len(self.index[ep])]
+        spec, file = self.specs[key], self.specs[key].shard(self.path, ep)
+        try:
+            before = file_signature(file.stat())
+            data = self._arrays[key][ep, : len(self.index[ep])]
+        except FileNotFoundError:
+            raise self._corrupt(key, ep, "missing (the episode has a done marker but no shard "
+                                "file)") from None
+        except Exception as err:  # zarr raises ValueError (checksum) or others on damaged shards
+            raise self._corrupt(key, ep, f"{type(err).__name__}: {str(err)[:160]}") from None
+        if self.verified.get(slot) != before:
+            expected = self.checksums.get(ep, {}).get(key)
+            got = data_checksum(data, spec.chunk_frames, spec.fill)
+            if expected is not None and got != expected:
+                raise self._corrupt(key, ep, f"episode checksum {got} != {expected} recorded in the "
+                                    "done marker (the data changed after it was marked done)")
+            self.verified[slot] = before
         self._episodes[slot] = data
         self._bytes += data.nbytes
         while self._bytes > self.max_bytes and len(self._episodes) > 1:

@@ -106,6 +106,11 @@ def shard_path(array_dir: Path, episode: int, ndim: int) -> Path:
     return array_dir.joinpath("c", str(episode), *(["0"] * (ndim - 1)))
 
 
+def file_signature(st: os.stat_result) -> tuple[int, int, int]:
+    """(inode, size, mtime_ns): a rewritten or replaced file gets another signature."""
+    return (st.st_ino, st.st_size, st.st_mtime_ns)
+
+
 def fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -298,12 +303,13 @@ class ShardMap:
     """
 
     def __init__(self, mm: mmap.mmap, strided: np.ndarray, dtype: np.dtype,
-                 frame_shape: tuple[int, ...], chunk_frames: int):
+                 frame_shape: tuple[int, ...], chunk_frames: int, signature: tuple[int, ...]):
         self._mm = mm
         self._strided = strided
         self.dtype = dtype
         self.frame_shape = frame_shape
         self.chunk_frames = chunk_frames
+        self.signature = signature  # (inode, size, mtime_ns) of the file when it was mapped
 
     @classmethod
     def open(cls, path: Path, *, dtype: np.dtype, frame_shape: tuple[int, ...], chunk_frames: int,
@@ -313,7 +319,8 @@ class ShardMap:
         chunk_bytes = chunk_frames * frame_bytes + 4
         index_bytes = n_chunks * 16 + 4
         with open(path, "rb") as fh:
-            size = os.fstat(fh.fileno()).st_size
+            st = os.fstat(fh.fileno())
+            size = st.st_size
             if size < index_bytes:
                 return None
             mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
@@ -333,7 +340,32 @@ class ShardMap:
             base, shape=(written, chunk_frames, frame_bytes), strides=(chunk_bytes, frame_bytes, 1),
             writeable=False)
         del index
-        return cls(mm, strided, dtype, frame_shape, chunk_frames)
+        return cls(mm, strided, dtype, frame_shape, chunk_frames, file_signature(st))
+
+    def check(self, expected: str | None) -> str | None:
+        """None when every chunk matches its stored crc32c and the episode checksum is
+        ``expected`` (the done marker's), else what is wrong (reads the whole shard once)."""
+        written, chunk_bytes = self._strided.shape[0], self._strided.strides[0]
+        view = memoryview(self._mm)
+        try:
+            crcs = np.empty(written, dtype=np.uint32)
+            for c in range(written):
+                lo = c * chunk_bytes
+                crcs[c] = crc32c(view[lo:lo + chunk_bytes - 4])
+                stored = _CRC.unpack_from(view, lo + chunk_bytes - 4)[0]
+                if crcs[c] != stored:
+                    frames = f"{c * self.chunk_frames}..{(c + 1) * self.chunk_frames - 1}"
+                    return (f"chunk {c} (frames {frames}) does not match its stored crc32c "
+                            f"({stored:08x} stored, {int(crcs[c]):08x} computed)")
+            index = view[written * chunk_bytes:]
+            if crc32c(index[:-4]) != _CRC.unpack_from(index, len(index) - 4)[0]:
+                return "the shard index does not match its stored crc32c"
+        finally:
+            view.release()
+        if expected is not None and chunk_checksum(crcs) != expected:
+            return (f"episode checksum {chunk_checksum(crcs)} != {expected} recorded in the done "
+                    "marker (the data changed after it was marked done)")
+        return None
 
     def frames(self, rows: np.ndarray) -> np.ndarray:
         """Copy of the stored frames ``rows`` as [len(rows), *frame_shape] in the storage dtype."""

@@ -14,7 +14,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
+from wam4d.errors import Wam4dError
+from wam4d.store import claims
 from wam4d.store.cache import FeatureCache
 from wam4d.store.verify import stray_partials
 
@@ -161,6 +164,31 @@ def test_two_concurrent_writers_produce_the_union(tmp_path, tmp_path_factory):
         mine = [e for w, e in _events(logs[r]) if w == "done"]
         assert mine == [e for e in range(len(LENGTHS)) if e % 2 == r]
     assert cache.verify().passed
+
+
+def test_an_episode_in_flight_is_refused_to_a_second_writer(tmp_path, tmp_path_factory):
+    """The writer of episode 0 holds its claim until the marker is written; a kill frees it."""
+    reference = _reference(tmp_path_factory)
+    path, log = tmp_path / "cache.zarr", tmp_path / "log.txt"
+    proc = _spawn(path, log, "--stall-before-marker", "0")
+    try:
+        _wait_for(log, lambda ev: ("stalled", 0) in ev)
+        cache = open_cache(path)
+        shard = cache.spec(VIEW, "features").shard(path, 0)
+        before = shard.stat()
+        assert not claims.acquire(path, 0)
+        with pytest.raises(Wam4dError, match="episode 0 is being written by another process"):
+            cache.write_episode(0, *episode(0))
+        after = shard.stat()  # the first writer's file was neither replaced nor deleted
+        assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+        cache.write_episode(1, *episode(1))  # other episodes are free
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert claims.acquire(path, 0, wait=True)  # the kernel dropped the dead writer's claim
+    claims.release(path, 0)
+    cache.write_episode(0, *episode(0))
+    assert _checksums(cache) == {e: reference[e] for e in (0, 1)}
 
 
 if __name__ == "__main__" and len(sys.argv) > 1 and sys.argv[1] == "write":

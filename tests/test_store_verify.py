@@ -1,12 +1,15 @@
-"""`wam4d cache verify` catches corrupted shards and missing markers; `info` describes a cache."""
+"""`wam4d cache verify` catches corrupted shards and missing markers; readers never return
+bytes that do not match their checksums; `info` describes a cache."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import zarr
 
 from wam4d.cli import main
 from wam4d.store.cache import FeatureCache
+from wam4d.store.reader import CorruptCacheError
 
 VIEW = "observation.images.corner3"
 
@@ -54,6 +57,45 @@ def test_verify_catches_data_replaced_after_marker(tmp_path):
     writable[0, 2] = np.ones((4, 16), np.float16)
     report = cache.verify()
     assert list(report.corrupt) == [0] and "checksum mismatch" in report.corrupt[0]
+
+
+def flip(path, lo: int, n: int) -> None:
+    """Invert ``n`` bytes of a file from offset ``lo`` (rewritten in place)."""
+    raw = bytearray(path.read_bytes())
+    raw[lo:lo + n] = bytes(b ^ 0xFF for b in raw[lo:lo + n])
+    path.write_bytes(bytes(raw))
+
+
+@pytest.mark.parametrize("mode", ["auto", "zarr"])
+def test_readers_refuse_bytes_that_do_not_match_their_checksums(tmp_path, mode):
+    cache = build(tmp_path / "c.zarr")
+    assert cache.verify_shards([0, 1, 2, 3]) == []
+    good = cache.reader(mode=mode).read(VIEW, "features", 1, [0, 1])
+    shard = cache.spec(VIEW, "features").shard(cache.path, 1)
+    flip(shard, 40, 8)
+    # a shard verified earlier is checked again once its file changed
+    for reader in (cache.reader(mode=mode), FeatureCache.open(cache.path).reader(mode=mode)):
+        with pytest.raises(CorruptCacheError) as err:
+            reader.read(VIEW, "features", 1, [0, 1])
+        msg = str(err.value)
+        assert "episode 1" in msg and str(shard) in msg and "nothing was read" in msg
+        assert "wam4d cache verify" in msg and "--drop-corrupt" in msg and "wam4d extract --resume" in msg
+        np.testing.assert_array_equal(reader.read(VIEW, "features", 0, [0]),
+                                      cache.read(VIEW, "features", 0, [0]))  # the others still read
+    flip(shard, 40, 8)  # restored: the same bytes as before read again
+    np.testing.assert_array_equal(cache.reader(mode=mode).read(VIEW, "features", 1, [0, 1]), good)
+
+
+def test_verify_shards_lists_every_damaged_episode_and_data_replaced_after_marker(tmp_path):
+    cache = build(tmp_path / "c.zarr")
+    flip(cache.spec(VIEW, "features").shard(cache.path, 3), 8, 100)
+    writable = zarr.open_array(str(cache.spec(VIEW, "features").directory(cache.path)), mode="r+")
+    writable[0, 2] = np.ones((4, 16), np.float16)  # valid chunk checksums, not the marker's
+    problems = FeatureCache.open(cache.path).verify_shards([0, 1, 2, 3])
+    assert [p[0] for p in problems] == [0, 3]
+    assert "recorded in the done marker" in problems[0][3] and "crc32c" in problems[1][3]
+    err = CorruptCacheError(cache.path, problems)
+    assert "episode(s) 0, 3" in str(err) and str(problems[1][2]) in str(err)
 
 
 def test_info_describes_the_cache(tmp_path, capsys):

@@ -2,7 +2,8 @@
 upstream artifacts' own provenance (dataset metadata, cache provenance).
 
 Checks happen here, before any step: the camera exists, the cache matches the
-expected fingerprint, covers the dataset and every episode the split needs,
+expected fingerprint, was extracted from this dataset (its content identity),
+covers every episode the split needs with data that matches its checksums,
 has the camera as a view and a teacher grid that pools onto the WAM grid.
 """
 
@@ -18,8 +19,11 @@ from torch import nn
 from wam4d.config import TrainConfig
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
+from wam4d.progress import bar, get_logger
 from wam4d.registry import BACKBONES
+from wam4d.store import dataset_id
 from wam4d.store.cache import CacheMismatchError, FeatureCache, split_episodes
+from wam4d.store.reader import CorruptCacheError
 from wam4d.train import text as text_mod
 from wam4d.train.align import Aligner, pool_grid, resolve_block, resolve_options
 from wam4d.train.data import (
@@ -36,6 +40,7 @@ from wam4d.train.data import (
 from wam4d.train.step import Objective, Weights
 
 TEXT_DIM = 512
+log = get_logger("wam4d.train")
 
 
 @dataclass
@@ -83,6 +88,7 @@ def open_cache(cfg: TrainConfig, info: DatasetInfo) -> FeatureCache:
         raise Wam4dError(f"train.cache_fingerprint {cfg.cache_fingerprint!r} does not match: {err}"
                          ) from None
     ds = cache.provenance.get("dataset", {})
+    check_dataset_identity(cache, info.root)
     lengths = ds.get("episode_lengths")
     if lengths is not None and list(lengths) != info.episode_lengths:
         raise Wam4dError(f"train.cache: {cfg.cache} was extracted from a dataset with episode lengths "
@@ -92,6 +98,46 @@ def open_cache(cfg: TrainConfig, info: DatasetInfo) -> FeatureCache:
         raise Wam4dError(f"train.cache: {cfg.cache} has no features for camera {info.camera!r} "
                          f"(views: {', '.join(cache.views)}); set train.camera or extract that view")
     return cache
+
+
+def check_dataset_identity(cache: FeatureCache, root: str) -> None:
+    """Refuse a cache extracted from another dataset (or from this one before it changed)."""
+    had = cache.provenance.get("dataset", {})
+    if "identity" not in had:
+        log.warning("train.cache: %s was extracted before wam4d recorded dataset identities; it "
+                    "cannot be checked against %s beyond its episode lengths (rebuild it with "
+                    "`wam4d extract --overwrite` to have it checked)", cache.path, root)
+        return
+    now = dataset_id.identity(root, cache.path / dataset_id.CACHE_RECORD)
+    if now["digest"] != had["identity"].get("digest"):
+        raise Wam4dError(
+            f"train.cache: {cache.path} was extracted from another dataset: "
+            f"{dataset_id.describe(had.get('root'), had['identity'])}; train.dataset is "
+            f"{dataset_id.describe(root, now)} (re-collected or changed since); extract a cache "
+            f"from this dataset (`wam4d extract --extract.dataset={root} --extract.output=...`) "
+            "or point train.dataset / train.cache to a matching pair")
+
+
+def verify_cache_data(cache: FeatureCache, episodes: list[int]) -> None:
+    """Check the checksums of every cached shard training will read, before the first step.
+
+    Under torch.distributed each rank checks its share and all learn every result;
+    the shards are not read again by this process's loaders unless their files change.
+    """
+    import torch.distributed as dist
+
+    rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+    mine = sorted(episodes)[rank::world]
+    with bar(total=len(mine), desc="verify cache", unit="ep") as progress:
+        problems = cache.verify_shards(mine, progress.update)
+    if world > 1:
+        parts: list[Any] = [None] * world
+        dist.all_gather_object(parts, problems)
+        problems = [p for part in parts for p in part]
+        if not problems:
+            cache.trust_shards(sorted(episodes))
+    if problems:
+        raise CorruptCacheError(cache.path, problems)
 
 
 def choose_feature(cfg: TrainConfig, cache: FeatureCache, view: str) -> str:
@@ -144,6 +190,8 @@ def build_run(cfg: TrainConfig) -> RunParts:
                           student_hidden=a.student_hidden, teacher_hidden=a.teacher_hidden,
                           projector_seed=a.projector_seed, options=resolve_options(a))
     train_eps, val_eps = split(cfg, info, cache)
+    if cache is not None and cfg.mode == "cached":
+        verify_cache_data(cache, train_eps + val_eps)
     arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
     stats = Stats.compute(arrays, train_eps)
     lengths = dict(enumerate(info.episode_lengths))

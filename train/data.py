@@ -24,7 +24,7 @@ import torch
 
 from wam4d.errors import Wam4dError
 from wam4d.progress import bar
-from wam4d.store.dataset_meta import camera_keys, read_collect_provenance, read_info
+from wam4d.store.dataset_meta import camera_keys, read_collect_provenance
 from wam4d.train.text import embed_text
 
 # ------------------------------------------------------------- preprocessing
@@ -88,9 +88,11 @@ class DatasetInfo:
 
 def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: str) -> DatasetInfo:
     """Read ``meta/info.json`` (+ wam4d collect provenance when present); check the keys."""
+    from wam4d.extract.clips import check_layout
+
     root = Path(root)
     try:
-        info = read_info(root)
+        info = check_layout(root)  # before lerobot is called: it would try the Hub
     except FileNotFoundError as err:
         raise Wam4dError(f"train.dataset: {err}") from None
     feats = info["features"]

@@ -9,6 +9,7 @@ import os
 import platform
 import socket
 import subprocess
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +56,11 @@ def environment() -> dict[str, Any]:
     }
 
 
+def _tmp_name(path: Path) -> Path:
+    """A temporary name beside ``path`` of this process alone (concurrent writers never share one)."""
+    return path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
+
+
 def write_resolved_config(out_dir: str | Path, stage: str, section: Any,
                           extra: dict[str, Any] | None = None) -> Path:
     """Write ``<out_dir>/<stage>_config.yaml`` with the section and provenance."""
@@ -64,7 +70,7 @@ def write_resolved_config(out_dir: str | Path, stage: str, section: Any,
     if extra:
         doc.update(to_dict(extra))
     path = out / f"{stage}_config.yaml"
-    tmp = path.with_suffix(".yaml.partial")
+    tmp = _tmp_name(path)
     tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
     tmp.replace(path)
     return path
@@ -73,7 +79,7 @@ def write_resolved_config(out_dir: str | Path, stage: str, section: Any,
 def write_json_atomic(path: str | Path, obj: Any) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
+    tmp = _tmp_name(path)
     with open(tmp, "w") as fh:
         json.dump(to_dict(obj), fh, indent=2, sort_keys=False)
         fh.flush()

@@ -1,0 +1,125 @@
+"""Dataset identity: a content hash of a LeRobot dataset, so that a cache is only used
+with the dataset it was extracted from.
+
+The identity covers every file under ``meta/`` (except wam4d's own
+``meta/wam4d_*`` records), ``data/``, ``videos/`` and ``images/``: each file's
+path, size and sha256. ``digest`` = the first 20 hex digits of sha256 over the
+sorted ``path, size, sha256`` lines. LeRobot datasets carry no content
+fingerprint of their own.
+
+Hashing reads the whole dataset (sha256 runs at about 1 GB/s per core). A
+record of every file's hash with its size and modification time
+(``meta/wam4d_identity.json``, written by ``wam4d collect``, or the copy an
+extracted cache keeps) lets a later check re-hash only the files whose size or
+modification time changed, as ``make`` and ``rsync`` do; a re-collection
+rewrites every file, so it is always re-hashed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+IDENTITY_FILE = Path("meta") / "wam4d_identity.json"  # in the dataset (written by collect)
+CACHE_RECORD = "dataset_identity.json"  # in a feature cache: the identity of its dataset
+COVERED = ("meta", "data", "videos", "images")
+SCHEMA = 1
+
+
+def _files(root: Path) -> list[Path]:
+    out = []
+    for top in COVERED:
+        base = root / top
+        if not base.is_dir():
+            continue
+        for dirpath, dirnames, filenames in os.walk(base):
+            dirnames.sort()
+            for name in filenames:
+                if top == "meta" and Path(dirpath) == base and name.startswith("wam4d_"):
+                    continue
+                out.append(Path(dirpath) / name)
+    return sorted(out)
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def _known(records: list[dict[str, Any] | None]) -> dict[str, dict[str, Any]]:
+    """Per-file entries of earlier identity records (the first record wins)."""
+    known: dict[str, dict[str, Any]] = {}
+    for rec in records:
+        if isinstance(rec, dict) and rec.get("schema") == SCHEMA:
+            for rel, entry in (rec.get("files") or {}).items():
+                known.setdefault(rel, entry)
+    return known
+
+
+def compute(root: str | Path, known: list[dict[str, Any] | None] = ()) -> dict[str, Any]:
+    """The identity record of the dataset at ``root``: ``digest``, ``num_files``, ``bytes`` and
+    ``files`` ({path: size, mtime_ns, sha256}); files unchanged since a ``known`` record are
+    not read again."""
+    root = Path(root)
+    memo = _known(list(known))
+    files: dict[str, dict[str, Any]] = {}
+    for path in _files(root):
+        rel = path.relative_to(root).as_posix()
+        st = path.stat()
+        old = memo.get(rel) or {}
+        if old.get("size") == st.st_size and old.get("mtime_ns") == st.st_mtime_ns and old.get("sha256"):
+            digest = old["sha256"]
+        else:
+            digest = _sha256(path)
+        files[rel] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest}
+    lines = "".join(f"{rel}\t{e['size']}\t{e['sha256']}\n" for rel, e in sorted(files.items()))
+    return {"schema": SCHEMA, "digest": hashlib.sha256(lines.encode()).hexdigest()[:20],
+            "num_files": len(files), "bytes": sum(e["size"] for e in files.values()), "files": files}
+
+
+def summary(record: dict[str, Any]) -> dict[str, Any]:
+    """What a cache's provenance keeps of an identity record (no per-file entries)."""
+    return {k: record[k] for k in ("digest", "num_files", "bytes")}
+
+
+def describe(root: str | Path, ident: dict[str, Any] | None) -> str:
+    """``<root> (identity <digest>, <n> files, <size>)`` for error messages."""
+    if not ident:
+        return f"{root} (no identity recorded)"
+    return (f"{root} (identity {ident.get('digest')}, {ident.get('num_files')} files, "
+            f"{int(ident.get('bytes') or 0) / 2**20:.1f} MiB)")
+
+
+def read_record(path: str | Path) -> dict[str, Any] | None:
+    """An identity record written by :func:`write_record` (None when absent or unreadable)."""
+    try:
+        rec = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) else None
+
+
+def write_record(path: str | Path, record: dict[str, Any]) -> None:
+    """Write an identity record atomically (temporary file of this process, then rename)."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial")
+    tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def identity(root: str | Path, *extra_records: str | Path) -> dict[str, Any]:
+    """The dataset's identity record, re-using the dataset's own record and ``extra_records``
+    (e.g. the one a cache keeps) for files that did not change."""
+    root = Path(root)
+    records = [read_record(root / IDENTITY_FILE), *(read_record(p) for p in extra_records)]
+    return compute(root, records)
+
+
+def record(root: str | Path) -> dict[str, Any]:
+    """Compute the identity of a dataset just written and keep it in ``meta/wam4d_identity.json``."""
+    rec = compute(root)
+    write_record(Path(root) / IDENTITY_FILE, rec)
+    return rec
