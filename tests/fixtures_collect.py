@@ -28,3 +28,18 @@ def tiny_dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("collect") / "dataset"
     collect(tiny_collect_config(out))
     return out
+
+
+@pytest.fixture(scope="session")
+def recollected_dataset(tiny_dataset, tmp_path_factory) -> Path:
+    """``tiny_dataset`` collected again with fewer episodes (its first three recordings,
+    assembled by collect itself): another dataset of the same tasks, cameras and seeds."""
+    import json
+
+    from wam4d.eval.collect import assemble
+
+    parts = tiny_dataset.with_name("dataset.parts")
+    markers = [json.loads((parts / f"slot_{k:06d}" / "done.json").read_text()) for k in range(3)]
+    out = tmp_path_factory.mktemp("recollect") / "dataset"
+    assemble(tiny_collect_config(out), parts, out, markers, 0.0)
+    return out

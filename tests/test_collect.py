@@ -1,6 +1,7 @@
 """Stage 0: scripted Meta-World demos written as a LeRobotDataset plus sidecar."""
 
 import json
+import os
 import shutil
 
 import numpy as np
@@ -10,6 +11,7 @@ from fixtures_collect import TINY_TASKS, tiny_collect_config
 from wam4d.cli import main
 from wam4d.config import CollectConfig
 from wam4d.errors import Wam4dError
+from wam4d.store import dataset_id
 from wam4d.store.dataset_meta import read_collect_provenance
 from wam4d.store.sidecar import Sidecar
 
@@ -144,3 +146,23 @@ def test_resume_after_interruption_equals_uninterrupted(tiny_dataset, tmp_path):
     a = json.loads((tiny_dataset / "meta/wam4d_collect.json").read_text())["episodes"]
     b = json.loads((out / "meta/wam4d_collect.json").read_text())["episodes"]
     assert a == b
+
+
+def test_collect_records_a_content_identity(tiny_dataset, tmp_path):
+    record = json.loads((tiny_dataset / dataset_id.IDENTITY_FILE).read_text())
+    assert read_collect_provenance(tiny_dataset)["identity"] == dataset_id.summary(record)
+    assert dataset_id.compute(tiny_dataset)["digest"] == record["digest"]  # everything re-hashed
+    files = set(record["files"])
+    assert {"meta/info.json", "data/chunk-000/file-000.parquet",
+            f"videos/{CAM}/chunk-000/file-000.mp4"} <= files
+    assert not any(f.startswith("meta/wam4d_") or f.startswith("geometry.zarr") for f in files)
+    copy = tmp_path / "dataset"
+    shutil.copytree(tiny_dataset, copy, ignore=shutil.ignore_patterns("geometry.zarr"))
+    assert dataset_id.identity(copy)["digest"] == record["digest"]  # the same dataset elsewhere
+    os.utime(copy / "meta/info.json", ns=(1, 1))  # touched, same bytes: re-hashed, same identity
+    assert dataset_id.identity(copy)["digest"] == record["digest"]
+    parquet = copy / "data/chunk-000/file-000.parquet"
+    raw = bytearray(parquet.read_bytes())
+    raw[len(raw) // 2] ^= 1  # one bit of the frame table
+    parquet.write_bytes(bytes(raw))
+    assert dataset_id.identity(copy)["digest"] != record["digest"]

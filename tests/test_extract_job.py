@@ -1,7 +1,9 @@
 """The batch job `wam4d extract`: caches, resume, torchrun ranks, failures, viz."""
 
 import json
+import logging
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -11,17 +13,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures_extract import TINY_CLIP_FRAMES, tiny_extract_config
+from fixtures_extract import TINY_CLIP_FRAMES, as_extracted_before_identities, tiny_extract_config
 
 from wam4d.cli import main
 from wam4d.extract.clips import build_clip, clip_of_frame
 from wam4d.extract.geometric import GeometricTeacher
 from wam4d.extract.job import SUMMARY_FILE, extract
 from wam4d.extract.teacher import split_clips
+from wam4d.store import claims
 from wam4d.store.cache import FeatureCache
+from wam4d.store.verify import stray_partials
 
 VIEW = "observation.images.corner3"
 ROOT = Path(__file__).resolve().parents[1]
+RANDOM = ("--extract.teacher=random", '--extract.teacher_args={"patch": 16, "dim": 16}')  # train_cache
 
 
 def _env() -> dict[str, str]:
@@ -144,6 +149,68 @@ def test_killed_run_resumed_equals_uninterrupted(tiny_oracle_cache, tiny_dataset
     assert summary.skipped and not summary.failed
     assert sorted(summary.done + summary.skipped) == [0, 1, 2, 3]
     assert_same_cache(out, tiny_oracle_cache)
+
+
+def test_two_concurrent_resumes_write_every_episode_once(train_cache, tiny_dataset, tmp_path):
+    """Two `extract --resume` on one cache: each episode is claimed by one of them; the other
+    takes other episodes and waits for a claimed one only when nothing else is left."""
+    out = tmp_path / "cache"
+    shutil.copytree(train_cache, out)
+    for ep in range(4):
+        FeatureCache.open(out).drop_marker(ep)
+    assert claims.acquire(out, 0)  # held here until both have done what they can without it
+    cmd = [sys.executable, "-m", "wam4d.cli", *_args(tiny_dataset, out, *RANDOM, "--resume")]
+    procs = [subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for _ in range(2)]
+    try:
+        deadline = time.time() + 240
+        while FeatureCache.open(out).done_episodes() != [1, 2, 3]:
+            assert all(p.poll() is None for p in procs), [p.stderr.read()[-2000:] for p in procs]
+            assert time.time() < deadline
+            time.sleep(0.1)
+    finally:
+        claims.release(out, 0)
+    results = [p.communicate(timeout=240) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _, err in results]
+    written = [int(re.search(r"extract: (\d+) episodes written", o).group(1)) for o, _ in results]
+    assert sum(written) == 4, [o for o, _ in results]
+    assert stray_partials(FeatureCache.open(out)) == [] and FeatureCache.open(out).verify().passed
+    assert_same_cache(out, train_cache)
+
+
+def test_resume_refuses_another_dataset_and_warns_on_a_cache_without_identity(
+        train_cache, tiny_dataset, recollected_dataset, tmp_path, capsys, caplog):
+    out = tmp_path / "cache"
+    shutil.copytree(train_cache, out)
+    recorded = FeatureCache.open(out).provenance["dataset"]["identity"]
+    assert recorded["digest"] == json.loads((tiny_dataset / "meta/wam4d_identity.json").read_text())["digest"]
+    assert main(_args(recollected_dataset, out, *RANDOM, "--resume")) == 2
+    err = capsys.readouterr().err
+    assert "--resume cannot mix datasets" in err and recorded["digest"] in err
+    assert str(tiny_dataset.resolve()) in err and str(recollected_dataset.resolve()) in err
+    assert FeatureCache.open(out).done_episodes() == [0, 1, 2, 3]  # nothing touched
+    as_extracted_before_identities(out)
+    logging.getLogger("wam4d").addHandler(caplog.handler)
+    try:
+        assert main(_args(tiny_dataset, out, *RANDOM, "--resume")) == 0
+    finally:
+        logging.getLogger("wam4d").removeHandler(caplog.handler)
+    assert "extracted before wam4d recorded dataset identities" in caplog.text
+    assert "0 episodes written, 4 already done" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("gone", ["videos", "data", "meta/episodes",
+                                  f"videos/{VIEW}/chunk-000/file-000.mp4"])
+def test_incomplete_dataset_is_refused_naming_what_is_missing(tiny_dataset, tmp_path, capsys, gone):
+    data = tmp_path / "dataset"
+    shutil.copytree(tiny_dataset, data, ignore=shutil.ignore_patterns("geometry.zarr"))
+    target = data / gone
+    shutil.rmtree(target) if target.is_dir() else target.unlink()
+    out = tmp_path / "cache"
+    assert main(_args(data, out)) == 2 and not out.exists()
+    err = capsys.readouterr().err
+    assert f"{data}: not a complete LeRobot v3 dataset, missing: {gone}" in err
+    assert "never downloads" in err and "huggingface" not in err.lower()
 
 
 def _one_file_per_episode(tiny_dataset: Path, root: Path) -> Path:

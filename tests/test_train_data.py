@@ -1,5 +1,7 @@
 """Training windows, sampler, statistics, preprocessing; a dataset in another layout."""
 
+import shutil
+
 import numpy as np
 import pytest
 import torch
@@ -76,6 +78,16 @@ def test_missing_camera_and_feature_fail_naming_what_exists(tiny_dataset):
         D.inspect_dataset(tiny_dataset, "wrist", "observation.state", "action")
     with pytest.raises(Wam4dError, match="train.state_key.*observation.joints"):
         D.inspect_dataset(tiny_dataset, "", "observation.joints", "action")
+
+
+def test_dataset_without_frames_fails_before_lerobot_looks_for_them(tiny_dataset, tmp_path):
+    data = tmp_path / "dataset"
+    shutil.copytree(tiny_dataset, data, ignore=shutil.ignore_patterns("geometry.zarr", "data"))
+    with pytest.raises(Wam4dError, match=r"train.dataset: .*dataset: not a complete LeRobot v3 dataset, "
+                                         r"missing: data/ .*never downloads"):
+        D.inspect_dataset(data, "", "observation.state", "action")
+    with pytest.raises(Wam4dError, match=r"train.dataset: .*nope: no such dataset directory"):
+        D.inspect_dataset(tmp_path / "nope", "", "observation.state", "action")
 
 
 # --------------------------------------------------- a dataset shaped otherwise

@@ -1,17 +1,20 @@
 """The trainer: determinism, exact resume, checkpoints, logs, bad input, sweeps."""
 
 import json
+import logging
 import math
 import shutil
 
 import pytest
 import torch
+from fixtures_extract import as_extracted_before_identities
 from fixtures_train import tiny_train_config
 
 from wam4d.config import AlignConfig
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
-from wam4d.store.cache import FeatureCache
+from wam4d.store.cache import FeatureCache, split_episodes
+from wam4d.store.reader import CorruptCacheError
 from wam4d.train import checkpoint as ck
 from wam4d.train.trainer import Trainer, interrupts_deferred, lr_factor, sweep_configs, train
 
@@ -120,6 +123,47 @@ def test_bad_cache_inputs_fail_before_training(tmp_path, tiny_dataset, train_cac
     with pytest.raises(ConfigError, match="train.align.layer: 5 is out of range.*blocks.0, blocks.1"):
         Trainer(tiny_train_config(tmp_path / "r4", tiny_dataset, train_cache,
                                   align=AlignConfig(layer=5)))
+
+
+def test_corrupt_shards_are_refused_before_the_first_step(tmp_path, tiny_dataset, train_cache):
+    damaged = tmp_path / "cache"
+    shutil.copytree(train_cache, damaged)
+    cache = FeatureCache.open(damaged)
+    train_eps, val_eps = split_episodes(range(4), 0.25, 0)  # the split of tiny_train_config
+    key = next(iter(cache.specs))
+    shards = {ep: cache.specs[key].shard(damaged, ep) for ep in (train_eps[0], val_eps[0])}
+    for ep, n in ((train_eps[0], 2500), (val_eps[0], 8)):  # many bits of a training episode, 8 bytes of val
+        raw = bytearray(shards[ep].read_bytes())
+        raw[100:100 + n] = bytes(b ^ 0x5A for b in raw[100:100 + n])
+        shards[ep].write_bytes(bytes(raw))
+    out = tmp_path / "run"
+    with pytest.raises(CorruptCacheError) as err:
+        Trainer(tiny_train_config(out, tiny_dataset, damaged))
+    msg = str(err.value)
+    assert isinstance(err.value, Wam4dError)  # the CLI prints it and exits 2, no traceback
+    for ep, shard in shards.items():
+        assert f"episode {ep}, {key}: {shard}:" in msg
+    assert f"wam4d cache verify {damaged} --drop-corrupt" in msg and "wam4d extract --resume" in msg
+    assert not (out / "checkpoints").exists() and not (out / "metrics.jsonl").exists()  # nothing trained
+
+
+def test_cache_of_another_dataset_is_refused_and_one_without_identity_warns(
+        tmp_path, tiny_dataset, recollected_dataset, train_cache, caplog):
+    with pytest.raises(Wam4dError, match="was extracted from another dataset") as err:
+        Trainer(tiny_train_config(tmp_path / "r1", recollected_dataset, train_cache))
+    recorded = FeatureCache.open(train_cache).provenance["dataset"]["identity"]["digest"]
+    assert str(tiny_dataset.resolve()) in str(err.value) and str(recollected_dataset) in str(err.value)
+    assert recorded in str(err.value)
+    old = tmp_path / "old_cache"
+    shutil.copytree(train_cache, old)
+    as_extracted_before_identities(old)
+    logging.getLogger("wam4d").addHandler(caplog.handler)
+    try:
+        trainer = Trainer(tiny_train_config(tmp_path / "r2", tiny_dataset, old, steps=1))
+    finally:
+        logging.getLogger("wam4d").removeHandler(caplog.handler)
+    assert "extracted before wam4d recorded dataset identities" in caplog.text
+    assert trainer.step_idx == 0 and trainer.parts.cache.path == old
 
 
 def test_lr_schedule_warms_up_then_decays_to_the_floor():
