@@ -10,6 +10,9 @@ settled, the parts are merged in slot order with lerobot's
 ``aggregate_datasets`` into ``<output>.assembling`` which is then renamed to
 ``<output>``; the sidecar episodes move beside it. An interrupted run resumed
 with ``--resume`` therefore ends with the same dataset as an uninterrupted one.
+The assembled dataset's content identity (``meta/wam4d_identity.json``, see
+``store/dataset_id.py``) is recorded before the rename: caches extracted from
+it keep it, and training refuses a cache of another (re-collected) dataset.
 """
 
 from __future__ import annotations
