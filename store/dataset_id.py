@@ -3,9 +3,9 @@ with the dataset it was extracted from.
 
 The identity covers every file under ``meta/`` (except wam4d's own
 ``meta/wam4d_*`` records), ``data/``, ``videos/`` and ``images/``: each file's
-path, size and sha256. ``digest`` = the first 20 hex digits of sha256 over the
-sorted ``path, size, sha256`` lines. LeRobot datasets carry no content
-fingerprint of their own.
+path, size and sha256 (of JSON files: of their content with sorted keys).
+``digest`` = the first 20 hex digits of sha256 over the sorted ``path, size,
+sha256`` lines. LeRobot datasets carry no content fingerprint of their own.
 
 Hashing reads the whole dataset (sha256 runs at about 1 GB/s per core). A
 record of every file's hash with its size and modification time
@@ -45,6 +45,16 @@ def _files(root: Path) -> list[Path]:
 
 
 def _sha256(path: Path) -> str:
+    """sha256 of a file; of a JSON file's canonical form (lerobot writes ``meta/stats.json``
+    with its keys in set order, so two identical collections differ in key order only)."""
+    if path.suffix == ".json":
+        try:
+            doc = json.loads(path.read_bytes())
+        except ValueError:
+            pass
+        else:
+            text = json.dumps(doc, sort_keys=True, separators=(",", ":"))
+            return hashlib.sha256(text.encode()).hexdigest()
     with open(path, "rb") as fh:
         return hashlib.file_digest(fh, "sha256").hexdigest()
 

@@ -146,6 +146,8 @@ def test_resume_after_interruption_equals_uninterrupted(tiny_dataset, tmp_path):
     a = json.loads((tiny_dataset / "meta/wam4d_collect.json").read_text())["episodes"]
     b = json.loads((out / "meta/wam4d_collect.json").read_text())["episodes"]
     assert a == b
+    # the same dataset down to its bytes: caches of the first one are valid for the second
+    assert dataset_id.identity(out)["digest"] == dataset_id.identity(tiny_dataset)["digest"]
 
 
 def test_collect_records_a_content_identity(tiny_dataset, tmp_path):
