@@ -37,8 +37,6 @@ def check_layout(root: str | Path) -> dict[str, Any]:
     or video files from the Hugging Face Hub, taking the path for a repo id.
     wam4d never downloads.
     """
-    import pyarrow.parquet as pq
-
     root = Path(root)
     fix = ("wam4d reads datasets from disk only and never downloads: copy the complete dataset "
            "there, point to its root, or re-create it with `wam4d collect`")
@@ -58,23 +56,34 @@ def check_layout(root: str | Path) -> dict[str, Any]:
         if needed and not (root / top).is_dir():
             missing.append(f"{top}/ (the {'frame parquet' if top == 'data' else 'video'} files)")
     if not missing:
-        files = set()
-        names = ["episode_index", "data/chunk_index", "data/file_index"]
-        names += [f"videos/{k}/{c}" for k in videos for c in ("chunk_index", "file_index")]
-        for path in episodes:
-            cols = pq.read_table(path, columns=names).to_pydict()
-            for row in range(len(cols["episode_index"])):
-                files.add(info["data_path"].format(chunk_index=cols["data/chunk_index"][row],
-                                                   file_index=cols["data/file_index"][row]))
-                files.update(info["video_path"].format(
-                    video_key=k, chunk_index=cols[f"videos/{k}/chunk_index"][row],
-                    file_index=cols[f"videos/{k}/file_index"][row]) for k in videos)
+        files = set().union(*episode_files(root, info).values())
         absent = sorted(f for f in files if not (root / f).is_file())
         missing += absent[:5] + ([f"... ({len(absent)} files in all)"] if len(absent) > 5 else [])
     if missing:
         raise FileNotFoundError(f"{root}: not a complete LeRobot v3 dataset, missing: "
                                 f"{', '.join(missing)}; {fix}")
     return info
+
+
+def episode_files(root: str | Path, info: dict[str, Any]) -> dict[int, set[str]]:
+    """The data and video files (paths relative to ``root``) each episode's frames lie in,
+    from the dataset's episode index (``meta/episodes/``)."""
+    import pyarrow.parquet as pq
+
+    videos = [k for k, f in info["features"].items() if f.get("dtype") == "video"]
+    names = ["episode_index", "data/chunk_index", "data/file_index"]
+    names += [f"videos/{k}/{c}" for k in videos for c in ("chunk_index", "file_index")]
+    out: dict[int, set[str]] = {}
+    for path in sorted((Path(root) / "meta" / "episodes").glob("chunk-*/*.parquet")):
+        cols = pq.read_table(path, columns=names).to_pydict()
+        for row, ep in enumerate(cols["episode_index"]):
+            files = {info["data_path"].format(chunk_index=cols["data/chunk_index"][row],
+                                              file_index=cols["data/file_index"][row])}
+            files.update(info["video_path"].format(
+                video_key=k, chunk_index=cols[f"videos/{k}/chunk_index"][row],
+                file_index=cols[f"videos/{k}/file_index"][row]) for k in videos)
+            out[int(ep)] = files
+    return out
 
 
 class DatasetSource:

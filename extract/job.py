@@ -30,7 +30,7 @@ import numpy as np
 
 from wam4d.config import ExtractConfig, StoreConfig
 from wam4d.errors import Wam4dError
-from wam4d.extract.clips import TOLERANCE_S, DatasetSource
+from wam4d.extract.clips import TOLERANCE_S, DatasetSource, episode_files
 from wam4d.extract.teacher import Teacher, clip_policy, split_clips
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
@@ -130,32 +130,49 @@ def make_plan(cfg: ExtractConfig) -> Plan:
             "episode_lengths": lengths,
             "camera_keys": cameras,
             "fps": source.info.get("fps"),
-            "identity": dataset_id.summary(ident),
         },
     }
     return Plan(source, teacher, views, grids, clips, provenance, ident)
 
 
-def match_dataset(plan: Plan, out: Path) -> None:
-    """On resume: refuse a cache extracted from another dataset. A cache from before dataset
-    identities were recorded is resumed with a warning (its provenance stays as it was)."""
+def match_dataset(plan: Plan, out: Path) -> bool:
+    """On resume: refuse a dataset that changed where the cache's finished episodes lie.
+
+    Files that changed since the cache recorded its dataset (store/dataset_id.py)
+    may only be ones that episodes without a done marker alone refer to (a
+    repaired video of a failed episode); anything else -- another dataset, a
+    re-collection, metadata -- is refused, naming both. Returns whether the
+    cache may record the dataset's identity now: not for a cache from before
+    identities were recorded (it cannot be checked; resumed with a warning).
+    """
     try:
         old = FeatureCache.open(out)
     except Wam4dError:
-        return  # no cache yet (or not one: prepare() says so)
-    had = old.provenance.get("dataset", {})
-    now = plan.provenance["dataset"]
-    if "identity" not in had:
+        return True  # no cache yet (or not one: prepare() says so)
+    had = dataset_id.read_record(out / dataset_id.CACHE_RECORD)
+    if had is None:
         log.warning("%s was extracted before wam4d recorded dataset identities: it cannot be checked "
                     "against %s (only the episode lengths are); rebuild it with --overwrite to "
-                    "have it checked", out, now["root"])
-        del now["identity"]
-    elif had["identity"].get("digest") != now["identity"]["digest"]:
+                    "have it checked", out, plan.identity["root"])
+        return False
+    changed = dataset_id.changed_files(had, plan.identity)
+    if not changed:
+        return True
+    files = episode_files(plan.source.root, plan.source.info)
+    referenced = set().union(*files.values())
+    hit = [e for e in old.done_episodes()
+           if files.get(e, set()) & set(changed) or not set(changed) <= referenced]
+    if hit:
         raise Wam4dError(
             f"{out}: --resume cannot mix datasets: the cache was extracted from "
-            f"{dataset_id.describe(had.get('root'), had['identity'])}, extract.dataset is "
-            f"{dataset_id.describe(now['root'], now['identity'])}; point extract.dataset to the "
-            "original dataset, extract.output to another cache, or rebuild with --overwrite")
+            f"{dataset_id.describe(had)}, extract.dataset is now {dataset_id.describe(plan.identity)}; "
+            f"{len(changed)} file(s) differ ({', '.join(changed[:3])}{', ...' if len(changed) > 3 else ''}) "
+            f"where finished episodes {hit[:8]}{' ...' if len(hit) > 8 else ''} lie; point "
+            "extract.dataset to the original dataset, extract.output to another cache, or rebuild "
+            "with --overwrite")
+    log.info("%d changed dataset file(s) (%s) belong only to episodes not finished yet; resuming",
+             len(changed), ", ".join(changed[:3]))
+    return True
 
 
 # -- distribution -----------------------------------------------------------
@@ -271,8 +288,7 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
     world = int(os.environ.get("WORLD_SIZE", "1"))
     plan = make_plan(cfg)
     out = Path(cfg.output)
-    if resume:
-        match_dataset(plan, out)
+    record = match_dataset(plan, out) if resume else True
 
     def prepare() -> None:
         if out.exists() and any(out.iterdir()) and not (resume or overwrite):
@@ -287,7 +303,7 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
                                                          "world_size": world})
 
     _rank0_first(dist, rank, prepare)
-    if rank == 0:  # lets `wam4d train` skip re-hashing unchanged dataset files
+    if rank == 0 and record:  # what `wam4d train` checks its dataset against
         dataset_id.write_record(out / dataset_id.CACHE_RECORD, plan.identity)
     cache = FeatureCache.open(out, expect_provenance=plan.provenance, fsync=store.fsync)
     mine = [e for e in range(cache.num_episodes) if e % world == rank]

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 IDENTITY_FILE = Path("meta") / "wam4d_identity.json"  # in the dataset (written by collect)
-CACHE_RECORD = "dataset_identity.json"  # in a feature cache: the identity of its dataset
+CACHE_RECORD = "dataset_identity.json"  # in a feature cache: the dataset it was extracted from
 COVERED = ("meta", "data", "videos", "images")
 SCHEMA = 1
 
@@ -87,19 +87,26 @@ def compute(root: str | Path, known: list[dict[str, Any] | None] = ()) -> dict[s
         files[rel] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest}
     lines = "".join(f"{rel}\t{e['size']}\t{e['sha256']}\n" for rel, e in sorted(files.items()))
     return {"schema": SCHEMA, "digest": hashlib.sha256(lines.encode()).hexdigest()[:20],
-            "num_files": len(files), "bytes": sum(e["size"] for e in files.values()), "files": files}
+            "root": str(root.resolve()), "num_files": len(files),
+            "bytes": sum(e["size"] for e in files.values()), "files": files}
+
+
+def changed_files(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """Files added, removed or with other content between two identity records."""
+    a, b = old.get("files") or {}, new.get("files") or {}
+    key = ("size", "sha256")
+    return sorted(f for f in set(a) | set(b)
+                  if [(a.get(f) or {}).get(k) for k in key] != [(b.get(f) or {}).get(k) for k in key])
 
 
 def summary(record: dict[str, Any]) -> dict[str, Any]:
-    """What a cache's provenance keeps of an identity record (no per-file entries)."""
+    """What collect provenance keeps of an identity record (no per-file entries)."""
     return {k: record[k] for k in ("digest", "num_files", "bytes")}
 
 
-def describe(root: str | Path, ident: dict[str, Any] | None) -> str:
+def describe(ident: dict[str, Any]) -> str:
     """``<root> (identity <digest>, <n> files, <size>)`` for error messages."""
-    if not ident:
-        return f"{root} (no identity recorded)"
-    return (f"{root} (identity {ident.get('digest')}, {ident.get('num_files')} files, "
+    return (f"{ident.get('root')} (identity {ident.get('digest')}, {ident.get('num_files')} files, "
             f"{int(ident.get('bytes') or 0) / 2**20:.1f} MiB)")
 
 

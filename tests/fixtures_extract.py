@@ -24,25 +24,6 @@ def tiny_extract_config(dataset: Path, output: Path, **overrides) -> ExtractConf
     return ExtractConfig(**base)
 
 
-def as_extracted_before_identities(cache: Path) -> None:
-    """Rewrite a cache as wam4d wrote it before it recorded dataset identities (the
-    provenance without ``dataset.identity``, fingerprint and done markers to match)."""
-    import json
-
-    from wam4d.store.identity import fingerprint
-
-    doc = json.loads((cache / "zarr.json").read_text())
-    meta = doc["attributes"]["wam4d_cache"]
-    del meta["provenance"]["dataset"]["identity"]
-    meta["fingerprint"] = fingerprint(meta["provenance"], meta["layout"])
-    (cache / "zarr.json").write_text(json.dumps(doc))
-    for marker in (cache / "done").glob("episode_*/zarr.json"):
-        m = json.loads(marker.read_text())
-        m["attributes"]["wam4d_done"]["fingerprint"] = meta["fingerprint"]
-        marker.write_text(json.dumps(m))
-    (cache / "dataset_identity.json").unlink()
-
-
 def _extract(dataset: Path, out: Path, **overrides) -> Path:
     from wam4d.extract.job import extract
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures_extract import TINY_CLIP_FRAMES, as_extracted_before_identities, tiny_extract_config
+from fixtures_extract import TINY_CLIP_FRAMES, tiny_extract_config
 
 from wam4d.cli import main
 from wam4d.extract.clips import build_clip, clip_of_frame
@@ -182,14 +182,14 @@ def test_resume_refuses_another_dataset_and_warns_on_a_cache_without_identity(
         train_cache, tiny_dataset, recollected_dataset, tmp_path, capsys, caplog):
     out = tmp_path / "cache"
     shutil.copytree(train_cache, out)
-    recorded = FeatureCache.open(out).provenance["dataset"]["identity"]
+    recorded = json.loads((out / "dataset_identity.json").read_text())
     assert recorded["digest"] == json.loads((tiny_dataset / "meta/wam4d_identity.json").read_text())["digest"]
     assert main(_args(recollected_dataset, out, *RANDOM, "--resume")) == 2
     err = capsys.readouterr().err
     assert "--resume cannot mix datasets" in err and recorded["digest"] in err
     assert str(tiny_dataset.resolve()) in err and str(recollected_dataset.resolve()) in err
     assert FeatureCache.open(out).done_episodes() == [0, 1, 2, 3]  # nothing touched
-    as_extracted_before_identities(out)
+    (out / "dataset_identity.json").unlink()  # as caches were before identities were recorded
     logging.getLogger("wam4d").addHandler(caplog.handler)
     try:
         assert main(_args(tiny_dataset, out, *RANDOM, "--resume")) == 0
@@ -197,6 +197,7 @@ def test_resume_refuses_another_dataset_and_warns_on_a_cache_without_identity(
         logging.getLogger("wam4d").removeHandler(caplog.handler)
     assert "extracted before wam4d recorded dataset identities" in caplog.text
     assert "0 episodes written, 4 already done" in capsys.readouterr().out
+    assert not (out / "dataset_identity.json").exists()  # still unknown: not vouched for now
 
 
 @pytest.mark.parametrize("gone", ["videos", "data", "meta/episodes",
@@ -238,6 +239,13 @@ def test_corrupt_video_fails_its_episode_only(tiny_dataset, tmp_path, capsys):
     assert summary["done"] == [0, 1, 3] and [f["episode"] for f in summary["failed"]] == [2]
     cache = FeatureCache.open(out)
     assert cache.done_episodes() == [0, 1, 3] and not cache.verify().passed
+    other = data / "videos" / VIEW / "chunk-000" / "file-001.mp4"
+    kept = other.read_bytes()
+    other.write_bytes(kept[:-64] + bytes(64))  # a finished episode's video changed: refused
+    assert main(_args(data, out, "--extract.teacher=random", "--resume")) == 2
+    err = capsys.readouterr().err
+    assert "--resume cannot mix datasets" in err and "file-001.mp4" in err and "episodes [1]" in err
+    other.write_bytes(kept)
     video.write_bytes(good)  # restored: a resume finishes only the failed episode
     assert main(_args(data, out, "--extract.teacher=random", "--resume")) == 0
     assert "1 episodes written, 3 already done, 0 failed" in capsys.readouterr().out

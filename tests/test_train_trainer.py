@@ -7,7 +7,6 @@ import shutil
 
 import pytest
 import torch
-from fixtures_extract import as_extracted_before_identities
 from fixtures_train import tiny_train_config
 
 from wam4d.config import AlignConfig
@@ -151,12 +150,12 @@ def test_cache_of_another_dataset_is_refused_and_one_without_identity_warns(
         tmp_path, tiny_dataset, recollected_dataset, train_cache, caplog):
     with pytest.raises(Wam4dError, match="was extracted from another dataset") as err:
         Trainer(tiny_train_config(tmp_path / "r1", recollected_dataset, train_cache))
-    recorded = FeatureCache.open(train_cache).provenance["dataset"]["identity"]["digest"]
+    recorded = json.loads((train_cache / "dataset_identity.json").read_text())["digest"]
     assert str(tiny_dataset.resolve()) in str(err.value) and str(recollected_dataset) in str(err.value)
     assert recorded in str(err.value)
     old = tmp_path / "old_cache"
     shutil.copytree(train_cache, old)
-    as_extracted_before_identities(old)
+    (old / "dataset_identity.json").unlink()  # as caches were before identities were recorded
     logging.getLogger("wam4d").addHandler(caplog.handler)
     try:
         trainer = Trainer(tiny_train_config(tmp_path / "r2", tiny_dataset, old, steps=1))

@@ -102,20 +102,21 @@ def open_cache(cfg: TrainConfig, info: DatasetInfo) -> FeatureCache:
 
 def check_dataset_identity(cache: FeatureCache, root: str) -> None:
     """Refuse a cache extracted from another dataset (or from this one before it changed)."""
-    had = cache.provenance.get("dataset", {})
-    if "identity" not in had:
+    had = dataset_id.read_record(cache.path / dataset_id.CACHE_RECORD)
+    if had is None:
         log.warning("train.cache: %s was extracted before wam4d recorded dataset identities; it "
                     "cannot be checked against %s beyond its episode lengths (rebuild it with "
                     "`wam4d extract --overwrite` to have it checked)", cache.path, root)
         return
     now = dataset_id.identity(root, cache.path / dataset_id.CACHE_RECORD)
-    if now["digest"] != had["identity"].get("digest"):
+    if now["digest"] != had.get("digest"):
+        changed = dataset_id.changed_files(had, now)
         raise Wam4dError(
-            f"train.cache: {cache.path} was extracted from another dataset: "
-            f"{dataset_id.describe(had.get('root'), had['identity'])}; train.dataset is "
-            f"{dataset_id.describe(root, now)} (re-collected or changed since); extract a cache "
-            f"from this dataset (`wam4d extract --extract.dataset={root} --extract.output=...`) "
-            "or point train.dataset / train.cache to a matching pair")
+            f"train.cache: {cache.path} was extracted from another dataset: {dataset_id.describe(had)}; "
+            f"train.dataset is {dataset_id.describe(now)} (re-collected or changed since: "
+            f"{len(changed)} file(s) differ, e.g. {', '.join(changed[:3])}); extract a cache from "
+            f"this dataset (`wam4d extract --extract.dataset={root} --extract.output=...`) or point "
+            "train.dataset / train.cache to a matching pair")
 
 
 def verify_cache_data(cache: FeatureCache, episodes: list[int]) -> None:
@@ -126,7 +127,8 @@ def verify_cache_data(cache: FeatureCache, episodes: list[int]) -> None:
     """
     import torch.distributed as dist
 
-    rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+    shared = dist.is_available() and dist.is_initialized()
+    rank, world = (dist.get_rank(), dist.get_world_size()) if shared else (0, 1)
     mine = sorted(episodes)[rank::world]
     with bar(total=len(mine), desc="verify cache", unit="ep") as progress:
         problems = cache.verify_shards(mine, progress.update)
