@@ -10,6 +10,9 @@ settled, the parts are merged in slot order with lerobot's
 ``aggregate_datasets`` into ``<output>.assembling`` which is then renamed to
 ``<output>``; the sidecar episodes move beside it. An interrupted run resumed
 with ``--resume`` therefore ends with the same dataset as an uninterrupted one.
+The assembled dataset's content identity (``meta/wam4d_identity.json``, see
+``store/dataset_id.py``) is recorded before the rename: caches extracted from
+it keep it, and training refuses a cache of another (re-collected) dataset.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from wam4d.errors import Wam4dError
 from wam4d.outputs import check_removable, claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import environment, write_json_atomic, write_resolved_config
+from wam4d.store import dataset_id
 from wam4d.store.dataset_meta import COLLECT_PROVENANCE
 from wam4d.store.sidecar import SIDECAR_NAME, CameraFrames, EpisodeGeometry, Sidecar, episode_key
 
@@ -276,6 +280,7 @@ def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str,
         episodes.append({"episode_index": i, "task": m["task"], "seed": m["seed"],
                          "attempts": m["attempts"], "length": m["length"]})
     prov = provenance(cfg, markers, episodes, seconds)
+    prov["identity"] = dataset_id.summary(dataset_id.record(tmp))  # what caches are checked against
     write_json_atomic(tmp / COLLECT_PROVENANCE, prov)
     write_resolved_config(tmp, "collect", cfg)
     claim_output(tmp, "collect")
