@@ -62,7 +62,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   grad_clip: 1.0  # max grad norm; 0 disables
   ema: 0.999  # EMA decay; 0 disables
   latent_weight: 1.0  # weight of L_latent
-  time_shift: 3.0  # flow times drawn as s*u/(1+(s-1)*u), u uniform; > 1 trains more at high noise
+  time_shift: 3.0  # video flow times drawn as s*u/(1+(s-1)*u), u uniform (actions keep u); > 1 trains the video more at high noise
   latent_loss: x  # L_latent on the velocity, or on the predicted clean target (x head only)
   action_weight: 1.0  # weight of L_action
   precision: auto  # auto = bf16 on GPU, fp32 on CPU

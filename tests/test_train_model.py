@@ -181,3 +181,22 @@ def test_text_embedding_is_stable_normalised_and_not_a_lookup():
     assert T.embed_text("an unseen instruction about a kettle").any()
     assert np.linalg.norm(T.embed_text("open the drawer") - T.embed_text("close the drawer")) > 0.1
     assert T.embed_text("", 16).tolist() == [0.0] * 16
+
+
+def test_time_shift_moves_only_the_video_time_and_sampling_runs_both_together():
+    from wam4d.train.step import draw_noise, shift_time
+
+    u = torch.tensor([0.0, 0.25, 0.5, 1.0])
+    assert torch.equal(shift_time(u, 1.0), u)
+    assert torch.allclose(shift_time(u, 3.0), torch.tensor([0.0, 0.5, 0.75, 1.0]))
+    model = _randomised(future_frames=1)
+    plain = draw_noise(model, 8, 7, torch.device("cpu"))
+    shifted = draw_noise(model, 8, 7, torch.device("cpu"), time_shift=3.0)
+    assert plain.t_action is None and torch.equal(shifted.t_action, plain.t)  # actions: uniform
+    assert torch.allclose(shifted.t, shift_time(plain.t, 3.0)) and torch.equal(shifted.video, plain.video)
+    cond, video, actions, state, text, t = _inputs(model)
+    same = model(cond, video, actions, state, text, t)
+    both = model(cond, video, actions, state, text, t, t.clone())
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(same, both, strict=True))
+    apart = model(cond, video, actions, state, text, t, 1.0 - t)
+    assert not torch.allclose(apart[1], same[1])  # the actions are modulated by their own time

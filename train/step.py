@@ -39,9 +39,10 @@ class Weights:
 
 @dataclass
 class Noise:
-    t: torch.Tensor  # [B]
+    t: torch.Tensor  # [B] flow time of the video
     video: torch.Tensor  # [B, Ff, N, P]
     action: torch.Tensor  # [B, chunk, A]
+    t_action: torch.Tensor | None = None  # [B] flow time of the actions (None = t)
 
 
 def noise_seed(seed: int, step: int, micro: int, rank: int, stream: int = 0) -> int:
@@ -58,14 +59,21 @@ def shift_time(u: torch.Tensor, shift: float) -> torch.Tensor:
 
 def draw_noise(model: nn.Module, batch_size: int, seed: int, device: torch.device,
                time_shift: float = 1.0) -> Noise:
-    """Flow time t (uniform, optionally shifted) and Gaussian noise for both modalities,
-    from one seed."""
+    """Flow times and Gaussian noise for both modalities, from one seed.
+
+    One uniform time per sample; with ``time_shift != 1`` the video's time is that
+    time shifted towards the noise end, while the actions keep the uniform one (a
+    policy trained mostly at high noise loses its final denoising steps: measured,
+    clean success fell from 60 % to 15 %).
+    """
     cfg = model.cfg
     g = torch.Generator().manual_seed(seed)
-    t = shift_time(torch.rand(batch_size, generator=g), time_shift)
+    u = torch.rand(batch_size, generator=g)
     video = torch.randn(batch_size, cfg.future_frames, model.n_frame, model.patch_dim, generator=g)
     action = torch.randn(batch_size, cfg.action_chunk, cfg.action_dim, generator=g)
-    return Noise(t.to(device), video.to(device), action.to(device))
+    t = shift_time(u, time_shift).to(device)
+    t_action = None if time_shift == 1.0 else u.to(device)
+    return Noise(t, video.to(device), action.to(device), t_action)
 
 
 class Objective(nn.Module):
@@ -100,11 +108,12 @@ class Objective(nn.Module):
         x = model.future_target(cond, patches[:, 1:])
         a = batch["actions"]
         t = noise.t
+        t_act = t if noise.t_action is None else noise.t_action
         tv = t.view(-1, 1, 1, 1)
-        ta = t.view(-1, 1, 1)
+        ta = t_act.view(-1, 1, 1)
         x_t = (1 - tv) * x + tv * noise.video
         a_t = (1 - ta) * a + ta * noise.action
-        v_vid, v_act = model(cond, x_t, a_t, batch["state"], batch["text"], t)
+        v_vid, v_act = model(cond, x_t, a_t, batch["state"], batch["text"], t, noise.t_action)
         if self.weights.latent_space == "x":
             # the clean target the head predicted: x_t - max(t, T_MIN) * v (exact for an x-head)
             x_hat = x_t - t.clamp_min(T_MIN).view(-1, 1, 1, 1) * v_vid

@@ -203,10 +203,11 @@ class Block(nn.Module):
 
     def forward(self, xv: torch.Tensor, xr: torch.Tensor, c: torch.Tensor,
                 mask: torch.Tensor | None,
-                rope: tuple[torch.Tensor, torch.Tensor] | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+                rope: tuple[torch.Tensor, torch.Tensor] | None = None,
+                c_rest: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``c`` modulates the video tokens, ``c_rest`` (default ``c``) the others."""
         mv = self.ada_video(c).unsqueeze(1).chunk(6, dim=-1)
-        mr = self.ada_rest(c).unsqueeze(1).chunk(6, dim=-1)
+        mr = self.ada_rest(c if c_rest is None else c_rest).unsqueeze(1).chunk(6, dim=-1)
         n_video = xv.shape[1]
         h = torch.cat([_modulate(self.norm(xv), mv[0], mv[1]),
                        _modulate(self.norm(xr), mr[0], mr[1])], dim=1)
@@ -334,13 +335,15 @@ class WamDiT(nn.Module):
 
     # ---------------------------------------------------------------- forward
     def forward(self, cond: torch.Tensor, video_t: torch.Tensor, actions_t: torch.Tensor,
-                state: torch.Tensor, text: torch.Tensor, t: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+                state: torch.Tensor, text: torch.Tensor, t: torch.Tensor,
+                t_action: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Velocities for noisy future targets and actions.
 
         cond [B, N, P] clean current-frame patches; video_t [B, Ff, N, P] noisy
         future targets (:meth:`future_target`); actions_t [B, chunk, A] noisy (normalised) actions;
-        state [B, S] normalised proprio; text [B, text_dim]; t [B] in [0, 1].
+        state [B, S] normalised proprio; text [B, text_dim]; t [B] in [0, 1], the flow time of
+        the video; ``t_action`` [B] that of the actions (default ``t``: training may draw the
+        two apart, sampling runs them together).
         Returns (video velocity [B, Ff, N, P], action velocity [B, chunk, A]).
         """
         b = cond.shape[0]
@@ -354,14 +357,17 @@ class WamDiT(nn.Module):
         rest = torch.cat([self.text_in(text)[:, None], self.state_in(state)[:, None],
                           self.action_in(actions_t)], dim=1) + self.pos_rest
         xv = xv.reshape(b, self.n_video, -1)
-        c = self.time_mlp(timestep_embedding(t, self.cfg.width)) + self.text_cond(text)
+        text_c = self.text_cond(text)
+        c = self.time_mlp(timestep_embedding(t, self.cfg.width)) + text_c
+        c_rest = (c if t_action is None or t_action is t
+                  else self.time_mlp(timestep_embedding(t_action, self.cfg.width)) + text_c)
         for block in self.blocks:
-            xv, rest = block(xv, rest, c, self.attn_mask, rope)
+            xv, rest = block(xv, rest, c, self.attn_mask, rope, c_rest)
         video = self.video_out(xv[:, self.n_frame:], c).reshape(video_t.shape)
         if self.cfg.video_prediction == "x":
             # the head predicts the clean target; the velocity follows from x_t = (1-t) x + t eps
             video = (video_t - video) / t.clamp_min(T_MIN).view(-1, 1, 1, 1).to(video.dtype)
-        action = self.action_out(rest[:, 2:], c)
+        action = self.action_out(rest[:, 2:], c_rest)
         return video, action
 
     @torch.no_grad()

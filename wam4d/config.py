@@ -144,7 +144,7 @@ class TrainConfig:
     ema: float = field(0.999, min=0.0, max=1.0, doc="EMA decay; 0 disables")
     latent_weight: float = field(1.0, min=0.0, doc="weight of L_latent")
     time_shift: float = field(3.0, min=0.1, max=20.0,
-                              doc="flow times drawn as s*u/(1+(s-1)*u), u uniform; > 1 trains more at high noise")
+                              doc="video flow times drawn as s*u/(1+(s-1)*u), u uniform (actions keep u); > 1 trains the video more at high noise")
     latent_loss: Literal["velocity", "x"] = field(
         "x", doc="L_latent on the velocity, or on the predicted clean target (x head only)")
     action_weight: float = field(1.0, min=0.0, doc="weight of L_action")
