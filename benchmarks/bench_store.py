@@ -233,19 +233,26 @@ def _figure(results: dict, path: Path) -> None:
     fig.savefig(path, dpi=100)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("runs/bench_store"))
+def cache_cases(doc: str, out: str) -> tuple[argparse.Namespace, dict[str, dict]]:
+    """The command line (--out, --quick, --reps) and the two cache shapes of the store
+    benchmarks (the embedded default's and Trace Anything's); --quick shrinks them."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=Path(out))
     ap.add_argument("--quick", action="store_true", help="tiny sizes (checks that it runs)")
     ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     cases = {"64 tokens x 32 dims": dict(grid=(8, 8), dim=32, n_eps=100, frames=200),
              "320 tokens x 1024 dims": dict(grid=(16, 20), dim=1024, n_eps=8, frames=120)}
-    windows = 2000
     if args.quick:
         cases = {k: {**v, "n_eps": 3, "frames": 24} for k, v in cases.items()}
-        windows, args.reps = 64, 1
+        args.reps = 1
+    return args, cases
+
+
+def main() -> None:
+    args, cases = cache_cases(__doc__, "runs/bench_store")
+    windows = 64 if args.quick else 2000
     results = {"cases": {}, "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count()}
     with tempfile.TemporaryDirectory(dir=args.out) as tmpdir:
         tmp = Path(tmpdir)

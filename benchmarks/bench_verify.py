@@ -18,7 +18,6 @@ Prints a table and writes ``results.json`` into ``--out``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import tempfile
@@ -76,17 +75,9 @@ def bench_case(tmp: Path, n_eps: int, frames: int, grid: tuple[int, int], dim: i
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("runs/bench_verify"))
-    ap.add_argument("--quick", action="store_true", help="tiny sizes (checks that it runs)")
-    ap.add_argument("--reps", type=int, default=3)
-    args = ap.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
-    cases = {"64 tokens x 32 dims": dict(grid=(8, 8), dim=32, n_eps=100, frames=200),
-             "320 tokens x 1024 dims": dict(grid=(16, 20), dim=1024, n_eps=8, frames=120)}
-    if args.quick:
-        cases = {k: {**v, "n_eps": 3, "frames": 24} for k, v in cases.items()}
-        args.reps = 1
+    from bench_store import cache_cases  # the sibling script: same command line and shapes
+
+    args, cases = cache_cases(__doc__, "runs/bench_verify")
     results = {}
     with tempfile.TemporaryDirectory(dir=args.out) as tmpdir:
         for case, kw in cases.items():
