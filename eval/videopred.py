@@ -175,7 +175,7 @@ def write_table(root: Path) -> None:
             by_h = " / ".join(f"+{(k + 1) * stride}: {v:.2f}" for k, v in enumerate(r["psnr_by_horizon"]))
             margin = " / ".join(f"{m:+.2f}" for m in r.get("margin_vs_copy_db", []))
             rows.append([name, d.get("source", "sim"), by_h, f"{r['psnr']:.2f}", f"{r['ssim']:.3f}",
-                         f"{r.get('perturbed_psnr', float('nan')):.2f}", margin or "",
+                         f"{r['perturbed_psnr']:.2f}" if "perturbed_psnr" in r else "—", margin or "",
                          o["pairs"]])
     (root / "videopred.md").write_text(
         "# Video prediction\n\nEach model is followed by the trivial predictors on the same "
