@@ -64,4 +64,23 @@ analyses: [probe, similarity, videopred]
 reference: {teacher: oracle}
 statistics: {bootstrap: 4000, seed: 0}
 notes: |
-  NOTES
+  **What the pilot is for.** Whether the fixed instrument can resolve an effect of the paper's
+  size under perturbation (+8.8 points on the perturbed average), and what the full study
+  (experiments/metaworld_cpu_v2.yaml) needs in seeds, episodes and hours. One training seed
+  per arm cannot measure seed-to-seed spread; the pilot measures the episode-level paired
+  spread per condition and the per-step costs, and the first experiment supplies the
+  per-seed SD of paired differences (0.8-1.8 points on the perturbed average).
+
+  **Sizes.** 3 arms x 1 seed; 2 tasks x 50 evaluation episodes x (clean + 4 perturbation
+  dimensions) = 500 rollouts per run. Camera, light, noise and layout are where the paper
+  reports its largest gains. The λ of the aligned arms (lambda_motion 2.0, lambda_dest 0.1)
+  were calibrated on the default preset by the gradient-norm ratio (≈ 0.08 and ≈ 0.17 of
+  ||grad(L_latent + L_action)|| over the blocks up to the aligned one, train/README.md);
+  the oracle run logs the ratio it actually had (`grad/align_ratio`).
+
+  **Arithmetic** (2-core CPU, idle): training 600 steps ≈ 10-12 min, suite 500 rollouts ≈ 6
+  min, video prediction, probe and similarity ≈ 3 min per run; collection 3 min and two
+  extractions 1.5 min once: ≈ 1 h in all.
+
+  **Video gate.** The closed-loop video table shows each arm beside copy-current-frame on
+  the same frame pairs; the held-out demonstration gate is in results/metaworld_cpu_v2/gate/.
