@@ -54,7 +54,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   steps: 2000  # optimisation steps
   batch_size: 64  # per-process micro-batch size
   grad_accum: 1  # micro-batches per optimiser step
-  lr: 0.0003  # peak learning rate
+  lr: 0.001  # peak learning rate (1e-3: the default preset's video branch learns motion within 600 steps; 3e-4 does not)
   weight_decay: 0.01
   betas: [0.9, 0.95]
   warmup_frac: 0.05
@@ -62,6 +62,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   grad_clip: 1.0  # max grad norm; 0 disables
   ema: 0.999  # EMA decay; 0 disables
   latent_weight: 1.0  # weight of L_latent
+  video_scale: 0.0  # the video target is divided by this (unit RMS like the noise); 0 = its RMS measured on the training windows, 1 = unscaled
   time_shift: 3.0  # video flow times drawn as s*u/(1+(s-1)*u), u uniform (actions keep u); > 1 trains the video more at high noise
   latent_loss: x  # L_latent on the velocity, or on the predicted clean target (x head only)
   action_weight: 1.0  # weight of L_action
@@ -75,6 +76,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   num_workers: 2
   video_backend: pyav  # lerobot video decoder
   log_every: 20
+  grad_ratio_every: 0  # steps between gradient-norm ratio measurements (3 extra backward passes over blocks <= L, left out of time/step_s); 0 = every log step
   ckpt_every: 500
   keep_last: 2
   align:
@@ -87,8 +89,8 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
     projector_seed: 1234  # seed of the frozen teacher projector P_z
     variant: paper  # loss form: the paper's equations or an official-release variant
     tau_sim: 0.1  # destination similarity temperature
-    lambda_motion: 2.0  # weight of L_motion (calibrated: gradient ratio ~0.1 at the default preset; official 0.005)
-    lambda_dest: 0.1  # weight of L_dest (calibrated: gradient ratio ~0.17 at the default preset; official 0.01)
+    lambda_motion: 0.4  # weight of L_motion (calibrated by the gradient-norm ratio of an aligned run, train/README.md; official 0.005)
+    lambda_dest: 0.02  # weight of L_dest (calibrated with lambda_motion, train/README.md; official 0.01)
     prenorm: null  # l2-normalise before frame differences; null = variant's
     src_topk: null  # fraction of moving source tokens weighted; 0 = all; null = variant's
     tau_src: null  # source-weight softmax temperature; null = variant's
@@ -122,6 +124,7 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   workers: 0  # rollout worker processes; 0 = one per core
   videopred_episodes: 4  # 'videopred': episodes per task per condition
   videopred_flow_steps: 1  # 'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)
+  videopred_samples: 8  # 'videopred': noise draws averaged per prediction (the Monte-Carlo mean E[x | now])
   videopred_source: sim  # 'videopred' targets: simulator frames in closed loop, or held-out demo frames
   probe_layer: -1  # block probed; -1 = the checkpoint's aligned block
   probe_hidden: 256  # probe MLP hidden width

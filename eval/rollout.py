@@ -61,6 +61,7 @@ class Settings:
     flow_steps: int
     videopred: bool = False
     videopred_flow_steps: int = 1  # denoising steps of the predicted frames (1 = the mean prediction)
+    videopred_samples: int = 1  # noise draws averaged per predicted frame
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,7 @@ def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings:
             if settings.videopred:
                 preds.append((steps, np.asarray(policy.predict_video(
                     image, state, instruction, flow_steps=settings.videopred_flow_steps,
-                    seed=kwargs["seed"]))))
+                    samples=settings.videopred_samples, seed=kwargs["seed"]))))
             act_time += time.perf_counter() - t0
             decisions += 1
             if chunk.ndim != 2 or chunk.shape[1] != 4 or not len(chunk) or not np.isfinite(chunk).all():

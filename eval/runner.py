@@ -56,7 +56,8 @@ class Context:
         c = self.cfg
         return Settings(camera=self.info.camera, image_size=self.info.image_size, horizon=c.horizon,
                         execute_steps=c.execute_steps, flow_steps=c.flow_steps, videopred=videopred,
-                        videopred_flow_steps=c.videopred_flow_steps or c.flow_steps)
+                        videopred_flow_steps=c.videopred_flow_steps or c.flow_steps,
+                        videopred_samples=c.videopred_samples)
 
 
 def model_name(cfg: EvalConfig) -> str:

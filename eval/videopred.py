@@ -12,7 +12,9 @@ perturbation, ``eval.videopred_episodes`` episodes per task each.
 Predicted frames take ``eval.videopred_flow_steps`` denoising steps (default 1:
 one Euler step from pure noise is the model's mean prediction ``E[x | now]``
 for an x-head, the predictor PSNR rewards; more steps draw a sample, sharper
-and farther from the mean). Every score comes with two trivial predictors on the same pairs: *copy the
+and farther from the mean), averaged over ``eval.videopred_samples`` noise draws (default 8:
+the one-step prediction still depends a little on its noise, and that dependence is error
+on the pixels that do not move). Every score comes with two trivial predictors on the same pairs: *copy the
 current frame* (no motion at all) and *the per-pixel mean of the training
 frames* (recorded in the checkpoint). A model that does not beat the first
 at a horizon has learnt nothing about motion there.
@@ -208,6 +210,7 @@ def demo_predictions(ctx: Any, out: Path) -> list[dict[str, Any]]:
         frames = arrays.frames[ep]
         pred = policy.predict_video(frames[t], arrays.state[ep][t], arrays.instruction[ep],
                                     flow_steps=ctx.cfg.videopred_flow_steps or ctx.cfg.flow_steps,
+                                    samples=ctx.cfg.videopred_samples,
                                     seed=ctx.cfg.seed + i)
         clip = list(frames[t: t + spec.span + 1])
         records.append({"videopred": score_predictions(

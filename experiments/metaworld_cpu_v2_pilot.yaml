@@ -31,8 +31,8 @@ base:
     ckpt_every: 200
     val_every: 200
     align:
-      lambda_motion: 2.0
-      lambda_dest: 0.1
+      lambda_motion: 0.4
+      lambda_dest: 0.02
   eval:
     episodes_per_task: 50
     horizon: 120          # 1.3 x the longest demonstration (drawer-open: 86-93 steps)
@@ -73,9 +73,10 @@ notes: |
 
   **Sizes.** 3 arms x 1 seed; 2 tasks x 50 evaluation episodes x (clean + 4 perturbation
   dimensions) = 500 rollouts per run. Camera, light, noise and layout are where the paper
-  reports its largest gains. The λ of the aligned arms (lambda_motion 2.0, lambda_dest 0.1)
-  were calibrated on the default preset by the gradient-norm ratio (≈ 0.08 and ≈ 0.17 of
-  ||grad(L_latent + L_action)|| over the blocks up to the aligned one, train/README.md);
+  reports its largest gains. The λ of the aligned arms (lambda_motion 0.4, lambda_dest 0.02)
+  were calibrated by the gradient-norm ratio measured in the first pilot's aligned oracle run
+  (||grad L_motion|| ≈ 1.0, ||grad L_dest|| ≈ 1.6, ||grad(L_latent + L_action)|| ≈ 2.7 over the
+  blocks up to the aligned one; target ratio 0.1-0.3, predicted ≈ 0.17, train/README.md);
   the oracle run logs the ratio it actually had (`grad/align_ratio`).
 
   **Arithmetic** (2-core CPU, idle): training 600 steps ≈ 10-12 min, suite 500 rollouts ≈ 6

@@ -70,6 +70,27 @@ def test_residual_target_round_trips_and_frame_target_is_identity():
     assert torch.allclose(res.future_from_target(cond, res.future_target(cond, future)), future, atol=1e-6)
     whole = build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16, video_target="frame")
     assert torch.equal(whole.future_target(cond, future), future)
+    scaled = build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16, target_scale=0.25)
+    assert torch.allclose(scaled.future_target(cond, future), (future - cond[:, None]) / 0.25)
+    assert torch.allclose(scaled.future_from_target(cond, scaled.future_target(cond, future)), future,
+                          atol=1e-5)
+    with pytest.raises(ConfigError, match="target_scale"):
+        build_wam_dit("tiny", image_h=16, image_w=16, text_dim=16, target_scale=0.0)
+
+
+def test_target_rms_is_the_rms_of_the_change_over_the_window_frames():
+    from wam4d.train.build import target_rms
+    from wam4d.train.data import WindowSpec
+
+    class Arrays:  # only the frames are read
+        frames = {0: np.zeros((20, 4, 4, 3), np.uint8)}
+
+    Arrays.frames[0][8:] = 51  # from frame 8 on every pixel is 51 grey levels brighter
+    spec = WindowSpec(future_frames=2, frame_stride=4, action_chunk=4)
+    # window t=0: frame 4 unchanged, frame 8 changed by 51 / 127.5 = 0.4; window t=8: unchanged
+    assert target_rms(Arrays, [(0, 0), (0, 8)], spec, "residual") == pytest.approx((0.4 ** 2 / 4) ** 0.5)
+    assert target_rms(Arrays, [(0, 8)], spec, "residual") == 1.0  # nothing changes: left unscaled
+    assert target_rms(Arrays, [(0, 8)], spec, "frame") == pytest.approx(0.6)  # |51/127.5 - 1|
 
 
 def test_rope_angles_cover_frame_row_col_and_leave_the_other_tokens_unrotated():
@@ -94,6 +115,7 @@ def test_checkpoint_configs_from_before_the_new_fields_keep_their_behaviour():
 
     cfg = config_from_checkpoint({"image_h": 16, "image_w": 16, "text_dim": 16})
     assert (cfg.pos_embed, cfg.video_target, cfg.video_prediction) == ("sincos", "frame", "velocity")
+    assert cfg.target_scale == 1.0
     assert config_from_checkpoint({"pos_embed": "rope"}).pos_embed == "rope"
 
 

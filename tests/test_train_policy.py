@@ -8,7 +8,7 @@ import torch
 
 from wam4d.errors import Wam4dError
 from wam4d.train import checkpoint as ck
-from wam4d.train.policy import load_policy
+from wam4d.train.policy import load_policy, to_uint8
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +55,15 @@ def test_video_prediction_and_block_features(policy, tiny_dataset):
     image, state = _obs(tiny_dataset)
     video = policy.predict_video(image, state, "reach the goal position", flow_steps=2)
     assert video.shape == (2, 32, 32, 3) and video.dtype == np.uint8
+    # samples=K is the mean of K generations from the seed's noise, drawn as one batch
+    cond, st, text = policy._inputs(image[None], state[None], ["reach the goal position"])
+    gen = torch.Generator().manual_seed(5)
+    many, _ = policy.model.sample(cond.expand(3, *cond.shape[1:]), st.expand(3, -1),
+                                  text.expand(3, -1), steps=1, generator=gen)
+    mean = to_uint8(policy.model.decode_frames(many.mean(0, keepdim=True)))[0]
+    got = policy.predict_video(image, state, "reach the goal position", flow_steps=1, samples=3, seed=5)
+    assert np.array_equal(got, mean)
+    assert not torch.equal(many[0], many[1])  # the draws differ (the mean is not one of them)
     feats = policy.block_features(image, state, "reach the goal position", [0, 1])
     assert set(feats) == {0, 1} and feats[1].shape == (3, 16, 32)
     future = np.stack([image, image])

@@ -179,12 +179,35 @@ def split(cfg: TrainConfig, info: DatasetInfo, cache: FeatureCache | None) -> tu
     return train_eps, val_eps
 
 
-def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int]) -> nn.Module:
+def target_rms(arrays: EpisodeArrays, windows: list[tuple[int, int]], spec: WindowSpec,
+               video_target: str, max_windows: int = 1024) -> float:
+    """RMS of the video target (normalised pixels) over evenly spaced training windows: the
+    change from the current frame (``residual``) or the future frames (``frame``).
+
+    The flow mixes the target with unit-variance noise; a residual of RMS ~0.1 would
+    otherwise be buried in it (signal-to-noise 1 : 100 at t = 0.5) and its loss would be
+    ~30x smaller than the action loss that shares the trunk."""
+    total, count = 0.0, 0
+    for ep, t in evenly(windows, max_windows):
+        frames = arrays.frames[ep]
+        now = frames[t].astype(np.float64) / 127.5 - 1.0
+        for k in range(1, spec.future_frames + 1):
+            future = frames[t + k * spec.frame_stride].astype(np.float64) / 127.5 - 1.0
+            x = future - now if video_target == "residual" else future
+            total += float(np.square(x).sum())
+            count += x.size
+    rms = (total / count) ** 0.5 if count else 1.0
+    return rms if rms > 1e-6 else 1.0
+
+
+def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int],
+                target_scale: float = 1.0) -> nn.Module:
     fields = {"image_h": hw[0], "image_w": hw[1], "patch": cfg.patch,
               "future_frames": cfg.future_frames, "action_dim": info.action_dim,
               "action_chunk": cfg.action_chunk, "state_dim": info.state_dim, "text_dim": TEXT_DIM,
               "attention": cfg.attention, "pos_embed": cfg.pos_embed,
-              "video_target": cfg.video_target, "video_prediction": cfg.video_prediction}
+              "video_target": cfg.video_target, "video_prediction": cfg.video_prediction,
+              "target_scale": float(target_scale)}
     return BACKBONES.get(cfg.backbone)(cfg.preset, **fields)
 
 
@@ -195,7 +218,22 @@ def build_run(cfg: TrainConfig) -> RunParts:
     hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
     spec = WindowSpec(cfg.future_frames, cfg.frame_stride, cfg.action_chunk)
     cache = open_cache(cfg, info) if cfg.mode != "baseline" else None
-    model = build_model(cfg, info, hw)
+    train_eps, val_eps = split(cfg, info, cache)
+    if cache is not None and cfg.mode == "cached":
+        verify_cache_data(cache, train_eps + val_eps)
+    arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
+    stats = Stats.compute(arrays, train_eps)
+    lengths = dict(enumerate(info.episode_lengths))
+    train_windows = build_windows(train_eps, lengths, spec, cache)
+    val_windows = evenly(build_windows(val_eps, lengths, spec, cache), cfg.val_windows)
+    if not train_windows:
+        raise Wam4dError(f"train: no training window fits ({spec.span + 1} frames"
+                         f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
+                         "train.future_frames or train.action_chunk")
+    scale = cfg.video_scale or target_rms(arrays, train_windows, spec, cfg.video_target)
+    model = build_model(cfg, info, hw, scale)
+    log.info("video target scale %.4f (%s)", scale, "train.video_scale" if cfg.video_scale else
+             "RMS of the training windows' target")
     aligner = block = teacher_grid = None
     view = feature = ""
     if cache is not None:
@@ -209,18 +247,6 @@ def build_run(cfg: TrainConfig) -> RunParts:
                           projector_seed=a.projector_seed,
                           options=resolve_options(
                               a, exact_static=exact_static_teacher(cache.provenance.get("teacher"))))
-    train_eps, val_eps = split(cfg, info, cache)
-    if cache is not None and cfg.mode == "cached":
-        verify_cache_data(cache, train_eps + val_eps)
-    arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
-    stats = Stats.compute(arrays, train_eps)
-    lengths = dict(enumerate(info.episode_lengths))
-    train_windows = build_windows(train_eps, lengths, spec, cache)
-    val_windows = evenly(build_windows(val_eps, lengths, spec, cache), cfg.val_windows)
-    if not train_windows:
-        raise Wam4dError(f"train: no training window fits ({spec.span + 1} frames"
-                         f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
-                         "train.future_frames or train.action_chunk")
     weights = Weights.from_config(cfg)
     objective = Objective(model, aligner, block, weights, teacher_grid)
     parts = RunParts(cfg, info, hw, spec, train_eps, val_eps, arrays, stats, train_windows,

@@ -114,13 +114,17 @@ class Policy:
 
     @torch.no_grad()
     def predict_video(self, image: np.ndarray, state: np.ndarray, instruction: str, *,
-                      flow_steps: int = 10, seed: int = 0) -> np.ndarray:
+                      flow_steps: int = 10, samples: int = 1, seed: int = 0) -> np.ndarray:
         """Predicted future frames uint8 [future_frames, h, w, 3] at the model resolution
-        (frames ``frame_stride``, ``2*frame_stride``, ... dataset frames ahead)."""
+        (frames ``frame_stride``, ``2*frame_stride``, ... dataset frames ahead), the mean of
+        ``samples`` generations from independent noise (one batch)."""
+        if samples < 1:
+            raise ValueError(f"samples must be >= 1, got {samples}")
         cond, st, text = self._inputs(np.asarray(image)[None], np.asarray(state)[None], [instruction])
         gen = torch.Generator(device=self.device).manual_seed(int(seed))
-        video, _ = self.model.sample(cond, st, text, steps=flow_steps, generator=gen)
-        return to_uint8(self.model.decode_frames(video.float()))[0]
+        many = [x.expand(samples, *x.shape[1:]) for x in (cond, st, text)]
+        video, _ = self.model.sample(*many, steps=flow_steps, generator=gen)
+        return to_uint8(self.model.decode_frames(video.float().mean(0, keepdim=True)))[0]
 
     @torch.no_grad()
     def block_features(self, image: np.ndarray, state: np.ndarray, instruction: str,

@@ -41,8 +41,8 @@ from wam4d.train.step import aligned_block_params, draw_noise, gradient_norms, n
 log = get_logger("wam4d.train")
 
 # Fields that may change between a run and its resumption.
-RESUMABLE = {"steps", "log_every", "ckpt_every", "val_every", "keep_last", "num_workers", "threads",
-             "output", "dataset", "cache", "device", "teacher_weights"}
+RESUMABLE = {"steps", "log_every", "grad_ratio_every", "ckpt_every", "val_every", "keep_last",
+             "num_workers", "threads", "output", "dataset", "cache", "device", "teacher_weights"}
 
 
 def lr_factor(step: int, total: int, warmup_frac: float, min_frac: float) -> float:
@@ -213,7 +213,7 @@ class Trainer:
         """One optimisation step (grad_accum micro-batches); returns its metrics."""
         cfg = self.cfg
         t0 = time.perf_counter()
-        wait = targets_s = 0.0
+        wait = targets_s = ratio_s = 0.0
         calls = 0
         sums: dict[str, float] = {}
         ratio: dict[str, float] = {}
@@ -235,8 +235,11 @@ class Trainer:
                 with self.autocast:
                     losses = self.ddp(batch, noise, z)
                 self._check_finite(losses, batch)
-                if micro == 0 and self._ratio_params and (self.step_idx + 1) % cfg.log_every == 0:
+                if micro == 0 and self._ratio_params and (self.step_idx + 1) % (
+                        cfg.grad_ratio_every or cfg.log_every) == 0:
+                    w2 = time.perf_counter()
                     ratio = gradient_norms(losses, self.objective.weights, self._ratio_params)
+                    ratio_s = time.perf_counter() - w2
                 (losses["total"] / cfg.grad_accum).backward()
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
@@ -248,7 +251,7 @@ class Trainer:
         self.sched.step()
         self._update_ema()
         self.step_idx += 1
-        dt = time.perf_counter() - t0
+        dt = time.perf_counter() - t0 - ratio_s  # a measurement, not part of training's cost
         out = {(f"align/{k}" if k == "motion_moving" else f"loss/{k}"): v for k, v in sums.items()}
         out.update(ratio)
         out.update({"lr": lr, "grad_norm": gnorm, "time/step_s": dt, "time/data_wait_s": wait,

@@ -66,6 +66,9 @@ class WamDiTConfig:
     pos_embed: Literal["rope", "sincos"] = "rope"
     video_target: Literal["residual", "frame"] = "residual"
     video_prediction: Literal["x", "velocity"] = "x"
+    # The generated target is divided by this so that it has unit RMS, like the noise it is
+    # mixed with (a latent scaling factor); ``train.video_scale`` measures it on the data.
+    target_scale: float = 1.0
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -326,11 +329,13 @@ class WamDiT(nn.Module):
     def future_target(self, cond: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
         """What the flow generates for future patches [B, Ff, N, P] given the current
         frame's cond [B, N, P]: the change from the current frame (``residual``) or
-        the frames themselves (``frame``)."""
-        return future - cond[:, None] if self.cfg.video_target == "residual" else future
+        the frames themselves (``frame``), divided by ``target_scale``."""
+        x = future - cond[:, None] if self.cfg.video_target == "residual" else future
+        return x / self.cfg.target_scale
 
     def future_from_target(self, cond: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Inverse of :meth:`future_target`: future patches from a generated target."""
+        target = target * self.cfg.target_scale
         return target + cond[:, None] if self.cfg.video_target == "residual" else target
 
     # ---------------------------------------------------------------- forward
@@ -408,6 +413,8 @@ def check_config(cfg: WamDiTConfig) -> None:
         raise ConfigError(f"{where}: attention {cfg.attention!r} is not 'joint' or 'causal'")
     choices = {"pos_embed": ("rope", "sincos"), "video_target": ("residual", "frame"),
                "video_prediction": ("x", "velocity")}
+    if not cfg.target_scale > 0:
+        raise ConfigError(f"{where}: target_scale {cfg.target_scale} must be > 0")
     for name, valid in choices.items():
         if getattr(cfg, name) not in valid:
             raise ConfigError(f"{where}: {name} {getattr(cfg, name)!r} is not one of {valid}")

@@ -64,12 +64,12 @@ SHARED_EVAL = {"eval.seed", "eval.episodes_per_task", "eval.tasks", "eval.camera
 EXCLUDED = {"collect": {"output", "workers"}, "store": {"fsync"},
             "extract": {"dataset", "output"},
             "train": {"dataset", "cache", "output", "num_workers", "threads", "log_every",
-                      "ckpt_every", "keep_last", "cache_fingerprint", "teacher_weights"}}
+                      "grad_ratio_every", "ckpt_every", "keep_last", "cache_fingerprint", "teacher_weights"}}
 EVAL_FIELDS = {
     "suite": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps", "suite",
               "level", "perturbation_seed", "device"),
     "videopred": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps", "videopred_flow_steps",
-                  "suite", "level", "perturbation_seed", "device"),
+                  "videopred_samples", "suite", "level", "perturbation_seed", "device"),
     "probe": ("probe_layer", "probe_hidden", "probe_steps", "probe_lr", "probe_tau", "probe_target",
               "analysis_windows", "feature_t", "val_fraction", "seed", "device"),
     "similarity": ("analysis_windows", "feature_t", "seed", "device"),

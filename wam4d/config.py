@@ -85,8 +85,8 @@ class AlignConfig:
     variant: Literal["paper", "official_fastwam", "official_lingbot"] = field(
         "paper", doc="loss form: the paper's equations or an official-release variant")
     tau_sim: float = field(0.1, min=1e-4, doc="destination similarity temperature")
-    lambda_motion: float = field(2.0, min=0.0, doc="weight of L_motion (calibrated: gradient ratio ~0.1 at the default preset; official 0.005)")
-    lambda_dest: float = field(0.1, min=0.0, doc="weight of L_dest (calibrated: gradient ratio ~0.17 at the default preset; official 0.01)")
+    lambda_motion: float = field(0.4, min=0.0, doc="weight of L_motion (calibrated by the gradient-norm ratio of an aligned run, train/README.md; official 0.005)")
+    lambda_dest: float = field(0.02, min=0.0, doc="weight of L_dest (calibrated with lambda_motion, train/README.md; official 0.01)")
     prenorm: bool | None = field(None, doc="l2-normalise before frame differences; null = variant's")
     src_topk: float | None = field(None, min=0.0, max=1.0,
                                    doc="fraction of moving source tokens weighted; 0 = all; null = variant's")
@@ -135,7 +135,7 @@ class TrainConfig:
     steps: int = field(2000, min=1, doc="optimisation steps")
     batch_size: int = field(64, min=1, doc="per-process micro-batch size")
     grad_accum: int = field(1, min=1, doc="micro-batches per optimiser step")
-    lr: float = field(3e-4, min=0.0, doc="peak learning rate")
+    lr: float = field(1e-3, min=0.0, doc="peak learning rate (1e-3: the default preset's video branch learns motion within 600 steps; 3e-4 does not)")
     weight_decay: float = field(1e-2, min=0.0)
     betas: tuple[float, float] = field([0.9, 0.95])
     warmup_frac: float = field(0.05, min=0.0, max=1.0)
@@ -143,6 +143,9 @@ class TrainConfig:
     grad_clip: float = field(1.0, min=0.0, doc="max grad norm; 0 disables")
     ema: float = field(0.999, min=0.0, max=1.0, doc="EMA decay; 0 disables")
     latent_weight: float = field(1.0, min=0.0, doc="weight of L_latent")
+    video_scale: float = field(
+        0.0, min=0.0, doc="the video target is divided by this (unit RMS like the noise); 0 = its RMS "
+        "measured on the training windows, 1 = unscaled")
     time_shift: float = field(3.0, min=0.1, max=20.0,
                               doc="video flow times drawn as s*u/(1+(s-1)*u), u uniform (actions keep u); > 1 trains the video more at high noise")
     latent_loss: Literal["velocity", "x"] = field(
@@ -158,6 +161,9 @@ class TrainConfig:
     num_workers: int = field(2, min=0)
     video_backend: Literal["pyav", "torchcodec"] = field("pyav", doc="lerobot video decoder")
     log_every: int = field(20, min=1)
+    grad_ratio_every: int = field(
+        0, min=0, doc="steps between gradient-norm ratio measurements (3 extra backward passes over "
+        "blocks <= L, left out of time/step_s); 0 = every log step")
     ckpt_every: int = field(500, min=1)
     keep_last: int = field(2, min=1)
     align: AlignConfig = field(AlignConfig())
@@ -196,6 +202,8 @@ class EvalConfig:
     videopred_episodes: int = field(4, min=1, doc="'videopred': episodes per task per condition")
     videopred_flow_steps: int = field(
         1, min=0, doc="'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)")
+    videopred_samples: int = field(
+        8, min=1, doc="'videopred': noise draws averaged per prediction (the Monte-Carlo mean E[x | now])")
     videopred_source: Literal["sim", "dataset"] = field(
         "sim", doc="'videopred' targets: simulator frames in closed loop, or held-out demo frames")
     probe_layer: int = field(-1, min=-1, doc="block probed; -1 = the checkpoint's aligned block")

@@ -28,7 +28,7 @@ runs:
       steps: 600
       batch_size: 64
       grad_accum: 1
-      lr: 0.0003
+      lr: 0.001
       weight_decay: 0.01
       betas:
       - 0.9
@@ -38,6 +38,7 @@ runs:
       grad_clip: 1.0
       ema: 0.999
       latent_weight: 1.0
+      video_scale: 0.0
       time_shift: 3.0
       latent_loss: x
       action_weight: 1.0
@@ -51,6 +52,7 @@ runs:
       num_workers: 2
       video_backend: pyav
       log_every: 20
+      grad_ratio_every: 0
       ckpt_every: 200
       keep_last: 2
       align:
@@ -115,6 +117,7 @@ runs:
       workers: 0
       videopred_episodes: 2
       videopred_flow_steps: 1
+      videopred_samples: 8
       videopred_source: sim
       probe_layer: -1
       probe_hidden: 256
@@ -160,7 +163,7 @@ runs:
       steps: 600
       batch_size: 64
       grad_accum: 1
-      lr: 0.0003
+      lr: 0.001
       weight_decay: 0.01
       betas:
       - 0.9
@@ -170,6 +173,7 @@ runs:
       grad_clip: 1.0
       ema: 0.999
       latent_weight: 1.0
+      video_scale: 0.0
       time_shift: 3.0
       latent_loss: x
       action_weight: 1.0
@@ -183,6 +187,7 @@ runs:
       num_workers: 2
       video_backend: pyav
       log_every: 20
+      grad_ratio_every: 0
       ckpt_every: 200
       keep_last: 2
       align:
@@ -195,8 +200,8 @@ runs:
         projector_seed: 1234
         variant: paper
         tau_sim: 0.1
-        lambda_motion: 2.0
-        lambda_dest: 0.1
+        lambda_motion: 0.4
+        lambda_dest: 0.02
         prenorm: null
         src_topk: null
         tau_src: null
@@ -247,6 +252,7 @@ runs:
       workers: 0
       videopred_episodes: 2
       videopred_flow_steps: 1
+      videopred_samples: 8
       videopred_source: sim
       probe_layer: -1
       probe_hidden: 256
@@ -292,7 +298,7 @@ runs:
       steps: 600
       batch_size: 64
       grad_accum: 1
-      lr: 0.0003
+      lr: 0.001
       weight_decay: 0.01
       betas:
       - 0.9
@@ -302,6 +308,7 @@ runs:
       grad_clip: 1.0
       ema: 0.999
       latent_weight: 1.0
+      video_scale: 0.0
       time_shift: 3.0
       latent_loss: x
       action_weight: 1.0
@@ -315,6 +322,7 @@ runs:
       num_workers: 2
       video_backend: pyav
       log_every: 20
+      grad_ratio_every: 0
       ckpt_every: 200
       keep_last: 2
       align:
@@ -327,8 +335,8 @@ runs:
         projector_seed: 1234
         variant: paper
         tau_sim: 0.1
-        lambda_motion: 2.0
-        lambda_dest: 0.1
+        lambda_motion: 0.4
+        lambda_dest: 0.02
         prenorm: null
         src_topk: null
         tau_src: null
@@ -379,6 +387,7 @@ runs:
       workers: 0
       videopred_episodes: 2
       videopred_flow_steps: 1
+      videopred_samples: 8
       videopred_source: sim
       probe_layer: -1
       probe_hidden: 256
