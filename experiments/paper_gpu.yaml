@@ -25,8 +25,8 @@ description: >
   Paper-sized replication of 4D-WAM's claims on Meta-World (50 tasks, 256 px): the
   xl WAM without alignment against 4D-WAM aligned to Trace Anything (the paper's
   teacher), to the simulator's exact trajectory fields (oracle), to the geometric
-  teacher, and to a random teacher of Trace Anything's shape (the regularisation
-  control); 3 training seeds each, 50 episodes per task clean and under each of the
+  teacher, and to the shuffled null (Trace Anything's features given to other episodes: the
+  statistics of the target, the correspondence to nothing); 3 training seeds each, 50 episodes per task clean and under each of the
   seven perturbation dimensions at level 2.
 work_dir: runs/compare/paper_gpu
 results_dir: results/paper_gpu
@@ -104,11 +104,21 @@ arms:
   - name: oracle
     about: 4D-WAM aligned to the simulator's exact trajectory fields
     overrides: {extract: {teacher: oracle, teacher_args: {patch: 16}}}
-  - name: random
-    about: control - a random projection of the pixels, Trace Anything's shape (16 x 16 x 1024)
-    overrides: {extract: {teacher: random, teacher_args: {patch: 16, dim: 1024}}}
+  - name: shuffled
+    about: >
+      the null - the same losses and lambdas on Trace Anything's own cached features, each
+      episode given another episode's at the same relative time (the statistics of the 4D
+      target, the correspondence to nothing); the `random` teacher stays available
+    overrides:
+      extract:
+        teacher: shuffled
+        teacher_args:
+          source_teacher: trace_anything
+          source_teacher_args: {preset: full, weights: /data/trace_anything.pt, height: 256, width: 256}
+          mode: episode
+          seed: 0
 control: baseline
-roles: {method: trace_anything, random_control: random}
+roles: {method: trace_anything, random_control: shuffled}
 seeds: [0, 1, 2]
 conditions:
   perturbations: [camera, robot, language, light, background, noise, layout]
