@@ -228,3 +228,15 @@ def test_a_shuffled_arm_reads_its_sibling_teachers_cache(tmp_path, tiny_dataset)
     again = build_plan(load_experiment(write(tmp_path, doc)))
     redone = [s for s in again.steps if s.kind == "extract"]
     assert redone[1].fingerprint != extracts[1].fingerprint and redone[1].output != extracts[1].output
+
+
+def test_video_arms_are_compared_on_their_margin_over_copying():
+    from wam4d.compare_data import Results, _typed, video_value
+
+    row = _typed({"condition": "clean", "task": "t", "episode": "0", "seed": "1", "pairs": "4",
+                  "psnr": "27.5", "copy_psnr": "28.0", "ssim": "0.9", "copy_ssim": "0.9"})
+    assert row["psnr_margin"] == pytest.approx(-0.5)
+    assert video_value(Results({}, {}, {}, videopred={"a-s0": [row]})) == "psnr_margin"
+    old = _typed({"condition": "clean", "task": "t", "episode": "0", "seed": "1", "pairs": "4",
+                  "psnr": "27.5", "copy_psnr": "", "ssim": "0.9", "copy_ssim": ""})
+    assert video_value(Results({}, {}, {}, videopred={"a-s0": [row], "b-s0": [old]})) == "psnr"  # kept before copy

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from wam4d import stats
+from wam4d.compare_data import video_value
 
 # The report's perturbed-average pseudo condition (see wam4d.compare_report).
 AVERAGE = "average"
@@ -101,7 +102,7 @@ def measure(a: Any, claim: Claim, arm: str) -> tuple[stats.Difference | None, st
                                  lambda r, k=claim.condition: r["probes"][k]["top1"]), other
     if claim.kind == "videopred":
         cond = AVERAGE if exp.perturbations else "clean"
-        return a.difference(arm, other, cond, "videopred", "psnr"), other
+        return a.difference(arm, other, cond, "videopred", video_value(a.res)), other
     return None, other
 
 

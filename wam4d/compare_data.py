@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -167,6 +168,11 @@ def _typed(row: dict[str, str]) -> dict[str, Any]:
     for k in ("progress", "psnr", "ssim", "copy_psnr", "copy_ssim", "mean_psnr", "mean_ssim"):
         if k in out:
             out[k] = float(out[k]) if out[k] != "" else float("nan")
+    if "psnr" in out and "copy_psnr" in out:
+        # the model's PSNR minus copying the current frame on the same frame pairs: in closed
+        # loop each arm visits its own states, so raw PSNR differences between arms mix the
+        # model with how hard its own trajectories are to predict
+        out["psnr_margin"] = out["psnr"] - out["copy_psnr"]
     return out
 
 
@@ -222,3 +228,12 @@ def units_of(runs: dict[str, list[dict[str, Any]]], names: list[str], condition:
 
 
 __all__ = ["Results", "data_dir", "harvest", "load_results", "outcome_matrix", "units_of"]
+
+
+def video_value(res: Results) -> str:
+    """The per-episode video value arms are compared on: the margin over copying the current
+    frame (``psnr_margin``) when every kept episode has it, else (data kept before the
+    baselines were recorded) raw PSNR."""
+    rows = [r for runs in res.videopred.values() for r in runs if r.get("pairs")]
+    ok = bool(rows) and all(not math.isnan(float(r.get("psnr_margin", "nan"))) for r in rows)
+    return "psnr_margin" if ok else "psnr"

@@ -19,7 +19,14 @@ import numpy as np
 import yaml
 
 from wam4d import stats
-from wam4d.compare_data import Results, data_dir, load_results, outcome_matrix, units_of
+from wam4d.compare_data import (
+    Results,
+    data_dir,
+    load_results,
+    outcome_matrix,
+    units_of,
+    video_value,
+)
 from wam4d.compare_plan import control_caveat
 from wam4d.compare_plots import difference_plot, similarity_plot, success_plot, training_plot
 from wam4d.configtools import to_dict
@@ -354,16 +361,19 @@ def videopred_section(a: Analysis) -> str:
                     per.append(sum(r[metric] * r["pairs"] for r in rs) / w if w else float("nan"))
                 mu, sd = stats.mean_sd(per)
                 cells.append(f"{_num(mu, digits)} ± {_num(sd, digits)}")
-        d = (a.difference(arm, a.exp.control, AVERAGE if perturbed else "clean", "videopred", "psnr")
-             if arm != a.exp.control else None)
+        d = (a.difference(arm, a.exp.control, AVERAGE if perturbed else "clean", "videopred",
+                          video_value(a.res)) if arm != a.exp.control else None)
         rows.append([f"`{arm}`", len(seeds), *cells, _diff_cell(d, 1.0, 2) if d else "—"])
     return ("Predicted future frames against the frames the simulator then rendered (closed loop), "
             "each beside *copy the current frame* on the same frame pairs (a model below it has "
-            "learnt no motion). Mean ± sd over training seeds; Δ PSNR (perturbed) paired over "
-            "training seeds and episodes (crossed bootstrap).\n\n"
+            "learnt no motion). Mean ± sd over training seeds. Δ margin (perturbed): the arm's "
+            "margin over copying minus the control's, per episode (each arm's rollouts visit its "
+            "own states, so raw PSNR differences between arms also measure how predictable "
+            "those states are), paired over training seeds and episodes (crossed bootstrap).\n\n"
             + _table(["arm", "seeds", "PSNR clean", "copy PSNR clean", "SSIM clean", "copy SSIM clean",
                       "PSNR perturbed", "copy PSNR perturbed", "SSIM perturbed", "copy SSIM perturbed",
-                      "Δ PSNR perturbed (dB)"], rows))
+                      "Δ margin vs copy, perturbed (dB)"], rows))
+
 
 
 def similarity_curves(a: Analysis) -> dict[str, dict[str, list[float]]]:
