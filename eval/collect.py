@@ -7,10 +7,11 @@ seeds are recorded for evaluation to avoid. A slot is recorded by one worker
 process into its own one-episode LeRobotDataset under ``<output>.parts/``,
 with its geometry sidecar and a done marker written last. When all slots are
 settled, the parts are merged in slot order with lerobot's
-``aggregate_datasets`` into ``<output>.assembling``, whose image statistics
-are recomputed in float over the decoded frames (``store/image_stats.py``),
-which is then renamed to ``<output>``; the sidecar episodes move beside it. An interrupted run resumed
-with ``--resume`` therefore ends with the same dataset as an uninterrupted one.
+``aggregate_datasets`` into ``<output>.assembling``; its image statistics are
+recomputed in float over the decoded frames (``store/image_stats.py``), and
+it is renamed to ``<output>``; the sidecar episodes move beside it. An
+interrupted run resumed with ``--resume`` therefore ends with the same
+dataset as an uninterrupted one.
 The assembled dataset's content identity (``meta/wam4d_identity.json``, see
 ``store/dataset_id.py``) is recorded before the rename: caches extracted from
 it keep it, and training refuses a cache of another (re-collected) dataset.
@@ -36,8 +37,8 @@ from wam4d.outputs import check_removable, claim_output, has_content, remove_out
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import environment, write_json_atomic, write_resolved_config
 from wam4d.store import dataset_id
-from wam4d.store.image_stats import rewrite_image_stats
 from wam4d.store.dataset_meta import COLLECT_PROVENANCE
+from wam4d.store.image_stats import rewrite_image_stats
 from wam4d.store.sidecar import SIDECAR_NAME, CameraFrames, EpisodeGeometry, Sidecar, episode_key
 
 log = get_logger("wam4d.collect")
