@@ -168,3 +168,49 @@ def test_collect_records_a_content_identity(tiny_dataset, tmp_path):
     raw[len(raw) // 2] ^= 1  # one bit of the frame table
     parquet.write_bytes(bytes(raw))
     assert dataset_id.identity(copy)["digest"] != record["digest"]
+
+
+def _decoded_frames(root):
+    """Every frame of CAM as lerobot decodes it for training: float [n, 3, H, W] in [0, 1], with episodes."""
+    ds = open_dataset(root)
+    items = [ds[i] for i in range(len(ds))]
+    frames = np.stack([it[CAM].numpy() for it in items]).astype(np.float64)
+    return frames, np.array([int(it["episode_index"]) for it in items])
+
+
+def _assert_image_stats(root):
+    """stats.json, lerobot's metadata loader and the per-episode parts agree with the decoded frames."""
+    import pyarrow.parquet as pq
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    frames, eps = _decoded_frames(root)
+    direct = {"mean": frames.mean((0, 2, 3)), "std": frames.std((0, 2, 3)),
+              "min": frames.min((0, 2, 3)), "max": frames.max((0, 2, 3))}
+    assert (direct["std"] > 0.1).all()  # lerobot 0.4.4's uint8 stats said ~0.005
+    written = json.loads((root / "meta/stats.json").read_text())[CAM]
+    loaded = LeRobotDatasetMetadata("wam4d/metaworld", root=root).stats[CAM]
+    for name, value in direct.items():
+        assert np.asarray(written[name]).shape == (3, 1, 1)
+        np.testing.assert_allclose(np.asarray(written[name]).ravel(), value, atol=1e-3, err_msg=name)
+        np.testing.assert_array_equal(loaded[name], np.asarray(written[name]))
+    assert written["count"] == [len(frames)]
+    table = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
+    for row, ep in enumerate(table.column("episode_index").to_pylist()):
+        mine = frames[eps == ep]
+        for name, value in (("mean", mine.mean((0, 2, 3))), ("std", mine.std((0, 2, 3)))):
+            part = np.asarray(table.column(f"stats/{CAM}/{name}")[row].as_py())
+            np.testing.assert_allclose(part.ravel(), value, atol=1e-3, err_msg=f"episode {ep} {name}")
+        assert table.column(f"stats/{CAM}/count")[row].as_py() == [len(mine)]
+
+
+def test_image_stats_are_float_stats_of_the_decoded_video_frames(tiny_dataset):
+    _assert_image_stats(tiny_dataset)
+
+
+def test_image_stats_of_png_frames(tmp_path):
+    from wam4d.eval.collect import collect
+
+    out = tmp_path / "dataset"
+    collect(tiny_collect_config(out, tasks=("reach-v3",), episodes_per_task=2, image_size=64, codec="png",
+                                sidecar=False, workers=1))
+    _assert_image_stats(out)
