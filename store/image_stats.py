@@ -6,16 +6,19 @@ says std ≈ 0.001–0.007 where the frames' std in [0, 1] is ≈ 0.2, and the
 per-episode parts (``stats/<key>/*`` columns of ``meta/episodes/``) say 0.
 A policy normalising images with them (LeRobot ACT, Diffusion) would scale its
 inputs by ~100. :func:`rewrite_image_stats` decodes every frame of every
-episode (exact, no sampling), computes each episode's statistics with lerobot's
-own ``get_feature_stats`` on float32 frames in [0, 1] (lerobot's layout:
-per channel, shape ``[3, 1, 1]``; ``count`` = frames), merges them with
-lerobot's ``aggregate_stats`` (mean, std, min, max exact; quantiles are
-frame-weighted means of the episodes', as lerobot does) and rewrites both.
+episode (PyAV for videos, PIL for PNG frames; no sampling), counts the uint8
+levels per channel and derives the statistics from the counts, which is exact
+in float64 and needs no float copy of the frames: mean, std, min, max and the
+quantiles lerobot stores, in [0, 1], per channel in lerobot's layout (shape
+``[3, 1, 1]``; ``count`` = frames), for each episode and for the dataset (its
+summed counts, so dataset quantiles are exact too). numpy, PyAV and pyarrow
+only (no torch); lerobot reads the result with ``load_stats``.
 """
 
 from __future__ import annotations
 
 import io
+import json
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -26,6 +29,7 @@ from wam4d.errors import Wam4dError
 from wam4d.store.dataset_meta import camera_keys, read_info
 
 EPISODES_DIR = Path("meta") / "episodes"
+STATS_FILE = Path("meta") / "stats.json"
 
 
 def _episode_tables(root: Path) -> list[tuple[Path, Any]]:
@@ -96,32 +100,55 @@ def _image_frames(root: Path, info: dict[str, Any], key: str,
                                      for i in idx])
 
 
-def episode_image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """lerobot's statistics of uint8 ``[n, H, W, 3]`` frames, in float in [0, 1]: ``[3, 1, 1]`` each."""
-    from lerobot.datasets.compute_stats import get_feature_stats
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # lerobot's q01 ... q99
 
-    chw = frames.transpose(0, 3, 1, 2) / 255.0  # float64: float32 sums drift by ~1e-4 here
-    stats = get_feature_stats(chw, axis=(0, 2, 3), keepdims=True)
-    return {k: v if k == "count" else np.squeeze(v, axis=0) for k, v in stats.items()}
+
+def pixel_histogram(frames: np.ndarray) -> np.ndarray:
+    """Counts of each uint8 level per channel of ``[n, H, W, 3]`` frames: int64 ``[3, 256]``."""
+    return np.stack([np.bincount(frames[..., c].ravel(), minlength=256) for c in range(frames.shape[-1])])
+
+
+def stats_of_histogram(hist: np.ndarray, frames: int) -> dict[str, np.ndarray]:
+    """lerobot's image statistics, in float in [0, 1], of a ``[3, 256]`` level histogram.
+
+    Exact: mean, std (population), min, max of the pixel values; ``q..`` are
+    the lowest levels whose cumulative share reaches the quantile (lerobot
+    interpolates within its bins instead: the two differ by < 1/255).
+    """
+    levels = np.arange(256) / 255.0
+    total = hist.sum(axis=1)
+    mean = hist @ levels / total
+    var = hist @ levels**2 / total - mean**2
+    seen = hist > 0
+    out = {"min": levels[seen.argmax(axis=1)], "max": levels[255 - seen[:, ::-1].argmax(axis=1)],
+           "mean": mean, "std": np.sqrt(np.maximum(var, 0.0))}
+    share = np.cumsum(hist, axis=1) / total[:, None]
+    for q in QUANTILES:
+        out[f"q{round(q * 100):02d}"] = levels[(share >= q - 1e-12).argmax(axis=1)]
+    stats = {k: v.reshape(3, 1, 1) for k, v in out.items()}
+    stats["count"] = np.array([frames])
+    return stats
 
 
 def compute_image_stats(root: str | Path) -> tuple[dict[str, dict[str, np.ndarray]],
                                                    dict[int, dict[str, dict[str, np.ndarray]]]]:
-    """``(dataset stats, {episode: stats})`` of every image/video feature of ``root``."""
-    from lerobot.datasets.compute_stats import aggregate_stats
-
+    """``(dataset stats, {episode: stats})`` of every image/video feature of ``root``, from every frame."""
     root = Path(root)
     info = read_info(root)
     rows = _episode_rows(_episode_tables(root))
     per_episode: dict[int, dict[str, dict[str, np.ndarray]]] = {r["episode_index"]: {} for r in rows}
+    dataset = {}
     for key in camera_keys(info):
         read = _video_frames if info["features"][key]["dtype"] == "video" else _image_frames
-        for ep, frames in read(root, info, key, rows):
-            per_episode[ep][key] = episode_image_stats(frames)
+        hist, frames = np.zeros((3, 256), np.int64), 0
+        for ep, ep_frames in read(root, info, key, rows):
+            ep_hist = pixel_histogram(ep_frames)
+            per_episode[ep][key] = stats_of_histogram(ep_hist, len(ep_frames))
+            hist, frames = hist + ep_hist, frames + len(ep_frames)
         missing = [ep for ep, s in per_episode.items() if key not in s]
         if missing:
             raise Wam4dError(f"{root}: no frames of {key} found for episode(s) {missing}; re-collect the dataset")
-    dataset = aggregate_stats([per_episode[ep] for ep in sorted(per_episode)]) if info["features"] else {}
+        dataset[key] = stats_of_histogram(hist, frames)
     return dataset, per_episode
 
 
@@ -133,14 +160,14 @@ def rewrite_image_stats(root: str | Path) -> dict[str, dict[str, np.ndarray]]:
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
-    from lerobot.datasets.utils import load_stats, write_stats
 
     root = Path(root)
     dataset, per_episode = compute_image_stats(root)
     keys = camera_keys(read_info(root))
-    stats = load_stats(root) or {}
-    stats.update({k: dataset[k] for k in keys})
-    write_stats(stats, root)
+    path = root / STATS_FILE
+    stats = json.loads(path.read_text()) if path.exists() else {}
+    stats.update({k: {name: v.tolist() for name, v in dataset[k].items()} for k in keys})
+    path.write_text(json.dumps(stats, indent=4))
     for path, table in _episode_tables(root):
         eps = table.column("episode_index").to_pylist()
         for key in keys:

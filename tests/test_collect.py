@@ -194,6 +194,10 @@ def _assert_image_stats(root):
         np.testing.assert_allclose(np.asarray(written[name]).ravel(), value, atol=1e-3, err_msg=name)
         np.testing.assert_array_equal(loaded[name], np.asarray(written[name]))
     assert written["count"] == [len(frames)]
+    pixels = frames.transpose(1, 0, 2, 3).reshape(3, -1)
+    for q in (1, 10, 50, 90, 99):  # levels: within one step of numpy's interpolated quantile
+        np.testing.assert_allclose(np.asarray(written[f"q{q:02d}"]).ravel(),
+                                   np.quantile(pixels, q / 100, axis=1), atol=1 / 255 + 1e-9, err_msg=f"q{q}")
     table = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
     for row, ep in enumerate(table.column("episode_index").to_pylist()):
         mine = frames[eps == ep]
