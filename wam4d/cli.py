@@ -1,8 +1,10 @@
 """The ``wam4d`` command line.
 
 Every subcommand reads ``pipeline.yaml`` (``--config``), applies dotted
-overrides (``--train.steps=100``) and hands its stage only its own section.
-Handlers are imported lazily so that ``--help`` is instant.
+overrides (``--train.steps=100`` or ``--train.steps 100``) and hands its stage
+only its own section. Handlers are imported lazily so that ``--help`` and
+``--version`` are instant. Options are never abbreviated: ``--resum`` is an
+error naming ``--resume``, not a silent ``--resume``.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import argparse
 import importlib
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,9 +22,59 @@ from wam4d.errors import Wam4dError
 from wam4d.registry import UnknownNameError
 
 EPILOG = (
-    "Any pipeline.yaml value can be overridden: --SECTION.KEY=VALUE\n"
-    "  e.g. --collect.episodes_per_task=5 --train.align.layer=2"
+    "Any pipeline.yaml value can be overridden: --SECTION.KEY=VALUE or --SECTION.KEY VALUE\n"
+    "  e.g. --collect.episodes_per_task=5 --train.align.layer -1\n"
+    "  (a value starting with '-' that is not a number needs '=': --eval.name=-x)"
 )
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser that never abbreviates options and names the one meant.
+
+    Subparsers are made of this class too (argparse uses the parent's class).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs["allow_abbrev"] = False
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def parse_known_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
+                         namespace: argparse.Namespace | None = None,
+                         ) -> tuple[argparse.Namespace, list[str]]:
+        ns, extras = super().parse_known_args(args, namespace)
+        for arg in extras:
+            name = arg.split("=", 1)[0]
+            if not name.startswith("--") or len(name) < 3:
+                continue
+            meant = sorted(o for o in self._option_string_actions if o.startswith(name))
+            if meant:
+                self.error(f"unrecognized option {name}: options are not abbreviated; "
+                           f"did you mean {' or '.join(meant)}?")
+        return ns, extras
+
+
+class VersionAction(argparse.Action):
+    """``--version``: the package version and the git commit it runs from."""
+
+    def __init__(self, option_strings: list[str], dest: str = argparse.SUPPRESS,
+                 default: Any = argparse.SUPPRESS, help: str | None = None) -> None:
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        parser.exit(message=version_text() + "\n")
+
+
+def version_text() -> str:
+    """``wam4d 0.1.0 (git <commit>)``; says so when not run from a git checkout."""
+    import wam4d
+    from wam4d.provenance import git_commit
+
+    commit = git_commit()
+    where = (f"git {commit}" if commit != "unknown" else
+             "git commit unknown: not running from a git checkout")
+    return f"wam4d {wam4d.__version__} ({where}; {Path(wam4d.__file__).resolve().parent})"
 
 
 def default_config_path() -> Path | None:
@@ -45,77 +97,113 @@ def _add_common(p: argparse.ArgumentParser, *, resumable: bool = False) -> None:
         g.add_argument("--overwrite", action="store_true", help="delete an existing output first")
 
 
+def _command(sub: Any, name: str, summary: str, examples: Sequence[str], *,
+             overrides: bool = True) -> argparse.ArgumentParser:
+    """A subcommand whose ``--help`` starts with ``summary`` and ends with ``examples``."""
+    epilog = "examples:\n" + "\n".join(f"  {e}" for e in examples)
+    return sub.add_parser(name, help=summary, description=summary[0].upper() + summary[1:] + ".",
+                          epilog=epilog + ("\n\n" + EPILOG if overrides else ""))
+
+
 def build_parser() -> argparse.ArgumentParser:
-    fmt = argparse.RawDescriptionHelpFormatter
-    parser = argparse.ArgumentParser(
-        prog="wam4d", formatter_class=fmt, epilog=EPILOG,
+    parser = Parser(
+        prog="wam4d", epilog=EPILOG,
         description="4D-WAM pipeline: collect demos, extract teacher features into a cache,\n"
                     "train world action models, evaluate and benchmark them.")
+    parser.add_argument("--version", action=VersionAction,
+                        help="print the version and the git commit, then exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("collect", help="record scripted Meta-World demos as a LeRobotDataset",
-                       epilog=EPILOG, formatter_class=fmt)
+    p = _command(sub, "collect", "record scripted Meta-World demos as a LeRobotDataset", [
+        "wam4d collect --list-tasks",
+        "wam4d collect --collect.tasks=[reach-v3] --collect.episodes_per_task=5",
+        "wam4d collect --resume          # finish an interrupted collection"])
     _add_common(p, resumable=True)
     p.add_argument("--list-tasks", action="store_true", help="print the available tasks and exit")
     p.set_defaults(target="wam4d.eval.collect:cli_collect", section="collect")
 
-    p = sub.add_parser("extract", help="run a frozen teacher over a dataset into a feature cache",
-                       epilog=EPILOG, formatter_class=fmt)
+    p = _command(sub, "extract", "run a frozen teacher over a dataset into a feature cache", [
+        "wam4d extract --list-teachers",
+        "wam4d extract --extract.teacher=geometric --extract.output=runs/a/cache",
+        "wam4d extract --resume          # write the missing and failed episodes",
+        "wam4d extract viz --episode 3   # look at one episode's tracks"])
     _add_common(p, resumable=True)
     p.add_argument("--list-teachers", action="store_true", help="print the teachers and exit")
     esub = p.add_subparsers(dest="action", metavar="ACTION")
-    v = esub.add_parser("viz", help="draw one episode's tracks (PNG) and export them (.ply)")
+    v = _command(esub, "viz", "draw one episode's tracks (PNG) and export them (.ply)", [
+        "wam4d extract viz --episode 0",
+        "wam4d extract viz --episode 2 --out /tmp/viz --extract.teacher=oracle"])
     _add_common(v)
-    v.add_argument("--episode", type=int, default=0)
-    v.add_argument("--out", type=Path, default=None, help="output directory")
+    v.add_argument("--episode", type=int, default=0,
+                   help="dataset episode index to draw (default: 0); its first clip is drawn "
+                        "for every camera")
+    v.add_argument("--out", type=Path, default=None,
+                   help="output directory (default: <extract.output>_viz/episode_NNNNNN)")
     p.set_defaults(target="wam4d.extract.job:cli_extract", section=("extract", "store"))
 
-    p = sub.add_parser("cache", help="inspect or verify a feature cache")
+    p = _command(sub, "cache", "inspect or verify a feature cache", [
+        "wam4d cache info runs/default/cache",
+        "wam4d cache verify runs/default/cache --drop-corrupt"], overrides=False)
     csub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
-    for name, text in (("info", "provenance, layout and completeness"),
-                       ("verify", "re-read every episode; non-zero exit on any problem")):
-        c = csub.add_parser(name, help=text)
-        c.add_argument("path", type=Path)
+    for name, text in (("info", "print a cache's provenance, layout and completeness"),
+                       ("verify", "re-read every episode of a cache; non-zero exit on any problem")):
+        c = _command(csub, name, text, [f"wam4d cache {name} runs/default/cache"], overrides=False)
+        c.add_argument("path", type=Path,
+                       help="the feature cache folder (extract.output of `wam4d extract`)")
         if name == "verify":
             c.add_argument("--drop-corrupt", action="store_true",
                            help="delete the done markers of corrupt episodes so that "
                                 "`wam4d extract --resume` rewrites them")
     p.set_defaults(target="wam4d.store.cli:cli_cache", section=None)
 
-    p = sub.add_parser("train", help="train a world action model (baseline / cached / online)",
-                       epilog=EPILOG, formatter_class=fmt)
+    p = _command(sub, "train", "train a world action model (baseline / cached / online)", [
+        "wam4d train --train.mode=baseline --train.steps 200",
+        "wam4d train --train.lr 3e-4 --train.align.layer -1",
+        "wam4d train --sweep align.layer=1,2,3",
+        "wam4d train --resume            # continue from the last checkpoint"])
     _add_common(p, resumable=True)
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
                    help="one run per value (combinations when repeated), e.g. "
                         "--sweep align.layer=1,2,3; runs go to <train.output>/<key>=<value>")
     p.set_defaults(target="wam4d.train.trainer:cli_train", section="train")
 
-    p = sub.add_parser("eval", help="closed-loop rollouts, perturbations and analyses",
-                       epilog=EPILOG, formatter_class=fmt)
+    p = _command(sub, "eval", "closed-loop rollouts, perturbations and analyses", [
+        "wam4d eval --list-perturbations",
+        "wam4d eval --eval.checkpoint=runs/default/train",
+        "wam4d eval suite --eval.level 3",
+        "wam4d eval probe --resume"])
     _add_common(p, resumable=True)
-    p.add_argument("--list-perturbations", action="store_true")
+    p.add_argument("--list-perturbations", action="store_true",
+                   help="print the perturbation dimensions, what each changes per level, and exit")
     p.add_argument("analysis", nargs="?", default="rollouts",
                    choices=["rollouts", "suite", "clean2rand", "viz-perturbations", "videopred",
                             "probe", "similarity"],
                    help="what to run (default: rollouts)")
     p.set_defaults(target="wam4d.eval.cli:cli_eval", section="eval")
 
-    p = sub.add_parser("bench", help="benchmarks (cost: baseline vs cached vs online step)",
-                       epilog=EPILOG, formatter_class=fmt)
+    p = _command(sub, "bench", "benchmarks (cost: baseline vs cached vs online step)", [
+        "wam4d bench cost",
+        "wam4d bench cost --overwrite --bench.modes=[baseline,cached]"])
     _add_common(p, resumable=True)
-    p.add_argument("what", choices=["cost"])
+    p.add_argument("what", choices=["cost"],
+                   help="cost: time and peak memory of a training step in each of bench.modes; "
+                        "writes <bench.output>/cost.json and cost.md")
     p.set_defaults(target="wam4d.train.cost:cli_bench", section="bench")
 
-    p = sub.add_parser("run", help="the whole pipeline on pipeline.yaml, skipping finished stages",
-                       epilog=EPILOG, formatter_class=fmt)
+    p = _command(sub, "run", "the whole pipeline on pipeline.yaml, skipping finished stages", [
+        "wam4d run",
+        "wam4d run --from train          # redo training and everything after it"])
     _add_common(p)
     p.add_argument("--from", dest="from_stage", default=None,
                    choices=["collect", "extract", "train", "eval", "bench", "report"],
                    help="redo this stage and every later one")
     p.set_defaults(target="wam4d.pipeline_run:cli_run", section="*")
 
-    p = sub.add_parser("compare", help="train and evaluate the arms of an experiment; one report")
-    p.add_argument("experiment", type=Path, help="EXPERIMENT.yaml")
+    p = _command(sub, "compare", "train and evaluate the arms of an experiment; one report", [
+        "wam4d compare experiments/metaworld_cpu.yaml --dry-run",
+        "wam4d compare experiments/metaworld_cpu.yaml            # run or resume it",
+        "wam4d compare experiments/metaworld_cpu.yaml --report-only"], overrides=False)
+    p.add_argument("experiment", type=Path, help="EXPERIMENT.yaml (see experiments/README.md)")
     p.add_argument("--out", type=Path, default=None,
                    help="results folder (report, plots, data); default: the experiment's results_dir")
     g = p.add_mutually_exclusive_group()
@@ -129,12 +217,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def split_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
-    """Separate ``--a.b=c`` overrides from ordinary arguments."""
-    plain, overrides = [], []
-    for arg in argv:
-        name = arg[2:].split("=", 1)[0] if arg.startswith("--") else ""
-        (overrides if "." in name and "=" in arg else plain).append(arg)
+    """Separate dotted overrides from ordinary arguments; each override as ``--a.b=c``.
+
+    ``--a.b c`` takes the next argument as the value, unless that looks like an
+    option: a value starting with '-' is taken only when it is a number
+    (``--train.align.layer -1``); anything else must be written ``--a.b=-x``.
+    """
+    plain: list[str] = []
+    overrides: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        name, sep, _ = arg[2:].partition("=") if arg.startswith("--") else ("", "", "")
+        i += 1
+        if "." not in name:
+            plain.append(arg)
+        elif sep:
+            overrides.append(arg)
+        elif i < len(argv) and (not argv[i].startswith("-") or _is_number(argv[i])):
+            overrides.append(f"{arg}={argv[i]}")
+            i += 1
+        else:
+            after = f" ({argv[i]!r} looks like an option)" if i < len(argv) else ""
+            raise ConfigError(f"override {arg} has no value{after}; write {arg}=VALUE "
+                              f"(a value starting with '-' needs the '=')")
     return plain, overrides
 
 
@@ -143,8 +258,13 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     argv = list(sys.argv[1:] if argv is None else argv)
-    plain, overrides = split_overrides(argv)
     parser = build_parser()
+    try:
+        plain, overrides = split_overrides(argv)
+    except ConfigError as err:
+        parser.print_usage(sys.stderr)
+        print(f"wam4d: error: {err}", file=sys.stderr)
+        return 2
     args = parser.parse_args(plain)
     if args.command is None:
         parser.print_help()
