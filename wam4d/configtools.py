@@ -6,13 +6,15 @@ values of the wrong type and on values outside the range a field declares in
 its metadata (``min``, ``max``, ``choices``); a float must be finite. Nested
 dataclasses, tuples, ``Literal`` and optional fields are supported; that is all
 the pipeline needs. :func:`load_yaml` reads a config file strictly: a syntax
-error or a key given twice names the file and the line.
+error or a key given twice names the file and the line, and ``1e-3`` is a number
+(plain YAML 1.1 reads it as a string, as it wants a dot: ``1.0e-3``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -211,6 +213,10 @@ def _unique_mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict[Any, 
 
 
 _StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+# Exponent notation without a dot (1e-3, -2E4) is a float, as in YAML 1.2 and Python.
+_StrictLoader.add_implicit_resolver("tag:yaml.org,2002:float",
+                                    re.compile(r"^[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)[eE][-+]?[0-9]+$"),
+                                    list("-+0123456789."))
 
 
 def load_yaml(text: str, where: str) -> Any:
