@@ -23,7 +23,7 @@ from wam4d.eval.tasks import MetaWorldTask  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(allow_abbrev=False)
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--out", default="runs/bench_collect.json")

@@ -30,7 +30,7 @@ def load() -> list[str]:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     p.add_argument("--dataset", required=True)
     p.add_argument("--cache", required=True, help="a feature cache of the dataset (for cached mode)")
     p.add_argument("--work", default="runs/measure/bench_compare")

@@ -104,7 +104,7 @@ def loop_rate(task: MetaWorldTask, policy: object, steps: int, cam: str, size: i
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(allow_abbrev=False)
     ap.add_argument("--tasks", nargs="+", default=["reach-v3", "push-v3"])
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--size", type=int, default=128)

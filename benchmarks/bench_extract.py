@@ -168,7 +168,7 @@ def accuracy(dataset: Path, clip_frames: int) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, default=None)
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "bench_extract")
     ap.add_argument("--clip-frames", type=int, default=32)

@@ -236,7 +236,7 @@ def _figure(results: dict, path: Path) -> None:
 def cache_cases(doc: str, out: str) -> tuple[argparse.Namespace, dict[str, dict]]:
     """The command line (--out, --quick, --reps) and the two cache shapes of the store
     benchmarks (the embedded default's and Trace Anything's); --quick shrinks them."""
-    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=doc.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path(out))
     ap.add_argument("--quick", action="store_true", help="tiny sizes (checks that it runs)")
     ap.add_argument("--reps", type=int, default=3)

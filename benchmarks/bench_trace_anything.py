@@ -29,7 +29,7 @@ from wam4d.extract.trace_anything import TraceAnythingTeacher
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     p.add_argument("--preset", choices=["tiny", "full"], default="tiny")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu")
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto")

@@ -194,7 +194,7 @@ def test_an_episode_in_flight_is_refused_to_a_second_writer(tmp_path, tmp_path_f
 if __name__ == "__main__" and len(sys.argv) > 1 and sys.argv[1] == "write":
     import argparse
 
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(allow_abbrev=False)
     ap.add_argument("cmd")
     ap.add_argument("path", type=Path)
     ap.add_argument("log", type=Path)
