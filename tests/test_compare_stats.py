@@ -100,6 +100,25 @@ def test_t_interval_and_holm():
     assert stats.holm([0.001, 0.01, float("nan")]) == [True, True, False]
 
 
+def test_t_quantile_and_wilson_match_textbook_values():
+    """Closed forms: t with 1 df is Cauchy, t with 2 df has F(t) = 1/2 + t / (2 sqrt(2 + t^2))."""
+    a = 0.95  # 2 q - 1 for q = 0.975
+    assert stats.t_quantile(0.975, 2) == pytest.approx(a * math.sqrt(2 / (1 - a * a)), abs=1e-9)
+    assert stats.t_quantile(0.975, 2) == pytest.approx(4.302652729749464, abs=1e-9)
+    assert stats.t_quantile(0.975, 1) == pytest.approx(math.tan(math.pi * 0.475), abs=1e-9)
+    assert stats.t_quantile(0.025, 2) == pytest.approx(-4.302652729749464, abs=1e-9)
+    assert stats.t_cdf(2.0, 2) == pytest.approx(0.5 + 2.0 / (2 * math.sqrt(6.0)), abs=1e-9)
+    lo, hi = stats.rate_interval(83, 100)
+    assert (lo, hi) == (pytest.approx(0.7445, abs=1e-4), pytest.approx(0.8911, abs=1e-4))
+    lo, hi = stats.rate_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    assert stats.rate_interval(10, 10)[1] == 1.0 and stats.rate_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="outside"):
+        stats.rate_interval(3, 2)
+    with pytest.raises(ValueError, match="degrees of freedom"):
+        stats.t_quantile(0.9, 0)
+
+
 def test_claim_verdicts_read_the_interval():
     claim = next(c for c in CLAIMS if c.key == "shift_average")  # paper: +8.8 points
     up = stats.Difference(0.05, 0.01, 0.09, 0.01, 3, 200, "x")

@@ -22,6 +22,10 @@ the comparisons of one table is given too.
 
 Per-run summary metrics (probe accuracy, one number per training seed) are
 compared with the paired t interval over training seeds.
+
+The Student t distribution, the paired t interval and the Wilson score interval
+come from ``scipy.stats`` (exact to machine precision and fast); the crossed
+bootstrap and Holm's adjustment, which scipy lacks, are implemented here.
 """
 
 from __future__ import annotations
@@ -32,8 +36,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-
-from wam4d.eval.metrics import wilson_interval
+from scipy import stats as sps
 
 CONFIDENCE = 0.95
 
@@ -66,8 +69,15 @@ class Difference:
 
 
 def rate_interval(successes: int, n: int) -> tuple[float, float]:
-    """95 % Wilson interval of a success rate (episodes treated as independent)."""
-    return wilson_interval(int(successes), int(n))
+    """95 % Wilson score interval of a success rate (episodes treated as independent);
+    (0, 1) when there are no episodes."""
+    k, n = int(successes), int(n)
+    if n <= 0:
+        return 0.0, 1.0
+    if not 0 <= k <= n:
+        raise ValueError(f"successes {k} outside [0, {n}]")
+    ci = sps.binomtest(k, n).proportion_ci(confidence_level=CONFIDENCE, method="wilson")
+    return (0.0 if k == 0 else float(ci.low)), (1.0 if k == n else float(ci.high))
 
 
 def _strata_index(strata: np.ndarray) -> list[np.ndarray]:
@@ -115,36 +125,19 @@ def paired_bootstrap(arm: np.ndarray, control: np.ndarray, strata: np.ndarray | 
 
 
 def t_cdf(x: float, df: int) -> float:
-    """Student t distribution function (Simpson integration of the density; |error| < 1e-9)."""
+    """Student t distribution function with ``df`` degrees of freedom."""
     if df <= 0:
         raise ValueError(f"degrees of freedom must be positive, got {df}")
-    if x == 0:
-        return 0.5
-    c = math.exp(math.lgamma((df + 1) / 2) - math.lgamma(df / 2)) / math.sqrt(df * math.pi)
-    # substitute x = tan(u): the density becomes smooth and the range finite
-    u_end = math.atan(abs(x))
-    n = 4000
-    us = np.linspace(0.0, u_end, n + 1)
-    xs = np.tan(us)
-    f = c * (1 + xs * xs / df) ** (-(df + 1) / 2) / np.cos(us) ** 2
-    w = np.ones(n + 1)
-    w[1:-1:2], w[2:-1:2] = 4, 2
-    area = float((w * f).sum() * (u_end / n) / 3)
-    return 0.5 + area if x > 0 else 0.5 - area
+    return float(sps.t.cdf(x, df))
 
 
 def t_quantile(q: float, df: int) -> float:
-    """Inverse of :func:`t_cdf` (bisection)."""
+    """Inverse of :func:`t_cdf`: the ``q`` quantile of Student t with ``df`` degrees of freedom."""
     if not 0 < q < 1:
         raise ValueError(f"quantile level must be in (0, 1), got {q}")
-    lo, hi = -1e3, 1e3
-    for _ in range(100):
-        mid = (lo + hi) / 2
-        if t_cdf(mid, df) < q:
-            lo = mid
-        else:
-            hi = mid
-    return (lo + hi) / 2
+    if df <= 0:
+        raise ValueError(f"degrees of freedom must be positive, got {df}")
+    return float(sps.t.ppf(q, df))
 
 
 def paired_t(arm: np.ndarray, control: np.ndarray, confidence: float = CONFIDENCE) -> Difference:
@@ -163,9 +156,10 @@ def paired_t(arm: np.ndarray, control: np.ndarray, confidence: float = CONFIDENC
     se = float(d.std(ddof=1)) / math.sqrt(n)
     if se == 0:
         return Difference(mean, mean, mean, 1.0 if mean == 0 else 0.0, n, n, "paired t over seeds")
-    q = t_quantile(0.5 + confidence / 2, n - 1)
-    p = 2 * (1 - t_cdf(abs(mean) / se, n - 1))
-    return Difference(mean, mean - q * se, mean + q * se, float(p), n, n, "paired t over seeds")
+    res = sps.ttest_1samp(d, 0.0)  # the paired t test is the one-sample test of the differences
+    ci = res.confidence_interval(confidence_level=confidence)
+    return Difference(mean, float(ci.low), float(ci.high), float(res.pvalue), n, n,
+                      "paired t over seeds")
 
 
 def holm(pvalues: list[float], alpha: float = 1 - CONFIDENCE) -> list[bool]:
