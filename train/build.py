@@ -185,7 +185,7 @@ def target_rms(arrays: EpisodeArrays, windows: list[tuple[int, int]], spec: Wind
     change from the current frame (``residual``) or the future frames (``frame``).
 
     The flow mixes the target with unit-variance noise; a residual of RMS ~0.1 would
-    otherwise be buried in it (signal-to-noise 1 : 100 at t = 0.5) and its loss would be
+    otherwise be buried in it (signal-to-noise 1 : 76 at t = 0.5) and its loss would be
     ~30x smaller than the action loss that shares the trunk."""
     total, count = 0.0, 0
     for ep, t in evenly(windows, max_windows):
