@@ -200,14 +200,12 @@ def target_rms(arrays: EpisodeArrays, windows: list[tuple[int, int]], spec: Wind
     return rms if rms > 1e-6 else 1.0
 
 
-def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int],
-                target_scale: float = 1.0) -> nn.Module:
+def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int]) -> nn.Module:
     fields = {"image_h": hw[0], "image_w": hw[1], "patch": cfg.patch,
               "future_frames": cfg.future_frames, "action_dim": info.action_dim,
               "action_chunk": cfg.action_chunk, "state_dim": info.state_dim, "text_dim": TEXT_DIM,
               "attention": cfg.attention, "pos_embed": cfg.pos_embed,
-              "video_target": cfg.video_target, "video_prediction": cfg.video_prediction,
-              "target_scale": float(target_scale)}
+              "video_target": cfg.video_target, "video_prediction": cfg.video_prediction}
     return BACKBONES.get(cfg.backbone)(cfg.preset, **fields)
 
 
@@ -218,22 +216,7 @@ def build_run(cfg: TrainConfig) -> RunParts:
     hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
     spec = WindowSpec(cfg.future_frames, cfg.frame_stride, cfg.action_chunk)
     cache = open_cache(cfg, info) if cfg.mode != "baseline" else None
-    train_eps, val_eps = split(cfg, info, cache)
-    if cache is not None and cfg.mode == "cached":
-        verify_cache_data(cache, train_eps + val_eps)
-    arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
-    stats = Stats.compute(arrays, train_eps)
-    lengths = dict(enumerate(info.episode_lengths))
-    train_windows = build_windows(train_eps, lengths, spec, cache)
-    val_windows = evenly(build_windows(val_eps, lengths, spec, cache), cfg.val_windows)
-    if not train_windows:
-        raise Wam4dError(f"train: no training window fits ({spec.span + 1} frames"
-                         f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
-                         "train.future_frames or train.action_chunk")
-    scale = cfg.video_scale or target_rms(arrays, train_windows, spec, cfg.video_target)
-    model = build_model(cfg, info, hw, scale)
-    log.info("video target scale %.4f (%s)", scale, "train.video_scale" if cfg.video_scale else
-             "RMS of the training windows' target")
+    model = build_model(cfg, info, hw)
     aligner = block = teacher_grid = None
     view = feature = ""
     if cache is not None:
@@ -247,6 +230,24 @@ def build_run(cfg: TrainConfig) -> RunParts:
                           projector_seed=a.projector_seed,
                           options=resolve_options(
                               a, exact_static=exact_static_teacher(cache.provenance.get("teacher"))))
+    train_eps, val_eps = split(cfg, info, cache)
+    if cache is not None and cfg.mode == "cached":
+        verify_cache_data(cache, train_eps + val_eps)
+    arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
+    stats = Stats.compute(arrays, train_eps)
+    lengths = dict(enumerate(info.episode_lengths))
+    train_windows = build_windows(train_eps, lengths, spec, cache)
+    val_windows = evenly(build_windows(val_eps, lengths, spec, cache), cfg.val_windows)
+    if not train_windows:
+        raise Wam4dError(f"train: no training window fits ({spec.span + 1} frames"
+                         f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
+                         "train.future_frames or train.action_chunk")
+    # the scale only divides the generated target (no weight depends on it), so the model is
+    # built, and its blocks checked, before the episodes are decoded
+    scale = cfg.video_scale or target_rms(arrays, train_windows, spec, cfg.video_target)
+    model.cfg = dataclasses.replace(model.cfg, target_scale=float(scale))
+    log.info("video target scale %.4f (%s)", scale, "train.video_scale" if cfg.video_scale else
+             "RMS of the training windows' target")
     weights = Weights.from_config(cfg)
     objective = Objective(model, aligner, block, weights, teacher_grid)
     parts = RunParts(cfg, info, hw, spec, train_eps, val_eps, arrays, stats, train_windows,
