@@ -280,3 +280,16 @@ def test_bf16_autocast_path(tmp_path, tiny_dataset, train_cache):
     m = trainer.step()
     assert all(math.isfinite(m[k]) for k in LOSS_KEYS)
     assert trainer.model.blocks[0].qkv.weight.dtype == torch.float32  # master weights stay fp32
+
+
+def test_resume_refuses_a_changed_video_target_scale(cached_run, tmp_path):
+    out, cfg = cached_run
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    path = ck.resolve(run)
+    state = ck.load_checkpoint(path)
+    had = state["meta"]["model_config"]["target_scale"]
+    state["meta"]["model_config"]["target_scale"] = 2.0 * had  # as if measured on other data
+    ck.save_checkpoint(run, state["step"], state, 1)
+    with pytest.raises(Wam4dError, match="video target scale .* the data it was trained on"):
+        Trainer(dataclasses.replace(cfg, output=str(run)), resume=True)

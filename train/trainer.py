@@ -182,6 +182,12 @@ class Trainer:
         if old_fp != new_fp:
             raise Wam4dError(f"--resume: {path} was trained on cache {old_fp}, train.cache now has "
                              f"{new_fp}; resume with the original cache")
+        had = (state["meta"].get("model_config") or {}).get("target_scale", 1.0)
+        scale = self.model.cfg.target_scale
+        if abs(had - scale) > 1e-9 * max(1.0, abs(had)):
+            raise Wam4dError(f"--resume: {path} was trained with video target scale {had:.6g}, the "
+                             f"training windows now give {scale:.6g} (train.dataset changed?); resume on "
+                             "the data it was trained on, or start another run (--overwrite)")
         self.model.load_state_dict(state["model"])
         if self.ema is not None:
             self.ema.load_state_dict(state["ema"])
