@@ -17,9 +17,9 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "1")
 
+from wam4d.collect.job import quiet_libraries, record_episode  # noqa: E402
 from wam4d.config import DEFAULT_TASKS, CollectConfig  # noqa: E402
-from wam4d.eval.collect import quiet_libraries, record_episode  # noqa: E402
-from wam4d.eval.tasks import MetaWorldTask  # noqa: E402
+from wam4d.envs.metaworld import MetaWorldTask  # noqa: E402
 
 
 def main() -> None:

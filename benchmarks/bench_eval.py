@@ -32,9 +32,9 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+from wam4d.envs.metaworld import MetaWorldTask  # noqa: E402
 from wam4d.eval.perturb import PerturbedTask, build  # noqa: E402
 from wam4d.eval.rollout import Settings, run_episode  # noqa: E402
-from wam4d.eval.tasks import MetaWorldTask  # noqa: E402
 
 
 class ZeroPolicy:

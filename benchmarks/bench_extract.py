@@ -48,8 +48,8 @@ def one_core() -> None:
 
 
 def collect_small(work: Path) -> Path:
+    from wam4d.collect.job import collect
     from wam4d.config import CollectConfig
-    from wam4d.eval.collect import collect
 
     out = work / "dataset"
     if not (out / "meta" / "info.json").exists():
@@ -60,9 +60,10 @@ def collect_small(work: Path) -> Path:
 
 def teacher_throughput(dataset: Path, clip_frames: int, max_clips: int) -> dict:
     """frames/s per teacher on one core, and tracemalloc peak of one clip."""
-    from wam4d.extract.clips import DatasetSource
+    from wam4d.extract.clips import read_clip
     from wam4d.extract.job import build_teacher
     from wam4d.extract.teacher import split_clips
+    from wam4d.store.episodes import DatasetSource
 
     src = DatasetSource(dataset)
     key = src.camera_keys[0]
@@ -72,7 +73,7 @@ def teacher_throughput(dataset: Path, clip_frames: int, max_clips: int) -> dict:
             if len(ids) == clip_frames or not clips:
                 clips.append((ep, ids))
     clips = clips[:max_clips]
-    decoded = [src.clip(ep, key, ids, geometry=True) for ep, ids in clips]
+    decoded = [read_clip(src, ep, key, ids, geometry=True) for ep, ids in clips]
     out = {}
     for name in ("random", "oracle", "geometric"):
         teacher = build_teacher(name, {}, has_geometry=True)
@@ -140,11 +141,12 @@ def ranks(dataset: Path, work: Path, clip_frames: int) -> dict:
 
 
 def accuracy(dataset: Path, clip_frames: int) -> dict:
-    from wam4d.extract.accuracy import sample_errors, static_field
-    from wam4d.extract.clips import DatasetSource
+    from wam4d.bench.teacher_accuracy import sample_errors, static_field
+    from wam4d.extract.clips import read_clip
     from wam4d.extract.geometric import GeometricTeacher
     from wam4d.extract.oracle import OracleTeacher
     from wam4d.extract.teacher import split_clips
+    from wam4d.store.episodes import DatasetSource
 
     src = DatasetSource(dataset)
     key = src.camera_keys[0]
@@ -152,7 +154,7 @@ def accuracy(dataset: Path, clip_frames: int) -> dict:
     errs: dict[str, list[np.ndarray]] = {}
     for ep, n in enumerate(src.episode_lengths):
         for ids in split_clips(n, clip_frames):
-            clip = src.clip(ep, key, ids, geometry=True)
+            clip = read_clip(src, ep, key, ids, geometry=True)
             ref = oracle.field(clip)
             for name, est in (("geometric", geo.field(clip)), ("static", static_field(ref))):
                 for k, v in sample_errors(est, ref).items():

@@ -27,8 +27,8 @@ os.environ.setdefault("WAM4D_QUIET", "1")
 
 
 def build_inputs(work: Path) -> tuple[Path, Path]:
+    from wam4d.collect.job import collect
     from wam4d.config import CollectConfig, ExtractConfig
-    from wam4d.eval.collect import collect
     from wam4d.extract.job import extract
 
     dataset, cache = work / "dataset", work / "cache"

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from wam4d.store.cache import FeatureCache
+from wam4d.store.verify import verify_cache
 
 VIEW = "observation.images.corner3"
 
@@ -55,7 +56,7 @@ def bench_case(tmp: Path, n_eps: int, frames: int, grid: tuple[int, int], dim: i
         assert FeatureCache.open(path).verify_shards(eps) == []
 
     def zarr_verify() -> None:
-        assert FeatureCache.open(path).verify().passed
+        assert verify_cache(FeatureCache.open(path)).passed
 
     checked = FeatureCache.open(path)
     checked.verify_shards(eps)

@@ -1,0 +1,26 @@
+"""The eval stage: closed-loop rollouts under perturbations, video prediction, probes, similarity.
+
+Perturbations and analyses are registered here by name and imported on first use."""
+
+from wam4d.registry import Registry
+
+PERTURBATIONS = Registry("perturbation", {
+    "camera": "wam4d.eval.perturb_visual:CameraPose",
+    "robot": "wam4d.eval.perturb:RobotInit",
+    "language": "wam4d.eval.perturb_language:Language",
+    "light": "wam4d.eval.perturb_visual:Lighting",
+    "background": "wam4d.eval.perturb_visual:Background",
+    "noise": "wam4d.eval.perturb:SensorNoise",
+    "layout": "wam4d.eval.perturb:Layout",
+})
+
+# Every analysis ``wam4d eval`` runs, by name: (ctx, *, resume, overwrite) -> result.
+ANALYSES = Registry("analysis", {
+    "rollouts": "wam4d.eval.analyses:rollouts",
+    "suite": "wam4d.eval.analyses:suite",
+    "clean2rand": "wam4d.eval.analyses:clean2rand",
+    "viz-perturbations": "wam4d.eval.analyses:viz_pictures",
+    "videopred": "wam4d.eval.videopred:run_videopred",
+    "probe": "wam4d.eval.probes:run_probe",
+    "similarity": "wam4d.eval.similarity:run_similarity",
+})

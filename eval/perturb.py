@@ -7,7 +7,7 @@ same change: severity grows monotonically with the level and every episode is
 reproducible. Levels are validated; names are registered in
 ``wam4d.registry.PERTURBATIONS``.
 
-:class:`PerturbedTask` wraps a :class:`~wam4d.eval.tasks.MetaWorldTask`. On every
+:class:`PerturbedTask` wraps a :class:`~wam4d.envs.metaworld.MetaWorldTask`. On every
 ``reset`` it first restores the pristine model (so perturbations never leak
 between episodes or conditions), then runs the ``before_reset`` hooks (robot
 start, layout), resets the task, runs the ``after_reset`` hooks (camera, light,
@@ -320,7 +320,7 @@ class SensorNoise(Perturbation):
 
 def build(name: str, level: int, seed: int = 0) -> Perturbation:
     """The perturbation ``name`` at ``level`` (unknown names list the valid ones)."""
-    from wam4d.registry import PERTURBATIONS
+    from wam4d.eval import PERTURBATIONS
 
     return PERTURBATIONS.get(name)(level, seed)
 

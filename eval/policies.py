@@ -155,7 +155,7 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
 
 def check_request(info: PolicyInfo, tasks: tuple[str, ...], camera: str, where: str) -> tuple[str, ...]:
     """Requested tasks (empty = the policy's) and camera checked against the policy."""
-    from wam4d.eval.tasks import check_tasks
+    from wam4d.envs.metaworld import check_tasks
 
     tasks = tuple(tasks) or info.tasks
     if not tasks:

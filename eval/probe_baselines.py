@@ -117,7 +117,7 @@ def untrained_policy(policy: Any) -> tuple[Any, int]:
     """
     import torch
 
-    from wam4d.registry import BACKBONES
+    from wam4d.train import BACKBONES
     from wam4d.train.checkpoint import load_checkpoint
     from wam4d.train.policy import Policy
 

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from wam4d.errors import Wam4dError
+from wam4d.extract.clips import read_clip
 
 PROBE_KINDS = ("f2f", "dest")
 FIELD_TEACHERS = ("oracle", "geometric")
@@ -157,7 +158,7 @@ class ClipFields:
     """Trajectory fields of the clips of cached windows, rebuilt with the cache's own teacher."""
 
     def __init__(self, cache: Any, view: str, dataset_root: str):
-        from wam4d.extract.clips import DatasetSource
+        from wam4d.store.episodes import DatasetSource
         from wam4d.train.online import rebuild_teacher
 
         prov = cache.provenance or {}
@@ -188,7 +189,7 @@ class ClipFields:
         clip_ids = ids[clips == clip[0]]
         key = (int(ep), int(clip[0]))
         if self._last is None or self._last[0] != key:  # windows come sorted: one clip at a time
-            c = self.source.clip(ep, self.view, clip_ids, geometry=self.teacher.needs_geometry)
+            c = read_clip(self.source, ep, self.view, clip_ids, geometry=self.teacher.needs_geometry)
             self._last = (key, self.teacher.field(c))
         return self._last[1], np.searchsorted(clip_ids, frame_ids)
 

@@ -1,7 +1,7 @@
 """Closed-loop episodes in Meta-World, run by one worker process per core.
 
 Observation at step t: the task's own upright render of the policy's camera at
-the dataset's resolution (the same :class:`~wam4d.eval.tasks.MetaWorldTask` code
+the dataset's resolution (the same :class:`~wam4d.envs.metaworld.MetaWorldTask` code
 that wrote the demonstrations; the policy resizes with the trainer's code) and
 ``proprio(obs)``; the policy returns an action chunk, of which the first
 ``execute_steps`` actions are executed (clipped to [-1, 1], as in collection)
@@ -91,7 +91,7 @@ def act_seed(seed: int, step: int) -> int:
 def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings: Settings, *,
                 keep_frames: bool = False) -> Episode:
     """One closed-loop episode; returns its record (success, progress, length, ...)."""
-    from wam4d.eval.tasks import proprio
+    from wam4d.envs.metaworld import proprio
 
     if hasattr(policy, "reset"):
         policy.reset(task=task, seed=seed)
@@ -170,7 +170,7 @@ def _init_worker(spec: PolicySpec, settings: Settings, policy: Any = None, proce
 
 
 def _task_env(task: str) -> Any:
-    from wam4d.eval.tasks import MetaWorldTask
+    from wam4d.envs.metaworld import MetaWorldTask
 
     envs = _WORKER["envs"]
     if task not in envs:
@@ -192,7 +192,7 @@ def _run_job(job: Job) -> dict[str, Any]:
         write_mp4(job.video, ep.frames, fps=int(env.fps))
         rec["video"] = job.video
     if settings.videopred:
-        from wam4d.eval.videopred import score_predictions
+        from wam4d.eval.video_scores import score_predictions
 
         rec["videopred"] = score_predictions(
             ep.frames, ep.predictions, _WORKER["policy"], out_dir=job.out_dir if job.episode == 0 else "",

@@ -48,6 +48,7 @@ class Context:
     policy: Any
     model: str
     tasks: tuple[str, ...]
+    feature: str = ""  # the cache feature the token analyses read; "" = the checkpoint's own
 
     def seeds(self, n: int | None = None) -> list[int]:
         return [self.cfg.seed + k for k in range(n or self.cfg.episodes_per_task)]
@@ -220,3 +221,13 @@ def aligned_block(ctx: Context, requested: int) -> int:
     if name.startswith("blocks."):
         return int(name.split(".")[1])
     return default_layer(depth)
+
+
+def clean_condition() -> Condition:
+    """The unperturbed condition."""
+    return Condition("clean")
+
+
+def single_conditions(cfg: EvalConfig, names: tuple[str, ...]) -> list[Condition]:
+    """Clean plus one condition per perturbation name, at ``cfg.level``."""
+    return [clean_condition()] + [Condition(n, (n,), cfg.level, cfg.perturbation_seed) for n in names]

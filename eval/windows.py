@@ -57,7 +57,7 @@ def open_cache(ctx: Any) -> tuple[Any, str, str, str]:
         raise Wam4dError(f"{path}: cache has no view {view!r} (views: {', '.join(cache.views)}); the "
                          f"checkpoint sees {ctx.policy.camera}")
     feats = cache.features(view)
-    feature = recorded.get("feature") or next(iter(feats))
+    feature = getattr(ctx, "feature", "") or recorded.get("feature") or next(iter(feats))
     if feature not in feats:
         raise Wam4dError(f"{path}: view {view} has no feature {feature!r} ({', '.join(feats)})")
     return cache, str(path), view, feature

@@ -29,14 +29,15 @@ import numpy as np
 
 from wam4d.config import ExtractConfig, StoreConfig
 from wam4d.errors import Wam4dError
-from wam4d.extract.clips import TOLERANCE_S, DatasetSource, episode_files
+from wam4d.extract import TEACHERS
+from wam4d.extract.clips import read_clip
 from wam4d.extract.teacher import Teacher, clip_policy, split_clips
 from wam4d.outputs import claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
-from wam4d.registry import TEACHERS
 from wam4d.store import claims, dataset_id
 from wam4d.store.cache import FeatureCache
+from wam4d.store.episodes import TOLERANCE_S, DatasetSource, episode_files
 
 log = get_logger("wam4d.extract")
 
@@ -226,7 +227,7 @@ def extract_episode(plan: Plan, ep: int, timings: dict[str, float]) -> tuple[dic
         for view, dims in plan.views.items():
             t0 = time.perf_counter()
             try:
-                clip = source.clip(ep, view, ids, geometry=teacher.needs_geometry)
+                clip = read_clip(source, ep, view, ids, geometry=teacher.needs_geometry)
             except Exception as err:
                 raise _Stage("decode", err) from err
             t1 = time.perf_counter()
@@ -385,14 +386,10 @@ def list_teachers() -> str:
 
 
 def cli_extract(section: ExtractConfig, store: StoreConfig, args: argparse.Namespace) -> int:
-    """Handler of ``wam4d extract`` (and ``wam4d extract viz``); ``store`` sets the cache layout."""
+    """Handler of ``wam4d extract``; ``store`` sets the cache layout."""
     if getattr(args, "list_teachers", False):
         print(list_teachers())
         return 0
-    if getattr(args, "action", None) == "viz":
-        from wam4d.extract.viz import cli_viz
-
-        return cli_viz(section, args)
     try:
         summary = extract(section, store=store, resume=bool(getattr(args, "resume", False)),
                           overwrite=bool(getattr(args, "overwrite", False)))

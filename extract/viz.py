@@ -20,6 +20,7 @@ import numpy as np
 
 from wam4d.config import ExtractConfig
 from wam4d.errors import Wam4dError
+from wam4d.extract.clips import read_clip
 from wam4d.extract.fields import FieldTeacher, TrajectoryField
 from wam4d.extract.job import make_plan
 
@@ -111,7 +112,7 @@ def visualise(cfg: ExtractConfig, episode: int, out: Path) -> list[Path]:
     written = []
     ids = plan.clips[episode][0]
     for view in plan.views:
-        clip = plan.source.clip(episode, view, ids, geometry=teacher.needs_geometry)
+        clip = read_clip(plan.source, episode, view, ids, geometry=teacher.needs_geometry)
         fld = teacher.field(clip)
         tag = view.replace("/", "_")
         title = (f"episode {episode}, {view}, frames {ids[0]}-{ids[-1]}, teacher {teacher.name} "
@@ -124,7 +125,8 @@ def visualise(cfg: ExtractConfig, episode: int, out: Path) -> list[Path]:
     return written
 
 
-def cli_viz(section: ExtractConfig, args: argparse.Namespace) -> int:
+def cli_viz(section: ExtractConfig, store: object, args: argparse.Namespace) -> int:
+    """Handler of ``wam4d extract viz`` (``store`` is not used: nothing is written to a cache)."""
     out = Path(args.out) if getattr(args, "out", None) else Path(section.output).with_name(
         Path(section.output).name + "_viz") / f"episode_{args.episode:06d}"
     for path in visualise(section, int(args.episode), out):

@@ -341,10 +341,6 @@ class FeatureCache:
     def size_on_disk(self) -> int:
         return sum(p.stat().st_size for p in self.path.rglob("*") if p.is_file())
 
-    def verify(self, progress=None):
-        """Re-read every episode; see :func:`wam4d.store.verify.verify_cache`."""
-        from wam4d.store.verify import verify_cache
-        return verify_cache(self, progress=progress)
 
 
 def split_episodes(episodes: list[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:

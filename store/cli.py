@@ -7,7 +7,7 @@ import json
 from typing import Any
 
 from wam4d.store.cache import FeatureCache
-from wam4d.store.verify import stray_partials
+from wam4d.store.verify import stray_partials, verify_cache
 
 
 def _size(n: float) -> str:
@@ -54,7 +54,7 @@ def cli_cache(section: Any, args: argparse.Namespace) -> int:
     from wam4d.progress import bar
 
     with bar(total=cache.num_episodes, desc="verify", unit="ep") as progress:
-        report = cache.verify(progress=progress.update)
+        report = verify_cache(cache, progress=progress.update)
     strays = stray_partials(cache)
     print(f"verify {cache.path} (fingerprint {cache.fingerprint})")
     print("\n".join(report.lines()))

@@ -34,6 +34,20 @@ import numpy as np
 import zarr
 
 SCHEMA = 1
+
+
+@dataclass
+class ClipGeometry:
+    """Simulator geometry of a clip (frames aligned with ``Clip.frame_ids``)."""
+
+    depth: np.ndarray  # [F, H, W] float32, metric z-depth
+    segmentation: np.ndarray  # [F, H, W] int, body id, -1 = none
+    K: np.ndarray  # [3, 3]
+    T_world_cam: np.ndarray  # [F, 4, 4] camera-to-world, OpenCV axes
+    body_pos: np.ndarray  # [F, B, 3]
+    body_quat: np.ndarray  # [F, B, 4] (w, x, y, z)
+
+
 SIDECAR_NAME = "geometry.zarr"
 
 

@@ -23,7 +23,7 @@ def tiny_dataset(tmp_path_factory) -> Path:
     The dataset's ``.parts`` work directory is kept beside it (``<root>.parts``).
     Treat the dataset as read-only: copy it before changing anything.
     """
-    from wam4d.eval.collect import collect
+    from wam4d.collect.job import collect
 
     out = tmp_path_factory.mktemp("collect") / "dataset"
     collect(tiny_collect_config(out))
@@ -36,7 +36,7 @@ def recollected_dataset(tiny_dataset, tmp_path_factory) -> Path:
     assembled by collect itself): another dataset of the same tasks, cameras and seeds."""
     import json
 
-    from wam4d.eval.collect import assemble
+    from wam4d.collect.job import assemble
 
     parts = tiny_dataset.with_name("dataset.parts")
     markers = [json.loads((parts / f"slot_{k:06d}" / "done.json").read_text()) for k in range(3)]

@@ -48,9 +48,10 @@ def tiny_oracle_cache(tiny_dataset, tmp_path_factory) -> Path:
 def tiny_clips(tiny_dataset):
     """Decoded clips (with sidecar geometry) of ``tiny_dataset``: the first two of each episode,
     each with the oracle's trajectory field: a list of (clip, oracle field)."""
-    from wam4d.extract.clips import DatasetSource
+    from wam4d.extract.clips import read_clip
     from wam4d.extract.oracle import OracleTeacher
     from wam4d.extract.teacher import split_clips
+    from wam4d.store.episodes import DatasetSource
 
     source = DatasetSource(tiny_dataset)
     key = source.camera_keys[0]
@@ -58,7 +59,7 @@ def tiny_clips(tiny_dataset):
     out = []
     for ep, length in enumerate(source.episode_lengths):
         for ids in split_clips(length, TINY_CLIP_FRAMES)[:2]:
-            clip = source.clip(ep, key, ids, geometry=True)
+            clip = read_clip(source, ep, key, ids, geometry=True)
             out.append((clip, oracle.field(clip)))
     return out
 

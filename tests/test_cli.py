@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import wam4d
-from wam4d.cli import build_parser, main, split_overrides
+from wam4d.cli.commands import build_parser, main, split_overrides
 from wam4d.config import ConfigError, load_pipeline
 
 ROOT = Path(__file__).resolve().parents[1]

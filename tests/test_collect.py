@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from fixtures_collect import TINY_TASKS, tiny_collect_config
 
-from wam4d.cli import main
+from wam4d.cli.commands import main
 from wam4d.config import CollectConfig
 from wam4d.errors import Wam4dError
 from wam4d.store import dataset_id
@@ -82,8 +82,8 @@ def test_depth_unprojects_onto_the_table(tiny_dataset):
 
 
 def test_same_seed_same_episode_different_seed_different_scene():
-    from wam4d.eval.collect import record_episode
-    from wam4d.eval.tasks import MetaWorldTask
+    from wam4d.collect.job import record_episode
+    from wam4d.envs.metaworld import MetaWorldTask
 
     cfg = CollectConfig(tasks=("push-v3",), horizon=12, sidecar=False, image_size=64)
     task = MetaWorldTask("push-v3", 64, ("corner3",))
@@ -99,7 +99,7 @@ def test_same_seed_same_episode_different_seed_different_scene():
 
 def test_images_are_upright_rotations():
     """The upright image is the raw render rotated by 180 degrees (not mirrored)."""
-    from wam4d.eval.tasks import MetaWorldTask
+    from wam4d.envs.metaworld import MetaWorldTask
 
     task = MetaWorldTask("reach-v3", 64, ("corner3",))
     try:
@@ -115,7 +115,7 @@ def test_images_are_upright_rotations():
 
 def test_existing_output_is_refused(tiny_dataset):
     with pytest.raises(Wam4dError, match="--resume.*--overwrite"):
-        from wam4d.eval.collect import collect
+        from wam4d.collect.job import collect
 
         collect(tiny_collect_config(tiny_dataset))
 
@@ -129,7 +129,7 @@ def test_unknown_task_lists_tasks(tmp_path, capsys):
 
 def test_resume_after_interruption_equals_uninterrupted(tiny_dataset, tmp_path):
     """A run that died after one episode resumes to the same dataset, nothing duplicated."""
-    from wam4d.eval.collect import collect
+    from wam4d.collect.job import collect
 
     out = tmp_path / "dataset"
     parts = tmp_path / "dataset.parts"
@@ -212,7 +212,7 @@ def test_image_stats_are_float_stats_of_the_decoded_video_frames(tiny_dataset):
 
 
 def test_image_stats_of_png_frames(tmp_path):
-    from wam4d.eval.collect import collect
+    from wam4d.collect.job import collect
 
     out = tmp_path / "dataset"
     collect(tiny_collect_config(out, tasks=("reach-v3",), episodes_per_task=2, image_size=64, codec="png",

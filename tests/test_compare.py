@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-import wam4d.compare as compare
+import wam4d.compare.run as compare
 import wam4d.eval.rollout as rollout
-from wam4d.cli import main
-from wam4d.compare_plan import load_experiment
+from wam4d.cli.commands import main
+from wam4d.compare.plan import load_experiment
 from wam4d.errors import Wam4dError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -170,7 +170,7 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
 def test_control_caveat_flags_a_control_on_other_batches(tmp_path, tiny_dataset):
     """A `train.mode: baseline` control trains on other windows than cached arms; a cached
     control with zero alignment weights sees the same batches and is not flagged."""
-    from wam4d.compare_plan import control_caveat
+    from wam4d.compare.plan import control_caveat
 
     path = tiny_experiment(tmp_path, tiny_dataset)
 

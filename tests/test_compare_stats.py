@@ -9,9 +9,9 @@ import pytest
 import yaml
 
 from wam4d import stats
-from wam4d.compare import build_plan, load_state, step_status
-from wam4d.compare_claims import CLAIMS, verdict
-from wam4d.compare_plan import load_experiment
+from wam4d.compare.claims import CLAIMS, verdict
+from wam4d.compare.plan import load_experiment, step_status
+from wam4d.compare.run import build_plan, load_state
 from wam4d.configtools import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -250,7 +250,7 @@ def test_a_shuffled_arm_reads_its_sibling_teachers_cache(tmp_path, tiny_dataset)
 
 
 def test_video_arms_are_compared_on_their_margin_over_copying():
-    from wam4d.compare_data import Results, _typed, video_value
+    from wam4d.compare.data import Results, _typed, video_value
 
     row = _typed({"condition": "clean", "task": "t", "episode": "0", "seed": "1", "pairs": "4",
                   "psnr": "27.5", "copy_psnr": "28.0", "ssim": "0.9", "copy_ssim": "0.9"})

@@ -6,9 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from wam4d.cli import main, split_overrides
+from wam4d.cli.commands import main, split_overrides
 from wam4d.config import ConfigError, PipelineConfig, load_pipeline
-from wam4d.registry import TEACHERS, UnknownNameError
+from wam4d.extract import TEACHERS
+from wam4d.registry import UnknownNameError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -5,16 +5,17 @@ import numpy as np
 import pytest
 
 from wam4d.errors import Wam4dError
+from wam4d.eval import PERTURBATIONS
 from wam4d.eval.perturb import DIMENSIONS, LEVELS, PerturbedTask, build, pristine
 from wam4d.eval.perturb_language import word_distance
-from wam4d.registry import PERTURBATIONS, UnknownNameError
+from wam4d.registry import UnknownNameError
 
 CAM = "corner3"
 
 
 @pytest.fixture(scope="module")
 def task():
-    from wam4d.eval.tasks import MetaWorldTask
+    from wam4d.envs.metaworld import MetaWorldTask
 
     t = MetaWorldTask("push-v3", image_size=48, cameras=(CAM,))
     yield t

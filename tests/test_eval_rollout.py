@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from wam4d.cli import main
+from wam4d.cli.commands import main
 from wam4d.config import ConfigError, EvalConfig, build
 from wam4d.errors import Wam4dError
 from wam4d.eval.cli import rollouts, viz_perturbations
@@ -33,7 +33,7 @@ def test_rollout_observations_match_the_collected_demo(tiny_dataset):
     """Replaying a demo seed, the loop sees the images and states the dataset recorded."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from wam4d.eval.tasks import MetaWorldTask
+    from wam4d.envs.metaworld import MetaWorldTask
 
     prov = read_collect_provenance(tiny_dataset)
     ep = prov["episodes"][0]
@@ -68,7 +68,7 @@ class ChunkedExpert(ExpertPolicy):
 
 def test_camera_is_rendered_only_at_decisions(tiny_dataset):
     """Without kept frames the camera renders once per decision, and the episode is the same."""
-    from wam4d.eval.tasks import MetaWorldTask
+    from wam4d.envs.metaworld import MetaWorldTask
 
     prov = read_collect_provenance(tiny_dataset)
     ep = prov["episodes"][0]

@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 from fixtures_extract import TINY_CLIP_FRAMES, tiny_extract_config
 
-from wam4d.cli import main
+from wam4d.cli.commands import main
 from wam4d.extract.clips import build_clip, clip_of_frame
 from wam4d.extract.geometric import GeometricTeacher
 from wam4d.extract.job import SUMMARY_FILE, extract
 from wam4d.extract.teacher import split_clips
 from wam4d.store import claims
 from wam4d.store.cache import FeatureCache
-from wam4d.store.verify import stray_partials
+from wam4d.store.verify import stray_partials, verify_cache
 
 VIEW = "observation.images.corner3"
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,7 +52,7 @@ def assert_same_cache(a: Path, b: Path) -> None:
 
 def test_tiny_cache_verifies_and_holds_the_clip_policy(tiny_cache, tiny_dataset):
     cache = FeatureCache.open(tiny_cache)
-    assert cache.verify().passed
+    assert verify_cache(cache).passed
     assert cache.views == [VIEW] and cache.features(VIEW) == {"trajectory": 56}
     assert cache.grid(VIEW) == (8, 8) and cache.num_episodes == 4
     prov = cache.provenance
@@ -90,7 +90,7 @@ def test_clip_of_a_frame_rebuilds_the_cached_features(tiny_cache, tiny_dataset):
 
 def test_oracle_cache_agrees_with_the_geometric_cache(tiny_oracle_cache, tiny_cache):
     oracle, geo = FeatureCache.open(tiny_oracle_cache), FeatureCache.open(tiny_cache)
-    assert oracle.verify().passed and oracle.provenance["teacher"]["name"] == "oracle"
+    assert verify_cache(oracle).passed and oracle.provenance["teacher"]["name"] == "oracle"
     assert oracle.fingerprint != geo.fingerprint
     ids = oracle.frame_ids(3)
     a, b = oracle.read(VIEW, "trajectory", 3, ids), geo.read(VIEW, "trajectory", 3, ids)
@@ -174,7 +174,7 @@ def test_two_concurrent_resumes_write_every_episode_once(train_cache, tiny_datas
     assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _, err in results]
     written = [int(re.search(r"extract: (\d+) episodes written", o).group(1)) for o, _ in results]
     assert sum(written) == 4, [o for o, _ in results]
-    assert stray_partials(FeatureCache.open(out)) == [] and FeatureCache.open(out).verify().passed
+    assert stray_partials(FeatureCache.open(out)) == [] and verify_cache(FeatureCache.open(out)).passed
     assert_same_cache(out, train_cache)
 
 
@@ -238,7 +238,7 @@ def test_corrupt_video_fails_its_episode_only(tiny_dataset, tmp_path, capsys):
     summary = json.loads((out / SUMMARY_FILE).read_text())
     assert summary["done"] == [0, 1, 3] and [f["episode"] for f in summary["failed"]] == [2]
     cache = FeatureCache.open(out)
-    assert cache.done_episodes() == [0, 1, 3] and not cache.verify().passed
+    assert cache.done_episodes() == [0, 1, 3] and not verify_cache(cache).passed
     other = data / "videos" / VIEW / "chunk-000" / "file-001.mp4"
     kept = other.read_bytes()
     other.write_bytes(kept[:-64] + bytes(64))  # a finished episode's video changed: refused
@@ -249,7 +249,7 @@ def test_corrupt_video_fails_its_episode_only(tiny_dataset, tmp_path, capsys):
     video.write_bytes(good)  # restored: a resume finishes only the failed episode
     assert main(_args(data, out, "--extract.teacher=random", "--resume")) == 0
     assert "1 episodes written, 3 already done, 0 failed" in capsys.readouterr().out
-    assert FeatureCache.open(out).verify().passed
+    assert verify_cache(FeatureCache.open(out)).passed
 
 
 def test_viz_draws_tracks_and_exports_ply(tiny_dataset, tmp_path, capsys):

@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 from fixtures_extract import tiny_extract_config
 
-from wam4d.cli import main
+from wam4d.cli.commands import main
 from wam4d.config import StoreConfig
 from wam4d.errors import Wam4dError
 from wam4d.extract.clips import build_clip
 from wam4d.extract.job import build_teacher, extract
 from wam4d.extract.shuffled import derangement, relative_rows
 from wam4d.store.cache import FeatureCache
+from wam4d.store.verify import verify_cache
 
 VIEW = "observation.images.corner3"
 FEATURE = "trajectory"
@@ -51,7 +52,7 @@ def test_derangement_and_relative_time_rules():
 def test_episode_mode_keeps_marginals_and_breaks_the_correspondence(episode_shuffled, tiny_oracle_cache,
                                                                     tiny_dataset):
     src, out = FeatureCache.open(tiny_oracle_cache), episode_shuffled
-    assert out.verify().passed
+    assert verify_cache(out).passed
     assert out.grid(VIEW) == src.grid(VIEW) and out.features(VIEW) == src.features(VIEW)
     teacher = build_teacher("shuffled", {"source": str(tiny_oracle_cache)}, has_geometry=True)
     partners = [teacher.partner(e) for e in range(src.num_episodes)]

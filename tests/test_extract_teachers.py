@@ -4,15 +4,16 @@ import numpy as np
 import pytest
 from fixtures_extract import destination_hits, token_motion
 
+from wam4d.bench.teacher_accuracy import compare, static_field
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
-from wam4d.extract.accuracy import compare, static_field
+from wam4d.extract import TEACHERS
 from wam4d.extract.fields import token_features
 from wam4d.extract.geometric import GeometricTeacher
 from wam4d.extract.oracle import OracleTeacher
 from wam4d.extract.random_teacher import RandomTeacher
-from wam4d.extract.teacher import Clip, ClipGeometry
-from wam4d.registry import TEACHERS
+from wam4d.extract.teacher import Clip
+from wam4d.store.sidecar import ClipGeometry
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +63,7 @@ def _moving_camera_clip(frames: int = 14) -> Clip:
     """A reach-v3 clip rendered while the corner3 camera slides sideways and up."""
     import mujoco
 
-    from wam4d.eval.tasks import MetaWorldTask
+    from wam4d.envs.metaworld import MetaWorldTask
 
     task = MetaWorldTask("reach-v3", 128, ("corner3",))
     try:

@@ -5,7 +5,7 @@ import shutil
 
 import pytest
 
-from wam4d.cli import main
+from wam4d.cli.commands import main
 from wam4d.errors import Wam4dError
 from wam4d.outputs import (
     MARKER,

@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from wam4d.cli import main
+from wam4d.cli.commands import main
 
 STAGES = ["collect", "extract", "train", "eval", "bench", "report"]
 
@@ -99,7 +99,7 @@ def test_cost_table_has_three_modes_and_paired_ratios(tiny_run):
 def test_peak_rss_reset_measures_only_what_follows():
     import mmap
 
-    from wam4d.train.cost import _reset_peak_rss, _rss_mb
+    from wam4d.bench.cost import _reset_peak_rss, _rss_mb
 
     def resident(mib):  # fresh anonymous pages, every one touched (malloc's reuse cannot hide them)
         block = mmap.mmap(-1, mib * 2**20)

@@ -12,6 +12,7 @@ from zarr.codecs import Crc32cCodec
 from wam4d.errors import Wam4dError
 from wam4d.store.cache import CacheMismatchError, FeatureCache, split_episodes
 from wam4d.store.shards import ShardMap, write_shard
+from wam4d.store.verify import verify_cache
 
 VIEWS = {"observation.images.corner3": {"trace": 12, "conf": 3},
          "observation.images.gripper": {"trace": 5}}
@@ -78,7 +79,7 @@ def test_round_trip_ragged_episodes_and_views(tmp_path, dtype):
         again.read("observation.images.corner3", "trace", 2, [5])
     with pytest.raises(KeyError, match="no feature 'nope'"):
         again.read("observation.images.corner3", "nope", 0, [5])
-    assert again.verify().missing == [2]
+    assert verify_cache(again).missing == [2]
 
 
 def test_shard_bytes_identical_to_zarr_writer(tmp_path):
@@ -165,7 +166,7 @@ def test_bad_values_rejected_naming_the_episode_and_nothing_marked(tmp_path):
     del feats["observation.images.gripper"]
     with pytest.raises(Wam4dError, match="got views"):
         cache.write_episode(1, feats, fids, cids)
-    assert cache.done_episodes() == [] and cache.verify().missing == [0, 1, 2, 3]
+    assert cache.done_episodes() == [] and verify_cache(cache).missing == [0, 1, 2, 3]
     with pytest.raises(Wam4dError, match="not a feature cache"):
         (tmp_path / "other").mkdir()
         (tmp_path / "other" / "x.txt").write_text("x")
@@ -184,7 +185,7 @@ def test_rewrite_is_idempotent_and_cleans_stray_partials(tmp_path):
     stray.write_bytes(b"half a shard")
     cache.write_episode(0, *ep)
     assert not stray.exists()
-    assert cache.marker(0)["checksums"] == first and cache.verify().ok == [0]
+    assert cache.marker(0)["checksums"] == first and verify_cache(cache).ok == [0]
 
 
 def test_split_episodes_reproducible_and_disjoint():
@@ -244,4 +245,4 @@ def test_large_episode_threaded_writer_validates_and_round_trips(tmp_path):
     got = cache.read(view, "f", 0, [0, 97, 139])
     bits = (x[[0, 97, 139]].view(np.uint32) + 0x7FFF + ((x[[0, 97, 139]].view(np.uint32) >> 16) & 1)) >> 16
     np.testing.assert_array_equal(got.view(np.uint32) >> 16, bits)
-    assert cache.verify().ok == [0]
+    assert verify_cache(cache).ok == [0]

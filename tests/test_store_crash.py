@@ -19,7 +19,7 @@ import pytest
 from wam4d.errors import Wam4dError
 from wam4d.store import claims
 from wam4d.store.cache import FeatureCache
-from wam4d.store.verify import stray_partials
+from wam4d.store.verify import stray_partials, verify_cache
 
 VIEW = "observation.images.corner3"
 VIEWS = {VIEW: {"features": 64, "conf": 4}}
@@ -117,7 +117,7 @@ def test_sigkill_mid_run_then_resume_matches_uninterrupted(tmp_path, tmp_path_fa
         proc.send_signal(signal.SIGKILL)
         assert proc.wait(timeout=30) == -signal.SIGKILL
         cache = FeatureCache.open(path)
-        assert not cache.verify().corrupt  # a kill never leaves an episode marked done with bad data
+        assert not verify_cache(cache).corrupt  # a kill never leaves an episode marked done with bad data
     proc = _spawn(path, log)
     assert proc.wait(timeout=120) == 0
     cache = FeatureCache.open(path)
@@ -127,7 +127,7 @@ def test_sigkill_mid_run_then_resume_matches_uninterrupted(tmp_path, tmp_path_fa
     skipped = {e for w, e in _events(log) if w == "skip"}
     assert len(done) == len(set(done)), f"an episode was completed twice: {done}"
     assert set(done) | skipped == set(range(len(LENGTHS)))
-    assert cache.verify().passed
+    assert verify_cache(cache).passed
     assert stray_partials(cache) == []
     for ep in (0, 5, 13):
         feats, fids, _ = episode(ep)
@@ -143,11 +143,11 @@ def test_kill_between_data_and_marker_is_not_done(tmp_path):
     proc.wait(timeout=30)
     cache = FeatureCache.open(path)
     assert cache.done_episodes() == [0, 1]
-    report = cache.verify()
+    report = verify_cache(cache)
     assert 2 in report.partial and "no done marker" in report.partial[2]
     assert not report.corrupt
     run_writer(path, log)
-    assert cache.verify().passed
+    assert verify_cache(cache).passed
     assert [e for w, e in _events(log) if w == "skip"] == [0, 1]
 
 
@@ -163,7 +163,7 @@ def test_two_concurrent_writers_produce_the_union(tmp_path, tmp_path_factory):
     for r in range(2):
         mine = [e for w, e in _events(logs[r]) if w == "done"]
         assert mine == [e for e in range(len(LENGTHS)) if e % 2 == r]
-    assert cache.verify().passed
+    assert verify_cache(cache).passed
 
 
 def test_an_episode_in_flight_is_refused_to_a_second_writer(tmp_path, tmp_path_factory):

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import zarr
 
-from wam4d.cli import main
+from wam4d.cli.commands import main
 from wam4d.store.cache import FeatureCache
 from wam4d.store.reader import CorruptCacheError
+from wam4d.store.verify import verify_cache
 
 VIEW = "observation.images.corner3"
 
@@ -28,7 +29,7 @@ def build(path) -> FeatureCache:
 
 def test_verify_catches_corrupt_shard_and_missing_marker(tmp_path, capsys):
     cache = build(tmp_path / "c.zarr")
-    assert cache.verify().passed
+    assert verify_cache(cache).passed
     assert main(["cache", "verify", str(cache.path)]) == 0
     assert "PASSED" in capsys.readouterr().out
     # flip bytes inside the data of episode 1 (the zarr chunk checksum no longer matches)
@@ -37,7 +38,7 @@ def test_verify_catches_corrupt_shard_and_missing_marker(tmp_path, capsys):
     raw[40:44] = bytes(b ^ 0xFF for b in raw[40:44])
     shard.write_bytes(bytes(raw))
     cache.marker_path(2).unlink()  # episode 2: data on disk, marker gone
-    report = cache.verify()
+    report = verify_cache(cache)
     assert report.ok == [0, 3]
     assert list(report.corrupt) == [1] and "features" in report.corrupt[1]
     assert list(report.partial) == [2] and "no done marker" in report.partial[2]
@@ -55,7 +56,7 @@ def test_verify_catches_data_replaced_after_marker(tmp_path):
     directory = cache.spec(VIEW, "features").directory(cache.path)
     writable = zarr.open_array(str(directory), mode="r+")
     writable[0, 2] = np.ones((4, 16), np.float16)
-    report = cache.verify()
+    report = verify_cache(cache)
     assert list(report.corrupt) == [0] and "checksum mismatch" in report.corrupt[0]
 
 
@@ -63,7 +64,7 @@ def test_verify_calls_a_deleted_shard_missing(tmp_path):
     cache = build(tmp_path / "c.zarr")
     shard = cache.spec(VIEW, "features").shard(cache.path, 3)
     shard.unlink()  # the episode's marker stays: only re-reading can tell
-    report = cache.verify()
+    report = verify_cache(cache)
     assert report.ok == [0, 1, 2] and list(report.corrupt) == [3]
     assert "shard file" in report.corrupt[3] and "missing" in report.corrupt[3]
     assert str(shard.relative_to(cache.path)) in report.corrupt[3]

@@ -314,7 +314,7 @@ def test_bf16_autocast_path_is_close_to_fp32_and_fingerprinted(frames):
 
 
 def test_wam4d_extract_with_tiny_random_writes_a_valid_cache(tiny_dataset, tmp_path):
-    from wam4d.cli import main
+    from wam4d.cli.commands import main
     from wam4d.extract.clips import build_clip
     from wam4d.extract.teacher import split_clips
     from wam4d.store.cache import FeatureCache

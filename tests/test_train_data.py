@@ -61,7 +61,7 @@ def test_model_size_keeps_aspect_and_preprocess_matches_loader(tiny_dataset):
     assert info.camera == "observation.images.corner3" and info.frame_hw == (128, 128)
     assert info.tasks == ["reach-v3", "button-press-v3"] and info.fps == 80
     arrays = D.load_episodes(info, [1], (32, 32))
-    from wam4d.extract.clips import DatasetSource
+    from wam4d.store.episodes import DatasetSource
 
     raw = DatasetSource(tiny_dataset).frames(1, info.camera, np.array([5]))[0]
     assert raw.shape == (128, 128, 3)

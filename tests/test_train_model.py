@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from wam4d.configtools import ConfigError
-from wam4d.registry import BACKBONES
+from wam4d.train import BACKBONES
 from wam4d.train import text as T
 from wam4d.train.wam_dit import PRESETS, WamDiT, WamDiTConfig, build_wam_dit
 
@@ -185,7 +185,7 @@ PARAPHRASES = {
 
 
 def test_paraphrase_lands_nearest_its_own_task():
-    from wam4d.eval.tasks import INSTRUCTIONS
+    from wam4d.envs.metaworld import INSTRUCTIONS
 
     tasks = list(INSTRUCTIONS)
     table = T.embed_texts([INSTRUCTIONS[k] for k in tasks])

@@ -14,7 +14,7 @@ import pytest
 import torch
 from fixtures_train import tiny_train_config
 
-from wam4d.cli import main
+from wam4d.cli.commands import main
 from wam4d.config import BenchConfig, ExtractConfig, StoreConfig, load_pipeline
 from wam4d.errors import Wam4dError
 from wam4d.extract.job import extract
@@ -209,7 +209,7 @@ def test_caches_without_recorded_arguments_say_how_to_proceed(ta_cache):
 
 
 def test_bench_cost_runs_online_with_trace_anything(ta_cached_run, tmp_path):
-    from wam4d.train.cost import bench_cost
+    from wam4d.bench.cost import bench_cost
 
     bench = BenchConfig(train_run=str(ta_cached_run), output=str(tmp_path / "bench"), warmup_steps=0,
                         block_steps=1, blocks=1, memory_steps=1, modes=("cached", "online"))

@@ -17,7 +17,7 @@ def policy(tiny_checkpoint):
 
 
 def _obs(tiny_dataset):
-    from wam4d.extract.clips import DatasetSource
+    from wam4d.store.episodes import DatasetSource
 
     src = DatasetSource(tiny_dataset)
     image = src.frames(2, src.camera_keys[0], np.array([0]))[0]

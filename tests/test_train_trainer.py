@@ -195,7 +195,7 @@ def test_lr_schedule_warms_up_then_decays_to_the_floor():
 
 
 def test_sweeps_from_the_cli(tmp_path, tiny_dataset):
-    from wam4d.cli import main
+    from wam4d.cli.commands import main
     from wam4d.config import TrainConfig
 
     base = TrainConfig(output=str(tmp_path / "sw"))

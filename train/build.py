@@ -21,10 +21,10 @@ from wam4d.config import TrainConfig
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
 from wam4d.progress import bar, get_logger
-from wam4d.registry import BACKBONES
 from wam4d.store import dataset_id
 from wam4d.store.cache import CacheMismatchError, FeatureCache, split_episodes
 from wam4d.store.reader import CorruptCacheError
+from wam4d.train import BACKBONES
 from wam4d.train import text as text_mod
 from wam4d.train.align import Aligner, pool_grid, resolve_block, resolve_options
 from wam4d.train.data import (
@@ -260,7 +260,8 @@ def exact_static_teacher(teacher: dict[str, Any] | None) -> bool:
     """Whether a cache's teacher (its recorded fingerprint) writes exactly constant features
     for static tokens; a teacher that reassigns another cache's features (``shuffled``)
     inherits its source's."""
-    from wam4d.registry import TEACHERS, UnknownNameError
+    from wam4d.extract import TEACHERS
+    from wam4d.registry import UnknownNameError
 
     teacher = teacher or {}
     if "exact_static" in teacher:

@@ -88,7 +88,7 @@ class DatasetInfo:
 
 def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: str) -> DatasetInfo:
     """Read ``meta/info.json`` (+ wam4d collect provenance when present); check the keys."""
-    from wam4d.extract.clips import check_layout
+    from wam4d.store.episodes import check_layout
 
     root = Path(root)
     try:
@@ -161,7 +161,7 @@ def load_episodes(info: DatasetInfo, episodes: list[int], hw: tuple[int, int],
     Frames come from the extract stage's :class:`DatasetSource` -- the decoder
     that produced the cache -- so model inputs and teacher inputs are the same pixels.
     """
-    from wam4d.extract.clips import DatasetSource
+    from wam4d.store.episodes import DatasetSource
 
     source = DatasetSource(info.root, backend)
     ds = open_lerobot(info.root, backend)

@@ -7,7 +7,7 @@ weights sha256). A weights file that moved since extraction is given as
 ``train.teacher_weights``; it is used only if its sha256 is the recorded one.
 For each window the teacher encodes exactly the clip the cache used for those
 frames (the clip index and clip frame ids come from the cache's own record),
-decoded by the extract stage's :class:`~wam4d.extract.clips.DatasetSource`,
+decoded by :class:`~wam4d.store.episodes.DatasetSource`,
 and the window's frames are taken out of the clip's features. Windows of one
 clip in a batch share one teacher call. Online and cached targets therefore
 agree to the cache's storage precision.
@@ -23,9 +23,10 @@ import torch
 
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
+from wam4d.extract import TEACHERS
+from wam4d.extract.clips import read_clip
 from wam4d.extract.teacher import Teacher
 from wam4d.progress import get_logger
-from wam4d.registry import TEACHERS
 from wam4d.store.identity import canonical, diff
 
 log = get_logger("wam4d.train.online")
@@ -119,7 +120,7 @@ class OnlineTargets:
 
     @classmethod
     def from_parts(cls, parts: Any, device: torch.device | None = None) -> OnlineTargets:
-        from wam4d.extract.clips import DatasetSource
+        from wam4d.store.episodes import DatasetSource
 
         source = DatasetSource(parts.info.root, parts.cfg.video_backend)
         teacher = rebuild_teacher(parts.cache.provenance.get("teacher"), source.has_geometry,
@@ -154,7 +155,7 @@ class OnlineTargets:
         for ep, ids in zip(np.asarray(episodes).tolist(), np.asarray(frame_ids), strict=True):
             c, clip_ids = self.clip_frames(ep, ids)
             if (ep, c) not in encoded:
-                clip = self.source.clip(ep, self.view, clip_ids, geometry=self.teacher.needs_geometry)
+                clip = read_clip(self.source, ep, self.view, clip_ids, geometry=self.teacher.needs_geometry)
                 with torch.no_grad():
                     feats = self.teacher.encode(clip)[self.feature]
                 encoded[(ep, c)] = (clip_ids, np.asarray(feats, dtype=np.float32))

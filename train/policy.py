@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from wam4d.registry import BACKBONES
+from wam4d.train import BACKBONES
 from wam4d.train.checkpoint import load_checkpoint, resolve
 from wam4d.train.data import Stats, normalise_frames, preprocess, resize_frames, to_uint8
 from wam4d.train.text import embed_text

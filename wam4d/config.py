@@ -283,6 +283,31 @@ def load_pipeline(path: str | Path | None = None, overrides: list[str] | tuple[s
     return with_extract_weights(build(PipelineConfig, raw, str(path) if path else "pipeline"))
 
 
+def given_keys(path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()) -> frozenset[str]:
+    """The dotted names (``train.steps``, ``train.align.lambda_motion``, and every prefix of
+    two parts or more) that the file at ``path`` or the ``overrides`` set explicitly, so that a
+    profile can leave them alone even when they equal the default."""
+    keys: set[str] = set()
+
+    def walk(prefix: str, value: Any) -> None:
+        if prefix.count(".") >= 1:
+            keys.add(prefix)
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+
+    if path is not None and Path(path).exists():
+        loaded = load_yaml(Path(path).read_text(), str(path)) or {}
+        if isinstance(loaded, dict):
+            walk("", loaded)
+    for text in overrides:
+        key, value = parse_override(text)
+        parts = key.split(".")
+        keys.update(".".join(parts[:i]) for i in range(2, len(parts) + 1))
+        walk(key, value)
+    return frozenset(keys)
+
+
 def with_extract_weights(cfg: PipelineConfig) -> PipelineConfig:
     """``train.teacher_weights`` defaults to ``extract.teacher_args.weights`` when the extract
     section describes the training cache (``extract.output`` is ``train.cache``): a weights
@@ -294,12 +319,10 @@ def with_extract_weights(cfg: PipelineConfig) -> PipelineConfig:
     return replace(cfg, train=replace(cfg.train, teacher_weights=weights))
 
 
-def section_dict(section: Any) -> dict[str, Any]:
-    return to_dict(section)
 
 
 __all__ = [
     "AlignConfig", "BenchConfig", "CollectConfig", "ConfigError", "EvalConfig", "ExtractConfig",
     "PipelineConfig", "RunConfig", "StoreConfig", "TrainConfig", "build", "load_pipeline",
-    "parse_override", "section_dict", "to_dict",
+    "parse_override", "to_dict", "given_keys",
 ]

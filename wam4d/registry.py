@@ -24,9 +24,6 @@ class Registry:
         self.kind = kind
         self._entries: dict[str, str | Any] = dict(entries or {})
 
-    def register(self, name: str, target: str | Any) -> None:
-        self._entries[name] = target
-
     def names(self) -> list[str]:
         return sorted(self._entries)
 
@@ -47,26 +44,3 @@ class Registry:
             target = getattr(importlib.import_module(module), attr)
             self._entries[name] = target
         return target
-
-
-TEACHERS = Registry("teacher", {
-    "oracle": "wam4d.extract.oracle:OracleTeacher",
-    "geometric": "wam4d.extract.geometric:GeometricTeacher",
-    "random": "wam4d.extract.random_teacher:RandomTeacher",
-    "shuffled": "wam4d.extract.shuffled:ShuffledTeacher",
-    "trace_anything": "wam4d.extract.trace_anything:TraceAnythingTeacher",
-})
-
-BACKBONES = Registry("backbone", {
-    "wam_dit": "wam4d.train.wam_dit:build_wam_dit",
-})
-
-PERTURBATIONS = Registry("perturbation", {
-    "camera": "wam4d.eval.perturb_visual:CameraPose",
-    "robot": "wam4d.eval.perturb:RobotInit",
-    "language": "wam4d.eval.perturb_language:Language",
-    "light": "wam4d.eval.perturb_visual:Lighting",
-    "background": "wam4d.eval.perturb_visual:Background",
-    "noise": "wam4d.eval.perturb:SensorNoise",
-    "layout": "wam4d.eval.perturb:Layout",
-})

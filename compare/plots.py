@@ -56,7 +56,7 @@ def success_plot(a: Any, path: Path) -> Path:
 
 def difference_plot(a: Any, path: Path) -> Path:
     """Forest plot: paired difference to the control per condition, one marker per arm."""
-    from wam4d.compare_report import AVERAGE
+    from wam4d.compare.data import AVERAGE
 
     conds = a.conditions + ([AVERAGE] if a.exp.perturbations else [])
     points = []

@@ -71,31 +71,40 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
-def _with_defaults_replaced(section: Any, values: dict[str, Any]) -> Any:
-    """``section`` with ``values`` applied to the fields that still hold their defaults."""
-    default = type(section)()
+def _with_profile(section: Any, name: str, values: dict[str, Any], given: frozenset[str]) -> Any:
+    """``section`` with the profile's ``values`` applied to the fields neither the file nor the
+    command line gave (``given`` holds their dotted names, e.g. ``train.steps``)."""
     changes = {}
-    for name, value in values.items():
-        current = getattr(section, name)
-        if current == getattr(default, name):
-            field_type = type(current)
-            changes[name] = tuple(value) if field_type is tuple else value
+    for key, value in values.items():
+        if f"{name}.{key}" not in given:
+            changes[key] = tuple(value) if isinstance(getattr(section, key), tuple) else value
     return dataclasses.replace(section, **changes) if changes else section
 
 
-def resolve(cfg: PipelineConfig) -> PipelineConfig:
-    """Apply the profile and chain every stage's paths under ``run.root``."""
+# What ``wam4d run`` sets itself so that the stages chain (anything given is replaced, with a word).
+def _forced(root: Path) -> dict[str, dict[str, Any]]:
+    dataset, cache, train = str(root / "dataset"), str(root / "cache"), str(root / "train")
+    return {"collect": {"output": dataset},
+            "extract": {"dataset": dataset, "output": cache},
+            "train": {"dataset": dataset, "cache": cache, "output": train, "mode": "cached"},
+            "eval": {"checkpoint": train, "output": str(root / "eval")},
+            "bench": {"train_run": train, "output": str(root / "bench")}}
+
+
+def resolve(cfg: PipelineConfig, given: frozenset[str] = frozenset()) -> PipelineConfig:
+    """Apply the profile to the fields not ``given`` and chain every stage's paths under
+    ``run.root`` (a given value that the chaining replaces is reported)."""
     root = Path(cfg.run.root)
     sections = {name: getattr(cfg, name) for name in ("collect", "extract", "train", "eval", "bench", "run")}
     for name, values in PROFILES[cfg.run.profile].items():
-        sections[name] = _with_defaults_replaced(sections[name], values)
-    dataset, cache, train = str(root / "dataset"), str(root / "cache"), str(root / "train")
-    sections["collect"] = dataclasses.replace(sections["collect"], output=dataset)
-    sections["extract"] = dataclasses.replace(sections["extract"], dataset=dataset, output=cache)
-    sections["train"] = dataclasses.replace(sections["train"], dataset=dataset, cache=cache, output=train,
-                                            mode="cached")
-    sections["eval"] = dataclasses.replace(sections["eval"], checkpoint=train, output=str(root / "eval"))
-    sections["bench"] = dataclasses.replace(sections["bench"], train_run=train, output=str(root / "bench"))
+        sections[name] = _with_profile(sections[name], name, values, given)
+    for name, values in _forced(root).items():
+        for key, value in values.items():
+            current = getattr(sections[name], key)
+            if f"{name}.{key}" in given and current != value:
+                log.warning("wam4d run sets %s.%s = %s (was %s) so that the stages chain",
+                            name, key, value, current)
+        sections[name] = dataclasses.replace(sections[name], **values)
     return dataclasses.replace(cfg, **sections)
 
 
@@ -104,20 +113,15 @@ def fingerprint(section: Any, upstream: str) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _namespace(**kwargs: Any) -> argparse.Namespace:
-    base = {"resume": False, "overwrite": False, "action": None, "list_tasks": False,
-            "list_teachers": False, "list_perturbations": False}
-    base.update(kwargs)
-    return argparse.Namespace(**base)
-
-
 def extract_stage(cfg: PipelineConfig, resume: bool) -> int:
     """Extraction, over one torchrun rank per core (``run.extract_ranks``) when that is > 1."""
-    from wam4d.cli import _handler
-
     ranks = cfg.run.extract_ranks or os.cpu_count() or 1
     if ranks <= 1:
-        return _handler("wam4d.extract.job:cli_extract")(cfg.extract, cfg.store, _namespace(resume=resume))
+        from wam4d.extract.job import extract, report
+
+        summary = extract(cfg.extract, store=cfg.store, resume=resume)
+        print(report(summary, cfg.extract.output))
+        return 1 if summary.failed else 0
     spec = Path(cfg.run.root) / "extract_pipeline.yaml"
     spec.write_text(yaml.safe_dump({"extract": to_dict(cfg.extract), "store": to_dict(cfg.store)}))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}",
@@ -135,21 +139,42 @@ class Stage:
 
 
 def _stages(cfg: PipelineConfig) -> dict[str, Stage]:
-    from wam4d.cli import _handler
     from wam4d.outputs import remove_output
 
-    def call(target: str, section: Any, **kw: Any) -> Callable[[bool], int]:
-        return lambda resume: _handler(target)(section, _namespace(resume=resume, **kw))
+    def collect(resume: bool) -> int:
+        from wam4d.collect.job import collect
+
+        collect(cfg.collect, resume=resume)
+        return 0
+
+    def train(resume: bool) -> int:
+        from wam4d.train.trainer import train
+
+        train(cfg.train, resume=resume)
+        return 0
+
+    def evaluate(resume: bool) -> int:
+        from wam4d.eval.analyses import evaluate
+
+        evaluate(cfg.eval, "suite", resume=resume)
+        evaluate(cfg.eval, "viz-perturbations", resume=resume)
+        return 0
+
+    def bench(_resume: bool) -> int:  # measures afresh every time
+        from wam4d.bench.cost import bench_cost
+
+        bench_cost(cfg.bench, overwrite=True)
+        return 0
 
     def report(_resume: bool) -> int:
-        from wam4d.report import write_report
+        from wam4d.cli.report import write_report
 
         path = write_report(cfg)
         print(f"report: {path.resolve()}")
         return 0
 
     def clear_collect() -> None:
-        from wam4d.eval.collect import remove_outputs
+        from wam4d.collect.job import remove_outputs
 
         remove_outputs(cfg.collect)
 
@@ -158,26 +183,25 @@ def _stages(cfg: PipelineConfig) -> dict[str, Stage]:
 
         remove_output(Path(cfg.eval.output) / "suite" / model_name(cfg.eval), "eval", [cfg.eval.checkpoint])
 
-    def run_eval(resume: bool) -> int:
-        return (call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="suite")(resume)
-                or call("wam4d.eval.cli:cli_eval", cfg.eval, analysis="viz-perturbations")(resume))
-
-    bench = call("wam4d.train.cost:cli_bench", cfg.bench, what="cost", overwrite=True)
     return {
-        "collect": Stage(cfg.collect, call("wam4d.eval.collect:cli_collect", cfg.collect), clear_collect),
+        "collect": Stage(cfg.collect, collect, clear_collect),
         "extract": Stage((cfg.extract, cfg.store), lambda resume: extract_stage(cfg, resume),
                          lambda: remove_output(cfg.extract.output, "extract", [cfg.extract.dataset])),
-        "train": Stage(cfg.train, call("wam4d.train.trainer:cli_train", cfg.train),
+        "train": Stage(cfg.train, train,
                        lambda: remove_output(cfg.train.output, "train", [cfg.train.dataset, cfg.train.cache])),
-        "eval": Stage(cfg.eval, run_eval, clear_eval),
-        "bench": Stage(cfg.bench, lambda _resume: bench(False)),  # measures afresh every time
+        "eval": Stage(cfg.eval, evaluate, clear_eval),
+        "bench": Stage(cfg.bench, bench),
         "report": Stage(cfg.run, report),
     }
 
 
-def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None) -> dict[str, Any]:
-    """Run every unfinished stage; returns the run state (fingerprints and timings)."""
-    cfg = resolve(cfg)
+def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None,
+                 given: frozenset[str] = frozenset()) -> dict[str, Any]:
+    """Run every unfinished stage; returns the run state (fingerprints and timings).
+
+    ``given``: the dotted keys the file and command line set (the profile leaves them).
+    """
+    cfg = resolve(cfg, given)
     root = Path(cfg.run.root)
     root.mkdir(parents=True, exist_ok=True)
     state_path = root / "run_state.json"
@@ -219,5 +243,5 @@ def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None) -> dict[str
 
 
 def cli_run(cfg: PipelineConfig, args: argparse.Namespace) -> int:
-    run_pipeline(cfg, getattr(args, "from_stage", None))
+    run_pipeline(cfg, getattr(args, "from_stage", None), frozenset(getattr(args, "given", ()) or ()))
     return 0

@@ -20,6 +20,7 @@ import numpy as np
 
 from wam4d.provenance import write_json_atomic
 
+AVERAGE = "average"  # the perturbed-average pseudo condition
 RUN_DIR = "per_run"  # not "runs": that name is git-ignored everywhere in this repository
 # The file each kind of run step leaves in ``<data>/per_run/<run>``.
 KEPT_FILES = {"train": "train.json", "suite": "suite.csv", "probe": "probe.json",

@@ -1,6 +1,6 @@
 """``wam4d compare EXPERIMENT.yaml``: arms x training seeds, the same demos and evaluation, one report.
 
-The experiment (see :mod:`wam4d.compare_plan` for the file) expands to a plan
+The experiment (see :mod:`wam4d.compare.plan` for the file) expands to a plan
 of steps: collect the demos once, extract every distinct feature cache once,
 then for every training seed and arm: train, evaluate clean + every
 perturbation dimension, and run the analyses (probes, layer similarity,
@@ -30,20 +30,23 @@ import dataclasses
 import json
 import subprocess
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from wam4d.compare_plan import (
+from wam4d.compare.plan import (
     Experiment,
+    Plan,
+    Step,
     arm_config,
     control_caveat,
     digest,
+    finished_keys,
     load_experiment,
     reference_extract,
+    run_key,
     shuffled_source,
     step_fingerprint,
+    step_status,
     with_source,
 )
 from wam4d.configtools import to_dict
@@ -56,44 +59,10 @@ log = get_logger("wam4d.compare")
 STATE_FILE = "compare_state.json"
 
 
-@dataclass
-class Step:
-    """One unit of work of the plan."""
-
-    key: str                      # e.g. "train/geometric/s0"
-    kind: str                     # collect | extract | train | suite | probe | similarity | videopred
-    fingerprint: str              # identity of the result
-    full: str                     # identity of the exact invocation (resume only when equal)
-    action: Callable[[bool, bool], None]  # (resume, overwrite)
-    section: Any = None
-    grow: dict[str, int] = field(default_factory=dict)
-    arm: str = ""
-    seed: int | None = None
-    output: str = ""
-
-
-@dataclass
-class Plan:
-    exp: Experiment
-    steps: list[Step]
-    dataset: str
-    caches: dict[str, str]        # cache path -> its step key
-    reference_cache: str
-    runs: list[tuple[str, int]]   # (arm, seed) in plan order
-    sections: dict[str, dict[str, Any]]  # "arm/seed" -> resolved sections (for the record)
-
-    def step(self, key: str) -> Step:
-        return next(s for s in self.steps if s.key == key)
-
-
-def run_key(arm: str, seed: int) -> str:
-    return f"{arm}-s{seed}"
-
-
 # -- stage calls ---------------------------------------------------------------------
 
 def _collect(cfg: Any, resume: bool, overwrite: bool) -> None:
-    from wam4d.eval.collect import collect
+    from wam4d.collect.job import collect
 
     collect(cfg, resume=resume, overwrite=overwrite)
 
@@ -114,43 +83,25 @@ def _train(cfg: Any, resume: bool, overwrite: bool) -> None:
 
 
 def _evaluate(kind: str, cfg: Any, resume: bool, overwrite: bool) -> None:
-    from wam4d.eval.cli import cli_eval
+    from wam4d.eval.analyses import evaluate
 
-    if kind in ("suite", "videopred"):
-        ns = argparse.Namespace(analysis=kind, resume=resume, overwrite=overwrite,
-                                list_perturbations=False)
-        cli_eval(cfg, ns)
-        return
-    from wam4d.eval.probes import run_probe
-    from wam4d.eval.runner import prepare
-    from wam4d.eval.similarity import run_similarity
-
-    ctx = prepare(cfg)
-    use_reference_feature(ctx)
-    (run_probe if kind == "probe" else run_similarity)(ctx, resume=resume, overwrite=overwrite)
+    feature = reference_feature(cfg.cache) if kind in ("probe", "similarity") else ""
+    evaluate(cfg, kind, resume=resume, overwrite=overwrite, feature=feature)
 
 
-def use_reference_feature(ctx: Any) -> None:
-    """Make the analyses read the reference cache's own feature.
+def reference_feature(cache_path: str) -> str:
+    """The feature every arm's token analyses read: the reference cache's own.
 
-    The analyses take the cache from ``eval.cache`` but the feature name from
-    the checkpoint's record of its training cache; an arm trained on another
-    teacher (e.g. ``random``) names a feature the reference cache lacks. The
-    record's feature is dropped so that the reference cache's first feature is
-    used, for every arm alike.
+    Arms trained on another teacher (e.g. ``random``) name a feature in their
+    checkpoint that the reference cache lacks; every arm alike reads the
+    reference teacher's feature (its first, the only one of every teacher here).
     """
     from wam4d.store.cache import FeatureCache
 
-    meta = dict(getattr(ctx.policy, "meta", {}) or {})
-    record = dict(meta.get("cache") or {})
-    if not ctx.cfg.cache or not record.get("feature"):
-        return
-    view = record.get("view") or ctx.policy.camera
-    cache = FeatureCache.open(ctx.cfg.cache)
-    if view in cache.views and record["feature"] not in cache.features(view):
-        record.pop("feature")
-        meta["cache"] = record
-        ctx.policy.meta = meta
+    if not cache_path:
+        return ""
+    cache = FeatureCache.open(cache_path)
+    return next(iter(cache.features(cache.views[0])), "")
 
 
 # -- the plan ------------------------------------------------------------------------
@@ -254,26 +205,12 @@ def save_state(work: Path, state: dict[str, Any]) -> None:
     write_json_atomic(work / STATE_FILE, state)
 
 
-def step_status(step: Step, state: dict[str, Any]) -> str:
-    """'done', 'resume' (same invocation started before) or 'fresh'."""
-    rec = state["steps"].get(step.key)
-    if rec and rec.get("fingerprint") == step.fingerprint and rec.get("grow", {}) == step.grow:
-        return "done"
-    if state["started"].get(step.key) == step.full:
-        return "resume"
-    return "fresh"
-
-
 def run_finished(plan: Plan, state: dict[str, Any], step: Step) -> bool:
     """True when ``step`` completes its (arm, seed) run, or is a shared step (data, caches)."""
     if not step.arm:
         return True
     return all(step_status(s, state) == "done" for s in plan.steps
                if s.arm == step.arm and s.seed == step.seed)
-
-
-def finished_keys(plan: Plan, state: dict[str, Any]) -> set[str]:
-    return {s.key for s in plan.steps if step_status(s, state) == "done"}
 
 
 def adopt_kept_runs(plan: Plan, state: dict[str, Any]) -> list[str]:
@@ -284,7 +221,7 @@ def adopt_kept_runs(plan: Plan, state: dict[str, Any]) -> list[str]:
     present. Shared steps (dataset, caches) are adopted only when no run is left
     that needs them. Returns the adopted step keys.
     """
-    from wam4d.compare_data import KEPT_FILES, RUN_DIR, data_dir
+    from wam4d.compare.data import KEPT_FILES, RUN_DIR, data_dir
 
     data = data_dir(plan)
     kept_path, manifest_path = data / "state.json", data / "manifest.json"
@@ -346,8 +283,8 @@ def commit_results(results: Path, message: str) -> None:
 
 def run_experiment(exp: Experiment, *, command: str, commit: bool = False) -> dict[str, Any]:
     """Run every unfinished step; after each, harvest its data and rebuild the report."""
-    from wam4d.compare_data import harvest
-    from wam4d.compare_report import write_report
+    from wam4d.compare.data import harvest
+    from wam4d.compare.report import write_report
 
     plan = build_plan(exp)
     caveat = control_caveat(exp, {arm.name: plan.sections[run_key(arm.name, exp.seeds[0])]["train"]
@@ -423,8 +360,8 @@ def command_line(args: argparse.Namespace) -> str:
 
 def cli_compare(section: Any, args: argparse.Namespace) -> int:
     """Handler of ``wam4d compare EXPERIMENT.yaml [--out DIR] [--dry-run | --report-only]``."""
-    from wam4d.compare_data import harvest
-    from wam4d.compare_report import write_report
+    from wam4d.compare.data import harvest
+    from wam4d.compare.report import write_report
 
     exp = load_experiment(args.experiment, getattr(args, "out", None))
     command = command_line(args)

@@ -17,10 +17,9 @@ from typing import Any
 import numpy as np
 
 from wam4d import stats
-from wam4d.compare_data import video_value
+from wam4d.compare.data import AVERAGE, video_value
 
-# The report's perturbed-average pseudo condition (see wam4d.compare_report).
-AVERAGE = "average"
+# The report's perturbed-average pseudo condition (see wam4d.compare.report).
 
 
 @dataclass(frozen=True)

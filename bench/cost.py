@@ -195,7 +195,7 @@ def probe_in_subprocesses(cfg: TrainConfig, modes: tuple[str, ...], steps: int,
     for mode in modes:
         spec = out / f"probe_{mode}.json"
         write_json_atomic(spec, {"config": to_dict(cfg), "mode": mode, "steps": steps, "out": str(out)})
-        procs[mode] = subprocess.Popen([sys.executable, "-m", "wam4d.train.cost", str(spec)],
+        procs[mode] = subprocess.Popen([sys.executable, "-m", "wam4d.bench.cost", str(spec)],
                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                        env={**os.environ, "WAM4D_QUIET": "1"})
         if not side_by_side:

@@ -41,6 +41,7 @@ import dataclasses
 import hashlib
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -359,3 +360,51 @@ def _kinds(kind: str, sections: list[Any]) -> list[str]:
 
 __all__ = ["ANALYSES", "Arm", "Experiment", "arm_config", "control_caveat", "digest", "load_experiment",
            "reference_extract", "section_identity", "shuffled_source", "step_fingerprint", "with_source"]
+
+
+@dataclass
+class Step:
+    """One unit of work of the plan."""
+
+    key: str                      # e.g. "train/geometric/s0"
+    kind: str                     # collect | extract | train | suite | probe | similarity | videopred
+    fingerprint: str              # identity of the result
+    full: str                     # identity of the exact invocation (resume only when equal)
+    action: Callable[[bool, bool], None]  # (resume, overwrite)
+    section: Any = None
+    grow: dict[str, int] = field(default_factory=dict)
+    arm: str = ""
+    seed: int | None = None
+    output: str = ""
+
+
+@dataclass
+class Plan:
+    exp: Experiment
+    steps: list[Step]
+    dataset: str
+    caches: dict[str, str]        # cache path -> its step key
+    reference_cache: str
+    runs: list[tuple[str, int]]   # (arm, seed) in plan order
+    sections: dict[str, dict[str, Any]]  # "arm/seed" -> resolved sections (for the record)
+
+    def step(self, key: str) -> Step:
+        return next(s for s in self.steps if s.key == key)
+
+
+def run_key(arm: str, seed: int) -> str:
+    return f"{arm}-s{seed}"
+
+
+def step_status(step: Step, state: dict[str, Any]) -> str:
+    """'done', 'resume' (same invocation started before) or 'fresh'."""
+    rec = state["steps"].get(step.key)
+    if rec and rec.get("fingerprint") == step.fingerprint and rec.get("grow", {}) == step.grow:
+        return "done"
+    if state["started"].get(step.key) == step.full:
+        return "resume"
+    return "fresh"
+
+
+def finished_keys(plan: Plan, state: dict[str, Any]) -> set[str]:
+    return {s.key for s in plan.steps if step_status(s, state) == "done"}

@@ -1,4 +1,5 @@
-"""``wam4d eval``: rollouts, the perturbation suite, clean->randomised, pictures, analyses."""
+"""The eval stage's analyses by name (rollouts, the perturbation suite, clean->randomised,
+pictures, video prediction, probes, similarity) and :func:`evaluate`, the stage's API."""
 
 from __future__ import annotations
 
@@ -9,8 +10,15 @@ from typing import Any
 import numpy as np
 
 from wam4d.config import EvalConfig
-from wam4d.errors import Wam4dError
-from wam4d.eval.runner import Context, collect_models, prepare, run_conditions
+from wam4d.eval import ANALYSES
+from wam4d.eval.runner import (
+    Context,
+    clean_condition,
+    collect_models,
+    prepare,
+    run_conditions,
+    single_conditions,
+)
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic
 
@@ -18,8 +26,8 @@ log = get_logger("wam4d.eval")
 
 
 def perturbation_listing() -> str:
+    from wam4d.eval import PERTURBATIONS
     from wam4d.eval.perturb import DIMENSIONS, LEVELS
-    from wam4d.registry import PERTURBATIONS
 
     lines = [f"levels: {', '.join(map(str, LEVELS))} (1 mild ... 5 severe); draws seeded by "
              "eval.perturbation_seed and the episode seed"]
@@ -27,18 +35,6 @@ def perturbation_listing() -> str:
         cls = PERTURBATIONS.get(name)
         lines.append(f"{name:11s} changes {cls.fields}\n{'':11s} {cls.levels_doc}")
     return "\n".join(lines)
-
-
-def clean_condition() -> Any:
-    from wam4d.eval.rollout import Condition
-
-    return Condition("clean")
-
-
-def single_conditions(cfg: EvalConfig, names: tuple[str, ...]) -> list[Any]:
-    from wam4d.eval.rollout import Condition
-
-    return [clean_condition()] + [Condition(n, (n,), cfg.level, cfg.perturbation_seed) for n in names]
 
 
 def rollouts(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]:
@@ -111,9 +107,9 @@ def clean2rand(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]
 
 def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
     """One picture per dimension: rows = levels (clean first), columns = episode seeds."""
+    from wam4d.envs.metaworld import MetaWorldTask
     from wam4d.eval.perturb import DIMENSIONS, LEVELS, PerturbedTask, build
     from wam4d.eval.report import image_grid, text_tile
-    from wam4d.eval.tasks import MetaWorldTask
 
     out = Path(ctx.cfg.output) / "viz-perturbations"
     task = MetaWorldTask(ctx.tasks[0], ctx.info.image_size, (ctx.info.camera,))
@@ -161,34 +157,29 @@ def _print(summary: dict[str, Any]) -> None:
     print(rollout_table(summary))
 
 
+def viz_pictures(ctx: Context, *, resume: bool, overwrite: bool) -> Path:
+    """Pictures are cheap and redrawn every time; ``resume`` / ``overwrite`` do not apply."""
+    return viz_perturbations(ctx)
+
+
+def evaluate(cfg: EvalConfig, analysis: str = "rollouts", *, resume: bool = False,
+             overwrite: bool = False, feature: str = "") -> Any:
+    """Run one analysis of ``ANALYSES`` on the checkpoint ``cfg`` names: the eval stage's API.
+
+    ``feature`` is the cache feature the token analyses (probe, similarity) read;
+    empty means the one the checkpoint was trained on.
+    """
+    ANALYSES.check(analysis)
+    ctx = prepare(cfg)
+    ctx.feature = feature
+    return ANALYSES.get(analysis)(ctx, resume=resume, overwrite=overwrite)
+
+
 def cli_eval(section: EvalConfig, args: argparse.Namespace) -> int:
+    """Handler of ``wam4d eval [ANALYSIS]``."""
     if getattr(args, "list_perturbations", False):
         print(perturbation_listing())
         return 0
-    analysis = getattr(args, "analysis", None) or "rollouts"
-    resume, overwrite = bool(getattr(args, "resume", False)), bool(getattr(args, "overwrite", False))
-    ctx = prepare(section)
-    if analysis == "rollouts":
-        rollouts(ctx, resume=resume, overwrite=overwrite)
-    elif analysis == "suite":
-        suite(ctx, resume=resume, overwrite=overwrite)
-    elif analysis == "clean2rand":
-        clean2rand(ctx, resume=resume, overwrite=overwrite)
-    elif analysis == "viz-perturbations":
-        viz_perturbations(ctx)
-    elif analysis == "videopred":
-        from wam4d.eval.videopred import run_videopred
-
-        run_videopred(ctx, resume=resume, overwrite=overwrite)
-    elif analysis == "probe":
-        from wam4d.eval.probes import run_probe
-
-        run_probe(ctx, resume=resume, overwrite=overwrite)
-    elif analysis == "similarity":
-        from wam4d.eval.similarity import run_similarity
-
-        run_similarity(ctx, resume=resume, overwrite=overwrite)
-    else:
-        raise Wam4dError(f"unknown analysis {analysis!r}; choose rollouts, suite, clean2rand, "
-                         "viz-perturbations, videopred, probe or similarity")
+    evaluate(section, getattr(args, "analysis", None) or "rollouts",
+             resume=bool(getattr(args, "resume", False)), overwrite=bool(getattr(args, "overwrite", False)))
     return 0

@@ -75,7 +75,7 @@ def plan_slots(cfg: CollectConfig) -> list[Slot]:
 
 
 def dataset_features(cfg: CollectConfig) -> dict[str, Any]:
-    from wam4d.eval.tasks import PROPRIO_NAMES
+    from wam4d.envs.metaworld import PROPRIO_NAMES
 
     size = cfg.image_size
     feats: dict[str, Any] = {}
@@ -106,7 +106,7 @@ class Recording:
 
 def record_episode(task: Any, seed: int, cfg: CollectConfig) -> Recording:
     """Run the scripted expert from ``seed``; record frames until success or the horizon."""
-    from wam4d.eval.tasks import proprio
+    from wam4d.envs.metaworld import proprio
 
     cams = cfg.cameras
     rec = Recording({c: [] for c in cams}, {c: [] for c in cams}, {c: [] for c in cams},
@@ -167,7 +167,7 @@ def _worker(slots: list[Slot], cfg: CollectConfig, parts: str, queue: Any) -> No
     """Record ``slots`` in order; report each settled slot on ``queue``."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     quiet_libraries()
-    from wam4d.eval.tasks import MetaWorldTask
+    from wam4d.envs.metaworld import MetaWorldTask
 
     envs: dict[str, MetaWorldTask] = {}
     try:
@@ -300,7 +300,7 @@ def _body_names(parts: Path, marker: dict[str, Any]) -> list[str]:
 def provenance(cfg: CollectConfig, markers: list[dict[str, Any]], episodes: list[dict[str, Any]],
                seconds: float) -> dict[str, Any]:
     """What the dataset records about itself for later stages."""
-    from wam4d.eval.tasks import MetaWorldTask
+    from wam4d.envs.metaworld import MetaWorldTask
 
     probe = MetaWorldTask(cfg.tasks[0], cfg.image_size, cfg.cameras)
     probe.reset(cfg.seed)
@@ -333,14 +333,14 @@ def provenance(cfg: CollectConfig, markers: list[dict[str, Any]], episodes: list
 
 
 def _instruction(task: str) -> str:
-    from wam4d.eval.tasks import instruction
+    from wam4d.envs.metaworld import instruction
 
     return instruction(task)
 
 
 def collect(cfg: CollectConfig, *, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
     """Run stage 0; returns the dataset provenance (also written into the dataset)."""
-    from wam4d.eval.tasks import check_tasks
+    from wam4d.envs.metaworld import check_tasks
 
     check_tasks(cfg.tasks)
     out, parts = _prepare_output(cfg, resume, overwrite)
@@ -355,6 +355,10 @@ def collect(cfg: CollectConfig, *, resume: bool = False, overwrite: bool = False
         _run_workers(todo, cfg, parts, workers, markers)
     prov = assemble(cfg, parts, out, [markers[s.index] for s in slots], time.time() - start)
     _print_summary(out, prov)
+    short = [t for t in cfg.tasks if len(prov["demo_seeds"][t]) < cfg.episodes_per_task]
+    if short:
+        log.warning("fewer demonstrations than asked for: %s (raise collect.max_attempts_per_episode "
+                    "or collect.horizon)", ", ".join(short))
     return prov
 
 
@@ -414,14 +418,10 @@ def _print_summary(out: Path, prov: dict[str, Any]) -> None:
 
 def cli_collect(cfg: CollectConfig, args: Any) -> int:
     if getattr(args, "list_tasks", False):
-        from wam4d.eval.tasks import instruction, task_names
+        from wam4d.envs.metaworld import instruction, task_names
 
         for name in task_names():
             print(f"{name:30s} {instruction(name)}")
         return 0
-    prov = collect(cfg, resume=args.resume, overwrite=args.overwrite)
-    short = [t for t in cfg.tasks if len(prov["demo_seeds"][t]) < cfg.episodes_per_task]
-    if short:
-        log.warning("fewer demonstrations than asked for: %s (raise collect.max_attempts_per_episode "
-                    "or collect.horizon)", ", ".join(short))
+    collect(cfg, resume=args.resume, overwrite=args.overwrite)
     return 0

@@ -1,6 +1,6 @@
 """The report of ``wam4d compare``: the paper's table shapes, paired statistics, claims.
 
-Built from ``<results_dir>/data`` only (see :mod:`wam4d.compare_data`), after
+Built from ``<results_dir>/data`` only (see :mod:`wam4d.compare.data`), after
 every finished step, so it always says exactly which runs its numbers come
 from and which are still missing. Tables: in-distribution success, the
 perturbation suite (+ average), trajectory probes, video prediction,
@@ -19,7 +19,8 @@ import numpy as np
 import yaml
 
 from wam4d import stats
-from wam4d.compare_data import (
+from wam4d.compare.data import (
+    AVERAGE,
     Results,
     data_dir,
     load_results,
@@ -27,12 +28,11 @@ from wam4d.compare_data import (
     units_of,
     video_value,
 )
-from wam4d.compare_plan import control_caveat
-from wam4d.compare_plots import difference_plot, similarity_plot, success_plot, training_plot
+from wam4d.compare.plan import control_caveat, finished_keys
+from wam4d.compare.plots import difference_plot, similarity_plot, success_plot, training_plot
 from wam4d.configtools import to_dict
 from wam4d.provenance import environment, write_json_atomic
 
-AVERAGE = "average"  # the perturbed-average pseudo condition
 SATURATED = 0.95     # probe Top-1 at or above which the probe task is called saturated
 
 
@@ -406,8 +406,7 @@ def similarity_section(a: Analysis, curves: dict[str, Any]) -> str:
 
 def write_report(plan: Any, state: dict[str, Any]) -> Path:
     """Rebuild ``<results_dir>/report.md`` (+ plots, status, environment) from the data folder."""
-    from wam4d.compare import finished_keys
-    from wam4d.compare_claims import claims_section
+    from wam4d.compare.claims import claims_section
 
     exp = plan.exp
     env = environment()  # before any output is rewritten, so the commit reads clean when it is

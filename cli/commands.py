@@ -17,8 +17,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from wam4d.config import ConfigError, PipelineConfig, load_pipeline
+from wam4d.config import ConfigError, PipelineConfig, given_keys, load_pipeline
 from wam4d.errors import Wam4dError
+from wam4d.eval import ANALYSES
 from wam4d.registry import UnknownNameError
 
 EPILOG = (
@@ -121,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
         "wam4d collect --resume          # finish an interrupted collection"])
     _add_common(p, resumable=True)
     p.add_argument("--list-tasks", action="store_true", help="print the available tasks and exit")
-    p.set_defaults(target="wam4d.eval.collect:cli_collect", section="collect")
+    p.set_defaults(target="wam4d.collect.job:cli_collect", section="collect")
 
     p = _command(sub, "extract", "run a frozen teacher over a dataset into a feature cache", [
         "wam4d extract --list-teachers",
@@ -140,6 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "for every camera")
     v.add_argument("--out", type=Path, default=None,
                    help="output directory (default: <extract.output>_viz/episode_NNNNNN)")
+    v.set_defaults(target="wam4d.extract.viz:cli_viz")
     p.set_defaults(target="wam4d.extract.job:cli_extract", section=("extract", "store"))
 
     p = _command(sub, "cache", "inspect or verify a feature cache", [
@@ -176,11 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, resumable=True)
     p.add_argument("--list-perturbations", action="store_true",
                    help="print the perturbation dimensions, what each changes per level, and exit")
-    p.add_argument("analysis", nargs="?", default="rollouts",
-                   choices=["rollouts", "suite", "clean2rand", "viz-perturbations", "videopred",
-                            "probe", "similarity"],
+    p.add_argument("analysis", nargs="?", default="rollouts", choices=ANALYSES.names(),
                    help="what to run (default: rollouts)")
-    p.set_defaults(target="wam4d.eval.cli:cli_eval", section="eval")
+    p.set_defaults(target="wam4d.eval.analyses:cli_eval", section="eval")
 
     p = _command(sub, "bench", "benchmarks (cost: baseline vs cached vs online step)", [
         "wam4d bench cost",
@@ -189,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("what", choices=["cost"],
                    help="cost: time and peak memory of a training step in each of bench.modes; "
                         "writes <bench.output>/cost.json and cost.md")
-    p.set_defaults(target="wam4d.train.cost:cli_bench", section="bench")
+    p.set_defaults(target="wam4d.bench.cost:cli_bench", section="bench")
 
     p = _command(sub, "run", "the whole pipeline on pipeline.yaml, skipping finished stages", [
         "wam4d run",
@@ -198,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from", dest="from_stage", default=None,
                    choices=["collect", "extract", "train", "eval", "bench", "report"],
                    help="redo this stage and every later one")
-    p.set_defaults(target="wam4d.pipeline_run:cli_run", section="*")
+    p.set_defaults(target="wam4d.cli.run:cli_run", section="*")
 
     p = _command(sub, "compare", "train and evaluate the arms of an experiment; one report", [
         "wam4d compare experiments/metaworld_cpu.yaml --dry-run",
@@ -214,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rebuild the report from the finished steps; run nothing")
     p.add_argument("--commit", action="store_true",
                    help="git-commit the results folder after every finished evaluation step")
-    p.set_defaults(target="wam4d.compare:cli_compare", section=None)
+    p.set_defaults(target="wam4d.compare.run:cli_compare", section=None)
     return parser
 
 
@@ -277,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg: PipelineConfig = load_pipeline(path, overrides)
             names = args.section if isinstance(args.section, tuple) else (args.section,)
             sections = [cfg] if args.section == "*" else [getattr(cfg, n) for n in names]
+            args.given = given_keys(path, overrides)
         elif overrides:
             raise ConfigError(f"'wam4d {args.command}' takes no config overrides: {overrides}")
         result = _handler(args.target)(*sections, args)

@@ -1,0 +1,1 @@
+"""Benchmarks behind ``wam4d bench``: training-step cost; teacher accuracy."""

@@ -1,0 +1,1 @@
+"""The collect stage: scripted demonstrations recorded as LeRobot datasets."""

@@ -1,0 +1,1 @@
+"""Simulated environments the collect and eval stages share (Meta-World)."""

@@ -1,0 +1,228 @@
+"""Episodes of a LeRobotDataset (v3) as every stage reads them: frames and sidecar geometry.
+
+:class:`DatasetSource` opens a local dataset once (never downloading: its
+layout is checked first) and decodes frames through lerobot's own
+``decode_video_frames`` (pyav backend by default) at the timestamps the
+dataset records, image features from their stored PNG/JPEG bytes, and for
+simulator datasets the geometry sidecar slice of the same frames. The extract
+stage builds teacher clips from it, the trainer's windows and online mode and
+the eval stage's probes read through it.
+"""
+
+from __future__ import annotations
+
+import io
+import warnings
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wam4d.errors import Wam4dError
+from wam4d.store.dataset_meta import camera_keys, read_collect_provenance, read_info
+from wam4d.store.sidecar import SIDECAR_NAME, ClipGeometry, Sidecar
+
+TOLERANCE_S = 1e-4  # lerobot's default frame-timestamp tolerance
+
+
+def check_layout(root: str | Path) -> dict[str, Any]:
+    """Refuse a directory that is not a complete local LeRobot v3 dataset, naming what is
+    missing; returns its ``meta/info.json``.
+
+    Checked before lerobot is called: lerobot fetches missing metadata, frame
+    or video files from the Hugging Face Hub, taking the path for a repo id.
+    wam4d never downloads.
+    """
+    root = Path(root)
+    fix = ("wam4d reads datasets from disk only and never downloads: copy the complete dataset "
+           "there, point to its root, or re-create it with `wam4d collect`")
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such dataset directory; {fix}")
+    info = read_info(root)
+    version = str(info.get("codebase_version", "?"))
+    if not version.startswith("v3"):
+        raise FileNotFoundError(f"{root}: a LeRobot {version} dataset; wam4d reads v3.0 (convert it "
+                                "with `python -m lerobot.datasets.v30.convert_dataset_v21_to_v30`)")
+    episodes = sorted((root / "meta" / "episodes").glob("chunk-*/*.parquet"))
+    missing = [rel for rel in ("meta/tasks.parquet",) if not (root / rel).is_file()]
+    if not episodes:
+        missing.append("meta/episodes/ (the episode index)")
+    videos = [k for k, f in info["features"].items() if f.get("dtype") == "video"]
+    for top, needed in (("data", True), ("videos", bool(videos))):
+        if needed and not (root / top).is_dir():
+            missing.append(f"{top}/ (the {'frame parquet' if top == 'data' else 'video'} files)")
+    if not missing:
+        files = set().union(*episode_files(root, info).values())
+        absent = sorted(f for f in files if not (root / f).is_file())
+        missing += absent[:5] + ([f"... ({len(absent)} files in all)"] if len(absent) > 5 else [])
+    if missing:
+        raise FileNotFoundError(f"{root}: not a complete LeRobot v3 dataset, missing: "
+                                f"{', '.join(missing)}; {fix}")
+    return info
+
+
+def episode_files(root: str | Path, info: dict[str, Any]) -> dict[int, set[str]]:
+    """The data and video files (paths relative to ``root``) each episode's frames lie in,
+    from the dataset's episode index (``meta/episodes/``)."""
+    import pyarrow.parquet as pq
+
+    videos = [k for k, f in info["features"].items() if f.get("dtype") == "video"]
+    names = ["episode_index", "data/chunk_index", "data/file_index"]
+    names += [f"videos/{k}/{c}" for k in videos for c in ("chunk_index", "file_index")]
+    out: dict[int, set[str]] = {}
+    for path in sorted((Path(root) / "meta" / "episodes").glob("chunk-*/*.parquet")):
+        cols = pq.read_table(path, columns=names).to_pydict()
+        for row, ep in enumerate(cols["episode_index"]):
+            files = {info["data_path"].format(chunk_index=cols["data/chunk_index"][row],
+                                              file_index=cols["data/file_index"][row])}
+            files.update(info["video_path"].format(
+                video_key=k, chunk_index=cols[f"videos/{k}/chunk_index"][row],
+                file_index=cols[f"videos/{k}/file_index"][row]) for k in videos)
+            out[int(ep)] = files
+    return out
+
+
+class DatasetSource:
+    """Read access to one LeRobotDataset for extraction (one per process)."""
+
+    def __init__(self, root: str | Path, video_backend: str = "pyav"):
+        self.root = Path(root)
+        self.info = check_layout(self.root)
+        self.video_backend = video_backend
+        self.collect = read_collect_provenance(self.root)
+        self._geometry_cache: tuple[tuple[int, str], Any] | None = None
+        self._times: dict[int, np.ndarray] = {}
+
+    # -- description --------------------------------------------------------
+    @cached_property
+    def meta(self) -> Any:
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+        repo_id = (self.collect or {}).get("config", {}).get("repo_id", "local/dataset")
+        return LeRobotDatasetMetadata(repo_id, root=self.root)
+
+    @property
+    def repo_id(self) -> str:
+        return str(self.meta.repo_id)
+
+    @property
+    def camera_keys(self) -> list[str]:
+        return camera_keys(self.info)
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.info["total_episodes"])
+
+    @cached_property
+    def episode_lengths(self) -> list[int]:
+        eps = self.meta.episodes
+        order = np.argsort(np.asarray(eps["episode_index"]))
+        return [int(np.asarray(eps["length"])[i]) for i in order]
+
+    def frame_shape(self, key: str) -> tuple[int, int]:
+        """(height, width) of camera ``key`` as the dataset declares it."""
+        feat = self.info["features"][key]
+        names = feat.get("names") or ["height", "width", "channels"]
+        shape = dict(zip(names, feat["shape"], strict=False))
+        return int(shape.get("height", feat["shape"][0])), int(shape.get("width", feat["shape"][1]))
+
+    def check_cameras(self, keys: list[str] | tuple[str, ...]) -> list[str]:
+        """The camera keys to extract (all when empty); unknown keys fail naming the valid ones."""
+        have = self.camera_keys
+        if not keys:
+            if not have:
+                raise Wam4dError(f"{self.root}: the dataset has no camera (video or image) features")
+            return have
+        bad = [k for k in keys if k not in have]
+        if bad:
+            raise Wam4dError(f"{self.root}: camera key(s) {', '.join(bad)} not in the dataset "
+                             f"(meta/info.json has {', '.join(have) or 'none'}); fix extract.cameras")
+        return list(keys)
+
+    # -- geometry -----------------------------------------------------------
+    @property
+    def sidecar_path(self) -> Path:
+        return self.root / SIDECAR_NAME
+
+    @property
+    def has_geometry(self) -> bool:
+        return (self.sidecar_path / "zarr.json").exists()
+
+    @cached_property
+    def sidecar(self) -> Sidecar:
+        return Sidecar.open(self.sidecar_path)
+
+    def sidecar_camera(self, key: str) -> str:
+        """The sidecar (simulator) name of dataset camera ``key``."""
+        for name, cam in ((self.collect or {}).get("cameras") or {}).items():
+            if cam.get("key") == key:
+                return str(name)
+        return key.removeprefix("observation.images.")
+
+    def geometry(self, episode: int, key: str, frame_ids: np.ndarray) -> ClipGeometry:
+        """Sidecar geometry of ``frame_ids`` of one episode and camera (episodes read whole, kept one at a time)."""
+        cam = self.sidecar_camera(key)
+        if self._geometry_cache is None or self._geometry_cache[0] != (episode, cam):
+            if cam not in self.sidecar.cameras:
+                raise Wam4dError(f"{self.sidecar_path}: no camera {cam!r} for {key} (sidecar has "
+                                 f"{', '.join(self.sidecar.cameras)})")
+            geom = self.sidecar.episode(episode, cameras=[cam])
+            if geom.length != self.episode_lengths[episode]:
+                raise Wam4dError(f"{self.sidecar_path}: episode {episode} has {geom.length} frames, the "
+                                 f"dataset {self.episode_lengths[episode]}; re-collect the dataset")
+            self._geometry_cache = ((episode, cam), geom)
+        geom = self._geometry_cache[1]
+        frames = geom.cameras[cam]
+        ids = np.asarray(frame_ids)
+        return ClipGeometry(depth=frames.depth[ids], segmentation=frames.segmentation[ids], K=frames.K,
+                            T_world_cam=frames.T_world_cam[ids], body_pos=geom.body_pos[ids],
+                            body_quat=geom.body_quat[ids])
+
+    # -- frames -------------------------------------------------------------
+    def _episode_rows(self, episode: int, columns: list[str]) -> dict[str, list]:
+        import pyarrow.parquet as pq
+
+        path = self.root / self.meta.get_data_file_path(episode)
+        table = pq.read_table(path, columns=["episode_index", "frame_index", *columns],
+                              filters=[("episode_index", "==", episode)])
+        rows = table.to_pydict()
+        order = np.argsort(rows["frame_index"])
+        return {c: [rows[c][i] for i in order] for c in columns}
+
+    def timestamps(self, episode: int) -> np.ndarray:
+        if episode not in self._times:
+            self._times[episode] = np.asarray(self._episode_rows(episode, ["timestamp"])["timestamp"],
+                                              dtype=np.float64)
+        return self._times[episode]
+
+    def frames(self, episode: int, key: str, frame_ids: np.ndarray) -> np.ndarray:
+        """uint8 RGB ``[len(frame_ids), H, W, 3]`` of one episode and camera."""
+        ids = np.asarray(frame_ids, dtype=np.int64)
+        if self.info["features"][key]["dtype"] == "video":
+            from lerobot.datasets.video_utils import decode_video_frames
+
+            ep = self.meta.episodes[episode]
+            path = self.root / self.meta.get_video_file_path(episode, key)
+            start = float(ep[f"videos/{key}/from_timestamp"])
+            ts = [start + float(t) for t in self.timestamps(episode)[ids]]
+            try:
+                with warnings.catch_warnings():  # torchvision's notice that its video API is deprecated
+                    warnings.filterwarnings("ignore", message=".*video decoding and encoding capabilities")
+                    out = decode_video_frames(path, ts, TOLERANCE_S, self.video_backend)
+            except Exception as err:  # noqa: BLE001 - any decoder failure names the file
+                raise Wam4dError(f"{path}: cannot decode episode {episode} frames "
+                                 f"{ids[0]}..{ids[-1]} ({type(err).__name__}: {str(err)[:300]}); "
+                                 "the video file is corrupt or truncated: re-collect or restore it") from err
+            frames = (out.permute(0, 2, 3, 1).numpy() * 255.0).round().astype(np.uint8)
+        else:
+            from PIL import Image
+
+            cells = self._episode_rows(episode, [key])[key]
+            frames = np.stack([np.asarray(Image.open(io.BytesIO(cells[i]["bytes"])).convert("RGB"))
+                               for i in ids])
+        h, w = self.frame_shape(key)
+        if frames.shape != (len(ids), h, w, 3):
+            raise Wam4dError(f"{self.root}: episode {episode} {key}: decoded {list(frames.shape)}, "
+                             f"expected [{len(ids)}, {h}, {w}, 3]")
+        return frames
