@@ -37,7 +37,7 @@ from wam4d.outputs import check_removable, claim_output, has_content, remove_out
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import environment, write_json_atomic, write_resolved_config
 from wam4d.store import dataset_id
-from wam4d.store.dataset_meta import COLLECT_PROVENANCE
+from wam4d.store.dataset_meta import COLLECT_PROVENANCE, camera_key
 from wam4d.store.image_stats import rewrite_image_stats
 from wam4d.store.sidecar import SIDECAR_NAME, CameraFrames, EpisodeGeometry, Sidecar, episode_key
 
@@ -46,10 +46,6 @@ log = get_logger("wam4d.collect")
 STATE_KEY = "observation.state"
 ENV_STATE_KEY = "observation.environment_state"
 ACTION_KEY = "action"
-
-
-def camera_key(camera: str) -> str:
-    return f"observation.images.{camera}"
 
 
 @dataclass(frozen=True)

@@ -489,8 +489,4 @@ def _write_records(plan: Any, state: dict[str, Any], done: set[str], results: Pa
         "wall_time_h": round(total / 3600, 3), "steps": steps})
 
 
-def fmt_interval(d: stats.Difference | None, scale: float, digits: int) -> str:
-    return _diff_cell(d, scale, digits)
-
-
-__all__ = ["AVERAGE", "Analysis", "data_dir", "fmt_interval", "write_report"]
+__all__ = ["AVERAGE", "Analysis", "data_dir", "write_report"]

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from wam4d.errors import Wam4dError
-from wam4d.store.dataset_meta import read_collect_provenance
+from wam4d.store.dataset_meta import camera_key, camera_name, read_collect_provenance
 
 
 class ExpertPolicy:
@@ -100,29 +100,20 @@ def _dataset_facts(root: str) -> tuple[dict[str, Any] | None, dict[str, list[int
     return prov, seeds
 
 
-def camera_name(prov: dict[str, Any] | None, key: str) -> str:
-    """Meta-World camera name of dataset key ``key`` (``observation.images.corner3``)."""
-    if prov:
-        for name, cam in prov.get("cameras", {}).items():
-            if cam.get("key") == key or name == key:
-                return name
-    return key.removeprefix("observation.images.")
-
-
 def expert_info(dataset: str, camera: str, image_size: int) -> PolicyInfo:
     """Facts for the scripted expert: rendering from ``dataset``'s provenance when given."""
     prov, seeds = _dataset_facts(dataset)
     if prov is not None:
         cams = list(prov.get("cameras", {}))
-        wanted = camera.removeprefix("observation.images.")
+        wanted = camera_name(camera)
         cam = wanted if wanted in cams else (cams[0] if cams else "corner3")
         size = int(prov.get("image_size", image_size))
         tasks: tuple[str, ...] = tuple(prov.get("tasks", ()))
         codec = str(prov.get("codec", ""))
     else:
         cam, size, tasks, codec = camera or "corner3", image_size, (), ""
-    cam = camera_name(prov, cam)
-    return PolicyInfo(tasks=tasks, camera=cam, camera_key=f"observation.images.{cam}", image_size=size,
+    cam = camera_name(cam, prov)
+    return PolicyInfo(tasks=tasks, camera=cam, camera_key=camera_key(cam), image_size=size,
                       dataset_root=dataset if prov is not None else "", codec=codec, demo_seeds=seeds,
                       identity={"kind": "expert"})
 
@@ -148,7 +139,7 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
     for attr in ("step", "fingerprint", "mode"):
         if getattr(policy, attr, None) is not None:
             identity[attr] = getattr(policy, attr)
-    return PolicyInfo(tasks=tuple(policy.tasks), camera=camera_name(prov, key), camera_key=key,
+    return PolicyInfo(tasks=tuple(policy.tasks), camera=camera_name(key, prov), camera_key=key,
                       image_size=size, dataset_root=dataset if prov is not None else "",
                       codec=codec, demo_seeds=seeds, identity=identity)
 

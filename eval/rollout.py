@@ -24,7 +24,7 @@ import time
 import warnings
 import zlib
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -289,7 +289,3 @@ def run_jobs(jobs: list[Job], spec: PolicySpec, settings: Settings, cond_dirs: d
                          "fix the cause and re-run with --resume") from err
     finally:
         progress.close()
-
-
-def settings_dict(settings: Settings) -> dict[str, Any]:
-    return asdict(settings)

@@ -31,6 +31,23 @@ def read_info(root: str | Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
+IMAGE_PREFIX = "observation.images."
+
+
+def camera_key(name: str) -> str:
+    """Dataset feature key of simulator camera ``name`` (``corner3`` -> ``observation.images.corner3``)."""
+    return name if name.startswith(IMAGE_PREFIX) else f"{IMAGE_PREFIX}{name}"
+
+
+def camera_name(key: str, collect: dict[str, Any] | None = None) -> str:
+    """Simulator camera name of dataset key (or name) ``key``: from the collect provenance's
+    camera table when there is one, else the key without its prefix."""
+    for name, cam in ((collect or {}).get("cameras") or {}).items():
+        if cam.get("key") == key or name == key:
+            return str(name)
+    return key.removeprefix(IMAGE_PREFIX)
+
+
 def camera_keys(info: dict[str, Any]) -> list[str]:
     """Image/video feature keys of a dataset, in declaration order."""
     return [k for k, f in info["features"].items() if f.get("dtype") in ("video", "image")]

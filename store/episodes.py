@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from wam4d.errors import Wam4dError
-from wam4d.store.dataset_meta import camera_keys, read_collect_provenance, read_info
+from wam4d.store.dataset_meta import camera_keys, camera_name, read_collect_provenance, read_info
 from wam4d.store.sidecar import SIDECAR_NAME, ClipGeometry, Sidecar
 
 TOLERANCE_S = 1e-4  # lerobot's default frame-timestamp tolerance
@@ -155,10 +155,7 @@ class DatasetSource:
 
     def sidecar_camera(self, key: str) -> str:
         """The sidecar (simulator) name of dataset camera ``key``."""
-        for name, cam in ((self.collect or {}).get("cameras") or {}).items():
-            if cam.get("key") == key:
-                return str(name)
-        return key.removeprefix("observation.images.")
+        return camera_name(key, self.collect)
 
     def geometry(self, episode: int, key: str, frame_ids: np.ndarray) -> ClipGeometry:
         """Sidecar geometry of ``frame_ids`` of one episode and camera (episodes read whole, kept one at a time)."""

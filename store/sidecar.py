@@ -19,14 +19,13 @@ Layout (zarr v3)::
           T_world_cam  [F, 4, 4] float64  camera-to-world (OpenCV axes)
 
 An episode group is written by one process and marked ``complete`` last;
-readers ignore incomplete groups. Episode groups can be written under a
-temporary name and renamed into place (:func:`rename_episode`).
+readers ignore incomplete groups (a collect worker writes each episode's
+group in its own part folder, and assembly copies complete groups only).
 """
 
 from __future__ import annotations
 
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,12 +162,3 @@ class Sidecar:
             if name.startswith("episode_") and self.has_episode(name):
                 out.append(int(name.split("_")[1]))
         return out
-
-
-def rename_episode(path: str | Path, old_key: str, new_index: int) -> None:
-    """Move a complete episode group written under ``old_key`` to its final index."""
-    path = Path(path)
-    dst = path / episode_key(new_index)
-    if dst.exists():
-        shutil.rmtree(dst)
-    os.replace(path / old_key, dst)

@@ -27,7 +27,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -368,8 +367,3 @@ class Aligner(nn.Module):
             if moving is not None:
                 out["motion_moving"] = moving.float().mean()  # share of entries L_motion averages
             return out
-
-
-def teacher_tokens_np(arr: np.ndarray) -> torch.Tensor:
-    """A cache/teacher array as a float32 tensor that never requires grad."""
-    return torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32))

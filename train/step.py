@@ -16,19 +16,23 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from wam4d.config import AlignConfig
+from wam4d.config import TrainConfig
 from wam4d.train.align import Aligner, BlockCapture, group_frames, latent_frame_groups, pool_grid
 from wam4d.train.data import normalise_frames
 from wam4d.train.wam_dit import T_MIN
 
+_DEFAULTS = TrainConfig()
+
 
 @dataclass(frozen=True)
 class Weights:
-    latent: float = 1.0
-    action: float = 1.0
-    motion: float = AlignConfig().lambda_motion
-    dest: float = AlignConfig().lambda_dest
-    latent_space: str = "velocity"  # L_latent on the velocity, or on the clean target (x-head only)
+    """The loss weights of one step; the defaults are the config's (``train.*``)."""
+
+    latent: float = _DEFAULTS.latent_weight
+    action: float = _DEFAULTS.action_weight
+    motion: float = _DEFAULTS.align.lambda_motion
+    dest: float = _DEFAULTS.align.lambda_dest
+    latent_space: str = _DEFAULTS.latent_loss  # on the velocity, or on the clean target (x-head only)
 
     @classmethod
     def from_config(cls, cfg: Any) -> Weights:
