@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import os
 import subprocess
@@ -35,6 +34,7 @@ import yaml
 
 from wam4d.config import PipelineConfig
 from wam4d.configtools import to_dict
+from wam4d.fingerprint import digest, identity
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
 
@@ -109,8 +109,10 @@ def resolve(cfg: PipelineConfig, given: frozenset[str] = frozenset()) -> Pipelin
 
 
 def fingerprint(section: Any, upstream: str) -> str:
-    blob = json.dumps({"section": to_dict(section), "upstream": upstream}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    """A stage's identity: its section's result fields (as declared; the eval stage runs the
+    suite) and the fingerprint of the stages before it."""
+    parts = section if isinstance(section, tuple) else (section,)
+    return digest({"section": [identity(s, "suite") for s in parts], "upstream": upstream})
 
 
 def extract_stage(cfg: PipelineConfig, resume: bool) -> int:

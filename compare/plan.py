@@ -38,16 +38,15 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
-import json
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from wam4d.config import PERTURBATION_NAMES, PipelineConfig
+from wam4d.config import PERTURBATION_NAMES, EvalConfig, PipelineConfig
 from wam4d.configtools import ConfigError, build, load_yaml, to_dict
+from wam4d.fingerprint import digest, identity
 
 ANALYSES = ("probe", "similarity", "videopred")
 SECTIONS = ("collect", "store", "extract", "train", "eval")
@@ -61,20 +60,6 @@ PLANNED = {"collect.output", "extract.dataset", "extract.output", "train.dataset
 SHARED_EVAL = {"eval.seed", "eval.episodes_per_task", "eval.tasks", "eval.camera", "eval.horizon",
                "eval.perturbation_seed", "eval.videopred_episodes", "eval.analysis_windows",
                "eval.val_fraction"}
-# Fields of each step's section that its result depends on (None = all but the excluded).
-EXCLUDED = {"collect": {"output", "workers"}, "store": {"fsync"},
-            "extract": {"dataset", "output"},
-            "train": {"dataset", "cache", "output", "num_workers", "threads", "log_every",
-                      "grad_ratio_every", "ckpt_every", "keep_last", "cache_fingerprint", "teacher_weights"}}
-EVAL_FIELDS = {
-    "suite": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps", "suite",
-              "level", "perturbation_seed", "device"),
-    "videopred": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps", "videopred_flow_steps",
-                  "videopred_samples", "suite", "level", "perturbation_seed", "device"),
-    "probe": ("probe_layer", "probe_hidden", "probe_steps", "probe_lr", "probe_tau", "probe_target",
-              "analysis_windows", "feature_t", "val_fraction", "seed", "device"),
-    "similarity": ("analysis_windows", "feature_t", "seed", "device"),
-}
 # Counts a finished step may grow on resume (episode k never depends on the count).
 GROW = {"suite": "episodes_per_task", "videopred": "videopred_episodes"}
 
@@ -335,17 +320,12 @@ def control_caveat(exp: Experiment, train_sections: dict[str, dict[str, Any]]) -
 # -- fingerprints -------------------------------------------------------------------
 
 def section_identity(kind: str, section: Any) -> dict[str, Any]:
-    """The part of a step's section its result depends on."""
-    d = to_dict(section)
-    if kind in EVAL_FIELDS:
-        return {k: d[k] for k in EVAL_FIELDS[kind]}
+    """The part of a step's section its result depends on (as its fields declare,
+    :mod:`wam4d.fingerprint`); an eval step's fields are those of its analysis."""
+    d = identity(section, kind if isinstance(section, EvalConfig) else None)
     if kind == "train" and d.get("mode") == "baseline":
         d.pop("align", None)  # alignment settings are unused without a teacher
-    return {k: v for k, v in d.items() if k not in EXCLUDED.get(kind, set())}
-
-
-def digest(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return d
 
 
 def step_fingerprint(kind: str, sections: list[Any], upstream: list[str]) -> str:

@@ -27,6 +27,7 @@ from wam4d.eval.policies import (
     expert_info,
 )
 from wam4d.eval.rollout import Condition, Settings, plan_jobs, read_episodes, run_jobs
+from wam4d.fingerprint import resume_checked
 from wam4d.outputs import claim_output, has_content, remove_output
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
@@ -34,10 +35,6 @@ from wam4d.provenance import write_json_atomic, write_resolved_config
 log = get_logger("wam4d.eval")
 
 # Settings a resumed run must share with the first one (episodes may be added).
-_RESUME_KEYS = ("policy", "checkpoint", "dataset", "tasks", "camera", "seed", "horizon",
-                "execute_steps", "flow_steps", "level", "perturbation_seed")
-
-
 @dataclass
 class Context:
     """A policy ready to be evaluated: how to load it, what it is, where results go."""
@@ -107,7 +104,7 @@ def _inputs(ctx: Context) -> list[str]:
 def _fingerprint(ctx: Context, analysis: str, conditions: list[Condition]) -> dict[str, Any]:
     c = asdict(ctx.cfg)
     return {"analysis": analysis, "model": ctx.model, "policy_identity": ctx.info.identity,
-            **{k: c[k] for k in _RESUME_KEYS}, "tasks": list(ctx.tasks),
+            **{k: c[k] for k in resume_checked(EvalConfig, analysis)}, "tasks": list(ctx.tasks),
             "conditions": [asdict(x) for x in conditions]}
 
 

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from typing import Any
 
 from wam4d.errors import Wam4dError
+from wam4d.fingerprint import digest
 
 REBUILD_HINT = ("rebuild it with `wam4d extract --overwrite` (or point to another cache path / "
                 "the configuration it was built with)")
@@ -52,9 +52,8 @@ def canonical(value: Any) -> Any:
 
 def fingerprint(provenance: dict[str, Any], layout: dict[str, Any]) -> str:
     """20 hex digits of sha256 over the canonical JSON of provenance and layout."""
-    doc = json.dumps({"provenance": canonical(provenance), "layout": canonical(layout)},
-                     sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(doc.encode()).hexdigest()[:20]
+    return digest({"provenance": canonical(provenance), "layout": canonical(layout)}, length=20,
+                  compact=True)
 
 
 def diff(have: Any, want: Any, prefix: str = "", *, subset: bool = False) -> list[tuple[str, Any, Any]]:

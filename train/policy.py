@@ -10,14 +10,13 @@ the very transform of the training data pipeline.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from wam4d.fingerprint import digest
 from wam4d.train import BACKBONES
 from wam4d.train.checkpoint import load_checkpoint, resolve
 from wam4d.train.data import Stats, normalise_frames, preprocess, resize_frames, to_uint8
@@ -63,8 +62,7 @@ class Policy:
         self.action_dim = mcfg.action_dim
         self.mode = meta["mode"]
         self.cache_fingerprint = (meta.get("cache") or {}).get("fingerprint")
-        digest = hashlib.sha256(json.dumps({"path": str(path), "step": self.step}).encode())
-        self.fingerprint = digest.hexdigest()[:16]
+        self.fingerprint = digest({"path": str(path), "step": self.step})
         self._text_cache: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------ inputs

@@ -30,6 +30,7 @@ import torch.distributed as dist
 from wam4d.config import TrainConfig
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
+from wam4d.fingerprint import resumable_fields
 from wam4d.outputs import check_removable, claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_resolved_config
@@ -40,9 +41,8 @@ from wam4d.train.step import aligned_block_params, draw_noise, gradient_norms, n
 
 log = get_logger("wam4d.train")
 
-# Fields that may change between a run and its resumption.
-RESUMABLE = {"steps", "log_every", "grad_ratio_every", "ckpt_every", "val_every", "keep_last",
-             "num_workers", "threads", "output", "dataset", "cache", "device", "teacher_weights"}
+# Fields that may change between a run and its resumption (declared on TrainConfig).
+RESUMABLE = resumable_fields(TrainConfig)
 
 
 def lr_factor(step: int, total: int, warmup_frac: float, min_frac: float) -> float:

@@ -31,7 +31,7 @@ PERTURBATION_NAMES = ("camera", "robot", "language", "light", "background", "noi
 class CollectConfig:
     """Stage 0: scripted Meta-World demonstrations written as a LeRobotDataset."""
 
-    output: str = field("runs/default/dataset", doc="dataset root directory")
+    output: str = field("runs/default/dataset", doc="dataset root directory", result=False, resume=True)
     repo_id: str = field("wam4d/metaworld", doc="LeRobot repo id recorded in the dataset")
     tasks: tuple[str, ...] = field(list(DEFAULT_TASKS), doc="Meta-World v3 task names")
     episodes_per_task: int = field(40, min=1, doc="successful demonstrations kept per task")
@@ -43,7 +43,7 @@ class CollectConfig:
     codec: Literal["libsvtav1", "h264", "hevc", "png"] = field(
         "h264", doc="video codec; 'png' stores lossless frames (no train/test codec gap)")
     sidecar: bool = field(True, doc="write the geometry sidecar (depth, segmentation, poses)")
-    workers: int = field(0, min=0, doc="parallel worker processes; 0 = one per core")
+    workers: int = field(0, min=0, doc="parallel worker processes; 0 = one per core", result=False, resume=True)
 
 
 @dataclass(frozen=True)
@@ -54,15 +54,15 @@ class StoreConfig:
         "float16", doc="on-disk feature dtype (bfloat16 is stored as uint16 bit patterns)")
     chunk_mib: float = field(1.0, min=0.05, max=64.0,
                              doc="target inner-chunk size (MiB); one shard file per episode")
-    fsync: bool = field(True, doc="fsync shard files before each done marker (power-loss safety)")
+    fsync: bool = field(True, doc="fsync shard files before each done marker (power-loss safety)", result=False, resume=True)
 
 
 @dataclass(frozen=True)
 class ExtractConfig:
     """Stage 1: run a frozen teacher over the dataset into the feature cache."""
 
-    dataset: str = field("runs/default/dataset", doc="LeRobotDataset root to read")
-    output: str = field("runs/default/cache", doc="feature cache (zarr group) to write")
+    dataset: str = field("runs/default/dataset", doc="LeRobotDataset root to read", result=False, resume=True)
+    output: str = field("runs/default/cache", doc="feature cache (zarr group) to write", result=False, resume=True)
     teacher: str = field("geometric", doc="teacher name (see `wam4d extract --list-teachers`)")
     teacher_args: dict[str, Any] = field({}, doc="teacher-specific options, validated by the teacher")
     cameras: tuple[str, ...] = field([], doc="camera keys to extract; empty = every camera")
@@ -106,15 +106,15 @@ class AlignConfig:
 class TrainConfig:
     """Stage 2: train the world action model (baseline, cached or online)."""
 
-    dataset: str = field("runs/default/dataset", doc="LeRobotDataset root")
-    cache: str = field("runs/default/cache", doc="feature cache (cached/online modes)")
-    cache_fingerprint: str = field("", doc="expected cache fingerprint; empty = accept the cache's")
-    output: str = field("runs/default/train", doc="run directory (checkpoints, logs)")
+    dataset: str = field("runs/default/dataset", doc="LeRobotDataset root", result=False, resume=True)
+    cache: str = field("runs/default/cache", doc="feature cache (cached/online modes)", result=False, resume=True)
+    cache_fingerprint: str = field("", doc="expected cache fingerprint; empty = accept the cache's", result=False)
+    output: str = field("runs/default/train", doc="run directory (checkpoints, logs)", result=False, resume=True)
     mode: Literal["baseline", "cached", "online"] = field("cached", doc="alignment target source")
     teacher_weights: str = field(
         "", doc="online mode: the teacher's weights file if it moved since extraction (loaded only if "
         "its sha256 is the cache's); empty = extract.teacher_args.weights if extract.output is "
-        "train.cache, else the cache's path")
+        "train.cache, else the cache's path", result=False, resume=True)
     backbone: str = field("wam_dit", doc="backbone name")
     preset: str = field("default", doc="backbone size preset (wam_dit: tiny, small, default, base, large, xl)")
     attention: Literal["joint", "causal"] = field("joint", doc="joint, or frame-causal over video frames")
@@ -132,7 +132,7 @@ class TrainConfig:
     future_frames: int = field(2, min=1, doc="predicted future video frames")
     frame_stride: int = field(8, min=1, doc="dataset frames between video frames (window: future_frames * frame_stride)")
     action_chunk: int = field(8, min=1, doc="actions predicted per chunk (<= future_frames * frame_stride)")
-    steps: int = field(2000, min=1, doc="optimisation steps")
+    steps: int = field(2000, min=1, doc="optimisation steps", resume=True)
     batch_size: int = field(64, min=1, doc="per-process micro-batch size")
     grad_accum: int = field(1, min=1, doc="micro-batches per optimiser step")
     lr: float = field(1e-3, min=0.0, doc="peak learning rate (1e-3: the default preset's video branch learns motion within 600 steps; 3e-4 does not)")
@@ -152,20 +152,20 @@ class TrainConfig:
         "x", doc="L_latent on the velocity, or on the predicted clean target (x head only)")
     action_weight: float = field(1.0, min=0.0, doc="weight of L_action")
     precision: Literal["auto", "fp32", "bf16"] = field("auto", doc="auto = bf16 on GPU, fp32 on CPU")
-    device: str = field("auto", doc="auto = cuda when available, else cpu")
-    threads: int = field(0, min=0, doc="torch CPU threads per process; 0 = cores / processes")
+    device: str = field("auto", doc="auto = cuda when available, else cpu", resume=True)
+    threads: int = field(0, min=0, doc="torch CPU threads per process; 0 = cores / processes", result=False, resume=True)
     seed: int = field(0)
     val_fraction: float = field(0.1, min=0.0, max=0.9, doc="held-out episodes (by episode)")
-    val_every: int = field(250, min=1, doc="steps between validation losses")
+    val_every: int = field(250, min=1, doc="steps between validation losses", resume=True)
     val_windows: int = field(256, min=1, doc="validation windows (evenly spaced, fixed noise)")
-    num_workers: int = field(2, min=0)
+    num_workers: int = field(2, min=0, result=False, resume=True)
     video_backend: Literal["pyav", "torchcodec"] = field("pyav", doc="lerobot video decoder")
-    log_every: int = field(20, min=1)
+    log_every: int = field(20, min=1, result=False, resume=True)
     grad_ratio_every: int = field(
         0, min=0, doc="steps between gradient-norm ratio measurements (3 extra backward passes over "
-        "blocks <= L, left out of time/step_s); 0 = every log step")
-    ckpt_every: int = field(500, min=1)
-    keep_last: int = field(2, min=1)
+        "blocks <= L, left out of time/step_s); 0 = every log step", result=False, resume=True)
+    ckpt_every: int = field(500, min=1, result=False, resume=True)
+    keep_last: int = field(2, min=1, result=False, resume=True)
     align: AlignConfig = field(AlignConfig())
 
 
@@ -174,50 +174,50 @@ class EvalConfig:
     """Stage 3: closed-loop rollouts, perturbations and analyses."""
 
     policy: Literal["checkpoint", "expert"] = field(
-        "checkpoint", doc="'expert' runs Meta-World's scripted policy through the same loop (sanity check)")
-    checkpoint: str = field("runs/default/train", doc="run directory or checkpoint file")
-    dataset: str = field("", doc="training dataset root; empty = the one the checkpoint records")
-    cache: str = field("", doc="feature cache for probe/similarity; empty = the checkpoint's")
-    output: str = field("runs/default/eval", doc="evaluation output directory")
-    name: str = field("", doc="model name in tables; empty = the checkpoint's directory name")
-    device: str = field("cpu", doc="torch device for policy inference")
-    tasks: tuple[str, ...] = field([], doc="tasks to evaluate; empty = the checkpoint's tasks")
-    camera: str = field("", doc="camera; empty = the checkpoint's (anything else is an error)")
-    episodes_per_task: int = field(20, min=1, doc="episodes per task per condition")
-    seed: int = field(100000, min=0, doc="first evaluation seed (checked disjoint from demo seeds)")
-    horizon: int = field(200, min=1, doc="env steps per episode at most")
-    execute_steps: int = field(4, min=1, doc="actions executed per predicted chunk")
-    flow_steps: int = field(10, min=1, doc="denoising steps per chunk")
+        "checkpoint", doc="'expert' runs Meta-World's scripted policy through the same loop (sanity check)", result=("rollouts", "suite", "clean2rand", "videopred"))
+    checkpoint: str = field("runs/default/train", doc="run directory or checkpoint file", result=False)
+    dataset: str = field("", doc="training dataset root; empty = the one the checkpoint records", result=False)
+    cache: str = field("", doc="feature cache for probe/similarity; empty = the checkpoint's", result=False, resume=True)
+    output: str = field("runs/default/eval", doc="evaluation output directory", result=False, resume=True)
+    name: str = field("", doc="model name in tables; empty = the checkpoint's directory name", result=False, resume=True)
+    device: str = field("cpu", doc="torch device for policy inference", result=("rollouts", "suite", "clean2rand", "videopred", "probe", "similarity"), resume=True)
+    tasks: tuple[str, ...] = field([], doc="tasks to evaluate; empty = the checkpoint's tasks", result=("rollouts", "suite", "clean2rand", "videopred"))
+    camera: str = field("", doc="camera; empty = the checkpoint's (anything else is an error)", result=("rollouts", "suite", "clean2rand", "videopred"))
+    episodes_per_task: int = field(20, min=1, doc="episodes per task per condition", result=False, resume=True)
+    seed: int = field(100000, min=0, doc="first evaluation seed (checked disjoint from demo seeds)", result=("rollouts", "suite", "clean2rand", "videopred", "probe", "similarity"))
+    horizon: int = field(200, min=1, doc="env steps per episode at most", result=("rollouts", "suite", "clean2rand", "videopred"))
+    execute_steps: int = field(4, min=1, doc="actions executed per predicted chunk", result=("rollouts", "suite", "clean2rand", "videopred"))
+    flow_steps: int = field(10, min=1, doc="denoising steps per chunk", result=("rollouts", "suite", "clean2rand", "videopred"))
     perturbations: tuple[str, ...] = field(
         list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,
-        doc="'rollouts': clean plus one condition per listed perturbation ([] = clean only)")
+        doc="'rollouts': clean plus one condition per listed perturbation ([] = clean only)", result=("rollouts",), resume=True)
     suite: tuple[str, ...] = field(list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,
-                                   doc="'suite': the perturbation dimensions (table columns)")
+                                   doc="'suite': the perturbation dimensions (table columns)", result=("suite", "videopred"), resume=True)
     randomize: tuple[str, ...] = field(list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,
-                                       doc="'clean2rand': perturbations switched on together")
-    level: int = field(2, min=1, max=5, doc="perturbation level (1 mild ... 5 severe)")
-    perturbation_seed: int = field(0, min=0, doc="seed of the perturbation draws")
-    videos_per_condition: int = field(2, min=0, doc="rollout mp4s written per condition")
-    workers: int = field(0, min=0, doc="rollout worker processes; 0 = one per core")
-    videopred_episodes: int = field(4, min=1, doc="'videopred': episodes per task per condition")
+                                       doc="'clean2rand': perturbations switched on together", result=("clean2rand",), resume=True)
+    level: int = field(2, min=1, max=5, doc="perturbation level (1 mild ... 5 severe)", result=("rollouts", "suite", "clean2rand", "videopred"))
+    perturbation_seed: int = field(0, min=0, doc="seed of the perturbation draws", result=("rollouts", "suite", "clean2rand", "videopred"))
+    videos_per_condition: int = field(2, min=0, doc="rollout mp4s written per condition", result=False, resume=True)
+    workers: int = field(0, min=0, doc="rollout worker processes; 0 = one per core", result=False, resume=True)
+    videopred_episodes: int = field(4, min=1, doc="'videopred': episodes per task per condition", result=False, resume=True)
     videopred_flow_steps: int = field(
-        1, min=0, doc="'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)")
+        1, min=0, doc="'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)", result=("videopred",))
     videopred_samples: int = field(
-        8, min=1, doc="'videopred': noise draws averaged per prediction (the Monte-Carlo mean E[x | now])")
+        8, min=1, doc="'videopred': noise draws averaged per prediction (the Monte-Carlo mean E[x | now])", result=("videopred",))
     videopred_source: Literal["sim", "dataset"] = field(
-        "sim", doc="'videopred' targets: simulator frames in closed loop, or held-out demo frames")
-    probe_layer: int = field(-1, min=-1, doc="block probed; -1 = the checkpoint's aligned block")
-    probe_hidden: int = field(256, min=1, doc="probe MLP hidden width")
-    probe_steps: int = field(300, min=1, doc="probe optimisation steps")
-    probe_lr: float = field(3e-3, min=0.0, doc="probe learning rate (Adam)")
-    probe_tau: float = field(0.1, min=1e-4, doc="temperature of the teacher target distribution")
+        "sim", doc="'videopred' targets: simulator frames in closed loop, or held-out demo frames", result=False, resume=True)
+    probe_layer: int = field(-1, min=-1, doc="block probed; -1 = the checkpoint's aligned block", result=("probe",))
+    probe_hidden: int = field(256, min=1, doc="probe MLP hidden width", result=("probe",))
+    probe_steps: int = field(300, min=1, doc="probe optimisation steps", result=("probe",))
+    probe_lr: float = field(3e-3, min=0.0, doc="probe learning rate (Adam)", result=("probe",))
+    probe_tau: float = field(0.1, min=1e-4, doc="temperature of the teacher target distribution", result=("probe",))
     probe_target: Literal["auto", "landing", "cosine"] = field(
         "auto", doc="probe targets: landing = where a token's points land (oracle/geometric caches), "
-        "cosine = softmax of teacher-feature cosines; auto = landing where possible")
-    analysis_windows: int = field(64, min=2, doc="dataset windows used by probe/similarity at most")
+        "cosine = softmax of teacher-feature cosines; auto = landing where possible", result=("probe",))
+    analysis_windows: int = field(64, min=2, doc="dataset windows used by probe/similarity at most", result=("probe", "similarity"))
     feature_t: float = field(0.0, min=0.0, max=1.0,
-                             doc="flow time of the true future frames when reading block tokens (0 = clean)")
-    val_fraction: float = field(0.25, min=0.05, max=0.9, doc="held-out share of episodes for probes")
+                             doc="flow time of the true future frames when reading block tokens (0 = clean)", result=("probe", "similarity"))
+    val_fraction: float = field(0.25, min=0.05, max=0.9, doc="held-out share of episodes for probes", result=("probe",))
 
 
 @dataclass(frozen=True)

@@ -131,9 +131,13 @@ def _check_range(value: Any, meta: Mapping[str, Any], where: str) -> None:
 
 
 def field(default: Any, *, min: float | None = None, max: float | None = None,
-          choices: Sequence[Any] | None = None, doc: str = "") -> Any:
-    """A dataclass field with a default, an optional range and a one-line doc."""
-    meta: dict[str, Any] = {"doc": doc}
+          choices: Sequence[Any] | None = None, doc: str = "",
+          result: bool | Sequence[str] = True, resume: bool = False) -> Any:
+    """A dataclass field with a default, an optional range, a one-line doc, and whether it
+    defines the result (or which analyses' results) and may change on resume
+    (:mod:`wam4d.fingerprint`)."""
+    meta: dict[str, Any] = {"doc": doc, "result": result if isinstance(result, bool) else tuple(result),
+                            "resume": resume}
     if min is not None:
         meta["min"] = min
     if max is not None:

@@ -1,0 +1,70 @@
+"""Result identity declared once on the config fields, read by every resume check and fingerprint;
+profiles touch only what neither the file nor the command line gave."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from wam4d.cli.run import fingerprint as run_fingerprint
+from wam4d.cli.run import resolve
+from wam4d.compare.plan import section_identity
+from wam4d.config import EvalConfig, PipelineConfig, TrainConfig, given_keys, load_pipeline
+from wam4d.fingerprint import digest, identity, result_fields, resumable_fields, resume_checked
+from wam4d.train.trainer import RESUMABLE
+
+
+def test_train_declarations_drive_resume_and_fingerprints():
+    assert RESUMABLE == resumable_fields(TrainConfig)
+    assert {"steps", "num_workers", "output", "device"} <= RESUMABLE and "lr" not in RESUMABLE
+    base = TrainConfig()
+    # a field that defines the result changes every fingerprint; one that does not changes none
+    for kind in ("train",):
+        same = section_identity(kind, dataclasses.replace(base, num_workers=7, output="elsewhere"))
+        assert same == section_identity(kind, base)
+        assert section_identity(kind, dataclasses.replace(base, lr=5e-4)) != section_identity(kind, base)
+    assert run_fingerprint(dataclasses.replace(base, log_every=3), "") == run_fingerprint(base, "")
+    assert run_fingerprint(dataclasses.replace(base, seed=3), "") != run_fingerprint(base, "")
+
+
+def test_eval_fields_define_only_their_analyses():
+    assert "probe_lr" in result_fields(EvalConfig, "probe")
+    assert "probe_lr" not in result_fields(EvalConfig, "suite")
+    assert "horizon" in result_fields(EvalConfig, "suite") and "horizon" not in result_fields(EvalConfig, "probe")
+    # resuming: inputs and result fields are checked, growing counts are not
+    suite = resume_checked(EvalConfig, "suite")
+    assert {"checkpoint", "dataset", "seed", "horizon", "level"} <= set(suite)
+    assert "episodes_per_task" not in suite and "videopred_samples" not in suite
+    assert {"videopred_samples", "videopred_flow_steps"} <= set(resume_checked(EvalConfig, "videopred"))
+    a, b = EvalConfig(), dataclasses.replace(EvalConfig(), probe_steps=5)
+    assert identity(a, "suite") == identity(b, "suite") and identity(a, "probe") != identity(b, "probe")
+
+
+def test_digest_is_canonical():
+    assert digest({"a": 1, "b": [1, 2]}) == digest({"b": [1, 2], "a": 1})
+    assert len(digest({}, length=20)) == 20 and digest({"x": 1}) != digest({"x": 2})
+    assert digest({"a": 1}, compact=True) != digest({"a": 1})  # a different canonical text
+
+
+def test_profile_leaves_explicit_values_even_when_they_equal_the_default(tmp_path):
+    spec = tmp_path / "pipeline.yaml"
+    spec.write_text("train:\n  steps: 2000\nrun:\n  profile: quick\n")
+    overrides = ["--eval.episodes_per_task=20"]
+    cfg = load_pipeline(spec, overrides)
+    given = given_keys(spec, overrides)
+    assert {"train.steps", "eval.episodes_per_task", "run.profile"} <= given
+    assert cfg.train.steps == TrainConfig().steps == 2000  # the default, given explicitly
+    resolved = resolve(cfg, given)
+    assert resolved.train.steps == 2000 and resolved.eval.episodes_per_task == 20
+    assert resolved.train.batch_size == 32 and resolved.collect.episodes_per_task == 20  # profile
+    untouched = resolve(PipelineConfig())
+    assert untouched.train.steps == 400  # nothing given: the profile's size
+
+
+def test_run_says_when_it_replaces_a_given_value(tmp_path, caplog):
+    spec = tmp_path / "pipeline.yaml"
+    spec.write_text("train:\n  mode: online\n")
+    cfg = load_pipeline(spec)
+    with caplog.at_level("WARNING"):
+        resolved = resolve(cfg, given_keys(spec))
+    assert resolved.train.mode == "cached"
+    assert "train.mode = cached (was online)" in caplog.text

@@ -1,0 +1,75 @@
+"""What defines a result, declared once on the config fields, and the one fingerprint function.
+
+Every config field (``wam4d.configtools.field``) states two things:
+
+- ``result``: whether its value defines the stage's result. ``True`` (the
+  default) or ``False``, or for the eval section the analyses whose result it
+  defines (``("suite", "videopred")``). Paths to an upstream artifact
+  (``train.dataset``) are not part of the result: the artifact's own
+  fingerprint stands for them.
+- ``resume``: whether it may change when a run is resumed (``train.steps`` to
+  train longer, ``train.num_workers``). A field with ``result=False`` and
+  ``resume=False`` is an *input*: it does not enter a fingerprint, but
+  resuming with another value is refused (``eval.checkpoint``).
+
+The trainer's resume check, the eval stage's resume check, ``wam4d run``'s
+stage skipping and ``wam4d compare``'s step fingerprints all read these
+declarations through the functions here, and hash through :func:`digest`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import Any
+
+from wam4d.configtools import to_dict
+
+
+def digest(obj: Any, *, length: int = 16, compact: bool = False) -> str:
+    """Hex sha256 of the canonical JSON of ``obj`` (sorted keys), cut to ``length`` digits."""
+    separators = (",", ":") if compact else None
+    text = json.dumps(obj, sort_keys=True, default=str, separators=separators)
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+def _declared(f: dataclasses.Field) -> tuple[bool | tuple[str, ...], bool]:
+    return f.metadata.get("result", True), bool(f.metadata.get("resume", False))
+
+
+def defines(f: dataclasses.Field, kind: str | None = None) -> bool:
+    """Whether field ``f`` defines the result (of analysis ``kind``, for a per-analysis field)."""
+    result, _ = _declared(f)
+    if isinstance(result, tuple):
+        return kind in result
+    return bool(result)
+
+
+def result_fields(cls: type, kind: str | None = None) -> list[str]:
+    """Names of the fields of config class ``cls`` that define its result (of ``kind``)."""
+    return [f.name for f in dataclasses.fields(cls) if defines(f, kind)]
+
+
+def resumable_fields(cls: type) -> frozenset[str]:
+    """Names of the fields that may change when a run of ``cls`` is resumed."""
+    return frozenset(f.name for f in dataclasses.fields(cls) if _declared(f)[1])
+
+
+def resume_checked(cls: type, kind: str | None = None) -> list[str]:
+    """Names that must not change on resume: result fields (of ``kind``) and inputs, unless
+    declared resumable."""
+    out = []
+    for f in dataclasses.fields(cls):
+        result, resume = _declared(f)
+        if not resume and (defines(f, kind) or result is False):
+            out.append(f.name)
+    return out
+
+
+def identity(section: Any, kind: str | None = None) -> dict[str, Any]:
+    """The plain values of the fields of ``section`` that define its result (of ``kind``)."""
+    return {name: to_dict(getattr(section, name)) for name in result_fields(type(section), kind)}
+
+
+__all__ = ["defines", "digest", "identity", "result_fields", "resumable_fields", "resume_checked"]
