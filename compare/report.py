@@ -19,13 +19,11 @@ import numpy as np
 import yaml
 
 from wam4d import stats
+from wam4d.compare.analysis import Analysis, diff_cell, md_table, num_cell, pct_cell
 from wam4d.compare.data import (
     AVERAGE,
-    Results,
     data_dir,
     load_results,
-    outcome_matrix,
-    units_of,
     video_value,
 )
 from wam4d.compare.plan import control_caveat, finished_keys
@@ -35,118 +33,6 @@ from wam4d.provenance import environment, write_json_atomic
 
 SATURATED = 0.95     # probe Top-1 at or above which the probe task is called saturated
 
-
-def _pct(x: float) -> str:
-    return "–" if x is None or not np.isfinite(x) else f"{100 * x:.1f}"
-
-
-def _num(x: float, digits: int = 3) -> str:
-    return "–" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
-
-
-def _table(header: list[str], rows: list[list[Any]]) -> str:
-    from wam4d.eval.report import markdown_table
-
-    return markdown_table(header, rows) if rows else "_no finished runs yet_\n"
-
-
-def _diff_cell(d: stats.Difference | None, scale: float = 100.0, digits: int = 1) -> str:
-    if d is None or not np.isfinite(d.mean):
-        return "–"
-    lo = "–" if not np.isfinite(d.lo) else f"{scale * d.lo:+.{digits}f}"
-    hi = "–" if not np.isfinite(d.hi) else f"{scale * d.hi:+.{digits}f}"
-    mark = " **\\***" if d.distinguishable else ""
-    return f"{scale * d.mean:+.{digits}f} [{lo}, {hi}]{mark}"
-
-
-class Analysis:
-    """Statistics of the finished runs of one plan."""
-
-    def __init__(self, plan: Any, res: Results):
-        self.plan, self.exp, self.res = plan, plan.exp, res
-        self.arms = [a.name for a in self.exp.arms]
-        self.others = [a for a in self.arms if a != self.exp.control]
-        self.conditions = ["clean", *self.exp.perturbations]
-        self.diffs: dict[tuple[str, str, str], stats.Difference] = {}
-
-    def seeds(self, table: dict[str, Any], *arms: str) -> list[int]:
-        """Training seeds with a finished run for every one of ``arms``."""
-        return [s for s in self.exp.seeds if all(f"{a}-s{s}" in table for a in arms)]
-
-    # -- success -------------------------------------------------------------------
-    def rate(self, arm: str, condition: str) -> tuple[int, int, list[float]]:
-        seeds = self.seeds(self.res.suite, arm)
-        k = n = 0
-        per_seed = []
-        for s in seeds:
-            rows = [r for r in self.res.suite[f"{arm}-s{s}"] if r["condition"] == condition]
-            k += sum(r["success"] for r in rows)
-            n += len(rows)
-            per_seed.append(sum(r["success"] for r in rows) / len(rows) if rows else float("nan"))
-        return k, n, per_seed
-
-    def matrix(self, table: dict[str, Any], arm: str, other: str, condition: str, value: str
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
-        """Paired [seeds, units] arrays of ``arm`` and ``other`` and the task of each unit."""
-        seeds = self.seeds(table, arm, other)
-        conds = list(self.exp.perturbations) if condition == AVERAGE else [condition]
-        names = [f"{a}-s{s}" for a in (arm, other) for s in seeds]
-        mats_a, mats_b = [], []
-        units = units_of(table, names, conds[0]) if conds else []
-        for c in conds:
-            units = [u for u in units if u in set(units_of(table, names, c))]
-        self._check_pairing(table, names, conds, units)
-        for c in conds:
-            mats_a.append(outcome_matrix(table, arm, seeds, c, value, units))
-            mats_b.append(outcome_matrix(table, other, seeds, c, value, units))
-        if not mats_a:
-            return np.zeros((0, 0)), np.zeros((0, 0)), np.zeros(0), seeds
-        a, b = np.mean(mats_a, axis=0), np.mean(mats_b, axis=0)
-        return a, b, np.array([t for t, _ in units]), seeds
-
-    def _check_pairing(self, table: dict[str, Any], names: list[str], conds: list[str],
-                       units: list[tuple[str, int]]) -> None:
-        want = set(units)
-        seen: dict[tuple[str, str, int], int] = {}
-        for n in names:
-            for r in table.get(n, []):
-                key = (r["condition"], r["task"], r["episode"])
-                if r["condition"] in conds and (r["task"], r["episode"]) in want:
-                    if seen.setdefault(key, r["seed"]) != r["seed"]:
-                        raise ValueError(f"{n}: episode {key} started from seed {r['seed']}, another "
-                                         f"run from {seen[key]}: the runs are not paired")
-
-    def difference(self, arm: str, other: str, condition: str, table: str = "suite",
-                   value: str = "success") -> stats.Difference | None:
-        key = (arm, other, f"{table}:{condition}:{value}")
-        if key not in self.diffs:
-            a, b, strata, seeds = self.matrix(getattr(self.res, table), arm, other, condition, value)
-            if not a.size:
-                return None
-            self.diffs[key] = stats.paired_bootstrap(a, b, strata, n_boot=self.exp.bootstrap,
-                                                     seed=self.exp.stats_seed)
-        return self.diffs[key]
-
-    # -- per-run metrics ---------------------------------------------------------------
-    def per_seed(self, table: str, arm: str, getter: Any) -> dict[int, float]:
-        data = getattr(self.res, table)
-        out = {}
-        for s in self.seeds(data, arm):
-            try:
-                out[s] = float(getter(data[f"{arm}-s{s}"]))
-            except (KeyError, TypeError, ValueError):
-                continue
-        return out
-
-    def seed_difference(self, table: str, arm: str, other: str, getter: Any) -> stats.Difference | None:
-        a, b = self.per_seed(table, arm, getter), self.per_seed(table, other, getter)
-        common = [s for s in a if s in b]
-        if not common:
-            return None
-        return stats.paired_t(np.array([a[s] for s in common]), np.array([b[s] for s in common]))
-
-
-# -- sections ------------------------------------------------------------------------
 
 def status_section(plan: Any, state: dict[str, Any], done: set[str]) -> tuple[str, bool]:
     missing = [s.key for s in plan.steps if s.key not in done]
@@ -171,7 +57,7 @@ def status_section(plan: Any, state: dict[str, Any], done: set[str]) -> tuple[st
     lines.append("\nMeasured time of the finished steps on this machine (wall clock, and CPU time of "
                  "the process and its workers, of the sitting that finished each step; the machine "
                  "may have been shared):\n")
-    lines.append(_table(["step", "finished", "mean wall (min)", "mean CPU (min)", "total wall (h)"], rows))
+    lines.append(md_table(["step", "finished", "mean wall (min)", "mean CPU (min)", "total wall (h)"], rows))
     lines.append(f"Total wall time: {total / 3600:.2f} h.\n")
     return "\n".join(lines), not missing
 
@@ -188,7 +74,7 @@ def setup_section(a: Analysis) -> str:
     ev = a.plan.sections[next(iter(a.plan.sections))]["eval"]
     tr = {n: a.plan.sections[f"{n}-s{exp.seeds[0]}"]["train"] for n in a.arms}
     t0 = tr[exp.control]
-    text = [_table(["arm", "role", "what it is", "overrides of the base"], rows)]
+    text = [md_table(["arm", "role", "what it is", "overrides of the base"], rows)]
     text.append(f"- Training seeds: {list(exp.seeds)} (every arm; seed s also fixes initialisation, "
                 "data order and noise, so arms with the same seed differ only by their settings).")
     caveat = control_caveat(exp, tr)
@@ -238,11 +124,11 @@ def success_section(a: Analysis) -> str:
                 rs = [r for r in a.res.suite[f"{arm}-s{s}"] if r["condition"] == "clean" and r["task"] == t]
                 kt += sum(r["success"] for r in rs)
                 nt += len(rs)
-            task_cells.append(_pct(kt / nt) if nt else "–")
+            task_cells.append(pct_cell(kt / nt) if nt else "–")
         d = a.difference(arm, exp.control, "clean") if arm != exp.control else None
-        rows.append([f"`{arm}`", f"{_pct(k / n)} [{_pct(lo)}, {_pct(hi)}]", f"{k}/{n}", *task_cells,
-                     " / ".join(_pct(x) for x in per_seed), _diff_cell(d) if d else "—"])
-    out.append(_table(["arm", "success % [95 % CI]", "successes", *tasks, "per seed", "Δ vs control (points)"],
+        rows.append([f"`{arm}`", f"{pct_cell(k / n)} [{pct_cell(lo)}, {pct_cell(hi)}]", f"{k}/{n}", *task_cells,
+                     " / ".join(pct_cell(x) for x in per_seed), diff_cell(d) if d else "—"])
+    out.append(md_table(["arm", "success % [95 % CI]", "successes", *tasks, "per seed", "Δ vs control (points)"],
                       rows))
     if exp.perturbations:
         out.append(f"\n### Under perturbation (level {exp.level})\n")
@@ -254,23 +140,23 @@ def success_section(a: Analysis) -> str:
             for c in exp.perturbations:
                 k, n, _ = a.rate(arm, c)
                 vals.append(k / n if n else float("nan"))
-                cells.append(_pct(vals[-1]))
+                cells.append(pct_cell(vals[-1]))
             if all(not np.isfinite(v) for v in vals):
                 continue
-            rows.append([f"`{arm}`", *cells, _pct(float(np.nanmean(vals)))])
-        out.append(_table(["arm", *[c.capitalize() for c in exp.perturbations], "Average"], rows))
+            rows.append([f"`{arm}`", *cells, pct_cell(float(np.nanmean(vals)))])
+        out.append(md_table(["arm", *[c.capitalize() for c in exp.perturbations], "Average"], rows))
         out.append("\nPaired differences to the control (points, 95 % crossed-bootstrap interval):\n")
         rows, pvals, cells_at = [], [], []
         for arm in a.others:
             row = [f"`{arm}` − `{exp.control}`"]
             for c in ["clean", *exp.perturbations, AVERAGE]:
                 d = a.difference(arm, exp.control, c)
-                row.append(_diff_cell(d))
+                row.append(diff_cell(d))
                 if d is not None and c != AVERAGE:
                     pvals.append(d.p)
                     cells_at.append((arm, c))
             rows.append(row)
-        out.append(_table(["comparison", "Clean", *[c.capitalize() for c in exp.perturbations], "Average"],
+        out.append(md_table(["comparison", "Clean", *[c.capitalize() for c in exp.perturbations], "Average"],
                           rows))
         keep = stats.holm(pvals)
         hits = [f"`{arm}` {c}" for (arm, c), k in zip(cells_at, keep, strict=True) if k]
@@ -293,7 +179,7 @@ def _probe_result(r: dict[str, Any], kind: str, subset: str, baseline: str = "")
 
 
 def _mean_cells(values: list[dict[str, Any]]) -> list[str]:
-    return [f"{_num(mu, d)} ± {_num(sd, d)}" for mu, sd, d in
+    return [f"{num_cell(mu, d)} ± {num_cell(sd, d)}" for mu, sd, d in
             ((*stats.mean_sd([v[m] for v in values]), d) for m, _, d in PROBE_METRICS)]
 
 
@@ -319,7 +205,7 @@ def probe_section(a: Analysis) -> str:
                                       _probe_result(r, k, s)["top1"]) if arm != a.exp.control else None
                 rows.append([f"`{arm}`", ",".join(map(str, sorted({r.get("block") for r in runs}))), len(runs),
                              *_mean_cells([_probe_result(r, kind, subset) for r in runs]),
-                             _diff_cell(d, 1.0, 4) if d else "—"])
+                             diff_cell(d, 1.0, 4) if d else "—"])
             for name in BASELINES:
                 vals_b = []
                 for r in a.res.probe.values():
@@ -330,7 +216,7 @@ def probe_section(a: Analysis) -> str:
                 if vals_b and all(v is not None for v in vals_b):
                     rows.append([f"_{LABELS[name]}_", "", len(vals_b), *_mean_cells(vals_b), ""])
             out.append(f"\n#### {title}, {'all' if subset == 'all' else 'moving'} sources\n")
-            out.append(_table(["arm", "block", "runs", *[h for _, h, _ in PROBE_METRICS], "Δ Top-1"], rows))
+            out.append(md_table(["arm", "block", "runs", *[h for _, h, _ in PROBE_METRICS], "Δ Top-1"], rows))
     top = [r["probes"][k]["top1"] for r in a.res.probe.values() for k in ("f2f", "dest")]
     if top and min(top) >= SATURATED:
         out.append(f"\n**Every run's probe Top-1 is ≥ {SATURATED}**: the probe task saturates here (most "
@@ -360,17 +246,17 @@ def videopred_section(a: Analysis) -> str:
                     w = sum(r["pairs"] for r in rs)
                     per.append(sum(r[metric] * r["pairs"] for r in rs) / w if w else float("nan"))
                 mu, sd = stats.mean_sd(per)
-                cells.append(f"{_num(mu, digits)} ± {_num(sd, digits)}")
+                cells.append(f"{num_cell(mu, digits)} ± {num_cell(sd, digits)}")
         d = (a.difference(arm, a.exp.control, AVERAGE if perturbed else "clean", "videopred",
                           video_value(a.res)) if arm != a.exp.control else None)
-        rows.append([f"`{arm}`", len(seeds), *cells, _diff_cell(d, 1.0, 2) if d else "—"])
+        rows.append([f"`{arm}`", len(seeds), *cells, diff_cell(d, 1.0, 2) if d else "—"])
     return ("Predicted future frames against the frames the simulator then rendered (closed loop), "
             "each beside *copy the current frame* on the same frame pairs (a model below it has "
             "learnt no motion). Mean ± sd over training seeds. Δ margin (perturbed): the arm's "
             "margin over copying minus the control's, per episode (each arm's rollouts visit its "
             "own states, so raw PSNR differences between arms also measure how predictable "
             "those states are), paired over training seeds and episodes (crossed bootstrap).\n\n"
-            + _table(["arm", "seeds", "PSNR clean", "copy PSNR clean", "SSIM clean", "copy SSIM clean",
+            + md_table(["arm", "seeds", "PSNR clean", "copy PSNR clean", "SSIM clean", "copy SSIM clean",
                       "PSNR perturbed", "copy PSNR perturbed", "SSIM perturbed", "copy SSIM perturbed",
                       "Δ margin vs copy, perturbed (dB)"], rows))
 
@@ -401,7 +287,7 @@ def similarity_section(a: Analysis, curves: dict[str, Any]) -> str:
     return ("Correlation of the token-similarity structure of each DiT block with the reference "
             "teacher's (features / frame-to-frame differences), mean over training seeds. See "
             "`plots/similarity.png`.\n\n"
-            + _table(["arm", "seeds", *[f"block {b}" for b in blocks]], rows))
+            + md_table(["arm", "seeds", *[f"block {b}" for b in blocks]], rows))
 
 
 def write_report(plan: Any, state: dict[str, Any]) -> Path:

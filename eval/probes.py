@@ -152,7 +152,7 @@ def run_probe(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dic
     from wam4d.eval.runner import aligned_block, collect_models, open_analysis
     from wam4d.eval.windows import load_window_tokens, open_cache
     from wam4d.provenance import write_json_atomic
-    from wam4d.store.cache import split_episodes
+    from wam4d.store.episodes import split_episodes
 
     cfg = ctx.cfg
     out, done = open_analysis(ctx, "probe", "summary.json", resume=resume, overwrite=overwrite)

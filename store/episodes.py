@@ -223,3 +223,21 @@ class DatasetSource:
             raise Wam4dError(f"{self.root}: episode {episode} {key}: decoded {list(frames.shape)}, "
                              f"expected [{len(ids)}, {h}, {w}, 3]")
         return frames
+
+
+def split_episodes(episodes: list[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """Reproducible episode-level train/val split (same episodes + seed -> same split).
+
+    The input order does not matter. With ``val_fraction > 0`` and at least two
+    episodes, validation gets at least one and training keeps at least one.
+    """
+    eps = sorted({int(e) for e in episodes})
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    n_val = int(round(len(eps) * val_fraction))
+    if val_fraction > 0 and len(eps) >= 2:
+        n_val = min(max(n_val, 1), len(eps) - 1)
+    order = np.random.default_rng(seed).permutation(len(eps))
+    val = sorted(eps[i] for i in order[:n_val])
+    chosen = set(val)
+    return [e for e in eps if e not in chosen], val

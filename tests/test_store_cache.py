@@ -10,7 +10,8 @@ import zarr
 from zarr.codecs import Crc32cCodec
 
 from wam4d.errors import Wam4dError
-from wam4d.store.cache import CacheMismatchError, FeatureCache, split_episodes
+from wam4d.store.cache import CacheMismatchError, FeatureCache
+from wam4d.store.episodes import split_episodes
 from wam4d.store.shards import ShardMap, write_shard
 from wam4d.store.verify import verify_cache
 

@@ -22,7 +22,8 @@ from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
 from wam4d.progress import bar, get_logger
 from wam4d.store import dataset_id
-from wam4d.store.cache import CacheMismatchError, FeatureCache, split_episodes
+from wam4d.store.cache import CacheMismatchError, FeatureCache
+from wam4d.store.episodes import split_episodes
 from wam4d.store.reader import CorruptCacheError
 from wam4d.train import BACKBONES
 from wam4d.train import text as text_mod
