@@ -42,7 +42,7 @@ def main() -> None:
     args = p.parse_args()
 
     from wam4d.config import EvalConfig, TrainConfig
-    from wam4d.eval.cli import cli_eval
+    from wam4d.eval.analyses import evaluate as run_analysis
     from wam4d.train.trainer import train
 
     work, out = Path(args.work), Path(args.out)
@@ -62,8 +62,7 @@ def main() -> None:
         t, c = time.time(), cpu_seconds()
         cfg = EvalConfig(checkpoint=str(work / "train_cached"), output=str(work / f"eval_{name}"),
                          horizon=args.horizon, videos_per_condition=0, **kw)
-        cli_eval(cfg, argparse.Namespace(analysis=analysis, resume=False, overwrite=True,
-                                         list_perturbations=False))
+        run_analysis(cfg, analysis, overwrite=True)
         eps = [json.loads(x) for f in (work / f"eval_{name}").rglob("episodes.jsonl")
                for x in f.read_text().splitlines()]
         res[name] = {"wall_s": time.time() - t, "cpu_s": cpu_seconds() - c, "episodes": len(eps),
