@@ -9,7 +9,7 @@ import pytest
 
 from wam4d.config import EvalConfig
 from wam4d.errors import Wam4dError
-from wam4d.eval.cli import clean2rand, suite
+from wam4d.eval.analyses import clean2rand, suite
 from wam4d.eval.perturb import DIMENSIONS
 from wam4d.eval.probes import run_probe
 from wam4d.eval.rollout import read_episodes

@@ -10,7 +10,7 @@ import pytest
 from wam4d.cli.commands import main
 from wam4d.config import ConfigError, EvalConfig, build
 from wam4d.errors import Wam4dError
-from wam4d.eval.cli import rollouts, viz_perturbations
+from wam4d.eval.analyses import rollouts, viz_perturbations
 from wam4d.eval.perturb import DIMENSIONS, PerturbedTask
 from wam4d.eval.policies import ExpertPolicy
 from wam4d.eval.report import markdown_table, read_mp4

@@ -13,7 +13,8 @@ from fixtures_train import tiny_train_config
 from wam4d.config import AlignConfig
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
-from wam4d.store.cache import FeatureCache, split_episodes
+from wam4d.store.cache import FeatureCache
+from wam4d.store.episodes import split_episodes
 from wam4d.store.reader import CorruptCacheError
 from wam4d.train import checkpoint as ck
 from wam4d.train.trainer import Trainer, interrupts_deferred, lr_factor, sweep_configs, train
