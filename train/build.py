@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from torch import nn
@@ -23,8 +23,7 @@ from wam4d.errors import Wam4dError
 from wam4d.progress import bar, get_logger
 from wam4d.registry import BACKBONES
 from wam4d.store import dataset_id
-from wam4d.store.cache import CacheMismatchError, FeatureCache, split_episodes
-from wam4d.store.reader import CorruptCacheError
+from wam4d.store.identity import CacheMismatchError
 from wam4d.train import text as text_mod
 from wam4d.train.align import Aligner, pool_grid, resolve_block, resolve_options
 from wam4d.train.data import (
@@ -39,6 +38,9 @@ from wam4d.train.data import (
     model_hw,
 )
 from wam4d.train.step import Objective, Weights
+
+if TYPE_CHECKING:  # the zarr-backed cache is imported only where a cache is opened
+    from wam4d.store.cache import FeatureCache
 
 TEXT_DIM = 512
 log = get_logger("wam4d.train")
@@ -66,6 +68,9 @@ class RunParts:
     teacher_grid: tuple[int, int] | None = None
     block: str | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+    # where online mode reads a clip's frames (``clip(ep, view, frame_ids, geometry=)``,
+    # ``has_geometry``); None = the dataset's own decoder (the extract stage's DatasetSource)
+    source: Any = None
 
     def mean_frame(self) -> np.ndarray:
         """The per-pixel mean of the training episodes' frames (uint8 at the model size):
@@ -94,6 +99,8 @@ def check_section(cfg: TrainConfig) -> None:
 
 def open_cache(cfg: TrainConfig, info: DatasetInfo) -> FeatureCache:
     """Open ``train.cache`` and check it against the config and the dataset."""
+    from wam4d.store.cache import FeatureCache
+
     if not Path(cfg.cache).exists():
         raise Wam4dError(f"train.cache: {cfg.cache} does not exist; build it with `wam4d extract` "
                          "or train with --train.mode=baseline")
@@ -142,6 +149,8 @@ def verify_cache_data(cache: FeatureCache, episodes: list[int]) -> None:
     """
     import torch.distributed as dist
 
+    from wam4d.store.reader import CorruptCacheError
+
     shared = dist.is_available() and dist.is_initialized()
     rank, world = (dist.get_rank(), dist.get_world_size()) if shared else (0, 1)
     mine = sorted(episodes)[rank::world]
@@ -167,6 +176,8 @@ def choose_feature(cfg: TrainConfig, cache: FeatureCache, view: str) -> str:
 
 
 def split(cfg: TrainConfig, info: DatasetInfo, cache: FeatureCache | None) -> tuple[list[int], list[int]]:
+    from wam4d.store.cache import split_episodes
+
     episodes = list(range(len(info.episode_lengths)))
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
     if cache is not None:
@@ -209,31 +220,61 @@ def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int]) -> nn.
     return BACKBONES.get(cfg.backbone)(cfg.preset, **fields)
 
 
+@dataclass
+class Alignment:
+    """The alignment pieces of a run (all empty without a cache: the baseline)."""
+
+    aligner: Aligner | None = None
+    block: str | None = None
+    view: str = ""
+    feature: str = ""
+    teacher_grid: tuple[int, int] | None = None
+
+
+def build_alignment(cfg: TrainConfig, model: nn.Module, cache: Any, view: str) -> Alignment:
+    """Aligner (P_h, seeded P_z), captured block, teacher feature and grid of ``view``.
+
+    ``cache`` is anything with the feature cache's ``features``/``grid``/
+    ``provenance``; None (the baseline) gives no alignment."""
+    if cache is None:
+        return Alignment()
+    feature = choose_feature(cfg, cache, view)
+    teacher_grid = cache.grid(view)
+    pool_grid_check(teacher_grid, model.cfg.grid)
+    block = resolve_block(model, cfg.align.layer, cfg.align.block)
+    a = cfg.align
+    aligner = Aligner(model.cfg.width, cache.features(view)[feature], proj_dim=a.proj_dim,
+                      student_hidden=a.student_hidden, teacher_hidden=a.teacher_hidden,
+                      projector_seed=a.projector_seed,
+                      options=resolve_options(
+                          a, exact_static=exact_static_teacher(cache.provenance.get("teacher"))))
+    return Alignment(aligner, block, view, feature, teacher_grid)
+
+
 def build_run(cfg: TrainConfig) -> RunParts:
     """Inspect, check and load everything; no step has run yet."""
     check_section(cfg)
     info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key)
     hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
-    spec = WindowSpec(cfg.future_frames, cfg.frame_stride, cfg.action_chunk)
     cache = open_cache(cfg, info) if cfg.mode != "baseline" else None
+    # the model (and its blocks) is built and checked before the episodes are decoded
     model = build_model(cfg, info, hw)
-    aligner = block = teacher_grid = None
-    view = feature = ""
-    if cache is not None:
-        view, feature = info.camera, choose_feature(cfg, cache, info.camera)
-        teacher_grid = cache.grid(view)
-        pool_grid_check(teacher_grid, model.cfg.grid)
-        block = resolve_block(model, cfg.align.layer, cfg.align.block)
-        a = cfg.align
-        aligner = Aligner(model.cfg.width, cache.features(view)[feature], proj_dim=a.proj_dim,
-                          student_hidden=a.student_hidden, teacher_hidden=a.teacher_hidden,
-                          projector_seed=a.projector_seed,
-                          options=resolve_options(
-                              a, exact_static=exact_static_teacher(cache.provenance.get("teacher"))))
+    alignment = build_alignment(cfg, model, cache, info.camera)
     train_eps, val_eps = split(cfg, info, cache)
     if cache is not None and cfg.mode == "cached":
         verify_cache_data(cache, train_eps + val_eps)
     arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
+    return assemble_run(cfg, info, hw, model, alignment, cache, train_eps, val_eps, arrays)
+
+
+def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model: nn.Module,
+                 alignment: Alignment, cache: Any, train_eps: list[int], val_eps: list[int],
+                 arrays: EpisodeArrays) -> RunParts:
+    """Windows, statistics, video target scale and objective of loaded episodes.
+
+    ``cache`` is anything with the feature cache's ``frame_ids``/``clip_ids``/
+    ``reader`` (and what :func:`run_meta` records); None for the baseline."""
+    spec = WindowSpec(cfg.future_frames, cfg.frame_stride, cfg.action_chunk)
     stats = Stats.compute(arrays, train_eps)
     lengths = dict(enumerate(info.episode_lengths))
     train_windows = build_windows(train_eps, lengths, spec, cache)
@@ -242,16 +283,15 @@ def build_run(cfg: TrainConfig) -> RunParts:
         raise Wam4dError(f"train: no training window fits ({spec.span + 1} frames"
                          f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
                          "train.future_frames or train.action_chunk")
-    # the scale only divides the generated target (no weight depends on it), so the model is
-    # built, and its blocks checked, before the episodes are decoded
+    # the scale only divides the generated target (no weight depends on it)
     scale = cfg.video_scale or target_rms(arrays, train_windows, spec, cfg.video_target)
     model.cfg = dataclasses.replace(model.cfg, target_scale=float(scale))
     log.info("video target scale %.4f (%s)", scale, "train.video_scale" if cfg.video_scale else
              "RMS of the training windows' target")
-    weights = Weights.from_config(cfg)
-    objective = Objective(model, aligner, block, weights, teacher_grid)
+    a = alignment
+    objective = Objective(model, a.aligner, a.block, Weights.from_config(cfg), a.teacher_grid)
     parts = RunParts(cfg, info, hw, spec, train_eps, val_eps, arrays, stats, train_windows,
-                     val_windows, model, objective, cache, view, feature, teacher_grid, block)
+                     val_windows, model, objective, cache, a.view, a.feature, a.teacher_grid, a.block)
     parts.meta = run_meta(parts)
     return parts
 

@@ -36,10 +36,9 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-
-import yaml
 
 from wam4d.config import BenchConfig, TrainConfig
 from wam4d.configtools import build, to_dict
@@ -52,6 +51,8 @@ log = get_logger("wam4d.bench")
 
 def run_config(bench: BenchConfig) -> TrainConfig:
     """The train run's recorded configuration, adjusted for benchmarking."""
+    import yaml
+
     path = Path(bench.train_run) / "train_config.yaml"
     if not path.exists():
         raise Wam4dError(f"bench.train_run: {path} not found; train a run first (`wam4d train`) "
@@ -68,11 +69,16 @@ def run_config(bench: BenchConfig) -> TrainConfig:
     return dataclasses.replace(cfg, **changes)
 
 
-def _trainer(cfg: TrainConfig, mode: str, out: Path) -> Any:
+# Builds a run's parts for a mode's config (default: from its dataset and cache, ``build_run``).
+PartsBuilder = Callable[[TrainConfig], Any]
+
+
+def _trainer(cfg: TrainConfig, mode: str, out: Path, build_parts: PartsBuilder | None = None) -> Any:
     from wam4d.train.trainer import Trainer
 
     mode_cfg = dataclasses.replace(cfg, mode=mode, output=str(out / "runs" / mode))
-    trainer = Trainer(mode_cfg, overwrite=True)
+    parts = build_parts(mode_cfg) if build_parts is not None else None
+    trainer = Trainer(mode_cfg, overwrite=True, parts=parts)
     trainer.teacher_seconds = 0.0
     if trainer.online is not None:
         inner = trainer.online.targets
@@ -95,9 +101,10 @@ def _sync(trainer: Any) -> None:
         torch.cuda.synchronize(trainer.device)
 
 
-def time_modes(cfg: TrainConfig, bench: BenchConfig, out: Path) -> dict[str, Any]:
+def time_modes(cfg: TrainConfig, bench: BenchConfig, out: Path,
+               build_parts: PartsBuilder | None = None) -> dict[str, Any]:
     """Interleaved timing of every mode in this process."""
-    trainers = {m: _trainer(cfg, m, out) for m in bench.modes}
+    trainers = {m: _trainer(cfg, m, out, build_parts) for m in bench.modes}
     total = len(bench.modes) * (bench.warmup_steps + bench.blocks * bench.block_steps)
     progress = bar(total=total, desc="bench cost", unit="step")
     for trainer in trainers.values():
@@ -163,11 +170,12 @@ def _reset_peak_rss() -> bool:
     return _rss_mb("VmHWM") is not None
 
 
-def memory_probe(cfg: TrainConfig, mode: str, steps: int, out: Path) -> dict[str, float]:
+def memory_probe(cfg: TrainConfig, mode: str, steps: int, out: Path,
+                 build_parts: PartsBuilder | None = None) -> dict[str, float]:
     """Peak memory of ``steps`` steps of ``mode`` in this (fresh) process."""
     import torch
 
-    trainer = _trainer(cfg, mode, out)
+    trainer = _trainer(cfg, mode, out, build_parts)
     result = {"setup_rss_mb": _rss_mb("VmRSS") or 0.0, "setup_peak_rss_mb": _rss_mb("VmHWM") or 0.0}
     reset = _reset_peak_rss()
     for _ in range(steps):

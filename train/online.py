@@ -119,9 +119,11 @@ class OnlineTargets:
 
     @classmethod
     def from_parts(cls, parts: Any, device: torch.device | None = None) -> OnlineTargets:
-        from wam4d.extract.clips import DatasetSource
+        source = parts.source
+        if source is None:
+            from wam4d.extract.clips import DatasetSource
 
-        source = DatasetSource(parts.info.root, parts.cfg.video_backend)
+            source = DatasetSource(parts.info.root, parts.cfg.video_backend)
         teacher = rebuild_teacher(parts.cache.provenance.get("teacher"), source.has_geometry,
                                   parts.cfg.teacher_weights, str(parts.cfg.cache))
         return cls(teacher, source, parts.cache, parts.view, parts.feature)

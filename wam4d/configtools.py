@@ -18,9 +18,8 @@ import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
+from functools import cache
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
-
-import yaml
 
 T = TypeVar("T")
 
@@ -192,37 +191,44 @@ def check_sections(cls: type, data: Any, where: str) -> None:
         check_sections(tp, value, f"{where}: {f.name}")
 
 
-class _StrictLoader(yaml.SafeLoader):
-    """YAML's safe loader, refusing a mapping that gives one key twice."""
+@cache
+def _strict_loader() -> type:
+    """YAML's safe loader, refusing a mapping that gives one key twice (PyYAML is imported
+    here, so that configs built in code need no YAML library)."""
+    import yaml
 
+    class StrictLoader(yaml.SafeLoader):
+        pass
 
-def _unique_mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict[Any, Any]:
-    first: dict[Any, int] = {}
-    for key_node, _ in node.value:
-        key = loader.construct_object(key_node, deep=True)
-        try:
-            seen = key in first
-        except TypeError:  # an unhashable key: construct_mapping reports it
-            continue
-        if seen:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"key {key!r} given twice (first on line {first[key] + 1}); give it once",
-                key_node.start_mark)
-        first[key] = key_node.start_mark.line
-    return loader.construct_mapping(node, deep=True)
+    def unique_mapping(loader: StrictLoader, node: yaml.MappingNode) -> dict[Any, Any]:
+        first: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=True)
+            try:
+                seen = key in first
+            except TypeError:  # an unhashable key: construct_mapping reports it
+                continue
+            if seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice (first on line {first[key] + 1}); give it once",
+                    key_node.start_mark)
+            first[key] = key_node.start_mark.line
+        return loader.construct_mapping(node, deep=True)
 
-
-_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
-# Exponent notation without a dot (1e-3, -2E4) is a float, as in YAML 1.2 and Python.
-_StrictLoader.add_implicit_resolver("tag:yaml.org,2002:float",
-                                    re.compile(r"^[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)[eE][-+]?[0-9]+$"),
-                                    list("-+0123456789."))
+    StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, unique_mapping)
+    # Exponent notation without a dot (1e-3, -2E4) is a float, as in YAML 1.2 and Python.
+    StrictLoader.add_implicit_resolver("tag:yaml.org,2002:float",
+                                       re.compile(r"^[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)[eE][-+]?[0-9]+$"),
+                                       list("-+0123456789."))
+    return StrictLoader
 
 
 def load_yaml(text: str, where: str) -> Any:
     """Parse YAML ``text`` (from ``where``, a file name); errors name it and the line."""
+    import yaml
+
     try:
-        return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+        return yaml.load(text, Loader=_strict_loader())  # noqa: S506 - a SafeLoader subclass
     except yaml.MarkedYAMLError as err:
         mark = err.problem_mark or err.context_mark
         at = f", line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""

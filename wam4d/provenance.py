@@ -13,8 +13,6 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from wam4d.configtools import to_dict
 
 _PACKAGES = ("wam4d", "torch", "lerobot", "zarr", "numpy", "mujoco", "metaworld",
@@ -64,6 +62,8 @@ def _tmp_name(path: Path) -> Path:
 def write_resolved_config(out_dir: str | Path, stage: str, section: Any,
                           extra: dict[str, Any] | None = None) -> Path:
     """Write ``<out_dir>/<stage>_config.yaml`` with the section and provenance."""
+    import yaml
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     doc = {"stage": stage, "config": to_dict(section), "environment": environment()}
