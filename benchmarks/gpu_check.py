@@ -1,5 +1,5 @@
 """A prepared GPU check of wam4d: a bf16 training step, Trace Anything's cost and precision,
-and the baseline / cached / online training cost, in at most 8 minutes on one GPU.
+and the baseline / cached / online training cost, sized for 8 minutes on one GPU.
 
     python benchmarks/gpu_check.py [--out DIR] [--budget 450] [--parts train_step ...]
     python benchmarks/gpu_check.py --dry-run    # CPU, tiny sizes, the same code paths (CI)

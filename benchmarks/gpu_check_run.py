@@ -83,8 +83,8 @@ def run_parts(names: list[str], funcs: dict[str, Callable[[float], dict[str, Any
         left = end - time.monotonic()
         if left < minimum:
             record(name, {"status": "skipped", "seconds": 0.0,
-                          "note": f"skipped: {max(left, 0):.0f} s of the {total_s:.0f} s total budget "
-                                  f"left, the part needs at least {minimum:.0f} s"})
+                          "note": f"{max(left, 0):.0f} s of the {total_s:.0f} s total budget left, "
+                                  f"the part needs at least {minimum:.0f} s"})
             continue
         t0 = time.monotonic()
         try:
