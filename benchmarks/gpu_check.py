@@ -192,8 +192,6 @@ def train_config(m: SimpleNamespace, sizes: Sizes, fields: dict[str, Any], mode:
     return m.configtools.build(m.config.TrainConfig, raw, "gpu_check train")
 
 
-# ------------------------------------------------------------------ measuring helpers
-
 # ------------------------------------------------------------------ the parts
 
 def part_train_step(sizes: Sizes, deadline: float) -> dict[str, Any]:
@@ -293,7 +291,7 @@ def part_trace_anything(sizes: Sizes, deadline: float) -> dict[str, Any]:
 
 
 def part_cost(sizes: Sizes, deadline: float) -> dict[str, Any]:
-    """``wam4d bench cost``'s memory probes and interleaved timing on synthetic episodes."""
+    """``wam4d bench cost``'s interleaved timing, then its memory probes while time is left."""
     m = need("cost")
     s = sizes.cost
     cfg = train_config(m, sizes, s["train"], "baseline")
@@ -304,15 +302,14 @@ def part_cost(sizes: Sizes, deadline: float) -> dict[str, Any]:
 
     with tempfile.TemporaryDirectory() as tmp:
         bench = m.configtools.build(m.config.BenchConfig, {**s["bench"], "output": tmp}, "gpu_check bench")
+        timing = m.cost.time_modes(cfg, bench, Path(tmp), build)
         memory, notes = {}, []
         for mode in bench.modes:  # one after the other, each alone in memory
+            if time.monotonic() > deadline:
+                notes.append(f"no memory probe for {mode}: the part's time budget ran out")
+                continue
             free_memory()
             memory[mode] = m.cost.memory_probe(cfg, mode, bench.memory_steps, Path(tmp), build)
-            free_memory()
-            if time.monotonic() > deadline:
-                notes.append(f"memory probes stopped after {mode}: time budget")
-                break
-        timing = m.cost.time_modes(cfg, bench, Path(tmp), build)
         free_memory()
     result = m.cost.summarise(timing, memory, cfg, bench)
     result["markdown"] = m.cost.markdown(result)
