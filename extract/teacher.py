@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from wam4d.configtools import build, to_dict
-from wam4d.store.sidecar import ClipGeometry
+from wam4d.store.geometry import ClipGeometry
 
 
 @dataclass

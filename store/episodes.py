@@ -21,7 +21,7 @@ import numpy as np
 
 from wam4d.errors import Wam4dError
 from wam4d.store.dataset_meta import camera_keys, camera_name, read_collect_provenance, read_info
-from wam4d.store.sidecar import SIDECAR_NAME, ClipGeometry, Sidecar
+from wam4d.store.geometry import SIDECAR_NAME, ClipGeometry
 
 TOLERANCE_S = 1e-4  # lerobot's default frame-timestamp tolerance
 
@@ -150,7 +150,10 @@ class DatasetSource:
         return (self.sidecar_path / "zarr.json").exists()
 
     @cached_property
-    def sidecar(self) -> Sidecar:
+    def sidecar(self) -> Any:
+        """The geometry sidecar (:class:`wam4d.store.sidecar.Sidecar`, opened on first use)."""
+        from wam4d.store.sidecar import Sidecar
+
         return Sidecar.open(self.sidecar_path)
 
     def sidecar_camera(self, key: str) -> str:
