@@ -68,6 +68,8 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   action_weight: 1.0  # weight of L_action
   precision: auto  # auto = bf16 on GPU, fp32 on CPU
   device: auto  # auto = cuda when available, else cpu
+  parallel: ddp  # several processes (torchrun): ddp = a full model per process, gradients averaged; fsdp = parameters, gradients, optimiser state and EMA sharded per block (FSDP2), for models beyond one GPU's memory; fixed for a run (not changeable on --resume)
+  activation_checkpointing: false  # recompute each block's activations in the backward pass (less memory, about one more forward pass of compute; same results)
   threads: 0  # torch CPU threads per process; 0 = cores / processes
   seed: 0
   val_fraction: 0.1  # held-out episodes (by episode)

@@ -8,6 +8,14 @@ name, fsynced and renamed; the file's SHA-256 goes beside it
 (``step_XXXXXXX.pt.sha256``) and is checked on every load, so a damaged file is
 refused instead of being trained or evaluated on; ``checkpoints/latest.json``
 then points at the newest one. Only the last ``keep`` are kept.
+
+A run with ``train.parallel: fsdp`` also writes ``step_XXXXXXX.dcp/``, its
+sharded state (model, aligner, optimiser, EMA) in ``torch.distributed.checkpoint``
+files written by every rank; the ``.pt`` beside it is then the consolidated
+weights and everything else (no optimiser) and records the SHA-256 of every
+file of the directory, which is checked before resuming. The directory is
+written under ``.partial`` and renamed before the ``.pt`` is written, so a
+``.pt`` always has a complete directory beside it.
 """
 
 from __future__ import annotations
@@ -17,6 +25,8 @@ import json
 import os
 import random
 import re
+import shutil
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +42,7 @@ log = get_logger("wam4d.train")
 CKPT_DIR = "checkpoints"
 LATEST = "latest.json"
 HASH_SUFFIX = ".sha256"
+SHARDED_SUFFIX = ".dcp"
 _NAME = re.compile(r"step_(\d{7,})\.pt$")
 
 
@@ -84,7 +95,67 @@ def save_checkpoint(run_dir: str | Path, step: int, state: dict[str, Any], keep:
     for _, old in list_checkpoints(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
         hash_path(old).unlink(missing_ok=True)
+        shutil.rmtree(sharded_path(old), ignore_errors=True)
     return path
+
+
+def sharded_path(path: Path) -> Path:
+    """The sharded-state directory of checkpoint ``path`` (``step_XXXXXXX.dcp``)."""
+    return path.with_suffix(SHARDED_SUFFIX)
+
+
+def _file_hashes(folder: Path, names: list[str]) -> dict[str, str]:
+    """SHA-256 of this rank's share of ``names`` (every rank hashes ``world``-th of the files),
+    gathered on every rank."""
+    import torch.distributed as dist
+
+    rank, world = dist.get_rank(), dist.get_world_size()
+    mine = {n: file_sha256(folder / n) if (folder / n).is_file() else "" for n in names[rank::world]}
+    parts: list[Any] = [None] * world
+    dist.all_gather_object(parts, mine)
+    return {k: v for part in parts for k, v in part.items()}
+
+
+def save_sharded(run_dir: str | Path, step: int, state: dict[str, Any]) -> dict[str, str]:
+    """Every rank: write ``state`` (DTensors and replicated tensors) as the sharded state of
+    ``step`` with DCP; returns the SHA-256 of each file written. The directory must be on a
+    filesystem every rank sees."""
+    import torch.distributed as dist
+    import torch.distributed.checkpoint as dcp
+
+    final = sharded_path(checkpoint_path(run_dir, step))
+    tmp = final.with_name(final.name + ".partial")
+    if dist.get_rank() == 0:
+        shutil.rmtree(tmp, ignore_errors=True)  # left by a run killed while writing it
+        tmp.mkdir(parents=True)
+    dist.barrier()
+    with warnings.catch_warnings():  # DCP's own use of a deprecated storage call
+        warnings.filterwarnings("ignore", message="TypedStorage is deprecated")
+        dcp.save(state, checkpoint_id=str(tmp))
+    dist.barrier()
+    hashes = _file_hashes(tmp, sorted(p.name for p in tmp.iterdir()))
+    if dist.get_rank() == 0:
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+    dist.barrier()
+    return hashes
+
+
+def load_sharded(path: Path, recorded: dict[str, str], state: dict[str, Any]) -> None:
+    """Every rank: check the files of checkpoint ``path``'s sharded state against the SHA-256
+    it recorded, then load them into ``state`` in place (DCP reshards to this run's ranks)."""
+    import torch.distributed.checkpoint as dcp
+
+    folder = sharded_path(path)
+    got = _file_hashes(folder, sorted(recorded))
+    bad = sorted(n for n, digest in recorded.items() if got.get(n) != digest)
+    if bad:
+        what = ", ".join(f"{n} ({'missing' if not got.get(n) else 'changed'})" for n in bad[:4])
+        raise Wam4dError(f"{folder}: sharded checkpoint is corrupt: {what} differ from the SHA-256 "
+                         f"{path.name} recorded when it was written; delete {path.name}, its "
+                         f"{hash_path(path).name} and {folder.name} to fall back to the previous "
+                         "checkpoint, or retrain")
+    dcp.load(state, checkpoint_id=str(folder))
 
 
 def hash_path(path: Path) -> Path:
@@ -151,11 +222,13 @@ def resolve(path: str | Path) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
+                    mmap: bool = False) -> dict[str, Any]:
+    """A verified checkpoint's contents (``mmap``: tensors read from the file when used)."""
     path = resolve(path)
     verify_checkpoint(path)
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as err:  # a truncated or foreign file
         raise Wam4dError(f"{path}: cannot read the checkpoint ({type(err).__name__}: {err}); "
                          "delete it to fall back to the previous one") from None

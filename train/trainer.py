@@ -1,8 +1,9 @@
 """``wam4d train``: one trainer for baseline, cached and online alignment.
 
 A plain run needs no launcher; under ``torchrun`` it runs DDP (gloo on CPU,
-nccl on GPU). Rank 0 writes the run directory: resolved config, metrics
-JSONL, TensorBoard events and atomic checkpoints. Resuming restores model,
+nccl on GPU) or, with ``train.parallel: fsdp``, shards the model with FSDP2
+(:mod:`wam4d.train.parallel`). Rank 0 writes the run directory: resolved config,
+metrics JSONL, TensorBoard events and atomic checkpoints. Resuming restores model,
 EMA, aligner (P_z included), optimiser, scheduler, RNG and the sampler
 position, so N straight steps equal N/2 + resume + N/2 exactly on CPU.
 """
@@ -11,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import itertools
 import json
 import math
@@ -34,6 +34,7 @@ from wam4d.outputs import check_removable, claim_output, has_content, remove_out
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_resolved_config
 from wam4d.train import checkpoint as ck
+from wam4d.train import parallel
 from wam4d.train.build import RunParts, build_run
 from wam4d.train.data import WindowDataset, WindowSampler, collate, worker_init
 from wam4d.train.step import aligned_block_params, draw_noise, gradient_norms, noise_seed, to_device
@@ -42,7 +43,10 @@ log = get_logger("wam4d.train")
 
 # Fields that may change between a run and its resumption.
 RESUMABLE = {"steps", "log_every", "grad_ratio_every", "ckpt_every", "val_every", "keep_last",
-             "num_workers", "threads", "output", "dataset", "cache", "device", "teacher_weights"}
+             "num_workers", "threads", "output", "dataset", "cache", "device", "teacher_weights",
+             "activation_checkpointing"}
+# What a run recorded before a field existed did (read as such on --resume).
+LEGACY_CONFIG = {"parallel": "ddp"}
 
 
 def lr_factor(step: int, total: int, warmup_frac: float, min_frac: float) -> float:
@@ -63,8 +67,7 @@ class Trainer:
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.device = self._device()
-        if self.world > 1 and not dist.is_initialized():
-            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        self.owns_group = parallel.init_process_group(self.world, self.device, cfg.parallel)
         torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // self.world))
         self.run_dir = Path(cfg.output)
         ckpt = self._prepare_dir(resume, overwrite)
@@ -73,7 +76,7 @@ class Trainer:
         p = self.parts
         self.model = p.model.to(self.device)
         self.objective = p.objective.to(self.device)
-        self.ema = copy.deepcopy(self.model).requires_grad_(False) if cfg.ema > 0 else None
+        self.ema, self.sharded = parallel.setup(cfg, self.objective, self.device)
         self.trainable = [x for x in self.objective.parameters() if x.requires_grad]
         decay = [x for x in self.trainable if x.ndim >= 2]
         no_decay = [x for x in self.trainable if x.ndim < 2]
@@ -82,8 +85,8 @@ class Trainer:
                                      lr=cfg.lr, betas=tuple(cfg.betas), fused=True)
         self.sched = torch.optim.lr_scheduler.LambdaLR(
             self.opt, lambda s: lr_factor(s, cfg.steps, cfg.warmup_frac, cfg.min_lr_frac))
-        self.ddp = (torch.nn.parallel.DistributedDataParallel(self.objective)
-                    if self.world > 1 else self.objective)
+        self.net = (torch.nn.parallel.DistributedDataParallel(self.objective)
+                    if self.world > 1 and self.sharded is None else self.objective)
         self.online = None
         if cfg.mode == "online":
             from wam4d.train.online import OnlineTargets
@@ -106,8 +109,9 @@ class Trainer:
         self._iter = None
         self._mean_frame = torch.from_numpy(p.mean_frame())
         obj = self.objective
-        self._ratio_params = (aligned_block_params(self.model, obj.block)
-                              if obj.aligner is not None and obj.block else [])
+        self._ratio_params = (aligned_block_params(self.model, obj.block)  # not under fsdp: setup()
+                              if obj.aligner is not None and obj.block and self.sharded is None
+                              else [])
         self.autocast = self._autocast()
         self.metrics_path = self.run_dir / "metrics.jsonl"
         self._tb = None
@@ -153,25 +157,34 @@ class Trainer:
             dist.barrier()
 
     # ------------------------------------------------------------ checkpoint
+    def _run_state(self) -> dict[str, Any]:
+        """What a checkpoint holds besides weights and optimiser (the same on every rank)."""
+        return {"step": self.step_idx, "scheduler": self.sched.state_dict(), "rng": ck.rng_state(),
+                "config": to_dict(self.cfg), "meta": self.parts.meta,
+                "mean_frame": self._mean_frame, "format": 1}
+
     def state(self) -> dict[str, Any]:
-        return {"step": self.step_idx, "model": self.model.state_dict(),
+        return {**self._run_state(), "model": self.model.state_dict(),
                 "ema": self.ema.state_dict() if self.ema is not None else None,
                 "aligner": (self.objective.aligner.state_dict()
                             if self.objective.aligner is not None else None),
-                "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
-                "rng": ck.rng_state(), "config": to_dict(self.cfg), "meta": self.parts.meta,
-                "mean_frame": self._mean_frame, "format": 1}
+                "optimizer": self.opt.state_dict()}
 
     def save(self) -> Path | None:
         path = None
-        if self.rank == 0:
+        if self.sharded is not None:  # every rank writes its shards
+            path = self.sharded.save(self.run_dir, self.step_idx, self.opt, self._run_state(),
+                                     self.cfg.keep_last)
+        elif self.rank == 0:
             path = ck.save_checkpoint(self.run_dir, self.step_idx, self.state(), self.cfg.keep_last)
         self._barrier()
         return path
 
     def _restore(self, path: Path) -> None:
-        state = ck.load_checkpoint(path, map_location=self.device)
-        saved, now = state["config"], to_dict(self.cfg)
+        # fsdp reads its weights from the shards: the consolidated ones stay in the file
+        state = ck.load_checkpoint(path, map_location="cpu" if self.sharded else self.device,
+                                   mmap=self.sharded is not None)
+        saved, now = {**LEGACY_CONFIG, **state["config"]}, to_dict(self.cfg)
         diffs = [k for k in now if k not in RESUMABLE and saved.get(k) != now[k]]
         if diffs:
             raise Wam4dError(f"--resume: {path} was trained with different "
@@ -188,15 +201,19 @@ class Trainer:
             raise Wam4dError(f"--resume: {path} was trained with video target scale {had:.6g}, the "
                              f"training windows now give {scale:.6g} (train.dataset changed?); resume on "
                              "the data it was trained on, or start another run (--overwrite)")
-        self.model.load_state_dict(state["model"])
-        if self.ema is not None:
-            self.ema.load_state_dict(state["ema"])
+        if self.sharded is not None:
+            self.sharded.restore(path, state, self.opt)
+        else:
+            self.model.load_state_dict(state["model"])
+            if self.ema is not None:
+                self.ema.load_state_dict(state["ema"])
+            if self.objective.aligner is not None:
+                self.objective.aligner.load_state_dict(state["aligner"])
+            self.opt.load_state_dict(state["optimizer"])
         if self.objective.aligner is not None:
-            self.objective.aligner.load_state_dict(state["aligner"])
             want = state["meta"]["align"]["p_z_hash"]
             if self.objective.aligner.teacher_hash() != want:
                 raise Wam4dError(f"--resume: restored P_z hash differs from {want}")
-        self.opt.load_state_dict(state["optimizer"])
         self.sched.load_state_dict(state["scheduler"])
         ck.set_rng_state(state["rng"])
         self.step_idx = int(state["step"])
@@ -235,11 +252,12 @@ class Trainer:
             noise = draw_noise(self.model, batch["frames"].shape[0],
                                noise_seed(cfg.seed, self.step_idx, micro, self.rank), self.device,
                                cfg.time_shift)
-            sync = (self.ddp.no_sync() if self.world > 1 and micro < cfg.grad_accum - 1
-                    else contextlib.nullcontext())
+            # fsdp reduce-scatters every micro-batch: skipping it would keep full gradients
+            sync = (self.net.no_sync() if self.net is not self.objective
+                    and micro < cfg.grad_accum - 1 else contextlib.nullcontext())
             with sync:
                 with self.autocast:
-                    losses = self.ddp(batch, noise, z)
+                    losses = self.net(batch, noise, z)
                 self._check_finite(losses, batch)
                 if micro == 0 and self._ratio_params and (self.step_idx + 1) % (
                         cfg.grad_ratio_every or cfg.log_every) == 0:
@@ -250,7 +268,7 @@ class Trainer:
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
         clip = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
-        gnorm = float(torch.nn.utils.clip_grad_norm_(self.trainable, clip))
+        gnorm = parallel.as_float(torch.nn.utils.clip_grad_norm_(self.trainable, clip))
         self.opt.step()
         self.opt.zero_grad(set_to_none=True)
         lr = self.sched.get_last_lr()[0]
@@ -279,9 +297,12 @@ class Trainer:
 
     @torch.no_grad()
     def _update_ema(self) -> None:
-        if self.ema is None:
+        if self.cfg.ema <= 0:
             return
         decay = min(self.cfg.ema, (1 + self.step_idx) / (10 + self.step_idx))
+        if self.sharded is not None:
+            self.sharded.update_ema(decay)
+            return
         for e, p in zip(self.ema.parameters(), self.model.parameters(), strict=True):
             e.lerp_(p.detach(), 1 - decay)
 
@@ -293,28 +314,32 @@ class Trainer:
             return {}
         from wam4d.train.step import Objective
 
-        model = self.ema if self.ema is not None else self.model
-        obj = Objective(model, self.objective.aligner, self.objective.block, self.objective.weights,
-                        self.objective.teacher_grid)
+        if self.sharded is not None:  # the sharded objective itself, the EMA in its shards
+            obj, scope = self.net, self.sharded.ema_weights()
+        else:
+            obj = Objective(self.ema if self.ema is not None else self.model, self.objective.aligner,
+                            self.objective.block, self.objective.weights, self.objective.teacher_grid)
+            scope = contextlib.nullcontext()
         obj.eval()
         loader = torch.utils.data.DataLoader(self.val_set, batch_size=self.cfg.batch_size,
                                              collate_fn=collate, shuffle=False)
         sums: dict[str, float] = {}
         n = 0
         try:
-            for i, batch in enumerate(loader):
-                batch = to_device(batch, self.device)
-                z, _ = self._targets(batch)
-                b = batch["frames"].shape[0]
-                noise = draw_noise(model, b, noise_seed(self.cfg.seed, 0, i, 0, stream=1), self.device,
-                                   self.cfg.time_shift)
-                with self.autocast:
-                    losses = obj(batch, noise, z)
-                for k, v in losses.items():
-                    sums[k] = sums.get(k, 0.0) + float(v) * b
-                n += b
+            with scope:
+                for i, batch in enumerate(loader):
+                    batch = to_device(batch, self.device)
+                    z, _ = self._targets(batch)
+                    b = batch["frames"].shape[0]
+                    noise = draw_noise(self.model, b, noise_seed(self.cfg.seed, 0, i, 0, stream=1),
+                                       self.device, self.cfg.time_shift)
+                    with self.autocast:
+                        losses = obj(batch, noise, z)
+                    for k, v in losses.items():
+                        sums[k] = sums.get(k, 0.0) + float(v) * b
+                    n += b
         finally:
-            if obj.capture is not None:
+            if obj is not self.net and obj.capture is not None:
                 obj.capture.remove()
         return {f"val/{k}": v / n for k, v in sums.items()}
 
@@ -427,7 +452,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False) ->
     try:
         return trainer.fit()
     finally:
-        if trainer.world > 1 and dist.is_initialized():
+        if trainer.owns_group and dist.is_initialized():
             dist.destroy_process_group()
 
 

@@ -153,6 +153,13 @@ class TrainConfig:
     action_weight: float = field(1.0, min=0.0, doc="weight of L_action")
     precision: Literal["auto", "fp32", "bf16"] = field("auto", doc="auto = bf16 on GPU, fp32 on CPU")
     device: str = field("auto", doc="auto = cuda when available, else cpu")
+    parallel: Literal["ddp", "fsdp"] = field(
+        "ddp", doc="several processes (torchrun): ddp = a full model per process, gradients averaged; "
+        "fsdp = parameters, gradients, optimiser state and EMA sharded per block (FSDP2), for models "
+        "beyond one GPU's memory; fixed for a run (not changeable on --resume)")
+    activation_checkpointing: bool = field(
+        False, doc="recompute each block's activations in the backward pass (less memory, about one "
+        "more forward pass of compute; same results)")
     threads: int = field(0, min=0, doc="torch CPU threads per process; 0 = cores / processes")
     seed: int = field(0)
     val_fraction: float = field(0.1, min=0.0, max=0.9, doc="held-out episodes (by episode)")
