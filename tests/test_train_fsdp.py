@@ -42,7 +42,8 @@ from fixtures_train import tiny_train_config
 from wam4d.train.trainer import Trainer
 
 out, ds, cache = Path({out!r}), {dataset!r}, {cache!r}
-kw = dict(steps=4, batch_size=2, log_every=1, ckpt_every=2, val_every=2)
+# two micro-batches per step: DDP skips the gradient sync of the first, FSDP reduce-scatters both
+kw = dict(steps=4, batch_size=2, grad_accum=2, log_every=1, ckpt_every=2, val_every=2)
 Trainer(tiny_train_config(out / "ddp", ds, cache, **kw)).fit()
 straight = Trainer(tiny_train_config(out / "fsdp", ds, cache, parallel="fsdp", keep_last=1, **kw))
 straight.fit()
@@ -112,11 +113,12 @@ def test_fsdp_resume_is_bit_exact_and_checkpoints_are_sharded(fsdp_runs):
     assert sorted(p.name for p in shards.iterdir()) == sorted(a["sharded"]["sha256"])
     assert not (straight / "checkpoints" / "step_0000002.dcp").exists()  # keep_last = 1
     assert (split / "checkpoints" / "step_0000002.dcp").is_dir()
-    # the consolidated weights are whole tensors: they agree with DDP's to rounding
+    # the consolidated weights are whole tensors, DDP's up to rounding: AdamW divides by the
+    # root of tiny second moments, so rounding moves a weight by ~1e-6 here (lr 1e-3, 4 steps)
     d = ck.load_checkpoint(fsdp_runs / "ddp")
     for k, v in d["model"].items():
         assert a["model"][k].shape == v.shape
-        torch.testing.assert_close(a["model"][k], v, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(a["model"][k], v, rtol=1e-4, atol=1e-5)
 
 
 def test_fsdp_checkpoint_loads_as_a_policy(fsdp_runs):
@@ -144,7 +146,7 @@ def test_fsdp_resume_checks_shards_and_reshards_to_one_process(fsdp_runs, tmp_pa
     shutil.copytree(fsdp_runs / "split", run)
     cfg = tiny_train_config(run, Path(ck.load_checkpoint(run)["config"]["dataset"]),
                             ck.load_checkpoint(run)["config"]["cache"], steps=4, batch_size=2,
-                            log_every=1, ckpt_every=2, val_every=2, parallel="fsdp")
+                            grad_accum=2, log_every=1, ckpt_every=2, val_every=2, parallel="fsdp")
     try:
         with pytest.raises(Wam4dError, match=r"train\.parallel: 'fsdp' -> 'ddp'"):
             Trainer(dataclasses.replace(cfg, parallel="ddp"), resume=True)

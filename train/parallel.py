@@ -156,7 +156,9 @@ class Sharded:
     @torch.no_grad()
     def update_ema(self, decay: float) -> None:
         """``ema <- decay * ema + (1 - decay) * weights``, shard by shard (as the ddp EMA)."""
-        for e, p in zip(self.ema or [], self.model.parameters(), strict=True):
+        if self.ema is None:
+            return
+        for e, p in zip(self.ema, self.model.parameters(), strict=True):
             e.lerp_(p.detach(), 1 - decay)
 
     @contextlib.contextmanager
