@@ -107,7 +107,13 @@ def test_fsdp_resume_is_bit_exact_and_checkpoints_are_sharded(fsdp_runs):
     for part in ("model", "ema", "aligner"):
         assert a[part].keys() == b[part].keys()
         assert all(torch.equal(a[part][k], b[part][k]) for k in a[part]), part
+    # every shard (model, aligner, AdamW moments, EMA) byte for byte (.metadata names its path)
+    shard_files = [{k: v for k, v in s["sharded"]["sha256"].items() if k.endswith(".distcp")}
+                   for s in (a, b)]
+    assert shard_files[0] == shard_files[1] and len(shard_files[0]) == 2
     assert a["optimizer"] is None and a["sharded"]["world"] == 2
+    assert a["config"]["parallel"] == "fsdp" and b["config"]["activation_checkpointing"] is False
+    assert "  parallel: fsdp\n" in (straight / "train_config.yaml").read_text()
     shards = straight / "checkpoints" / "step_0000004.dcp"
     assert {".metadata", "__0_0.distcp", "__1_0.distcp"} <= set(a["sharded"]["sha256"])
     assert sorted(p.name for p in shards.iterdir()) == sorted(a["sharded"]["sha256"])
