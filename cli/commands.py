@@ -168,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
                    help="one run per value (combinations when repeated), e.g. "
                         "--sweep align.layer=1,2,3; runs go to <train.output>/<key>=<value>")
-    p.set_defaults(target="wam4d.train.trainer:cli_train", section="train")
+    p.set_defaults(target="wam4d.train.cli:cli_train", section="train")
 
     p = _command(sub, "eval", "closed-loop rollouts, perturbations and analyses", [
         "wam4d eval --list-perturbations",

@@ -3,9 +3,11 @@
 collect -> extract -> train (cached) -> eval (clean + perturbation suite) ->
 bench cost -> report. All outputs go under ``run.root``; each stage's paths
 are set from it so the stages always chain. A *profile* (``run.profile``)
-sets sizes for the budget at hand, but only for fields the configuration
-leaves at their defaults: anything set in pipeline.yaml or on the command
-line wins.
+sets sizes for the budget at hand, but only for fields that neither
+pipeline.yaml nor the command line sets (a key written there wins, even when
+it equals the default; the shipped pipeline.yaml shows every key commented
+out). Paths that chain the stages are set by the run, with a warning when
+that replaces a given value.
 
 A stage counts as finished when ``<root>/run_state.json`` holds its
 fingerprint (a hash of its resolved section and of the fingerprints of the

@@ -68,3 +68,11 @@ def test_run_says_when_it_replaces_a_given_value(tmp_path, caplog):
         resolved = resolve(cfg, given_keys(spec))
     assert resolved.train.mode == "cached"
     assert "train.mode = cached (was online)" in caplog.text
+
+
+def test_the_shipped_pipeline_yaml_gives_nothing_so_profiles_apply():
+    from pathlib import Path
+
+    spec = Path(__file__).resolve().parents[1] / "pipeline.yaml"
+    assert given_keys(spec) == frozenset()
+    assert resolve(load_pipeline(spec), given_keys(spec)).train.steps == 400  # the quick profile
