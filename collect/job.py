@@ -38,8 +38,9 @@ from wam4d.progress import bar, get_logger
 from wam4d.provenance import environment, write_json_atomic, write_resolved_config
 from wam4d.store import dataset_id
 from wam4d.store.dataset_meta import COLLECT_PROVENANCE, camera_key
+from wam4d.store.geometry import SIDECAR_NAME
 from wam4d.store.image_stats import rewrite_image_stats
-from wam4d.store.sidecar import SIDECAR_NAME, CameraFrames, EpisodeGeometry, Sidecar, episode_key
+from wam4d.store.sidecar import CameraFrames, EpisodeGeometry, Sidecar, episode_key
 
 log = get_logger("wam4d.collect")
 
