@@ -46,9 +46,12 @@ from typing import Any
 
 from wam4d.config import PERTURBATION_NAMES, EvalConfig, PipelineConfig
 from wam4d.configtools import ConfigError, build, load_yaml, to_dict
+from wam4d.eval import ANALYSES as EVAL_ANALYSES
 from wam4d.fingerprint import digest, identity
 
-ANALYSES = ("probe", "similarity", "videopred")
+# The eval analyses (names of ``wam4d.eval.ANALYSES``) an experiment may run for every run,
+# beside the perturbation suite it always runs.
+ANALYSES = tuple(a for a in EVAL_ANALYSES.names() if a in ("probe", "similarity", "videopred"))
 SECTIONS = ("collect", "store", "extract", "train", "eval")
 TOP_KEYS = {"name", "description", "work_dir", "results_dir", "dataset", "base", "arms", "control",
             "roles", "seeds", "conditions", "analyses", "reference", "statistics", "notes"}
