@@ -18,9 +18,12 @@ the WAM grid over the full image. Rules:
   no point left has no target and is left out of the probe (both counted in
   ``outside`` of the summary). Occlusion is not: a hidden point counts where
   it is.
-* *Moving* source: at least half of its landed points moved by at least one
-  cell width or height (Chebyshev distance in cells from their query pixel),
-  i.e. at most half of its mass stays in its own cell.
+* *Moving* source: at least ``eval.probe_moving_share`` (default 0.1) of its
+  landed points land outside its own cell. At the default WAM grid (8 x 8
+  cells of 16 px at 128 px) the arm rarely carries half a token's points a
+  whole cell within a window (16 frames): on the metaworld_cpu_v2 study's oracle
+  cache no source met a one-half share, while 6.8 % (consecutive frames) and
+  9.7 % (first to last) meet 0.1 (``benchmarks/bench_probe_motion.py``).
 
 For every other teacher (``trace_anything``, ...) the target is the paper's
 ``softmax_j(cos(z_src,i, z_dst,j) / tau)`` on the cached tokens pooled to the
@@ -44,6 +47,7 @@ from wam4d.extract.clips import read_clip
 PROBE_KINDS = ("f2f", "dest")
 FIELD_TEACHERS = ("oracle", "geometric")
 FORMS = ("auto", "landing", "cosine")
+MOVING_SHARE = 0.1  # eval.probe_moving_share's default
 
 
 def frame_pairs(frames: int, kind: str) -> list[tuple[int, int]]:
@@ -103,7 +107,8 @@ def cell_of(uv: np.ndarray, image_hw: tuple[int, int], grid: tuple[int, int]) ->
 
 
 def landing(query_uv: np.ndarray, dest_uv: np.ndarray, ok: np.ndarray, image_hw: tuple[int, int],
-            grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+            grid: tuple[int, int], moving_share: float = MOVING_SHARE,
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Landing distributions of one frame pair (rules in the module docstring).
 
     ``query_uv`` [Q, 2] source pixels, ``dest_uv`` [Q, 2] their positions at the
@@ -118,17 +123,14 @@ def landing(query_uv: np.ndarray, dest_uv: np.ndarray, ok: np.ndarray, image_hw:
     np.add.at(counts, (src[land], dst[land]), 1.0)
     total = counts.sum(1)
     keep = total > 0
-    cell_hw = (image_hw[0] / grid[0], image_hw[1] / grid[1])
-    step = np.abs(np.asarray(dest_uv, np.float64) - query_uv)
-    moved = np.maximum(step[:, 0] / cell_hw[1], step[:, 1] / cell_hw[0]) >= 1.0
-    moved_count = np.bincount(src[land & moved], minlength=n)
-    moving = keep & (moved_count >= 0.5 * total)
     dist = counts / np.maximum(total, 1.0)[:, None]
+    moving = keep & (1.0 - np.diagonal(dist) >= moving_share - 1e-12)
     return dist, keep, moving, int((ok & ~inside).sum())
 
 
 def field_targets(windows: Iterable[tuple[Any, np.ndarray]], grid: tuple[int, int],
-                  kinds: tuple[str, ...] = PROBE_KINDS) -> dict[str, Targets]:
+                  kinds: tuple[str, ...] = PROBE_KINDS,
+                  moving_share: float = MOVING_SHARE) -> dict[str, Targets]:
     """Landing targets of windows given one at a time as (trajectory field of the window's clip,
     clip rows of the window's frames [F]); a field is dropped as soon as its window is done."""
     parts: dict[str, list[list[np.ndarray]]] = {k: [[], [], []] for k in kinds}
@@ -139,7 +141,8 @@ def field_targets(windows: Iterable[tuple[Any, np.ndarray]], grid: tuple[int, in
             for s, d in frame_pairs(len(rows), kind):
                 uv, front = fld.image_positions(int(rows[s]), int(rows[d]))
                 ok = np.asarray(fld.valid[rows[s]], bool)
-                dist, keep, moving, left = landing(fld.query_uv, uv, ok & front, fld.image_size, grid)
+                dist, keep, moving, left = landing(fld.query_uv, uv, ok & front, fld.image_size, grid,
+                                                  moving_share)
                 counts[kind]["points_valid"] += int(ok.sum())
                 counts[kind]["points_outside"] += left + int((ok & ~front).sum())
                 per_pair.append((dist, keep, moving))
@@ -207,7 +210,8 @@ def choose_form(requested: str, teacher: str | None) -> str:
     return requested
 
 
-def window_targets(tokens: Any, form: str, tau: float, grid: tuple[int, int]) -> dict[str, Targets]:
+def window_targets(tokens: Any, form: str, tau: float, grid: tuple[int, int],
+                   moving_share: float = MOVING_SHARE) -> dict[str, Targets]:
     """Targets of both probe kinds for the windows of :class:`~wam4d.eval.windows.WindowTokens`."""
     if form == "cosine":
         return {kind: cosine_targets(tokens.z, kind, tau) for kind in PROBE_KINDS}
@@ -218,4 +222,5 @@ def window_targets(tokens: Any, form: str, tau: float, grid: tuple[int, int]) ->
     fields = ClipFields(FeatureCache.open(src["cache"]), src["view"], src["dataset"])
     items = zip(tokens.windows, tokens.frame_ids, strict=True)
     return field_targets((fields.window(ep, ids) for (ep, _), ids in
-                          bar(items, total=len(tokens.windows), desc="probe targets", unit="win")), grid)
+                          bar(items, total=len(tokens.windows), desc="probe targets", unit="win")), grid,
+                         moving_share=moving_share)

@@ -170,7 +170,7 @@ def run_probe(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dic
         raise Wam4dError(f"probe: windows come from {len(set(eps.tolist()))} episode(s); at least two "
                          "are needed to hold some out (extract more episodes)")
     grid = tuple(int(g) for g in ctx.policy.model.cfg.grid)
-    targets = window_targets(tokens, form, cfg.probe_tau, grid)
+    targets = window_targets(tokens, form, cfg.probe_tau, grid, cfg.probe_moving_share)
     tr, va = np.isin(eps, train_eps), np.isin(eps, val_eps)
     h, hu = tokens.h[block], tokens.others["untrained"][block]
     settings = ProbeSettings(hidden=cfg.probe_hidden, steps=cfg.probe_steps, lr=cfg.probe_lr, seed=cfg.seed)

@@ -56,8 +56,14 @@ def test_targets_of_a_one_cell_translation_are_the_known_ones(moving_camera):
         assert dest.keep[0, 0, i] and dest.moving[0, 0, i]
         np.testing.assert_allclose(dest.dist[0, 0, i], np.eye(16)[right[r, c + 1]])
     assert dest.counts == {"points_valid": 64, "points_outside": 16, "sources_dropped": 4}
-    # consecutive frames (4.5 px): of a cell's two point columns one stays, one moves on
-    assert f2f.dist.shape == (1, 2, 16, 16) and f2f.keep.all() and not f2f.moving.any()
+    # consecutive frames (4.5 px): of a cell's two point columns one stays, one moves on, so half
+    # of every source's mass leaves its cell (the right column's moves out of the image): moving at
+    # the default share (0.1), not at a share above one half
+    assert f2f.dist.shape == (1, 2, 16, 16) and f2f.keep.all()
+    interior = np.arange(16) % 4 != 3
+    assert f2f.moving[0][:, interior].all() and not f2f.moving[0][:, ~interior].any()
+    strict = field_targets([(fld, np.arange(3))], GRID, moving_share=0.6)["f2f"]
+    assert not strict.moving.any() and strict.keep.all()
     for i in range(16):
         r, c = divmod(i, 4)
         want = np.eye(16)[i] if c == 3 else 0.5 * (np.eye(16)[i] + np.eye(16)[right[r, c + 1]])

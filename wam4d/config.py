@@ -218,6 +218,9 @@ class EvalConfig:
     probe_steps: int = field(300, min=1, doc="probe optimisation steps", result=("probe",))
     probe_lr: float = field(3e-3, min=0.0, doc="probe learning rate (Adam)", result=("probe",))
     probe_tau: float = field(0.1, min=1e-4, doc="temperature of the teacher target distribution", result=("probe",))
+    probe_moving_share: float = field(
+        0.1, min=0.0, max=1.0, doc="landing probes: a source is moving when at least this share of "
+        "its points land outside its own cell", result=("probe",))
     probe_target: Literal["auto", "landing", "cosine"] = field(
         "auto", doc="probe targets: landing = where a token's points land (oracle/geometric caches), "
         "cosine = softmax of teacher-feature cosines; auto = landing where possible", result=("probe",))
