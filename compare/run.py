@@ -172,8 +172,10 @@ def build_plan(exp: Experiment) -> Plan:
             steps.append(Step(f"train/{arm.name}/s{seed}", "train", tr_fp, _full(tr),
                               lambda r, o, c=tr: _train(c, r, o), tr, arm=arm.name, seed=seed,
                               output=tr.output))
+            # the dataset is given, not read from the checkpoint's record: a moved work folder
+            # still evaluates (the record holds the absolute path it was trained on)
             ev = dataclasses.replace(cfg.eval, checkpoint=tr.output, output=str(work / "eval"),
-                                     name=name, dataset="", cache="")
+                                     name=name, dataset=str(root), cache="")
             kinds = ["suite"] + [a for a in ("probe", "similarity", "videopred") if a in exp.analyses]
             for kind in kinds:
                 e = dataclasses.replace(ev, cache=ref) if kind in ("probe", "similarity") else ev
