@@ -183,6 +183,15 @@ def _mean_cells(values: list[dict[str, Any]]) -> list[str]:
             ((*stats.mean_sd([v[m] for v in values]), d) for m, _, d in PROBE_METRICS)]
 
 
+def moving_rule(a: Analysis) -> str:
+    """How the probes' moving sources are defined in this experiment's runs."""
+    shares = sorted({(sec.get("eval") or {}).get("probe_moving_share") for sec in a.plan.sections.values()}
+                    - {None})
+    share = "/".join(f"{x:g}" for x in shares) or "?"
+    return (f"at least {share} of their landed points land outside their own cell "
+            "(`eval.probe_moving_share`; cosine targets: the arg-max is not the own cell)")
+
+
 def probe_section(a: Analysis) -> str:
     from wam4d.eval.probe_baselines import BASELINES, LABELS
 
@@ -191,8 +200,8 @@ def probe_section(a: Analysis) -> str:
     forms = sorted({str((r.get("target") or {}).get("form", "cosine")) for r in a.res.probe.values()})
     out = ["Frozen WAM, probe MLP trained on held-out-split tokens of the probed block; targets from "
            f"the reference cache ({', '.join(forms)}: see eval/README.md). Mean ± sd over training seeds; "
-           "Δ Top-1 to the control with the paired t interval over seeds. Moving sources: at least half of "
-           "their points moved one cell or more. Baseline rows (italic) pool every finished run.\n"]
+           "Δ Top-1 to the control with the paired t interval over seeds. Moving sources: "
+           f"{moving_rule(a)}. Baseline rows (italic) pool every finished run.\n"]
     for kind, title in (("f2f", "Frame-to-frame position prediction"), ("dest", "Destination prediction")):
         for subset in ("all", "moving"):
             rows = []
