@@ -7,12 +7,18 @@ export PYOPENGL_PLATFORM ?= egl
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: setup run test lint bench clean
+.PHONY: setup libero run test lint bench clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
 
 setup: $(STAMP)
+
+# Optional: LIBERO environments (hf-libero, robosuite 1.4, assets; ~400 MB).
+$(VENV)/.libero_installed: $(STAMP) pyproject.toml scripts/setup_libero.sh
+	bash scripts/setup_libero.sh
+
+libero: $(VENV)/.libero_installed
 
 run: $(STAMP)
 	$(VENV)/bin/wam4d run

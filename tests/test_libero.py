@@ -1,0 +1,91 @@
+"""LIBERO environments on the real packages (collected only with the `libero` extra)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wam4d.envs import libero as lib
+from wam4d.errors import Wam4dError
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def task():
+    t = lib.LiberoTask("libero_spatial", 0, image_size=SIZE)
+    yield t
+    t.close()
+
+
+def test_libero_reset_step_render_is_seeded(task):
+    p0 = task.reset(0)
+    q0 = task.data.qpos.copy()
+    assert p0.shape == (len(lib.PROPRIO_NAMES),) and np.isfinite(p0).all()
+    agent, wrist = task.render("agentview"), task.render("robot0_eye_in_hand")
+    assert agent.shape == wrist.shape == (SIZE, SIZE, 3) and agent.dtype == np.uint8
+    assert agent.std() > 5 and np.abs(agent.astype(int) - wrist).mean() > 5
+    up = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0])
+    for _ in range(5):
+        p, reward, info = task.step(up)
+    assert p[2] > p0[2] + 1e-3  # the end effector rose
+    assert info["success"] is False and info["truncated"] is False and reward == 0.0
+    assert task.instruction == lib.suite_tasks("libero_spatial")[0][1]
+
+    assert np.array_equal(task.reset(0), p0)  # same seed, same episode
+    assert np.array_equal(task.render("agentview"), agent)
+    task.set_shadows(True)
+    shadowed = task.render("agentview")
+    assert (task.model.light_castshadow == 1).all()
+    assert np.abs(shadowed.astype(int) - agent).mean() > 0.5
+    task.set_shadows(False)
+    task.reset(1)
+    assert not np.allclose(task.data.qpos, q0)  # another initial scene
+    with pytest.raises(Wam4dError, match=r"shape \(7,\)"):
+        task.step(np.zeros(4))
+    with pytest.raises(Wam4dError, match="not rendered"):
+        task.render("frontview")
+
+
+def test_libero_suites_and_tasks():
+    assert {"libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90"} <= set(
+        lib.suite_names())
+    tasks = lib.suite_tasks("libero_object")
+    assert len(tasks) == 10 and all(name and text for name, text in tasks)
+    assert lib.max_steps("libero_10") > lib.max_steps("libero_spatial")
+
+
+def test_libero_unknown_suite_task_camera():
+    with pytest.raises(Wam4dError, match="unknown LIBERO suite 'libero_nope'.*libero_spatial"):
+        lib.LiberoTask("libero_nope", 0)
+    with pytest.raises(Wam4dError, match=r"task id 10 .*0\.\.9"):
+        lib.LiberoTask("libero_spatial", 10)
+    with pytest.raises(Wam4dError, match="task id -1"):
+        lib.check_task("libero_goal", -1)
+    with pytest.raises(Wam4dError, match="unknown LIBERO camera.*agentview"):
+        lib.LiberoTask("libero_spatial", 0, cameras=("top",))
+
+
+def test_libero_assets_missing_or_incomplete(tmp_path):
+    with pytest.raises(Wam4dError, match="assets missing.*make libero"):
+        lib.check_assets(tmp_path)
+    (tmp_path / "assets" / "textures").mkdir(parents=True)
+    with pytest.raises(Wam4dError, match="incomplete.*no articulated_objects, scenes"):
+        lib.check_assets(tmp_path)
+    import libero.libero
+
+    real = lib.check_assets(Path(libero.libero.__file__).parent)
+    assert (real / "scenes").is_dir()
+
+
+def test_libero_not_installed_names_the_fix(monkeypatch):
+    lib._libero.cache_clear()
+    monkeypatch.setitem(sys.modules, "libero.libero", None)  # what a missing package gives
+    try:
+        with pytest.raises(Wam4dError, match="LIBERO is not installed.*make libero"):
+            lib.LiberoTask("libero_spatial", 0)
+    finally:
+        lib._libero.cache_clear()
