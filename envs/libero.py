@@ -18,8 +18,10 @@ from a task's BDDL file (the same ``OffScreenRenderEnv`` LeRobot's
   without rendering costs physics only). The image is the upright pinhole
   view of the camera. robosuite's own frames are bottom-up (OpenGL order) and
   LeRobot's LIBERO datasets store them rotated by 180 degrees, which is this
-  image mirrored left-right: do not mix data from both. LIBERO's lights cast
-  no shadows as built; ``shadows=True`` turns shadow casting on for all.
+  image mirrored left-right: do not mix data from both. As for Meta-World,
+  multisampling and planar reflections are off (reflections are not visible
+  from either camera and cost 40% of the render time here). LIBERO's lights
+  cast no shadows as built; ``shadows=True`` turns shadow casting on for all.
 
 Every reset rebuilds the MuJoCo model (robosuite's hard reset, as LeRobot
 does): a soft reset keeps controller state from the previous episode, so the
@@ -187,7 +189,8 @@ class LiberoTask:
         self._renderer: Any = None
         self._raw: dict[str, Any] | None = None
         self._steps = 0
-        self.set_shadows(shadows)
+        self.shadows = bool(shadows)
+        self._configure_model()
 
     # -- episode control -------------------------------------------------
     @property
@@ -215,7 +218,7 @@ class LiberoTask:
         self.env.seed(int(seed))
         self._close_renderer()  # the hard reset replaces the model it draws
         self.env.reset()
-        self.set_shadows(self.shadows)
+        self._configure_model()
         self._raw = self.env.set_init_state(self.init_states[int(seed) % len(self.init_states)])
         noop = np.asarray(get_libero_dummy_action(), dtype=np.float64)
         for _ in range(self.settle_steps):
@@ -249,6 +252,10 @@ class LiberoTask:
                                raw["robot0_gripper_qpos"]]).astype(np.float32)
 
     # -- rendering --------------------------------------------------------
+    def _configure_model(self) -> None:
+        self.model.vis.quality.offsamples = 0
+        self.set_shadows(self.shadows)
+
     def set_shadows(self, on: bool) -> None:
         """Shadow casting of every light on or off (a large share of the render cost)."""
         self.model.light_castshadow[:] = 1 if on else 0
@@ -266,8 +273,11 @@ class LiberoTask:
         """Upright RGB image [H, W, 3] uint8 of ``camera``."""
         if camera not in self.cameras:
             raise Wam4dError(f"camera {camera!r} not rendered by this task; cameras: {', '.join(self.cameras)}")
+        import mujoco
+
         r = self.renderer
         r.update_scene(self.data, camera=camera)
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         return np.ascontiguousarray(r.render())
 
     def _close_renderer(self) -> None:
