@@ -26,7 +26,8 @@ extract:  # Stage 1: run a frozen teacher over the dataset into the feature cach
   teacher: geometric  # teacher name (see `wam4d extract --list-teachers`)
   teacher_args: {}  # teacher-specific options, validated by the teacher
   cameras: []  # camera keys to extract; empty = every camera
-  clip_frames: 32  # frames per teacher clip (features depend on the clip)
+  clip_policy: balanced_disjoint  # how episodes become teacher clips: balanced_disjoint = disjoint clips of <= clip_frames; official_subsample = Trace Anything's inference (the episode, > 40 frames subsampled); whole_segment = 4D-WAM's extraction (the whole episode jointly)
+  clip_frames: 32  # frames per teacher clip under balanced_disjoint (features depend on the clip)
   frame_stride: 1  # take every k-th dataset frame
   video_backend: pyav  # lerobot video decoder
 

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from wam4d.errors import Wam4dError
-from wam4d.extract.teacher import Clip, ClipGeometry, split_clips
+from wam4d.extract.teacher import Clip, ClipGeometry, plan_clips
 from wam4d.store.dataset_meta import camera_keys, read_collect_provenance, read_info
 from wam4d.store.sidecar import SIDECAR_NAME, Sidecar
 
@@ -251,11 +251,10 @@ def build_clip(dataset_root: str | Path, episode: int, camera_key: str, frame_id
 
 def clip_of_frame(clip_policy: dict[str, Any], episode_length: int, frame_id: int) -> tuple[int, np.ndarray]:
     """(clip index, frame ids) of the clip that holds ``frame_id`` under a recorded clip policy."""
-    if clip_policy.get("kind") != "balanced_disjoint":
-        raise Wam4dError(f"unknown clip policy {clip_policy!r}; this wam4d knows 'balanced_disjoint'")
-    clips = split_clips(episode_length, int(clip_policy["clip_frames"]), int(clip_policy["frame_stride"]))
+    clips = plan_clips(clip_policy, episode_length)
     for i, ids in enumerate(clips):
         if ids[0] <= frame_id <= ids[-1] and frame_id in ids:
             return i, ids
     raise KeyError(f"frame {frame_id} is not in any clip of an episode of {episode_length} frames "
-                   f"(clip policy {clip_policy}); with frame_stride > 1 only every k-th frame is cached")
+                   f"(clip policy {clip_policy}); with frame_stride > 1 (or a subsampling policy) only some "
+                   "frames are cached")

@@ -290,7 +290,7 @@ class GeometricTeacher(FieldTeacher):
         uv = np.where(later[..., None], uv_f, uv_b)
         seen = np.where(later, seen_f, seen_b)
         d = np.where(later, d_f, d_b)
-        times = bspline.clip_times(n)
+        times = clip.frame_times()
         if metric:
             ok = seen & valid_depth(d, cfg.max_depth)
             x_cam = rays(uv, K) * np.where(ok, d, 1.0)[..., None]  # in camera t

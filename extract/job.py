@@ -30,7 +30,7 @@ import numpy as np
 from wam4d.config import ExtractConfig, StoreConfig
 from wam4d.errors import Wam4dError
 from wam4d.extract.clips import TOLERANCE_S, DatasetSource, episode_files
-from wam4d.extract.teacher import Teacher, clip_policy, split_clips
+from wam4d.extract.teacher import Clip, Teacher, clip_policy, clip_times, plan_clips
 from wam4d.outputs import claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
@@ -91,6 +91,13 @@ class Plan:
     def lengths(self) -> list[int]:
         return [sum(len(c) for c in clips) for clips in self.clips]
 
+    def clip(self, ep: int, view: str, ids: np.ndarray) -> Clip:
+        """The decoded clip of ``ids``, with the clip times its policy gives them."""
+        clip = self.source.clip(ep, view, ids, geometry=self.teacher.needs_geometry)
+        policy = self.provenance["preprocessing"]["clip_policy"]
+        clip.times = clip_times(policy, self.source.episode_lengths[ep], ids)
+        return clip
+
 
 def build_teacher(name: str, args: dict[str, Any], *, has_geometry: bool) -> Teacher:
     """The registered teacher ``name`` with ``args``, adapted to the dataset."""
@@ -111,7 +118,8 @@ def make_plan(cfg: ExtractConfig) -> Plan:
     views = {key: teacher.feature_dims() for key in cameras}
     grids = {key: teacher.grid(*source.frame_shape(key)) for key in cameras}
     lengths = source.episode_lengths
-    clips = [split_clips(n, cfg.clip_frames, cfg.frame_stride) for n in lengths]
+    policy = clip_policy(cfg.clip_frames, cfg.frame_stride, cfg.clip_policy)
+    clips = [plan_clips(policy, n) for n in lengths]
     ident = dataset_id.identity(cfg.dataset, Path(cfg.output) / dataset_id.CACHE_RECORD)
     provenance = {
         "schema": PROVENANCE_SCHEMA,
@@ -119,7 +127,7 @@ def make_plan(cfg: ExtractConfig) -> Plan:
         "preprocessing": {
             "input_size": {key: list(source.frame_shape(key)) for key in cameras},
             "normalisation": "uint8 RGB as decoded; any further preprocessing is the teacher's",
-            "clip_policy": clip_policy(cfg.clip_frames, cfg.frame_stride),
+            "clip_policy": policy,
             "decoder": {"video_backend": cfg.video_backend, "tolerance_s": TOLERANCE_S},
         },
         "dataset": {
@@ -220,13 +228,13 @@ def _rank0_first(dist: Any, rank: int, fn: Callable[[], Any]) -> None:
 # -- one episode --------------------------------------------------------------
 def extract_episode(plan: Plan, ep: int, timings: dict[str, float]) -> tuple[dict[str, dict[str, np.ndarray]], np.ndarray, np.ndarray]:
     """Features of every view of episode ``ep``, its frame ids and clip ids (raises on failure)."""
-    teacher, source = plan.teacher, plan.source
+    teacher = plan.teacher
     per_view: dict[str, dict[str, list[np.ndarray]]] = {v: {f: [] for f in d} for v, d in plan.views.items()}
     for ids in plan.clips[ep]:
         for view, dims in plan.views.items():
             t0 = time.perf_counter()
             try:
-                clip = source.clip(ep, view, ids, geometry=teacher.needs_geometry)
+                clip = plan.clip(ep, view, ids)
             except Exception as err:
                 raise _Stage("decode", err) from err
             t1 = time.perf_counter()

@@ -86,7 +86,7 @@ class OracleTeacher(FieldTeacher):
         seg_all = g.segmentation
         valid0 = (seg_all[0] >= 0) & valid_depth(g.depth[0], cfg.max_depth)
         scale, origin = scene_normalisation(g.depth[0], K, valid0)
-        times = bspline.clip_times(n)
+        times = clip.frame_times()
         q = len(uv)
         control = np.zeros((n, q, bspline.NUM_CONTROL, 3), np.float32)
         conf = np.zeros((n, q, bspline.NUM_CONTROL), np.float32)

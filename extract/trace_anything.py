@@ -1,12 +1,19 @@
 """The Trace Anything teacher: features of the released 4D trajectory-field model.
 
-Each clip (one camera, at most ``max_frames`` frames) is resized to the
-configured landscape size, scaled to [-1, 1] and run jointly through the
-network of :mod:`wam4d.extract.trace_anything_layers` (batch size 1). The
-feature ``dec`` is the last decoder layer after its norm,
-``[T, (H/16)(W/16), 1024]`` for the full model, tokens row-major. Features
-depend on the whole clip, so the extraction job's clip policy is part of the
-cache identity.
+Each clip (one camera) is resized to the configured landscape size, scaled to
+``pixel_range`` and run jointly through the network of
+:mod:`wam4d.extract.trace_anything_layers` (batch size 1), each frame at the
+clip time its clip policy gives it. The feature ``dec`` is the last decoder
+layer after its norm, ``[T, (H/16)(W/16), 1024]`` for the full model, tokens
+row-major. Features depend on the whole clip, so the extraction job's clip
+policy is part of the cache identity.
+
+The two official users feed the model differently, and both are options:
+Trace Anything's own inference script scales pixels to [-1, 1] (the default)
+and runs the model in fp32 with only the attention under bf16 autocast
+(``precision: official``, the default on CUDA); 4D-WAM's released extraction
+feeds pixels in [0, 1] without normalisation (``pixel_range: [0, 1]``, which
+reproduces the caches behind its released checkpoints).
 
 Weights are the user's copy of ``trace_anything.pt`` (``weights: PATH``); a
 bare state dict, a ``{"state_dict": ...}`` wrapper and a ``net.`` prefix are
@@ -33,7 +40,7 @@ import torch.nn.functional as F
 
 from wam4d.configtools import ConfigError, field
 from wam4d.errors import Wam4dError
-from wam4d.extract.teacher import Clip, Teacher
+from wam4d.extract.teacher import Clip, Teacher, plan_clips
 from wam4d.extract.trace_anything_layers import (
     PRESETS,
     TraceAnythingNet,
@@ -46,8 +53,11 @@ log = get_logger("wam4d.extract.trace_anything")
 
 FEATURE = "dec"
 # Checkpoint keys of the prediction heads (and their aliases); not needed for features.
+LIMIT_FIX = ("use extract.clip_policy: balanced_disjoint with a smaller extract.clip_frames, or "
+             "raise max_frames (0 = any length) if the device has the memory")
 HEAD_PREFIXES = ("ds_head_", "time_head.", "track_head.", "local_head.")
 WRAPPER_PREFIX = "net."
+PIXEL_RANGES = ((-1.0, 1.0), (0.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -63,12 +73,22 @@ class TraceAnythingConfig:
     height: int = field(256, min=16, doc="input height in pixels (multiple of 16; 4D-WAM: 256 or 128)")
     width: int = field(320, min=16, doc="input width in pixels (multiple of 16, >= height)")
     device: Literal["auto", "cpu", "cuda"] = field("auto", doc="auto = cuda when available")
-    precision: Literal["auto", "fp32", "bf16"] = field(
-        "auto", doc="auto = bf16 autocast on CUDA, fp32 on CPU")
-    max_frames: int = field(40, min=1, max=1000, doc="longest clip one call accepts")
+    pixel_range: tuple[float, float] = field(
+        [-1.0, 1.0], doc="network input range: [-1, 1] (Trace Anything's inference) or [0, 1] "
+        "(4D-WAM's released extraction, no normalisation)")
+    precision: Literal["auto", "fp32", "official", "bf16"] = field(
+        "auto", doc="official = fp32 with only attention in bf16 autocast; bf16 = the whole "
+        "network under bf16 autocast; auto = official on CUDA, fp32 on CPU")
+    max_frames: int = field(0, min=0, doc="longest clip accepted, checked before any work (a "
+                            "memory guard); 0 = any length")
     encoder_batch: int = field(16, min=1, doc="frames per encoder forward (memory only)")
 
     def check(self, where: str) -> None:
+        if tuple(self.pixel_range) not in PIXEL_RANGES:
+            raise ConfigError(
+                f"extract.teacher_args.pixel_range: {list(self.pixel_range)} is not supported "
+                f"({where}); use [-1, 1] (Trace Anything's own inference, the default) or [0, 1] "
+                "(4D-WAM's released extraction)")
         for name in ("height", "width"):
             value = getattr(self, name)
             if value % 16:
@@ -199,7 +219,7 @@ class TraceAnythingTeacher(Teacher):
         self.spec = PRESETS[config.preset]
         self.device = resolve_device(config.device)
         if config.precision == "auto":
-            self.precision = "bf16" if self.device.type == "cuda" else "fp32"
+            self.precision = "official" if self.device.type == "cuda" else "fp32"
         else:
             self.precision = config.precision
         if config.init == "weights" and not Path(config.weights).is_file():
@@ -230,6 +250,7 @@ class TraceAnythingTeacher(Teacher):
             if self.ignored_keys:
                 log.info("ignored %d prediction-head tensors of %s (%s...)",
                          len(self.ignored_keys), cfg.weights, self.ignored_keys[0])
+        net.set_attention_dtype(torch.bfloat16 if self.precision == "official" else None)
         return net.to(self.device).eval().requires_grad_(False)
 
     def weights_sha256(self) -> str:
@@ -251,7 +272,7 @@ class TraceAnythingTeacher(Teacher):
             "architecture": asdict(self.spec),
             "weights": weights,
             "input": {"height": cfg.height, "width": cfg.width,
-                      "resize": "bilinear, antialiased", "pixels": "[-1, 1]"},
+                      "resize": "bilinear, antialiased", "pixels": self.pixels},
             "precision": self.precision,
             "feature": {FEATURE: "final decoder layer after dec_norm"},
             "batch": "one clip jointly",
@@ -264,13 +285,20 @@ class TraceAnythingTeacher(Teacher):
     def feature_dims(self) -> dict[str, int]:
         return {FEATURE: self.spec.dim}
 
+    @property
+    def pixels(self) -> str:
+        low, high = self.config.pixel_range
+        return f"[{low:g}, {high:g}]"
+
     def preprocess(self, frames: np.ndarray) -> torch.Tensor:
-        """uint8 ``[T, H, W, 3]`` -> float32 ``[T, 3, height, width]`` in [-1, 1] on the device."""
+        """uint8 ``[T, H, W, 3]`` -> float32 ``[T, 3, height, width]`` in ``pixel_range`` on the device."""
         x = torch.from_numpy(np.ascontiguousarray(frames)).to(self.device)
         x = x.permute(0, 3, 1, 2).to(torch.float32) / 255.0
         size = (self.config.height, self.config.width)
         if tuple(x.shape[-2:]) != size:
             x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+        if self.config.pixel_range[0] == 0.0:
+            return x.clamp_(0.0, 1.0)
         return (x * 2.0 - 1.0).clamp_(-1.0, 1.0)
 
     def _check_clip(self, clip: Clip) -> np.ndarray:
@@ -281,12 +309,25 @@ class TraceAnythingTeacher(Teacher):
                              f"{frames.dtype} {list(frames.shape)}")
         if len(frames) == 0:
             raise Wam4dError(f"trace_anything ({where}): the clip has no frames")
-        if len(frames) > self.config.max_frames:
-            raise Wam4dError(
-                f"trace_anything ({where}): clip of {len(frames)} frames is longer than "
-                f"max_frames={self.config.max_frames}; the clip policy must split episodes "
-                f"(set extract.clip_frames <= {self.config.max_frames})")
+        if self.config.max_frames and len(frames) > self.config.max_frames:
+            raise Wam4dError(f"trace_anything ({where}): clip of {len(frames)} frames is longer than "
+                             f"max_frames={self.config.max_frames}; {LIMIT_FIX}")
         return frames
+
+    def check_plan(self, provenance: dict[str, Any]) -> None:
+        """Refuse, before any work, a clip policy whose clips exceed ``max_frames``."""
+        limit = self.config.max_frames
+        policy = (provenance.get("preprocessing") or {}).get("clip_policy")
+        lengths = (provenance.get("dataset") or {}).get("episode_lengths") or []
+        if not limit or policy is None:
+            return
+        for ep, length in enumerate(lengths):
+            longest = max((len(ids) for ids in plan_clips(policy, int(length))), default=0)
+            if longest > limit:
+                raise Wam4dError(
+                    f"trace_anything: episode {ep} gives a clip of {longest} frames under clip "
+                    f"policy {policy}, longer than extract.teacher_args.max_frames={limit}; "
+                    f"{LIMIT_FIX}")
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.precision == "bf16":
@@ -297,7 +338,8 @@ class TraceAnythingTeacher(Teacher):
         frames = self._check_clip(clip)
         net = self.net
         with torch.inference_mode(), self._autocast():
-            feats = net(self.preprocess(frames), encoder_batch=self.config.encoder_batch)
+            feats = net(self.preprocess(frames), encoder_batch=self.config.encoder_batch,
+                        times=clip.frame_times())
         out = feats.float().cpu().numpy()
         if not np.isfinite(out).all():
             raise Wam4dError(f"trace_anything (episode {clip.episode}, camera {clip.camera}): "

@@ -3,7 +3,7 @@
 Module and parameter names follow the released checkpoint (``trace_anything.pt``)
 so that its state dict loads without renaming:
 
-* ``encoder.patch_embed.proj`` — 16x16 patch convolution, RGB in [-1, 1];
+* ``encoder.patch_embed.proj`` — 16x16 patch convolution on RGB (trained on [-1, 1]);
 * ``encoder.enc_blocks.N`` — pre-norm ViT blocks (``norm1, attn.qkv, attn.proj,
   norm2, mlp.fc1, mlp.fc2``) with 2D rotary position embedding (base 100) on
   queries and keys, one frame at a time;
@@ -15,6 +15,11 @@ The decoder's attention scale is the eval-mode one of the released model:
 ``head_dim ** -0.5 * sqrt(ln 137 / ln 20)`` (it sharpens attention for the
 longer token sequences seen at inference). The prediction heads are not part of
 this module: the features 4D-WAM aligns to are the output of ``dec_norm``.
+
+Precision: :meth:`TraceAnythingNet.set_attention_dtype` (bf16) runs only the
+attention product ``softmax(q k^T) v`` of every block under autocast, as the
+released inference does; weights, linears, norms and the residual stream stay
+fp32, and the product is cast back to fp32 before the output projection.
 """
 
 from __future__ import annotations
@@ -113,13 +118,20 @@ def time_table(steps: int, dim: int) -> torch.Tensor:
     return torch.from_numpy(_sincos_table_np(steps, dim))
 
 
-def time_indices(num_frames: int, steps: int = 1000) -> torch.Tensor:
-    """Row of the time table for each frame: ``floor(t * (steps - 1))`` with ``t = i / (T - 1)``.
+def time_indices(num_frames: int, steps: int = 1000,
+                 times: np.ndarray | torch.Tensor | None = None) -> torch.Tensor:
+    """Row of the time table for each frame: ``floor(t * (steps - 1))``.
 
-    ``t`` is a float32 value, as in the released pipeline; a single frame gets t = 0.
+    ``t`` is ``times`` (the clip policy's clip times) or ``i / (T - 1)``; it is
+    rounded to float32 and multiplied in float32, as in the released pipeline
+    (which reads ``t`` from each view's ``time_step``); a single frame gets t = 0.
     """
-    denom = max(num_frames - 1, 1)
-    t = torch.tensor([i / denom for i in range(num_frames)], dtype=torch.float32)
+    if times is None:
+        denom = max(num_frames - 1, 1)
+        times = np.arange(num_frames, dtype=np.float64) / denom
+    t = torch.as_tensor(times).to(torch.float32).cpu()
+    if t.shape != (num_frames,) or bool((t < 0).any() | (t > 1).any()):
+        raise ValueError(f"clip times must be {num_frames} values in [0, 1], got {t.tolist()[:4]}...")
     return (t * (steps - 1)).long()
 
 
@@ -135,6 +147,7 @@ class Attention(nn.Module):
         self.heads = heads
         self.scale = scale
         self.rope_base = rope_base
+        self.attention_dtype: torch.dtype | None = None  # autocast dtype of the q k v product
         self.qkv = nn.Linear(dim, dim * 3, bias=True)
         self.proj = nn.Linear(dim, dim)
 
@@ -147,7 +160,12 @@ class Attention(nn.Module):
                 raise ValueError("this attention layer uses RoPE and needs token positions")
             q = apply_rope_2d(q, pos, self.rope_base)
             k = apply_rope_2d(k, pos, self.rope_base)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=self.scale)
+        if self.attention_dtype is None:
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=self.scale)
+        else:
+            with torch.autocast(device_type=x.device.type, dtype=self.attention_dtype):
+                out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=self.scale)
+            out = out.to(x.dtype)
         return self.proj(out.transpose(1, 2).reshape(b, n, c))
 
 
@@ -205,7 +223,7 @@ class Encoder(nn.Module):
         self.enc_norm = nn.LayerNorm(spec.dim, eps=1e-6)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """``[B, 3, H, W]`` in [-1, 1] -> tokens ``[B, (H/16)(W/16), dim]``; frames are independent."""
+        """``[B, 3, H, W]`` RGB -> tokens ``[B, (H/16)(W/16), dim]``; frames are independent."""
         rows, cols = images.shape[-2] // self.patch, images.shape[-1] // self.patch
         pos = grid_positions(rows, cols, images.device)
         x = self.patch_embed(images)
@@ -227,17 +245,20 @@ class Decoder(nn.Module):
             for _ in range(spec.dec_depth))
         self.dec_norm = nn.LayerNorm(spec.dim, eps=1e-6)
 
-    def forward(self, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor | None = None,
+                times: np.ndarray | torch.Tensor | None = None) -> torch.Tensor:
         """Encoder tokens ``[T, N, C]`` of one clip -> features ``[T, N, C]``.
 
+        ``times`` are the frames' clip times (default ``i / (T - 1)``).
         ``mask`` (optional, ``[T*N, T*N]`` bool, True = may attend) restricts
         attention; the teacher never sets it (it exists to test the joint path).
         """
         frames, n, c = tokens.shape
         x = self.decoder_embed(tokens)
         table = time_table(self.time_steps, x.shape[-1]).to(x.device)
+        rows = time_indices(frames, self.time_steps, times).to(x.device)
         # In place: under bf16 autocast the sum is rounded once to x's dtype.
-        x.add_(table[time_indices(frames, self.time_steps).to(x.device)][:, None, :])
+        x.add_(table[rows][:, None, :])
         x = x.reshape(1, frames * n, c)
         for block in self.dec_blocks:
             x = block(x, None, mask)
@@ -258,9 +279,19 @@ class TraceAnythingNet(nn.Module):
         return torch.cat([self.encoder(chunk) for chunk in images.split(batch)], dim=0)
 
     def forward(self, images: torch.Tensor, encoder_batch: int = 16,
-                mask: torch.Tensor | None = None) -> torch.Tensor:
-        """One clip ``[T, 3, H, W]`` in [-1, 1] -> decoder features ``[T, (H/16)(W/16), dim]``."""
-        return self.decoder(self.encode_frames(images, encoder_batch), mask)
+                mask: torch.Tensor | None = None,
+                times: np.ndarray | torch.Tensor | None = None) -> torch.Tensor:
+        """One clip ``[T, 3, H, W]`` -> decoder features ``[T, (H/16)(W/16), dim]``
+        (``times``: the frames' clip times, default ``i / (T - 1)``)."""
+        return self.decoder(self.encode_frames(images, encoder_batch), mask, times)
+
+    def set_attention_dtype(self, dtype: torch.dtype | None) -> TraceAnythingNet:
+        """Run every block's attention product under autocast to ``dtype`` (None: as the
+        inputs are); nothing else changes precision."""
+        for module in self.modules():
+            if isinstance(module, Attention):
+                module.attention_dtype = dtype
+        return self
 
 
 def init_random(net: TraceAnythingNet, seed: int) -> TraceAnythingNet:

@@ -111,7 +111,7 @@ def visualise(cfg: ExtractConfig, episode: int, out: Path) -> list[Path]:
     written = []
     ids = plan.clips[episode][0]
     for view in plan.views:
-        clip = plan.source.clip(episode, view, ids, geometry=teacher.needs_geometry)
+        clip = plan.clip(episode, view, ids)
         fld = teacher.field(clip)
         tag = view.replace("/", "_")
         title = (f"episode {episode}, {view}, frames {ids[0]}-{ids[-1]}, teacher {teacher.name} "

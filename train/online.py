@@ -6,9 +6,9 @@ reproduce the rest of the recorded fingerprint (versions, sizes, precision,
 weights sha256). A weights file that moved since extraction is given as
 ``train.teacher_weights``; it is used only if its sha256 is the recorded one.
 For each window the teacher encodes exactly the clip the cache used for those
-frames (the clip index and clip frame ids come from the cache's own record),
-decoded by the extract stage's :class:`~wam4d.extract.clips.DatasetSource`,
-and the window's frames are taken out of the clip's features. Windows of one
+frames (the clip index and clip frame ids come from the cache's own record,
+the frames' clip times from its recorded clip policy), decoded by the extract
+stage's :class:`~wam4d.extract.clips.DatasetSource`, and the window's frames are taken out of the clip's features. Windows of one
 clip in a batch share one teacher call. Online and cached targets therefore
 agree to the cache's storage precision.
 """
@@ -23,7 +23,7 @@ import torch
 
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
-from wam4d.extract.teacher import Teacher
+from wam4d.extract.teacher import Teacher, check_policy, clip_times
 from wam4d.progress import get_logger
 from wam4d.registry import TEACHERS
 from wam4d.store.identity import canonical, diff
@@ -115,6 +115,8 @@ class OnlineTargets:
         self.cache = cache
         self.view = view
         self.feature = feature
+        self.policy = (cache.provenance.get("preprocessing") or {}).get("clip_policy") or {}
+        check_policy(self.policy.get("kind"), "train (online): the cache's clip policy")
         self._clips: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @classmethod
@@ -155,6 +157,7 @@ class OnlineTargets:
             c, clip_ids = self.clip_frames(ep, ids)
             if (ep, c) not in encoded:
                 clip = self.source.clip(ep, self.view, clip_ids, geometry=self.teacher.needs_geometry)
+                clip.times = clip_times(self.policy, self.source.episode_lengths[ep], clip_ids)
                 with torch.no_grad():
                     feats = self.teacher.encode(clip)[self.feature]
                 encoded[(ep, c)] = (clip_ids, np.asarray(feats, dtype=np.float32))

@@ -66,7 +66,12 @@ class ExtractConfig:
     teacher: str = field("geometric", doc="teacher name (see `wam4d extract --list-teachers`)")
     teacher_args: dict[str, Any] = field({}, doc="teacher-specific options, validated by the teacher")
     cameras: tuple[str, ...] = field([], doc="camera keys to extract; empty = every camera")
-    clip_frames: int = field(32, min=2, doc="frames per teacher clip (features depend on the clip)")
+    clip_policy: Literal["balanced_disjoint", "official_subsample", "whole_segment"] = field(
+        "balanced_disjoint", doc="how episodes become teacher clips: balanced_disjoint = disjoint "
+        "clips of <= clip_frames; official_subsample = Trace Anything's inference (the episode, "
+        "> 40 frames subsampled); whole_segment = 4D-WAM's extraction (the whole episode jointly)")
+    clip_frames: int = field(32, min=2, doc="frames per teacher clip under balanced_disjoint "
+                             "(features depend on the clip)")
     frame_stride: int = field(1, min=1, doc="take every k-th dataset frame")
     video_backend: Literal["pyav", "torchcodec"] = field("pyav", doc="lerobot video decoder")
 
