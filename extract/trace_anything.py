@@ -205,6 +205,13 @@ def resolve_device(name: str) -> torch.device:
     return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
 
 
+def resolve_precision(name: str, device: torch.device) -> str:
+    """``auto`` -> ``official`` (Trace Anything's recipe) on CUDA, ``fp32`` elsewhere."""
+    if name != "auto":
+        return name
+    return "official" if device.type == "cuda" else "fp32"
+
+
 class TraceAnythingTeacher(Teacher):
     """Trace Anything (the released 4D trajectory-field model): decoder features per clip."""
 
@@ -218,10 +225,7 @@ class TraceAnythingTeacher(Teacher):
         super().__init__(config)
         self.spec = PRESETS[config.preset]
         self.device = resolve_device(config.device)
-        if config.precision == "auto":
-            self.precision = "official" if self.device.type == "cuda" else "fp32"
-        else:
-            self.precision = config.precision
+        self.precision = resolve_precision(config.precision, self.device)
         if config.init == "weights" and not Path(config.weights).is_file():
             raise Wam4dError(f"extract.teacher_args.weights: {config.weights} does not exist; "
                              "download trace_anything.pt and give its path")

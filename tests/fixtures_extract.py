@@ -4,7 +4,9 @@
 ``trajectory``, 56 dims on the 8 x 8 token grid of the 128 px camera
 ``observation.images.corner3``, clips of 16 frames, every frame cached);
 ``tiny_oracle_cache`` the same with the oracle teacher. Treat both as
-read-only: copy them before changing anything.
+read-only: copy them before changing anything. :func:`write_lerobot_dataset`
+writes a dataset as a new user brings one (``LeRobotDataset.create``, one
+96 x 128 video camera, no sidecar).
 """
 
 from pathlib import Path
@@ -14,6 +16,7 @@ import pytest
 from wam4d.config import ExtractConfig, StoreConfig
 
 TINY_CLIP_FRAMES = 16
+LEROBOT_CAMERA = "observation.images.top"
 
 
 def tiny_extract_config(dataset: Path, output: Path, **overrides) -> ExtractConfig:
@@ -108,3 +111,27 @@ def destination_hits(fld, feats, patch: int = 16) -> tuple[int, int]:
         sources += 1
         hits += int(sim[i].argmax() in set(token_index(end, patch, w).tolist()))
     return hits, sources
+
+
+def write_lerobot_dataset(root, episodes=4, length=24):
+    """A LeRobotDataset v3 with one 96x128 video camera, 14-d state and 7-d actions at 30 fps."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    feats = {LEROBOT_CAMERA: {"dtype": "video", "shape": (96, 128, 3), "names": ["height", "width", "channels"]},
+             "observation.state": {"dtype": "float32", "shape": (14,), "names": None},
+             "action": {"dtype": "float32", "shape": (7,), "names": None}}
+    ds = LeRobotDataset.create("local/aloha_like", fps=30, features=feats, root=root, use_videos=True,
+                               vcodec="h264")
+    rng = np.random.default_rng(0)
+    for ep in range(episodes):
+        for i in range(length):
+            img = np.full((96, 128, 3), 60, np.uint8)
+            x = (4 * i + 9 * ep) % 100
+            img[30:54, x:x + 24] = (220, 40, 40)
+            img[70:80, 100 - x // 2:120 - x // 2] = (40, 200, 60)
+            ds.add_frame({LEROBOT_CAMERA: img, "observation.state": rng.normal(size=14).astype(np.float32),
+                          "action": rng.normal(size=7).astype(np.float32), "task": "move the block"})
+        ds.save_episode(parallel_encoding=False)
+    ds.finalize()
+    return root

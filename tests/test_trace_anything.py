@@ -313,7 +313,7 @@ def test_bf16_autocast_path_is_close_to_fp32_and_fingerprinted(frames):
     assert fp32.fingerprint() != tiny_teacher(height=48).fingerprint()
 
 
-def test_wam4d_extract_with_tiny_random_writes_a_valid_cache(tiny_dataset, tmp_path):
+def test_wam4d_extract_with_tiny_random_writes_a_valid_cache(tiny_dataset, tmp_path, capsys):
     from wam4d.cli import main
     from wam4d.extract.clips import build_clip
     from wam4d.extract.teacher import split_clips
@@ -347,13 +347,13 @@ def test_wam4d_extract_with_tiny_random_writes_a_valid_cache(tiny_dataset, tmp_p
     np.testing.assert_allclose(cache.read(view, "dec", ep, ids), want, atol=1e-5)
     assert main([*argv, "--resume"]) == 0  # nothing left to do
 
-    # a clip policy longer than the teacher accepts fails each episode, naming the limit
+    # a clip policy longer than max_frames is refused before any work, naming the episode and the fix
     bad = tmp_path / "bad"
     small = json.dumps({**args, "max_frames": 8})
     rc = main(["extract", f"--extract.dataset={tiny_dataset}", f"--extract.output={bad}",
                "--extract.teacher=trace_anything", f"--extract.teacher_args={small}",
                "--extract.clip_frames=24"])
-    assert rc == 1
-    summary = json.loads((bad / "extract_summary.json").read_text())
-    assert len(summary["failed"]) == 4 and summary["done"] == []
-    assert all("max_frames=8" in f["reason"] for f in summary["failed"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "episode 0" in err and "max_frames=8" in err and "extract.clip_frames" in err
+    assert not (bad / "extract_summary.json").exists()

@@ -12,6 +12,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from fixtures_extract import write_lerobot_dataset
 from fixtures_train import tiny_train_config
 
 from wam4d.cli import main
@@ -23,39 +24,15 @@ from wam4d.store.cache import FeatureCache
 from wam4d.train.online import OnlineTargets, rebuild_teacher
 from wam4d.train.trainer import Trainer
 
-CAMERA = "observation.images.top"
 TA_ARGS = {"preset": "tiny", "init": "random", "height": 96, "width": 128}
 # the model sees 24 x 32 px in 8 px patches (3 x 4 tokens); the teacher's 6 x 8 grid pools onto it
 SMALL = dict(image_size=24, steps=2, batch_size=2, val_windows=2, ema=0.0, log_every=1, val_every=2,
              ckpt_every=2)
 
 
-def write_dataset(root, episodes=4, length=24):
-    """A LeRobotDataset v3 with one 96x128 video camera, 14-d state and 7-d actions at 30 fps."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    feats = {CAMERA: {"dtype": "video", "shape": (96, 128, 3), "names": ["height", "width", "channels"]},
-             "observation.state": {"dtype": "float32", "shape": (14,), "names": None},
-             "action": {"dtype": "float32", "shape": (7,), "names": None}}
-    ds = LeRobotDataset.create("local/aloha_like", fps=30, features=feats, root=root, use_videos=True,
-                               vcodec="h264")
-    rng = np.random.default_rng(0)
-    for ep in range(episodes):
-        for i in range(length):
-            img = np.full((96, 128, 3), 60, np.uint8)
-            x = (4 * i + 9 * ep) % 100
-            img[30:54, x:x + 24] = (220, 40, 40)
-            img[70:80, 100 - x // 2:120 - x // 2] = (40, 200, 60)
-            ds.add_frame({CAMERA: img, "observation.state": rng.normal(size=14).astype(np.float32),
-                          "action": rng.normal(size=7).astype(np.float32), "task": "move the block"})
-        ds.save_episode(parallel_encoding=False)
-    ds.finalize()
-    return root
-
-
 @pytest.fixture(scope="module")
 def ta_dataset(tmp_path_factory):
-    return write_dataset(tmp_path_factory.mktemp("ta_data") / "ds")
+    return write_lerobot_dataset(tmp_path_factory.mktemp("ta_data") / "ds")
 
 
 def extract_argv(dataset, out, args) -> list[str]:
