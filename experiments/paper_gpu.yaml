@@ -50,7 +50,9 @@ base:
   extract:
     teacher: trace_anything
     teacher_args: {preset: full, weights: /data/trace_anything.pt, height: 256, width: 256}
-    clip_frames: 40       # the authors' inference script: <= 40 frames a call
+    clip_frames: 40       # disjoint clips of <= 40 frames (balanced_disjoint); Trace Anything's script
+                          # is clip_policy: official_subsample, 4D-WAM's released caches are
+                          # clip_policy: whole_segment with teacher_args.pixel_range: [0, 1]
   train:
     preset: xl            # 1536 wide, 30 blocks
     image_size: 256
