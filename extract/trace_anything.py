@@ -12,8 +12,9 @@ The two official users feed the model differently, and both are options:
 Trace Anything's own inference script scales pixels to [-1, 1] (the default)
 and runs the model in fp32 with only the attention under bf16 autocast
 (``precision: official``, the default on CUDA); 4D-WAM's released extraction
-feeds pixels in [0, 1] without normalisation (``pixel_range: [0, 1]``, which
-reproduces the caches behind its released checkpoints).
+feeds pixels in [0, 1] without normalisation (``pixel_range: [0, 1]``; with
+``extract.clip_policy: whole_segment`` it reproduces the caches behind its
+released checkpoints).
 
 Weights are the user's copy of ``trace_anything.pt`` (``weights: PATH``); a
 bare state dict, a ``{"state_dict": ...}`` wrapper and a ``net.`` prefix are
@@ -52,9 +53,9 @@ from wam4d.progress import get_logger
 log = get_logger("wam4d.extract.trace_anything")
 
 FEATURE = "dec"
-# Checkpoint keys of the prediction heads (and their aliases); not needed for features.
 LIMIT_FIX = ("use extract.clip_policy: balanced_disjoint with a smaller extract.clip_frames, or "
              "raise max_frames (0 = any length) if the device has the memory")
+# Checkpoint keys of the prediction heads (and their aliases); not needed for features.
 HEAD_PREFIXES = ("ds_head_", "time_head.", "track_head.", "local_head.")
 WRAPPER_PREFIX = "net."
 PIXEL_RANGES = ((-1.0, 1.0), (0.0, 1.0))
