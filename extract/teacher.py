@@ -36,22 +36,11 @@ import numpy as np
 
 from wam4d.configtools import build, to_dict
 from wam4d.errors import Wam4dError
+from wam4d.store.sidecar import ClipGeometry
 
 CLIP_POLICIES = ("balanced_disjoint", "official_subsample", "whole_segment")
 # Trace Anything's inference script runs videos of up to 40 frames as they are.
 OFFICIAL_MAX_FRAMES = 40
-
-
-@dataclass
-class ClipGeometry:
-    """Simulator geometry of a clip (frames aligned with ``Clip.frame_ids``)."""
-
-    depth: np.ndarray  # [F, H, W] float32, metric z-depth
-    segmentation: np.ndarray  # [F, H, W] int, body id, -1 = none
-    K: np.ndarray  # [3, 3]
-    T_world_cam: np.ndarray  # [F, 4, 4] camera-to-world, OpenCV axes
-    body_pos: np.ndarray  # [F, B, 3]
-    body_quat: np.ndarray  # [F, B, 4] (w, x, y, z)
 
 
 @dataclass

@@ -124,7 +124,8 @@ def visualise(cfg: ExtractConfig, episode: int, out: Path) -> list[Path]:
     return written
 
 
-def cli_viz(section: ExtractConfig, args: argparse.Namespace) -> int:
+def cli_viz(section: ExtractConfig, store: object, args: argparse.Namespace) -> int:
+    """Handler of ``wam4d extract viz`` (``store`` is not used: nothing is written to a cache)."""
     out = Path(args.out) if getattr(args, "out", None) else Path(section.output).with_name(
         Path(section.output).name + "_viz") / f"episode_{args.episode:06d}"
     for path in visualise(section, int(args.episode), out):

@@ -19,14 +19,13 @@ Layout (zarr v3)::
           T_world_cam  [F, 4, 4] float64  camera-to-world (OpenCV axes)
 
 An episode group is written by one process and marked ``complete`` last;
-readers ignore incomplete groups. Episode groups can be written under a
-temporary name and renamed into place (:func:`rename_episode`).
+readers ignore incomplete groups (a collect worker writes each episode's
+group in its own part folder, and assembly copies complete groups only).
 """
 
 from __future__ import annotations
 
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +33,20 @@ import numpy as np
 import zarr
 
 SCHEMA = 1
+
+
+@dataclass
+class ClipGeometry:
+    """Simulator geometry of a clip (frames aligned with ``Clip.frame_ids``)."""
+
+    depth: np.ndarray  # [F, H, W] float32, metric z-depth
+    segmentation: np.ndarray  # [F, H, W] int, body id, -1 = none
+    K: np.ndarray  # [3, 3]
+    T_world_cam: np.ndarray  # [F, 4, 4] camera-to-world, OpenCV axes
+    body_pos: np.ndarray  # [F, B, 3]
+    body_quat: np.ndarray  # [F, B, 4] (w, x, y, z)
+
+
 SIDECAR_NAME = "geometry.zarr"
 
 
@@ -149,12 +162,3 @@ class Sidecar:
             if name.startswith("episode_") and self.has_episode(name):
                 out.append(int(name.split("_")[1]))
         return out
-
-
-def rename_episode(path: str | Path, old_key: str, new_index: int) -> None:
-    """Move a complete episode group written under ``old_key`` to its final index."""
-    path = Path(path)
-    dst = path / episode_key(new_index)
-    if dst.exists():
-        shutil.rmtree(dst)
-    os.replace(path / old_key, dst)

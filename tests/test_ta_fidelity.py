@@ -19,12 +19,13 @@ from fixtures_extract import LEROBOT_CAMERA, write_lerobot_dataset
 from wam4d.config import ExtractConfig, StoreConfig
 from wam4d.configtools import ConfigError, build
 from wam4d.errors import Wam4dError
-from wam4d.extract.clips import DatasetSource, clip_of_frame
+from wam4d.extract.clips import clip_of_frame, read_clip
 from wam4d.extract.job import extract, make_plan
 from wam4d.extract.teacher import Clip, clip_policy, clip_times, plan_clips
 from wam4d.extract.trace_anything import TraceAnythingTeacher, resolve_precision
 from wam4d.extract.trace_anything_layers import time_indices
 from wam4d.store.cache import FeatureCache
+from wam4d.store.episodes import DatasetSource
 from wam4d.store.identity import CacheMismatchError
 from wam4d.train.online import OnlineTargets, rebuild_teacher
 
@@ -252,7 +253,7 @@ def test_extraction_and_online_targets_follow_the_policy(long_dataset, tmp_path,
     for ep in (0, 1):
         assert cache.frame_ids(ep).tolist() == want_ids and set(cache.clip_ids(ep).tolist()) == {0}
         cached = cache.read(LEROBOT_CAMERA, "dec", ep, want_ids)
-        clip = source.clip(ep, LEROBOT_CAMERA, np.asarray(want_ids), geometry=False)
+        clip = read_clip(source, ep, LEROBOT_CAMERA, np.asarray(want_ids), geometry=False)
         timed = dataclasses.replace(clip, times=np.asarray(want_t))
         np.testing.assert_allclose(cached, teacher.encode(timed)["dec"], atol=1e-5)
         if policy == "official_subsample":  # the times are the subsampling's, not j / 39

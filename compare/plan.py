@@ -38,15 +38,15 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
-import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from wam4d.config import PERTURBATION_NAMES, PipelineConfig
+from wam4d.config import PERTURBATION_NAMES, EvalConfig, PipelineConfig
 from wam4d.configtools import ConfigError, build, load_yaml, to_dict
+from wam4d.fingerprint import digest, identity
 
 ANALYSES = ("probe", "similarity", "videopred")
 SECTIONS = ("collect", "store", "extract", "train", "eval")
@@ -60,20 +60,6 @@ PLANNED = {"collect.output", "extract.dataset", "extract.output", "train.dataset
 SHARED_EVAL = {"eval.seed", "eval.episodes_per_task", "eval.tasks", "eval.camera", "eval.horizon",
                "eval.perturbation_seed", "eval.videopred_episodes", "eval.analysis_windows",
                "eval.val_fraction"}
-# Fields of each step's section that its result depends on (None = all but the excluded).
-EXCLUDED = {"collect": {"output", "workers"}, "store": {"fsync"},
-            "extract": {"dataset", "output"},
-            "train": {"dataset", "cache", "output", "num_workers", "threads", "log_every",
-                      "grad_ratio_every", "ckpt_every", "keep_last", "cache_fingerprint", "teacher_weights"}}
-EVAL_FIELDS = {
-    "suite": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps", "suite",
-              "level", "perturbation_seed", "device"),
-    "videopred": ("policy", "tasks", "camera", "seed", "horizon", "execute_steps", "flow_steps", "videopred_flow_steps",
-                  "videopred_samples", "suite", "level", "perturbation_seed", "device"),
-    "probe": ("probe_layer", "probe_hidden", "probe_steps", "probe_lr", "probe_tau", "probe_target",
-              "analysis_windows", "feature_t", "val_fraction", "seed", "device"),
-    "similarity": ("analysis_windows", "feature_t", "seed", "device"),
-}
 # Counts a finished step may grow on resume (episode k never depends on the count).
 GROW = {"suite": "episodes_per_task", "videopred": "videopred_episodes"}
 
@@ -334,17 +320,12 @@ def control_caveat(exp: Experiment, train_sections: dict[str, dict[str, Any]]) -
 # -- fingerprints -------------------------------------------------------------------
 
 def section_identity(kind: str, section: Any) -> dict[str, Any]:
-    """The part of a step's section its result depends on."""
-    d = to_dict(section)
-    if kind in EVAL_FIELDS:
-        return {k: d[k] for k in EVAL_FIELDS[kind]}
+    """The part of a step's section its result depends on (as its fields declare,
+    :mod:`wam4d.fingerprint`); an eval step's fields are those of its analysis."""
+    d = identity(section, kind if isinstance(section, EvalConfig) else None)
     if kind == "train" and d.get("mode") == "baseline":
         d.pop("align", None)  # alignment settings are unused without a teacher
-    return {k: v for k, v in d.items() if k not in EXCLUDED.get(kind, set())}
-
-
-def digest(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return d
 
 
 def step_fingerprint(kind: str, sections: list[Any], upstream: list[str]) -> str:
@@ -359,3 +340,51 @@ def _kinds(kind: str, sections: list[Any]) -> list[str]:
 
 __all__ = ["ANALYSES", "Arm", "Experiment", "arm_config", "control_caveat", "digest", "load_experiment",
            "reference_extract", "section_identity", "shuffled_source", "step_fingerprint", "with_source"]
+
+
+@dataclass
+class Step:
+    """One unit of work of the plan."""
+
+    key: str                      # e.g. "train/geometric/s0"
+    kind: str                     # collect | extract | train | suite | probe | similarity | videopred
+    fingerprint: str              # identity of the result
+    full: str                     # identity of the exact invocation (resume only when equal)
+    action: Callable[[bool, bool], None]  # (resume, overwrite)
+    section: Any = None
+    grow: dict[str, int] = field(default_factory=dict)
+    arm: str = ""
+    seed: int | None = None
+    output: str = ""
+
+
+@dataclass
+class Plan:
+    exp: Experiment
+    steps: list[Step]
+    dataset: str
+    caches: dict[str, str]        # cache path -> its step key
+    reference_cache: str
+    runs: list[tuple[str, int]]   # (arm, seed) in plan order
+    sections: dict[str, dict[str, Any]]  # "arm/seed" -> resolved sections (for the record)
+
+    def step(self, key: str) -> Step:
+        return next(s for s in self.steps if s.key == key)
+
+
+def run_key(arm: str, seed: int) -> str:
+    return f"{arm}-s{seed}"
+
+
+def step_status(step: Step, state: dict[str, Any]) -> str:
+    """'done', 'resume' (same invocation started before) or 'fresh'."""
+    rec = state["steps"].get(step.key)
+    if rec and rec.get("fingerprint") == step.fingerprint and rec.get("grow", {}) == step.grow:
+        return "done"
+    if state["started"].get(step.key) == step.full:
+        return "resume"
+    return "fresh"
+
+
+def finished_keys(plan: Plan, state: dict[str, Any]) -> set[str]:
+    return {s.key for s in plan.steps if step_status(s, state) == "done"}
