@@ -175,6 +175,7 @@ class ClipFields:
                              f"sidecar {self.source.sidecar_path}, which does not exist; set eval.dataset to "
                              "the dataset the cache was made from, or eval.probe_target=cosine")
         self.cache, self.view = cache, view
+        self.policy = (prov.get("preprocessing") or {}).get("clip_policy")  # the clips' times
         self._last: tuple[tuple[int, int], Any] | None = None
 
     def window(self, ep: int, frame_ids: np.ndarray) -> tuple[Any, np.ndarray]:
@@ -189,7 +190,8 @@ class ClipFields:
         clip_ids = ids[clips == clip[0]]
         key = (int(ep), int(clip[0]))
         if self._last is None or self._last[0] != key:  # windows come sorted: one clip at a time
-            c = read_clip(self.source, ep, self.view, clip_ids, geometry=self.teacher.needs_geometry)
+            c = read_clip(self.source, ep, self.view, clip_ids, geometry=self.teacher.needs_geometry,
+                          policy=self.policy)
             self._last = (key, self.teacher.field(c))
         return self._last[1], np.searchsorted(clip_ids, frame_ids)
 

@@ -1,7 +1,9 @@
 """Clips as every teacher sees them: an episode's frames plus the sidecar's geometry.
 
 :func:`read_clip` builds a :class:`~wam4d.extract.teacher.Clip` from a
-:class:`~wam4d.store.episodes.DatasetSource`; :func:`build_clip` is the
+:class:`~wam4d.store.episodes.DatasetSource` (with the clip times of a
+recorded clip policy: the job, online training and the probes pass the
+cache's, so every rebuilt clip is the cached one); :func:`build_clip` is the
 one-call form the trainer's online mode and the probes use, and
 :func:`clip_of_frame` recovers, from a cache's recorded clip policy, which
 frames formed the clip of a given frame -- so that online targets are computed
@@ -16,19 +18,21 @@ from typing import Any
 import numpy as np
 
 from wam4d.errors import Wam4dError
-from wam4d.extract.teacher import Clip, plan_clips
+from wam4d.extract.teacher import Clip, clip_times, plan_clips
 from wam4d.store.episodes import DatasetSource
 
 
 def read_clip(source: DatasetSource, episode: int, key: str, frame_ids: np.ndarray, *,
-              geometry: bool) -> Clip:
-    """The teacher clip of ``frame_ids`` of one episode and camera of ``source``."""
+              geometry: bool, policy: dict[str, Any] | None = None) -> Clip:
+    """The teacher clip of ``frame_ids`` of one episode and camera of ``source``; a recorded
+    clip ``policy`` gives the frames their clip times (else ``i / (F - 1)``)."""
     ids = np.asarray(frame_ids, dtype=np.int64)
     if episode >= source.num_episodes or ids.max(initial=0) >= source.episode_lengths[episode]:
         raise Wam4dError(f"{source.root}: episode {episode} frames {ids.tolist()[:4]}... do not exist")
     geom = source.geometry(episode, key, ids) if geometry else None
+    times = None if policy is None else clip_times(policy, source.episode_lengths[episode], ids)
     return Clip(episode=episode, camera=key, frame_ids=ids, frames=source.frames(episode, key, ids),
-                geometry=geom)
+                geometry=geom, times=times)
 
 
 def build_clip(dataset_root: str | Path, episode: int, camera_key: str, frame_ids: np.ndarray,

@@ -31,7 +31,7 @@ from wam4d.config import ExtractConfig, StoreConfig
 from wam4d.errors import Wam4dError
 from wam4d.extract import TEACHERS
 from wam4d.extract.clips import read_clip
-from wam4d.extract.teacher import Clip, Teacher, clip_policy, clip_times, plan_clips
+from wam4d.extract.teacher import Clip, Teacher, clip_policy, plan_clips
 from wam4d.outputs import claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
@@ -94,10 +94,8 @@ class Plan:
 
     def clip(self, ep: int, view: str, ids: np.ndarray) -> Clip:
         """The decoded clip of ``ids``, with the clip times its policy gives them."""
-        clip = read_clip(self.source, ep, view, ids, geometry=self.teacher.needs_geometry)
-        policy = self.provenance["preprocessing"]["clip_policy"]
-        clip.times = clip_times(policy, self.source.episode_lengths[ep], ids)
-        return clip
+        return read_clip(self.source, ep, view, ids, geometry=self.teacher.needs_geometry,
+                         policy=self.provenance["preprocessing"]["clip_policy"])
 
 
 def build_teacher(name: str, args: dict[str, Any], *, has_geometry: bool) -> Teacher:

@@ -255,6 +255,9 @@ def test_extraction_and_online_targets_follow_the_policy(long_dataset, tmp_path,
         cached = cache.read(LEROBOT_CAMERA, "dec", ep, want_ids)
         clip = read_clip(source, ep, LEROBOT_CAMERA, np.asarray(want_ids), geometry=False)
         timed = dataclasses.replace(clip, times=np.asarray(want_t))
+        # what the job, online training and the probes read: the recorded policy's times
+        np.testing.assert_array_equal(read_clip(source, ep, LEROBOT_CAMERA, np.asarray(want_ids),
+                                                geometry=False, policy=recorded).times, want_t)
         np.testing.assert_allclose(cached, teacher.encode(timed)["dec"], atol=1e-5)
         if policy == "official_subsample":  # the times are the subsampling's, not j / 39
             assert not np.allclose(cached, teacher.encode(clip)["dec"], atol=1e-3)

@@ -26,7 +26,7 @@ from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
 from wam4d.extract import TEACHERS
 from wam4d.extract.clips import read_clip
-from wam4d.extract.teacher import Teacher, check_policy, clip_times
+from wam4d.extract.teacher import Teacher, check_policy
 from wam4d.progress import get_logger
 from wam4d.store.identity import canonical, diff
 
@@ -158,8 +158,8 @@ class OnlineTargets:
         for ep, ids in zip(np.asarray(episodes).tolist(), np.asarray(frame_ids), strict=True):
             c, clip_ids = self.clip_frames(ep, ids)
             if (ep, c) not in encoded:
-                clip = read_clip(self.source, ep, self.view, clip_ids, geometry=self.teacher.needs_geometry)
-                clip.times = clip_times(self.policy, self.source.episode_lengths[ep], clip_ids)
+                clip = read_clip(self.source, ep, self.view, clip_ids,
+                                 geometry=self.teacher.needs_geometry, policy=self.policy)
                 with torch.no_grad():
                     feats = self.teacher.encode(clip)[self.feature]
                 encoded[(ep, c)] = (clip_ids, np.asarray(feats, dtype=np.float32))
