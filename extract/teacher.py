@@ -36,7 +36,7 @@ import numpy as np
 
 from wam4d.configtools import build, to_dict
 from wam4d.errors import Wam4dError
-from wam4d.store.sidecar import ClipGeometry
+from wam4d.store.geometry import ClipGeometry
 
 CLIP_POLICIES = ("balanced_disjoint", "official_subsample", "whole_segment")
 # Trace Anything's inference script runs videos of up to 40 frames as they are.

@@ -13,7 +13,7 @@ from wam4d.extract.geometric import GeometricTeacher
 from wam4d.extract.oracle import OracleTeacher
 from wam4d.extract.random_teacher import RandomTeacher
 from wam4d.extract.teacher import Clip
-from wam4d.store.sidecar import ClipGeometry
+from wam4d.store.geometry import ClipGeometry
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,9 @@ from wam4d.store.cache import FeatureCache
 from wam4d.store.episodes import split_episodes
 from wam4d.store.reader import CorruptCacheError
 from wam4d.train import checkpoint as ck
-from wam4d.train.trainer import Trainer, interrupts_deferred, lr_factor, sweep_configs, train
+from wam4d.train.cli import sweep_configs
+from wam4d.train.logs import interrupts_deferred
+from wam4d.train.trainer import Trainer, lr_factor, train
 
 LOSS_KEYS = ("loss/total", "loss/latent", "loss/action", "loss/motion", "loss/dest", "grad_norm")
 

@@ -1,26 +1,20 @@
 """``wam4d train``: one trainer for baseline, cached and online alignment.
 
 A plain run needs no launcher; under ``torchrun`` it runs DDP (gloo on CPU,
-nccl on GPU). Rank 0 writes the run directory: resolved config, metrics
-JSONL, TensorBoard events and atomic checkpoints. Resuming restores model,
+nccl on GPU) or, with ``train.parallel: fsdp``, shards the model with FSDP2
+(:mod:`wam4d.train.parallel`). Rank 0 writes the run directory: resolved config,
+metrics JSONL, TensorBoard events and atomic checkpoints. Resuming restores model,
 EMA, aligner (P_z included), optimiser, scheduler, RNG and the sampler
 position, so N straight steps equal N/2 + resume + N/2 exactly on CPU.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import copy
-import itertools
 import json
 import math
 import os
-import resource
-import signal
-import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,14 +29,18 @@ from wam4d.outputs import check_removable, claim_output, has_content, remove_out
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_resolved_config
 from wam4d.train import checkpoint as ck
+from wam4d.train import parallel
 from wam4d.train.build import RunParts, build_run
 from wam4d.train.data import WindowDataset, WindowSampler, collate, worker_init
+from wam4d.train.logs import interrupts_deferred, mean_metrics, peak_memory_mb
 from wam4d.train.step import aligned_block_params, draw_noise, gradient_norms, noise_seed, to_device
 
 log = get_logger("wam4d.train")
 
 # Fields that may change between a run and its resumption (declared on TrainConfig).
 RESUMABLE = resumable_fields(TrainConfig)
+# What a run recorded before a field existed did (read as such on --resume).
+LEGACY_CONFIG = {"parallel": "ddp"}
 
 
 def lr_factor(step: int, total: int, warmup_frac: float, min_frac: float) -> float:
@@ -63,8 +61,7 @@ class Trainer:
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.device = self._device()
-        if self.world > 1 and not dist.is_initialized():
-            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        self.owns_group = parallel.init_process_group(self.world, self.device, cfg.parallel)
         torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // self.world))
         self.run_dir = Path(cfg.output)
         ckpt = self._prepare_dir(resume, overwrite)
@@ -73,7 +70,7 @@ class Trainer:
         p = self.parts
         self.model = p.model.to(self.device)
         self.objective = p.objective.to(self.device)
-        self.ema = copy.deepcopy(self.model).requires_grad_(False) if cfg.ema > 0 else None
+        self.ema, self.sharded = parallel.setup(cfg, self.objective, self.device)
         self.trainable = [x for x in self.objective.parameters() if x.requires_grad]
         decay = [x for x in self.trainable if x.ndim >= 2]
         no_decay = [x for x in self.trainable if x.ndim < 2]
@@ -82,8 +79,8 @@ class Trainer:
                                      lr=cfg.lr, betas=tuple(cfg.betas), fused=True)
         self.sched = torch.optim.lr_scheduler.LambdaLR(
             self.opt, lambda s: lr_factor(s, cfg.steps, cfg.warmup_frac, cfg.min_lr_frac))
-        self.ddp = (torch.nn.parallel.DistributedDataParallel(self.objective)
-                    if self.world > 1 else self.objective)
+        self.net = (torch.nn.parallel.DistributedDataParallel(self.objective)
+                    if self.world > 1 and self.sharded is None else self.objective)
         self.online = None
         if cfg.mode == "online":
             from wam4d.train.online import OnlineTargets
@@ -106,8 +103,9 @@ class Trainer:
         self._iter = None
         self._mean_frame = torch.from_numpy(p.mean_frame())
         obj = self.objective
-        self._ratio_params = (aligned_block_params(self.model, obj.block)
-                              if obj.aligner is not None and obj.block else [])
+        self._ratio_params = (aligned_block_params(self.model, obj.block)  # not under fsdp: setup()
+                              if obj.aligner is not None and obj.block and self.sharded is None
+                              else [])
         self.autocast = self._autocast()
         self.metrics_path = self.run_dir / "metrics.jsonl"
         self._tb = None
@@ -153,25 +151,34 @@ class Trainer:
             dist.barrier()
 
     # ------------------------------------------------------------ checkpoint
+    def _run_state(self) -> dict[str, Any]:
+        """What a checkpoint holds besides weights and optimiser (the same on every rank)."""
+        return {"step": self.step_idx, "scheduler": self.sched.state_dict(), "rng": ck.rng_state(),
+                "config": to_dict(self.cfg), "meta": self.parts.meta,
+                "mean_frame": self._mean_frame, "format": 1}
+
     def state(self) -> dict[str, Any]:
-        return {"step": self.step_idx, "model": self.model.state_dict(),
+        return {**self._run_state(), "model": self.model.state_dict(),
                 "ema": self.ema.state_dict() if self.ema is not None else None,
                 "aligner": (self.objective.aligner.state_dict()
                             if self.objective.aligner is not None else None),
-                "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
-                "rng": ck.rng_state(), "config": to_dict(self.cfg), "meta": self.parts.meta,
-                "mean_frame": self._mean_frame, "format": 1}
+                "optimizer": self.opt.state_dict()}
 
     def save(self) -> Path | None:
         path = None
-        if self.rank == 0:
+        if self.sharded is not None:  # every rank writes its shards
+            path = self.sharded.save(self.run_dir, self.step_idx, self.opt, self._run_state(),
+                                     self.cfg.keep_last)
+        elif self.rank == 0:
             path = ck.save_checkpoint(self.run_dir, self.step_idx, self.state(), self.cfg.keep_last)
         self._barrier()
         return path
 
     def _restore(self, path: Path) -> None:
-        state = ck.load_checkpoint(path, map_location=self.device)
-        saved, now = state["config"], to_dict(self.cfg)
+        # fsdp reads its weights from the shards: the consolidated ones stay in the file
+        state = ck.load_checkpoint(path, map_location="cpu" if self.sharded else self.device,
+                                   mmap=self.sharded is not None)
+        saved, now = {**LEGACY_CONFIG, **state["config"]}, to_dict(self.cfg)
         diffs = [k for k in now if k not in RESUMABLE and saved.get(k) != now[k]]
         if diffs:
             raise Wam4dError(f"--resume: {path} was trained with different "
@@ -188,15 +195,19 @@ class Trainer:
             raise Wam4dError(f"--resume: {path} was trained with video target scale {had:.6g}, the "
                              f"training windows now give {scale:.6g} (train.dataset changed?); resume on "
                              "the data it was trained on, or start another run (--overwrite)")
-        self.model.load_state_dict(state["model"])
-        if self.ema is not None:
-            self.ema.load_state_dict(state["ema"])
+        if self.sharded is not None:
+            self.sharded.restore(path, state, self.opt)
+        else:
+            self.model.load_state_dict(state["model"])
+            if self.ema is not None:
+                self.ema.load_state_dict(state["ema"])
+            if self.objective.aligner is not None:
+                self.objective.aligner.load_state_dict(state["aligner"])
+            self.opt.load_state_dict(state["optimizer"])
         if self.objective.aligner is not None:
-            self.objective.aligner.load_state_dict(state["aligner"])
             want = state["meta"]["align"]["p_z_hash"]
             if self.objective.aligner.teacher_hash() != want:
                 raise Wam4dError(f"--resume: restored P_z hash differs from {want}")
-        self.opt.load_state_dict(state["optimizer"])
         self.sched.load_state_dict(state["scheduler"])
         ck.set_rng_state(state["rng"])
         self.step_idx = int(state["step"])
@@ -235,11 +246,12 @@ class Trainer:
             noise = draw_noise(self.model, batch["frames"].shape[0],
                                noise_seed(cfg.seed, self.step_idx, micro, self.rank), self.device,
                                cfg.time_shift)
-            sync = (self.ddp.no_sync() if self.world > 1 and micro < cfg.grad_accum - 1
-                    else contextlib.nullcontext())
+            # fsdp reduce-scatters every micro-batch: skipping it would keep full gradients
+            sync = (self.net.no_sync() if self.net is not self.objective
+                    and micro < cfg.grad_accum - 1 else contextlib.nullcontext())
             with sync:
                 with self.autocast:
-                    losses = self.ddp(batch, noise, z)
+                    losses = self.net(batch, noise, z)
                 self._check_finite(losses, batch)
                 if micro == 0 and self._ratio_params and (self.step_idx + 1) % (
                         cfg.grad_ratio_every or cfg.log_every) == 0:
@@ -250,7 +262,7 @@ class Trainer:
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
         clip = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
-        gnorm = float(torch.nn.utils.clip_grad_norm_(self.trainable, clip))
+        gnorm = parallel.as_float(torch.nn.utils.clip_grad_norm_(self.trainable, clip))
         self.opt.step()
         self.opt.zero_grad(set_to_none=True)
         lr = self.sched.get_last_lr()[0]
@@ -279,9 +291,12 @@ class Trainer:
 
     @torch.no_grad()
     def _update_ema(self) -> None:
-        if self.ema is None:
+        if self.cfg.ema <= 0:
             return
         decay = min(self.cfg.ema, (1 + self.step_idx) / (10 + self.step_idx))
+        if self.sharded is not None:
+            self.sharded.update_ema(decay)
+            return
         for e, p in zip(self.ema.parameters(), self.model.parameters(), strict=True):
             e.lerp_(p.detach(), 1 - decay)
 
@@ -293,28 +308,32 @@ class Trainer:
             return {}
         from wam4d.train.step import Objective
 
-        model = self.ema if self.ema is not None else self.model
-        obj = Objective(model, self.objective.aligner, self.objective.block, self.objective.weights,
-                        self.objective.teacher_grid)
+        if self.sharded is not None:  # the sharded objective itself, the EMA in its shards
+            obj, scope = self.net, self.sharded.ema_weights()
+        else:
+            obj = Objective(self.ema if self.ema is not None else self.model, self.objective.aligner,
+                            self.objective.block, self.objective.weights, self.objective.teacher_grid)
+            scope = contextlib.nullcontext()
         obj.eval()
         loader = torch.utils.data.DataLoader(self.val_set, batch_size=self.cfg.batch_size,
                                              collate_fn=collate, shuffle=False)
         sums: dict[str, float] = {}
         n = 0
         try:
-            for i, batch in enumerate(loader):
-                batch = to_device(batch, self.device)
-                z, _ = self._targets(batch)
-                b = batch["frames"].shape[0]
-                noise = draw_noise(model, b, noise_seed(self.cfg.seed, 0, i, 0, stream=1), self.device,
-                                   self.cfg.time_shift)
-                with self.autocast:
-                    losses = obj(batch, noise, z)
-                for k, v in losses.items():
-                    sums[k] = sums.get(k, 0.0) + float(v) * b
-                n += b
+            with scope:
+                for i, batch in enumerate(loader):
+                    batch = to_device(batch, self.device)
+                    z, _ = self._targets(batch)
+                    b = batch["frames"].shape[0]
+                    noise = draw_noise(self.model, b, noise_seed(self.cfg.seed, 0, i, 0, stream=1),
+                                       self.device, self.cfg.time_shift)
+                    with self.autocast:
+                        losses = obj(batch, noise, z)
+                    for k, v in losses.items():
+                        sums[k] = sums.get(k, 0.0) + float(v) * b
+                    n += b
         finally:
-            if obj.capture is not None:
+            if obj is not self.net and obj.capture is not None:
                 obj.capture.remove()
         return {f"val/{k}": v / n for k, v in sums.items()}
 
@@ -380,91 +399,14 @@ class Trainer:
         self._tb.flush()
 
 
-@contextlib.contextmanager
-def interrupts_deferred() -> Iterator[None]:
-    """Hold Ctrl-C (SIGINT) until the block has run, then deliver it.
-
-    A KeyboardInterrupt raised inside TensorBoard's writer leaves its background thread
-    waiting forever, and the writer's close() then hangs the interrupted run.
-    """
-    previous = signal.getsignal(signal.SIGINT)
-    if threading.current_thread() is not threading.main_thread() or previous in (signal.SIG_IGN, None):
-        yield
-        return
-    caught: list[int] = []
-    signal.signal(signal.SIGINT, lambda signum, _frame: caught.append(signum))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if caught:
-        signal.raise_signal(signal.SIGINT)  # delivered to whichever handler was in place
-
-
-def mean_metrics(window: list[dict[str, float]]) -> dict[str, float]:
-    """Means over a logging window; a metric measured on some steps only (the
-    gradient norms) is averaged over the steps that have it."""
-    keys = dict.fromkeys(k for m in window for k in m)
-    out = {}
-    for k in keys:
-        vals = [m[k] for m in window if k in m]
-        out[k] = sum(vals) / len(vals)
-    out["memory/peak_mb"] = max(m["memory/peak_mb"] for m in window)
-    out["time/data_wait_share"] = (sum(m["time/data_wait_s"] for m in window)
-                                   / max(1e-9, sum(m["time/step_s"] for m in window)))
-    return out
-
-
-def peak_memory_mb(device: torch.device) -> float:
-    if device.type == "cuda":
-        return torch.cuda.max_memory_allocated(device) / 2**20
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
 def train(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False) -> dict[str, float]:
     """Run (or continue) the training described by ``cfg``; returns the last logged metrics."""
     trainer = Trainer(cfg, resume=resume, overwrite=overwrite)
     try:
         return trainer.fit()
     finally:
-        if trainer.world > 1 and dist.is_initialized():
+        if trainer.owns_group and dist.is_initialized():
             dist.destroy_process_group()
 
 
-def sweep_configs(cfg: TrainConfig, sweeps: list[str]) -> list[tuple[str, TrainConfig]]:
-    """``["align.layer=1,2", "align.lambda_dest=0,0.01"]`` -> one config per combination."""
-    from wam4d.config import parse_override
-    from wam4d.configtools import apply_override, build
-
-    axes = []
-    for text in sweeps:
-        key, _ = parse_override(text.split("=", 1)[0] + "=0")
-        values = [parse_override(f"{key}={v}")[1] for v in text.split("=", 1)[1].split(",")]
-        axes.append([(key.removeprefix("train."), v) for v in values])
-    out = []
-    for combo in itertools.product(*axes):
-        raw = to_dict(cfg)
-        name = "_".join(f"{k.split('.')[-1]}={v}" for k, v in combo)
-        for k, v in combo:
-            apply_override(raw, k, v)
-        raw["output"] = str(Path(cfg.output) / name)
-        out.append((name, build(TrainConfig, raw, f"train (sweep {name})")))
-    return out
-
-
-def cli_train(section: TrainConfig, args: argparse.Namespace) -> int:
-    """Handler of ``wam4d train`` (``--sweep KEY=V1,V2`` runs one run per value)."""
-    sweeps = list(getattr(args, "sweep", None) or [])
-    runs = sweep_configs(section, sweeps) if sweeps else [("", section)]
-    for name, cfg in runs:
-        if name:
-            log.info("sweep run %s -> %s", name, cfg.output)
-        last = train(cfg, resume=bool(getattr(args, "resume", False)),
-                     overwrite=bool(getattr(args, "overwrite", False)))
-        if int(os.environ.get("RANK", "0")) == 0:
-            shown = {k: round(v, 5) for k, v in last.items() if k.startswith(("loss/", "val/"))}
-            print(f"{cfg.output}: step {cfg.steps}, {json.dumps(shown)}")
-    return 0
-
-
-__all__ = ["Trainer", "cli_train", "lr_factor", "sweep_configs", "train"]
+__all__ = ["Trainer", "lr_factor", "train"]
