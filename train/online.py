@@ -6,10 +6,11 @@ reproduce the rest of the recorded fingerprint (versions, sizes, precision,
 weights sha256). A weights file that moved since extraction is given as
 ``train.teacher_weights``; it is used only if its sha256 is the recorded one.
 For each window the teacher encodes exactly the clip the cache used for those
-frames (the clip index and clip frame ids come from the cache's own record),
-decoded by :class:`~wam4d.store.episodes.DatasetSource`,
-and the window's frames are taken out of the clip's features. Windows of one
-clip in a batch share one teacher call. Online and cached targets therefore
+frames (the clip index and clip frame ids come from the cache's own record,
+the frames' clip times from its recorded clip policy), decoded by
+:class:`~wam4d.store.episodes.DatasetSource`, and the window's frames are
+taken out of the clip's features. Windows of one clip in a batch share one
+teacher call. Online and cached targets therefore
 agree to the cache's storage precision.
 """
 
@@ -25,7 +26,7 @@ from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
 from wam4d.extract import TEACHERS
 from wam4d.extract.clips import read_clip
-from wam4d.extract.teacher import Teacher
+from wam4d.extract.teacher import Teacher, check_policy
 from wam4d.progress import get_logger
 from wam4d.store.identity import canonical, diff
 
@@ -116,6 +117,8 @@ class OnlineTargets:
         self.cache = cache
         self.view = view
         self.feature = feature
+        self.policy = (cache.provenance.get("preprocessing") or {}).get("clip_policy") or {}
+        check_policy(self.policy.get("kind"), "train (online): the cache's clip policy")
         self._clips: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @classmethod
@@ -157,7 +160,8 @@ class OnlineTargets:
         for ep, ids in zip(np.asarray(episodes).tolist(), np.asarray(frame_ids), strict=True):
             c, clip_ids = self.clip_frames(ep, ids)
             if (ep, c) not in encoded:
-                clip = read_clip(self.source, ep, self.view, clip_ids, geometry=self.teacher.needs_geometry)
+                clip = read_clip(self.source, ep, self.view, clip_ids,
+                                 geometry=self.teacher.needs_geometry, policy=self.policy)
                 with torch.no_grad():
                     feats = self.teacher.encode(clip)[self.feature]
                 encoded[(ep, c)] = (clip_ids, np.asarray(feats, dtype=np.float32))
