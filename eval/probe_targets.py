@@ -22,8 +22,9 @@ the WAM grid over the full image. Rules:
   landed points land outside its own cell. At the default WAM grid (8 x 8
   cells of 16 px at 128 px) the arm rarely carries half a token's points a
   whole cell within a window (16 frames): on the metaworld_cpu_v2 study's oracle
-  cache no source met a one-half share, while 6.8 % (consecutive frames) and
-  9.7 % (first to last) meet 0.1 (``benchmarks/bench_probe_motion.py``).
+  cache no source had half of its points move a whole cell (the earlier rule),
+  0.1 % (consecutive frames) and 1.2 % (first to last) have half of their mass
+  leave their cell, and 6.8 % and 9.7 % a tenth (``benchmarks/bench_probe_motion.py``).
 
 For every other teacher (``trace_anything``, ...) the target is the paper's
 ``softmax_j(cos(z_src,i, z_dst,j) / tau)`` on the cached tokens pooled to the

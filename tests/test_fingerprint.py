@@ -76,3 +76,14 @@ def test_the_shipped_pipeline_yaml_gives_nothing_so_profiles_apply():
     spec = Path(__file__).resolve().parents[1] / "pipeline.yaml"
     assert given_keys(spec) == frozenset()
     assert resolve(load_pipeline(spec), given_keys(spec)).train.steps == 400  # the quick profile
+
+
+def test_a_field_added_with_the_old_behaviour_as_default_keeps_fingerprints():
+    from wam4d.config import ExtractConfig
+
+    base = ExtractConfig()
+    assert "clip_policy" not in identity(base)  # the default: what earlier caches did
+    other = dataclasses.replace(base, clip_policy="whole_segment")
+    assert identity(other)["clip_policy"] == "whole_segment"
+    assert section_identity("extract", other) != section_identity("extract", base)
+    assert "clip_policy" in result_fields(ExtractConfig)  # it still defines the result

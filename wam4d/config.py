@@ -69,7 +69,8 @@ class ExtractConfig:
     clip_policy: Literal["balanced_disjoint", "official_subsample", "whole_segment"] = field(
         "balanced_disjoint", doc="how episodes become teacher clips: balanced_disjoint = disjoint "
         "clips of <= clip_frames; official_subsample = Trace Anything's inference (the episode, "
-        "> 40 frames subsampled); whole_segment = 4D-WAM's extraction (the whole episode jointly)")
+        "> 40 frames subsampled); whole_segment = 4D-WAM's extraction (the whole episode jointly)",
+        result="unless-default")
     clip_frames: int = field(32, min=2, doc="frames per teacher clip under balanced_disjoint "
                              "(features depend on the clip)")
     frame_stride: int = field(1, min=1, doc="take every k-th dataset frame")

@@ -131,12 +131,14 @@ def _check_range(value: Any, meta: Mapping[str, Any], where: str) -> None:
 
 def field(default: Any, *, min: float | None = None, max: float | None = None,
           choices: Sequence[Any] | None = None, doc: str = "",
-          result: bool | Sequence[str] = True, resume: bool = False) -> Any:
+          result: bool | str | Sequence[str] = True, resume: bool = False) -> Any:
     """A dataclass field with a default, an optional range, a one-line doc, and whether it
-    defines the result (or which analyses' results) and may change on resume
-    (:mod:`wam4d.fingerprint`)."""
-    meta: dict[str, Any] = {"doc": doc, "result": result if isinstance(result, bool) else tuple(result),
-                            "resume": resume}
+    defines the result (or which analyses' results; ``"unless-default"``: only when set to
+    another value than its default) and may change on resume (:mod:`wam4d.fingerprint`)."""
+    if isinstance(result, str) and result != "unless-default":
+        raise ValueError(f"field result={result!r}: True, False, 'unless-default' or analysis names")
+    declared = result if isinstance(result, bool | str) else tuple(result)
+    meta: dict[str, Any] = {"doc": doc, "result": declared, "resume": resume}
     if min is not None:
         meta["min"] = min
     if max is not None:

@@ -4,7 +4,10 @@ Every config field (``wam4d.configtools.field``) states two things:
 
 - ``result``: whether its value defines the stage's result. ``True`` (the
   default) or ``False``, or for the eval section the analyses whose result it
-  defines (``("suite", "videopred")``). Paths to an upstream artifact
+  defines (``("suite", "videopred")``), or ``"unless-default"``: a field added
+  after results were recorded whose default does what those results did
+  (``extract.clip_policy``); it enters a fingerprint only when set to another
+  value, so the recorded results keep their fingerprints. Paths to an upstream artifact
   (``train.dataset``) are not part of the result: the artifact's own
   fingerprint stands for them.
 - ``resume``: whether it may change when a run is resumed (``train.steps`` to
@@ -43,7 +46,7 @@ def defines(f: dataclasses.Field, kind: str | None = None) -> bool:
     result, _ = _declared(f)
     if isinstance(result, tuple):
         return kind in result
-    return bool(result)
+    return result == "unless-default" or bool(result)
 
 
 def result_fields(cls: type, kind: str | None = None) -> list[str]:
@@ -68,8 +71,23 @@ def resume_checked(cls: type, kind: str | None = None) -> list[str]:
 
 
 def identity(section: Any, kind: str | None = None) -> dict[str, Any]:
-    """The plain values of the fields of ``section`` that define its result (of ``kind``)."""
-    return {name: to_dict(getattr(section, name)) for name in result_fields(type(section), kind)}
+    """The plain values of the fields of ``section`` that define its result (of ``kind``); an
+    ``"unless-default"`` field only when it differs from its default."""
+    out = {}
+    for f in dataclasses.fields(section):
+        if not defines(f, kind):
+            continue
+        value = getattr(section, f.name)
+        if _declared(f)[0] == "unless-default" and value == _default(f):
+            continue
+        out[f.name] = to_dict(value)
+    return out
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING
 
 
 __all__ = ["defines", "digest", "identity", "result_fields", "resumable_fields", "resume_checked"]
