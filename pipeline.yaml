@@ -39,8 +39,9 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # output: runs/default/train  # run directory (checkpoints, logs)
   # mode: cached  # alignment target source
   # teacher_weights: ''  # online mode: the teacher's weights file if it moved since extraction (loaded only if its sha256 is the cache's); empty = extract.teacher_args.weights if extract.output is train.cache, else the cache's path
-  # backbone: wam_dit  # backbone name
+  # backbone: wam_dit  # backbone name (wam_dit, wan)
   # preset: default  # backbone size preset (wam_dit: tiny, small, default, base, large, xl)
+  # backbone_args: {}  # backbone-specific options, validated by the backbone (wan: pretrained: <diffusers folder>, or init: random with transformer / vae / action_head configs; train/README.md)
   # attention: joint  # joint, or frame-causal over video frames
   # pos_embed: rope  # 3-D rotary positions in attention, or absolute sin-cos codes on the tokens
   # video_target: residual  # generate each future frame as its change from the current one, or whole

@@ -217,7 +217,11 @@ def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int]) -> nn.
               "action_chunk": cfg.action_chunk, "state_dim": info.state_dim, "text_dim": TEXT_DIM,
               "attention": cfg.attention, "pos_embed": cfg.pos_embed,
               "video_target": cfg.video_target, "video_prediction": cfg.video_prediction}
-    return BACKBONES.get(cfg.backbone)(cfg.preset, **fields)
+    clash = sorted(set(fields) & set(cfg.backbone_args))
+    if clash:
+        raise ConfigError(f"train.backbone_args: {clash} are set by train.* fields and the data; "
+                          "set them there")
+    return BACKBONES.get(cfg.backbone)(cfg.preset, **fields, **cfg.backbone_args)
 
 
 @dataclass

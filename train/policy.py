@@ -9,7 +9,6 @@ the very transform of the training data pipeline.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -17,11 +16,10 @@ import numpy as np
 import torch
 
 from wam4d.fingerprint import digest
-from wam4d.train import BACKBONES
+from wam4d.train import rebuild_backbone
 from wam4d.train.checkpoint import load_checkpoint, resolve
 from wam4d.train.data import Stats, normalise_frames, preprocess, resize_frames, to_uint8
 from wam4d.train.text import embed_text
-from wam4d.train.wam_dit import config_from_checkpoint
 
 
 class Policy:
@@ -32,9 +30,8 @@ class Policy:
         self.path = path
         self.meta = meta
         self.device = torch.device(device)
-        mcfg = config_from_checkpoint(meta["model_config"])
-        fields = dataclasses.asdict(mcfg)
-        self.model = BACKBONES.get(meta.get("backbone", "wam_dit"))("default", **fields)
+        self.model = rebuild_backbone(meta.get("backbone", "wam_dit"), meta["model_config"])
+        mcfg = self.model.cfg
         weights = state["ema"] if state.get("ema") is not None else state["model"]
         self.model.load_state_dict(weights)
         self.model.to(self.device).eval()
@@ -122,7 +119,7 @@ class Policy:
         gen = torch.Generator(device=self.device).manual_seed(int(seed))
         many = [x.expand(samples, *x.shape[1:]) for x in (cond, st, text)]
         video, _ = self.model.sample(*many, steps=flow_steps, generator=gen)
-        return to_uint8(self.model.decode_frames(video.float().mean(0, keepdim=True)))[0]
+        return to_uint8(self.model.decode_frames(video.float().mean(0, keepdim=True), cond[:1]))[0]
 
     @torch.no_grad()
     def block_features(self, image: np.ndarray, state: np.ndarray, instruction: str,
@@ -133,24 +130,26 @@ class Policy:
         The future frames are ``future`` (uint8 [Ff, H, W, 3], e.g. the true
         frames) noised to flow time ``t``; by default pure noise (``t = 1``).
         """
-        from wam4d.train.align import BlockCapture
+        from wam4d.train.align import BlockCapture, block_names
 
-        n_blocks = len(self.model.blocks)
-        bad = [b for b in blocks if not 0 <= b < n_blocks]
+        names = block_names(self.model)
+        bad = [b for b in blocks if not 0 <= b < len(names)]
         if bad:
-            raise ValueError(f"blocks {bad} out of range; the model has blocks 0..{n_blocks - 1}")
+            raise ValueError(f"blocks {bad} out of range; the model has blocks 0..{len(names) - 1}")
         cond, st, text = self._inputs(np.asarray(image)[None], np.asarray(state)[None], [instruction])
         gen = torch.Generator().manual_seed(int(seed))
-        shape = (1, self.future_frames, self.model.n_frame, self.model.patch_dim)
-        noise = torch.randn(shape, generator=gen).to(self.device)
+        noise = torch.randn((1, *self.model.video_noise_shape), generator=gen).to(self.device)
         if future is not None:
-            fut = normalise_frames(torch.from_numpy(self.resize(future)))[None].to(self.device)
-            x = self.model.future_target(cond, self.model.encode_frames(fut))
+            # encoded together with the current frame: a causal video latent needs it first
+            now = self.preprocess(np.asarray(image, dtype=np.uint8))[None, None]
+            fut = normalise_frames(torch.from_numpy(self.resize(future)))[None]
+            latents = self.model.encode_frames(torch.cat([now, fut], dim=1).to(self.device))
+            x = self.model.future_target(cond, latents[:, 1:])
             video = (1 - t) * x + t * noise
         else:
             video = noise
         acts = torch.randn((1, self.action_chunk, self.action_dim), generator=gen).to(self.device)
-        caps = [BlockCapture(self.model, f"blocks.{b}", select=self.model.video_tokens) for b in blocks]
+        caps = [BlockCapture(self.model, names[b], select=self.model.video_tokens) for b in blocks]
         try:
             self.model(cond, video, acts, st, text, torch.full((1,), float(t), device=self.device))
             return {b: c.pop()[0].float().cpu() for b, c in zip(blocks, caps, strict=True)}

@@ -19,7 +19,7 @@ from torch import nn
 from wam4d.config import TrainConfig
 from wam4d.train.align import Aligner, BlockCapture, group_frames, latent_frame_groups, pool_grid
 from wam4d.train.data import normalise_frames
-from wam4d.train.wam_dit import T_MIN
+from wam4d.train.flow import T_MIN
 
 _DEFAULTS = TrainConfig()
 
@@ -73,7 +73,7 @@ def draw_noise(model: nn.Module, batch_size: int, seed: int, device: torch.devic
     cfg = model.cfg
     g = torch.Generator().manual_seed(seed)
     u = torch.rand(batch_size, generator=g)
-    video = torch.randn(batch_size, cfg.future_frames, model.n_frame, model.patch_dim, generator=g)
+    video = torch.randn(batch_size, *model.video_noise_shape, generator=g)
     action = torch.randn(batch_size, cfg.action_chunk, cfg.action_dim, generator=g)
     t = shift_time(u, time_shift).to(device)
     t_action = None if time_shift == 1.0 else u.to(device)

@@ -43,6 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from wam4d.configtools import ConfigError
+from wam4d.train.flow import FlowBackbone
 
 
 @dataclass(frozen=True)
@@ -88,10 +89,6 @@ class WamDiTConfig:
 # What a checkpoint written before a field existed was trained with.
 LEGACY_FIELDS: dict[str, Any] = {"pos_embed": "sincos", "video_target": "frame",
                                  "video_prediction": "velocity"}
-
-# Smallest flow time used to turn a predicted clean target into a velocity
-# (x-prediction: v = (x_t - x) / max(t, T_MIN)); avoids dividing by ~0.
-T_MIN = 0.05
 
 # Width, depth and heads of the size presets; everything else comes from the data.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -242,7 +239,7 @@ class FinalLayer(nn.Module):
         return self.linear(_modulate(self.norm(x), shift, scale))
 
 
-class WamDiT(nn.Module):
+class WamDiT(FlowBackbone, nn.Module):
     """The joint video-action DiT; see the module docstring for the token layout."""
 
     def __init__(self, cfg: WamDiTConfig, latent: nn.Module | None = None):
@@ -304,6 +301,10 @@ class WamDiT(nn.Module):
     def num_tokens(self) -> int:
         return self.n_video + 2 + self.cfg.action_chunk
 
+    @property
+    def video_noise_shape(self) -> tuple[int, int, int]:
+        return self.cfg.future_frames, self.n_frame, self.patch_dim
+
     # ------------------------------------------------------------ patch space
     def patchify(self, frames: torch.Tensor) -> torch.Tensor:
         """[B, F, C, H, W] -> [B, F, N, p*p*C] (tokens row-major)."""
@@ -323,20 +324,10 @@ class WamDiT(nn.Module):
         """Normalised frames [B, F, C, H, W] -> latent patches [B, F, N, P]."""
         return self.patchify(self.latent.encode(frames))
 
-    def decode_frames(self, patches: torch.Tensor) -> torch.Tensor:
+    def decode_frames(self, patches: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        """Future patches [B, Ff, N, P] -> frames [B, Ff, C, H, W] (``cond``, the current
+        frame's patches, matters only to a latent that decodes causally)."""
         return self.latent.decode(self.unpatchify(patches))
-
-    def future_target(self, cond: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
-        """What the flow generates for future patches [B, Ff, N, P] given the current
-        frame's cond [B, N, P]: the change from the current frame (``residual``) or
-        the frames themselves (``frame``), divided by ``target_scale``."""
-        x = future - cond[:, None] if self.cfg.video_target == "residual" else future
-        return x / self.cfg.target_scale
-
-    def future_from_target(self, cond: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """Inverse of :meth:`future_target`: future patches from a generated target."""
-        target = target * self.cfg.target_scale
-        return target + cond[:, None] if self.cfg.video_target == "residual" else target
 
     # ---------------------------------------------------------------- forward
     def forward(self, cond: torch.Tensor, video_t: torch.Tensor, actions_t: torch.Tensor,
@@ -371,34 +362,9 @@ class WamDiT(nn.Module):
         video = self.video_out(xv[:, self.n_frame:], c).reshape(video_t.shape)
         if self.cfg.video_prediction == "x":
             # the head predicts the clean target; the velocity follows from x_t = (1-t) x + t eps
-            video = (video_t - video) / t.clamp_min(T_MIN).view(-1, 1, 1, 1).to(video.dtype)
+            video = self.velocity_from_x(video_t, video, t)
         action = self.action_out(rest[:, 2:], c_rest)
         return video, action
-
-    @torch.no_grad()
-    def sample(self, cond: torch.Tensor, state: torch.Tensor, text: torch.Tensor, *,
-               steps: int = 10, generator: torch.Generator | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Euler integration from noise (t = 1) to data (t = 0) for ``steps`` steps.
-
-        Returns (future patches [B, Ff, N, P], normalised actions [B, chunk, A]);
-        a residual target is added back to the current frame.
-        """
-        if steps < 1:
-            raise ValueError(f"flow steps must be >= 1, got {steps}")
-        b, cfg = cond.shape[0], self.cfg
-        dev, dt = cond.device, cond.dtype
-        video = torch.randn((b, cfg.future_frames, self.n_frame, self.patch_dim),
-                            generator=generator, device=dev, dtype=dt)
-        act = torch.randn((b, cfg.action_chunk, cfg.action_dim), generator=generator,
-                          device=dev, dtype=dt)
-        times = torch.linspace(1.0, 0.0, steps + 1, device=dev)
-        for i in range(steps):
-            t = times[i].expand(b)
-            v_vid, v_act = self(cond, video, act, state, text, t)
-            h = times[i + 1] - times[i]
-            video, act = video + h * v_vid, act + h * v_act
-        return self.future_from_target(cond, video), act
 
 
 def check_config(cfg: WamDiTConfig) -> None:
@@ -435,3 +401,8 @@ def build_wam_dit(preset: str = "default", **overrides: Any) -> WamDiT:
 def config_from_checkpoint(data: dict[str, Any]) -> WamDiTConfig:
     """The config a checkpoint recorded; fields it predates take their old behaviour."""
     return WamDiTConfig(**{**LEGACY_FIELDS, **data})
+
+
+def from_checkpoint_config(data: dict[str, Any]) -> WamDiT:
+    """A freshly initialised :class:`WamDiT` of the architecture a checkpoint recorded."""
+    return WamDiT(config_from_checkpoint(data))

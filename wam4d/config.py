@@ -115,8 +115,11 @@ class TrainConfig:
         "", doc="online mode: the teacher's weights file if it moved since extraction (loaded only if "
         "its sha256 is the cache's); empty = extract.teacher_args.weights if extract.output is "
         "train.cache, else the cache's path", result=False, resume=True)
-    backbone: str = field("wam_dit", doc="backbone name")
+    backbone: str = field("wam_dit", doc="backbone name (wam_dit, wan)")
     preset: str = field("default", doc="backbone size preset (wam_dit: tiny, small, default, base, large, xl)")
+    backbone_args: dict[str, Any] = field(
+        {}, doc="backbone-specific options, validated by the backbone (wan: pretrained: <diffusers "
+        "folder>, or init: random with transformer / vae / action_head configs; train/README.md)")
     attention: Literal["joint", "causal"] = field("joint", doc="joint, or frame-causal over video frames")
     pos_embed: Literal["rope", "sincos"] = field(
         "rope", doc="3-D rotary positions in attention, or absolute sin-cos codes on the tokens")

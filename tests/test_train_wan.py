@@ -1,0 +1,210 @@
+"""The ``wan`` backbone: diffusers' Wan transformer + VAE through the one trainer (tiny random
+configs, real diffusers classes)."""
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from fixtures_train import tiny_train_config
+
+from wam4d.configtools import ConfigError
+from wam4d.errors import Wam4dError
+from wam4d.store.cache import FeatureCache
+from wam4d.train import BACKBONES
+from wam4d.train import checkpoint as ck
+from wam4d.train.align import Aligner, LossOptions, latent_frame_groups
+from wam4d.train.step import Objective, Weights, draw_noise
+from wam4d.train.trainer import Trainer, train
+
+# 64 px -> the residual VAE's 16x -> 4x4 latents, transformer patch 1 -> a 4x4 token grid per
+# latent frame; 5 window frames (1 + 4) -> 2 latent frames
+TINY_ARGS = {"init": "random", "transformer": {"patch_size": [1, 1, 1]}}
+DATA = dict(image_h=64, image_w=64, future_frames=4, action_dim=4, action_chunk=4, state_dim=8,
+            text_dim=512)
+
+
+def wan_config(output, dataset, cache="", **overrides):
+    base = dict(backbone="wan", preset="default", backbone_args=TINY_ARGS, image_size=64, patch=16,
+                future_frames=4, frame_stride=1, action_chunk=4, steps=3, log_every=1, val_every=3,
+                ckpt_every=2, batch_size=2, val_windows=2)
+    return tiny_train_config(output, dataset, cache, **{**base, **overrides})
+
+
+def tiny_wan(**fields):
+    torch.manual_seed(0)
+    return BACKBONES.get("wan")("default", **{**DATA, **fields}, **TINY_ARGS)
+
+
+def window_batch(b=2, frames=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"frames": torch.randint(0, 256, (b, frames, 64, 64, 3), generator=g, dtype=torch.uint8),
+            "actions": torch.randn(b, 4, 4, generator=g), "state": torch.randn(b, 8, generator=g),
+            "text": torch.randn(b, 512, generator=g)}
+
+
+@pytest.fixture(scope="module")
+def cached_run(tmp_path_factory, tiny_dataset, train_cache):
+    out = tmp_path_factory.mktemp("wan") / "cached"
+    cfg = wan_config(out, tiny_dataset, train_cache)
+    Trainer(cfg).fit()
+    return out, cfg
+
+
+def test_cached_run_trains_aligns_the_default_block_and_records_wan(cached_run, train_cache):
+    out, _ = cached_run
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in lines] == [1, 2, 3]
+    for key in ("loss/latent", "loss/action", "loss/motion", "loss/dest", "val/motion", "grad_norm"):
+        assert all(math.isfinite(m[key]) for m in lines if key in m), key
+    assert lines[0]["loss/total"] != lines[-1]["loss/total"]
+    state = ck.load_checkpoint(out)
+    meta = state["meta"]
+    assert meta["backbone"] == "wan" and meta["align"]["block"] == "transformer.blocks.1"  # floor(2/3*2)
+    assert meta["cache"]["grid"] == [8, 8] and meta["cache"]["fingerprint"] == FeatureCache.open(
+        train_cache).fingerprint
+    mc = meta["model_config"]
+    assert mc["init"] == "random" and mc["vae"]["is_residual"] and mc["transformer"]["num_layers"] == 2
+    # the frozen VAE did not move; the transformer did
+    first = tiny_wan(target_scale=mc["target_scale"])  # the same seed as the run (seed 0)
+    vae = {k: v for k, v in state["model"].items() if k.startswith("latent.")}
+    assert vae and all(torch.equal(v, first.state_dict()[k]) for k, v in vae.items())
+    assert not torch.equal(state["model"]["transformer.blocks.0.attn1.to_q.weight"],
+                           first.state_dict()["transformer.blocks.0.attn1.to_q.weight"])
+
+
+@pytest.mark.parametrize("mode", ["baseline", "online"])
+def test_three_steps_in_baseline_and_online_mode(tmp_path, tiny_dataset, tiny_cache, mode):
+    cfg = wan_config(tmp_path / mode, tiny_dataset, tiny_cache if mode == "online" else "", mode=mode,
+                     ema=0.0, val_windows=1)
+    last = train(cfg)
+    assert math.isfinite(last["loss/total"]) and math.isfinite(last["loss/action"])
+    assert ("loss/motion" in last) == (mode == "online")
+    assert (last["teacher_calls"] >= 1) == (mode == "online")
+    assert [s for s, _ in ck.list_checkpoints(tmp_path / mode)] == [2, 3]
+
+
+def test_alignment_gradient_reaches_the_blocks_up_to_the_hooked_one_only():
+    model = tiny_wan()
+    aligner = Aligner(model.cfg.width, 6, proj_dim=8, student_hidden=8, teacher_hidden=8,
+                      projector_seed=0, options=LossOptions())
+    obj = Objective(model, aligner, "transformer.blocks.0", Weights(), teacher_grid=(8, 8))
+    batch = window_batch()
+    losses = obj(batch, draw_noise(model, 2, 0, torch.device("cpu")), torch.randn(2, 5, 64, 6))
+    (losses["motion"] + losses["dest"]).backward()
+
+    def reached(module):
+        return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+
+    assert [reached(b) for b in model.transformer.blocks] == [True, False]
+    assert not reached(model.action) and not reached(model.transformer.proj_out)
+    assert reached(model.transformer.patch_embedding) and reached(aligner.p_h)
+    assert all(p.grad is None for p in model.latent.parameters())  # the VAE is frozen
+    obj.zero_grad()
+    torch.nn.init.normal_(model.action.out.weight)  # zero at init: as after a first update
+    losses = obj(batch, draw_noise(model, 2, 0, torch.device("cpu")), torch.randn(2, 5, 64, 6))
+    losses["action"].backward()  # the action head trains the backbone too (joint training)
+    assert reached(model.transformer.blocks[1]) and reached(model.action)
+
+
+def test_latent_frames_are_the_vaes_own_frame_groups():
+    """The VAE's latent j >= 1 depends on window frames 4(j-1)+1 .. 4j, which is what
+    ``latent_frame_groups`` averages the teacher over."""
+    model = tiny_wan(future_frames=8)
+    frames = torch.rand(1, 9, 3, 64, 64) * 2 - 1
+    base = model.encode_frames(frames)
+    assert base.shape == (1, 3, 16, 8)
+    groups = latent_frame_groups(9, model.latent.temporal_factor)
+    assert groups == [[0], [1, 2, 3, 4], [5, 6, 7, 8]]
+    for f in range(9):
+        moved = frames.clone()
+        moved[:, f] = -moved[:, f]
+        changed = (model.encode_frames(moved) - base).abs().flatten(2).amax(-1)[0] > 1e-6
+        owner = next(j for j, g in enumerate(groups) if f in g)
+        # a frame changes its own latent and (the VAE is causal) later ones, never earlier ones
+        assert changed.tolist() == [j >= owner for j in range(3)], (f, changed)
+    with pytest.raises(Wam4dError, match="1 \\+ 4m frames"):
+        model.encode_frames(frames[:, :8])
+
+
+def test_cached_teacher_frames_are_matched_to_latent_frames_by_frame_id(cached_run, train_cache):
+    out, cfg = cached_run
+    trainer = Trainer(dataclasses.replace(cfg, output=str(out.with_name("probe"))))
+    batch = trainer._next_batch()
+    ids = batch["frame_ids"].numpy()
+    assert (ids[:, 1:] - ids[:, :-1] == 1).all() and ids.shape == (2, 5)
+    cache = FeatureCache.open(train_cache)
+    reader, p = cache.reader(), trainer.parts
+    matched = trainer.objective.match_teacher(batch["teacher"].float())
+    assert matched.shape == (2, 2, 16, 16)  # 2 latent frames on the 4x4 token grid
+
+    def pooled(ep, frame_ids):  # the cache read by frame id, pooled 8x8 -> 4x4 by hand
+        z = torch.from_numpy(reader.read(p.view, p.feature, int(ep), frame_ids)).float()
+        return z.reshape(len(frame_ids), 4, 2, 4, 2, -1).mean(dim=(2, 4)).reshape(len(frame_ids), 16, -1)
+
+    for i, (ep, f) in enumerate(zip(batch["episode"].numpy(), ids, strict=True)):
+        assert torch.allclose(matched[i, 0], pooled(ep, f[:1])[0], atol=1e-6)
+        assert torch.allclose(matched[i, 1], pooled(ep, f[1:5]).mean(0), atol=1e-6)
+        # one frame off (latent 1 = frames 0..3) is a different target
+        assert not torch.allclose(matched[i, 1], pooled(ep, f[0:4]).mean(0), atol=1e-4)
+
+
+def test_resume_is_bit_exact(cached_run, tmp_path):
+    straight, cfg = cached_run
+    split = dataclasses.replace(cfg, output=str(tmp_path / "split"))
+    Trainer(split).fit(until=2)
+    resumed = Trainer(split, resume=True)
+    assert resumed.step_idx == 2
+    resumed.fit()
+    a, b = ck.load_checkpoint(straight), ck.load_checkpoint(tmp_path / "split")
+    assert a["step"] == b["step"] == 3
+    for part in ("model", "ema", "aligner"):
+        assert all(torch.equal(a[part][k], b[part][k]) for k in a[part]), part
+
+
+def test_checkpoint_round_trip_through_load_policy(cached_run, tiny_dataset):
+    from wam4d.train.policy import load_policy
+    from wam4d.train.wan import WanWam
+
+    out, _ = cached_run
+    policy = load_policy(out)
+    state = ck.load_checkpoint(out)
+    assert isinstance(policy.model, WanWam) and policy.step == 3
+    assert all(torch.equal(v, state["ema"][k]) for k, v in policy.model.state_dict().items())
+    from wam4d.store.episodes import DatasetSource
+
+    image = DatasetSource(tiny_dataset).frames(0, policy.camera, np.arange(1))[0]
+    s = np.zeros(policy.state_dim, np.float32)
+    chunk = policy.act(image, s, policy.instructions[0], flow_steps=2, seed=3)
+    assert chunk.shape == (4, 4) and np.isfinite(chunk).all()
+    assert np.array_equal(chunk, policy.act(image, s, policy.instructions[0], flow_steps=2, seed=3))
+    feats = policy.block_features(image, s, policy.instructions[0], [0, 1])
+    assert feats[1].shape == (2, 16, policy.model.cfg.width)  # latent frames x tokens x width
+    video = policy.predict_video(image, s, policy.instructions[0], flow_steps=1)
+    assert video.shape == (4, 64, 64, 3) and video.dtype == np.uint8  # the 4 decoded future frames
+
+
+def test_pretrained_folder_loads_locally_and_random_init_must_be_asked_for(tmp_path):
+    model = tiny_wan()
+    model.transformer.save_pretrained(tmp_path / "wan" / "transformer")
+    model.latent.vae.save_pretrained(tmp_path / "wan" / "vae")
+    build = BACKBONES.get("wan")
+    loaded = build("default", **DATA, pretrained=str(tmp_path / "wan"))
+    assert loaded.cfg.init == "pretrained" and loaded.cfg.transformer["patch_size"] == [1, 1, 1]
+    ref = model.state_dict()
+    assert all(torch.equal(v, ref[k]) for k, v in loaded.state_dict().items()
+               if k.startswith(("transformer.", "latent.")))
+    with pytest.raises(ConfigError, match="init: random"):
+        build("default", **DATA, transformer={"num_layers": 2})
+    with pytest.raises(Wam4dError, match="no transformer/config.json"):
+        build("default", **DATA, pretrained=str(tmp_path))
+    with pytest.raises(ConfigError, match="unknown transformer option"):
+        build("default", **DATA, init="random", transformer={"layers": 2})
+    with pytest.raises(ConfigError, match="attention_head_dim 16"):
+        build("default", **DATA, init="random", transformer={"attention_head_dim": 16})
+    with pytest.raises(ConfigError, match="train.future_frames 2"):
+        build("default", **{**DATA, "future_frames": 2}, init="random")
+    with pytest.raises(ConfigError, match="no presets"):
+        build("tiny", **DATA, init="random")
