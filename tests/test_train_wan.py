@@ -137,6 +137,11 @@ def test_cached_teacher_frames_are_matched_to_latent_frames_by_frame_id(cached_r
     assert (ids[:, 1:] - ids[:, :-1] == 1).all() and ids.shape == (2, 5)
     cache = FeatureCache.open(train_cache)
     reader, p = cache.reader(), trainer.parts
+    from wam4d.train.build import target_rms
+
+    # the video target's scale was measured on the VAE's latents, not on pixels
+    assert p.model.cfg.target_scale != pytest.approx(target_rms(p.arrays, p.train_windows, p.spec,
+                                                                "residual"), rel=1e-3)
     matched = trainer.objective.match_teacher(batch["teacher"].float())
     assert matched.shape == (2, 2, 16, 16)  # 2 latent frames on the 4x4 token grid
 

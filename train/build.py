@@ -211,6 +211,27 @@ def target_rms(arrays: EpisodeArrays, windows: list[tuple[int, int]], spec: Wind
     return rms if rms > 1e-6 else 1.0
 
 
+def latent_target_rms(model: nn.Module, arrays: EpisodeArrays, windows: list[tuple[int, int]],
+                      spec: WindowSpec, max_windows: int = 64, batch: int = 8) -> float:
+    """RMS of the video target in the space of a learnt latent encoder (the VAE of ``wan``),
+    over evenly spaced training windows: the pixel RMS says nothing about its latents."""
+    import torch
+
+    from wam4d.train.data import normalise_frames
+
+    picked = evenly(windows, max_windows)
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for i in range(0, len(picked), batch):
+            frames = np.stack([arrays.frames[ep][t + spec.offsets] for ep, t in picked[i: i + batch]])
+            z = model.encode_frames(normalise_frames(torch.from_numpy(frames)))
+            x = model.future_target(z[:, 0], z[:, 1:]) * model.cfg.target_scale
+            total += float(x.double().square().sum())
+            count += x.numel()
+    rms = (total / count) ** 0.5 if count else 1.0
+    return rms if rms > 1e-6 else 1.0
+
+
 def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int]) -> nn.Module:
     fields = {"image_h": hw[0], "image_w": hw[1], "patch": cfg.patch,
               "future_frames": cfg.future_frames, "action_dim": info.action_dim,
@@ -288,10 +309,13 @@ def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model
                          f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
                          "train.future_frames or train.action_chunk")
     # the scale only divides the generated target (no weight depends on it)
-    scale = cfg.video_scale or target_rms(arrays, train_windows, spec, cfg.video_target)
+    pixels = getattr(model.latent, "spatial_factor", 1) == 1 and getattr(
+        model.latent, "temporal_factor", 1) == 1
+    scale = cfg.video_scale or (target_rms(arrays, train_windows, spec, cfg.video_target) if pixels
+                                else latent_target_rms(model, arrays, train_windows, spec))
     model.cfg = dataclasses.replace(model.cfg, target_scale=float(scale))
     log.info("video target scale %.4f (%s)", scale, "train.video_scale" if cfg.video_scale else
-             "RMS of the training windows' target")
+             f"RMS of the training windows' target{'' if pixels else ' in latent space'}")
     a = alignment
     objective = Objective(model, a.aligner, a.block, Weights.from_config(cfg), a.teacher_grid)
     parts = RunParts(cfg, info, hw, spec, train_eps, val_eps, arrays, stats, train_windows,

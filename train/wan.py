@@ -111,6 +111,7 @@ class WanLatent(nn.Module):
         self.vae = vae.requires_grad_(False).eval()
         c = vae.config
         z = int(c.z_dim)
+        self.spatial_factor = 2 ** len(c.temperal_downsample) * int(c.patch_size or 1)
         self.register_buffer("mean", torch.tensor(c.latents_mean, dtype=torch.float32).view(1, 1, z, 1, 1),
                              persistent=False)
         self.register_buffer("std", torch.tensor(c.latents_std, dtype=torch.float32).view(1, 1, z, 1, 1),
