@@ -213,3 +213,31 @@ def test_pretrained_folder_loads_locally_and_random_init_must_be_asked_for(tmp_p
         build("default", **{**DATA, "future_frames": 2}, init="random")
     with pytest.raises(ConfigError, match="no presets"):
         build("tiny", **DATA, init="random")
+
+
+def test_fsdp_with_activation_checkpointing_matches_the_plain_run(cached_run, tmp_path):
+    import torch.distributed as dist
+
+    from wam4d.train.policy import load_policy
+
+    straight, cfg = cached_run
+    run = dataclasses.replace(cfg, output=str(tmp_path / "fsdp"), parallel="fsdp",
+                              activation_checkpointing=True)
+    trainer = Trainer(run)  # one process: a one-rank group, the blocks sharded and recomputed
+    try:
+        trainer.fit()
+    finally:
+        if trainer.owns_group and dist.is_initialized():
+            dist.destroy_process_group()
+    assert list((tmp_path / "fsdp" / "checkpoints").glob("step_*.dcp"))
+
+    def losses(path):
+        lines = [json.loads(x) for x in (path / "metrics.jsonl").read_text().splitlines()]
+        return [[m[k] for k in ("loss/total", "loss/latent", "loss/action", "loss/motion")]
+                for m in lines]
+
+    assert np.allclose(losses(tmp_path / "fsdp"), losses(straight), rtol=1e-5, atol=0)
+    policy = load_policy(tmp_path / "fsdp")
+    ref = ck.load_checkpoint(straight)["ema"]
+    assert all(torch.allclose(v, ref[k], rtol=1e-4, atol=1e-6)
+               for k, v in policy.model.state_dict().items())
