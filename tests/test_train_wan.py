@@ -191,12 +191,14 @@ def test_checkpoint_round_trip_through_load_policy(cached_run, tiny_dataset):
     assert video.shape == (4, 64, 64, 3) and video.dtype == np.uint8  # the 4 decoded future frames
 
 
-def test_pretrained_folder_loads_locally_and_random_init_must_be_asked_for(tmp_path):
+def test_pretrained_folder_loads_locally_and_random_init_must_be_asked_for(tmp_path, caplog):
     model = tiny_wan()
     model.transformer.save_pretrained(tmp_path / "wan" / "transformer")
     model.latent.vae.save_pretrained(tmp_path / "wan" / "vae")
     build = BACKBONES.get("wan")
-    loaded = build("default", **DATA, pretrained=str(tmp_path / "wan"))
+    with caplog.at_level("WARNING", logger="wam4d.train"):
+        loaded = build("default", **DATA, video_target="residual", pretrained=str(tmp_path / "wan"))
+    assert "predicts the velocity of whole latents" in caplog.text
     assert loaded.cfg.init == "pretrained" and loaded.cfg.transformer["patch_size"] == [1, 1, 1]
     ref = model.state_dict()
     assert all(torch.equal(v, ref[k]) for k, v in loaded.state_dict().items()
@@ -241,3 +243,10 @@ def test_fsdp_with_activation_checkpointing_matches_the_plain_run(cached_run, tm
     ref = ck.load_checkpoint(straight)["ema"]
     assert all(torch.allclose(v, ref[k], rtol=1e-4, atol=1e-6)
                for k, v in policy.model.state_dict().items())
+
+
+def test_bf16_autocast_step(tmp_path, tiny_dataset, train_cache):
+    """What a GPU runs by default (precision auto = bf16): Wan keeps its norms in float32."""
+    last = train(wan_config(tmp_path / "bf16", tiny_dataset, train_cache, precision="bf16", steps=2,
+                            val_every=2, ema=0.0, val_windows=1))
+    assert all(math.isfinite(last[k]) for k in ("loss/total", "loss/motion", "val/total"))

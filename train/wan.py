@@ -34,10 +34,12 @@ from torch import nn
 
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
+from wam4d.progress import get_logger
 from wam4d.train.flow import FlowBackbone
 from wam4d.train.wam_dit import timestep_embedding
 
 WHERE = "train.backbone_args (wan)"
+log = get_logger("wam4d.train")
 # Small random-init defaults (tests, CPU); a pretrained folder brings its own sizes.
 TRANSFORMER_DEFAULTS: dict[str, Any] = {
     "patch_size": [1, 2, 2], "num_attention_heads": 2, "attention_head_dim": 12, "text_dim": 64,
@@ -333,6 +335,12 @@ def build_wan(preset: str = "default", *, patch: int = 0, **options: Any) -> Wan
         if "transformer" in args or "vae" in args:
             raise ConfigError(f"{WHERE}: transformer / vae sizes come from the pretrained folder "
                               f"{folder}; drop them, or use init: random")
+        if options.get("video_target") != "frame" or options.get("video_prediction") != "velocity":
+            log.warning("%s: a pretrained Wan predicts the velocity of whole latents; with "
+                        "video_target %s / video_prediction %s its head is read otherwise (set "
+                        "train.video_target: frame, train.video_prediction: velocity, "
+                        "train.latent_loss: velocity to start from what it learnt)", WHERE,
+                        options.get("video_target"), options.get("video_prediction"))
         transformer, vae = _pretrained(folder)
         t_cfg = _init_args(type(transformer), {k: v for k, v in dict(transformer.config).items()
                                                if not k.startswith("_")}, "transformer")
