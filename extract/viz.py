@@ -20,7 +20,6 @@ import numpy as np
 
 from wam4d.config import ExtractConfig
 from wam4d.errors import Wam4dError
-from wam4d.extract.clips import read_clip
 from wam4d.extract.fields import FieldTeacher, TrajectoryField
 from wam4d.extract.job import make_plan
 
@@ -112,7 +111,7 @@ def visualise(cfg: ExtractConfig, episode: int, out: Path) -> list[Path]:
     written = []
     ids = plan.clips[episode][0]
     for view in plan.views:
-        clip = read_clip(plan.source, episode, view, ids, geometry=teacher.needs_geometry)
+        clip = plan.clip(episode, view, ids)
         fld = teacher.field(clip)
         tag = view.replace("/", "_")
         title = (f"episode {episode}, {view}, frames {ids[0]}-{ids[-1]}, teacher {teacher.name} "
