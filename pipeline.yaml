@@ -137,6 +137,7 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   # probe_steps: 300  # probe optimisation steps
   # probe_lr: 0.003  # probe learning rate (Adam)
   # probe_tau: 0.1  # temperature of the teacher target distribution
+  # probe_moving_share: 0.1  # landing probes: a source is moving when at least this share of its points land outside its own cell
   # probe_target: auto  # probe targets: landing = where a token's points land (oracle/geometric caches), cosine = softmax of teacher-feature cosines; auto = landing where possible
   # analysis_windows: 64  # dataset windows used by probe/similarity at most
   # feature_t: 0.0  # flow time of the true future frames when reading block tokens (0 = clean)

@@ -119,3 +119,11 @@ def test_help_fits_a_terminal(cmd):
     assert res.returncode == 0, res.stderr
     assert "usage: wam4d" in res.stdout
     assert max(len(line) for line in res.stdout.splitlines()) <= 100
+
+
+def test_repository_pipeline_yaml_is_the_generated_one():
+    """pipeline.yaml lists every field (commented out) as scripts/gen_pipeline_yaml.py writes it."""
+    import runpy
+
+    render = runpy.run_path(str(ROOT / "scripts" / "gen_pipeline_yaml.py"))["render"]
+    assert (ROOT / "pipeline.yaml").read_text() == render(), "run scripts/gen_pipeline_yaml.py"

@@ -87,3 +87,23 @@ def test_a_field_added_with_the_old_behaviour_as_default_keeps_fingerprints():
     assert identity(other)["clip_policy"] == "whole_segment"
     assert section_identity("extract", other) != section_identity("extract", base)
     assert "clip_policy" in result_fields(ExtractConfig)  # it still defines the result
+
+
+# Fingerprints of the default sections. A change here changes the fingerprint of every recorded
+# run (`wam4d compare` would redo them, kept results would not be adopted): a field added with
+# the old behaviour as its default is declared result="unless-default"; any other change must say
+# in experiments/README.md which recorded runs it re-runs, and update the value here.
+DEFAULT_IDENTITIES = {
+    "collect": "55788fb0fd9334f7", "store": "6df67ac14ccb6f5c", "extract": "50dc0dbffd856b51",
+    "train": "6958632abe43df6f", "suite": "265b312d8f2369c7", "videopred": "43d39c26b3a22b1f",
+    "probe": "8f5210e009f1b032", "similarity": "c4cc379a521315d8",
+}
+
+
+def test_default_fingerprints_are_the_recorded_ones():
+    from wam4d.config import CollectConfig, ExtractConfig, StoreConfig
+
+    sections = {"collect": CollectConfig(), "store": StoreConfig(), "extract": ExtractConfig(),
+                "train": TrainConfig(), **{k: EvalConfig() for k in ("suite", "videopred", "probe", "similarity")}}
+    now = {kind: digest(section_identity(kind, s)) for kind, s in sections.items()}
+    assert now == DEFAULT_IDENTITIES

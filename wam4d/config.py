@@ -125,7 +125,8 @@ class TrainConfig:
     preset: str = field("default", doc="backbone size preset (wam_dit: tiny, small, default, base, large, xl)")
     backbone_args: dict[str, Any] = field(
         {}, doc="backbone-specific options, validated by the backbone (wan: pretrained: <diffusers "
-        "folder>, or init: random with transformer / vae / action_head configs; train/README.md)")
+        "folder>, or init: random with transformer / vae / action_head configs; train/README.md)",
+        result="unless-default")
     attention: Literal["joint", "causal"] = field("joint", doc="joint, or frame-causal over video frames")
     pos_embed: Literal["rope", "sincos"] = field(
         "rope", doc="3-D rotary positions in attention, or absolute sin-cos codes on the tokens")
