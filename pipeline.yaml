@@ -124,7 +124,7 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   # randomize: [camera, robot, language, light, background, noise, layout]  # 'clean2rand': perturbations switched on together
   # level: 2  # perturbation level (1 mild ... 5 severe)
   # perturbation_seed: 0  # seed of the perturbation draws
-  # videos_per_condition: 2  # rollout mp4s written per condition
+  # videos_per_condition: 2  # rollout mp4s per task in each condition: the first success and the first failure, then the second of each (0 = none)
   # workers: 0  # rollout worker processes; 0 = one per core
   # videopred_episodes: 4  # 'videopred': episodes per task per condition
   # videopred_flow_steps: 1  # 'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)

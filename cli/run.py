@@ -55,13 +55,13 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "train": {"steps": 6, "batch_size": 4, "num_workers": 0, "log_every": 2, "ckpt_every": 3,
                   "val_every": 3, "val_windows": 8, "preset": "tiny", "image_size": 32,
                   "frame_stride": 2, "action_chunk": 4, "ema": 0.9, "val_fraction": 0.5},
-        "eval": {"episodes_per_task": 1, "horizon": 20, "videos_per_condition": 1, "workers": 1},
+        "eval": {"episodes_per_task": 1, "horizon": 20, "videos_per_condition": 2, "workers": 1},
         "bench": {"warmup_steps": 1, "block_steps": 2, "blocks": 1, "memory_steps": 1},
     },
     "quick": {
         "collect": {"episodes_per_task": 20},
         "train": {"steps": 400, "batch_size": 32},
-        "eval": {"episodes_per_task": 5, "videos_per_condition": 1},
+        "eval": {"episodes_per_task": 5, "videos_per_condition": 2},
         "bench": {"warmup_steps": 2, "block_steps": 4, "blocks": 2, "memory_steps": 2},
     },
     "paper": {

@@ -12,8 +12,11 @@ reproducible. Levels are validated; names are registered in
 between episodes or conditions), then runs the ``before_reset`` hooks (robot
 start, layout), resets the task, runs the ``after_reset`` hooks (camera, light,
 background) and re-computes derived quantities. Language perturbations rewrite
-``instruction``; sensor noise acts on every rendered image. Observations are
-otherwise made by the task's own rendering code, exactly as in collection.
+``instruction``; sensor noise acts on every rendered image, drawn from a
+generator keyed by the episode and the step (so how often the camera renders,
+e.g. on every step for a video or only at decisions, never changes what any
+one frame looks like). Observations are otherwise made by the task's own
+rendering code, exactly as in collection.
 
 This module holds the base classes, the wrapper and the non-visual dimensions;
 :mod:`wam4d.eval.perturb_visual` holds camera, light and background.
@@ -191,8 +194,8 @@ class PerturbedTask:
         self.perturbations = list(perturbations)
         pristine(task)
         self._instruction = task.instruction
-        self._image_rngs: list[np.random.Generator] = []
         self.episode_seed: int | None = None
+        self.steps = 0  # steps since the last reset: keys the image draws
 
     def reset(self, seed: int) -> np.ndarray:
         import mujoco
@@ -211,16 +214,21 @@ class PerturbedTask:
         for p, rng in zip(self.perturbations, rngs, strict=True):
             text = p.instruction(text, rng)
         self._instruction = text
-        self._image_rngs = [p.rng(seed, stream=1) for p in self.perturbations]
         self.episode_seed = int(seed)
+        self.steps = 0
         return self.task.obs
 
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, dict[str, Any]]:
+        self.steps += 1
+        return self.task.step(action)
+
     def render(self, camera: str) -> np.ndarray:
+        """The task's image with the image perturbations of this step (stream 1 + step)."""
         image = self.task.render(camera)
         if self.episode_seed is None:
             return image
-        for p, rng in zip(self.perturbations, self._image_rngs, strict=True):
-            image = p.image(image, rng)
+        for p in self.perturbations:
+            image = p.image(image, p.rng(self.episode_seed, stream=1 + self.steps))
         return image
 
     @property

@@ -13,6 +13,15 @@ episode ends at success, at the task's own truncation or after ``horizon`` steps
 Results are one JSON line per episode in ``<condition dir>/episodes.jsonl``,
 written by the parent as they arrive; a resumed run skips the episodes already
 there, so nothing finished is redone and nothing unfinished is marked done.
+
+Videos (``<condition dir>/videos/<task>_ep<k>.mp4``, played at
+:data:`VIDEO_FPS`): per task, the first successful and the first failed
+episode, then the second of each, ... (:func:`pick_videos`). Outcomes are
+known only afterwards, so episode 0 (always picked first) keeps its frames in
+the rollout pass and the other picked episodes are replayed once every
+episode has run (:func:`plan_video_jobs`; an episode is a function of its
+seed, so the replay is the same episode). A replay's record goes to
+``videos.jsonl``, and the summary says whether it matched the recorded one.
 """
 
 from __future__ import annotations
@@ -35,6 +44,11 @@ from wam4d.eval.metrics import ProgressTracker
 from wam4d.eval.perturb import PerturbedTask, build_all
 from wam4d.eval.policies import PolicySpec
 from wam4d.progress import bar
+
+# Playback rate of rollout videos. Meta-World steps at 80 Hz, so real time would play a
+# 200-step episode in 2.5 s and a 20-step one in 0.26 s; 20 fps (a quarter of real time) plays
+# them in 10 s and 1 s, slow enough to follow the gripper, and keeps durations comparable.
+VIDEO_FPS = 20
 
 
 @dataclass(frozen=True)
@@ -72,6 +86,7 @@ class Job:
     seed: int
     video: str = ""  # mp4 path to write, '' = none
     out_dir: str = ""
+    replay: bool = False  # a finished episode run again for its video (record -> videos.jsonl)
 
 
 @dataclass
@@ -189,8 +204,10 @@ def _run_job(job: Job) -> dict[str, Any]:
     if job.video:
         from wam4d.eval.report import write_mp4
 
-        write_mp4(job.video, ep.frames, fps=int(env.fps))
+        write_mp4(job.video, ep.frames, fps=VIDEO_FPS)
         rec["video"] = job.video
+    if job.replay:
+        rec["replay"] = True
     if settings.videopred:
         from wam4d.eval.video_scores import score_predictions
 
@@ -225,9 +242,17 @@ def episodes_path(cond_dir: str | Path) -> Path:
     return Path(cond_dir) / "episodes.jsonl"
 
 
-def read_episodes(cond_dir: str | Path) -> list[dict[str, Any]]:
-    """Finished episode records of a condition (a torn last line is ignored)."""
-    path = episodes_path(cond_dir)
+def videos_path(cond_dir: str | Path) -> Path:
+    """Records of the episodes replayed for their videos."""
+    return Path(cond_dir) / "videos.jsonl"
+
+
+def video_path(cond_dir: str | Path, task: str, episode: int) -> Path:
+    return Path(cond_dir) / "videos" / f"{task}_ep{episode:03d}.mp4"
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """The records of a JSON-lines file (a torn last line is ignored; none if it is missing)."""
     if not path.exists():
         return []
     out = []
@@ -239,6 +264,11 @@ def read_episodes(cond_dir: str | Path) -> list[dict[str, Any]]:
     return out
 
 
+def read_episodes(cond_dir: str | Path) -> list[dict[str, Any]]:
+    """Finished episode records of a condition (a torn last line is ignored)."""
+    return _read_jsonl(episodes_path(cond_dir))
+
+
 def _append(path: Path, rec: dict[str, Any]) -> None:
     with open(path, "a") as fh:
         fh.write(json.dumps(rec) + "\n")
@@ -246,20 +276,77 @@ def _append(path: Path, rec: dict[str, Any]) -> None:
         os.fsync(fh.fileno())
 
 
+def pick_videos(records: list[dict[str, Any]], per_task: int) -> dict[str, list[dict[str, Any]]]:
+    """The episodes that get a video, per task: ``per_task`` of them, the first success and the
+    first failure (by episode index) before the second of each, and so on; where one outcome
+    runs out the other fills in. Episode 0 is always picked first."""
+    by_task: dict[str, list[dict[str, Any]]] = {}
+    for rec in sorted(records, key=lambda r: r["episode"]):
+        by_task.setdefault(rec["task"], []).append(rec)
+    picked = {}
+    for task in sorted(by_task):
+        seen = {True: 0, False: 0}
+        ranked = []
+        for rec in by_task[task]:
+            outcome = bool(rec["success"])
+            ranked.append((seen[outcome], rec["episode"], rec))
+            seen[outcome] += 1
+        picked[task] = [rec for *_, rec in sorted(ranked, key=lambda x: x[:2])[:per_task]]
+    return picked
+
+
 def plan_jobs(conditions: list[Condition], tasks: tuple[str, ...], seeds: list[int],
               cond_dirs: dict[str, Path], videos: int) -> list[Job]:
-    """Every (condition, task, episode) not yet recorded; videos for the first few per condition."""
+    """Every (condition, task, episode) not yet recorded; episode 0 of every task keeps its
+    frames when videos are asked for (it is always picked, see :func:`pick_videos`)."""
     jobs = []
     for cond in conditions:
         d = cond_dirs[cond.name]
         done = {(r["task"], r["episode"]) for r in read_episodes(d)}
         for k, seed in enumerate(seeds):
-            for ti, task in enumerate(tasks):
+            for task in tasks:
                 if (task, k) in done:
                     continue
-                video = str(d / "videos" / f"{task}_ep{k:03d}.mp4") if k * len(tasks) + ti < videos else ""
+                video = str(video_path(d, task, k)) if videos and k == 0 else ""
                 jobs.append(Job(cond, task, k, seed, video, str(d)))
     return jobs
+
+
+def _finished(cond_dir: Path, tasks: tuple[str, ...], n_seeds: int) -> list[dict[str, Any]]:
+    return [r for r in read_episodes(cond_dir) if r["task"] in tasks and r["episode"] < n_seeds]
+
+
+def plan_video_jobs(conditions: list[Condition], tasks: tuple[str, ...], n_seeds: int,
+                    cond_dirs: dict[str, Path], videos: int) -> list[Job]:
+    """Replays of the finished episodes picked for a video that have none yet."""
+    jobs = []
+    for cond in conditions:
+        d = cond_dirs[cond.name]
+        made = {(r["task"], r["episode"]) for r in read_episodes(d) + _read_jsonl(videos_path(d))
+                if r.get("video")}
+        for task, picked in pick_videos(_finished(d, tasks, n_seeds), videos).items():
+            jobs += [Job(cond, task, r["episode"], r["seed"], str(video_path(d, task, r["episode"])),
+                         str(d), replay=True) for r in picked if (task, r["episode"]) not in made]
+    return jobs
+
+
+def condition_videos(cond_dir: Path, tasks: tuple[str, ...], n_seeds: int,
+                     videos: int) -> list[dict[str, Any]]:
+    """The picked episodes' videos with what they show (task, seed, outcome); a replayed one
+    says whether it matched the recorded episode (``same_as_record``)."""
+    replays = {(r["task"], r["episode"]): r for r in _read_jsonl(videos_path(cond_dir))}
+    out = []
+    for task, picked in pick_videos(_finished(cond_dir, tasks, n_seeds), videos).items():
+        for rec in picked:
+            replay = replays.get((task, rec["episode"]))
+            shown = rec if rec.get("video") else replay
+            if shown is None:
+                continue
+            entry = {k: shown[k] for k in ("video", "task", "episode", "seed", "success", "progress", "length")}
+            if shown is replay:
+                entry["same_as_record"] = all(replay[k] == rec[k] for k in ("success", "length"))
+            out.append(entry)
+    return out
 
 
 def run_jobs(jobs: list[Job], spec: PolicySpec, settings: Settings, cond_dirs: dict[str, Path],
@@ -278,7 +365,8 @@ def run_jobs(jobs: list[Job], spec: PolicySpec, settings: Settings, cond_dirs: d
     ok = 0
     try:
         for rec in _iter_results(jobs, spec, settings, workers, policy):
-            _append(episodes_path(cond_dirs[rec["condition"]]), rec)
+            where = videos_path if rec.get("replay") else episodes_path
+            _append(where(cond_dirs[rec["condition"]]), rec)
             ok += rec["success"]
             progress.update(1)
             progress.set_postfix(cond=rec["condition"], success=f"{ok}/{progress.n}")

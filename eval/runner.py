@@ -26,7 +26,15 @@ from wam4d.eval.policies import (
     checkpoint_info,
     expert_info,
 )
-from wam4d.eval.rollout import Condition, Settings, plan_jobs, read_episodes, run_jobs
+from wam4d.eval.rollout import (
+    Condition,
+    Settings,
+    condition_videos,
+    plan_jobs,
+    plan_video_jobs,
+    read_episodes,
+    run_jobs,
+)
 from wam4d.fingerprint import resume_checked
 from wam4d.outputs import claim_output, has_content, remove_output
 from wam4d.progress import get_logger
@@ -157,7 +165,12 @@ def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, 
              len(conditions), len(ctx.tasks), len(seeds), out)
     run_jobs(jobs, ctx.spec, ctx.settings(videopred), dirs, ctx.cfg.workers, desc=analysis,
              policy=ctx.policy)
-    summary = summarize_run(ctx, conditions, dirs, len(seeds))
+    if videos:  # outcomes are known now: replay the picked episodes that have no video yet
+        replays = plan_video_jobs(conditions, ctx.tasks, len(seeds), dirs, videos)
+        log.info("%s: %d episodes replayed for their videos", analysis, len(replays))
+        run_jobs(replays, ctx.spec, ctx.settings(), dirs, ctx.cfg.workers, desc=f"{analysis} videos",
+                 policy=ctx.policy)
+    summary = summarize_run(ctx, conditions, dirs, len(seeds), videos)
     write_json_atomic(out / "summary.json", summary)
     from wam4d.eval.report import rollout_table
 
@@ -166,13 +179,20 @@ def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, 
 
 
 def summarize_run(ctx: Context, conditions: list[Condition], dirs: dict[str, Path],
-                  n_seeds: int) -> dict[str, Any]:
+                  n_seeds: int, videos: int = 0) -> dict[str, Any]:
+    """Success per task and overall of every condition, and the videos picked of its episodes."""
     conds: dict[str, Any] = {}
     for cond in conditions:
         eps = [e for e in read_episodes(dirs[cond.name]) if e["episode"] < n_seeds and e["task"] in ctx.tasks]
         per_task = {t: summarize([e for e in eps if e["task"] == t]) for t in ctx.tasks}
+        clips = condition_videos(dirs[cond.name], ctx.tasks, n_seeds, videos)
+        for clip in clips:
+            if not clip.get("same_as_record", True):
+                log.warning("%s %s episode %d: the replay for its video differs from the recorded "
+                            "episode (the video shows the replay); the policy or simulator is not "
+                            "deterministic here", cond.name, clip["task"], clip["episode"])
         conds[cond.name] = {"condition": asdict(cond), "tasks": per_task, "overall": summarize(eps),
-                            "videos": sorted(e["video"] for e in eps if e.get("video"))}
+                            "videos": clips}
     return {"model": ctx.model, "policy": ctx.info.identity, "tasks": list(ctx.tasks),
             "episodes_per_task": n_seeds, "eval_seeds": ctx.seeds(n_seeds),
             "training_codec": ctx.info.codec, "conditions": conds}

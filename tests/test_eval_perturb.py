@@ -125,3 +125,19 @@ def test_layout_leaves_the_training_box(task):
     snap = pristine(task)
     vec = np.asarray(task.env._last_rand_vec)
     assert vec[2] >= snap.reset_low[2] - 1e-9  # objects never start below the table
+
+
+def test_sensor_noise_of_a_frame_depends_on_its_step_not_on_earlier_renders(task):
+    """A video renders every step, a rollout only at decisions: the frames they share are equal."""
+    env = PerturbedTask(task, [build("noise", 2)])
+    frames = {}
+    for every_step in (True, False):
+        env.reset(7)
+        for _ in range(3):
+            if every_step:
+                env.render(CAM)
+            env.step(np.zeros(4))
+        frames[every_step] = env.render(CAM)
+    assert np.array_equal(frames[True], frames[False])
+    env.step(np.zeros(4))
+    assert not np.array_equal(env.render(CAM), frames[True])  # the next step draws new noise

@@ -14,7 +14,7 @@ from wam4d.eval.analyses import rollouts, viz_perturbations
 from wam4d.eval.perturb import DIMENSIONS, PerturbedTask
 from wam4d.eval.policies import ExpertPolicy
 from wam4d.eval.report import markdown_table, read_mp4
-from wam4d.eval.rollout import Settings, read_episodes, run_episode
+from wam4d.eval.rollout import VIDEO_FPS, Settings, pick_videos, read_episodes, run_episode
 from wam4d.eval.runner import prepare
 from wam4d.store.dataset_meta import read_collect_provenance
 
@@ -120,6 +120,41 @@ def test_expert_policy_succeeds_through_the_rollout_loop(tmp_path, tiny_dataset)
     changed = prepare(dataclasses.replace(cfg, horizon=120))
     with pytest.raises(Wam4dError, match="horizon changed"):
         rollouts(changed, resume=True, overwrite=False)
+
+
+def test_videos_show_the_first_success_and_failure_of_every_task(tmp_path, tiny_dataset):
+    """At horizon 45 the expert fails reach seeds 100000 and 100003 and solves 100001 and 100002
+    (42 and 32 steps): episode 0 is filmed during the rollouts, the others are replayed."""
+    import av
+
+    cfg = expert_cfg(tmp_path, tiny_dataset, episodes_per_task=4, horizon=45, videos_per_condition=3,
+                     workers=1)
+    summary = rollouts(prepare(cfg), resume=False, overwrite=False)
+    clips = summary["conditions"]["clean"]["videos"]
+    assert [(c["episode"], c["success"]) for c in clips] == [(0, False), (1, True), (2, True)]
+    assert [c["seed"] for c in clips] == [100000, 100001, 100002]
+    assert [c.get("same_as_record") for c in clips] == [None, True, True]  # 1 and 2 were replayed
+    out = tmp_path / "eval" / "rollouts" / "expert" / "clean"
+    assert [r["episode"] for r in read_episodes(out)] == [0, 1, 2, 3]  # replays are not episodes
+    for clip in clips:
+        with av.open(clip["video"]) as container:
+            stream = container.streams.video[0]
+            assert stream.average_rate == VIDEO_FPS
+            assert stream.frames == clip["length"] + 1  # every step, and the last frame
+    # asking again finds every video made: nothing is replayed twice
+    again = rollouts(prepare(cfg), resume=True, overwrite=False)
+    assert again["conditions"]["clean"]["videos"] == clips
+    assert len((out / "videos.jsonl").read_text().splitlines()) == 2
+
+
+def test_pick_videos_alternates_outcomes_and_fills_from_the_other():
+    eps = [{"task": t, "episode": k, "success": s} for t, outcomes in
+           (("a", [True, True, False, True, False]), ("b", [True, True, True])) for k, s in enumerate(outcomes)]
+    picked = pick_videos(eps[::-1], 3)
+    assert [r["episode"] for r in picked["a"]] == [0, 2, 1]  # first success, first failure, second success
+    assert [r["episode"] for r in picked["b"]] == [0, 1, 2]  # no failure: successes fill in
+    assert [r["episode"] for r in pick_videos(eps, 1)["a"]] == [0]
+    assert pick_videos(eps, 0) == {"a": [], "b": []}
 
 
 def test_eval_seeds_must_differ_from_demo_seeds(tmp_path, tiny_dataset):

@@ -204,7 +204,9 @@ class EvalConfig:
                                        doc="'clean2rand': perturbations switched on together", result=("clean2rand",), resume=True)
     level: int = field(2, min=1, max=5, doc="perturbation level (1 mild ... 5 severe)", result=("rollouts", "suite", "clean2rand", "videopred"))
     perturbation_seed: int = field(0, min=0, doc="seed of the perturbation draws", result=("rollouts", "suite", "clean2rand", "videopred"))
-    videos_per_condition: int = field(2, min=0, doc="rollout mp4s written per condition", result=False, resume=True)
+    videos_per_condition: int = field(
+        2, min=0, doc="rollout mp4s per task in each condition: the first success and the first failure, "
+        "then the second of each (0 = none)", result=False, resume=True)
     workers: int = field(0, min=0, doc="rollout worker processes; 0 = one per core", result=False, resume=True)
     videopred_episodes: int = field(4, min=1, doc="'videopred': episodes per task per condition", result=False, resume=True)
     videopred_flow_steps: int = field(
