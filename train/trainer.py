@@ -403,7 +403,13 @@ def train(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False) ->
     """Run (or continue) the training described by ``cfg``; returns the last logged metrics."""
     trainer = Trainer(cfg, resume=resume, overwrite=overwrite)
     try:
-        return trainer.fit()
+        last = trainer.fit()
+        if trainer.rank == 0:
+            from wam4d.train.checks import run_warnings
+
+            for warning in run_warnings(trainer.run_dir):
+                log.warning(warning)
+        return last
     finally:
         if trainer.owns_group and dist.is_initialized():
             dist.destroy_process_group()
