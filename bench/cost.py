@@ -20,8 +20,17 @@ Anything included, rebuilt from the arguments the cache records). Method:
   otherwise hide every difference between the modes' steps;
 - extra trainable parameters = trainable parameters beyond the backbone (P_h).
 
+The goal the cached mode is judged against (:data:`TIME_GOAL`): a cached step
+costs at most 1.5 % more than a baseline step, cached/baseline <= 1.015. The
+verdict is ``holds`` (the whole min-max interval is at or below 1.015),
+``fails`` (all of it above) or ``undecided``; a warning is logged and written
+(``warnings`` in ``cost.json``, a line in ``cost.md``, the run report) when the
+interval is wider than the goal's band of +-1.5 % (max - min > 0.03), or when a
+single block gives no interval at all: such a measurement cannot tell whether
+the goal holds.
+
 Output: ``cost.md`` (the paper's table shape) and ``cost.json`` with the
-hardware, versions and full configuration.
+hardware (CPU model, cores, RAM, GPU), versions and full configuration.
 """
 
 from __future__ import annotations
@@ -30,7 +39,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -44,9 +52,19 @@ from wam4d.config import BenchConfig, TrainConfig
 from wam4d.configtools import build, to_dict
 from wam4d.errors import Wam4dError
 from wam4d.progress import bar, get_logger
-from wam4d.provenance import environment, write_json_atomic, write_resolved_config
+from wam4d.provenance import (
+    describe_hardware,
+    environment,
+    host_hardware,
+    write_json_atomic,
+    write_resolved_config,
+)
 
 log = get_logger("wam4d.bench")
+
+# The goal: a cached step costs at most this fraction more than a baseline step (the paper
+# reports +2.7 %; results/bench_cost/README.md judges its measurements against 1.5 %).
+TIME_GOAL = 0.015
 
 
 def run_config(bench: BenchConfig) -> TrainConfig:
@@ -251,11 +269,42 @@ def summarise(timing: dict[str, Any], memory: dict[str, dict[str, float]], cfg: 
 def _hardware() -> dict[str, Any]:
     import torch
 
-    hw: dict[str, Any] = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                          "torch_threads": torch.get_num_threads()}
+    hw: dict[str, Any] = {**host_hardware(), "torch_threads": torch.get_num_threads()}
     if torch.cuda.is_available():
         hw["gpu"] = torch.cuda.get_device_name(0)
+        hw["gpu_gib"] = round(torch.cuda.get_device_properties(0).total_memory / 2**30, 1)
     return hw
+
+
+def judge(result: dict[str, Any]) -> dict[str, Any] | None:
+    """cached/baseline against :data:`TIME_GOAL`: verdict and whether the interval can tell."""
+    ratio = result["ratios"].get("cached/baseline")
+    if ratio is None:
+        return None
+    limit = 1 + TIME_GOAL
+    blocks = int(result.get("bench_config", {}).get("blocks", 0)) or None
+    verdict = "holds" if ratio["max"] <= limit else "fails" if ratio["min"] > limit else "undecided"
+    if blocks == 1:
+        verdict = "undecided"
+    return {"ratio": "cached/baseline", "limit": limit, "verdict": verdict, "blocks": blocks,
+            "too_wide": blocks == 1 or ratio["max"] - ratio["min"] > 2 * TIME_GOAL, **ratio}
+
+
+def cost_warnings(result: dict[str, Any]) -> list[str]:
+    """What a reader of the cost table must be told (see the module docstring)."""
+    j = judge(result)
+    if j is None or not j["too_wide"]:
+        return []
+    goal = f"the goal (cached within {100 * TIME_GOAL:g} % of baseline, ratio <= {j['limit']:g})"
+    if j["blocks"] == 1:
+        return [f"bench cost: cached/baseline {j['median']:.3f} from a single block: no interval, so "
+                f"it cannot be judged against {goal}; set bench.blocks >= 3"]
+    consequence = ("so this measurement cannot tell whether the goal holds" if j["verdict"] == "undecided"
+                   else f"so only the verdict ({j['verdict']}: the whole interval is on one side of "
+                   f"{j['limit']:g}) is measured, not the size of the cost")
+    return [f"bench cost: cached/baseline {j['median']:.3f} [{j['min']:.3f}-{j['max']:.3f}] over "
+            f"{j['blocks'] or 'the'} blocks: the interval is wider than {goal}, {consequence}; "
+            "measure on an idle machine, with more blocks (bench.blocks) or longer ones (bench.block_steps)"]
 
 
 def markdown(result: dict[str, Any]) -> str:
@@ -284,7 +333,11 @@ def markdown(result: dict[str, Any]) -> str:
     params = next(iter(modes.values()))["params"]["model_params"]
     lines += ["", f"Model: {cfg['backbone']} preset {cfg['preset']} ({params / 1e6:.2f} M parameters), "
               f"batch {cfg['batch_size']}, {cfg['steps']} steps projected.{_teacher_note(result)} "
-              f"Hardware: {hw}. Memory: {_memory_note(modes, mem_key)}."]
+              f"Hardware: {describe_hardware(hw)}. Memory: {_memory_note(modes, mem_key)}."]
+    j = judge(result)
+    if j is not None:
+        lines += ["", f"Goal: cached/baseline <= {j['limit']:g}: **{j['verdict']}**."]
+    lines += [f"\n**Warning:** {w}" for w in cost_warnings(result)]
     return "\n".join(lines) + "\n"
 
 
@@ -316,6 +369,9 @@ def bench_cost(bench: BenchConfig, overwrite: bool = False) -> dict[str, Any]:
     memory = probe_in_subprocesses(cfg, bench.modes, bench.memory_steps, out)
     timing = time_modes(cfg, bench, out)
     result = summarise(timing, memory, cfg, bench)
+    result["goal"], result["warnings"] = judge(result), cost_warnings(result)
+    for warning in result["warnings"]:
+        log.warning(warning)
     write_json_atomic(out / "cost.json", result)
     (out / "cost.md").write_text(markdown(result))
     print((out / "cost.md").read_text())

@@ -70,7 +70,9 @@ def model_tables(root: Path, analysis: str, columns: list[str], title: str,
     cols = [rename.get(c, c) for c in columns]
     md = f"# {title}\n\nSuccess rates (%), overall across tasks.\n\n" + model_table(rows, cols, average=average)
     (root / f"{analysis}.md").write_text(md)
-    bar_plot(rows, cols, root / f"{analysis}.png", title=title, errors=errs)
+    # where clean is no column of its own (the suite), each model's clean rate is a line
+    reference = {m: r["clean"] for m, r in rows.items() if "clean" in r and "clean" not in cols}
+    bar_plot(rows, cols, root / f"{analysis}.png", title=title, errors=errs, reference=reference)
     table = {"columns": cols, "rows": rows, "ci95": errs}
     write_json_atomic(root / f"{analysis}.json", table)
     return table

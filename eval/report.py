@@ -155,10 +155,11 @@ def image_grid(images: Sequence[Sequence[np.ndarray]], row_labels: Sequence[str]
     return path
 
 
-def bar_plot(rows: dict[str, dict[str, float]], columns: Sequence[str], path: str | Path,
-             ylabel: str = "success rate (%)", title: str = "",
-             errors: dict[str, dict[str, tuple[float, float]]] | None = None) -> Path:
-    """Grouped bars: one group per column, one bar per model (with optional CI whiskers)."""
+def bar_figure(rows: dict[str, dict[str, float]], columns: Sequence[str], ylabel: str = "success rate (%)",
+               errors: dict[str, dict[str, tuple[float, float]]] | None = None,
+               reference: dict[str, float] | None = None) -> tuple[Any, Any]:
+    """Grouped bars: one group per column, one bar per model (with optional CI whiskers), and a
+    dashed line per model at its ``reference`` rate (e.g. clean success) in the bar's colour."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -174,10 +175,23 @@ def bar_plot(rows: dict[str, dict[str, float]], columns: Sequence[str], path: st
             lo = [h - 100 * errors[model].get(c, (np.nan, np.nan))[0] for h, c in zip(heights, columns, strict=True)]
             hi = [100 * errors[model].get(c, (np.nan, np.nan))[1] - h for h, c in zip(heights, columns, strict=True)]
             yerr = np.array([lo, hi])
-        ax.bar(x + (i - (len(rows) - 1) / 2) * width, heights, width, label=model, yerr=yerr, capsize=2)
+        bars = ax.bar(x + (i - (len(rows) - 1) / 2) * width, heights, width, label=model, yerr=yerr, capsize=2)
+        if reference and model in reference:
+            name = "clean" if len(rows) == 1 else f"{model}: clean"
+            ax.axhline(100 * reference[model], color=bars.patches[0].get_facecolor(), ls="--", lw=1.2,
+                       label=f"{name} ({100 * reference[model]:.0f} %)")
     ax.set_xticks(x, [c.capitalize() for c in columns], rotation=30, ha="right", fontsize=8)
     ax.set_ylabel(ylabel)
     ax.set_ylim(0, 105)
+    return fig, ax
+
+
+def bar_plot(rows: dict[str, dict[str, float]], columns: Sequence[str], path: str | Path,
+             ylabel: str = "success rate (%)", title: str = "",
+             errors: dict[str, dict[str, tuple[float, float]]] | None = None,
+             reference: dict[str, float] | None = None) -> Path:
+    """:func:`bar_figure` saved as PNG."""
+    fig, ax = bar_figure(rows, columns, ylabel, errors, reference)
     return _finish(fig, ax, path, title)
 
 
@@ -198,16 +212,22 @@ def line_plot(series: dict[str, tuple[Sequence[float], Sequence[float]]], path: 
     return _finish(fig, ax, path, title)
 
 
+def outside_legend(ax: Any) -> None:
+    """The legend to the right of the plot, where it covers no bar or curve (save with
+    ``bbox_inches="tight"`` so it is kept)."""
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False)
+
+
 def _finish(fig: Any, ax: Any, path: str | Path, title: str) -> Path:
-    """Title, legend, layout; save as PNG and close the figure."""
+    """Title, legend beside the plot, layout; save as PNG and close the figure."""
     import matplotlib.pyplot as plt
 
     if title:
         ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7)
+    outside_legend(ax)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path

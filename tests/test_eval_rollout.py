@@ -198,3 +198,25 @@ def test_markdown_table_keeps_one_row_per_record():
     assert len(lines) == 4
     assert lines[2] == "| `a` | no alignment, on the same batches |"
     assert lines[3] == "| `b` | x \\| y |"
+
+
+def test_suite_bars_have_a_clean_reference_and_the_legend_covers_nothing(tmp_path):
+    """Each model's clean rate is a dashed line in its bars' colour; the legend sits beside the axes."""
+    from wam4d.eval.report import _finish, bar_figure
+
+    rows = {"4d-wam": {"clean": 0.8, "camera": 0.5, "noise": 0.7},
+            "baseline": {"clean": 0.6, "camera": 0.2, "noise": 0.4}}
+    fig, ax = bar_figure(rows, ["camera", "noise"], reference={m: r["clean"] for m, r in rows.items()})
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert sorted(lines) == ["4d-wam: clean (80 %)", "baseline: clean (60 %)"]
+    assert list(lines["4d-wam: clean (80 %)"].get_ydata()) == [80.0, 80.0]
+    bar_colour = ax.containers[0].patches[0].get_facecolor()
+    assert lines["4d-wam: clean (80 %)"].get_color() == bar_colour
+    _finish(fig, ax, tmp_path / "suite.png", "suite")  # places the legend, then saves
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    renderer = FigureCanvasAgg(fig).get_renderer()  # the closed figure, drawn again
+    legend, axes = ax.get_legend().get_window_extent(renderer), ax.get_window_extent(renderer)
+    assert legend.x0 >= axes.x1  # right of the plotting area: it covers no bar, line or curve
+    saved = fig.get_tightbbox(renderer)  # what bbox_inches="tight" keeps, in inches
+    assert saved.x1 * fig.dpi >= legend.x1 - 1  # the legend is in the picture

@@ -11,12 +11,14 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
 from wam4d.cli.commands import main
 
 STAGES = ["collect", "extract", "train", "eval", "bench", "report"]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def run(root, *extra):
@@ -49,9 +51,25 @@ def resumed_run(tmp_path_factory):
     kept = kill_during_collect(root)
     killed_state = state(root)
     printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
+    with contextlib.redirect_stdout(printed), logged_warnings() as warnings:
         assert run(root) == 0
-    return root, kept, killed_state, printed.getvalue()
+    return root, kept, killed_state, printed.getvalue(), warnings
+
+
+@contextlib.contextmanager
+def logged_warnings():
+    """The messages of every warning the stages log while the block runs."""
+    import logging
+
+    messages: list[str] = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = lambda record: messages.append(record.getMessage())
+    logger = logging.getLogger("wam4d")
+    logger.addHandler(handler)
+    try:
+        yield messages
+    finally:
+        logger.removeHandler(handler)
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +92,7 @@ def test_every_stage_ran_and_wrote_its_output(tiny_run):
 
 
 def test_an_interrupted_stage_resumes_keeping_what_it_had_written(resumed_run):
-    root, kept, killed_state, printed = resumed_run
+    root, kept, killed_state, printed, _ = resumed_run
     assert killed_state == {"collect": {"fingerprint": state(root)["collect"]["fingerprint"],
                                         "status": "started"}}
     assert re.search(r"\[run\] collect\s+resuming the interrupted run", printed), printed
@@ -94,6 +112,53 @@ def test_cost_table_has_three_modes_and_paired_ratios(tiny_run):
         assert mode["memory"]["peak_rss_mb"] > 0 and mode["step_s"]["median"] > 0
         # the peak is of the training steps, not of start-up (which is the same for every mode)
         assert mode["memory"]["peak_rss_scope"] == "training steps"
+
+
+def test_a_cost_ratio_without_a_usable_interval_is_reported(resumed_run):
+    """The tiny profile measures one block: no interval, so the goal cannot be judged."""
+    root, *_, logged = resumed_run
+    cost = json.loads((root / "bench" / "cost.json").read_text())
+    assert cost["goal"]["verdict"] == "undecided" and cost["goal"]["limit"] == 1.015
+    assert len(cost["warnings"]) == 1 and "from a single block: no interval" in cost["warnings"][0]
+    assert cost["warnings"][0] in logged
+    assert f"**Warning:** {cost['warnings'][0]}" in (root / "bench" / "cost.md").read_text()
+
+
+def test_a_cost_interval_wider_than_the_goal_is_reported_and_a_narrow_one_is_not():
+    """On the recorded base-preset measurement (5 blocks, 0.939-1.053) and on it made narrow."""
+    from wam4d.bench.cost import cost_warnings, judge
+
+    recorded = json.loads((ROOT / "results" / "bench_cost" / "base_cpu" / "cost.json").read_text())
+    wide = cost_warnings(recorded)
+    assert len(wide) == 1 and "1.008 [0.939-1.053] over 5 blocks: the interval is wider than" in wide[0]
+    assert "cannot tell whether the goal holds" in wide[0] and judge(recorded)["verdict"] == "undecided"
+    narrow = {**recorded, "ratios": {"cached/baseline": {"median": 1.004, "min": 0.998, "max": 1.012}}}
+    assert cost_warnings(narrow) == [] and judge(narrow)["verdict"] == "holds"
+    above = {**recorded, "ratios": {"cached/baseline": {"median": 1.124, "min": 1.072, "max": 1.176}}}
+    assert judge(above)["verdict"] == "fails" and "only the verdict (fails" in cost_warnings(above)[0]
+
+
+def test_train_warnings_of_the_tiny_run_are_logged_and_reported(resumed_run):
+    root, *_, logged = resumed_run
+    from wam4d.train.checks import run_warnings
+
+    train = run_warnings(root / "train")
+    assert any(w.startswith("train split: 1 of 2 episodes held out") for w in train), train
+    assert set(train) <= set(logged)
+    report = (root / "report.md").read_text()
+    assert all(f"- {w}" in report for w in train)
+
+
+def test_rollout_videos_play_at_20_fps_one_frame_per_step(tiny_run):
+    import av
+
+    summary = json.loads((tiny_run / "eval" / "suite" / "train" / "summary.json").read_text())
+    clips = [c for cond in summary["conditions"].values() for c in cond["videos"]]
+    assert len(clips) == len(summary["conditions"])  # one task, one episode: one video each
+    with av.open(clips[0]["video"]) as container:
+        stream = container.streams.video[0]
+        assert stream.average_rate == 20 and stream.frames == clips[0]["length"] + 1
+        assert float(stream.duration * stream.time_base) == pytest.approx(stream.frames / 20, abs=0.06)
 
 
 def test_peak_rss_reset_measures_only_what_follows():
@@ -127,10 +192,22 @@ def test_html_report_loads_in_chromium(tiny_run):
     assert status, dom[:500]
     match = re.fullmatch(r"ok: (\d+) images, (\d+) videos", status.group(1))
     assert match, status.group(1)
-    assert int(match.group(1)) >= 3 and int(match.group(2)) >= 1
+    summary = json.loads((tiny_run / "eval" / "suite" / "train" / "summary.json").read_text())
+    clips = {name: cond["videos"] for name, cond in summary["conditions"].items()}
+    assert int(match.group(1)) >= 3 and int(match.group(2)) == sum(map(len, clips.values())) == 8
     cost_table = re.search(r'<table id="cost">(.*?)</table>', dom, re.S).group(1)
     assert [m for m in ("baseline", "cached", "online") if f"<td>{m}</td>" in cost_table] == \
         ["baseline", "cached", "online"]
+    # every video is captioned with its task, condition, seed and outcome
+    captions = re.findall(r"<video [^>]*></video><figcaption>([^<]*)</figcaption>", dom)
+    for name, (clip,) in clips.items():
+        outcome = "success in" if clip["success"] else "failure after"
+        assert f"reach-v3 · {name} · seed {clip['seed']} · {outcome} {clip['length']} steps" in \
+            " | ".join(captions), (name, captions)
+    # the warnings are listed at the top: the small split and the single cost block among them
+    listed = re.search(r'<ul id="warnings">(.*?)</ul>', dom, re.S).group(1)
+    assert "train split: 1 of 2 episodes held out" in listed and "from a single block" in listed
+    assert "cores" in dom and "GiB RAM" in dom and "{'cpu'" not in dom  # hardware, readably
 
 
 def test_rerun_skips_every_stage(tiny_run, capsys):

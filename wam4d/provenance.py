@@ -54,6 +54,46 @@ def environment() -> dict[str, Any]:
     }
 
 
+def _proc_field(path: str, name: str) -> str:
+    """The value of the first ``name: value`` line of a /proc file ('' where there is none)."""
+    try:
+        for line in Path(path).read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == name:
+                return value.strip()
+    except OSError:
+        pass
+    return ""
+
+
+def host_hardware() -> dict[str, Any]:
+    """CPU model, cores (all, and those this process may use) and RAM of this machine."""
+    hw: dict[str, Any] = {"cpu_model": _proc_field("/proc/cpuinfo", "model name") or platform.processor()
+                          or platform.machine(), "cores": os.cpu_count()}
+    if hasattr(os, "sched_getaffinity"):
+        hw["usable_cores"] = len(os.sched_getaffinity(0))
+    mem = _proc_field("/proc/meminfo", "MemTotal").split()
+    if mem:
+        hw["ram_gib"] = round(int(mem[0]) / 2**20, 1)
+    return hw
+
+
+def describe_hardware(hw: dict[str, Any]) -> str:
+    """One readable line from a recorded hardware dict (older records name fewer fields)."""
+    cpu = hw.get("cpu_model") or hw.get("cpu") or "unknown CPU"
+    cores = hw.get("cores")
+    parts = [f"{cpu}, {cores} cores" if cores else cpu]
+    if hw.get("usable_cores") not in (None, cores):
+        parts[-1] += f" ({hw['usable_cores']} usable)"
+    if hw.get("torch_threads"):
+        parts.append(f"{hw['torch_threads']} torch threads")
+    if hw.get("ram_gib"):
+        parts.append(f"{hw['ram_gib']:g} GiB RAM")
+    gpu = hw.get("gpu")
+    parts.append(f"GPU {gpu}" + (f" ({hw['gpu_gib']:g} GiB)" if hw.get("gpu_gib") else "") if gpu else "no GPU")
+    return "; ".join(parts)
+
+
 def _tmp_name(path: Path) -> Path:
     """A temporary name beside ``path`` of this process alone (concurrent writers never share one)."""
     return path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
