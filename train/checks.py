@@ -2,7 +2,8 @@
 
 Three checks, each on the run directory's own files (the run metadata in
 ``train_config.yaml`` and the logged ``metrics.jsonl``), so :func:`train`
-logs them as warnings when it finishes and the run report shows the same ones:
+logs them as warnings (the split before the first step, the curves when it
+finishes) and the run report shows the same ones:
 
 - **small split**: fewer than ``MIN_VAL_EPISODES`` held-out episodes
   (:func:`wam4d.store.episodes.small_split`) or fewer than
@@ -77,6 +78,11 @@ def val_gap_warnings(rows: list[dict[str, float]]) -> list[str]:
             "steps) or the EMA lags (train.ema)"]
 
 
+def curve_warnings(rows: list[dict[str, float]]) -> list[str]:
+    """The checks on the logged curves (alignment losses, validation gap)."""
+    return flat_alignment_warnings(rows) + val_gap_warnings(rows)
+
+
 def read_metrics(path: str | Path) -> list[dict[str, float]]:
     """The logged lines of ``metrics.jsonl`` (a torn last line is ignored)."""
     path = Path(path)
@@ -100,5 +106,4 @@ def run_warnings(run_dir: str | Path) -> list[str]:
         doc = yaml.safe_load(recorded.read_text())
         if doc.get("run"):
             out += split_warnings(doc["run"], float(doc["config"]["val_fraction"]))
-    rows = read_metrics(run_dir / "metrics.jsonl")
-    return out + flat_alignment_warnings(rows) + val_gap_warnings(rows)
+    return out + curve_warnings(read_metrics(run_dir / "metrics.jsonl"))

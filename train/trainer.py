@@ -401,14 +401,15 @@ class Trainer:
 
 def train(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False) -> dict[str, float]:
     """Run (or continue) the training described by ``cfg``; returns the last logged metrics."""
+    from wam4d.train.checks import curve_warnings, read_metrics, split_warnings
+
     trainer = Trainer(cfg, resume=resume, overwrite=overwrite)
+    for warning in split_warnings(trainer.parts.meta, cfg.val_fraction) if trainer.rank == 0 else ():
+        log.warning(warning)
     try:
         last = trainer.fit()
-        if trainer.rank == 0:
-            from wam4d.train.checks import run_warnings
-
-            for warning in run_warnings(trainer.run_dir):
-                log.warning(warning)
+        for warning in curve_warnings(read_metrics(trainer.metrics_path)) if trainer.rank == 0 else ():
+            log.warning(warning)
         return last
     finally:
         if trainer.owns_group and dist.is_initialized():
