@@ -14,7 +14,7 @@ from wam4d.eval.analyses import rollouts, viz_perturbations
 from wam4d.eval.perturb import DIMENSIONS, PerturbedTask
 from wam4d.eval.policies import ExpertPolicy
 from wam4d.eval.report import markdown_table, read_mp4
-from wam4d.eval.rollout import Settings, read_episodes, run_episode
+from wam4d.eval.rollout import VIDEO_FPS, Settings, pick_videos, read_episodes, run_episode
 from wam4d.eval.runner import prepare
 from wam4d.store.dataset_meta import read_collect_provenance
 
@@ -122,6 +122,41 @@ def test_expert_policy_succeeds_through_the_rollout_loop(tmp_path, tiny_dataset)
         rollouts(changed, resume=True, overwrite=False)
 
 
+def test_videos_show_the_first_success_and_failure_of_every_task(tmp_path, tiny_dataset):
+    """At horizon 45 the expert fails reach seeds 100000 and 100003 and solves 100001 and 100002
+    (42 and 32 steps): episode 0 is filmed during the rollouts, the others are replayed."""
+    import av
+
+    cfg = expert_cfg(tmp_path, tiny_dataset, episodes_per_task=4, horizon=45, videos_per_condition=3,
+                     workers=1)
+    summary = rollouts(prepare(cfg), resume=False, overwrite=False)
+    clips = summary["conditions"]["clean"]["videos"]
+    assert [(c["episode"], c["success"]) for c in clips] == [(0, False), (1, True), (2, True)]
+    assert [c["seed"] for c in clips] == [100000, 100001, 100002]
+    assert [c.get("same_as_record") for c in clips] == [None, True, True]  # 1 and 2 were replayed
+    out = tmp_path / "eval" / "rollouts" / "expert" / "clean"
+    assert [r["episode"] for r in read_episodes(out)] == [0, 1, 2, 3]  # replays are not episodes
+    for clip in clips:
+        with av.open(clip["video"]) as container:
+            stream = container.streams.video[0]
+            assert stream.average_rate == VIDEO_FPS
+            assert stream.frames == clip["length"] + 1  # every step, and the last frame
+    # asking again finds every video made: nothing is replayed twice
+    again = rollouts(prepare(cfg), resume=True, overwrite=False)
+    assert again["conditions"]["clean"]["videos"] == clips
+    assert len((out / "videos.jsonl").read_text().splitlines()) == 2
+
+
+def test_pick_videos_alternates_outcomes_and_fills_from_the_other():
+    eps = [{"task": t, "episode": k, "success": s} for t, outcomes in
+           (("a", [True, True, False, True, False]), ("b", [True, True, True])) for k, s in enumerate(outcomes)]
+    picked = pick_videos(eps[::-1], 3)
+    assert [r["episode"] for r in picked["a"]] == [0, 2, 1]  # first success, first failure, second success
+    assert [r["episode"] for r in picked["b"]] == [0, 1, 2]  # no failure: successes fill in
+    assert [r["episode"] for r in pick_videos(eps, 1)["a"]] == [0]
+    assert pick_videos(eps, 0) == {"a": [], "b": []}
+
+
 def test_eval_seeds_must_differ_from_demo_seeds(tmp_path, tiny_dataset):
     demo = read_collect_provenance(tiny_dataset)["demo_seeds"]["reach-v3"]
     with pytest.raises(Wam4dError, match="used for demonstrations"):
@@ -163,3 +198,25 @@ def test_markdown_table_keeps_one_row_per_record():
     assert len(lines) == 4
     assert lines[2] == "| `a` | no alignment, on the same batches |"
     assert lines[3] == "| `b` | x \\| y |"
+
+
+def test_suite_bars_have_a_clean_reference_and_the_legend_covers_nothing(tmp_path):
+    """Each model's clean rate is a dashed line in its bars' colour; the legend sits beside the axes."""
+    from wam4d.eval.report import _finish, bar_figure
+
+    rows = {"4d-wam": {"clean": 0.8, "camera": 0.5, "noise": 0.7},
+            "baseline": {"clean": 0.6, "camera": 0.2, "noise": 0.4}}
+    fig, ax = bar_figure(rows, ["camera", "noise"], reference={m: r["clean"] for m, r in rows.items()})
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert sorted(lines) == ["4d-wam: clean (80 %)", "baseline: clean (60 %)"]
+    assert list(lines["4d-wam: clean (80 %)"].get_ydata()) == [80.0, 80.0]
+    bar_colour = ax.containers[0].patches[0].get_facecolor()
+    assert lines["4d-wam: clean (80 %)"].get_color() == bar_colour
+    _finish(fig, ax, tmp_path / "suite.png", "suite")  # places the legend, then saves
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    renderer = FigureCanvasAgg(fig).get_renderer()  # the closed figure, drawn again
+    legend, axes = ax.get_legend().get_window_extent(renderer), ax.get_window_extent(renderer)
+    assert legend.x0 >= axes.x1  # right of the plotting area: it covers no bar, line or curve
+    saved = fig.get_tightbbox(renderer)  # what bbox_inches="tight" keeps, in inches
+    assert saved.x1 * fig.dpi >= legend.x1 - 1  # the legend is in the picture
