@@ -18,6 +18,7 @@ from typing import Any
 from wam4d.config import EvalConfig
 from wam4d.errors import Wam4dError
 from wam4d.eval.metrics import summarize
+from wam4d.eval.perturb import IMAGE_DRAWS
 from wam4d.eval.policies import (
     PolicyInfo,
     PolicySpec,
@@ -113,6 +114,7 @@ def _fingerprint(ctx: Context, analysis: str, conditions: list[Condition]) -> di
     c = asdict(ctx.cfg)
     return {"analysis": analysis, "model": ctx.model, "policy_identity": ctx.info.identity,
             **{k: c[k] for k in resume_checked(EvalConfig, analysis)}, "tasks": list(ctx.tasks),
+            "image_draws": IMAGE_DRAWS,
             "conditions": [asdict(x) for x in conditions]}
 
 
@@ -130,6 +132,7 @@ def open_run(ctx: Context, analysis: str, conditions: list[Condition], *, resume
                              "or --overwrite to start again")
         if meta.exists():
             old = json.loads(meta.read_text())
+            old.setdefault("image_draws", 1)  # runs from before image_draws was recorded
             diff = [k for k in fp if k in old and old[k] != fp[k] and k != "conditions"]
             old_conds = {c["name"]: c for c in old.get("conditions", [])}
             diff += [f"condition {c['name']}" for c in fp["conditions"]

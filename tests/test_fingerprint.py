@@ -95,7 +95,7 @@ def test_a_field_added_with_the_old_behaviour_as_default_keeps_fingerprints():
 # in experiments/README.md which recorded runs it re-runs, and update the value here.
 DEFAULT_IDENTITIES = {
     "collect": "55788fb0fd9334f7", "store": "6df67ac14ccb6f5c", "extract": "50dc0dbffd856b51",
-    "train": "6958632abe43df6f", "suite": "265b312d8f2369c7", "videopred": "43d39c26b3a22b1f",
+    "train": "6958632abe43df6f", "suite": "f8b8ca267fd916e1", "videopred": "413aee5ced97d025",
     "probe": "8f5210e009f1b032", "similarity": "c4cc379a521315d8",
 }
 
