@@ -57,10 +57,10 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # batch_size: 64  # per-process micro-batch size
   # grad_accum: 1  # micro-batches per optimiser step
   # lr: 0.001  # peak learning rate (1e-3: the default preset's video branch learns motion within 600 steps; 3e-4 does not)
-  # weight_decay: 0.01
-  # betas: [0.9, 0.95]
-  # warmup_frac: 0.05
-  # min_lr_frac: 0.01
+  # weight_decay: 0.01  # AdamW weight decay
+  # betas: [0.9, 0.95]  # AdamW betas
+  # warmup_frac: 0.05  # share of the steps with linear learning-rate warm-up
+  # min_lr_frac: 0.01  # the cosine schedule ends at this fraction of lr
   # grad_clip: 1.0  # max grad norm; 0 disables
   # ema: 0.999  # EMA decay; 0 disables
   # latent_weight: 1.0  # weight of L_latent
@@ -73,16 +73,16 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # parallel: ddp  # several processes (torchrun): ddp = a full model per process, gradients averaged; fsdp = parameters, gradients, optimiser state and EMA sharded per block (FSDP2), for models beyond one GPU's memory; fixed for a run (not changeable on --resume)
   # activation_checkpointing: false  # recompute each block's activations in the backward pass (less memory, about one more forward pass of compute; same results)
   # threads: 0  # torch CPU threads per process; 0 = cores / processes
-  # seed: 0
+  # seed: 0  # seed of the initialisation, the train/val split, batch order and noise
   # val_fraction: 0.1  # held-out episodes (by episode)
   # val_every: 250  # steps between validation losses
   # val_windows: 256  # validation windows (evenly spaced, fixed noise)
-  # num_workers: 2
+  # num_workers: 2  # DataLoader workers per training process
   # video_backend: pyav  # lerobot video decoder
-  # log_every: 20
+  # log_every: 20  # steps between logged training metrics
   # grad_ratio_every: 0  # steps between gradient-norm ratio measurements (3 extra backward passes over blocks <= L, left out of time/step_s); 0 = every log step
-  # ckpt_every: 500
-  # keep_last: 2
+  # ckpt_every: 500  # steps between checkpoints (and at the last step)
+  # keep_last: 2  # checkpoints kept; older ones are deleted
   # align:
     # layer: -1  # 0-based block index; -1 = floor(2/3 * depth)
     # block: ''  # block module name (e.g. blocks.2); overrides layer when set
@@ -150,7 +150,7 @@ bench:  # The cached-vs-online training cost benchmark.
   # blocks: 3  # interleaved rounds (baseline, cached, online, baseline, ...)
   # memory_steps: 3  # steps run in each fresh per-mode memory process
   # teacher_weights: ''  # online mode: the teacher's weights file if it moved (see train.teacher_weights); empty = the train run's
-  # modes: [baseline, cached, online]
+  # modes: [baseline, cached, online]  # training modes measured, in table order
 
 run:  # The end-to-end job `wam4d run`.
   # root: runs/default  # where every stage writes

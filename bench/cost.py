@@ -212,7 +212,7 @@ def probe_in_subprocesses(cfg: TrainConfig, modes: tuple[str, ...], steps: int,
     for mode, proc in procs.items():
         stdout, stderr = outputs.get(mode) or proc.communicate()
         if proc.returncode != 0:
-            raise Wam4dError(f"bench cost: memory probe for {mode} failed:\n{stderr[-2000:]}")
+            raise Wam4dError(f"mode {mode}: its memory probe (a fresh process) failed:\n{stderr[-2000:]}")
         results[mode] = json.loads(stdout.strip().splitlines()[-1])
     return results
 

@@ -4,7 +4,18 @@ Every subcommand reads ``pipeline.yaml`` (``--config``), applies dotted
 overrides (``--train.steps=100`` or ``--train.steps 100``) and hands its stage
 only its own section. Handlers are imported lazily so that ``--help`` and
 ``--version`` are instant. Options are never abbreviated: ``--resum`` is an
-error naming ``--resume``, not a silent ``--resume``.
+error naming ``--resume``, not a silent ``--resume``. The input paths a command
+reads are checked before its stage is imported (:mod:`wam4d.cli.inputs`).
+
+Errors have one form. Every error the command prints is one block on stderr,
+``wam4d <command>: error: <message>``, with exit status 2: argparse's usage
+errors have that form, and :func:`main` prints a configuration or stage error
+(``ConfigError``, ``UnknownNameError``, ``Wam4dError``) the same way,
+``<command>`` being the subcommand as typed (``wam4d extract viz``). A message
+raised anywhere in wam4d therefore neither names its stage nor says "error": it
+starts with what is at fault -- a path (``runs/default/cache: ...``), a
+configuration key (``train.cache: ...``), an episode -- and ends with the fix
+(``tests/test_cli.py`` holds the rule for every raise in the package).
 """
 
 from __future__ import annotations
@@ -17,9 +28,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from wam4d.cli.inputs import check_inputs
+from wam4d.cli.keyhelp import HelpFormatter, add_key_groups
 from wam4d.config import ConfigError, PipelineConfig, given_keys, load_pipeline
 from wam4d.errors import Wam4dError
-from wam4d.eval import ANALYSES
+from wam4d.eval import ANALYSES, ANALYSIS_SUMMARIES
 from wam4d.registry import UnknownNameError
 
 EPILOG = (
@@ -28,6 +41,17 @@ EPILOG = (
     "  (a value starting with '-' that is not a number needs '=': --eval.name=-x)"
 )
 
+LISTING_FLAGS = ("list_tasks", "list_teachers", "list_perturbations")  # print and exit: no inputs
+TOP_EPILOG = (
+    "examples:\n"
+    "  wam4d run                        # the whole pipeline, stage by stage\n"
+    "  wam4d train --help               # a command's options and pipeline.yaml keys\n"
+    "  wam4d eval --list-perturbations\n\n" + EPILOG)
+RUN_NOTE = (
+    "wam4d run reads every section: the keys of collect, store, extract, train, eval and bench\n"
+    "are listed by `wam4d STAGE --help` and set the same way here (--train.steps=100); a key\n"
+    "neither pipeline.yaml nor the command line sets takes the size of run.profile.")
+
 
 class Parser(argparse.ArgumentParser):
     """An argument parser that never abbreviates options and names the one meant.
@@ -35,10 +59,28 @@ class Parser(argparse.ArgumentParser):
     Subparsers are made of this class too (argparse uses the parent's class).
     """
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, sections: tuple[str, ...] = (), key_note: str = "",
+                 **kwargs: Any) -> None:
         kwargs["allow_abbrev"] = False
-        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
+        self.sections = sections  # pipeline sections whose keys --help lists
+        self.key_note = key_note
+
+    def format_help(self) -> str:
+        """argparse's help with the keys of :attr:`sections` between the options and the epilog."""
+        formatter = self._get_formatter()
+        formatter.add_usage(self.usage, self._actions, self._mutually_exclusive_groups)
+        formatter.add_text(self.description)
+        for group in self._action_groups:
+            formatter.start_section(group.title)
+            formatter.add_text(group.description)
+            formatter.add_arguments(group._group_actions)
+            formatter.end_section()
+        add_key_groups(formatter, self.sections)
+        formatter.add_text(self.key_note)
+        formatter.add_text(self.epilog)
+        return formatter.format_help()
 
     def parse_known_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
                          namespace: argparse.Namespace | None = None,
@@ -100,26 +142,34 @@ def _add_common(p: argparse.ArgumentParser, *, resumable: bool = False) -> None:
 
 
 def _command(sub: Any, name: str, summary: str, examples: Sequence[str], *,
-             overrides: bool = True) -> argparse.ArgumentParser:
-    """A subcommand whose ``--help`` starts with ``summary`` and ends with ``examples``."""
+             sections: tuple[str, ...] = (), key_note: str = "",
+             details: str = "") -> argparse.ArgumentParser:
+    """A subcommand whose ``--help`` starts with ``summary`` (and ``details``), lists the keys of
+    its pipeline ``sections`` and ends with ``examples`` (and how to override a key)."""
     epilog = "examples:\n" + "\n".join(f"  {e}" for e in examples)
-    return sub.add_parser(name, help=summary, description=summary[0].upper() + summary[1:] + ".",
-                          epilog=epilog + ("\n\n" + EPILOG if overrides else ""))
+    description = summary[0].upper() + summary[1:] + "." + (f"\n\n{details}" if details else "")
+    p = sub.add_parser(name, help=summary, description=description,
+                       epilog=epilog + ("\n\n" + EPILOG if sections else ""),
+                       sections=sections, key_note=key_note)
+    p.set_defaults(prog=p.prog)  # errors name the subcommand as typed
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(
-        prog="wam4d", epilog=EPILOG,
+        prog="wam4d", epilog=TOP_EPILOG,
         description="4D-WAM pipeline: collect demos, extract teacher features into a cache,\n"
                     "train world action models, evaluate and benchmark them.")
     parser.add_argument("--version", action=VersionAction,
                         help="print the version and the git commit, then exit")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND",
+                                help="one of (`wam4d COMMAND --help` for its options):")
 
     p = _command(sub, "collect", "record scripted Meta-World demos as a LeRobotDataset", [
         "wam4d collect --list-tasks",
         "wam4d collect --collect.tasks=[reach-v3] --collect.episodes_per_task=5",
-        "wam4d collect --resume          # finish an interrupted collection"])
+        "wam4d collect --resume          # finish an interrupted collection"],
+        sections=("collect",))
     _add_common(p, resumable=True)
     p.add_argument("--list-tasks", action="store_true", help="print the available tasks and exit")
     p.set_defaults(target="wam4d.collect.job:cli_collect", section="collect")
@@ -128,13 +178,16 @@ def build_parser() -> argparse.ArgumentParser:
         "wam4d extract --list-teachers",
         "wam4d extract --extract.teacher=geometric --extract.output=runs/a/cache",
         "wam4d extract --resume          # write the missing and failed episodes",
-        "wam4d extract viz --episode 3   # look at one episode's tracks"])
+        "wam4d extract viz --episode 3   # look at one episode's tracks"],
+        sections=("extract", "store"))
     _add_common(p, resumable=True)
     p.add_argument("--list-teachers", action="store_true", help="print the teachers and exit")
-    esub = p.add_subparsers(dest="action", metavar="ACTION")
+    esub = p.add_subparsers(dest="action", metavar="ACTION",
+                            help="leave it out to extract; or one of:")
     v = _command(esub, "viz", "draw one episode's tracks (PNG) and export them (.ply)", [
         "wam4d extract viz --episode 0",
-        "wam4d extract viz --episode 2 --out /tmp/viz --extract.teacher=oracle"])
+        "wam4d extract viz --episode 2 --out /tmp/viz --extract.teacher=oracle"],
+        sections=("extract",))
     _add_common(v)
     v.add_argument("--episode", type=int, default=0,
                    help="dataset episode index to draw (default: 0); its first clip is drawn "
@@ -146,11 +199,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _command(sub, "cache", "inspect or verify a feature cache", [
         "wam4d cache info runs/default/cache",
-        "wam4d cache verify runs/default/cache --drop-corrupt"], overrides=False)
-    csub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
-    for name, text in (("info", "print a cache's provenance, layout and completeness"),
-                       ("verify", "re-read every episode of a cache; non-zero exit on any problem")):
-        c = _command(csub, name, text, [f"wam4d cache {name} runs/default/cache"], overrides=False)
+        "wam4d cache verify runs/default/cache --drop-corrupt"])
+    csub = p.add_subparsers(dest="action", metavar="ACTION", required=True, help="one of:")
+    for name, text, examples in (
+            ("info", "print a cache's provenance, layout and completeness",
+             ["wam4d cache info runs/default/cache"]),
+            ("verify", "re-read every episode of a cache; non-zero exit on any problem",
+             ["wam4d cache verify runs/default/cache",
+              "wam4d cache verify runs/default/cache --drop-corrupt   # then: wam4d extract --resume"])):
+        c = _command(csub, name, text, examples)
         c.add_argument("path", type=Path,
                        help="the feature cache folder (extract.output of `wam4d extract`)")
         if name == "verify":
@@ -163,7 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
         "wam4d train --train.mode=baseline --train.steps 200",
         "wam4d train --train.lr 3e-4 --train.align.layer -1",
         "wam4d train --sweep align.layer=1,2,3",
-        "wam4d train --resume            # continue from the last checkpoint"])
+        "wam4d train --resume            # continue from the last checkpoint"],
+        sections=("train",))
     _add_common(p, resumable=True)
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
                    help="one run per value (combinations when repeated), e.g. "
@@ -174,17 +232,21 @@ def build_parser() -> argparse.ArgumentParser:
         "wam4d eval --list-perturbations",
         "wam4d eval --eval.checkpoint=runs/default/train",
         "wam4d eval suite --eval.level 3",
-        "wam4d eval probe --resume"])
+        "wam4d eval probe --resume"],
+        sections=("eval",), details="analyses (ANALYSIS):\n" + "\n".join(
+            f"  {name:18s} {text}" for name, text in ANALYSIS_SUMMARIES.items()))
     _add_common(p, resumable=True)
     p.add_argument("--list-perturbations", action="store_true",
                    help="print the perturbation dimensions, what each changes per level, and exit")
     p.add_argument("analysis", nargs="?", default="rollouts", choices=ANALYSES.names(),
-                   help="what to run (default: rollouts)")
+                   metavar="ANALYSIS", help="what to run, one of the analyses above "
+                                            "(default: rollouts)")
     p.set_defaults(target="wam4d.eval.analyses:cli_eval", section="eval")
 
     p = _command(sub, "bench", "benchmarks (cost: baseline vs cached vs online step)", [
         "wam4d bench cost",
-        "wam4d bench cost --overwrite --bench.modes=[baseline,cached]"])
+        "wam4d bench cost --overwrite --bench.modes=[baseline,cached]"],
+        sections=("bench",))
     _add_common(p, resumable=True)
     p.add_argument("what", choices=["cost"],
                    help="cost: time and peak memory of a training step in each of bench.modes; "
@@ -193,17 +255,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _command(sub, "run", "the whole pipeline on pipeline.yaml, skipping finished stages", [
         "wam4d run",
-        "wam4d run --from train          # redo training and everything after it"])
+        "wam4d run --from train          # redo training and everything after it",
+        "wam4d run --run.profile=tiny --run.root=runs/tiny --train.steps=20"],
+        sections=("run",), key_note=RUN_NOTE)
     _add_common(p)
     p.add_argument("--from", dest="from_stage", default=None,
                    choices=["collect", "extract", "train", "eval", "bench", "report"],
-                   help="redo this stage and every later one")
+                   help="redo this stage and every later one (default: only what changed)")
     p.set_defaults(target="wam4d.cli.run:cli_run", section="*")
 
     p = _command(sub, "compare", "train and evaluate the arms of an experiment; one report", [
         "wam4d compare experiments/metaworld_cpu.yaml --dry-run",
         "wam4d compare experiments/metaworld_cpu.yaml            # run or resume it",
-        "wam4d compare experiments/metaworld_cpu.yaml --report-only"], overrides=False)
+        "wam4d compare experiments/metaworld_cpu.yaml --report-only"])
     p.add_argument("experiment", type=Path, help="EXPERIMENT.yaml (see experiments/README.md)")
     p.add_argument("--out", type=Path, default=None,
                    help="results folder (report, plots, data); default: the experiment's results_dir")
@@ -263,13 +327,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         plain, overrides = split_overrides(argv)
     except ConfigError as err:
-        parser.print_usage(sys.stderr)
-        print(f"wam4d: error: {err}", file=sys.stderr)
+        sub = _subparser(parser, argv)
+        sub.print_usage(sys.stderr)
+        print(f"{sub.prog}: error: {err}", file=sys.stderr)
         return 2
     args = parser.parse_args(plain)
     if args.command is None:
         parser.print_help()
         return 0
+    prog = getattr(args, "prog", f"wam4d {args.command}")
     try:
         sections: list[Any] = [None]
         if args.section is not None:
@@ -278,17 +344,30 @@ def main(argv: list[str] | None = None) -> int:
             names = args.section if isinstance(args.section, tuple) else (args.section,)
             sections = [cfg] if args.section == "*" else [getattr(cfg, n) for n in names]
             args.given = given_keys(path, overrides)
+            if not any(getattr(args, flag, False) for flag in LISTING_FLAGS):
+                check_inputs(args.command, cfg, args)
         elif overrides:
-            raise ConfigError(f"'wam4d {args.command}' takes no config overrides: {overrides}")
+            raise ConfigError(f"{' '.join(overrides)}: this command reads no pipeline.yaml, so it "
+                              "takes no --SECTION.KEY overrides; leave them out")
         result = _handler(args.target)(*sections, args)
     except (ConfigError, UnknownNameError, Wam4dError) as err:
-        print(f"wam4d {args.command}: error: {err}", file=sys.stderr)
+        print(f"{prog}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"wam4d {args.command}: interrupted; re-run with --resume to continue",
-              file=sys.stderr)
+        print(f"{prog}: interrupted; re-run with --resume to continue", file=sys.stderr)
         return 130
     return int(result or 0)
+
+
+def _subparser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.ArgumentParser:
+    """The (sub)parser of the command words in ``argv`` (``extract viz`` -> its parser)."""
+    words = iter(a for a in argv if not a.startswith("-"))
+    while True:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        word = next(words, None)
+        if not subs or word not in subs[0].choices:
+            return parser
+        parser = subs[0].choices[word]
 
 
 if __name__ == "__main__":

@@ -36,6 +36,7 @@ import yaml
 
 from wam4d.config import PipelineConfig
 from wam4d.configtools import to_dict
+from wam4d.errors import Wam4dError
 from wam4d.fingerprint import digest, identity
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
@@ -235,8 +236,8 @@ def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None,
         start = time.time()
         code = stage.run(True)
         if code:
-            raise SystemExit(f"[run] stage {name} failed with exit code {code}; "
-                             f"fix it and re-run `wam4d run` (finished stages are kept, this one resumes)")
+            raise Wam4dError(f"stage {name} failed (exit status {code}); fix it and re-run "
+                             "`wam4d run` (finished stages are kept, this one resumes)")
         state["stages"][name] = {"fingerprint": fp, "status": "done", "seconds": round(time.time() - start, 1)}
         write_json_atomic(state_path, state)
         print(f"[run] {name:8s} done in {state['stages'][name]['seconds']:.0f} s")

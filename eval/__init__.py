@@ -24,3 +24,14 @@ ANALYSES = Registry("analysis", {
     "probe": "wam4d.eval.probes:run_probe",
     "similarity": "wam4d.eval.similarity:run_similarity",
 })
+
+# One line per analysis for ``wam4d eval --help`` (what it runs).
+ANALYSIS_SUMMARIES = {
+    "rollouts": "clean plus one condition per eval.perturbations",
+    "suite": "clean plus every eval.suite dimension at eval.level (the LIBERO-Plus table)",
+    "clean2rand": "clean, and every eval.randomize perturbation at once",
+    "viz-perturbations": "a picture grid per perturbation (no policy)",
+    "videopred": "PSNR / SSIM of predicted against simulated (or held-out demo) frames",
+    "probe": "trajectory probes on frozen WAM tokens (needs the cache)",
+    "similarity": "every block's token similarity to the teacher's (needs the cache)",
+}

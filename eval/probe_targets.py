@@ -146,7 +146,7 @@ def field_targets(windows: Iterable[tuple[Any, np.ndarray]], grid: tuple[int, in
             for i in range(3):
                 parts[kind][i].append(np.stack([p[i] for p in per_pair]))
     if not parts[kinds[0]][0]:
-        raise ValueError("probe targets: no windows given")
+        raise ValueError("no windows given for probe targets")
     out = {}
     for kind in kinds:
         dist, keep, moving = (np.stack(a) for a in parts[kind])
@@ -168,11 +168,11 @@ class ClipFields:
             self.teacher = rebuild_teacher(prov.get("teacher"), self.source.has_geometry,
                                            where=f"cache {cache.path}")
         except Wam4dError as err:
-            raise Wam4dError(f"probe: landing targets rebuild the cache's teacher, which failed ({err}); "
-                             "or set eval.probe_target=cosine") from None
+            raise Wam4dError(f"eval.probe_target: landing targets rebuild the cache's teacher, which "
+                             f"failed ({err}); fix that, or set eval.probe_target=cosine") from None
         if self.teacher.needs_geometry and not self.source.has_geometry:
-            raise Wam4dError(f"probe: landing targets of the {self.teacher.name} teacher need the geometry "
-                             f"sidecar {self.source.sidecar_path}, which does not exist; set eval.dataset to "
+            raise Wam4dError(f"{self.source.sidecar_path}: no geometry sidecar, which the landing "
+                             f"targets of the {self.teacher.name} teacher need; set eval.dataset to "
                              "the dataset the cache was made from, or eval.probe_target=cosine")
         self.cache, self.view = cache, view
         self._last: tuple[tuple[int, int], Any] | None = None
@@ -182,10 +182,10 @@ class ClipFields:
         ids, clips = self.cache.frame_ids(ep), self.cache.clip_ids(ep)
         rows = np.searchsorted(ids, frame_ids)
         if np.any(rows >= len(ids)) or np.any(ids[np.minimum(rows, len(ids) - 1)] != frame_ids):
-            raise Wam4dError(f"probe: episode {ep} frames {frame_ids.tolist()} are not all cached")
+            raise Wam4dError(f"episode {ep}: frames {frame_ids.tolist()} are not all cached")
         clip = np.unique(clips[rows])
         if len(clip) != 1:
-            raise Wam4dError(f"probe: window {frame_ids.tolist()} of episode {ep} crosses teacher clips")
+            raise Wam4dError(f"episode {ep}: window {frame_ids.tolist()} crosses teacher clips")
         clip_ids = ids[clips == clip[0]]
         key = (int(ep), int(clip[0]))
         if self._last is None or self._last[0] != key:  # windows come sorted: one clip at a time

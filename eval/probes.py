@@ -80,7 +80,7 @@ def train_probe(train: ProbeSet, val: ProbeSet, settings: ProbeSettings) -> dict
     import torch
 
     if not len(train) or not len(val):
-        raise ValueError(f"probe: {len(train)} training and {len(val)} held-out sources have a target")
+        raise ValueError(f"{len(train)} training and {len(val)} held-out probe sources have a target")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -167,8 +167,9 @@ def run_probe(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dic
     eps = tokens.episodes()
     train_eps, val_eps = split_episodes(sorted({int(e) for e in eps}), cfg.val_fraction, cfg.seed)
     if not train_eps or not val_eps:
-        raise Wam4dError(f"probe: windows come from {len(set(eps.tolist()))} episode(s); at least two "
-                         "are needed to hold some out (extract more episodes)")
+        raise Wam4dError(f"eval.analysis_windows: the probe's windows come from "
+                         f"{len(set(eps.tolist()))} episode(s); at least two are needed to hold some "
+                         "out (extract more episodes)")
     grid = tuple(int(g) for g in ctx.policy.model.cfg.grid)
     targets = window_targets(tokens, form, cfg.probe_tau, grid)
     tr, va = np.isin(eps, train_eps), np.isin(eps, val_eps)

@@ -38,8 +38,8 @@ def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     from wam4d.eval.runner import open_analysis, run_conditions, run_dir, single_conditions
 
     if not hasattr(ctx.policy, "predict_video"):
-        raise Wam4dError("eval videopred needs a policy that predicts video (a wam4d train checkpoint); "
-                         f"eval.policy={ctx.cfg.policy} has none")
+        raise Wam4dError(f"eval.policy={ctx.cfg.policy}: videopred needs a policy that predicts video "
+                         "(a `wam4d train` checkpoint), and this one predicts none")
     if ctx.cfg.videopred_source == "dataset":
         out, done = open_analysis(ctx, "videopred-demos", "videopred.json", resume=resume,
                                   overwrite=overwrite)

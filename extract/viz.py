@@ -104,8 +104,8 @@ def visualise(cfg: ExtractConfig, episode: int, out: Path) -> list[Path]:
     plan = make_plan(cfg)
     teacher = plan.teacher
     if not isinstance(teacher, FieldTeacher):
-        raise Wam4dError(f"extract viz draws trajectory fields; teacher {teacher.name} has none. "
-                         "Use --extract.teacher=geometric (or oracle)")
+        raise Wam4dError(f"extract.teacher={teacher.name}: this teacher has no trajectory field to "
+                         "draw; use --extract.teacher=geometric (or oracle)")
     if not 0 <= episode < len(plan.clips):
         raise Wam4dError(f"--episode {episode}: the dataset has episodes 0..{len(plan.clips) - 1}")
     out.mkdir(parents=True, exist_ok=True)

@@ -108,7 +108,7 @@ def test_run_dir_protection_overwrite_and_nan_loss(cached_run, tmp_path, tiny_da
     assert not (copy / "checkpoints").exists() and trainer.step_idx == 0
     with torch.no_grad():
         trainer.model.action_in.weight[0, 0] = float("nan")  # a diverged weight
-    with pytest.raises(Wam4dError, match="non-finite loss at step 0 \\(.*action.*lower train.lr"):
+    with pytest.raises(Wam4dError, match="step 0: non-finite loss \\(.*action.*lower train.lr"):
         trainer.step()
 
 

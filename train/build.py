@@ -87,7 +87,7 @@ class RunParts:
 def check_section(cfg: TrainConfig) -> None:
     if cfg.mode != "baseline" and cfg.future_frames * cfg.frame_stride < cfg.action_chunk:
         raise ConfigError(
-            f"train: the alignment window (future_frames {cfg.future_frames} x frame_stride "
+            f"train.action_chunk: the alignment window (future_frames {cfg.future_frames} x frame_stride "
             f"{cfg.frame_stride} = {cfg.future_frames * cfg.frame_stride} frames) must span the "
             f"action chunk ({cfg.action_chunk}); raise train.future_frames or train.frame_stride")
     if cfg.latent_loss == "x" and cfg.video_prediction != "x":
@@ -280,7 +280,7 @@ def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model
     train_windows = build_windows(train_eps, lengths, spec, cache)
     val_windows = evenly(build_windows(val_eps, lengths, spec, cache), cfg.val_windows)
     if not train_windows:
-        raise Wam4dError(f"train: no training window fits ({spec.span + 1} frames"
+        raise Wam4dError(f"train.dataset: no training window fits ({spec.span + 1} frames"
                          f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
                          "train.future_frames or train.action_chunk")
     # the scale only divides the generated target (no weight depends on it)

@@ -33,7 +33,7 @@ def sweep_configs(cfg: TrainConfig, sweeps: list[str]) -> list[tuple[str, TrainC
         for k, v in combo:
             apply_override(raw, k, v)
         raw["output"] = str(Path(cfg.output) / name)
-        out.append((name, build(TrainConfig, raw, f"train (sweep {name})")))
+        out.append((name, build(TrainConfig, raw, "train")))
     return out
 
 

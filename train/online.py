@@ -38,11 +38,11 @@ MOVED_HINT = ("give its new path with --train.teacher_weights=PATH (or extract.t
 def recorded_args(recorded: Any, where: str) -> tuple[str, dict[str, Any]]:
     """(teacher name, recorded arguments) of a cache's teacher record, or a clear error."""
     if not isinstance(recorded, dict) or "name" not in recorded:
-        raise Wam4dError(f"train (online): {where}: the cache provenance records no teacher "
+        raise Wam4dError(f"{where}: the cache provenance records no teacher "
                          f"fingerprint ({recorded!r}); re-extract the cache with this wam4d")
     if not isinstance(recorded.get("args"), dict):
         raise Wam4dError(
-            f"train (online): {where}: the cache records no arguments for its teacher "
+            f"{where}: the cache records no arguments for its teacher "
             f"{recorded['name']} (it was written by an older wam4d), so online mode cannot rebuild "
             "the teacher. Re-extract it with this wam4d (`wam4d extract --overwrite` with the same "
             "extract options), or train on it as it is with --train.mode=cached")
@@ -60,7 +60,7 @@ def _weights_path(args: dict[str, Any], given: str, where: str) -> str:
     path = str(Path(given).absolute()) if given else recorded
     if not Path(path).is_file():
         origin = "given as train.teacher_weights" if given else f"recorded in the cache {where}"
-        raise Wam4dError(f"train (online): teacher weights {path} ({origin}) do not exist; if the "
+        raise Wam4dError(f"teacher weights {path} ({origin}) do not exist; if the "
                          f"file moved, {MOVED_HINT}")
     return path
 
@@ -79,7 +79,7 @@ def rebuild_teacher(recorded: Any, has_geometry: bool, weights: str = "",
     try:
         teacher = TEACHERS.get(name).from_args(args).resolve(has_geometry=has_geometry)
     except ConfigError as err:
-        raise Wam4dError(f"train (online): {where}: the recorded arguments of teacher {name} do "
+        raise Wam4dError(f"{where}: the recorded arguments of teacher {name} do "
                          f"not build it with this wam4d ({err}); re-extract the cache") from None
     here = canonical(teacher.fingerprint())
     want = canonical(recorded)
@@ -89,7 +89,7 @@ def rebuild_teacher(recorded: Any, has_geometry: bool, weights: str = "",
     problems = diff(here, want, "teacher")
     if problems:
         lines = "; ".join(f"{k}: cache {a!r}, here {b!r}" for k, b, a in problems[:6])
-        raise Wam4dError(f"train (online): the rebuilt teacher {name} does not reproduce "
+        raise Wam4dError(f"{where}: the rebuilt teacher {name} does not reproduce "
                          f"the cache's fingerprint ({lines}); install the versions the cache was "
                          "built with or re-extract the cache")
     return teacher
@@ -101,7 +101,7 @@ def _check_hash(here: dict[str, Any], want: dict[str, Any], path: str) -> None:
                    for fp in (here, want))
     if have != cache:
         raise Wam4dError(
-            f"train (online): teacher weights {path} have sha256 {have}, but the cache was "
+            f"teacher weights {path} have sha256 {have}, but the cache was "
             f"extracted with weights of sha256 {cache} ({want['args']['weights']}); the file is "
             "not loaded. Give the file the cache was built with, or re-extract the cache with "
             "these weights")
@@ -137,12 +137,12 @@ class OnlineTargets:
         rows = np.searchsorted(ids, frame_ids)
         ok = (rows < len(ids)) & (ids[np.minimum(rows, len(ids) - 1)] == frame_ids)
         if not ok.all():
-            raise Wam4dError(f"train (online): episode {ep} frames {frame_ids[~ok].tolist()} are not "
-                             "in the cache's clip record; windows must use cached frames")
+            raise Wam4dError(f"episode {ep}: frames {frame_ids[~ok].tolist()} are not in the cache's "
+                             "clip record; online-mode windows must use cached frames")
         clip = np.unique(clips[rows])
         if len(clip) != 1:
-            raise Wam4dError(f"train (online): window {frame_ids.tolist()} of episode {ep} crosses "
-                             f"teacher clips {clip.tolist()}")
+            raise Wam4dError(f"episode {ep}: window {frame_ids.tolist()} crosses teacher clips "
+                             f"{clip.tolist()}")
         return int(clip[0]), ids[clips == clip[0]]
 
     def targets(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, int]:

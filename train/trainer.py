@@ -285,7 +285,7 @@ class Trainer:
             dist.all_reduce(flag)
         if flag.item() > 0:
             eps = sorted(set(batch["episode"].tolist()))
-            raise Wam4dError(f"train: non-finite loss at step {self.step_idx} "
+            raise Wam4dError(f"step {self.step_idx}: non-finite loss "
                              f"({', '.join(bad) or 'on another rank'}; episodes {eps[:8]}); lower "
                              f"train.lr (now {self.cfg.lr}) or check the data of those episodes")
 

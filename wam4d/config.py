@@ -136,10 +136,10 @@ class TrainConfig:
     batch_size: int = field(64, min=1, doc="per-process micro-batch size")
     grad_accum: int = field(1, min=1, doc="micro-batches per optimiser step")
     lr: float = field(1e-3, min=0.0, doc="peak learning rate (1e-3: the default preset's video branch learns motion within 600 steps; 3e-4 does not)")
-    weight_decay: float = field(1e-2, min=0.0)
-    betas: tuple[float, float] = field([0.9, 0.95])
-    warmup_frac: float = field(0.05, min=0.0, max=1.0)
-    min_lr_frac: float = field(0.01, min=0.0, max=1.0)
+    weight_decay: float = field(1e-2, min=0.0, doc="AdamW weight decay")
+    betas: tuple[float, float] = field([0.9, 0.95], doc="AdamW betas")
+    warmup_frac: float = field(0.05, min=0.0, max=1.0, doc="share of the steps with linear learning-rate warm-up")
+    min_lr_frac: float = field(0.01, min=0.0, max=1.0, doc="the cosine schedule ends at this fraction of lr")
     grad_clip: float = field(1.0, min=0.0, doc="max grad norm; 0 disables")
     ema: float = field(0.999, min=0.0, max=1.0, doc="EMA decay; 0 disables")
     latent_weight: float = field(1.0, min=0.0, doc="weight of L_latent")
@@ -161,18 +161,18 @@ class TrainConfig:
         False, doc="recompute each block's activations in the backward pass (less memory, about one "
         "more forward pass of compute; same results)", result=False, resume=True)
     threads: int = field(0, min=0, doc="torch CPU threads per process; 0 = cores / processes", result=False, resume=True)
-    seed: int = field(0)
+    seed: int = field(0, doc="seed of the initialisation, the train/val split, batch order and noise")
     val_fraction: float = field(0.1, min=0.0, max=0.9, doc="held-out episodes (by episode)")
     val_every: int = field(250, min=1, doc="steps between validation losses", resume=True)
     val_windows: int = field(256, min=1, doc="validation windows (evenly spaced, fixed noise)")
-    num_workers: int = field(2, min=0, result=False, resume=True)
+    num_workers: int = field(2, min=0, doc="DataLoader workers per training process", result=False, resume=True)
     video_backend: Literal["pyav", "torchcodec"] = field("pyav", doc="lerobot video decoder")
-    log_every: int = field(20, min=1, result=False, resume=True)
+    log_every: int = field(20, min=1, doc="steps between logged training metrics", result=False, resume=True)
     grad_ratio_every: int = field(
         0, min=0, doc="steps between gradient-norm ratio measurements (3 extra backward passes over "
         "blocks <= L, left out of time/step_s); 0 = every log step", result=False, resume=True)
-    ckpt_every: int = field(500, min=1, result=False, resume=True)
-    keep_last: int = field(2, min=1, result=False, resume=True)
+    ckpt_every: int = field(500, min=1, doc="steps between checkpoints (and at the last step)", result=False, resume=True)
+    keep_last: int = field(2, min=1, doc="checkpoints kept; older ones are deleted", result=False, resume=True)
     align: AlignConfig = field(AlignConfig())
 
 
@@ -241,7 +241,8 @@ class BenchConfig:
     memory_steps: int = field(3, min=1, doc="steps run in each fresh per-mode memory process")
     teacher_weights: str = field("", doc="online mode: the teacher's weights file if it moved "
                                  "(see train.teacher_weights); empty = the train run's")
-    modes: tuple[str, ...] = field(["baseline", "cached", "online"], choices=["baseline", "cached", "online"])
+    modes: tuple[str, ...] = field(["baseline", "cached", "online"], choices=["baseline", "cached", "online"],
+                                   doc="training modes measured, in table order")
 
 
 @dataclass(frozen=True)
