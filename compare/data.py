@@ -121,9 +121,10 @@ def _harvest_dataset(plan: Any, data: Path) -> None:
 
 def _harvest_cache(step: Any, data: Path) -> None:
     from wam4d.store.cache import FeatureCache
+    from wam4d.store.layout import EXTRACT_SUMMARY, record_path
 
     cache = FeatureCache.open(step.output)
-    summary_path = Path(step.output) / "extract_summary.json"
+    summary_path = record_path(step.output, EXTRACT_SUMMARY)
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     view = cache.views[0]
     write_json_atomic(data / "caches" / f"{Path(step.output).name}.json", {

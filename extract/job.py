@@ -36,13 +36,14 @@ from wam4d.outputs import claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
 from wam4d.store import claims, dataset_id
+from wam4d.store import layout as L
 from wam4d.store.cache import FeatureCache
 from wam4d.store.episodes import TOLERANCE_S, DatasetSource, episode_files
 
 log = get_logger("wam4d.extract")
 
 PROVENANCE_SCHEMA = 1
-SUMMARY_FILE = "extract_summary.json"
+SUMMARY_FILE = L.EXTRACT_SUMMARY  # beside the cache: <output>.extract_summary.json
 
 
 @dataclass
@@ -304,8 +305,12 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
                             fsync=store.fsync)
         if fresh:
             claim_output(out, "extract")
+            L.beside(out, SUMMARY_FILE).unlink(missing_ok=True)  # an earlier cache's
         write_resolved_config(out, "extract", cfg, extra={"provenance": plan.provenance,
-                                                         "world_size": world})
+                                                         "world_size": world},
+                              path=L.beside(out, L.EXTRACT_CONFIG))
+        for name in (L.EXTRACT_CONFIG, SUMMARY_FILE):  # where caches written before kept them
+            (out / name).unlink(missing_ok=True)
 
     _rank0_first(dist, rank, prepare)
     if rank == 0 and record:  # what `wam4d train` checks its dataset against
@@ -352,7 +357,7 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
     summary.skipped.sort()
     summary.failed.sort(key=lambda f: f.episode)
     if rank == 0:
-        write_json_atomic(out / SUMMARY_FILE, asdict(summary))
+        write_json_atomic(L.beside(out, SUMMARY_FILE), asdict(summary))
     return summary
 
 

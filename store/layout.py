@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,23 @@ MARKER_ATTR = "wam4d_done"
 VIEWS_GROUP = "views"
 DONE_GROUP = "done"
 DTYPES = ("float16", "bfloat16", "float32")
+# What `wam4d extract` records about its run, kept beside the cache's zarr group (zarr-python
+# warns about members that are not zarr nodes); caches written before kept them inside.
+EXTRACT_CONFIG = "extract_config.yaml"
+EXTRACT_SUMMARY = "extract_summary.json"
+
+
+def beside(cache: str | Path, name: str) -> Path:
+    """``<cache>.<name>`` next to the cache folder (``runs/a/cache.extract_summary.json``)."""
+    path = Path(os.path.abspath(cache))
+    return path.parent / f"{path.name}.{name}"
+
+
+def record_path(cache: str | Path, name: str) -> Path:
+    """Where to read the cache's record ``name``: beside it, or inside a cache written before
+    the records moved out."""
+    inside = Path(cache) / name
+    return inside if inside.is_file() and not beside(cache, name).is_file() else beside(cache, name)
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from wam4d.extract.job import SUMMARY_FILE, extract
 from wam4d.extract.teacher import split_clips
 from wam4d.store import claims
 from wam4d.store.cache import FeatureCache
+from wam4d.store.layout import record_path
 from wam4d.store.verify import stray_partials, verify_cache
 
 VIEW = "observation.images.corner3"
@@ -66,10 +67,11 @@ def test_tiny_cache_verifies_and_holds_the_clip_policy(tiny_cache, tiny_dataset)
         np.testing.assert_array_equal(cache.frame_ids(ep), np.arange(n))
         np.testing.assert_array_equal(cache.clip_ids(ep), np.concatenate(
             [np.full(len(c), i) for i, c in enumerate(clips)]))
-    config = (tiny_cache / "extract_config.yaml").read_text()
+    config = tiny_cache.with_name(tiny_cache.name + ".extract_config.yaml").read_text()
     assert "teacher: geometric" in config and "provenance:" in config
-    summary = json.loads((tiny_cache / SUMMARY_FILE).read_text())
+    summary = json.loads(tiny_cache.with_name(tiny_cache.name + "." + SUMMARY_FILE).read_text())
     assert summary["done"] == [0, 1, 2, 3] and summary["failed"] == []
+    assert not (tiny_cache / SUMMARY_FILE).exists() and not (tiny_cache / "extract_config.yaml").exists()
 
 
 def test_clip_of_a_frame_rebuilds_the_cached_features(tiny_cache, tiny_dataset):
@@ -109,10 +111,20 @@ def test_missing_camera_key_fails_before_any_work(tiny_dataset, tmp_path, capsys
 def test_existing_cache_resume_and_mismatch(tiny_cache, tiny_dataset, tmp_path, capsys):
     out = tmp_path / "cache"
     shutil.copytree(tiny_cache, out)
+    # a cache written before the records moved beside it kept them inside: they still read
+    (out / SUMMARY_FILE).write_text(json.dumps({"done": [0, 1, 2, 3], "frames": 7}))
+    (out / "extract_config.yaml").write_text("stage: extract\n")
+    assert record_path(out, SUMMARY_FILE) == out / SUMMARY_FILE
+    assert json.loads(record_path(out, SUMMARY_FILE).read_text())["frames"] == 7
     assert main(_args(tiny_dataset, out)) == 2
     assert "already exists; pass --resume" in capsys.readouterr().err
     summary = extract(tiny_extract_config(tiny_dataset, out), resume=True)
     assert summary.done == [] and summary.skipped == [0, 1, 2, 3] and not summary.failed
+    # ... and move out on the next resume
+    assert not (out / SUMMARY_FILE).exists() and not (out / "extract_config.yaml").exists()
+    assert record_path(out, SUMMARY_FILE) == tmp_path / f"cache.{SUMMARY_FILE}"
+    assert json.loads(record_path(out, SUMMARY_FILE).read_text())["skipped"] == [0, 1, 2, 3]
+    assert "teacher: geometric" in (tmp_path / "cache.extract_config.yaml").read_text()
     rc = main(_args(tiny_dataset, out, "--resume", '--extract.teacher_args={"freqs": [2.0]}'))
     assert rc == 2 and "teacher.args.freqs" in capsys.readouterr().err
 
@@ -124,7 +136,7 @@ def test_two_ranks_write_the_same_cache_as_one(tiny_oracle_cache, tiny_dataset, 
     res = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "4 episodes written" in res.stdout and "2 rank(s)" in res.stdout
-    summary = json.loads((out / SUMMARY_FILE).read_text())
+    summary = json.loads(record_path(out, SUMMARY_FILE).read_text())
     assert summary["world_size"] == 2 and summary["done"] == [0, 1, 2, 3]
     assert_same_cache(out, tiny_oracle_cache)
 

@@ -120,3 +120,26 @@ def test_info_describes_the_cache(tmp_path, capsys):
     assert "features: dim 16" in out and "float16" in out and '"seed": 0' in out
     assert main(["cache", "info", str(tmp_path / "none")]) == 2
     assert "no feature cache here" in capsys.readouterr().err
+
+
+def test_a_verified_shard_is_not_read_again_while_its_file_keeps_its_signature(tmp_path):
+    """What store/README.md says is checked when: a change that keeps (inode, size, mtime)
+    is served by readers of the cache object that verified the shard, and caught by a new one."""
+    import os
+
+    cache = build(tmp_path / "c.zarr")
+    assert cache.verify_shards([0, 1, 2, 3]) == []
+    good = cache.reader().read(VIEW, "features", 1, [0])
+    shard = cache.spec(VIEW, "features").shard(cache.path, 1)
+    st = shard.stat()
+    with open(shard, "r+b") as fh:  # flip bytes of frame 0 in place (same inode and size)
+        raw = bytearray(fh.read(8))
+        fh.seek(0)
+        fh.write(bytes(b ^ 0xFF for b in raw))
+    os.utime(shard, ns=(st.st_atime_ns, st.st_mtime_ns))
+    served = cache.reader().read(VIEW, "features", 1, [0])
+    assert not np.array_equal(served, good)  # not re-checked: the signature is unchanged
+    with pytest.raises(CorruptCacheError, match="episode 1"):
+        FeatureCache.open(cache.path).reader().read(VIEW, "features", 1, [0])
+    with pytest.raises(CorruptCacheError, match="episode 1"):
+        FeatureCache.open(cache.path).reader(mode="zarr").read(VIEW, "features", 1, [0])

@@ -354,6 +354,6 @@ def test_wam4d_extract_with_tiny_random_writes_a_valid_cache(tiny_dataset, tmp_p
                "--extract.teacher=trace_anything", f"--extract.teacher_args={small}",
                "--extract.clip_frames=24"])
     assert rc == 1
-    summary = json.loads((bad / "extract_summary.json").read_text())
+    summary = json.loads(bad.with_name("bad.extract_summary.json").read_text())
     assert len(summary["failed"]) == 4 and summary["done"] == []
     assert all("max_frames=8" in f["reason"] for f in summary["failed"])

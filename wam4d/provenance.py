@@ -60,16 +60,15 @@ def _tmp_name(path: Path) -> Path:
 
 
 def write_resolved_config(out_dir: str | Path, stage: str, section: Any,
-                          extra: dict[str, Any] | None = None) -> Path:
-    """Write ``<out_dir>/<stage>_config.yaml`` with the section and provenance."""
+                          extra: dict[str, Any] | None = None, *, path: str | Path | None = None) -> Path:
+    """Write ``<out_dir>/<stage>_config.yaml`` (or ``path``) with the section and provenance."""
     import yaml
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    path = Path(out_dir) / f"{stage}_config.yaml" if path is None else Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"stage": stage, "config": to_dict(section), "environment": environment()}
     if extra:
         doc.update(to_dict(extra))
-    path = out / f"{stage}_config.yaml"
     tmp = _tmp_name(path)
     tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
     tmp.replace(path)
