@@ -7,7 +7,9 @@ seeds are recorded for evaluation to avoid. A slot is recorded by one worker
 process into its own one-episode LeRobotDataset under ``<output>.parts/``,
 with its geometry sidecar and a done marker written last. When all slots are
 settled, the parts are merged in slot order with lerobot's
-``aggregate_datasets`` into ``<output>.assembling``; its image statistics are
+``aggregate_datasets`` into ``<output>.assembling`` (after checking that every
+part's videos hold the codec they declare, ``store/video_codecs.py``: the merge
+copies packets as they are); its image statistics are
 recomputed in float over the decoded frames (``store/image_stats.py``), and
 it is renamed to ``<output>``; the sidecar episodes move beside it. An
 interrupted run resumed with ``--resume`` therefore ends with the same
@@ -41,6 +43,7 @@ from wam4d.store.dataset_meta import COLLECT_PROVENANCE, camera_key
 from wam4d.store.geometry import SIDECAR_NAME
 from wam4d.store.image_stats import rewrite_image_stats
 from wam4d.store.sidecar import CameraFrames, EpisodeGeometry, Sidecar, episode_key
+from wam4d.store.video_codecs import check_video_codecs
 
 log = get_logger("wam4d.collect")
 
@@ -268,6 +271,8 @@ def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str,
     if tmp.exists():
         shutil.rmtree(tmp)
     roots = [parts / f"slot_{m['slot']:06d}" / "dataset" for m in kept]
+    check_video_codecs(roots, f"delete that part's folder ({parts}/slot_NNNNNN, as in the path) and "
+                       "run `wam4d collect --resume` to record it again")
     aggregate_datasets([cfg.repo_id] * len(roots), cfg.repo_id, roots=roots, aggr_root=tmp)
     rewrite_image_stats(tmp)  # lerobot 0.4.4 computes them on uint8 (std ~100x too small)
     episodes = []
@@ -378,7 +383,8 @@ def _run_workers(todo: list[Slot], cfg: CollectConfig, parts: Path, workers: int
                     break
                 continue
             if kind == "error":
-                raise Wam4dError(f"collect worker failed: {payload}; fix it and re-run with --resume")
+                raise Wam4dError(f"a recording worker failed ({payload}); fix the cause and re-run "
+                                 "with --resume")
             markers[payload["slot"]] = payload
             progress.update(1)
             progress.set_postfix(task=payload["task"], ok=payload["success"])

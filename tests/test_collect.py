@@ -218,3 +218,58 @@ def test_image_stats_of_png_frames(tmp_path):
     collect(tiny_collect_config(out, tasks=("reach-v3",), episodes_per_task=2, image_size=64, codec="png",
                                 sidecar=False, workers=1))
     _assert_image_stats(out)
+
+
+def _reencode(video, codec: str) -> None:
+    """Decode ``video`` and write its frames again with encoder ``codec`` (what lerobot's
+    dataset tools do with libsvtav1), in place."""
+    import av
+
+    with av.open(str(video)) as src:
+        stream = src.streams.video[0]
+        rate = stream.average_rate
+        frames = [f.to_ndarray(format="rgb24") for f in src.decode(stream)]
+    tmp = video.with_name("reencoded.mp4")
+    with av.open(str(tmp), "w") as dst:
+        out = dst.add_stream(codec, rate=rate)
+        out.height, out.width = frames[0].shape[:2]
+        out.pix_fmt = "yuv420p"
+        for frame in frames:
+            dst.mux(out.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+        dst.mux(out.encode())
+    tmp.replace(video)
+
+
+def test_a_part_with_another_video_codec_is_refused_before_merging(tiny_dataset, tmp_path):
+    from wam4d.collect.job import assemble
+    from wam4d.store.video_codecs import check_video_codecs, stream_codec
+
+    parts = tmp_path / "dataset.parts"
+    for k in (0, 1):
+        shutil.copytree(tiny_dataset.with_name("dataset.parts") / f"slot_{k:06d}", parts / f"slot_{k:06d}")
+    roots = [parts / f"slot_{k:06d}" / "dataset" for k in (0, 1)]
+    check_video_codecs(roots, "fix")  # as recorded: h264 everywhere
+    video = next((roots[1] / "videos").rglob("*.mp4"))
+    _reencode(video, "mpeg4")
+    assert stream_codec(video) == "mpeg4"
+    markers = [json.loads((parts / f"slot_{k:06d}" / "done.json").read_text()) for k in (0, 1)]
+    out = tmp_path / "dataset"
+    with pytest.raises(Wam4dError) as err:
+        assemble(tiny_collect_config(out), parts, out, markers, 0.0)
+    msg = str(err.value)
+    assert msg.startswith(f"{video}: holds mpeg4 video, but the dataset declares "
+                          "observation.images.corner3 as h264")
+    assert "delete_episodes" in msg and "slot_NNNNNN" in msg and "wam4d collect --resume" in msg
+    assert not out.exists() and not out.with_name("dataset.assembling").exists()
+    # AV1 parts that say so pass: the codec is FFmpeg's name ("av1"), not the decoder's
+    for root in roots:
+        _reencode(next((root / "videos").rglob("*.mp4")), "libsvtav1")
+        info = json.loads((root / "meta" / "info.json").read_text())
+        info["features"]["observation.images.corner3"]["info"]["video.codec"] = "av1"
+        (root / "meta" / "info.json").write_text(json.dumps(info))
+    check_video_codecs(roots, "fix")
+    info["features"]["observation.images.corner3"]["info"]["video.codec"] = "h264"
+    (roots[1] / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(Wam4dError, match=r"slot_000001/dataset/meta/info.json: declares "
+                                         r"observation.images.corner3 as 'h264', but .*'av1'"):
+        check_video_codecs(roots, "fix")
