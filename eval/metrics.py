@@ -24,24 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from wam4d.stats import rate_interval
+
 SUBGOALS = ("contact", "quarter", "half", "three_quarters", "success")
 _FRACTIONS = {"quarter": 0.75, "half": 0.5, "three_quarters": 0.25}
-Z95 = 1.959963984540054
-
-
-def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """95 % Wilson score interval of a binomial proportion (0, 1 for n == 0)."""
-    if n <= 0:
-        return 0.0, 1.0
-    if not 0 <= successes <= n:
-        raise ValueError(f"successes {successes} outside [0, {n}]")
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    lo = 0.0 if successes == 0 else max(0.0, centre - half)
-    hi = 1.0 if successes == n else min(1.0, centre + half)
-    return lo, hi
 
 
 @dataclass
@@ -80,11 +66,12 @@ class ProgressTracker:
 
 
 def summarize(episodes: Iterable[dict[str, Any]]) -> dict[str, Any]:
-    """Success rate with Wilson interval, progress and length over episode records."""
+    """Success rate with its 95 % Wilson interval (:func:`wam4d.stats.rate_interval`, the one
+    `wam4d compare` reports), progress and length over episode records."""
     eps = list(episodes)
     n = len(eps)
     k = sum(bool(e["success"]) for e in eps)
-    lo, hi = wilson_interval(k, n)
+    lo, hi = rate_interval(k, n)
     return {
         "episodes": n, "successes": k, "success_rate": k / n if n else float("nan"),
         "ci95": [lo, hi],
@@ -111,30 +98,45 @@ def psnr(a: np.ndarray, b: np.ndarray, data_range: float = 255.0) -> float:
     return 10.0 * math.log10(data_range * data_range / mse)
 
 
+SSIM_SIGMA = 1.5  # Gaussian window of Wang et al. (2004)
+SSIM_TRUNCATE = 3.5  # window radius int(3.5 * 1.5 + 0.5) = 5: the 11 x 11 window
+
+
 def ssim(a: np.ndarray, b: np.ndarray, data_range: float = 255.0) -> float:
-    """Structural similarity (Wang et al. 2004): 11x11 Gaussian window, sigma 1.5,
-    K1 = 0.01, K2 = 0.03, computed per channel and averaged; 1 for identical images."""
-    import cv2
+    """Mean structural similarity (Wang et al. 2004) of two [H, W] or [H, W, C] images; 1 for
+    identical images.
+
+    The same number as scikit-image's ``skimage.metrics.structural_similarity(a, b,
+    gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=data_range,
+    channel_axis=-1)`` (its documented settings to match Wang et al.): local means, variances
+    and covariance weighted by a Gaussian of sigma 1.5 truncated at 3.5 sigma (11 x 11,
+    reflected edges), population (not sample) statistics, K1 = 0.01, K2 = 0.03; the SSIM map
+    is averaged over the pixels at least 5 from the border (where the window lies inside the
+    image), then over channels. numpy and scipy only; tests compare with scikit-image.
+    """
+    from scipy.ndimage import gaussian_filter
 
     a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a64.shape != b64.shape:
         raise ValueError(f"ssim: shapes differ {a64.shape} vs {b64.shape}")
     if a64.ndim == 2:
         a64, b64 = a64[..., None], b64[..., None]
+    if a64.ndim != 3:
+        raise ValueError(f"ssim: expected [H, W] or [H, W, C] images, got shape {a64.shape}")
+    pad = int(SSIM_TRUNCATE * SSIM_SIGMA + 0.5)
+    if min(a64.shape[:2]) < 2 * pad + 1:
+        raise ValueError(f"ssim: images of {a64.shape[0]} x {a64.shape[1]} px are smaller than "
+                         f"the {2 * pad + 1} x {2 * pad + 1} window")
+
+    def blur(img: np.ndarray) -> np.ndarray:  # per channel: no smoothing across the last axis
+        return gaussian_filter(img, (SSIM_SIGMA, SSIM_SIGMA, 0.0), mode="reflect",
+                               truncate=SSIM_TRUNCATE)
+
     c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
-    values = []
-    for ch in range(a64.shape[-1]):
-        x, y = a64[..., ch], b64[..., ch]
-
-        def blur(img: np.ndarray) -> np.ndarray:
-            return cv2.GaussianBlur(img, (11, 11), 1.5, borderType=cv2.BORDER_REFLECT)
-
-        mx, my = blur(x), blur(y)
-        sxx, syy, sxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
-        num = (2 * mx * my + c1) * (2 * sxy + c2)
-        den = (mx * mx + my * my + c1) * (sxx + syy + c2)
-        values.append(float(np.mean(num / den)))
-    return float(np.mean(values))
+    mx, my = blur(a64), blur(b64)
+    vx, vy, vxy = blur(a64 * a64) - mx * mx, blur(b64 * b64) - my * my, blur(a64 * b64) - mx * my
+    s = ((2 * mx * my + c1) * (2 * vxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    return float(s[pad:-pad, pad:-pad].mean(axis=(0, 1)).mean())
 
 
 def mean_psnr(values: Iterable[float]) -> float:

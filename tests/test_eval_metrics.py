@@ -13,22 +13,29 @@ from wam4d.eval.metrics import (
     psnr,
     ssim,
     summarize,
-    wilson_interval,
 )
 from wam4d.eval.probes import PROBE_KINDS, ProbeSettings, correspondence, cosine_targets, run_probes
 from wam4d.eval.similarity import layer_similarity
+from wam4d.stats import rate_interval
 
 
-def test_wilson_interval_known_values():
-    lo, hi = wilson_interval(0, 10)
-    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
-    lo, hi = wilson_interval(5, 10)
-    assert (lo, hi) == (pytest.approx(0.2366, abs=1e-4), pytest.approx(0.7634, abs=1e-4))
-    lo, hi = wilson_interval(10, 10)
-    assert hi == 1.0 and lo == pytest.approx(0.7225, abs=1e-4)
-    assert wilson_interval(0, 0) == (0.0, 1.0)
-    with pytest.raises(ValueError):
-        wilson_interval(3, 2)
+def _closed_form_wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The Wilson score interval written out (Wilson 1927), clipped to [0, 1]."""
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (0.0 if k == 0 else max(0.0, centre - half)), (1.0 if k == n else min(1.0, centre + half))
+
+
+def test_success_interval_is_the_wilson_interval_of_wam4d_stats():
+    for n in range(1, 41):
+        for k in range(n + 1):
+            s = summarize([{"success": i < k, "progress": 0.0, "length": 1} for i in range(n)])
+            assert s["ci95"] == pytest.approx(_closed_form_wilson(k, n), abs=1e-12), (k, n)
+            assert tuple(s["ci95"]) == rate_interval(k, n)
+    assert summarize([{"success": False, "progress": 0, "length": 1}] * 10)["ci95"] == [
+        0.0, pytest.approx(0.2775, abs=1e-4)]
+    assert summarize([])["ci95"] == [0.0, 1.0]
 
 
 def test_progress_counts_subgoals_and_success_implies_all():
@@ -61,6 +68,36 @@ def test_psnr_and_ssim_limits():
     assert mean_psnr([math.inf, 20.0]) == pytest.approx(60.0)
     with pytest.raises(ValueError):
         psnr(img, img[:16])
+
+
+def _frames(dataset, indices):
+    import av
+
+    video = next((dataset / "videos").rglob("*.mp4"))
+    with av.open(str(video)) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    return [frames[i] for i in indices]
+
+
+def test_ssim_is_scikit_images_gaussian_ssim_on_real_frames(tiny_dataset):
+    from skimage.metrics import structural_similarity
+
+    def reference(a, b, **kw):
+        return structural_similarity(a, b, gaussian_weights=True, sigma=1.5,
+                                     use_sample_covariance=False, data_range=255, **kw)
+
+    first, near, far = _frames(tiny_dataset, [0, 3, 40])
+    rng = np.random.default_rng(0)
+    noisy = np.clip(first + rng.normal(0, 12, first.shape), 0, 255).astype(np.uint8)
+    pairs = [(first, near), (first, far), (first, noisy), (far[:64, 16:100], near[:64, 16:100])]
+    values = []
+    for a, b in pairs:
+        values.append(ssim(a, b))
+        assert values[-1] == pytest.approx(reference(a, b, channel_axis=-1), abs=1e-3)
+        assert ssim(a[..., 1], b[..., 1]) == pytest.approx(reference(a[..., 1], b[..., 1]), abs=1e-3)
+    assert len({round(v, 3) for v in values}) == len(values)  # the pairs differ: a real test
+    with pytest.raises(ValueError, match="smaller than the 11 x 11 window"):
+        ssim(first[:10], near[:10])
 
 
 def test_distribution_metrics_known_answers():
