@@ -247,7 +247,7 @@ def test_corrupt_video_fails_its_episode_only(tiny_dataset, tmp_path, capsys):
     text = capsys.readouterr().out
     assert rc == 1
     assert "failed episodes:" in text and "decode" in text and "file-002.mp4" in text
-    summary = json.loads((out / SUMMARY_FILE).read_text())
+    summary = json.loads(record_path(out, SUMMARY_FILE).read_text())
     assert summary["done"] == [0, 1, 3] and [f["episode"] for f in summary["failed"]] == [2]
     cache = FeatureCache.open(out)
     assert cache.done_episodes() == [0, 1, 3] and not verify_cache(cache).passed

@@ -82,9 +82,10 @@ def test_an_interrupted_delete_is_finished_next_time(tmp_path):
     assert not run.exists() and not trash.exists()
 
 
-def test_train_overwrite_refuses_a_foreign_folder(tmp_path, capsys):
+def test_train_overwrite_refuses_a_foreign_folder(tiny_dataset, tmp_path, capsys):
     thesis = foreign_folder(tmp_path / "thesis")
-    code = main(["train", "--overwrite", f"--train.output={thesis}", f"--train.dataset={tmp_path / 'none'}"])
+    code = main(["train", "--overwrite", f"--train.output={thesis}", f"--train.dataset={tiny_dataset}",
+                 "--train.mode=baseline"])
     assert code == 2
     assert "refusing to delete it: " in capsys.readouterr().err
     assert (thesis / "thesis.tex").read_text() == "\\chapter{Results}\n"
