@@ -357,3 +357,4 @@ def test_wam4d_extract_with_tiny_random_writes_a_valid_cache(tiny_dataset, tmp_p
     err = capsys.readouterr().err
     assert "episode 0" in err and "max_frames=8" in err and "extract.clip_frames" in err
     assert not (bad / "extract_summary.json").exists()
+    assert not bad.with_name("bad.extract_summary.json").exists()

@@ -128,7 +128,7 @@ class WanLatent(nn.Module):
     def encode(self, frames: torch.Tensor) -> torch.Tensor:
         n = frames.shape[1]
         if (n - 1) % self.temporal_factor:  # the VAE itself would drop the trailing frames silently
-            raise Wam4dError(f"wan: the VAE encodes 1 + 4m frames, got {n}; set train.future_frames "
+            raise Wam4dError(f"the Wan VAE encodes 1 + 4m frames, got {n}; set train.future_frames "
                              "to a multiple of 4")
         post = self.vae.encode(frames.transpose(1, 2).to(self.mean.dtype)).latent_dist
         return (post.mode().transpose(1, 2) - self.mean) / self.std
@@ -266,7 +266,7 @@ def _init_args(cls: type, given: dict[str, Any], what: str) -> dict[str, Any]:
 def check_config(cfg: WanWamConfig) -> None:
     """Fail early, naming the option, on what the Wan classes would get wrong or do silently."""
     if cfg.attention != "joint" or cfg.pos_embed != "rope":
-        raise ConfigError("train (wan): Wan attends jointly with its own 3-D RoPE; set "
+        raise ConfigError("train.attention / train.pos_embed: the wan backbone attends jointly with its own 3-D RoPE; set "
                           "train.attention: joint and train.pos_embed: rope")
     if cfg.future_frames % WanLatent.temporal_factor:
         raise ConfigError(f"train.future_frames {cfg.future_frames}: the Wan VAE compresses time 4x "
