@@ -44,6 +44,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 0
       val_fraction: 0.1
@@ -78,7 +80,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/baseline/s0
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: baseline-s0
@@ -124,6 +126,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -179,6 +182,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 0
       val_fraction: 0.1
@@ -213,7 +218,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/geometric/s0
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: geometric-s0
@@ -259,6 +264,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -314,6 +320,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 0
       val_fraction: 0.1
@@ -348,7 +356,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/oracle/s0
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: oracle-s0
@@ -394,6 +402,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -449,6 +458,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 0
       val_fraction: 0.1
@@ -483,7 +494,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/shuffled/s0
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: shuffled-s0
@@ -529,6 +540,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -587,6 +599,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 1
       val_fraction: 0.1
@@ -621,7 +635,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/baseline/s1
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: baseline-s1
@@ -667,6 +681,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -722,6 +737,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 1
       val_fraction: 0.1
@@ -756,7 +773,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/geometric/s1
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: geometric-s1
@@ -802,6 +819,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -857,6 +875,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 1
       val_fraction: 0.1
@@ -891,7 +911,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/oracle/s1
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: oracle-s1
@@ -937,6 +957,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -992,6 +1013,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 1
       val_fraction: 0.1
@@ -1026,7 +1049,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/shuffled/s1
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: shuffled-s1
@@ -1072,6 +1095,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -1130,6 +1154,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 2
       val_fraction: 0.1
@@ -1164,7 +1190,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/baseline/s2
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: baseline-s2
@@ -1210,6 +1236,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -1265,6 +1292,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 2
       val_fraction: 0.1
@@ -1299,7 +1328,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/geometric/s2
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: geometric-s2
@@ -1345,6 +1374,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -1400,6 +1430,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 2
       val_fraction: 0.1
@@ -1434,7 +1466,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/oracle/s2
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: oracle-s2
@@ -1480,6 +1512,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -1535,6 +1568,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 2
       val_fraction: 0.1
@@ -1569,7 +1604,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/shuffled/s2
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: shuffled-s2
@@ -1615,6 +1650,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -1673,6 +1709,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 3
       val_fraction: 0.1
@@ -1707,7 +1745,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/baseline/s3
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: baseline-s3
@@ -1753,6 +1791,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -1808,6 +1847,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 3
       val_fraction: 0.1
@@ -1842,7 +1883,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/geometric/s3
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: geometric-s3
@@ -1888,6 +1929,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -1943,6 +1985,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 3
       val_fraction: 0.1
@@ -1977,7 +2021,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/oracle/s3
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: oracle-s3
@@ -2023,6 +2067,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -2078,6 +2123,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 3
       val_fraction: 0.1
@@ -2112,7 +2159,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/shuffled/s3
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: shuffled-s3
@@ -2158,6 +2205,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -2216,6 +2264,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 4
       val_fraction: 0.1
@@ -2250,7 +2300,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/baseline/s4
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: baseline-s4
@@ -2296,6 +2346,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -2351,6 +2402,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 4
       val_fraction: 0.1
@@ -2385,7 +2438,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/geometric/s4
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: geometric-s4
@@ -2431,6 +2484,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -2486,6 +2540,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 4
       val_fraction: 0.1
@@ -2520,7 +2576,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/oracle/s4
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: oracle-s4
@@ -2566,6 +2622,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
@@ -2621,6 +2678,8 @@ runs:
       action_weight: 1.0
       precision: auto
       device: auto
+      parallel: ddp
+      activation_checkpointing: false
       threads: 0
       seed: 4
       val_fraction: 0.1
@@ -2655,7 +2714,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/shuffled/s4
-      dataset: ''
+      dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
       name: shuffled-s4
@@ -2701,6 +2760,7 @@ runs:
       probe_steps: 300
       probe_lr: 0.003
       probe_tau: 0.1
+      probe_moving_share: 0.1
       probe_target: auto
       analysis_windows: 64
       feature_t: 0.0
