@@ -118,7 +118,7 @@ class OnlineTargets:
         self.view = view
         self.feature = feature
         self.policy = (cache.provenance.get("preprocessing") or {}).get("clip_policy") or {}
-        check_policy(self.policy.get("kind"), "train (online): the cache's clip policy")
+        check_policy(self.policy.get("kind"), f"{getattr(cache, 'path', 'the cache')}: recorded clip policy")
         self._clips: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @classmethod

@@ -25,7 +25,7 @@ import numpy as np
 from wam4d.config import TrainConfig
 from wam4d.errors import Wam4dError
 from wam4d.extract import TEACHERS
-from wam4d.extract.teacher import Clip, Teacher, split_clips
+from wam4d.extract.teacher import Clip, Teacher, clip_policy, split_clips
 from wam4d.store.identity import canonical
 from wam4d.train.build import RunParts, assemble_run, build_alignment, build_model, check_section
 from wam4d.train.data import DatasetInfo, EpisodeArrays, model_hw, resize_frames
@@ -100,7 +100,8 @@ class MemoryCache:
     dtype = "float16"
 
     def __init__(self, teacher: Teacher, view: str, grid: tuple[int, int],
-                 features: dict[int, np.ndarray], clips: dict[int, list[np.ndarray]]):
+                 features: dict[int, np.ndarray], clips: dict[int, list[np.ndarray]],
+                 clip_frames: int = 40):
         self.view = view
         self._grid = grid
         self._dims = teacher.feature_dims()
@@ -109,7 +110,8 @@ class MemoryCache:
         self._ids = {ep: np.concatenate(c) for ep, c in clips.items()}
         self._clips = {ep: np.concatenate([np.full(len(ids), i, np.int32) for i, ids in enumerate(c)])
                        for ep, c in clips.items()}
-        self.provenance = {"teacher": teacher.fingerprint(), "synthetic": True}
+        self.provenance = {"teacher": teacher.fingerprint(), "synthetic": True,
+                           "preprocessing": {"clip_policy": clip_policy(clip_frames, 1)}}
         doc = json.dumps(canonical(self.provenance), sort_keys=True)
         self.fingerprint = "synthetic-" + hashlib.sha256(doc.encode()).hexdigest()[:12]
 
@@ -133,7 +135,7 @@ class MemoryCache:
                 continue
             parts = [teacher.encode(Clip(ep, view, ids, frames[ids]))[name] for ids in clips[ep]]
             features[ep] = np.concatenate(parts).astype(np.float16)
-        return cls(teacher, view, grid, features, clips)
+        return cls(teacher, view, grid, features, clips, data.clip_frames)
 
     # what training reads of a feature cache
     @property

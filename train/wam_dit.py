@@ -369,7 +369,7 @@ class WamDiT(FlowBackbone, nn.Module):
 
 def check_config(cfg: WamDiTConfig) -> None:
     """Fail early, naming the field, on shapes the model cannot build."""
-    where = "train (wam_dit)"
+    where = "train.preset (wam_dit)"
     if cfg.image_h % cfg.patch or cfg.image_w % cfg.patch:
         raise ConfigError(f"{where}: image {cfg.image_h}x{cfg.image_w} is not a multiple of the "
                           f"patch size {cfg.patch}; choose train.image_size accordingly")
