@@ -172,7 +172,10 @@ def test_two_concurrent_resumes_write_every_episode_once(train_cache, tiny_datas
         FeatureCache.open(out).drop_marker(ep)
     assert claims.acquire(out, 0)  # held here until both have done what they can without it
     cmd = [sys.executable, "-m", "wam4d.cli", *_args(tiny_dataset, out, *RANDOM, "--resume")]
-    procs = [subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    # one BLAS thread each, as `wam4d run` gives its extraction ranks: two processes with a
+    # thread pool per core each oversubscribe the machine (OpenBLAS workers spin-wait)
+    env = {**_env(), "OMP_NUM_THREADS": "1"}
+    procs = [subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True) for _ in range(2)]
     try:
         deadline = time.time() + 240
