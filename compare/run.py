@@ -190,6 +190,8 @@ def build_plan(exp: Experiment) -> Plan:
             sections[name] = {"train": to_dict(tr), "eval": to_dict(ev),
                               "extract": to_dict(cfg.extract) if cache else None,
                               "cache": cache}
+    for step in steps:  # a step resumes only when its identity is unchanged too (e.g. IMAGE_DRAWS)
+        step.full = digest([step.full, step.fingerprint])
     return Plan(exp, steps, str(root), caches, ref, runs, sections)
 
 
