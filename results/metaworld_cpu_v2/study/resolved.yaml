@@ -13,6 +13,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -137,6 +138,7 @@ runs:
       teacher: geometric
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -151,6 +153,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -275,6 +278,7 @@ runs:
       teacher: geometric
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -289,6 +293,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -413,6 +418,7 @@ runs:
       teacher: oracle
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -427,6 +433,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -554,6 +561,7 @@ runs:
         mode: episode
         seed: 0
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -568,6 +576,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -692,6 +701,7 @@ runs:
       teacher: geometric
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -706,6 +716,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -830,6 +841,7 @@ runs:
       teacher: geometric
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -844,6 +856,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -968,6 +981,7 @@ runs:
       teacher: oracle
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -982,6 +996,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -1109,6 +1124,7 @@ runs:
         mode: episode
         seed: 0
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -1123,6 +1139,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -1247,6 +1264,7 @@ runs:
       teacher: geometric
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -1261,6 +1279,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -1385,6 +1404,7 @@ runs:
       teacher: geometric
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -1399,6 +1419,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -1523,6 +1544,7 @@ runs:
       teacher: oracle
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -1537,6 +1559,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -1664,6 +1687,7 @@ runs:
         mode: episode
         seed: 0
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -1678,6 +1702,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -1802,6 +1827,7 @@ runs:
       teacher: geometric
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -1816,6 +1842,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -1940,6 +1967,7 @@ runs:
       teacher: geometric
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -1954,6 +1982,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -2078,6 +2107,7 @@ runs:
       teacher: oracle
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -2092,6 +2122,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -2219,6 +2250,7 @@ runs:
         mode: episode
         seed: 0
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -2233,6 +2265,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -2357,6 +2390,7 @@ runs:
       teacher: geometric
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -2371,6 +2405,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -2495,6 +2530,7 @@ runs:
       teacher: geometric
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -2509,6 +2545,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -2633,6 +2670,7 @@ runs:
       teacher: oracle
       teacher_args: {}
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -2647,6 +2685,7 @@ runs:
       teacher_weights: ''
       backbone: wam_dit
       preset: default
+      backbone_args: {}
       attention: joint
       pos_embed: rope
       video_target: residual
@@ -2774,6 +2813,7 @@ runs:
         mode: episode
         seed: 0
       cameras: []
+      clip_policy: balanced_disjoint
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
@@ -2785,6 +2825,7 @@ caches:
     teacher: geometric
     teacher_args: {}
     cameras: []
+    clip_policy: balanced_disjoint
     clip_frames: 32
     frame_stride: 1
     video_backend: pyav
@@ -2794,6 +2835,7 @@ caches:
     teacher: oracle
     teacher_args: {}
     cameras: []
+    clip_policy: balanced_disjoint
     clip_frames: 32
     frame_stride: 1
     video_backend: pyav
@@ -2806,6 +2848,7 @@ caches:
       seed: 0
       source: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
     cameras: []
+    clip_policy: balanced_disjoint
     clip_frames: 32
     frame_stride: 1
     video_backend: pyav
