@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from wam4d.envs.rendering import close_renderer
 from wam4d.errors import Wam4dError
 
 INSTALL_HINT = "install the optional LIBERO extra with `make libero` (scripts/setup_libero.sh)"
@@ -281,12 +282,8 @@ class LiberoTask:
         return np.ascontiguousarray(r.render())
 
     def _close_renderer(self) -> None:
-        if self._renderer is not None:
-            try:
-                self._renderer.close()
-            except Exception:  # noqa: BLE001 - EGL teardown errors at exit are harmless
-                pass
-            self._renderer = None
+        close_renderer(self._renderer)
+        self._renderer = None
 
     def close(self) -> None:
         self._close_renderer()

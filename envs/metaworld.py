@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from wam4d.envs.rendering import close_renderer
 from wam4d.errors import Wam4dError
 
 # OpenCV camera axes expressed in MuJoCo's camera frame (x right, y up, z back),
@@ -263,10 +264,6 @@ class MetaWorldTask:
         return [self.model.body(i).name for i in range(self.model.nbody)]
 
     def close(self) -> None:
-        if self._renderer is not None:
-            try:
-                self._renderer.close()
-            except Exception:  # noqa: BLE001 - EGL teardown errors at exit are harmless
-                pass
-            self._renderer = None
+        close_renderer(self._renderer)
+        self._renderer = None
         self.env.close()
