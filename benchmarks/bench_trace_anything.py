@@ -64,6 +64,13 @@ def relative_l2(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm((a - b).ravel()) / np.linalg.norm(b.ravel()))
 
 
+def random_clip(frames: int, source: tuple[int, int], rng: np.random.Generator) -> Clip:
+    """A clip of uniformly random uint8 frames of size ``source`` (the features' cost and
+    precision do not depend on the content)."""
+    pixels = rng.integers(0, 256, size=(frames, *source, 3), dtype=np.uint8)
+    return Clip(episode=0, camera="bench", frame_ids=np.arange(frames), frames=pixels)
+
+
 def deviation(args: argparse.Namespace, teacher_args: dict) -> int:
     """Relative L2 of official and bf16 features from fp32 ones, per clip length."""
     teachers = {p: TraceAnythingTeacher.from_args({**teacher_args, "precision": p})
@@ -74,8 +81,7 @@ def deviation(args: argparse.Namespace, teacher_args: dict) -> int:
     rng = np.random.default_rng(0)
     rows = []
     for n in args.frames:
-        frames = rng.integers(0, 256, size=(n, *args.source, 3), dtype=np.uint8)
-        clip = Clip(episode=0, camera="bench", frame_ids=np.arange(n), frames=frames)
+        clip = random_clip(n, args.source, rng)
         out = {p: t.encode(clip)["dec"] for p, t in teachers.items()}
         row = {"frames": n, **{f"{p}_rel_l2": relative_l2(out[p], out["fp32"]) for p in ("official", "bf16")},
                **{f"{p}_max_abs": float(np.abs(out[p] - out["fp32"]).max()) for p in ("official", "bf16")}}
@@ -116,8 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(0)
     rows = []
     for n in args.frames:
-        frames = rng.integers(0, 256, size=(n, *args.source, 3), dtype=np.uint8)
-        clip = Clip(episode=0, camera="bench", frame_ids=np.arange(n), frames=frames)
+        clip = random_clip(n, args.source, rng)
         for _ in range(args.warmup):
             teacher.encode(clip)
         if cuda:

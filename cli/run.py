@@ -37,7 +37,7 @@ import yaml
 from wam4d.config import PipelineConfig
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
-from wam4d.fingerprint import digest, identity
+from wam4d.fingerprint import digest
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
 
@@ -45,7 +45,7 @@ log = get_logger("wam4d.run")
 
 STAGES = ("collect", "extract", "train", "eval", "bench", "report")
 
-# Sizes per profile, applied to fields left at their defaults. "quick" is the
+# Sizes per profile, applied to the fields neither pipeline.yaml nor the command line sets. "quick" is the
 # README's main job (15 minutes on a 2-core CPU); "tiny" is for tests (seconds
 # per stage); "paper" uses the full counts and levels (hours; never in CI).
 PROFILES: dict[str, dict[str, dict[str, Any]]] = {
@@ -112,10 +112,13 @@ def resolve(cfg: PipelineConfig, given: frozenset[str] = frozenset()) -> Pipelin
 
 
 def fingerprint(section: Any, upstream: str) -> str:
-    """A stage's identity: its section's result fields (as declared; the eval stage runs the
-    suite) and the fingerprint of the stages before it."""
+    """A stage's identity: its section's result fields, as ``wam4d compare`` counts them (the
+    eval stage runs the suite, so its rollout identity), and the fingerprint of the stages
+    before it."""
+    from wam4d.compare.plan import section_identity
+
     parts = section if isinstance(section, tuple) else (section,)
-    return digest({"section": [identity(s, "suite") for s in parts], "upstream": upstream})
+    return digest({"section": [section_identity("suite", s) for s in parts], "upstream": upstream})
 
 
 def extract_stage(cfg: PipelineConfig, resume: bool) -> int:
