@@ -322,3 +322,64 @@ def test_exact_static_teachers_are_known_from_the_cache_record():
     # a null made of another cache's features keeps its source's static tokens
     assert exact_static_teacher({"name": "shuffled", "source": {"teacher": {"name": "oracle"}}})
     assert not exact_static_teacher({"name": "shuffled", "source": {"teacher": {"name": "random"}}})
+
+
+# ------------------------------------------------- closed-form backward passes
+
+def test_loss_kernels_gradcheck_including_zero_rows():
+    from wam4d.train.loss_kernels import cosine_to_fixed, unit_rows
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 3, 5, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: unit_rows(v, 1e-12), (x,))
+    # rows at or below eps (a kink finite differences cannot check): against autograd of F.normalize
+    y = torch.randn(2, 3, 5, dtype=torch.float64, generator=g)
+    y[0, 1], y[1, 2] = 0.0, 1e-14
+    y.requires_grad_(True)
+    w = torch.randn(2, 3, 5, dtype=torch.float64, generator=g)
+    (mine,) = torch.autograd.grad((unit_rows(y, 1e-12) * w).sum(), y)
+    (ref,) = torch.autograd.grad((F.normalize(y, dim=-1, eps=1e-12) * w).sum(), y)
+    assert torch.equal(unit_rows(y, 1e-12), F.normalize(y, dim=-1, eps=1e-12))
+    assert torch.allclose(mine, ref, rtol=1e-12, atol=0)
+    a = torch.randn(2, 3, 5, dtype=torch.float64, generator=g, requires_grad=True)
+    b = torch.randn(2, 3, 5, dtype=torch.float64, generator=g)
+    b[1, 0] = 0.0  # a static teacher token: cosine 0 with no gradient
+    assert torch.autograd.gradcheck(lambda v: cosine_to_fixed(v, b, 1e-8), (a,))
+    # at a = 0 the closed form gives what autograd's norm rule gives (no second term)
+    a0 = torch.zeros(1, 5, dtype=torch.float64, requires_grad=True)
+    cosine_to_fixed(a0, b[0, :1], 1e-8).sum().backward()
+    assert torch.allclose(a0.grad, b[0, :1] / 1e-8)  # b / (||a|| ||b|| + eps) at a = 0
+
+
+@pytest.mark.parametrize("prenorm", [True, False])
+@pytest.mark.parametrize("masked", [False, True])
+def test_motion_loss_fixed_teacher_path_equals_autograd_path(prenorm, masked):
+    # training calls motion_loss with a teacher that needs no gradient (the closed-form
+    # path); a teacher that needs one takes plain autograd: values and student gradients agree
+    g = torch.Generator().manual_seed(5)
+    h = torch.randn(3, 4, 6, 8, generator=g, requires_grad=True)
+    z = torch.randn(3, 4, 6, 8, generator=g)
+    z[:, 2, :3] = z[:, 1, :3]  # static entries (zero teacher difference)
+    moving = A.moving_entries(z, 1e-3) if masked else None
+    fast = A.motion_loss(h, z, prenorm=prenorm, moving=moving)
+    (g_fast,) = torch.autograd.grad(fast, h)
+    slow = A.motion_loss(h, z.clone().requires_grad_(True), prenorm=prenorm, moving=moving)
+    (g_slow,) = torch.autograd.grad(slow, h)
+    assert fast.item() == pytest.approx(slow.item(), rel=1e-6)
+    assert torch.allclose(g_fast, g_slow, rtol=1e-5, atol=1e-9)
+
+
+@pytest.mark.parametrize("variant", list(A.VARIANTS))
+def test_destination_loss_without_teacher_graph_equals_with(variant):
+    g = torch.Generator().manual_seed(6)
+    from wam4d.config import AlignConfig
+
+    opts = A.resolve_options(AlignConfig(variant=variant))
+    h = torch.randn(2, 3, 7, 5, generator=g, requires_grad=True)
+    z = torch.randn(2, 3, 7, 5, generator=g)
+    fast = A.destination_loss(h, z, opts)
+    (g_fast,) = torch.autograd.grad(fast, h)
+    slow = A.destination_loss(h, z.clone().requires_grad_(True), opts)
+    (g_slow,) = torch.autograd.grad(slow, h)
+    assert fast.item() == pytest.approx(slow.item(), rel=1e-6)
+    assert torch.allclose(g_fast, g_slow, rtol=1e-5, atol=1e-9)

@@ -33,6 +33,7 @@ from torch import nn
 
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
+from wam4d.train.loss_kernels import cosine_to_fixed, unit_rows
 
 # ----------------------------------------------------------------- capture
 
@@ -263,10 +264,15 @@ def motion_loss(h: torch.Tensor, z: torch.Tensor, *, prenorm: bool = True,
     """
     if h.shape[1] < 2:
         raise Wam4dError("L_motion needs at least 2 frames per window; raise train.future_frames")
-    if prenorm:
-        h, z = F.normalize(h, dim=-1), F.normalize(z, dim=-1)
-    dh, dz = h[:, 1:] - h[:, :-1], z[:, 1:] - z[:, :-1]
-    cos = (dh * dz).sum(-1) / (dh.norm(dim=-1) * dz.norm(dim=-1) + eps)
+    if z.requires_grad and torch.is_grad_enabled():  # both sides differentiated: plain autograd
+        if prenorm:
+            h, z = F.normalize(h, dim=-1), F.normalize(z, dim=-1)
+        dh, dz = h[:, 1:] - h[:, :-1], z[:, 1:] - z[:, :-1]
+        cos = (dh * dz).sum(-1) / (dh.norm(dim=-1) * dz.norm(dim=-1) + eps)
+    else:  # the teacher is fixed (training): the same values, closed-form backward passes
+        if prenorm:
+            h, z = unit_rows(h), F.normalize(z, dim=-1)
+        cos = cosine_to_fixed(h[:, 1:] - h[:, :-1], z[:, 1:] - z[:, :-1], eps)
     if moving is None:
         return (1.0 - cos).mean()
     m = moving.to(cos.dtype)
@@ -316,13 +322,22 @@ def destination_target(z_src: torch.Tensor, z_dest: torch.Tensor, z_dest_raw: to
 
 
 def destination_loss(h: torch.Tensor, z: torch.Tensor, opts: LossOptions) -> torch.Tensor:
-    """L_dest (eq. 8): source = first frame, destination = last frame of [B, F, N, d]."""
-    hn, zn = F.normalize(h, dim=-1, eps=opts.eps), F.normalize(z, dim=-1, eps=opts.eps)
-    h_src, z_src, z_dest = hn[:, 0], zn[:, 0], zn[:, -1]
+    """L_dest (eq. 8): source = first frame, destination = last frame of [B, F, N, d].
+
+    Only the frames the loss reads are normalised, and the teacher's side (its
+    distribution q_z, the entropy term of the KL and the source weights) is
+    computed without a graph when ``z`` needs no gradient: the same loss, with a
+    third of the student-side work of normalising every frame.
+    """
+    h_src = F.normalize(h[:, 0], dim=-1, eps=opts.eps)
+    with torch.set_grad_enabled(torch.is_grad_enabled() and z.requires_grad):
+        z_src = F.normalize(z[:, 0], dim=-1, eps=opts.eps)
+        z_dest = F.normalize(z[:, -1], dim=-1, eps=opts.eps)
+        q = destination_target(z_src, z_dest, z[:, -1], opts)
+        q_log_q = (q * q.clamp_min(1e-30).log()).sum(dim=-1)  # [B, N]
+        w = source_weights(z, opts)
     log_p = (h_src @ z_dest.transpose(-1, -2) / opts.tau_sim).log_softmax(dim=-1)
-    q = destination_target(z_src, z_dest, z[:, -1], opts)
-    kl = (q * (q.clamp_min(1e-30).log() - log_p)).sum(dim=-1)  # [B, N]
-    w = source_weights(z, opts)
+    kl = q_log_q - (q * log_p).sum(dim=-1)  # [B, N]
     # sum over batch and sources over the total weight (the release's form; exactly the
     # batch mean of per-sample averages for uniform weights)
     norm = w.sum() + (opts.eps if opts.src_topk > 0 else 0.0)
