@@ -65,8 +65,9 @@ PIXEL_RANGES = ((-1.0, 1.0), (0.0, 1.0))
 class TraceAnythingConfig:
     """Options of the ``trace_anything`` teacher (``extract.teacher_args``)."""
 
-    preset: Literal["full", "tiny"] = field(
-        "full", doc="network sizes: full = the released model, tiny = same structure for tests")
+    preset: Literal["full", "small", "tiny"] = field(
+        "full", doc="network sizes: full = the released model; small = ViT-S width, 12 + 12 blocks "
+        "(CPU cost studies, random init only); tiny = same structure for tests")
     weights: str = field("", doc="path to trace_anything.pt (state dict); required unless init: random")
     init: Literal["weights", "random"] = field(
         "weights", doc="weights: load `weights`; random: seeded random init (cost benchmarks only)")

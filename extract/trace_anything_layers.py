@@ -58,6 +58,9 @@ class ArchSpec:
 PRESETS: dict[str, ArchSpec] = {
     # The released model: ViT-L/16 encoder and a 24-block ViT-L decoder.
     "full": ArchSpec(dim=1024, heads=16, enc_depth=24, dec_depth=24),
+    # Same structure at ViT-S width and half the depth (about 1/12 of the released
+    # compute per token): CPU cost studies with random init (no weights exist for it).
+    "small": ArchSpec(dim=384, heads=6, enc_depth=12, dec_depth=12),
     # Same structure, small enough for CPU tests.
     "tiny": ArchSpec(dim=64, heads=4, enc_depth=2, dec_depth=2),
 }
