@@ -148,8 +148,10 @@ bench:  # The cached-vs-online training cost benchmark.
   # output: runs/default/bench  # where the cost table and JSON go
   # preset: ''  # backbone preset for the benchmark; empty = the run's
   # batch_size: 0  # micro-batch size; 0 = the run's
+  # steps: 0  # training steps the projected total time is for; 0 = the run's
   # warmup_steps: 3  # steps per mode discarded before timing
   # block_steps: 5  # steps per measured block
+  # block_warmup: 1  # steps run before each block and not timed (the first step after switching modes is slow)
   # blocks: 3  # interleaved rounds (baseline, cached, online, baseline, ...)
   # memory_steps: 3  # steps run in each fresh per-mode memory process
   # teacher_weights: ''  # online mode: the teacher's weights file if it moved (see train.teacher_weights); empty = the train run's

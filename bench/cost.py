@@ -6,7 +6,10 @@ configuration) is trained in three modes through the one ``Trainer.step``:
 ``online`` (the teacher runs inside the step: the cache's teacher, Trace
 Anything included, rebuilt from the arguments the cache records). Method:
 
-- warm-up steps per mode are discarded;
+- warm-up steps per mode are discarded, and ``block_warmup`` steps before
+  each measured block (the first step after a switch of mode pays for the
+  other mode's memory and caches: single steps of 2.5x the median were seen
+  at the base preset);
 - then interleaved measured blocks (baseline, cached, online, baseline, ...)
   so that machine drift cancels; per mode the median step time with its
   min-max, the data-wait share and, for online, the teacher's share;
@@ -82,6 +85,8 @@ def run_config(bench: BenchConfig) -> TrainConfig:
         changes["preset"] = bench.preset
     if bench.batch_size:
         changes["batch_size"] = bench.batch_size
+    if bench.steps:
+        changes["steps"] = bench.steps
     if bench.teacher_weights:
         changes["teacher_weights"] = bench.teacher_weights
     return dataclasses.replace(cfg, **changes)
@@ -123,7 +128,7 @@ def time_modes(cfg: TrainConfig, bench: BenchConfig, out: Path,
                build_parts: PartsBuilder | None = None) -> dict[str, Any]:
     """Interleaved timing of every mode in this process."""
     trainers = {m: _trainer(cfg, m, out, build_parts) for m in bench.modes}
-    total = len(bench.modes) * (bench.warmup_steps + bench.blocks * bench.block_steps)
+    total = len(bench.modes) * (bench.warmup_steps + bench.blocks * (bench.block_warmup + bench.block_steps))
     progress = bar(total=total, desc="bench cost", unit="step")
     for trainer in trainers.values():
         for _ in range(bench.warmup_steps):
@@ -132,6 +137,9 @@ def time_modes(cfg: TrainConfig, bench: BenchConfig, out: Path,
     blocks: dict[str, list[dict[str, float]]] = {m: [] for m in bench.modes}
     for _ in range(bench.blocks):
         for mode, trainer in trainers.items():
+            for _ in range(bench.block_warmup):  # not timed: the first step after a switch of mode
+                trainer.step()  # pays for the other mode's memory and caches
+                progress.update(1)
             steps, waits, calls = [], [], 0
             trainer.teacher_seconds = 0.0
             _sync(trainer)
@@ -255,6 +263,7 @@ def summarise(timing: dict[str, Any], memory: dict[str, dict[str, float]], cfg: 
             "extra_trainable_mib": timing["params"][mode]["extra_trainable_params"] * 4 / 2**20,
             "params": timing["params"][mode],
             "memory": memory.get(mode, {}),
+            "block_step_s": [[round(x, 4) for x in r["all_step_s"]] for r in rows],
         }
     ratios = {}
     for num, den in (("cached", "baseline"), ("online", "cached"), ("online", "baseline")):

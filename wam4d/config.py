@@ -250,8 +250,11 @@ class BenchConfig:
     output: str = field("runs/default/bench", doc="where the cost table and JSON go")
     preset: str = field("", doc="backbone preset for the benchmark; empty = the run's")
     batch_size: int = field(0, min=0, doc="micro-batch size; 0 = the run's")
+    steps: int = field(0, min=0, doc="training steps the projected total time is for; 0 = the run's")
     warmup_steps: int = field(3, min=0, doc="steps per mode discarded before timing")
     block_steps: int = field(5, min=1, doc="steps per measured block")
+    block_warmup: int = field(1, min=0, doc="steps run before each block and not timed (the first "
+                              "step after switching modes is slow)")
     blocks: int = field(3, min=1, doc="interleaved rounds (baseline, cached, online, baseline, ...)")
     memory_steps: int = field(3, min=1, doc="steps run in each fresh per-mode memory process")
     teacher_weights: str = field("", doc="online mode: the teacher's weights file if it moved "
