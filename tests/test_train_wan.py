@@ -250,3 +250,27 @@ def test_bf16_autocast_step(tmp_path, tiny_dataset, train_cache):
     last = train(wan_config(tmp_path / "bf16", tiny_dataset, train_cache, precision="bf16", steps=2,
                             val_every=2, ema=0.0, val_windows=1))
     assert all(math.isfinite(last[k]) for k in ("loss/total", "loss/motion", "val/total"))
+
+
+def test_one_eval_episode_on_metaworld_with_video_decoded_through_the_vae(cached_run, tmp_path):
+    """``wam4d eval`` on a ``wan`` checkpoint: a clean rollout and its video prediction."""
+    from wam4d.config import EvalConfig
+    from wam4d.eval.analyses import evaluate
+    from wam4d.eval.rollout import read_episodes
+
+    out, _ = cached_run
+    cfg = EvalConfig(checkpoint=str(out), output=str(tmp_path / "eval"), tasks=("reach-v3",),
+                     episodes_per_task=1, horizon=8, workers=1, videos_per_condition=0,
+                     perturbations=(), suite=(), videopred_episodes=1, videopred_samples=2,
+                     flow_steps=2, name="wan")
+    summary = evaluate(cfg, "rollouts")
+    [episode] = read_episodes(tmp_path / "eval" / "rollouts" / "wan" / "clean")
+    assert episode["task"] == "reach-v3" and 0 < episode["length"] <= 8
+    assert 0.0 <= summary["conditions"]["clean"]["overall"]["success_rate"] <= 1.0
+    doc = evaluate(cfg, "videopred")
+    clean = doc["conditions"]["clean"]
+    # 4 future frames per prediction (one latent frame decoded by the causal VAE), scored
+    # against the simulator's frames 1..4 steps ahead that the 8-step episode reached
+    assert len(clean["pairs"]) == 4 and clean["pairs"][0] > 0
+    assert 0.0 < clean["psnr"] < 100.0 and -1.0 <= clean["ssim"] <= 1.0
+    assert clean["baselines"]["copy"]["pairs"] == clean["pairs"]
