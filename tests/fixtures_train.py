@@ -18,6 +18,19 @@ def tiny_train_config(output: Path, dataset: Path, cache: Path | str = "", **ove
     return TrainConfig(**base)
 
 
+# the wan backbone at test size: 64 px -> the residual VAE's 16x -> 4x4 latents, transformer
+# patch 1 -> a 4x4 token grid per latent frame; 5 window frames (1 + 4) -> 2 latent frames
+TINY_WAN_ARGS = {"init": "random", "transformer": {"patch_size": [1, 1, 1]}}
+
+
+def tiny_wan_config(output: Path, dataset: Path, cache: Path | str = "", **overrides) -> TrainConfig:
+    """A few-second ``wan`` training config on the tiny fixtures (2 blocks of width 24)."""
+    base = dict(backbone="wan", preset="default", backbone_args=TINY_WAN_ARGS, image_size=64,
+                patch=16, future_frames=4, frame_stride=1, action_chunk=4, steps=3, log_every=1,
+                val_every=3, ckpt_every=2, batch_size=2, val_windows=2)
+    return tiny_train_config(output, dataset, cache, **{**base, **overrides})
+
+
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory, tiny_dataset, tiny_cache) -> Path:
     """A run directory trained for 4 steps in cached mode on ``tiny_dataset`` + ``tiny_cache``.

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from fixtures_train import tiny_train_config
+from fixtures_train import TINY_WAN_ARGS, tiny_wan_config
 
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
@@ -19,23 +19,13 @@ from wam4d.train.align import Aligner, LossOptions, latent_frame_groups
 from wam4d.train.step import Objective, Weights, draw_noise
 from wam4d.train.trainer import Trainer, train
 
-# 64 px -> the residual VAE's 16x -> 4x4 latents, transformer patch 1 -> a 4x4 token grid per
-# latent frame; 5 window frames (1 + 4) -> 2 latent frames
-TINY_ARGS = {"init": "random", "transformer": {"patch_size": [1, 1, 1]}}
 DATA = dict(image_h=64, image_w=64, future_frames=4, action_dim=4, action_chunk=4, state_dim=8,
             text_dim=512)
 
 
-def wan_config(output, dataset, cache="", **overrides):
-    base = dict(backbone="wan", preset="default", backbone_args=TINY_ARGS, image_size=64, patch=16,
-                future_frames=4, frame_stride=1, action_chunk=4, steps=3, log_every=1, val_every=3,
-                ckpt_every=2, batch_size=2, val_windows=2)
-    return tiny_train_config(output, dataset, cache, **{**base, **overrides})
-
-
 def tiny_wan(**fields):
     torch.manual_seed(0)
-    return BACKBONES.get("wan")("default", **{**DATA, **fields}, **TINY_ARGS)
+    return BACKBONES.get("wan")("default", **{**DATA, **fields}, **TINY_WAN_ARGS)
 
 
 def window_batch(b=2, frames=5, seed=0):
@@ -48,7 +38,7 @@ def window_batch(b=2, frames=5, seed=0):
 @pytest.fixture(scope="module")
 def cached_run(tmp_path_factory, tiny_dataset, train_cache):
     out = tmp_path_factory.mktemp("wan") / "cached"
-    cfg = wan_config(out, tiny_dataset, train_cache)
+    cfg = tiny_wan_config(out, tiny_dataset, train_cache)
     Trainer(cfg).fit()
     return out, cfg
 
@@ -77,7 +67,7 @@ def test_cached_run_trains_aligns_the_default_block_and_records_wan(cached_run, 
 
 @pytest.mark.parametrize("mode", ["baseline", "online"])
 def test_three_steps_in_baseline_and_online_mode(tmp_path, tiny_dataset, tiny_cache, mode):
-    cfg = wan_config(tmp_path / mode, tiny_dataset, tiny_cache if mode == "online" else "", mode=mode,
+    cfg = tiny_wan_config(tmp_path / mode, tiny_dataset, tiny_cache if mode == "online" else "", mode=mode,
                      ema=0.0, val_windows=1)
     last = train(cfg)
     assert math.isfinite(last["loss/total"]) and math.isfinite(last["loss/action"])
@@ -247,7 +237,7 @@ def test_fsdp_with_activation_checkpointing_matches_the_plain_run(cached_run, tm
 
 def test_bf16_autocast_step(tmp_path, tiny_dataset, train_cache):
     """What a GPU runs by default (precision auto = bf16): Wan keeps its norms in float32."""
-    last = train(wan_config(tmp_path / "bf16", tiny_dataset, train_cache, precision="bf16", steps=2,
+    last = train(tiny_wan_config(tmp_path / "bf16", tiny_dataset, train_cache, precision="bf16", steps=2,
                             val_every=2, ema=0.0, val_windows=1))
     assert all(math.isfinite(last[k]) for k in ("loss/total", "loss/motion", "val/total"))
 
