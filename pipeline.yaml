@@ -17,10 +17,12 @@ collect:  # Stage 0: scripted Meta-World demonstrations written as a LeRobotData
   # sidecar: true  # write the geometry sidecar (depth, segmentation, poses)
   # workers: 0  # parallel worker processes; 0 = one per core
 
-store:  # Feature cache layout: how `wam4d extract` writes the cache (it receives this section too).
+store:  # Caches on disk: how `wam4d extract` writes the feature cache, and train's latent cache.
   # dtype: float16  # on-disk feature dtype (bfloat16 is stored as uint16 bit patterns)
   # chunk_mib: 1.0  # target inner-chunk size (MiB); one shard file per episode
   # fsync: true  # fsync shard files before each done marker (power-loss safety)
+  # latents: false  # train: encode the window latents of a frozen latent encoder (the wan backbone's VAE) once into a verified, content-addressed cache instead of in every batch
+  # latents_dir: ''  # where store.latents keeps them; empty = <train.cache>.latents
 
 extract:  # Stage 1: run a frozen teacher over the dataset into the feature cache.
   # dataset: runs/default/dataset  # LeRobotDataset root to read

@@ -220,13 +220,14 @@ def build_parser() -> argparse.ArgumentParser:
         "wam4d train --train.mode=baseline --train.steps 200",
         "wam4d train --train.lr 3e-4 --train.align.layer -1",
         "wam4d train --sweep align.layer=1,2,3",
-        "wam4d train --resume            # continue from the last checkpoint"],
-        sections=("train",))
+        "wam4d train --resume            # continue from the last checkpoint",
+        "wam4d train --train.backbone=wan --store.latents=true   # the VAE's latents encoded once"],
+        sections=("train", "store"))
     _add_common(p, resumable=True)
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
                    help="one run per value (combinations when repeated), e.g. "
                         "--sweep align.layer=1,2,3; runs go to <train.output>/<key>=<value>")
-    p.set_defaults(target="wam4d.train.cli:cli_train", section="train")
+    p.set_defaults(target="wam4d.train.cli:cli_train", section=("train", "store"))
 
     p = _command(sub, "eval", "closed-loop rollouts, perturbations and analyses", [
         "wam4d eval --list-perturbations",

@@ -158,7 +158,7 @@ def _stages(cfg: PipelineConfig) -> dict[str, Stage]:
     def train(resume: bool) -> int:
         from wam4d.train.trainer import train
 
-        train(cfg.train, resume=resume)
+        train(cfg.train, store=cfg.store, resume=resume)
         return 0
 
     def evaluate(resume: bool) -> int:

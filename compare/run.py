@@ -76,10 +76,10 @@ def _extract(cfg: Any, store: Any, resume: bool, overwrite: bool) -> None:
                          + report(summary, cfg.output))
 
 
-def _train(cfg: Any, resume: bool, overwrite: bool) -> None:
+def _train(cfg: Any, store: Any, resume: bool, overwrite: bool) -> None:
     from wam4d.train.trainer import train
 
-    train(cfg, resume=resume, overwrite=overwrite)
+    train(cfg, store=store, resume=resume, overwrite=overwrite)
 
 
 def _evaluate(kind: str, cfg: Any, resume: bool, overwrite: bool) -> None:
@@ -170,8 +170,8 @@ def build_plan(exp: Experiment) -> Plan:
                                      output=str(work / "train" / arm.name / f"s{seed}"))
             tr_fp = step_fingerprint("train", [tr], [ds_fp, cache_fp.get(cache, "")])
             steps.append(Step(f"train/{arm.name}/s{seed}", "train", tr_fp, _full(tr),
-                              lambda r, o, c=tr: _train(c, r, o), tr, arm=arm.name, seed=seed,
-                              output=tr.output))
+                              lambda r, o, c=tr, st=cfg.store: _train(c, st, r, o), tr,
+                              arm=arm.name, seed=seed, output=tr.output))
             # the dataset is given, not read from the checkpoint's record: a moved work folder
             # still evaluates (the record holds the absolute path it was trained on)
             ev = dataclasses.replace(cfg.eval, checkpoint=tr.output, output=str(work / "eval"),

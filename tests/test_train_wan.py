@@ -264,3 +264,52 @@ def test_one_eval_episode_on_metaworld_with_video_decoded_through_the_vae(cached
     assert len(clean["pairs"]) == 4 and clean["pairs"][0] > 0
     assert 0.0 < clean["psnr"] < 100.0 and -1.0 <= clean["ssim"] <= 1.0
     assert clean["baselines"]["copy"]["pairs"] == clean["pairs"]
+
+
+def test_latents_encoded_once_train_as_per_batch_and_are_verified(cached_run, tmp_path,
+                                                                     tiny_dataset):
+    """store.latents: the VAE runs once per window before training, the curve is the per-batch
+    one, a second run reuses the files, another window gets another folder, damage is refused."""
+    from wam4d.config import StoreConfig
+    from wam4d.train.data import normalise_frames
+    from wam4d.train.latents import prepare_latents
+
+    straight, cfg = cached_run
+    store = StoreConfig(latents=True, latents_dir=str(tmp_path / "latents"))
+    trainer = Trainer(dataclasses.replace(cfg, output=str(tmp_path / "run")), store=store)
+    trainer.fit()
+
+    def losses(path):
+        lines = [json.loads(x) for x in (path / "metrics.jsonl").read_text().splitlines()]
+        return [m[k] for m in lines for k in ("loss/total", "loss/latent", "loss/action",
+                                              "loss/motion", "val/total") if k in m]
+
+    assert np.allclose(losses(tmp_path / "run"), losses(straight), rtol=1e-5, atol=0)
+    p, lat = trainer.parts, trainer.latents
+    assert lat.path.parent == tmp_path / "latents" and (lat.path / "identity.json").is_file()
+    assert ck.load_checkpoint(tmp_path / "run")["meta"]["latents"]["digest"] == lat.digest
+    ep, t = p.train_windows[len(p.train_windows) // 2]
+    frames = normalise_frames(torch.from_numpy(p.arrays.frames[ep][t + p.spec.offsets]))[None]
+    assert lat.window(ep, t).shape == (2, 16, 8)  # 1 + 1 latent frames, 4x4 positions, z = 8
+    assert torch.allclose(torch.from_numpy(lat.window(ep, t)), p.model.encode_frames(frames)[0],
+                          atol=1e-6)
+    episodes = p.train_eps + p.val_eps
+    files = sorted(lat.path.glob("episode_*"))
+    assert len(files) == 2 * len(episodes)  # one array and one marker per episode
+    stamps = [f.stat().st_mtime_ns for f in files]
+    again = prepare_latents(p.model, p.info, p.arrays, p.spec, p.hw, episodes, tmp_path / "latents")
+    assert again.digest == lat.digest and [f.stat().st_mtime_ns for f in files] == stamps
+    spec2 = dataclasses.replace(p.spec, frame_stride=2)
+    other = prepare_latents(p.model, p.info, p.arrays, spec2, p.hw, episodes[:1], tmp_path / "latents")
+    assert other.digest != lat.digest
+    damaged = lat.file(episodes[0])
+    data = bytearray(damaged.read_bytes())
+    data[-5] ^= 0xFF
+    damaged.write_bytes(bytes(data))
+    with pytest.raises(Wam4dError, match=rf"(?s){damaged.name}: content differs.*delete each named file"):
+        prepare_latents(p.model, p.info, p.arrays, p.spec, p.hw, episodes, tmp_path / "latents")
+    with pytest.raises(ConfigError, match="store.latents: the WamDiT backbone has no learnt latent"):
+        from wam4d.train.wam_dit import build_wam_dit
+
+        prepare_latents(build_wam_dit("tiny", image_h=16, image_w=16), p.info, p.arrays, p.spec,
+                        p.hw, episodes, tmp_path / "latents")

@@ -8,7 +8,7 @@ import json
 import os
 from pathlib import Path
 
-from wam4d.config import TrainConfig
+from wam4d.config import StoreConfig, TrainConfig
 from wam4d.configtools import to_dict
 from wam4d.progress import get_logger
 from wam4d.train.trainer import train
@@ -37,14 +37,15 @@ def sweep_configs(cfg: TrainConfig, sweeps: list[str]) -> list[tuple[str, TrainC
     return out
 
 
-def cli_train(section: TrainConfig, args: argparse.Namespace) -> int:
-    """Handler of ``wam4d train`` (``--sweep KEY=V1,V2`` runs one run per value)."""
+def cli_train(section: TrainConfig, store: StoreConfig, args: argparse.Namespace) -> int:
+    """Handler of ``wam4d train`` (``--sweep KEY=V1,V2`` runs one run per value; ``store``: the
+    latent cache)."""
     sweeps = list(getattr(args, "sweep", None) or [])
     runs = sweep_configs(section, sweeps) if sweeps else [("", section)]
     for name, cfg in runs:
         if name:
             log.info("sweep run %s -> %s", name, cfg.output)
-        last = train(cfg, resume=bool(getattr(args, "resume", False)),
+        last = train(cfg, store=store, resume=bool(getattr(args, "resume", False)),
                      overwrite=bool(getattr(args, "overwrite", False)))
         if int(os.environ.get("RANK", "0")) == 0:
             shown = {k: round(v, 5) for k, v in last.items() if k.startswith(("loss/", "val/"))}

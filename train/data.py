@@ -259,17 +259,19 @@ class Stats:
 
 
 class WindowDataset(torch.utils.data.Dataset):
-    """Map-style dataset of windows ``(episode, start)``; optional cached teacher tokens."""
+    """Map-style dataset of windows ``(episode, start)``; optional cached teacher tokens and
+    window latents."""
 
     def __init__(self, arrays: EpisodeArrays, windows: list[tuple[int, int]], spec: WindowSpec,
                  stats: Stats, text_dim: int, cache_reader: Any = None, view: str = "",
-                 feature: str = ""):
+                 feature: str = "", latents: Any = None):
         self.arrays = arrays
         self.windows = windows
         self.spec = spec
         self.stats = stats
         self.reader = cache_reader
         self.view, self.feature = view, feature
+        self.latents = latents  # precomputed window latents (``window(ep, t)``), store.latents
         texts = sorted(set(arrays.instruction.values()))
         self.text = {t: embed_text(t, text_dim) for t in texts}
         self.clip_of: dict[int, dict[int, int]] = {}
@@ -291,6 +293,8 @@ class WindowDataset(torch.utils.data.Dataset):
         }
         if self.reader is not None:
             item["teacher"] = torch.from_numpy(self.reader.read(self.view, self.feature, ep, ids))
+        if self.latents is not None:
+            item["latents"] = torch.from_numpy(self.latents.window(ep, t))
         return item
 
 

@@ -106,8 +106,10 @@ class Objective(nn.Module):
     def forward(self, batch: dict[str, torch.Tensor], noise: Noise,
                 z: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         model = self.model
-        frames = normalise_frames(batch["frames"])  # [B, F, 3, h, w]
-        patches = model.encode_frames(frames)
+        if "latents" in batch:  # encoded once by the frozen encoder (store.latents)
+            patches = batch["latents"]
+        else:
+            patches = model.encode_frames(normalise_frames(batch["frames"]))  # frames [B, F, 3, h, w]
         cond = patches[:, 0]
         x = model.future_target(cond, patches[:, 1:])
         a = batch["actions"]

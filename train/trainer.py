@@ -21,7 +21,7 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
-from wam4d.config import TrainConfig
+from wam4d.config import StoreConfig, TrainConfig
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
 from wam4d.fingerprint import resumable_fields
@@ -56,7 +56,7 @@ class Trainer:
     """One run: ``step()`` is the single optimisation step of every mode; ``fit()`` loops."""
 
     def __init__(self, cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False,
-                 parts: RunParts | None = None):
+                 parts: RunParts | None = None, store: StoreConfig | None = None):
         self.cfg = cfg
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
@@ -70,6 +70,7 @@ class Trainer:
         p = self.parts
         self.model = p.model.to(self.device)
         self.objective = p.objective.to(self.device)
+        self.latents = self._latents(store or StoreConfig())  # before fsdp shards the encoder
         self.ema, self.sharded = parallel.setup(cfg, self.objective, self.device)
         self.trainable = [x for x in self.objective.parameters() if x.requires_grad]
         decay = [x for x in self.trainable if x.ndim >= 2]
@@ -93,9 +94,9 @@ class Trainer:
                                      self.world, start=self.step_idx * cfg.grad_accum)
         reader = p.cache.reader() if cfg.mode == "cached" else None
         self.train_set = WindowDataset(p.arrays, p.train_windows, p.spec, p.stats,
-                                       p.model.cfg.text_dim, reader, p.view, p.feature)
+                                       p.model.cfg.text_dim, reader, p.view, p.feature, self.latents)
         self.val_set = WindowDataset(p.arrays, p.val_windows, p.spec, p.stats, p.model.cfg.text_dim,
-                                     reader, p.view, p.feature)
+                                     reader, p.view, p.feature, self.latents)
         self.loader = torch.utils.data.DataLoader(
             self.train_set, batch_sampler=self.sampler, num_workers=cfg.num_workers,
             collate_fn=collate, worker_init_fn=worker_init, prefetch_factor=4 if cfg.num_workers else None,
@@ -122,6 +123,19 @@ class Trainer:
             torch.cuda.set_device(local)
             return torch.device("cuda", local)
         return torch.device(want)
+
+    def _latents(self, store: StoreConfig) -> Any:
+        """The window latents encoded once (``store.latents``, train/latents.py), or None."""
+        if not store.latents:
+            return None
+        from wam4d.train.latents import default_root, prepare_latents
+
+        p = self.parts
+        root = store.latents_dir or default_root(self.cfg.cache, self.cfg.output)
+        latents = prepare_latents(self.model, p.info, p.arrays, p.spec, p.hw,
+                                  p.train_eps + p.val_eps, root, self.device)
+        p.meta["latents"] = {"path": str(latents.path.resolve()), "digest": latents.digest}
+        return latents
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         prec = self.cfg.precision
@@ -399,11 +413,13 @@ class Trainer:
         self._tb.flush()
 
 
-def train(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False) -> dict[str, float]:
-    """Run (or continue) the training described by ``cfg``; returns the last logged metrics."""
+def train(cfg: TrainConfig, *, store: StoreConfig | None = None, resume: bool = False,
+          overwrite: bool = False) -> dict[str, float]:
+    """Run (or continue) the training described by ``cfg`` (``store``: the latent cache, with
+    ``store.latents``); returns the last logged metrics."""
     from wam4d.train.checks import curve_warnings, read_metrics, split_warnings
 
-    trainer = Trainer(cfg, resume=resume, overwrite=overwrite)
+    trainer = Trainer(cfg, resume=resume, overwrite=overwrite, store=store)
     for warning in split_warnings(trainer.parts.meta, cfg.val_fraction) if trainer.rank == 0 else ():
         log.warning(warning)
     try:

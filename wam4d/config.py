@@ -48,13 +48,19 @@ class CollectConfig:
 
 @dataclass(frozen=True)
 class StoreConfig:
-    """Feature cache layout: how `wam4d extract` writes the cache (it receives this section too)."""
+    """Caches on disk: how `wam4d extract` writes the feature cache, and train's latent cache."""
 
     dtype: Literal["float16", "bfloat16", "float32"] = field(
         "float16", doc="on-disk feature dtype (bfloat16 is stored as uint16 bit patterns)")
     chunk_mib: float = field(1.0, min=0.05, max=64.0,
                              doc="target inner-chunk size (MiB); one shard file per episode")
     fsync: bool = field(True, doc="fsync shard files before each done marker (power-loss safety)", result=False, resume=True)
+    latents: bool = field(
+        False, doc="train: encode the window latents of a frozen latent encoder (the wan backbone's "
+        "VAE) once into a verified, content-addressed cache instead of in every batch",
+        result=False, resume=True)
+    latents_dir: str = field("", doc="where store.latents keeps them; empty = <train.cache>.latents",
+                             result=False, resume=True)
 
 
 @dataclass(frozen=True)
