@@ -19,7 +19,8 @@
 # each its own copy of the work folder and the same experiment file (finished steps are
 # recognised by fingerprint, so merging the work folders' compare_state.json is a union).
 #
-# Trace Anything's weights (trace_anything.pt, CC BY-NC 4.0) are the user's: set the path.
+# Trace Anything's weights (trace_anything.pt, CC BY-NC 4.0) and the Wan2.2-TI2V-5B diffusers
+# folder (the wan_* arms) are the user's: set the paths.
 name: paper_gpu
 description: >
   Paper-sized replication of 4D-WAM's claims on Meta-World (50 tasks, 256 px): the
@@ -119,6 +120,36 @@ arms:
           source_teacher_args: {preset: full, weights: /data/trace_anything.pt, height: 256, width: 256}
           mode: episode
           seed: 0
+  # The FastWAM-shaped pair: the pretrained Wan2.2-TI2V-5B (diffusers folder: transformer/ 30
+  # blocks 3072 wide, vae/ the residual Wan2.2 VAE, 48 channels, 4x time, 16x space), aligned at
+  # block 20 of 30 with the official variant, projectors P_h 3072 -> 2048 -> 2048 and
+  # P_z 1024 -> 3072 -> 2048 and weights 0.01 (1.0 L_dest + 0.5 L_motion) of the base, its own
+  # velocity head kept (frame target, velocity prediction and loss). 256 px -> 16 x 16 latents,
+  # transformer patch 2 -> 8 x 8 tokens per latent frame = Trace Anything's 16 x 16 pooled 2 x 2;
+  # 4 future frames 4 apart -> 1 + 1 latent frames. The VAE's latents are encoded once
+  # (store.latents) beside the cache and shared by the seeds. Memory: fp32 weights, gradients
+  # and AdamW moments of 5 B parameters are ~80 GB before activations (recomputed here): a GPU
+  # of 96 GB or more (H200), or these arms' `wam4d train` under torchrun with
+  # train.parallel: fsdp. wan_fastwam's paired control is wan_baseline (same backbone and
+  # batches): compare the two rows, or run the pair with `control: wan_baseline`.
+  - name: wan_baseline
+    about: the pretrained Wan2.2-TI2V-5B WAM without alignment (lambda_motion = lambda_dest = 0)
+    overrides:
+      store.latents: true
+      train: {backbone: wan, preset: default, backbone_args: {pretrained: /data/Wan2.2-TI2V-5B-Diffusers},
+              patch: 32, video_target: frame, video_prediction: velocity, latent_loss: velocity,
+              batch_size: 8, activation_checkpointing: true,
+              align: {variant: official_fastwam, lambda_motion: 0.0, lambda_dest: 0.0}}
+  - name: wan_fastwam
+    about: >
+      4D-WAM the FastWAM way - the pretrained Wan2.2-TI2V-5B aligned to Trace Anything at block
+      20 of 30 with the official loss variant, projector widths and loss weights
+    overrides:
+      store.latents: true
+      train: {backbone: wan, preset: default, backbone_args: {pretrained: /data/Wan2.2-TI2V-5B-Diffusers},
+              patch: 32, video_target: frame, video_prediction: velocity, latent_loss: velocity,
+              batch_size: 8, activation_checkpointing: true,
+              align: {variant: official_fastwam, lambda_motion: 0.005, lambda_dest: 0.01}}
 control: baseline
 roles: {method: trace_anything, random_control: shuffled}
 seeds: [0, 1, 2]

@@ -313,3 +313,30 @@ def test_latents_encoded_once_train_as_per_batch_and_are_verified(cached_run, tm
 
         prepare_latents(build_wam_dit("tiny", image_h=16, image_w=16), p.info, p.arrays, p.spec,
                         p.hw, episodes, tmp_path / "latents")
+
+
+def test_paper_gpu_has_the_fastwam_shaped_arms_on_the_trace_anything_cache(tmp_path):
+    """experiments/paper_gpu.yaml: the pretrained Wan2.2-TI2V-5B aligned at block 20 of 30 with
+    the official projectors and weights, beside its unaligned control; store.latents does not
+    split the teacher cache (it is no part of a result)."""
+    from pathlib import Path
+
+    from wam4d.compare.plan import arm_config, load_experiment
+    from wam4d.compare.run import build_plan
+
+    exp = load_experiment(Path(__file__).parent.parent / "experiments" / "paper_gpu.yaml",
+                          results_dir=tmp_path / "results")
+    arms = {a.name: arm_config(exp, a) for a in exp.arms}
+    wan, control = arms["wan_fastwam"], arms["wan_baseline"]
+    t, a = wan.train, wan.train.align
+    assert t.backbone == "wan" and "Wan2.2-TI2V-5B" in t.backbone_args["pretrained"]
+    assert wan.store.latents and t.preset == "default" and t.image_size // t.patch == 8
+    assert (a.layer, a.variant, a.proj_dim, a.student_hidden, a.teacher_hidden) == (
+        20, "official_fastwam", 2048, 2048, 3072)
+    assert (a.lambda_motion, a.lambda_dest) == (0.005, 0.01)  # 0.01 (1.0 L_dest + 0.5 L_motion)
+    assert (t.video_target, t.video_prediction, t.latent_loss) == ("frame", "velocity", "velocity")
+    assert control.train.align.lambda_motion == control.train.align.lambda_dest == 0.0
+    assert dataclasses.replace(control.train, align=a) == t
+    plan = build_plan(exp)
+    caches = {s.arm: s.section.cache for s in plan.steps if s.kind == "train" and s.seed == 0}
+    assert caches["wan_fastwam"] == caches["wan_baseline"] == caches["trace_anything"]

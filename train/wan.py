@@ -282,7 +282,7 @@ def check_config(cfg: WanWamConfig) -> None:
     hd = int(cfg.transformer["attention_head_dim"])
     if 2 * (hd // 6) != hd // 3:  # WanRotaryPosEmbed builds and splits its table differently
         raise ConfigError(f"{WHERE}: transformer.attention_head_dim {hd}: Wan's RoPE tables only line "
-                          "up with its axes when 2 * (dim // 6) == dim // 3 (e.g. 12, 24, 64, 128)")
+                          "up with its axes when 2 * (dim // 6) == dim // 3 (e.g. 12, 24, 48, 96, 128)")
     if cfg.transformer["patch_size"][0] != 1:
         raise ConfigError(f"{WHERE}: transformer.patch_size must be 1 in time (one latent frame per "
                           "token frame, as the teacher matching assumes)")
