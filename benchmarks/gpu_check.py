@@ -1,7 +1,8 @@
 """A prepared GPU check of wam4d: a bf16 training step, Trace Anything's cost and precision,
-and the baseline / cached / online training cost, sized for 8 minutes on one GPU.
+the baseline / cached / online training cost and a Wan-layout step, sized for 9 minutes on
+one GPU.
 
-    python benchmarks/gpu_check.py [--out DIR] [--budget 450] [--parts train_step ...]
+    python benchmarks/gpu_check.py [--out DIR] [--budget 540] [--parts train_step ...]
     python benchmarks/gpu_check.py --dry-run    # CPU, tiny sizes, the same code paths (CI)
 
 It runs from a copy of the source tree on a machine that has PyTorch but not
@@ -19,7 +20,10 @@ that part with its name and what needs it. Parts, in this order:
   features of every precision the teacher offers from its fp32 features;
 - ``cost``: ``wam4d bench cost``'s own measurement (``wam4d.bench.cost``) at
   the ``large`` WAM preset on synthetic episodes (``wam4d.train.synthetic``),
-  with Trace Anything full as the online teacher.
+  with Trace Anything full as the online teacher;
+- ``wan_step``: one training step of the ``wan`` backbone in Wan2.2-TI2V-5B's layout at the
+  largest depth that fits, and its VAE's share of the step (``gpu_check_wan.py``); skipped
+  with a note where diffusers is not installed.
 
 Each part has a time budget; a part that no longer fits the total budget is
 skipped with a note, and a failing part is recorded while the next one runs.
@@ -57,6 +61,7 @@ from gpu_check_run import (
     torch_mod,
     write_report,
 )
+from gpu_check_wan import DRY_WAN, GPU_WAN, part_wan_step
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -71,6 +76,9 @@ MODULES: dict[str, dict[str, str]] = {
                        "trace_anything": "wam4d.extract.trace_anything"},
     "cost": {"config": "wam4d.config", "configtools": "wam4d.configtools",
              "synthetic": "wam4d.train.synthetic", "cost": "wam4d.bench.cost"},
+    "wan_step": {"config": "wam4d.config", "configtools": "wam4d.configtools",
+                 "synthetic": "wam4d.train.synthetic", "trainer": "wam4d.train.trainer",
+                 "data": "wam4d.train.data", "wan": "wam4d.train.wan"},
 }
 
 # What the third-party packages a module may import are for (for the error message).
@@ -143,8 +151,10 @@ class Sizes:
     ta: dict[str, Any]  # trace_anything part: teacher args, frames, repeats
     step: dict[str, Any]  # train_step part: train fields, data, teacher args, steps
     cost: dict[str, Any]  # cost part: train fields, data, teacher args, bench fields
+    wan: dict[str, Any]  # wan_step part: transformer / VAE configs, depths, train fields, data
     budgets: dict[str, tuple[float, float]] = field(default_factory=lambda: {
-        "train_step": (60.0, 15.0), "trace_anything": (150.0, 60.0), "cost": (240.0, 90.0)})
+        "train_step": (60.0, 15.0), "trace_anything": (150.0, 60.0), "cost": (240.0, 90.0),
+        "wan_step": (150.0, 60.0)})
 
 
 TINY_TA = {"preset": "tiny", "init": "random", "height": 64, "width": 96, "max_frames": 12}
@@ -165,7 +175,8 @@ GPU = Sizes(
                               "lambda_motion": 0.005, "lambda_dest": 0.01}},
           "data": {"episodes": 32, "length": 40, "clip_frames": 40, "frame_hw": (256, 320)},
           "teacher": {"preset": "full", "init": "random", "height": 256, "width": 320, "max_frames": 40},
-          "bench": {"warmup_steps": 2, "block_steps": 3, "blocks": 3, "memory_steps": 2}})
+          "bench": {"warmup_steps": 2, "block_steps": 3, "blocks": 3, "memory_steps": 2}},
+    wan=GPU_WAN)
 
 DRY = Sizes(
     device="cpu", threads=1,
@@ -176,7 +187,8 @@ DRY = Sizes(
                     "align": {"proj_dim": 16, "student_hidden": 16, "teacher_hidden": 16}},
           "data": {"episodes": 3, "length": 8, "clip_frames": 8, "frame_hw": (32, 48)},
           "teacher": {**TINY_TA, "max_frames": 8},
-          "bench": {"warmup_steps": 1, "block_steps": 1, "blocks": 1, "memory_steps": 1}})
+          "bench": {"warmup_steps": 1, "block_steps": 1, "blocks": 1, "memory_steps": 1}},
+    wan=DRY_WAN)
 
 
 def train_config(m: SimpleNamespace, sizes: Sizes, fields: dict[str, Any], mode: str,
@@ -323,7 +335,8 @@ def part_cost(sizes: Sizes, deadline: float) -> dict[str, Any]:
 
 
 PARTS: dict[str, Callable[[Sizes, float], dict[str, Any]]] = {
-    "train_step": part_train_step, "trace_anything": part_trace_anything, "cost": part_cost}
+    "train_step": part_train_step, "trace_anything": part_trace_anything, "cost": part_cost,
+    "wan_step": lambda sizes, deadline: part_wan_step(sizes, deadline, need, train_config)}
 
 
 # ------------------------------------------------------------------ running and reporting
@@ -343,7 +356,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path(os.environ.get("OUT") or "gpu_check_out"),
                    help="where gpu_check.json and gpu_check.md go (default $OUT, else ./gpu_check_out)")
     p.add_argument("--dry-run", action="store_true", help="CPU, tiny sizes, same code paths")
-    p.add_argument("--budget", type=float, default=450.0, help="total seconds for all parts")
+    p.add_argument("--budget", type=float, default=540.0, help="total seconds for all parts")
     p.add_argument("--parts", nargs="+", choices=list(PARTS), default=list(PARTS))
     return p.parse_args(argv)
 

@@ -68,13 +68,20 @@ def all_finite(tensors: Iterable[Any]) -> bool:
 # ------------------------------------------------------------------ running the parts
 
 
+class SkipPart(Exception):
+    """Raised by a part that cannot run here for a reason that is no failure (an optional
+    package missing); the part is recorded as skipped with the message as its note."""
+
+
+
 def run_parts(names: list[str], funcs: dict[str, Callable[[float], dict[str, Any]]],
               budgets: dict[str, tuple[float, float]], total_s: float,
               record: Callable[[str, dict[str, Any]], None]) -> None:
     """Run each part with a deadline (its budget in seconds, cut to what the total has left).
 
     ``budgets[name] = (seconds, minimum)``: a part with less than ``minimum``
-    seconds of the total left is skipped with a note. An exception, or a part
+    seconds of the total left is skipped with a note, and so is a part raising
+    :class:`SkipPart`. Any other exception, or a part
     returning ``failed_checks``, records the part as failed; the next one runs.
     """
     end = time.monotonic() + total_s
@@ -89,6 +96,9 @@ def run_parts(names: list[str], funcs: dict[str, Callable[[float], dict[str, Any
         t0 = time.monotonic()
         try:
             result = funcs[name](t0 + min(budget, left))
+        except SkipPart as why:
+            record(name, {"status": "skipped", "seconds": time.monotonic() - t0, "note": str(why)})
+            continue
         except Exception as err:  # noqa: BLE001 - recorded, and the next part runs
             record(name, {"status": "failed", "seconds": time.monotonic() - t0,
                           "error": f"{type(err).__name__}: {err}",
@@ -189,4 +199,8 @@ def markdown(report: dict[str, Any]) -> str:
         lines += ["", "## cost (`wam4d bench cost` on synthetic episodes)", "",
                   parts["cost"]["markdown"].rstrip(), ""]
         lines += [f"- {note}" for note in parts["cost"].get("notes", [])]
+    if "wan_step" in parts:
+        from gpu_check_wan import markdown as wan_markdown
+
+        lines += wan_markdown(parts["wan_step"], _num)
     return "\n".join(lines) + "\n"

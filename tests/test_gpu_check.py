@@ -23,7 +23,10 @@ REPO = Path(__file__).resolve().parent.parent
 ABSENT = ("zarr", "lerobot", "yaml", "tqdm", "google_crc32c", "mujoco", "metaworld", "pycolmap",
           "open3d", "scipy", "matplotlib", "tensorboard", "diffusers", "av", "pyarrow",
           "datasets", "huggingface_hub")
-PARTS = {"train_step", "trace_anything", "cost"}
+PARTS = {"train_step", "trace_anything", "cost", "wan_step"}
+# where diffusers is installed, so are its dependencies huggingface_hub, tqdm and PyYAML
+WITH_DIFFUSERS = tuple(p for p in ABSENT
+                       if p not in ("diffusers", "huggingface_hub", "tqdm", "yaml"))
 
 SITECUSTOMIZE = '''
 import os
@@ -41,6 +44,12 @@ class PathFinderWithout:
         if name.partition(".")[0] in ABSENT:
             return None
         return PathFinder.find_spec(name, path, target)
+
+    @classmethod
+    def find_distributions(cls, *args, **kwargs):  # package metadata (diffusers checks its own)
+        for dist in PathFinder.find_distributions(*args, **kwargs):
+            if (dist.metadata["Name"] or "").lower().replace("-", "_") not in ABSENT:
+                yield dist
 
     @classmethod
     def invalidate_caches(cls):
@@ -117,6 +126,8 @@ def test_dry_run_from_a_bare_copy(bare_tree: tuple[Path, Path], tmp_path: Path) 
     report = json.loads((out / "gpu_check.json").read_text())
     assert report["dry_run"] is True
     assert set(report["parts"]) == PARTS
+    wan = report["parts"].pop("wan_step")  # diffusers is absent here: skipped, saying why
+    assert wan["status"] == "skipped" and "diffusers is not installed" in wan["note"]
     for name, entry in report["parts"].items():
         assert entry["status"] == "ok", (name, entry.get("error"), entry.get("traceback"))
         values = numbers(entry["result"])
@@ -144,9 +155,41 @@ def test_dry_run_from_a_bare_copy(bare_tree: tuple[Path, Path], tmp_path: Path) 
     assert cost["cached"]["extra_trainable_mib"] > 0
 
     md = (out / "gpu_check.md").read_text()
-    for line in ("| train_step | ok |", "| trace_anything | ok |", "| cost | ok |", "| bf16 |",
+    for line in ("| train_step | ok |", "| trace_anything | ok |", "| cost | ok |",
+                 "| wan_step | skipped |", "| bf16 |",
                  "| online |", report["device"]["name"]):
         assert line in md
+
+
+def test_wan_step_where_diffusers_is_installed(bare_tree: tuple[Path, Path], tmp_path: Path) -> None:
+    tree, site = bare_tree
+    out = tmp_path / "out"
+    res = run_check(tree, site, out, "--parts", "wan_step", absent=WITH_DIFFUSERS)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
+    report = json.loads((out / "gpu_check.json").read_text())
+    entry = report["parts"]["wan_step"]
+    assert entry["status"] == "ok", (entry.get("error"), entry.get("traceback"))
+    result = entry["result"]
+    assert result["tried"] == [{"depth": 3, "outcome": "ran"}]  # the largest dry-run depth fits
+    step = result["step"]
+    assert step["depth"] == 3 and step["aligned_block"] == "transformer.blocks.2"  # floor(2/3 * 3)
+    assert all(step["checks"].values()) and 0 < step["vae_share_of_step"] < 1
+    assert result["estimate_gib"]["3"] > result["estimate_gib"]["2"] > 0
+    assert all(math.isfinite(v) for v in numbers(step))
+    assert not any(n.startswith(("wam4d.store.cache", "wam4d.eval")) for n in report["modules"])
+    assert "| 3 | transformer.blocks.2 |" in (out / "gpu_check.md").read_text()
+
+
+def test_the_wan_depth_is_the_largest_estimated_to_fit() -> None:
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        from gpu_check_wan import choose_depth
+    finally:
+        sys.path.remove(str(REPO / "benchmarks"))
+    need = {30: 85.0, 24: 71.0, 20: 60.0, 8: 25.0}.__getitem__
+    assert choose_depth([20, 30, 8, 24], need, 72.0) == [24, 20, 8]  # then smaller ones on OOM
+    assert choose_depth([20, 30, 8, 24], need, 200.0) == [30, 24, 20, 8]
+    assert choose_depth([20, 30, 8, 24], need, 10.0) == [8]  # none estimated to fit: the smallest
 
 
 def test_a_missing_package_fails_its_part_only(bare_tree: tuple[Path, Path], tmp_path: Path) -> None:
@@ -168,7 +211,7 @@ def test_a_missing_package_fails_its_part_only(bare_tree: tuple[Path, Path], tmp
 def test_run_parts_skips_records_failures_and_continues() -> None:
     sys.path.insert(0, str(REPO / "benchmarks"))
     try:
-        from gpu_check_run import run_parts
+        from gpu_check_run import SkipPart, run_parts
     finally:
         sys.path.remove(str(REPO / "benchmarks"))
     calls: list[str] = []
@@ -183,11 +226,14 @@ def test_run_parts_skips_records_failures_and_continues() -> None:
 
     funcs = {"boom": part("boom", ValueError("broken input")), "ok": part("ok", {"x": 1.5}),
              "checks": part("checks", {"failed_checks": ["loss finite"]}),
+             "absent": part("absent", SkipPart("an optional package is not installed")),
              "huge": part("huge", {"x": 1.0})}
-    budgets = {"boom": (5.0, 0.0), "ok": (5.0, 0.0), "checks": (5.0, 0.0), "huge": (5.0, 1e9)}
+    budgets = {"boom": (5.0, 0.0), "ok": (5.0, 0.0), "checks": (5.0, 0.0), "absent": (5.0, 0.0),
+               "huge": (5.0, 1e9)}
     records: dict[str, dict] = {}
     run_parts(list(funcs), funcs, budgets, 60.0, lambda name, entry: records.__setitem__(name, entry))
-    assert calls == ["boom", "ok", "checks"]
+    assert calls == ["boom", "ok", "checks", "absent"]
+    assert records["absent"]["status"] == "skipped" and "optional package" in records["absent"]["note"]
     assert records["boom"]["status"] == "failed" and "ValueError: broken input" in records["boom"]["error"]
     assert records["ok"] == {"status": "ok", "seconds": records["ok"]["seconds"], "result": {"x": 1.5}}
     assert records["checks"]["status"] == "failed" and "loss finite" in records["checks"]["error"]
