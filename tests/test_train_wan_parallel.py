@@ -1,4 +1,5 @@
-"""The ``wan`` backbone under torchrun: 2 CPU processes (gloo), DDP and FSDP2.
+"""The ``wan`` backbone under torchrun: 2 CPU processes (gloo), DDP and FSDP2, with the VAE's
+latents encoded once (``store.latents``: each rank its share of the episodes).
 
 The first step of a 2-process run computes, on rank 0, exactly what one process
 computes on rank 0's windows with rank 0's noise; DDP keeps both ranks' weights
@@ -16,6 +17,7 @@ import pytest
 import torch
 from fixtures_train import tiny_wan_config
 
+from wam4d.config import StoreConfig
 from wam4d.train import checkpoint as ck
 from wam4d.train.align import module_hash
 from wam4d.train.data import collate
@@ -31,15 +33,17 @@ from pathlib import Path
 sys.path.insert(0, {tests!r})
 import torch.distributed as dist
 from fixtures_train import tiny_wan_config
+from wam4d.config import StoreConfig
 from wam4d.train.align import module_hash
 from wam4d.train.trainer import Trainer
 
 out, ds, cache, run = Path({out!r}), {dataset!r}, {cache!r}, {run!r}
-ddp = Trainer(tiny_wan_config(out / "ddp", ds, cache, **run))
+store = StoreConfig(latents=True, latents_dir=str(out / "latents"))  # each rank encodes its share
+ddp = Trainer(tiny_wan_config(out / "ddp", ds, cache, **run), store=store)
 first = next(iter(ddp.sampler))
 ddp.fit()
 fsdp = Trainer(tiny_wan_config(out / "fsdp", ds, cache, parallel="fsdp",
-                               activation_checkpointing=True, **run))
+                               activation_checkpointing=True, **run), store=store)
 fsdp.fit()
 local = sum(p.to_local().numel() for p in fsdp.objective.model.transformer.blocks.parameters())
 doc = {{"rank": ddp.rank, "world": ddp.world, "first": first, "model": module_hash(ddp.model),
@@ -75,8 +79,13 @@ def test_ddp_first_step_is_the_one_process_step_and_ranks_stay_equal(runs, tmp_p
     assert ranks[0]["model"] == ranks[1]["model"]  # gradients were averaged every step
     ddp = metrics(runs / "ddp")
     assert [m["step"] for m in ddp] == [1, 2, 3]  # rank 0 writes, once per step
-    # one process, the same initial weights (seed 0), rank 0's windows and noise
-    one = Trainer(tiny_wan_config(tmp_path / "one", tiny_dataset, train_cache, **RUN))
+    # one process, the same initial weights (seed 0), rank 0's windows and noise, and the
+    # latents the two ranks encoded (every episode's files there, none encoded again)
+    store = StoreConfig(latents=True, latents_dir=str(runs / "latents"))
+    one = Trainer(tiny_wan_config(tmp_path / "one", tiny_dataset, train_cache, **RUN), store=store)
+    files = sorted(one.latents.path.glob("episode_*.npy"))
+    assert len(files) == len(one.parts.train_eps + one.parts.val_eps)
+    assert all(f.stat().st_mtime < (runs / "ddp" / "metrics.jsonl").stat().st_mtime for f in files)
     batch = collate([one.train_set[i] for i in ranks[0]["first"]])
     noise = draw_noise(one.model, 2, noise_seed(0, 0, 0, 0), one.device, one.cfg.time_shift)
     one.objective.train()
