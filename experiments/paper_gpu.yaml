@@ -131,7 +131,10 @@ arms:
   # and AdamW moments of 5 B parameters are ~80 GB before activations (recomputed here): a GPU
   # of 96 GB or more (H200), or these arms' `wam4d train` under torchrun with
   # train.parallel: fsdp. wan_fastwam's paired control is wan_baseline (same backbone and
-  # batches): compare the two rows, or run the pair with `control: wan_baseline`.
+  # batches): compare the two rows, or run the pair with `control: wan_baseline`. The action
+  # branch is the light cross-attention head; train.backbone_args.action_head: {kind:
+  # shared_attention, width: W} gives the mixture-of-transformers expert instead (one layer
+  # per Wan block; train/README.md), W being a choice this file does not make.
   - name: wan_baseline
     about: the pretrained Wan2.2-TI2V-5B WAM without alignment (lambda_motion = lambda_dest = 0)
     overrides:
