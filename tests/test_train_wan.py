@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from fixtures_train import tiny_train_config
+from fixtures_train import TINY_WAN_ARGS, tiny_wan_config
 
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
@@ -19,23 +19,13 @@ from wam4d.train.align import Aligner, LossOptions, latent_frame_groups
 from wam4d.train.step import Objective, Weights, draw_noise
 from wam4d.train.trainer import Trainer, train
 
-# 64 px -> the residual VAE's 16x -> 4x4 latents, transformer patch 1 -> a 4x4 token grid per
-# latent frame; 5 window frames (1 + 4) -> 2 latent frames
-TINY_ARGS = {"init": "random", "transformer": {"patch_size": [1, 1, 1]}}
 DATA = dict(image_h=64, image_w=64, future_frames=4, action_dim=4, action_chunk=4, state_dim=8,
             text_dim=512)
 
 
-def wan_config(output, dataset, cache="", **overrides):
-    base = dict(backbone="wan", preset="default", backbone_args=TINY_ARGS, image_size=64, patch=16,
-                future_frames=4, frame_stride=1, action_chunk=4, steps=3, log_every=1, val_every=3,
-                ckpt_every=2, batch_size=2, val_windows=2)
-    return tiny_train_config(output, dataset, cache, **{**base, **overrides})
-
-
 def tiny_wan(**fields):
     torch.manual_seed(0)
-    return BACKBONES.get("wan")("default", **{**DATA, **fields}, **TINY_ARGS)
+    return BACKBONES.get("wan")("default", **{**DATA, **fields}, **TINY_WAN_ARGS)
 
 
 def window_batch(b=2, frames=5, seed=0):
@@ -48,7 +38,7 @@ def window_batch(b=2, frames=5, seed=0):
 @pytest.fixture(scope="module")
 def cached_run(tmp_path_factory, tiny_dataset, train_cache):
     out = tmp_path_factory.mktemp("wan") / "cached"
-    cfg = wan_config(out, tiny_dataset, train_cache)
+    cfg = tiny_wan_config(out, tiny_dataset, train_cache)
     Trainer(cfg).fit()
     return out, cfg
 
@@ -77,7 +67,7 @@ def test_cached_run_trains_aligns_the_default_block_and_records_wan(cached_run, 
 
 @pytest.mark.parametrize("mode", ["baseline", "online"])
 def test_three_steps_in_baseline_and_online_mode(tmp_path, tiny_dataset, tiny_cache, mode):
-    cfg = wan_config(tmp_path / mode, tiny_dataset, tiny_cache if mode == "online" else "", mode=mode,
+    cfg = tiny_wan_config(tmp_path / mode, tiny_dataset, tiny_cache if mode == "online" else "", mode=mode,
                      ema=0.0, val_windows=1)
     last = train(cfg)
     assert math.isfinite(last["loss/total"]) and math.isfinite(last["loss/action"])
@@ -247,6 +237,106 @@ def test_fsdp_with_activation_checkpointing_matches_the_plain_run(cached_run, tm
 
 def test_bf16_autocast_step(tmp_path, tiny_dataset, train_cache):
     """What a GPU runs by default (precision auto = bf16): Wan keeps its norms in float32."""
-    last = train(wan_config(tmp_path / "bf16", tiny_dataset, train_cache, precision="bf16", steps=2,
+    last = train(tiny_wan_config(tmp_path / "bf16", tiny_dataset, train_cache, precision="bf16", steps=2,
                             val_every=2, ema=0.0, val_windows=1))
     assert all(math.isfinite(last[k]) for k in ("loss/total", "loss/motion", "val/total"))
+
+
+def test_one_eval_episode_on_metaworld_with_video_decoded_through_the_vae(cached_run, tmp_path):
+    """``wam4d eval`` on a ``wan`` checkpoint: a clean rollout and its video prediction."""
+    from wam4d.config import EvalConfig
+    from wam4d.eval.analyses import evaluate
+    from wam4d.eval.rollout import read_episodes
+
+    out, _ = cached_run
+    cfg = EvalConfig(checkpoint=str(out), output=str(tmp_path / "eval"), tasks=("reach-v3",),
+                     episodes_per_task=1, horizon=8, workers=1, videos_per_condition=0,
+                     perturbations=(), suite=(), videopred_episodes=1, videopred_samples=2,
+                     flow_steps=2, name="wan")
+    summary = evaluate(cfg, "rollouts")
+    [episode] = read_episodes(tmp_path / "eval" / "rollouts" / "wan" / "clean")
+    assert episode["task"] == "reach-v3" and 0 < episode["length"] <= 8
+    assert 0.0 <= summary["conditions"]["clean"]["overall"]["success_rate"] <= 1.0
+    doc = evaluate(cfg, "videopred")
+    clean = doc["conditions"]["clean"]
+    # 4 future frames per prediction (one latent frame decoded by the causal VAE), scored
+    # against the simulator's frames 1..4 steps ahead that the 8-step episode reached
+    assert len(clean["pairs"]) == 4 and clean["pairs"][0] > 0
+    assert 0.0 < clean["psnr"] < 100.0 and -1.0 <= clean["ssim"] <= 1.0
+    assert clean["baselines"]["copy"]["pairs"] == clean["pairs"]
+
+
+def test_latents_encoded_once_train_as_per_batch_and_are_verified(cached_run, tmp_path,
+                                                                     tiny_dataset):
+    """store.latents: the VAE runs once per window before training, the curve is the per-batch
+    one, a second run reuses the files, another window gets another folder, damage is refused."""
+    from wam4d.config import StoreConfig
+    from wam4d.train.data import normalise_frames
+    from wam4d.train.latents import prepare_latents
+
+    straight, cfg = cached_run
+    store = StoreConfig(latents=True, latents_dir=str(tmp_path / "latents"))
+    trainer = Trainer(dataclasses.replace(cfg, output=str(tmp_path / "run")), store=store)
+    trainer.fit()
+
+    def losses(path):
+        lines = [json.loads(x) for x in (path / "metrics.jsonl").read_text().splitlines()]
+        return [m[k] for m in lines for k in ("loss/total", "loss/latent", "loss/action",
+                                              "loss/motion", "val/total") if k in m]
+
+    assert np.allclose(losses(tmp_path / "run"), losses(straight), rtol=1e-5, atol=0)
+    p, lat = trainer.parts, trainer.latents
+    assert lat.path.parent == tmp_path / "latents" and (lat.path / "identity.json").is_file()
+    assert ck.load_checkpoint(tmp_path / "run")["meta"]["latents"]["digest"] == lat.digest
+    ep, t = p.train_windows[len(p.train_windows) // 2]
+    frames = normalise_frames(torch.from_numpy(p.arrays.frames[ep][t + p.spec.offsets]))[None]
+    assert lat.window(ep, t).shape == (2, 16, 8)  # 1 + 1 latent frames, 4x4 positions, z = 8
+    assert torch.allclose(torch.from_numpy(lat.window(ep, t)), p.model.encode_frames(frames)[0],
+                          atol=1e-6)
+    episodes = p.train_eps + p.val_eps
+    files = sorted(lat.path.glob("episode_*"))
+    assert len(files) == 2 * len(episodes)  # one array and one marker per episode
+    stamps = [f.stat().st_mtime_ns for f in files]
+    again = prepare_latents(p.model, p.info, p.arrays, p.spec, p.hw, episodes, tmp_path / "latents")
+    assert again.digest == lat.digest and [f.stat().st_mtime_ns for f in files] == stamps
+    spec2 = dataclasses.replace(p.spec, frame_stride=2)
+    other = prepare_latents(p.model, p.info, p.arrays, spec2, p.hw, episodes[:1], tmp_path / "latents")
+    assert other.digest != lat.digest
+    damaged = lat.file(episodes[0])
+    data = bytearray(damaged.read_bytes())
+    data[-5] ^= 0xFF
+    damaged.write_bytes(bytes(data))
+    with pytest.raises(Wam4dError, match=rf"(?s){damaged.name}: content differs.*delete each named file"):
+        prepare_latents(p.model, p.info, p.arrays, p.spec, p.hw, episodes, tmp_path / "latents")
+    with pytest.raises(ConfigError, match="store.latents: the WamDiT backbone has no learnt latent"):
+        from wam4d.train.wam_dit import build_wam_dit
+
+        prepare_latents(build_wam_dit("tiny", image_h=16, image_w=16), p.info, p.arrays, p.spec,
+                        p.hw, episodes, tmp_path / "latents")
+
+
+def test_paper_gpu_has_the_fastwam_shaped_arms_on_the_trace_anything_cache(tmp_path):
+    """experiments/paper_gpu.yaml: the pretrained Wan2.2-TI2V-5B aligned at block 20 of 30 with
+    the official projectors and weights, beside its unaligned control; store.latents does not
+    split the teacher cache (it is no part of a result)."""
+    from pathlib import Path
+
+    from wam4d.compare.plan import arm_config, load_experiment
+    from wam4d.compare.run import build_plan
+
+    exp = load_experiment(Path(__file__).parent.parent / "experiments" / "paper_gpu.yaml",
+                          results_dir=tmp_path / "results")
+    arms = {a.name: arm_config(exp, a) for a in exp.arms}
+    wan, control = arms["wan_fastwam"], arms["wan_baseline"]
+    t, a = wan.train, wan.train.align
+    assert t.backbone == "wan" and "Wan2.2-TI2V-5B" in t.backbone_args["pretrained"]
+    assert wan.store.latents and t.preset == "default" and t.image_size // t.patch == 8
+    assert (a.layer, a.variant, a.proj_dim, a.student_hidden, a.teacher_hidden) == (
+        20, "official_fastwam", 2048, 2048, 3072)
+    assert (a.lambda_motion, a.lambda_dest) == (0.005, 0.01)  # 0.01 (1.0 L_dest + 0.5 L_motion)
+    assert (t.video_target, t.video_prediction, t.latent_loss) == ("frame", "velocity", "velocity")
+    assert control.train.align.lambda_motion == control.train.align.lambda_dest == 0.0
+    assert dataclasses.replace(control.train, align=a) == t
+    plan = build_plan(exp)
+    caches = {s.arm: s.section.cache for s in plan.steps if s.kind == "train" and s.seed == 0}
+    assert caches["wan_fastwam"] == caches["wan_baseline"] == caches["trace_anything"]
