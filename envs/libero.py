@@ -162,7 +162,7 @@ class LiberoTask:
 
     def __init__(self, suite: str, task_id: int, image_size: int = 128,
                  cameras: tuple[str, ...] = CAMERAS, shadows: bool = False,
-                 settle_steps: int = SETTLE_STEPS):
+                 settle_steps: int = SETTLE_STEPS, make_env: Any = None):
         libero_pkg = _libero()
         check_assets(Path(libero_pkg.__file__).parent)
         check_task(suite, task_id)
@@ -182,10 +182,11 @@ class LiberoTask:
         self.max_steps = max_steps(suite)
         bddl = os.path.join(libero_pkg.get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
         # No per-step camera observations and no robosuite render context:
-        # images come from render() only.
-        self.env = OffScreenRenderEnv(bddl_file_name=bddl, use_camera_obs=False,
-                                      has_offscreen_renderer=False, hard_reset=True,
-                                      camera_names=list(self.cameras))
+        # images come from render() only. ``make_env`` builds another scene
+        # (a LIBERO-Plus variant, envs/libero_plus.py) the same way.
+        self.env = make_env() if make_env is not None else OffScreenRenderEnv(
+            bddl_file_name=bddl, use_camera_obs=False, has_offscreen_renderer=False,
+            hard_reset=True, camera_names=list(self.cameras))
         self.init_states = np.asarray(get_task_init_states(s, self.task_id))
         self._renderer: Any = None
         self._raw: dict[str, Any] | None = None
@@ -220,12 +221,16 @@ class LiberoTask:
         self._close_renderer()  # the hard reset replaces the model it draws
         self.env.reset()
         self._configure_model()
-        self._raw = self.env.set_init_state(self.init_states[int(seed) % len(self.init_states)])
+        self._raw = self._apply_init_state(self.init_states[int(seed) % len(self.init_states)])
         noop = np.asarray(get_libero_dummy_action(), dtype=np.float64)
         for _ in range(self.settle_steps):
             self._raw, _, _, _ = self.env.step(noop)
         self._steps = 0
         return self.proprio()
+
+    def _apply_init_state(self, state: np.ndarray) -> dict[str, Any]:
+        """Load a recorded initial scene; returns robosuite's observation."""
+        return self.env.set_init_state(state)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, dict[str, Any]]:
         """One control step; ``info`` has ``success`` and ``truncated`` (budget spent)."""

@@ -12,6 +12,14 @@ PERTURBATIONS = Registry("perturbation", {
     "background": "wam4d.eval.perturb_visual:Background",
     "noise": "wam4d.eval.perturb:SensorNoise",
     "layout": "wam4d.eval.perturb:Layout",
+    # LIBERO: LIBERO-Plus's own variants, light and background approximated (perturb_libero.py)
+    "libero/camera": "wam4d.eval.perturb_libero:NativeCamera",
+    "libero/robot": "wam4d.eval.perturb_libero:NativeRobot",
+    "libero/language": "wam4d.eval.perturb_libero:NativeLanguage",
+    "libero/light": "wam4d.eval.perturb_libero:LiberoLighting",
+    "libero/background": "wam4d.eval.perturb_libero:LiberoBackground",
+    "libero/noise": "wam4d.eval.perturb_libero:NativeNoise",
+    "libero/layout": "wam4d.eval.perturb_libero:NativeLayout",
 })
 
 # Every analysis ``wam4d eval`` runs, by name: (ctx, *, resume, overwrite) -> result.

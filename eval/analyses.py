@@ -27,13 +27,16 @@ log = get_logger("wam4d.eval")
 
 def perturbation_listing() -> str:
     from wam4d.eval import PERTURBATIONS
-    from wam4d.eval.perturb import DIMENSIONS, LEVELS
+    from wam4d.eval.perturb import DIMENSIONS, LEVELS, registry_name
 
     lines = [f"levels: {', '.join(map(str, LEVELS))} (1 mild ... 5 severe); draws seeded by "
              "eval.perturbation_seed and the episode seed"]
-    for name in DIMENSIONS:
-        cls = PERTURBATIONS.get(name)
-        lines.append(f"{name:11s} changes {cls.fields}\n{'':11s} {cls.levels_doc}")
+    for benchmark, title in (("metaworld", "Meta-World"), ("libero", "LIBERO (LIBERO-Plus)")):
+        lines.append(f"\n{title}:")
+        for name in DIMENSIONS:
+            cls = PERTURBATIONS.get(registry_name(name, benchmark))
+            origin = f" [{cls.origin}]" if cls.origin else ""
+            lines.append(f"{name:11s} changes {cls.fields}{origin}\n{'':11s} {cls.levels_doc}")
     return "\n".join(lines)
 
 
@@ -43,9 +46,10 @@ def rollouts(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     summary = run_conditions(ctx, "rollouts", single_conditions(cfg, cfg.perturbations),
                              resume=resume, overwrite=overwrite)
     _print(summary)
+    rename, note = labels(cfg.perturbations, ctx.info.benchmark)
     model_tables(Path(cfg.output) / "rollouts", "rollouts", ["clean", *cfg.perturbations],
-                 f"Rollouts: clean and perturbed (level {cfg.level}), {len(ctx.tasks)} tasks",
-                 average=False)
+                 f"Rollouts: clean and perturbed (level {cfg.level}), {len(ctx.tasks)} {_bench(ctx)}tasks",
+                 rename=rename, average=False, note=note)
     return summary
 
 
@@ -56,9 +60,21 @@ def _rates(summary: dict[str, Any]) -> tuple[dict[str, float], dict[str, tuple[f
     return rates, cis
 
 
+def labels(names: tuple[str, ...] | list[str], benchmark: str) -> tuple[dict[str, str], str]:
+    """Column labels and footnote saying which dimensions are native (LIBERO-Plus) or approximated."""
+    from wam4d.eval.perturb_libero import labels as libero_labels
+
+    return libero_labels(names, benchmark)
+
+
+def _bench(ctx: Context) -> str:
+    return "LIBERO " if ctx.info.benchmark == "libero" else ""
+
+
 def model_tables(root: Path, analysis: str, columns: list[str], title: str,
-                 rename: dict[str, str] | None = None, average: bool = True) -> dict[str, Any]:
-    """The table over every model evaluated into ``root`` (rows = models)."""
+                 rename: dict[str, str] | None = None, average: bool = True,
+                 note: str = "") -> dict[str, Any]:
+    """The table over every model evaluated into ``root`` (rows = models); ``note`` goes below it."""
     from wam4d.eval.report import bar_plot, model_table
 
     rename = rename or {}
@@ -69,11 +85,11 @@ def model_tables(root: Path, analysis: str, columns: list[str], title: str,
         errs[model] = {rename.get(c, c): v for c, v in cis.items()}
     cols = [rename.get(c, c) for c in columns]
     md = f"# {title}\n\nSuccess rates (%), overall across tasks.\n\n" + model_table(rows, cols, average=average)
-    (root / f"{analysis}.md").write_text(md)
+    (root / f"{analysis}.md").write_text(md + (f"\n{note}\n" if note else ""))
     # where clean is no column of its own (the suite), each model's clean rate is a line
     reference = {m: r["clean"] for m, r in rows.items() if "clean" in r and "clean" not in cols}
     bar_plot(rows, cols, root / f"{analysis}.png", title=title, errors=errs, reference=reference)
-    table = {"columns": cols, "rows": rows, "ci95": errs}
+    table = {"columns": cols, "rows": rows, "ci95": errs, **({"note": note} if note else {})}
     write_json_atomic(root / f"{analysis}.json", table)
     return table
 
@@ -84,8 +100,11 @@ def suite(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     summary = run_conditions(ctx, "suite", single_conditions(cfg, cfg.suite), resume=resume,
                              overwrite=overwrite)
     root = Path(cfg.output) / "suite"
+    rename, note = labels(cfg.suite, ctx.info.benchmark)
+    name = "LIBERO-Plus perturbation suite" if ctx.info.benchmark == "libero" else "Perturbation suite"
     table = model_tables(root, "suite", list(cfg.suite),
-                         f"Perturbation suite (level {cfg.level}), {len(ctx.tasks)} tasks")
+                         f"{name} (level {cfg.level}), {len(ctx.tasks)} {_bench(ctx)}tasks",
+                         rename=rename, note=note)
     rates, _ = _rates(summary)
     print((root / "suite.md").read_text())
     print(f"clean success: {100 * rates['clean']:.1f} %")
@@ -100,54 +119,65 @@ def clean2rand(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]
     rand = Condition("rand", tuple(cfg.randomize), cfg.level, cfg.perturbation_seed)
     run_conditions(ctx, "clean2rand", [clean_condition(), rand], resume=resume, overwrite=overwrite)
     root = Path(cfg.output) / "clean2rand"
+    rename, note = labels(cfg.randomize, ctx.info.benchmark)
     table = model_tables(root, "clean2rand", ["clean", "rand"],
-                         f"Clean -> randomised ({', '.join(cfg.randomize)} at level {cfg.level})",
-                         rename={"clean": "clean", "rand": "rand."})
+                         f"Clean -> randomised ({', '.join(rename.get(n, n) for n in cfg.randomize)} "
+                         f"at level {cfg.level})", rename={"clean": "clean", "rand": "rand."}, note=note)
     print((root / "clean2rand.md").read_text())
     return table
 
 
 def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
     """One picture per dimension: rows = levels (clean first), columns = episode seeds."""
-    from wam4d.envs.metaworld import MetaWorldTask
-    from wam4d.eval.perturb import DIMENSIONS, LEVELS, PerturbedTask, build
+    from wam4d.envs.benchmarks import make_task
+    from wam4d.eval.perturb import DIMENSIONS, LEVELS, build
+    from wam4d.eval.perturb_libero import perturbed, scene
     from wam4d.eval.report import image_grid, text_tile
 
     out = Path(ctx.cfg.output) / "viz-perturbations"
-    task = MetaWorldTask(ctx.tasks[0], ctx.info.image_size, (ctx.info.camera,))
+    bench, task_name, cam = ctx.info.benchmark, ctx.tasks[0], ctx.info.camera
+    tasks: dict[str, Any] = {}  # one task per scene (LIBERO-Plus camera / robot / layout variants)
+
+    def env_for(perts: list[Any]) -> Any:
+        name = scene(perts, task_name) if bench == "libero" else ""
+        if name not in tasks:
+            tasks[name] = make_task(bench, task_name, ctx.info.image_size, (cam,), name)
+        return perturbed(tasks[name], perts, bench)
+
     ep_seeds = ctx.seeds(seeds)
     overview: list[list[np.ndarray]] = []
     notes: dict[str, Any] = {}
     try:
-        clean = []
+        clean, plain = [], env_for([])
         for s in ep_seeds:
-            PerturbedTask(task, []).reset(s)
-            clean.append(task.render(ctx.info.camera))
+            plain.reset(s)
+            clean.append(plain.render(cam))
         for name in DIMENSIONS:
             rows, texts = [clean], {}
             for level in LEVELS:
-                env = PerturbedTask(task, [build(name, level, ctx.cfg.perturbation_seed)])
                 row = []
                 for s in ep_seeds:
+                    env = env_for([build(name, level, ctx.cfg.perturbation_seed, bench)])
                     env.reset(s)
-                    image = env.render(ctx.info.camera)
+                    image = env.render(cam)
                     if name == "language":  # show what changes: the words
                         image = text_tile(env.instruction, image.shape[0])
                     row.append(image)
                     texts.setdefault(level, env.instruction)
                 rows.append(row)
             if name == "language":
-                rows[0] = [text_tile(task.instruction, clean[0].shape[0]) for _ in ep_seeds]
+                rows[0] = [text_tile(plain.instruction, clean[0].shape[0]) for _ in ep_seeds]
                 notes["language"] = texts
             labels = ["clean"] + [f"level {lv}" for lv in LEVELS]
             image_grid(rows, labels, [f"seed {s}" for s in ep_seeds], out / f"{name}.png",
-                       title=f"{name} on {ctx.tasks[0]}")
+                       title=f"{name} on {task_name}")
             overview.append([r[0] for r in rows])
         image_grid(overview, list(DIMENSIONS), ["clean"] + [f"level {lv}" for lv in LEVELS],
-                   out / "all.png", title=f"perturbations on {ctx.tasks[0]} (seed {ep_seeds[0]})")
+                   out / "all.png", title=f"perturbations on {task_name} (seed {ep_seeds[0]})")
     finally:
-        task.close()
-    write_json_atomic(out / "viz.json", {"task": ctx.tasks[0], "seeds": ep_seeds, **notes,
+        for t in tasks.values():
+            t.close()
+    write_json_atomic(out / "viz.json", {"task": task_name, "seeds": ep_seeds, **notes,
                                          "pictures": sorted(p.name for p in out.glob("*.png"))})
     print(f"pictures: {out.resolve()}")
     return out

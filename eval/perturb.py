@@ -45,6 +45,9 @@ class Perturbation:
 
     name: ClassVar[str] = ""
     fields: ClassVar[str] = ""  # what it changes (for listings and reports)
+    # Where it comes from, for table labels: "" (this project's, Meta-World), "native"
+    # (a LIBERO-Plus variant) or "approximation" (this project's stand-in for a LIBERO-Plus one).
+    origin: ClassVar[str] = ""
     levels_doc: ClassVar[str] = ""
 
     def __init__(self, level: int, seed: int = 0):
@@ -119,17 +122,22 @@ class Pristine:
 _PRISTINE: weakref.WeakKeyDictionary[Any, Pristine] = weakref.WeakKeyDictionary()
 
 
-def pristine(task: Any) -> Pristine:
-    """The pristine snapshot of ``task`` (taken on first use, before any perturbation)."""
-    snap = _PRISTINE.get(task)
+def pristine(task: Any, fresh: bool = False) -> Pristine:
+    """The pristine snapshot of ``task`` (taken on first use, before any perturbation).
+
+    ``fresh`` takes it again: a LIBERO reset rebuilds the model, which is then pristine.
+    Tasks without Meta-World's hand start and sampling box record empty ones.
+    """
+    snap = None if fresh else _PRISTINE.get(task)
     if snap is None:
         m, env = task.model, task.env
+        space = getattr(env, "_random_reset_space", None)
         snap = Pristine(
             model={k: getattr(m, k).copy() for k in _MODEL_FIELDS},
             headlight={k: np.array(getattr(m.vis.headlight, k), dtype=np.float32) for k in _HEADLIGHT},
-            hand_init_pos=np.array(env.hand_init_pos, dtype=np.float64).copy(),
-            reset_low=np.array(env._random_reset_space.low, dtype=np.float64).copy(),
-            reset_high=np.array(env._random_reset_space.high, dtype=np.float64).copy())
+            hand_init_pos=np.array(getattr(env, "hand_init_pos", ()), dtype=np.float64).copy(),
+            reset_low=np.array(space.low if space is not None else (), dtype=np.float64).copy(),
+            reset_high=np.array(space.high if space is not None else (), dtype=np.float64).copy())
         _PRISTINE[task] = snap
     return snap
 
@@ -332,12 +340,18 @@ class SensorNoise(Perturbation):
         return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
-def build(name: str, level: int, seed: int = 0) -> Perturbation:
-    """The perturbation ``name`` at ``level`` (unknown names list the valid ones)."""
+def registry_name(name: str, benchmark: str = "metaworld") -> str:
+    """The registry entry of dimension ``name`` in ``benchmark`` (LIBERO's are ``libero/<name>``)."""
+    return name if benchmark == "metaworld" or "/" in name else f"{benchmark}/{name}"
+
+
+def build(name: str, level: int, seed: int = 0, benchmark: str = "metaworld") -> Perturbation:
+    """The perturbation ``name`` of ``benchmark`` at ``level`` (unknown names list the valid ones)."""
     from wam4d.eval import PERTURBATIONS
 
-    return PERTURBATIONS.get(name)(level, seed)
+    return PERTURBATIONS.get(registry_name(name, benchmark))(level, seed)
 
 
-def build_all(names: list[str] | tuple[str, ...], level: int, seed: int = 0) -> list[Perturbation]:
-    return [build(n, level, seed) for n in names]
+def build_all(names: list[str] | tuple[str, ...], level: int, seed: int = 0,
+              benchmark: str = "metaworld") -> list[Perturbation]:
+    return [build(n, level, seed, benchmark) for n in names]

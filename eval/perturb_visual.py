@@ -110,11 +110,12 @@ class Lighting(Perturbation):
         self.applied = {"gain": gain, "colour": colour, "turn_deg": np.rad2deg(angles)}
 
 
-def background_parts(model: Any) -> tuple[list[int], list[int], list[int]]:
-    """Geoms, untextured materials and textures of the floor, table, walls and sky."""
+def background_parts(model: Any, names: tuple[str, ...] = BACKGROUND_BODIES
+                     ) -> tuple[list[int], list[int], list[int]]:
+    """Geoms, untextured materials and textures of the floor, table, walls and sky (bodies ``names``)."""
     import mujoco
 
-    bodies = {i for i in range(model.nbody) if model.body(i).name in BACKGROUND_BODIES} | {0}
+    bodies = {i for i in range(model.nbody) if model.body(i).name in names} | {0}
     geoms = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in bodies]
     mats = sorted({int(model.geom_matid[g]) for g in geoms if model.geom_matid[g] >= 0})
     # MuJoCo draws a geom with a material in the material's colour unless the geom's own
@@ -156,10 +157,11 @@ class Background(Perturbation):
     fields = "model.tex_data (table/floor/wall/sky textures), model.geom_rgba, model.mat_rgba"
     levels_doc = ("blend 18 % x level of a random colour with a random checker / stripe / noise "
                   "pattern into every background texture and colour")
+    bodies: tuple[str, ...] = BACKGROUND_BODIES  # the scene's floor, table and wall bodies
 
     def after_reset(self, task: Any, rng: np.random.Generator) -> None:
         m, snap = task.model, pristine(task)
-        geoms, plain, textures = background_parts(m)
+        geoms, plain, textures = background_parts(m, self.bodies)
         alpha = 0.18 * self.level
         colour = rng.uniform(0.0, 1.0, size=3)
         kind, period = int(rng.integers(0, 3)), float(rng.uniform(8.0, 48.0))

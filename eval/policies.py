@@ -84,6 +84,13 @@ class PolicyInfo:
     codec: str                      # training video codec ('' when unknown)
     demo_seeds: dict[str, list[int]]
     identity: dict[str, Any]        # what names the model (path, step, fingerprint)
+    benchmark: str = "metaworld"    # wam4d.envs.benchmarks name (from the dataset's provenance)
+
+    @property
+    def action_dim(self) -> int:
+        from wam4d.envs.benchmarks import ACTION_DIMS
+
+        return ACTION_DIMS[self.benchmark]
 
 
 def _dataset_facts(root: str) -> tuple[dict[str, Any] | None, dict[str, list[int]]]:
@@ -113,6 +120,12 @@ def expert_info(dataset: str, camera: str, image_size: int) -> PolicyInfo:
     else:
         cam, size, tasks, codec = camera or "corner3", image_size, (), ""
     cam = camera_name(cam, prov)
+    from wam4d.envs.benchmarks import of_dataset
+
+    benchmark = of_dataset(prov, 0, f"eval.dataset {dataset}") if prov is not None else "metaworld"
+    if benchmark != "metaworld":
+        raise Wam4dError(f"eval.policy=expert: dataset {dataset} is a {benchmark} dataset; the eval "
+                         "stage's scripted expert drives Meta-World tasks only")
     return PolicyInfo(tasks=tasks, camera=cam, camera_key=camera_key(cam), image_size=size,
                       dataset_root=dataset if prov is not None else "", codec=codec, demo_seeds=seeds,
                       identity={"kind": "expert"})
@@ -125,7 +138,7 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
     key = str(policy.camera)
     hw = tuple(getattr(policy, "dataset_hw", ()) or ())
     if len(hw) == 2 and hw[0] != hw[1]:
-        raise Wam4dError(f"{path}: trained on {hw[0]}x{hw[1]} frames; Meta-World rendering is square")
+        raise Wam4dError(f"{path}: trained on {hw[0]}x{hw[1]} frames; simulator rendering is square")
     size = int(hw[0]) if hw else int(prov["image_size"]) if prov is not None else 0
     if not size:
         raise Wam4dError(f"{path}: cannot tell the training image resolution; set eval.dataset to the "
@@ -139,19 +152,29 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
     for attr in ("step", "fingerprint", "mode"):
         if getattr(policy, attr, None) is not None:
             identity[attr] = getattr(policy, attr)
+    from wam4d.envs.benchmarks import of_dataset
+
+    benchmark = of_dataset(prov, int(getattr(policy, "action_dim", 0) or 0), path)
     return PolicyInfo(tasks=tuple(policy.tasks), camera=camera_name(key, prov), camera_key=key,
                       image_size=size, dataset_root=dataset if prov is not None else "",
-                      codec=codec, demo_seeds=seeds, identity=identity)
+                      codec=codec, demo_seeds=seeds, identity=identity, benchmark=benchmark)
 
 
-def check_request(info: PolicyInfo, tasks: tuple[str, ...], camera: str, where: str) -> tuple[str, ...]:
-    """Requested tasks (empty = the policy's) and camera checked against the policy."""
-    from wam4d.envs.metaworld import check_tasks
+def check_request(info: PolicyInfo, tasks: tuple[str, ...], camera: str, where: str,
+                  benchmark: str = "") -> tuple[str, ...]:
+    """Requested benchmark (empty = the policy's), tasks (empty = the policy's) and camera
+    checked against the policy."""
+    from wam4d.envs.benchmarks import ACTION_DIMS, LABELS, check_tasks
 
+    if benchmark and benchmark != info.benchmark:
+        raise Wam4dError(f"{where}: eval.benchmark={benchmark} but the policy was trained on "
+                         f"{LABELS[info.benchmark]} ({ACTION_DIMS[info.benchmark]}-d actions, dataset "
+                         f"{info.dataset_root or 'unknown'}); a checkpoint is evaluated on its own "
+                         "benchmark: leave eval.benchmark empty")
     tasks = tuple(tasks) or info.tasks
     if not tasks:
         raise Wam4dError(f"{where}: no tasks to evaluate; set eval.tasks (e.g. [reach-v3])")
-    check_tasks(tasks)
+    check_tasks(info.benchmark, tasks, where)
     if info.tasks:
         other = [t for t in tasks if t not in info.tasks]
         if other:

@@ -60,8 +60,8 @@ class Condition:
     level: int = 1
     seed: int = 0
 
-    def build(self) -> list[Any]:
-        return build_all(self.perturbations, self.level, self.seed)
+    def build(self, benchmark: str = "metaworld") -> list[Any]:
+        return build_all(self.perturbations, self.level, self.seed, benchmark)
 
 
 @dataclass(frozen=True)
@@ -76,6 +76,8 @@ class Settings:
     videopred: bool = False
     videopred_flow_steps: int = 1  # denoising steps of the predicted frames (1 = the mean prediction)
     videopred_samples: int = 1  # noise draws averaged per predicted frame
+    benchmark: str = "metaworld"  # wam4d.envs.benchmarks: which simulator and task names
+    action_dim: int = 4  # the benchmark's action size (a policy's chunk must match it)
 
 
 @dataclass(frozen=True)
@@ -106,8 +108,11 @@ def act_seed(seed: int, step: int) -> int:
 def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings: Settings, *,
                 keep_frames: bool = False) -> Episode:
     """One closed-loop episode; returns its record (success, progress, length, ...)."""
-    from wam4d.envs.metaworld import proprio
+    from functools import partial
 
+    from wam4d.envs import benchmarks
+
+    proprio = partial(benchmarks.proprio, settings.benchmark)
     if hasattr(policy, "reset"):
         policy.reset(task=task, seed=seed)
     obs = env.reset(seed)
@@ -141,9 +146,10 @@ def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings:
                     samples=settings.videopred_samples, seed=kwargs["seed"]))))
             act_time += time.perf_counter() - t0
             decisions += 1
-            if chunk.ndim != 2 or chunk.shape[1] != 4 or not len(chunk) or not np.isfinite(chunk).all():
-                raise Wam4dError(f"policy returned an action chunk of shape {chunk.shape} "
-                                 "(need [chunk, 4], finite) for {task} seed {seed}")
+            if (chunk.ndim != 2 or chunk.shape[1] != settings.action_dim or not len(chunk)
+                    or not np.isfinite(chunk).all()):
+                raise Wam4dError(f"policy returned an action chunk of shape {chunk.shape} (need "
+                                 f"[chunk, {settings.action_dim}], finite) for {task} seed {seed}")
             queue = list(chunk[: settings.execute_steps])
         obs, reward, info = env.step(np.clip(queue.pop(0), -1.0, 1.0))
         ret += reward
@@ -184,20 +190,29 @@ def _init_worker(spec: PolicySpec, settings: Settings, policy: Any = None, proce
     _WORKER.update(policy=policy if policy is not None else spec.load(), settings=settings, envs={})
 
 
-def _task_env(task: str) -> Any:
-    from wam4d.envs.metaworld import MetaWorldTask
+def _task_env(task: str, scene: str = "") -> Any:
+    """This worker's task (one per task and scene: building a LIBERO scene takes seconds)."""
+    from wam4d.envs.benchmarks import make_task
 
     envs = _WORKER["envs"]
-    if task not in envs:
+    if (task, scene) not in envs:
         s: Settings = _WORKER["settings"]
-        envs[task] = MetaWorldTask(task, s.image_size, (s.camera,))
-    return envs[task]
+        envs[task, scene] = make_task(s.benchmark, task, s.image_size, (s.camera,), scene)
+    return envs[task, scene]
+
+
+def condition_env(task: str, perturbations: list[Any], benchmark: str) -> PerturbedTask:
+    """The perturbed task of one job (a LIBERO-Plus scene variant where one is asked for)."""
+    from wam4d.eval.perturb_libero import perturbed, scene
+
+    name = scene(perturbations, task) if benchmark == "libero" else ""
+    return perturbed(_task_env(task, name), perturbations, benchmark)
 
 
 def _run_job(job: Job) -> dict[str, Any]:
     """Run one job in this worker; write its video; return its record."""
     settings: Settings = _WORKER["settings"]
-    env = PerturbedTask(_task_env(job.task), job.condition.build())
+    env = condition_env(job.task, job.condition.build(settings.benchmark), settings.benchmark)
     keep = bool(job.video) or settings.videopred
     ep = run_episode(env, _WORKER["policy"], job.task, job.seed, settings, keep_frames=keep)
     rec = {"condition": job.condition.name, "episode": job.episode, **ep.record}

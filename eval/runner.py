@@ -64,7 +64,8 @@ class Context:
         return Settings(camera=self.info.camera, image_size=self.info.image_size, horizon=c.horizon,
                         execute_steps=c.execute_steps, flow_steps=c.flow_steps, videopred=videopred,
                         videopred_flow_steps=c.videopred_flow_steps or c.flow_steps,
-                        videopred_samples=c.videopred_samples)
+                        videopred_samples=c.videopred_samples, benchmark=self.info.benchmark,
+                        action_dim=self.info.action_dim)
 
 
 def model_name(cfg: EvalConfig) -> str:
@@ -90,7 +91,7 @@ def prepare(cfg: EvalConfig) -> Context:
         spec = PolicySpec("checkpoint", cfg.checkpoint, cfg.device)
         policy = spec.load()
         info = checkpoint_info(policy, cfg.checkpoint, cfg.dataset)
-    tasks = check_request(info, cfg.tasks, cfg.camera, where)
+    tasks = check_request(info, cfg.tasks, cfg.camera, where, cfg.benchmark)
     ctx = Context(cfg, spec, info, policy, model_name(cfg), tasks)
     check_seeds(info, tasks, ctx.seeds())
     if not info.demo_seeds and cfg.policy == "checkpoint":
@@ -115,6 +116,7 @@ def _fingerprint(ctx: Context, analysis: str, conditions: list[Condition]) -> di
     return {"analysis": analysis, "model": ctx.model, "policy_identity": ctx.info.identity,
             **{k: c[k] for k in resume_checked(EvalConfig, analysis)}, "tasks": list(ctx.tasks),
             "image_draws": IMAGE_DRAWS,
+            **({"benchmark": ctx.info.benchmark} if ctx.info.benchmark != "metaworld" else {}),
             "conditions": [asdict(x) for x in conditions]}
 
 
@@ -175,9 +177,12 @@ def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, 
                  policy=ctx.policy)
     summary = summarize_run(ctx, conditions, dirs, len(seeds), videos)
     write_json_atomic(out / "summary.json", summary)
+    from wam4d.eval.perturb_libero import labels
     from wam4d.eval.report import rollout_table
 
-    (out / "summary.md").write_text(f"# {analysis}: {ctx.model}\n\n" + rollout_table(summary))
+    _, note = labels(sorted({n for c in conditions for n in c.perturbations}), ctx.info.benchmark)
+    (out / "summary.md").write_text(f"# {analysis}: {ctx.model}\n\n" + rollout_table(summary)
+                                    + (f"\n{note}\n" if note else ""))
     return summary
 
 
@@ -196,7 +201,8 @@ def summarize_run(ctx: Context, conditions: list[Condition], dirs: dict[str, Pat
                             "deterministic here", cond.name, clip["task"], clip["episode"])
         conds[cond.name] = {"condition": asdict(cond), "tasks": per_task, "overall": summarize(eps),
                             "videos": clips}
-    return {"model": ctx.model, "policy": ctx.info.identity, "tasks": list(ctx.tasks),
+    return {"model": ctx.model, "policy": ctx.info.identity, "benchmark": ctx.info.benchmark,
+            "tasks": list(ctx.tasks),
             "episodes_per_task": n_seeds, "eval_seeds": ctx.seeds(n_seeds),
             "training_codec": ctx.info.codec, "conditions": conds}
 

@@ -193,6 +193,9 @@ class EvalConfig:
     policy: Literal["checkpoint", "expert"] = field(
         "checkpoint", doc="'expert' runs Meta-World's scripted policy through the same loop (sanity check)", result=("rollouts", "suite", "clean2rand", "videopred"))
     checkpoint: str = field("runs/default/train", doc="run directory or checkpoint file", result=False)
+    benchmark: Literal["", "metaworld", "libero"] = field(
+        "", doc="simulator benchmark; empty = the one the checkpoint's dataset was collected in "
+        "(anything else is an error)", result=False)
     dataset: str = field("", doc="training dataset root; empty = the one the checkpoint records", result=False)
     cache: str = field("", doc="feature cache for probe/similarity; empty = the checkpoint's", result=False, resume=True)
     output: str = field("runs/default/eval", doc="evaluation output directory", result=False, resume=True)

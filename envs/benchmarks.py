@@ -1,0 +1,113 @@
+"""The simulated benchmarks the eval stage runs, behind one small interface.
+
+``metaworld`` (:mod:`wam4d.envs.metaworld`, tasks like ``reach-v3``, 4-d
+actions) and ``libero`` (:mod:`wam4d.envs.libero`, tasks named
+``<suite>/<task id>`` like ``libero_spatial/0``, 7-d actions). Both give a task
+with ``reset(seed)``, ``step(action)``, ``render(camera)``, ``instruction``
+and ``max_steps``; they differ in what ``reset`` / ``step`` return
+(:func:`proprio` turns it into the policy's 8-d state) and in task names.
+
+Which benchmark a checkpoint belongs to is recorded by ``wam4d collect`` in the
+dataset provenance (``benchmark``; older Meta-World datasets say
+``source: metaworld``); without provenance the action size decides.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from wam4d.errors import Wam4dError
+
+BENCHMARKS = ("metaworld", "libero")
+ACTION_DIMS = {"metaworld": 4, "libero": 7}
+LABELS = {"metaworld": "Meta-World", "libero": "LIBERO"}
+
+
+def check(benchmark: str) -> str:
+    if benchmark not in BENCHMARKS:
+        raise Wam4dError(f"unknown benchmark {benchmark!r}; available: {', '.join(BENCHMARKS)}")
+    return benchmark
+
+
+def libero_task(name: str) -> tuple[str, int]:
+    """``'libero_spatial/3'`` -> ``('libero_spatial', 3)``; the suite and id are checked."""
+    from wam4d.envs import libero
+
+    suite, sep, tid = str(name).partition("/")
+    if not sep or not tid.isdigit():
+        raise Wam4dError(f"{name!r} is not a LIBERO task name: LIBERO tasks are named "
+                         "<suite>/<task id>, e.g. libero_spatial/0")
+    libero.check_task(suite, int(tid))  # an unknown suite fails listing the suites
+    return suite, int(tid)
+
+
+def looks_like(benchmark: str, task: str) -> bool:
+    """Whether ``task`` is spelled like a task name of ``benchmark`` (no package import)."""
+    suite, sep, tid = str(task).partition("/")
+    is_libero = bool(sep) and tid.isdigit() and suite.startswith("libero")
+    return is_libero if benchmark == "libero" else not is_libero
+
+
+def check_tasks(benchmark: str, tasks: tuple[str, ...] | list[str], where: str = "eval") -> None:
+    """Every name a task of ``benchmark``; a name of the other benchmark says so."""
+    wrong = [t for t in tasks if not looks_like(benchmark, t)]
+    if wrong:
+        other = next(b for b in BENCHMARKS if b != benchmark)
+        raise Wam4dError(f"{where}: the policy was trained on {LABELS[benchmark]} "
+                         f"({ACTION_DIMS[benchmark]}-d actions) but task(s) {', '.join(wrong)} are "
+                         f"{LABELS[other]} tasks; a {LABELS[benchmark]} checkpoint is evaluated on "
+                         f"{LABELS[benchmark]} tasks only")
+    if benchmark == "metaworld":
+        from wam4d.envs.metaworld import check_tasks as check_metaworld
+
+        check_metaworld(tuple(tasks))
+    else:
+        for t in tasks:
+            libero_task(t)
+
+
+def make_task(benchmark: str, task: str, image_size: int, cameras: tuple[str, ...],
+              scene: str = "") -> Any:
+    """The task ``task`` rendered at ``image_size``; ``scene`` names a LIBERO-Plus scene variant."""
+    if benchmark == "metaworld":
+        if scene:
+            raise Wam4dError(f"Meta-World task {task} has no scene variant {scene!r}")
+        from wam4d.envs.metaworld import MetaWorldTask
+
+        return MetaWorldTask(task, image_size, cameras)
+    suite, tid = libero_task(task)
+    if scene:
+        from wam4d.envs.libero_plus import LiberoPlusTask
+
+        return LiberoPlusTask(suite, tid, scene, image_size, cameras)
+    from wam4d.envs.libero import LiberoTask
+
+    return LiberoTask(suite, tid, image_size, cameras)
+
+
+def proprio(benchmark: str, obs: np.ndarray) -> np.ndarray:
+    """The policy's 8-d state from what the task's ``reset`` / ``step`` returned."""
+    if benchmark == "metaworld":
+        from wam4d.envs.metaworld import proprio as metaworld_proprio
+
+        return metaworld_proprio(obs)
+    return np.asarray(obs, dtype=np.float32)  # LiberoTask returns the proprio state itself
+
+
+def of_dataset(provenance: dict[str, Any] | None, action_dim: int, where: str) -> str:
+    """The benchmark a dataset was collected in: its provenance, else its action size."""
+    prov = provenance or {}
+    name = prov.get("benchmark") or prov.get("source")
+    if name in BENCHMARKS:
+        if action_dim and action_dim != ACTION_DIMS[name]:
+            raise Wam4dError(f"{where}: the dataset was collected in {LABELS[name]} "
+                             f"({ACTION_DIMS[name]}-d actions) but the policy outputs {action_dim}-d actions")
+        return str(name)
+    by_dim = [b for b, d in ACTION_DIMS.items() if d == action_dim]
+    if not by_dim:
+        raise Wam4dError(f"{where}: {action_dim}-d actions match no benchmark "
+                         f"({', '.join(f'{LABELS[b]}: {d}' for b, d in ACTION_DIMS.items())}); "
+                         "set eval.dataset to the training dataset (its provenance names the benchmark)")
+    return by_dim[0]
