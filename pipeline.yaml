@@ -109,6 +109,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
 eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   # policy: checkpoint  # 'expert' runs Meta-World's scripted policy through the same loop (sanity check)
   # checkpoint: runs/default/train  # run directory or checkpoint file
+  # benchmark: ''  # simulator benchmark; empty = the one the checkpoint's dataset was collected in (anything else is an error)
   # dataset: ''  # training dataset root; empty = the one the checkpoint records
   # cache: ''  # feature cache for probe/similarity; empty = the checkpoint's
   # output: runs/default/eval  # evaluation output directory

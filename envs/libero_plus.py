@@ -321,7 +321,9 @@ class LiberoPlusTask(lib.LiberoTask):
     Built by LIBERO-Plus's own environment code. The initial scenes are the
     original task's (a layout variant has its own single one); a robot variant
     then puts the arm at its model's start joints, since the recorded scenes
-    hold the original arm pose.
+    hold the original arm pose. The instruction stays the original task's, as
+    the training data has it (a scene variant's BDDL words it differently:
+    "Pick the akita black bowl ..." for "pick up the black bowl ...").
     """
 
     def __init__(self, suite: str, task_id: int, name: str, image_size: int = 128,
@@ -338,7 +340,6 @@ class LiberoPlusTask(lib.LiberoTask):
                              bddl_file_name=str(_path("bddl_files") / suite / f"{name}.bddl"),
                              use_camera_obs=False, has_offscreen_renderer=False, hard_reset=True,
                              camera_names=list(cameras)))
-        self.instruction = self.env.language_instruction  # the file name is no instruction
         layout = next((v for v in self.variants if v.dimension == "layout"), None)
         if layout is not None:
             import torch

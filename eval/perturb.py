@@ -19,7 +19,8 @@ one frame looks like). Observations are otherwise made by the task's own
 rendering code, exactly as in collection.
 
 This module holds the base classes, the wrapper and the non-visual dimensions;
-:mod:`wam4d.eval.perturb_visual` holds camera, light and background.
+:mod:`wam4d.eval.perturb_visual` holds camera, light and background, and
+:mod:`wam4d.eval.perturb_libero` LIBERO's seven (registered as ``libero/<name>``).
 """
 
 from __future__ import annotations

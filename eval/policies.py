@@ -1,7 +1,7 @@
 """Policies as the rollout loop sees them, and how worker processes load them.
 
 A policy is any object with ``act(image, state, instruction, *, flow_steps, seed)
--> np.ndarray [chunk, 4]``. Optional: ``reset(task=..., seed=...)`` called before
+-> np.ndarray [chunk, action size]`` (Meta-World 4, LIBERO 7). Optional: ``reset(task=..., seed=...)`` called before
 each episode, ``needs_privileged = True`` to receive Meta-World's full 39-d
 observation as ``privileged=`` (only the scripted expert does), and
 ``predict_video`` for video-prediction analyses.

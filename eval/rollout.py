@@ -1,9 +1,10 @@
-"""Closed-loop episodes in Meta-World, run by one worker process per core.
+"""Closed-loop episodes in Meta-World or LIBERO, run by one worker process per core.
 
 Observation at step t: the task's own upright render of the policy's camera at
-the dataset's resolution (the same :class:`~wam4d.envs.metaworld.MetaWorldTask` code
-that wrote the demonstrations; the policy resizes with the trainer's code) and
-``proprio(obs)``; the policy returns an action chunk, of which the first
+the dataset's resolution (the same :class:`~wam4d.envs.metaworld.MetaWorldTask` or
+:class:`~wam4d.envs.libero.LiberoTask` code that wrote the demonstrations; the
+policy resizes with the trainer's code) and the 8-d state
+(:func:`wam4d.envs.benchmarks.proprio`); the policy returns an action chunk, of which the first
 ``execute_steps`` actions are executed (clipped to [-1, 1], as in collection)
 before it is asked again. The camera is rendered only at these decisions (and
 for every step of an episode whose frames are kept), because rendering costs
@@ -191,11 +192,15 @@ def _init_worker(spec: PolicySpec, settings: Settings, policy: Any = None, proce
 
 
 def _task_env(task: str, scene: str = "") -> Any:
-    """This worker's task (one per task and scene: building a LIBERO scene takes seconds)."""
+    """This worker's task, kept for the next episodes: one per task, and one per task for the
+    scene variant (LIBERO-Plus) last asked for. Building a LIBERO scene takes 10-40 s and holds
+    1-3 GB, so a scene's task is closed when the same task is asked for in another scene."""
     from wam4d.envs.benchmarks import make_task
 
     envs = _WORKER["envs"]
     if (task, scene) not in envs:
+        for key in [k for k in envs if k[0] == task and k[1] and k[1] != scene]:
+            envs.pop(key).close()
         s: Settings = _WORKER["settings"]
         envs[task, scene] = make_task(s.benchmark, task, s.image_size, (s.camera,), scene)
     return envs[task, scene]

@@ -29,7 +29,8 @@ SUITE = ("camera", "robot", "language", "light", "background", "noise", "layout"
 def task():
     t = lib.LiberoTask("libero_spatial", 0, image_size=SIZE, cameras=("agentview",))
     yield t
-    t.close()
+    if getattr(t.env, "env", None) is not None:  # the suite test closes it early
+        t.close()
 
 
 def _write_dataset(task, root: Path) -> Path:
@@ -152,9 +153,10 @@ def test_native_noise_and_robot_scene(task):
     assert noise.applied["libero_plus_task"].endswith(f"_noise_{noise._chosen.noise}")
 
 
-def test_suite_on_libero_with_native_variants(checkpoint, tmp_path):
+def test_suite_on_libero_with_native_variants(checkpoint, task, tmp_path):
     from wam4d.eval.analyses import evaluate
 
+    task.close()  # a LIBERO task holds 1-3 GB: the suite builds its own (clean + one scene)
     out = tmp_path / "eval"
     table = evaluate(_cfg(checkpoint, out, suite=SUITE), "suite")
     assert table["columns"] == [f"{d} ({'approx.' if d in ('light', 'background') else 'native'})"

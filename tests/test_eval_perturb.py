@@ -56,7 +56,8 @@ def _field_change(name, task, env, clean):
 
 
 def test_registry_lists_the_seven_dimensions():
-    assert PERTURBATIONS.names() == sorted(DIMENSIONS)
+    assert [n for n in PERTURBATIONS.names() if "/" not in n] == sorted(DIMENSIONS)
+    assert [n for n in PERTURBATIONS.names() if "/" in n] == sorted(f"libero/{d}" for d in DIMENSIONS)
     with pytest.raises(UnknownNameError, match="available: background, camera"):
         build("fog", 1)
     with pytest.raises(Wam4dError, match="level 6 is not one of 1, 2, 3, 4, 5"):
