@@ -25,7 +25,7 @@ seed): the variants of a dimension are ordered by :func:`magnitude` and cut
 into five contiguous bands, level L draws from band L. :class:`LiberoPlusTask`
 is a :class:`~wam4d.envs.libero.LiberoTask` built from LIBERO-Plus's own
 environment code for a camera / robot / layout variant (names combine: the
-camera and robot parts go after a language or layout name). Noise and
+camera and robot parts go after a layout name). Noise and
 language need no other scene: :func:`corrupt` applies a noise variant to a
 rendered image and :func:`variant_instruction` reads a language variant's text.
 
@@ -266,9 +266,6 @@ def env_name(task: str, variants: list[Variant]) -> str:
     """The LIBERO-Plus task name that builds a scene with all ``variants`` (camera, robot,
     layout; language and noise change no scene); '' for the original scene."""
     by = {v.dimension: v for v in variants}
-    if "layout" in by and "language" in by:
-        raise Wam4dError("LIBERO-Plus layout and language variants cannot be combined (both are "
-                         "their own BDDL file)")
     view, init = by["camera"].view if "camera" in by else DEFAULT_VIEW, by.get("robot")
     stem = task + (f"_level{by['layout'].layout[0]}_sample{by['layout'].layout[1]}" if "layout" in by else "")
     if view == DEFAULT_VIEW and init is None:

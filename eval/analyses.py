@@ -136,11 +136,13 @@ def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
 
     out = Path(ctx.cfg.output) / "viz-perturbations"
     bench, task_name, cam = ctx.info.benchmark, ctx.tasks[0], ctx.info.camera
-    tasks: dict[str, Any] = {}  # one task per scene (LIBERO-Plus camera / robot / layout variants)
+    tasks: dict[str, Any] = {}  # the task and the LIBERO-Plus scene variant last asked for
 
     def env_for(perts: list[Any]) -> Any:
         name = scene(perts, task_name) if bench == "libero" else ""
         if name not in tasks:
+            for old in [k for k in tasks if k]:  # a LIBERO scene holds 1-3 GB
+                tasks.pop(old).close()
             tasks[name] = make_task(bench, task_name, ctx.info.image_size, (cam,), name)
         return perturbed(tasks[name], perts, bench)
 

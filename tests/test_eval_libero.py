@@ -94,6 +94,8 @@ def test_variants_by_name_and_level():
     assert all(v.noise_kind != "fog" for v in noise)  # fog cannot run on numpy 2
     assert max(v.noise_severity for v in noise[:4]) < min(v.noise_severity for v in noise[4:])
     assert lp.env_name(name, [cam, lay]) == f"{lay.name}_view_{cam.view}_initstate_0"
+    lang = lp.choose("language", "libero_spatial", 0, 1, 0)
+    assert lp.env_name(name, [lang, lay]) == lay.name  # language changes no scene
     assert lp.env_name(name, []) == ""
 
 
@@ -105,9 +107,6 @@ def test_variant_errors():
         lp.parse("libero_spatial", name, name + "_light_3")
     with pytest.raises(Wam4dError, match="unknown LIBERO-Plus dimension 'light'.*camera, robot"):
         lp.choose("light", "libero_spatial", 0, 1, 0)
-    lang, lay = (lp.choose(d, "libero_spatial", 0, 1, 0) for d in ("language", "layout"))
-    with pytest.raises(Wam4dError, match="layout and language"):
-        lp.env_name(name, [lang, lay])
     fog = lp.Variant("libero_spatial", name, name + "_noise_33", "noise", noise=33)
     with pytest.raises(Wam4dError, match="fog.*np.float_"):
         lp.corrupt(np.zeros((SIZE, SIZE, 3), np.uint8), fog, 0)
