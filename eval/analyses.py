@@ -136,12 +136,12 @@ def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
 
     out = Path(ctx.cfg.output) / "viz-perturbations"
     bench, task_name, cam = ctx.info.benchmark, ctx.tasks[0], ctx.info.camera
-    tasks: dict[str, Any] = {}  # the task and the LIBERO-Plus scene variant last asked for
+    tasks: dict[str, Any] = {}  # the scene last asked for (a LIBERO scene holds about 1.5 GB)
 
     def env_for(perts: list[Any]) -> Any:
         name = scene(perts, task_name) if bench == "libero" else ""
         if name not in tasks:
-            for old in [k for k in tasks if k]:  # a LIBERO scene holds 1-3 GB
+            for old in list(tasks):
                 tasks.pop(old).close()
             tasks[name] = make_task(bench, task_name, ctx.info.image_size, (cam,), name)
         return perturbed(tasks[name], perts, bench)
@@ -154,6 +154,7 @@ def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
         for s in ep_seeds:
             plain.reset(s)
             clean.append(plain.render(cam))
+        clean_text = plain.instruction
         for name in DIMENSIONS:
             rows, texts = [clean], {}
             for level in LEVELS:
@@ -168,7 +169,7 @@ def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
                     texts.setdefault(level, env.instruction)
                 rows.append(row)
             if name == "language":
-                rows[0] = [text_tile(plain.instruction, clean[0].shape[0]) for _ in ep_seeds]
+                rows[0] = [text_tile(clean_text, clean[0].shape[0]) for _ in ep_seeds]
                 notes["language"] = texts
             labels = ["clean"] + [f"level {lv}" for lv in LEVELS]
             image_grid(rows, labels, [f"seed {s}" for s in ep_seeds], out / f"{name}.png",

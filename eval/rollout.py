@@ -192,14 +192,15 @@ def _init_worker(spec: PolicySpec, settings: Settings, policy: Any = None, proce
 
 
 def _task_env(task: str, scene: str = "") -> Any:
-    """This worker's task, kept for the next episodes: one per task, and one per task for the
-    scene variant (LIBERO-Plus) last asked for. Building a LIBERO scene takes 10-40 s and holds
-    1-3 GB, so a scene's task is closed when the same task is asked for in another scene."""
+    """This worker's task in ``scene`` ('' = its own; LIBERO-Plus scene variants otherwise),
+    kept for the next episodes. A LIBERO scene takes 10-40 s to build and holds about 1.5 GB,
+    so one scene per task is kept: asking for another closes it (jobs come condition by
+    condition, so each scene is built once per condition)."""
     from wam4d.envs.benchmarks import make_task
 
     envs = _WORKER["envs"]
     if (task, scene) not in envs:
-        for key in [k for k in envs if k[0] == task and k[1] and k[1] != scene]:
+        for key in [k for k in envs if k[0] == task]:
             envs.pop(key).close()
         s: Settings = _WORKER["settings"]
         envs[task, scene] = make_task(s.benchmark, task, s.image_size, (s.camera,), scene)

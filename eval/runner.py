@@ -29,6 +29,7 @@ from wam4d.eval.policies import (
 )
 from wam4d.eval.rollout import (
     Condition,
+    Job,
     Settings,
     condition_videos,
     plan_jobs,
@@ -165,13 +166,14 @@ def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, 
     dirs = {c.name: out / c.name for c in conditions}
     seeds = ctx.seeds(episodes)
     videos = 0 if videopred else ctx.cfg.videos_per_condition
-    jobs = plan_jobs(conditions, ctx.tasks, seeds, dirs, videos)
+    jobs = by_scene(plan_jobs(conditions, ctx.tasks, seeds, dirs, videos), ctx.info.benchmark)
     log.info("%s: %d episodes to run (%d conditions x %d tasks x %d seeds) into %s", analysis, len(jobs),
              len(conditions), len(ctx.tasks), len(seeds), out)
     run_jobs(jobs, ctx.spec, ctx.settings(videopred), dirs, ctx.cfg.workers, desc=analysis,
              policy=ctx.policy)
     if videos:  # outcomes are known now: replay the picked episodes that have no video yet
-        replays = plan_video_jobs(conditions, ctx.tasks, len(seeds), dirs, videos)
+        replays = by_scene(plan_video_jobs(conditions, ctx.tasks, len(seeds), dirs, videos),
+                           ctx.info.benchmark)
         log.info("%s: %d episodes replayed for their videos", analysis, len(replays))
         run_jobs(replays, ctx.spec, ctx.settings(), dirs, ctx.cfg.workers, desc=f"{analysis} videos",
                  policy=ctx.policy)
@@ -184,6 +186,16 @@ def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, 
     (out / "summary.md").write_text(f"# {analysis}: {ctx.model}\n\n" + rollout_table(summary)
                                     + (f"\n{note}\n" if note else ""))
     return summary
+
+
+def by_scene(jobs: list[Job], benchmark: str) -> list[Job]:
+    """LIBERO jobs grouped by the scene they run in (the task's own first), so that a worker
+    builds each LIBERO-Plus scene once; the order of other jobs is kept."""
+    if benchmark != "libero":
+        return jobs
+    from wam4d.eval.perturb_libero import scene
+
+    return sorted(jobs, key=lambda j: scene(j.condition.build(benchmark), j.task))
 
 
 def summarize_run(ctx: Context, conditions: list[Condition], dirs: dict[str, Path],

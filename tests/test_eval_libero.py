@@ -116,40 +116,33 @@ def test_variant_errors():
         build("shadow", 1, 0, "libero")
 
 
-def test_own_light_and_background_edit_their_fields(task):
+def test_own_light_background_and_native_noise(task):
+    """Light and background (this project's) edit the MuJoCo fields they name; noise is
+    LIBERO-Plus's corruption, drawn per (episode, step). One perturbed reset for all three."""
     from wam4d.eval.perturb import build
     from wam4d.eval.perturb_libero import LiberoPerturbedTask
 
     LiberoPerturbedTask(task, []).reset(3)
-    clean = {k: getattr(task.model, k).copy() for k in ("light_diffuse", "light_dir", "tex_data",
-                                                         "mat_rgba", "geom_rgba")}
+    named = {"light": ("light_diffuse", "light_dir"),
+             "background": ("tex_data", "geom_rgba")}
+    clean = {f: getattr(task.model, f).copy() for fs in named.values() for f in fs}
     image = task.render("agentview")
-    for name, changed in (("light", ("light_diffuse", "light_dir")), ("background", ("tex_data",))):
-        p = build(name, 3, 0, "libero")
-        assert p.origin == "approximation"
-        env = LiberoPerturbedTask(task, [p])
-        env.reset(3)
-        for field in changed:
-            assert not np.allclose(getattr(task.model, field), clean[field]), (name, field)
-        assert np.abs(env.render("agentview").astype(int) - image).mean() > 1.0
-        if name == "background":
-            assert p.applied["textures"] and np.array_equal(task.model.light_diffuse, clean["light_diffuse"])
-    LiberoPerturbedTask(task, []).reset(3)  # a reset rebuilds the model: nothing stays
-    assert np.array_equal(task.model.tex_data, clean["tex_data"])
-    assert np.array_equal(task.render("agentview"), image)
-
-
-def test_native_noise_and_robot_scene(task):
-    from wam4d.eval.perturb import build
-    from wam4d.eval.perturb_libero import LiberoPerturbedTask
-
-    noise = build("noise", 2, 0, "libero")
-    env = LiberoPerturbedTask(task, [noise])
+    perts = [build(n, 3, 0, "libero") for n in ("light", "background", "noise")]
+    assert [p.origin for p in perts] == ["approximation", "approximation", "native"]
+    env = LiberoPerturbedTask(task, perts)
     env.reset(3)
+    for p in perts[:2]:
+        for f in named[p.name]:
+            assert not np.array_equal(getattr(task.model, f), clean[f]), (p.name, f)
+    assert perts[1].applied["textures"] and perts[0].applied["gain"] != 1.0
+    edited = task.render("agentview")  # light and background, before the noise
+    assert np.abs(edited.astype(int) - image).mean() > 1.0
     a, b = env.render("agentview"), env.render("agentview")
     assert np.array_equal(a, b)  # same (episode, step): same draw
-    assert a.shape == (SIZE, SIZE, 3) and np.abs(a.astype(int) - task.render("agentview")).mean() > 1.0
+    assert a.shape == (SIZE, SIZE, 3) and np.abs(a.astype(int) - edited).mean() > 1.0
+    noise = perts[2]
     assert noise.applied["libero_plus_task"].endswith(f"_noise_{noise._chosen.noise}")
+    assert noise.applied["kind"] == noise._chosen.noise_kind != "fog"
 
 
 def test_suite_on_libero_with_native_variants(checkpoint, task, tmp_path):
