@@ -150,7 +150,7 @@ def test_suite_on_libero_with_native_variants(checkpoint, task, tmp_path):
 
     task.close()  # a LIBERO task holds 1-3 GB: the suite builds its own (clean + one scene)
     out = tmp_path / "eval"
-    table = evaluate(_cfg(checkpoint, out, suite=SUITE), "suite")
+    table = evaluate(_cfg(checkpoint, out, suite=SUITE, videos_per_condition=1), "suite")
     assert table["columns"] == [f"{d} ({'approx.' if d in ('light', 'background') else 'native'})"
                                 for d in SUITE]
     md = (out / "suite" / "suite.md").read_text()
@@ -168,6 +168,9 @@ def test_suite_on_libero_with_native_variants(checkpoint, task, tmp_path):
     assert recs["language"]["instruction"] != clean_text
     assert recs["camera"]["instruction"] == clean_text
     assert "approximation" in (run / "summary.md").read_text()
+    for cond in summary["conditions"].values():  # one video per task and condition: episode 0
+        (clip,) = cond["videos"]
+        assert clip["task"] == TASK and Path(clip["video"]).stat().st_size > 0
 
 
 def test_checkpoint_on_the_wrong_benchmark(checkpoint, tmp_path):
