@@ -157,7 +157,7 @@ _VIEW = re.compile(r"_view_(-?\d+_-?\d+_\d+_-?\d+_-?\d+)_initstate_(\d+)(?:_nois
 
 
 def parse(suite: str, task: str, name: str) -> Variant:
-    """The :class:`Variant` named ``name`` of LIBERO task ``task`` (None-free: fails if unknown)."""
+    """The :class:`Variant` named ``name`` of LIBERO task ``task``; fails for any other name."""
     if not name.startswith(task + "_"):
         raise Wam4dError(f"{name!r} is not a LIBERO-Plus variant of task {task!r}")
     rest = name[len(task):]
