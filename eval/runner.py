@@ -29,6 +29,7 @@ from wam4d.eval.policies import (
 )
 from wam4d.eval.rollout import (
     Condition,
+    Job,
     Settings,
     condition_videos,
     plan_jobs,
@@ -64,7 +65,8 @@ class Context:
         return Settings(camera=self.info.camera, image_size=self.info.image_size, horizon=c.horizon,
                         execute_steps=c.execute_steps, flow_steps=c.flow_steps, videopred=videopred,
                         videopred_flow_steps=c.videopred_flow_steps or c.flow_steps,
-                        videopred_samples=c.videopred_samples)
+                        videopred_samples=c.videopred_samples, benchmark=self.info.benchmark,
+                        action_dim=self.info.action_dim)
 
 
 def model_name(cfg: EvalConfig) -> str:
@@ -90,7 +92,7 @@ def prepare(cfg: EvalConfig) -> Context:
         spec = PolicySpec("checkpoint", cfg.checkpoint, cfg.device)
         policy = spec.load()
         info = checkpoint_info(policy, cfg.checkpoint, cfg.dataset)
-    tasks = check_request(info, cfg.tasks, cfg.camera, where)
+    tasks = check_request(info, cfg.tasks, cfg.camera, where, cfg.benchmark)
     ctx = Context(cfg, spec, info, policy, model_name(cfg), tasks)
     check_seeds(info, tasks, ctx.seeds())
     if not info.demo_seeds and cfg.policy == "checkpoint":
@@ -115,6 +117,7 @@ def _fingerprint(ctx: Context, analysis: str, conditions: list[Condition]) -> di
     return {"analysis": analysis, "model": ctx.model, "policy_identity": ctx.info.identity,
             **{k: c[k] for k in resume_checked(EvalConfig, analysis)}, "tasks": list(ctx.tasks),
             "image_draws": IMAGE_DRAWS,
+            **({"benchmark": ctx.info.benchmark} if ctx.info.benchmark != "metaworld" else {}),
             "conditions": [asdict(x) for x in conditions]}
 
 
@@ -163,22 +166,36 @@ def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, 
     dirs = {c.name: out / c.name for c in conditions}
     seeds = ctx.seeds(episodes)
     videos = 0 if videopred else ctx.cfg.videos_per_condition
-    jobs = plan_jobs(conditions, ctx.tasks, seeds, dirs, videos)
+    jobs = by_scene(plan_jobs(conditions, ctx.tasks, seeds, dirs, videos), ctx.info.benchmark)
     log.info("%s: %d episodes to run (%d conditions x %d tasks x %d seeds) into %s", analysis, len(jobs),
              len(conditions), len(ctx.tasks), len(seeds), out)
     run_jobs(jobs, ctx.spec, ctx.settings(videopred), dirs, ctx.cfg.workers, desc=analysis,
              policy=ctx.policy)
     if videos:  # outcomes are known now: replay the picked episodes that have no video yet
-        replays = plan_video_jobs(conditions, ctx.tasks, len(seeds), dirs, videos)
+        replays = by_scene(plan_video_jobs(conditions, ctx.tasks, len(seeds), dirs, videos),
+                           ctx.info.benchmark)
         log.info("%s: %d episodes replayed for their videos", analysis, len(replays))
         run_jobs(replays, ctx.spec, ctx.settings(), dirs, ctx.cfg.workers, desc=f"{analysis} videos",
                  policy=ctx.policy)
     summary = summarize_run(ctx, conditions, dirs, len(seeds), videos)
     write_json_atomic(out / "summary.json", summary)
+    from wam4d.eval.perturb_libero import labels
     from wam4d.eval.report import rollout_table
 
-    (out / "summary.md").write_text(f"# {analysis}: {ctx.model}\n\n" + rollout_table(summary))
+    _, note = labels(sorted({n for c in conditions for n in c.perturbations}), ctx.info.benchmark)
+    (out / "summary.md").write_text(f"# {analysis}: {ctx.model}\n\n" + rollout_table(summary)
+                                    + (f"\n{note}\n" if note else ""))
     return summary
+
+
+def by_scene(jobs: list[Job], benchmark: str) -> list[Job]:
+    """LIBERO jobs grouped by the scene they run in (the task's own first), so that a worker
+    builds each LIBERO-Plus scene once; the order of other jobs is kept."""
+    if benchmark != "libero":
+        return jobs
+    from wam4d.eval.perturb_libero import scene
+
+    return sorted(jobs, key=lambda j: scene(j.condition.build(benchmark), j.task))
 
 
 def summarize_run(ctx: Context, conditions: list[Condition], dirs: dict[str, Path],
@@ -196,7 +213,8 @@ def summarize_run(ctx: Context, conditions: list[Condition], dirs: dict[str, Pat
                             "deterministic here", cond.name, clip["task"], clip["episode"])
         conds[cond.name] = {"condition": asdict(cond), "tasks": per_task, "overall": summarize(eps),
                             "videos": clips}
-    return {"model": ctx.model, "policy": ctx.info.identity, "tasks": list(ctx.tasks),
+    return {"model": ctx.model, "policy": ctx.info.identity, "benchmark": ctx.info.benchmark,
+            "tasks": list(ctx.tasks),
             "episodes_per_task": n_seeds, "eval_seeds": ctx.seeds(n_seeds),
             "training_codec": ctx.info.codec, "conditions": conds}
 
