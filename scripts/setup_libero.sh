@@ -15,7 +15,8 @@
 # it uses the same assets and reads its own config, written to .venv/liberoplus
 # (envs/libero_plus.py imports it with LIBERO_CONFIG_PATH pointing there). Its
 # environments import Wand, which loads ImageMagick's MagickWand library: a
-# system package (Debian/Ubuntu: `apt-get install libmagickwand-6.q16-6`).
+# system package (Debian/Ubuntu: libmagickwand-6.q16-6), installed here with
+# apt-get when the script runs as root; otherwise it prints the command.
 #
 # LIBERO_TARGET=DIR installs into DIR instead of the venv's site-packages and
 # adds DIR to the venv through a .pth file (a venv that borrows its packages).
@@ -75,10 +76,19 @@ init_states: $PLUS_DIR/init_files
 datasets: $DEST/liberoplus/datasets
 assets: $PLUS_DIR/assets
 YAML
+MAGICK_PKG=libmagickwand-6.q16-6
 if ! "$PY" -c 'import wand.api' 2>/dev/null; then
-  echo "[libero] ImageMagick's MagickWand library is missing: LIBERO-Plus environments cannot be" \
-       "imported (and tests/test_eval_libero.py is not collected) until it is installed," \
-       "e.g. 'apt-get install libmagickwand-6.q16-6'" >&2
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    # the one system package of the extra (Debian/Ubuntu): installed here so that a clean
+    # machine running `make test` (CI included) runs the LIBERO-Plus tests too
+    echo "[libero] installing ImageMagick's MagickWand library ($MAGICK_PKG) with apt-get"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "$MAGICK_PKG" >/dev/null
+    "$PY" -c 'import wand.api' || { echo "[libero] Wand still cannot load MagickWand after installing $MAGICK_PKG" >&2; exit 1; }
+  else
+    echo "[libero] ImageMagick's MagickWand library is missing: LIBERO-Plus environments cannot be" \
+         "imported (and tests/test_eval_libero.py is not collected) until it is installed:" \
+         "'sudo apt-get install $MAGICK_PKG' (Debian/Ubuntu), then 'make libero' again" >&2
+  fi
 fi
 
 if "$PY" -c 'import importlib.metadata as m; m.distribution("opencv-python")' 2>/dev/null; then
