@@ -3,16 +3,17 @@
 # command line) is never replaced by a `wam4d run` profile, even when it equals the default.
 # Override any value on the command line: wam4d train --train.steps=100
 
-collect:  # Stage 0: scripted Meta-World demonstrations written as a LeRobotDataset.
+collect:  # Stage 0: scripted demonstrations (Meta-World or LIBERO) written as a LeRobotDataset.
+  # benchmark: metaworld  # simulator of the demonstrations; libero needs the optional extra (`make libero`) and tasks named SUITE/ID (libero_spatial/0)
   # output: runs/default/dataset  # dataset root directory
   # repo_id: wam4d/metaworld  # LeRobot repo id recorded in the dataset
-  # tasks: [reach-v3, button-press-v3, drawer-open-v3, push-v3]  # Meta-World v3 task names
+  # tasks: [reach-v3, button-press-v3, drawer-open-v3, push-v3]  # Meta-World v3 task names, or LIBERO SUITE/ID (e.g. libero_spatial/0; see --list-tasks)
   # episodes_per_task: 40  # successful demonstrations kept per task
   # seed: 0  # base seed; slot k, attempt a of a task uses seed + a * episodes_per_task + k
   # max_attempts_per_episode: 3  # attempts before a task is reported short
   # horizon: 200  # env steps per episode at most
   # image_size: 128  # rendered square image side (px)
-  # cameras: [corner3]  # Meta-World camera names
+  # cameras: [corner3]  # camera names (Meta-World: corner3, ...; LIBERO: agentview, robot0_eye_in_hand)
   # codec: h264  # video codec; 'png' stores lossless frames (no train/test codec gap)
   # sidecar: true  # write the geometry sidecar (depth, segmentation, poses)
   # workers: 0  # parallel worker processes; 0 = one per core

@@ -17,7 +17,8 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "1")
 
-from wam4d.collect.job import quiet_libraries, record_episode  # noqa: E402
+from wam4d.collect.job import quiet_libraries  # noqa: E402
+from wam4d.collect.metaworld import record  # noqa: E402
 from wam4d.config import DEFAULT_TASKS, CollectConfig  # noqa: E402
 from wam4d.envs.metaworld import MetaWorldTask  # noqa: E402
 
@@ -37,7 +38,7 @@ def main() -> None:
             cfg = CollectConfig(tasks=(task_name,), image_size=args.size, sidecar=sidecar)
             frames, start = 0, time.perf_counter()
             for seed in range(args.episodes):
-                frames += len(record_episode(task, seed, cfg).actions)
+                frames += record(task, seed, cfg).length
             sec = time.perf_counter() - start
             tag = "sidecar" if sidecar else "rgb"
             row[f"{tag}_frames_per_s"] = frames / sec

@@ -1,4 +1,9 @@
-"""Stage 0, ``wam4d collect``: scripted Meta-World demonstrations as a LeRobotDataset.
+"""Stage 0, ``wam4d collect``: scripted demonstrations as a LeRobotDataset.
+
+``collect.benchmark`` chooses the simulator: Meta-World (``collect/metaworld.py``)
+or LIBERO (``collect/libero.py``); each says how its tasks are named and checked,
+which features the dataset has and how an episode is recorded. Everything
+below is shared.
 
 Work is cut into *slots*: slot ``k`` of task ``T`` is the k-th demonstration
 of T. Attempt ``a`` of that slot uses seed ``seed + a * episodes_per_task + k``
@@ -33,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from wam4d.collect.recording import Recording
 from wam4d.config import CollectConfig
 from wam4d.errors import Wam4dError
 from wam4d.outputs import check_removable, claim_output, has_content, remove_output
@@ -47,9 +53,14 @@ from wam4d.store.video_codecs import check_video_codecs
 
 log = get_logger("wam4d.collect")
 
-STATE_KEY = "observation.state"
-ENV_STATE_KEY = "observation.environment_state"
-ACTION_KEY = "action"
+BENCHMARKS = {"metaworld": "wam4d.collect.metaworld", "libero": "wam4d.collect.libero"}
+
+
+def benchmark(cfg: CollectConfig) -> Any:
+    """The benchmark module of ``cfg.benchmark`` (tasks, features, recording)."""
+    import importlib
+
+    return importlib.import_module(BENCHMARKS[cfg.benchmark])
 
 
 @dataclass(frozen=True)
@@ -75,63 +86,7 @@ def plan_slots(cfg: CollectConfig) -> list[Slot]:
 
 
 def dataset_features(cfg: CollectConfig) -> dict[str, Any]:
-    from wam4d.envs.metaworld import PROPRIO_NAMES
-
-    size = cfg.image_size
-    feats: dict[str, Any] = {}
-    for cam in cfg.cameras:
-        feats[camera_key(cam)] = {"dtype": "image" if cfg.codec == "png" else "video",
-                                  "shape": (size, size, 3), "names": ["height", "width", "channels"]}
-    feats[STATE_KEY] = {"dtype": "float32", "shape": (len(PROPRIO_NAMES),), "names": PROPRIO_NAMES}
-    feats[ENV_STATE_KEY] = {"dtype": "float32", "shape": (39,), "names": None}
-    feats[ACTION_KEY] = {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "grip"]}
-    return feats
-
-
-@dataclass
-class Recording:
-    """One episode as recorded, before it is written."""
-
-    images: dict[str, list[np.ndarray]]
-    depth: dict[str, list[np.ndarray]]
-    segmentation: dict[str, list[np.ndarray]]
-    poses: dict[str, list[np.ndarray]]
-    states: list[np.ndarray]
-    env_states: list[np.ndarray]
-    actions: list[np.ndarray]
-    body_pos: list[np.ndarray]
-    body_quat: list[np.ndarray]
-    success: bool = False
-
-
-def record_episode(task: Any, seed: int, cfg: CollectConfig) -> Recording:
-    """Run the scripted expert from ``seed``; record frames until success or the horizon."""
-    from wam4d.envs.metaworld import proprio
-
-    cams = cfg.cameras
-    rec = Recording({c: [] for c in cams}, {c: [] for c in cams}, {c: [] for c in cams},
-                    {c: [] for c in cams}, [], [], [], [], [])
-    obs = task.reset(seed)
-    policy = task.expert()
-    for _ in range(min(cfg.horizon, task.max_steps)):
-        for cam in cams:
-            rec.images[cam].append(task.render(cam))
-            if cfg.sidecar:
-                rec.depth[cam].append(task.render_depth(cam))
-                rec.segmentation[cam].append(task.render_segmentation(cam))
-                rec.poses[cam].append(task.camera_geometry(cam).T_world_cam)
-        pos, quat = task.body_poses()
-        rec.body_pos.append(pos)
-        rec.body_quat.append(quat)
-        action = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
-        rec.states.append(proprio(obs))
-        rec.env_states.append(obs.astype(np.float32))
-        rec.actions.append(action)
-        obs, _, info = task.step(action)
-        if info.get("success", 0.0) >= 1.0:
-            rec.success = True
-            break
-    return rec
+    return benchmark(cfg).features(cfg)
 
 
 def write_slot(part_dir: Path, rec: Recording, task: Any, seed: int, cfg: CollectConfig) -> int:
@@ -142,13 +97,13 @@ def write_slot(part_dir: Path, rec: Recording, task: Any, seed: int, cfg: Collec
         shutil.rmtree(part_dir)
     vcodec = "h264" if cfg.codec == "png" else cfg.codec
     ds = LeRobotDataset.create(repo_id=cfg.repo_id, fps=task.fps, features=dataset_features(cfg),
-                               root=part_dir / "dataset", robot_type="sawyer", use_videos=cfg.codec != "png",
-                               vcodec=vcodec)
-    n = len(rec.actions)
+                               root=part_dir / "dataset", robot_type=benchmark(cfg).ROBOT_TYPE,
+                               use_videos=cfg.codec != "png", vcodec=vcodec)
+    n = rec.length
     for i in range(n):
         frame = {camera_key(c): rec.images[c][i] for c in cfg.cameras}
-        frame.update({STATE_KEY: rec.states[i], ENV_STATE_KEY: rec.env_states[i],
-                      ACTION_KEY: rec.actions[i], "task": task.instruction})
+        frame.update({key: values[i] for key, values in rec.columns.items()})
+        frame["task"] = task.instruction
         ds.add_frame(frame)
     ds.save_episode(parallel_encoding=False)
     ds.finalize()
@@ -167,21 +122,24 @@ def _worker(slots: list[Slot], cfg: CollectConfig, parts: str, queue: Any) -> No
     """Record ``slots`` in order; report each settled slot on ``queue``."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
     quiet_libraries()
-    from wam4d.envs.metaworld import MetaWorldTask
-
-    envs: dict[str, MetaWorldTask] = {}
+    bench = benchmark(cfg)
+    envs: dict[str, Any] = {}  # the current task's only: slots come task by task, a LIBERO scene holds ~1 GB
     try:
         for slot in slots:
-            task = envs.get(slot.task) or envs.setdefault(
-                slot.task, MetaWorldTask(slot.task, cfg.image_size, cfg.cameras))
+            if slot.task not in envs:
+                for env in envs.values():
+                    env.close()
+                envs = {slot.task: bench.open_task(slot.task, cfg)}
+            task = envs[slot.task]
             part = Path(parts) / slot.name
             marker = {"slot": slot.index, "task": slot.task, "k": slot.k, "success": False,
                       "seed": None, "attempts": 0, "length": 0}
             for attempt in range(cfg.max_attempts_per_episode):
                 seed = slot.seed(cfg, attempt)
-                rec = record_episode(task, seed, cfg)
+                rec = bench.record(task, seed, cfg)
                 marker["attempts"] = attempt + 1
                 if rec.success:
+                    marker.update(rec.info)
                     marker.update(success=True, seed=seed, length=write_slot(part, rec, task, seed, cfg))
                     break
             write_json_atomic(part / "done.json", marker)
@@ -228,8 +186,9 @@ def _prepare_output(cfg: CollectConfig, resume: bool, overwrite: bool) -> tuple[
         previous = parts / "collect_config.json"
         if previous.exists():
             old = json.loads(previous.read_text())
+            old.setdefault("benchmark", "metaworld")  # recorded before there was a choice
             mine = asdict(cfg)
-            keys = ("image_size", "cameras", "codec", "sidecar", "seed", "horizon", "repo_id")
+            keys = ("benchmark", "image_size", "cameras", "codec", "sidecar", "seed", "horizon", "repo_id")
             diff = [k for k in keys if json.dumps(old.get(k)) != json.dumps(mine.get(k))]
             if diff:
                 raise Wam4dError(f"{parts}: cannot resume, collect.{diff[0]} changed "
@@ -266,7 +225,9 @@ def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str,
     quiet_libraries()
     kept = [m for m in markers if m["success"]]
     if not kept:
-        raise Wam4dError("no demonstration succeeded; nothing to write (check collect.horizon)")
+        tried = ", ".join(f"{t} ({sum(m['attempts'] for m in markers if m['task'] == t)} attempts)"
+                          for t in cfg.tasks)
+        raise Wam4dError(f"no demonstration succeeded: {tried}; nothing to write (check collect.horizon)")
     tmp = out.with_name(out.name + ".assembling")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -277,12 +238,13 @@ def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str,
     rewrite_image_stats(tmp)  # lerobot 0.4.4 computes them on uint8 (std ~100x too small)
     episodes = []
     if cfg.sidecar:
-        Sidecar.create(tmp / SIDECAR_NAME, cameras=list(cfg.cameras), image_size=cfg.image_size,
-                       body_names=_body_names(parts, kept[0]))
+        side = Sidecar.create(tmp / SIDECAR_NAME, cameras=list(cfg.cameras), image_size=cfg.image_size,
+                              body_names=_body_names(parts, kept[0]))
     for i, m in enumerate(kept):
         if cfg.sidecar:
             src = parts / f"slot_{m['slot']:06d}" / SIDECAR_NAME / "episode"
             shutil.copytree(src, tmp / SIDECAR_NAME / episode_key(i))
+            side.set_episode_body_names(i, _body_names(parts, m))  # scenes differ between LIBERO tasks
         episodes.append({"episode_index": i, "task": m["task"], "seed": m["seed"],
                          "attempts": m["attempts"], "length": m["length"]})
     prov = provenance(cfg, markers, episodes, seconds)
@@ -301,17 +263,9 @@ def _body_names(parts: Path, marker: dict[str, Any]) -> list[str]:
 
 def provenance(cfg: CollectConfig, markers: list[dict[str, Any]], episodes: list[dict[str, Any]],
                seconds: float) -> dict[str, Any]:
-    """What the dataset records about itself for later stages."""
-    from wam4d.envs.metaworld import MetaWorldTask
-
-    probe = MetaWorldTask(cfg.tasks[0], cfg.image_size, cfg.cameras)
-    probe.reset(cfg.seed)
-    cams = {}
-    for cam in cfg.cameras:
-        geo = probe.camera_geometry(cam)
-        cams[cam] = {"key": camera_key(cam), "K": geo.K.tolist(), "T_world_cam": geo.T_world_cam.tolist()}
-    fps = probe.fps
-    probe.close()
+    """What the dataset records about itself for later stages (and the expert's success per task)."""
+    bench = benchmark(cfg)
+    cams, fps = bench.cameras_and_fps(cfg, [m for m in markers if m["success"]])
     demo_seeds: dict[str, list[int]] = {t: [] for t in cfg.tasks}
     tried_seeds: dict[str, list[int]] = {t: [] for t in cfg.tasks}
     failed = {t: 0 for t in cfg.tasks}
@@ -322,29 +276,24 @@ def provenance(cfg: CollectConfig, markers: list[dict[str, Any]], episodes: list
         failed[m["task"]] += m["attempts"] - (1 if m["success"] else 0)
         if m["success"]:
             demo_seeds[m["task"]].append(m["seed"])
+    expert = {t: {"successes": len(demo_seeds[t]), "attempts": len(tried_seeds[t]),
+                  "rate": round(len(demo_seeds[t]) / max(len(tried_seeds[t]), 1), 4)} for t in cfg.tasks}
     return {
-        "schema": 1, "source": "metaworld", "tasks": list(cfg.tasks),
-        "instructions": {t: _instruction(t) for t in cfg.tasks},
+        "schema": 1, "source": bench.NAME, "tasks": list(cfg.tasks),
+        "instructions": {t: bench.instruction(t) for t in cfg.tasks},
         "cameras": cams, "image_size": cfg.image_size, "codec": cfg.codec, "fps": fps,
-        "image_orientation": "upright (rendered image rotated 180 degrees)",
-        "state": "hand xyz, gripper, previous hand xyz, previous gripper (proprioception only)",
+        "image_orientation": bench.ORIENTATION, "state": bench.STATE_DOC,
         "episodes": episodes, "demo_seeds": demo_seeds, "tried_seeds": tried_seeds,
-        "failed_attempts": failed, "sidecar": SIDECAR_NAME if cfg.sidecar else None,
+        "failed_attempts": failed, "expert_success": expert,
+        "unsolved_tasks": [t for t in cfg.tasks if not demo_seeds[t]],
+        "sidecar": SIDECAR_NAME if cfg.sidecar else None,
         "collect_seconds": round(seconds, 1), "config": asdict(cfg), "environment": environment(),
     }
 
 
-def _instruction(task: str) -> str:
-    from wam4d.envs.metaworld import instruction
-
-    return instruction(task)
-
-
 def collect(cfg: CollectConfig, *, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
     """Run stage 0; returns the dataset provenance (also written into the dataset)."""
-    from wam4d.envs.metaworld import check_tasks
-
-    check_tasks(cfg.tasks)
+    benchmark(cfg).check(cfg)
     out, parts = _prepare_output(cfg, resume, overwrite)
     slots = plan_slots(cfg)
     markers = {s.index: m for s in slots if (m := _read_marker(parts, s)) is not None}
@@ -411,20 +360,19 @@ def _print_summary(out: Path, prov: dict[str, Any]) -> None:
              f"  episodes: {len(prov['episodes'])}, frames: {frames}, fps: {prov['fps']}, "
              f"cameras: {', '.join(prov['cameras'])} at {prov['image_size']} px, codec {prov['codec']}",
              f"  size on disk: {size / 2**20:.1f} MiB, time: {prov['collect_seconds']:.0f} s"]
-    for task, n in per_task.items():
-        lines.append(f"  {task:28s} {n:4d} episodes, {prov['failed_attempts'][task]} failed attempts")
     for task in prov["tasks"]:
-        if task not in per_task:
-            lines.append(f"  {task:28s}    0 episodes, {prov['failed_attempts'][task]} failed attempts")
+        ex = prov["expert_success"][task]
+        lines.append(f"  {task:28s} {per_task.get(task, 0):4d} episodes, {prov['failed_attempts'][task]} "
+                     f"failed attempts (expert success {ex['successes']}/{ex['attempts']})")
+    if prov["unsolved_tasks"]:
+        lines.append(f"  unsolved (no demonstration): {', '.join(prov['unsolved_tasks'])}")
     print("\n".join(lines))
 
 
 def cli_collect(cfg: CollectConfig, args: Any) -> int:
     if getattr(args, "list_tasks", False):
-        from wam4d.envs.metaworld import instruction, task_names
-
-        for name in task_names():
-            print(f"{name:30s} {instruction(name)}")
+        for name, text in benchmark(cfg).task_list():
+            print(f"{name:30s} {text}")
         return 0
     collect(cfg, resume=args.resume, overwrite=args.overwrite)
     return 0

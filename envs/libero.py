@@ -45,7 +45,13 @@ from typing import Any
 
 import numpy as np
 
-from wam4d.envs.rendering import close_renderer
+from wam4d.envs.rendering import (
+    CameraGeometry,
+    close_renderer,
+    pinhole,
+    render_body_ids,
+    render_depth,
+)
 from wam4d.errors import Wam4dError
 
 INSTALL_HINT = "install the optional LIBERO extra with `make libero` (scripts/setup_libero.sh)"
@@ -57,6 +63,9 @@ PROPRIO_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripp
                  "gripper_right"]
 ACTION_DIM = 7
 SETTLE_STEPS = 10
+# OpenCV camera axes (x right, y down, z forward) in MuJoCo's camera frame (x right,
+# y up, z back): the rendered LIBERO image is used as drawn, without rotation.
+_MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
 
 
 def _config_dir() -> str:
@@ -138,6 +147,16 @@ def check_task(suite: str, task_id: int) -> None:
     if not (isinstance(task_id, int | np.integer) and 0 <= task_id < n):
         raise Wam4dError(f"unknown task id {task_id!r} in LIBERO suite {suite!r}: "
                          f"ids are 0..{n - 1} (`suite_tasks({suite!r})` lists them)")
+
+
+def bddl_problem(suite: str, task_id: int) -> dict[str, Any]:
+    """The parsed BDDL problem of a task (objects, regions, goal) without building its scene."""
+    check_task(suite, task_id)
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    task = _suite(suite).get_task(task_id)
+    path = os.path.join(_libero().get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+    return robosuite_parse_problem(path)
 
 
 def max_steps(suite: str) -> int:
@@ -272,6 +291,9 @@ class LiberoTask:
 
     def render(self, camera: str = "agentview") -> np.ndarray:
         """Upright RGB image [H, W, 3] uint8 of ``camera``."""
+        return np.ascontiguousarray(self._update_scene(camera).render())
+
+    def _update_scene(self, camera: str) -> Any:
         if camera not in self.cameras:
             raise Wam4dError(f"camera {camera!r} not rendered by this task; cameras: {', '.join(self.cameras)}")
         import mujoco
@@ -279,7 +301,41 @@ class LiberoTask:
         r = self.renderer
         r.update_scene(self.data, camera=camera)
         r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        return np.ascontiguousarray(r.render())
+        return r
+
+    def render_depth(self, camera: str = "agentview") -> np.ndarray:
+        """Metric z-depth [H, W] float32 of the image :meth:`render` draws."""
+        return np.ascontiguousarray(render_depth(self.renderer, lambda: self._update_scene(camera)))
+
+    def render_segmentation(self, camera: str = "agentview") -> np.ndarray:
+        """Body id per pixel [H, W] int32 of the image :meth:`render` draws; -1 where no geom is seen."""
+        seg = render_body_ids(self.renderer, lambda: self._update_scene(camera), self.model.geom_bodyid)
+        return np.ascontiguousarray(seg)
+
+    def camera_geometry(self, camera: str = "agentview") -> CameraGeometry:
+        """Intrinsics and camera-to-world pose (OpenCV axes) of the image :meth:`render` draws."""
+        return pinhole(self.model, self.data, camera, self.image_size, _MJ_TO_CV)
+
+    def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World positions [B, 3] and quaternions (w, x, y, z) [B, 4] of all bodies."""
+        return self.data.xpos.copy(), self.data.xquat.copy()
+
+    def body_names(self) -> list[str]:
+        return [self.model.body(i).name for i in range(self.model.nbody)]
+
+    # -- simulator states ---------------------------------------------------
+    def get_state(self) -> np.ndarray:
+        """The simulator state (time, qpos, qvel) as a flat float64 vector."""
+        return np.asarray(self.sim.get_state().flatten(), dtype=np.float64)
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Restore a state of :meth:`get_state` and recompute poses (to render it again).
+
+        Renders and poses after this equal those of the step that produced the
+        state; the controller is not restored, so do not step from here.
+        """
+        self.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+        self.sim.forward()
 
     def _close_renderer(self) -> None:
         close_renderer(self._renderer)

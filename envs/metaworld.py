@@ -21,12 +21,17 @@ images made by exactly the code that made its training data:
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from wam4d.envs.rendering import close_renderer
+from wam4d.envs.rendering import (
+    CameraGeometry,
+    close_renderer,
+    pinhole,
+    render_body_ids,
+    render_depth,
+)
 from wam4d.errors import Wam4dError
 
 # OpenCV camera axes expressed in MuJoCo's camera frame (x right, y up, z back),
@@ -114,14 +119,6 @@ def proprio(obs: np.ndarray) -> np.ndarray:
 
 PROPRIO_NAMES = ["hand_x", "hand_y", "hand_z", "gripper", "prev_hand_x", "prev_hand_y",
                  "prev_hand_z", "prev_gripper"]
-
-
-@dataclass
-class CameraGeometry:
-    """Pinhole camera of an upright image: K [3,3] and camera-to-world [4,4] (OpenCV)."""
-
-    K: np.ndarray
-    T_world_cam: np.ndarray
 
 
 class MetaWorldTask:
@@ -216,44 +213,17 @@ class MetaWorldTask:
 
     def render_depth(self, camera: str) -> np.ndarray:
         """Upright metric z-depth [H, W] float32 (metres along the optical axis)."""
-        r = self.renderer
-        r.enable_depth_rendering()
-        try:
-            depth = self._update_scene(camera).render()
-        finally:
-            r.disable_depth_rendering()
-        return np.ascontiguousarray(depth[::-1, ::-1]).astype(np.float32)
+        depth = render_depth(self.renderer, lambda: self._update_scene(camera))
+        return np.ascontiguousarray(depth[::-1, ::-1])
 
     def render_segmentation(self, camera: str) -> np.ndarray:
         """Upright body id per pixel [H, W] int32; -1 where no geom is seen."""
-        import mujoco
-
-        r = self.renderer
-        r.enable_segmentation_rendering()
-        try:
-            seg = self._update_scene(camera).render()
-        finally:
-            r.disable_segmentation_rendering()
-        obj_id, obj_type = seg[..., 0], seg[..., 1]
-        body = np.full(obj_id.shape, -1, dtype=np.int32)
-        is_geom = (obj_type == int(mujoco.mjtObj.mjOBJ_GEOM)) & (obj_id >= 0)
-        body[is_geom] = self.model.geom_bodyid[obj_id[is_geom]]
+        body = render_body_ids(self.renderer, lambda: self._update_scene(camera), self.model.geom_bodyid)
         return np.ascontiguousarray(body[::-1, ::-1])
 
     def camera_geometry(self, camera: str) -> CameraGeometry:
         """Intrinsics and camera-to-world pose of the upright image of ``camera``."""
-        cam_id = self.model.camera(camera).id
-        fovy = np.deg2rad(float(self.model.cam_fovy[cam_id]))
-        size = self.image_size
-        f = 0.5 * size / np.tan(0.5 * fovy)
-        c = 0.5 * size - 0.5  # pixel centres at integer coordinates (OpenCV)
-        K = np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]])
-        data = self.env.data
-        R = data.cam_xmat[cam_id].reshape(3, 3) @ _MJ_TO_CV_UPRIGHT
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = data.cam_xpos[cam_id]
-        return CameraGeometry(K=K, T_world_cam=T)
+        return pinhole(self.model, self.env.data, camera, self.image_size, _MJ_TO_CV_UPRIGHT)
 
     def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """World positions [B, 3] and quaternions (w, x, y, z) [B, 4] of all bodies."""

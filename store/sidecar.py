@@ -9,7 +9,9 @@ frame ``i`` of episode ``e`` there).
 Layout (zarr v3)::
 
     geometry.zarr/                      attrs: schema, cameras, image_size, body_names
-      episode_000000/                   attrs: task, seed, length, complete (written last)
+      episode_000000/                   attrs: task, seed, length, complete (written last),
+                                               body_names (only where this episode's scene has
+                                               other bodies than the group's, as LIBERO tasks do)
         body_pos     [F, B, 3] float32  world position of every body
         body_quat    [F, B, 4] float32  world orientation (w, x, y, z)
         corner3/
@@ -120,6 +122,15 @@ class Sidecar:
             c.create_array("K", data=np.asarray(frames.K, dtype=np.float64))
             c.create_array("T_world_cam", data=frames.T_world_cam.astype(np.float64))
         g.attrs.update({"task": geom.task, "seed": int(geom.seed), "length": n, "complete": True})
+
+    def set_episode_body_names(self, index: int, names: list[str]) -> None:
+        """Record episode ``index``'s own body names where its scene differs from the group's."""
+        if list(names) != self.body_names:
+            self.root[episode_key(index)].attrs["body_names"] = list(names)
+
+    def episode_body_names(self, index: int) -> list[str]:
+        """Names of the bodies of episode ``index`` (the order of its body poses and segmentation ids)."""
+        return list(self.root[episode_key(index)].attrs.get("body_names", self.body_names))
 
     def has_episode(self, key_or_index: str | int) -> bool:
         key = episode_key(key_or_index) if isinstance(key_or_index, int) else key_or_index

@@ -9,9 +9,9 @@ os.environ.setdefault("WAM4D_QUIET", "1")
 
 pytest_plugins = ["fixtures_collect", "fixtures_extract", "fixtures_train"]
 
-# tests/test_libero.py drives the real LIBERO packages, an optional extra
-# (`make libero`). It is collected only where they import, so that no test is
-# ever skipped; see "LIBERO (optional)" in the README.
+# tests/test_libero.py and tests/test_collect_libero.py drive the real LIBERO
+# packages, an optional extra (`make libero`). They are collected only where
+# they import, so that no test is ever skipped; see "LIBERO (optional)" in the README.
 from wam4d.envs.libero import available as _libero_available  # noqa: E402
 
-collect_ignore = [] if _libero_available() else ["test_libero.py"]
+collect_ignore = [] if _libero_available() else ["test_libero.py", "test_collect_libero.py"]

@@ -82,18 +82,19 @@ def test_depth_unprojects_onto_the_table(tiny_dataset):
 
 
 def test_same_seed_same_episode_different_seed_different_scene():
-    from wam4d.collect.job import record_episode
+    from wam4d.collect.metaworld import record
     from wam4d.envs.metaworld import MetaWorldTask
 
     cfg = CollectConfig(tasks=("push-v3",), horizon=12, sidecar=False, image_size=64)
     task = MetaWorldTask("push-v3", 64, ("corner3",))
     try:
-        a, b, c = (record_episode(task, s, cfg) for s in (7, 7, 8))
+        a, b, c = (record(task, s, cfg) for s in (7, 7, 8))
     finally:
         task.close()
-    np.testing.assert_array_equal(np.stack(a.actions), np.stack(b.actions))
+    np.testing.assert_array_equal(np.stack(a.columns["action"]), np.stack(b.columns["action"]))
     np.testing.assert_array_equal(np.stack(a.images["corner3"]), np.stack(b.images["corner3"]))
-    obj_a, obj_c = a.env_states[0][4:7], c.env_states[0][4:7]
+    env = "observation.environment_state"
+    obj_a, obj_c = a.columns[env][0][4:7], c.columns[env][0][4:7]
     assert np.linalg.norm(obj_a - obj_c) > 1e-3
 
 

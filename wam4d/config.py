@@ -29,17 +29,22 @@ PERTURBATION_NAMES = ("camera", "robot", "language", "light", "background", "noi
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """Stage 0: scripted Meta-World demonstrations written as a LeRobotDataset."""
+    """Stage 0: scripted demonstrations (Meta-World or LIBERO) written as a LeRobotDataset."""
 
+    benchmark: Literal["metaworld", "libero"] = field(
+        "metaworld", doc="simulator of the demonstrations; libero needs the optional extra "
+        "(`make libero`) and tasks named SUITE/ID (libero_spatial/0)", result="unless-default")
     output: str = field("runs/default/dataset", doc="dataset root directory", result=False, resume=True)
     repo_id: str = field("wam4d/metaworld", doc="LeRobot repo id recorded in the dataset")
-    tasks: tuple[str, ...] = field(list(DEFAULT_TASKS), doc="Meta-World v3 task names")
+    tasks: tuple[str, ...] = field(list(DEFAULT_TASKS), doc="Meta-World v3 task names, or LIBERO "
+                                   "SUITE/ID (e.g. libero_spatial/0; see --list-tasks)")
     episodes_per_task: int = field(40, min=1, doc="successful demonstrations kept per task")
     seed: int = field(0, min=0, doc="base seed; slot k, attempt a of a task uses seed + a * episodes_per_task + k")
     max_attempts_per_episode: int = field(3, min=1, doc="attempts before a task is reported short")
     horizon: int = field(200, min=1, max=500, doc="env steps per episode at most")
     image_size: int = field(128, min=16, max=1024, doc="rendered square image side (px)")
-    cameras: tuple[str, ...] = field(["corner3"], doc="Meta-World camera names")
+    cameras: tuple[str, ...] = field(["corner3"], doc="camera names (Meta-World: corner3, ...; "
+                                     "LIBERO: agentview, robot0_eye_in_hand)")
     codec: Literal["libsvtav1", "h264", "hevc", "png"] = field(
         "h264", doc="video codec; 'png' stores lossless frames (no train/test codec gap)")
     sidecar: bool = field(True, doc="write the geometry sidecar (depth, segmentation, poses)")
