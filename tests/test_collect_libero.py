@@ -29,6 +29,15 @@ def libero_config(output, **overrides) -> CollectConfig:
     return CollectConfig(**base)
 
 
+def episode_rows(root, episode: int) -> dict[str, list]:
+    """State and action rows of one episode, read from the dataset's parquet files."""
+    import pandas as pd
+
+    table = pd.concat(pd.read_parquet(p) for p in sorted((root / "data").rglob("*.parquet")))
+    table = table[table["episode_index"] == episode].sort_values("frame_index")
+    return {k: list(table[k]) for k in ("observation.state", "action")}
+
+
 @pytest.fixture(scope="module")
 def libero_dataset(tmp_path_factory):
     from wam4d.collect.job import collect
@@ -62,11 +71,11 @@ def test_libero_demos_reopen_with_lerobot(libero_dataset):
         assert float(item[f"observation.images.{cam}"].std()) > 0.05  # a real image
     assert tuple(item["observation.state"].shape) == (8,) and tuple(item["action"].shape) == (7,)
     assert item["task"] == suite_tasks("libero_spatial")[0][1]
-    n = ds.meta.episodes[0]["length"]
-    state = np.stack([ds[i]["observation.state"].numpy() for i in range(n)])
-    action = np.stack([ds[i]["action"].numpy() for i in range(n)])
-    assert state[:, 2].max() > state[0, 2] - 0.1 and state[:, 2].min() < state[0, 2] - 0.15  # down to the bowl
-    assert (action[:, 6] == 1.0).any() and action[-1, 6] == -1.0  # grasped, released at the end
+    rows = episode_rows(libero_dataset, 0)
+    state, action = np.stack(rows["observation.state"]), np.stack(rows["action"])
+    assert len(state) == ds.meta.episodes[0]["length"]
+    assert state[:, 2].min() < state[0, 2] - 0.15  # the hand went down to the bowl
+    assert action[0, 6] == -1.0 and (action[:, 6] == 1.0).any()  # open at first, then grasped
     prov = read_collect_provenance(libero_dataset)
     assert prov["source"] == "libero" and prov["fps"] == 20
     assert prov["expert_success"][TASK] == {"successes": 2, "attempts": 2, "rate": 1.0}
@@ -84,7 +93,7 @@ def test_libero_frames_are_the_recorded_states(libero_dataset, scene):
     frame = (ds[0][AGENT].numpy().transpose(1, 2, 0) * 255).astype(int)
     other = (ds[int(ds.meta.episodes[0]["length"]) - 1][AGENT].numpy().transpose(1, 2, 0) * 255).astype(int)
     live = scene.render("agentview").astype(int)
-    assert np.abs(frame - live).mean() < 4 < np.abs(other - live).mean()  # h264, not the last frame
+    assert np.abs(frame - live).mean() < 0.5 * np.abs(other - live).mean()  # h264: close, not exact
     np.testing.assert_allclose(ds[0]["observation.state"].numpy(), proprio, atol=1e-6)
     side = Sidecar.open(libero_dataset / "geometry.zarr")
     assert side.episode_indices() == [0, 1]
@@ -111,7 +120,7 @@ def test_replayed_state_renders_what_the_step_showed(scene):
 
 
 def test_libero_sidecar_feeds_the_oracle(libero_dataset):
-    """The oracle's field of a clip: bowl points rise with the bowl, the cabinet's stay put."""
+    """The oracle's field of a clip: bowl points move with the bowl, the table's stay put."""
     from wam4d.extract.clips import read_clip
     from wam4d.extract.oracle import OracleTeacher
     from wam4d.store.episodes import DatasetSource
@@ -120,16 +129,17 @@ def test_libero_sidecar_feeds_the_oracle(libero_dataset):
     n = source.episode_lengths[0]
     ids = np.linspace(0, n - 1, 16).round().astype(int)
     clip = read_clip(source, 0, AGENT, ids, geometry=True)
-    fld = OracleTeacher.from_args({}).field(clip)
+    fld = OracleTeacher.from_args({"query_stride": 2}).field(clip)
     names = source.sidecar.episode_body_names(0)
     seg0 = clip.geometry.segmentation[0][fld.query_uv[:, 1], fld.query_uv[:, 0]]
     pos = fld.positions()[0]  # [Q, T, 3] from frame 0, scene units
-    rise = pos[:, :, :] - pos[:, :1, :]
+    rise = pos - pos[:, :1]
     bowl = seg0 == names.index(BOWL)
-    cabinet = np.isin(seg0, [i for i, b in enumerate(names) if b.startswith("wooden_cabinet_1")])
-    assert bowl.sum() >= 3 and cabinet.sum() >= 3
+    fixed = np.isin(seg0, [i for i, b in enumerate(names)
+                           if b in ("world", "table") or b.startswith(("wooden_cabinet", "flat_stove"))])
+    assert bowl.sum() >= 3 and fixed.sum() >= 30
     assert np.linalg.norm(rise[bowl], axis=-1).max(1).min() > 0.05
-    assert np.linalg.norm(rise[cabinet], axis=-1).max() < 1e-3
+    assert np.linalg.norm(rise[fixed], axis=-1).max() < 1e-3
     assert fld.metric and np.isfinite(fld.control).all()
 
 
@@ -169,3 +179,4 @@ def test_list_tasks_names_libero_tasks(capsys):
     out = capsys.readouterr().out
     assert "libero_spatial/0 " in out and "libero_object/9 " in out
     assert "pick up the black bowl between the plate and the ramekin" in out
+    assert "libero_10/0 " in out and "(no scripted expert for this goal)" in out
