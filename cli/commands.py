@@ -166,10 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 help="one of (`wam4d COMMAND --help` for its options):")
 
     p = _command(sub, "collect", "record scripted Meta-World or LIBERO demos as a LeRobotDataset", [
-        "wam4d collect --list-tasks      # add --collect.benchmark=libero for LIBERO's",
+        "wam4d collect --list-tasks",
         "wam4d collect --collect.tasks=[reach-v3] --collect.episodes_per_task=5",
-        "wam4d collect --collect.benchmark=libero --collect.tasks=[libero_spatial/0]"
-        " --collect.cameras=[agentview,robot0_eye_in_hand]",
+        "wam4d collect --collect.benchmark=libero --list-tasks   # tasks SUITE/ID (collect/README.md)",
         "wam4d collect --resume          # finish an interrupted collection"],
         sections=("collect",))
     _add_common(p, resumable=True)
