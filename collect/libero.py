@@ -11,8 +11,10 @@ Rendering costs ~50x the physics here, so an episode is recorded in two
 passes: the expert runs on physics alone, storing the simulator state before
 every action; only a successful episode is then rendered, frame by frame from
 those states (images, depth, segmentation, camera and body poses: the frame
-shows exactly the state its action was chosen in). Failed attempts cost
-physics only and are counted in the provenance.
+shows exactly the state its action was chosen in; a render during stepping
+draws body poses one physics substep behind that state, under one grey level
+apart on average). Failed attempts cost physics only and are counted in the
+provenance.
 
 The dataset keeps ``observation.state`` = end-effector position, axis-angle
 orientation and both gripper fingers (8-d, as LeRobot's LIBERO datasets) and
