@@ -213,8 +213,6 @@ class PerturbedTask:
         self.steps = 0  # steps since the last reset: keys the image draws
 
     def reset(self, seed: int) -> np.ndarray:
-        import mujoco
-
         restore(self.task)
         rngs = [p.rng(seed) for p in self.perturbations]
         env_seed = int(seed)
@@ -222,16 +220,23 @@ class PerturbedTask:
             env_seed = p.env_seed(env_seed, rng)
             p.before_reset(self.task, rng)
         self.task.reset(env_seed)
+        self._finish_reset(rngs, seed, self.task.env.data)
+        return self.task.obs
+
+    def _finish_reset(self, rngs: list[np.random.Generator], seed: int, data: Any) -> None:
+        """After the simulator's reset: the perturbations' edits, the perturbed instruction and
+        the episode's counters (shared by every benchmark's wrapper)."""
+        import mujoco
+
         for p, rng in zip(self.perturbations, rngs, strict=True):
             p.after_reset(self.task, rng)
-        mujoco.mj_forward(self.task.model, self.task.env.data)
+        mujoco.mj_forward(self.task.model, data)
         text = self.task.instruction
         for p, rng in zip(self.perturbations, rngs, strict=True):
             text = p.instruction(text, rng)
         self._instruction = text
         self.episode_seed = int(seed)
         self.steps = 0
-        return self.task.obs
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, dict[str, Any]]:
         self.steps += 1

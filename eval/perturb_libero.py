@@ -127,22 +127,12 @@ class LiberoPerturbedTask(PerturbedTask):
     """A LiberoTask with perturbations: every reset builds a fresh (pristine) model."""
 
     def reset(self, seed: int) -> np.ndarray:
-        import mujoco
-
         rngs = [p.rng(seed) for p in self.perturbations]
         for p, rng in zip(self.perturbations, rngs, strict=True):
             p.before_reset(self.task, rng)
         state = self.task.reset(int(seed))
         pristine(self.task, fresh=True)
-        for p, rng in zip(self.perturbations, rngs, strict=True):
-            p.after_reset(self.task, rng)
-        mujoco.mj_forward(self.task.model, self.task.data)
-        text = self.task.instruction
-        for p, rng in zip(self.perturbations, rngs, strict=True):
-            text = p.instruction(text, rng)
-        self._instruction = text
-        self.episode_seed = int(seed)
-        self.steps = 0
+        self._finish_reset(rngs, seed, self.task.data)
         return state
 
 
