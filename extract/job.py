@@ -306,12 +306,19 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
         if overwrite:
             remove_output(out, "extract", inputs=[cfg.dataset])
         fresh = not has_content(out)
+        records = [L.beside(out, name) for name in (L.EXTRACT_CONFIG, SUMMARY_FILE)]
+        strays = [str(r) for r in records if fresh and not overwrite and r.exists()]
+        if strays:  # another cache's records (or a user's files): not this command's to replace
+            raise Wam4dError(f"{out}: {', '.join(strays)} already exist(s) beside a new cache and "
+                             "would be replaced; move them away, or pass --overwrite if they are "
+                             "the records of an earlier cache at this path")
         FeatureCache.create(out, provenance=plan.provenance, views=plan.views, grids=plan.grids,
                             episode_lengths=plan.lengths, dtype=store.dtype, chunk_mib=store.chunk_mib,
                             fsync=store.fsync)
         if fresh:
             claim_output(out, "extract")
-            L.beside(out, SUMMARY_FILE).unlink(missing_ok=True)  # an earlier cache's
+        if overwrite:  # the summary of the cache just removed (an output of ours, checked above)
+            L.beside(out, SUMMARY_FILE).unlink(missing_ok=True)
         write_resolved_config(out, "extract", cfg, extra={"provenance": plan.provenance,
                                                          "world_size": world},
                               path=L.beside(out, L.EXTRACT_CONFIG))

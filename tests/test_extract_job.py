@@ -16,6 +16,7 @@ import pytest
 from fixtures_extract import TINY_CLIP_FRAMES, tiny_extract_config
 
 from wam4d.cli.commands import main
+from wam4d.errors import Wam4dError
 from wam4d.extract.clips import build_clip, clip_of_frame
 from wam4d.extract.geometric import GeometricTeacher
 from wam4d.extract.job import SUMMARY_FILE, extract
@@ -312,3 +313,12 @@ def test_frame_stride_caches_every_kth_frame(tiny_dataset, tmp_path):
         clip_of_frame(policy, n, 28)
     with pytest.raises(KeyError, match="28"):
         cache.read(VIEW, "random", 1, [28])
+
+
+def test_records_beside_a_new_cache_are_never_replaced(tiny_dataset, tmp_path):
+    out = tmp_path / "cache"
+    stray = tmp_path / f"cache.{SUMMARY_FILE}"
+    stray.write_text("someone else's file\n")
+    with pytest.raises(Wam4dError, match="would be replaced"):
+        extract(tiny_extract_config(tiny_dataset, out))
+    assert stray.read_text() == "someone else's file\n" and not out.exists()
