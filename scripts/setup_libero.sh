@@ -52,30 +52,28 @@ PKG_DIR="$DEST/libero/libero"
 [ -d "$PKG_DIR" ] || { echo "[libero] $PKG_DIR missing after install" >&2; exit 1; }
 ln -sfn "$ASSETS" "$PKG_DIR/assets"
 
-CONFIG_DIR="$VENV/libero"
-mkdir -p "$CONFIG_DIR"
-CONFIG_DIR=$(cd "$CONFIG_DIR" && pwd)
-cat > "$CONFIG_DIR/config.yaml" <<YAML
-benchmark_root: $PKG_DIR
-bddl_files: $PKG_DIR/bddl_files
-init_states: $PKG_DIR/init_files
-datasets: $DEST/libero/datasets
-assets: $PKG_DIR/assets
+# write_config DIR PACKAGE_DIR DATASETS: the config.yaml hf-libero / liberoplus read from DIR
+write_config() {
+  mkdir -p "$1"
+  cat > "$1/config.yaml" <<YAML
+benchmark_root: $2
+bddl_files: $2/bddl_files
+init_states: $2/init_files
+datasets: $3
+assets: $2/assets
 YAML
+}
+
+CONFIG_DIR="$VENV/libero"
+write_config "$CONFIG_DIR" "$PKG_DIR" "$DEST/libero/datasets"
+CONFIG_DIR=$(cd "$CONFIG_DIR" && pwd)
 
 PLUS_DIR="$DEST/liberoplus/liberoplus"
 [ -d "$PLUS_DIR" ] || { echo "[libero] $PLUS_DIR missing after install" >&2; exit 1; }
 ln -sfn "$ASSETS" "$PLUS_DIR/assets"
 PLUS_CONFIG="$VENV/liberoplus"
-mkdir -p "$PLUS_CONFIG"
+write_config "$PLUS_CONFIG" "$PLUS_DIR" "$DEST/liberoplus/datasets"
 PLUS_CONFIG=$(cd "$PLUS_CONFIG" && pwd)
-cat > "$PLUS_CONFIG/config.yaml" <<YAML
-benchmark_root: $PLUS_DIR
-bddl_files: $PLUS_DIR/bddl_files
-init_states: $PLUS_DIR/init_files
-datasets: $DEST/liberoplus/datasets
-assets: $PLUS_DIR/assets
-YAML
 MAGICK_PKG=libmagickwand-6.q16-6
 if ! "$PY" -c 'import wand.api' 2>/dev/null; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
