@@ -284,6 +284,7 @@ def provenance(cfg: CollectConfig, markers: list[dict[str, Any]], episodes: list
         "cameras": cams, "image_size": cfg.image_size, "codec": cfg.codec, "fps": fps,
         "image_orientation": bench.ORIENTATION, "state": bench.STATE_DOC,
         "episodes": episodes, "demo_seeds": demo_seeds, "tried_seeds": tried_seeds,
+        "demo_scenes": bench.DEMO_SCENES,
         "failed_attempts": failed, "expert_success": expert,
         "unsolved_tasks": [t for t in cfg.tasks if not demo_seeds[t]],
         "sidecar": SIDECAR_NAME if cfg.sidecar else None,

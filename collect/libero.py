@@ -16,6 +16,11 @@ draws body poses one physics substep behind that state, under one grey level
 apart on average). Failed attempts cost physics only and are counted in the
 provenance.
 
+Each demonstration starts in the placement LIBERO's own samplers draw from its
+seed (``DEMO_SCENES``), not in one of the 50 fixed scenes per task that
+evaluation uses, as LIBERO's own demonstrations were recorded apart from its
+evaluation scenes; the provenance records this as ``demo_scenes``.
+
 The dataset keeps ``observation.state`` = end-effector position, axis-angle
 orientation and both gripper fingers (8-d, as LeRobot's LIBERO datasets) and
 the 7-d delta end-effector ``action``; there is no environment-state column
@@ -50,8 +55,10 @@ STATE_DOC = "end-effector xyz, axis-angle orientation, two gripper finger positi
 ORIENTATION = ("upright pinhole image as rendered (LeRobot's LIBERO datasets hold the 180-degree "
                "rotated robosuite frame, i.e. this image mirrored left-right)")
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip"]
+# Demonstrations start in placements the task's samplers draw from the seed, never in one of
+# the 50 fixed scenes evaluation runs on (envs/libero.py: scene_ids).
+DEMO_SCENES = "sampled"
 # The standard LIBERO suites (hf-libero also lists libero_100, whose task table it lacks).
-INIT_SCENES = 50  # initial scenes hf-libero ships per task
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 _NAME = re.compile(r"^(?P<suite>[a-z0-9_]+)/(?P<id>\d+)$")
 
@@ -95,11 +102,6 @@ def check(cfg: CollectConfig) -> None:
     """Refuse a LIBERO collection that cannot run, before any worker starts."""
     check_cameras(cfg.cameras)
     check_tasks(cfg.tasks)
-    last = cfg.seed + cfg.episodes_per_task * cfg.max_attempts_per_episode - 1
-    if last >= INIT_SCENES:
-        log.warning("collect: seeds up to %d, but LIBERO has %d initial scenes per task (seed s is "
-                    "scene s mod %d): demonstrations may repeat a scene; keep seed + episodes_per_task "
-                    "* max_attempts_per_episode <= %d", last, INIT_SCENES, INIT_SCENES, INIT_SCENES)
 
 
 def task_list() -> list[tuple[str, str]]:
@@ -147,7 +149,7 @@ def record(task: Any, seed: int, cfg: CollectConfig) -> Recording:
     from wam4d.collect.libero_expert import PickPlaceExpert
 
     rec = Recording(tuple(cfg.cameras))
-    proprio = task.reset(seed)
+    proprio = task.reset(seed, scene=DEMO_SCENES)
     expert = PickPlaceExpert(task)
     states = []
     for _ in range(min(cfg.horizon, task.max_steps)):

@@ -25,6 +25,8 @@ from wam4d.config import CollectConfig
 
 NAME = "metaworld"
 ROBOT_TYPE = "sawyer"
+# Every seed is its own scene (object and goal positions drawn from it), in demos and evaluation.
+DEMO_SCENES = "seeded"
 STATE_DOC = "hand xyz, gripper, previous hand xyz, previous gripper (proprioception only)"
 ORIENTATION = "upright (rendered image rotated 180 degrees)"
 

@@ -96,6 +96,12 @@ def proprio(benchmark: str, obs: np.ndarray) -> np.ndarray:
     return np.asarray(obs, dtype=np.float32)  # LiberoTask returns the proprio state itself
 
 
+def privileged(benchmark: str, env: Any, obs: Any) -> Any:
+    """What a scripted expert reads: Meta-World's full observation, LIBERO's task itself
+    (the expert plans from the simulator's object poses); ``env`` is the perturbed task."""
+    return obs if benchmark == "metaworld" else env.task
+
+
 def of_dataset(provenance: dict[str, Any] | None, action_dim: int, where: str) -> str:
     """The benchmark a dataset was collected in: its provenance, else its action size."""
     prov = provenance or {}

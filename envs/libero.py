@@ -5,10 +5,14 @@ from a task's BDDL file (the same ``OffScreenRenderEnv`` LeRobot's
 ``lerobot.envs.libero.LiberoEnv`` drives) with the interface of
 :class:`wam4d.envs.metaworld.MetaWorldTask`:
 
-- ``reset(seed)``: LIBERO fixes the initial scenes of a task (50 per task,
-  shipped with hf-libero); seed ``s`` loads scene ``s mod n_init_states`` and
-  seeds the simulator's random state, then lets the objects settle for
-  ``settle_steps`` no-op steps, as LeRobot's evaluation does;
+- ``reset(seed)``: LIBERO fixes the initial scenes of a task that policies are
+  evaluated on (50 per task, shipped with hf-libero); seed ``s`` loads scene
+  ``s mod n_init_states`` and seeds the simulator's random state, then lets the
+  objects settle for ``settle_steps`` no-op steps, as LeRobot's evaluation
+  does. ``reset(seed, scene="sampled")`` instead keeps the placement the
+  task's own samplers draw from ``seed`` (how those 50 scenes were made):
+  demonstrations are collected there, so that no evaluation scene is ever a
+  training scene (:func:`scene_ids`);
 - ``step(action)``: a 7-d delta end-effector action in [-1, 1] (position,
   axis-angle rotation, gripper: -1 open, +1 close); ``info["success"]`` is
   the task's BDDL goal check (``check_success``, what LiberoEnv reports as
@@ -63,6 +67,9 @@ PROPRIO_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripp
                  "gripper_right"]
 ACTION_DIM = 7
 SETTLE_STEPS = 10
+N_INIT_SCENES = 50  # fixed evaluation scenes hf-libero ships per task
+# Where a reset's scene comes from: the fixed evaluation scenes, or the task's placement samplers.
+SCENE_SOURCES = ("init", "sampled")
 # OpenCV camera axes (x right, y down, z forward) in MuJoCo's camera frame (x right,
 # y up, z back): the rendered LIBERO image is used as drawn, without rotation.
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
@@ -166,6 +173,17 @@ def max_steps(suite: str) -> int:
     return int(TASK_SUITE_MAX_STEPS.get(suite, 500))
 
 
+def scene_ids(seeds: list[int] | tuple[int, ...], source: str = "init",
+              n_init: int = N_INIT_SCENES) -> set[str]:
+    """The scenes episodes of ``seeds`` start in: ``init:K`` (fixed scene K = seed mod n) or
+    ``sampled:SEED`` (a placement drawn from the seed); the two sets never meet."""
+    if source not in SCENE_SOURCES:
+        raise Wam4dError(f"unknown LIBERO scene source {source!r}; available: {', '.join(SCENE_SOURCES)}")
+    if source == "init":
+        return {f"init:{int(s) % n_init}" for s in seeds}
+    return {f"sampled:{int(s)}" for s in seeds}
+
+
 def _axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
     """Axis-angle vector of a unit quaternion (x, y, z, w), angle in [0, pi]."""
     q = np.asarray(quat_xyzw, dtype=np.float64)
@@ -232,15 +250,20 @@ class LiberoTask:
     def fps(self) -> int:
         return int(self.env.env.control_freq)
 
-    def reset(self, seed: int) -> np.ndarray:
-        """Start the episode of ``seed``: initial scene ``seed mod n``, then settle."""
+    def reset(self, seed: int, scene: str = "init") -> np.ndarray:
+        """Start the episode of ``seed``, then settle: ``scene="init"`` loads the fixed
+        evaluation scene ``seed mod n``, ``"sampled"`` keeps the placement drawn from ``seed``."""
         from lerobot.envs.libero import get_libero_dummy_action
 
-        self.env.seed(int(seed))
+        if scene not in SCENE_SOURCES:
+            raise Wam4dError(f"unknown LIBERO scene source {scene!r}; available: {', '.join(SCENE_SOURCES)}")
+        self.env.seed(int(seed))  # numpy's global state: LIBERO's placement samplers draw from it
         self._close_renderer()  # the hard reset replaces the model it draws
-        self.env.reset()
+        raw = self.env.reset()
         self._configure_model()
-        self._raw = self._apply_init_state(self.init_states[int(seed) % len(self.init_states)])
+        if scene == "init":
+            raw = self._apply_init_state(self.init_states[int(seed) % len(self.init_states)])
+        self._raw = raw
         noop = np.asarray(get_libero_dummy_action(), dtype=np.float64)
         for _ in range(self.settle_steps):
             self._raw, _, _, _ = self.env.step(noop)

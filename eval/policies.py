@@ -53,6 +53,35 @@ class ExpertPolicy:
         return action.astype(np.float32)[None]
 
 
+class LiberoExpertPolicy:
+    """LIBERO's scripted pick-and-place expert (the demonstrations' own) behind the policy
+    interface. Its privileged input is the task itself: it plans from the simulator's object
+    poses at the episode's first step, so visual and language perturbations do not reach it."""
+
+    needs_privileged = True
+    action_chunk = 1
+
+    def __init__(self) -> None:
+        self._expert: Any = None
+
+    def reset(self, *, task: str, seed: int) -> None:
+        from wam4d.collect.libero import check_tasks
+
+        check_tasks([task])  # a goal the expert cannot solve fails before the episode
+        self._expert = None
+
+    def act(self, image: np.ndarray, state: np.ndarray, instruction: str, *,
+            privileged: Any, **_: Any) -> np.ndarray:
+        if self._expert is None:
+            from wam4d.collect.libero_expert import PickPlaceExpert
+
+            self._expert = PickPlaceExpert(privileged)
+        return np.clip(self._expert.act(state), -1.0, 1.0).astype(np.float32)[None]
+
+
+EXPERTS = {"metaworld": ExpertPolicy, "libero": LiberoExpertPolicy}
+
+
 @dataclass(frozen=True)
 class PolicySpec:
     """How to build a policy in any process: ``kind`` is 'checkpoint' or 'expert'."""
@@ -64,7 +93,7 @@ class PolicySpec:
 
     def load(self) -> Any:
         if self.kind == "expert":
-            return ExpertPolicy()
+            return EXPERTS[self.extra.get("benchmark", "metaworld")]()
         if self.kind == "checkpoint":
             from wam4d.train.policy import load_policy
 
@@ -85,6 +114,7 @@ class PolicyInfo:
     demo_seeds: dict[str, list[int]]
     identity: dict[str, Any]        # what names the model (path, step, fingerprint)
     benchmark: str = "metaworld"    # wam4d.envs.benchmarks name (from the dataset's provenance)
+    demo_scenes: str = "seeded"     # where the demonstrations started (collect's DEMO_SCENES)
 
     @property
     def action_dim(self) -> int:
@@ -107,28 +137,39 @@ def _dataset_facts(root: str) -> tuple[dict[str, Any] | None, dict[str, list[int
     return prov, seeds
 
 
-def expert_info(dataset: str, camera: str, image_size: int) -> PolicyInfo:
-    """Facts for the scripted expert: rendering from ``dataset``'s provenance when given."""
+def expert_info(dataset: str, camera: str, image_size: int, benchmark: str = "") -> PolicyInfo:
+    """Facts for the scripted expert of ``benchmark`` (empty: the dataset's, else Meta-World):
+    rendering from ``dataset``'s provenance when given."""
+    from wam4d.envs.benchmarks import LABELS, of_dataset
+
     prov, seeds = _dataset_facts(dataset)
+    bench = of_dataset(prov, 0, f"eval.dataset {dataset}") if prov is not None else benchmark or "metaworld"
+    if benchmark and benchmark != bench:
+        raise Wam4dError(f"eval.policy=expert: eval.benchmark={benchmark} but dataset {dataset} was "
+                         f"collected in {LABELS[bench]}; leave eval.benchmark empty or drop eval.dataset")
+    default_camera = "corner3" if bench == "metaworld" else "agentview"
     if prov is not None:
         cams = list(prov.get("cameras", {}))
         wanted = camera_name(camera)
-        cam = wanted if wanted in cams else (cams[0] if cams else "corner3")
+        cam = wanted if wanted in cams else (cams[0] if cams else default_camera)
         size = int(prov.get("image_size", image_size))
         tasks: tuple[str, ...] = tuple(prov.get("tasks", ()))
         codec = str(prov.get("codec", ""))
     else:
-        cam, size, tasks, codec = camera or "corner3", image_size, (), ""
+        cam, size, tasks, codec = camera or default_camera, image_size, (), ""
     cam = camera_name(cam, prov)
-    from wam4d.envs.benchmarks import of_dataset
-
-    benchmark = of_dataset(prov, 0, f"eval.dataset {dataset}") if prov is not None else "metaworld"
-    if benchmark != "metaworld":
-        raise Wam4dError(f"eval.policy=expert: dataset {dataset} is a {benchmark} dataset; the eval "
-                         "stage's scripted expert drives Meta-World tasks only")
     return PolicyInfo(tasks=tasks, camera=cam, camera_key=camera_key(cam), image_size=size,
                       dataset_root=dataset if prov is not None else "", codec=codec, demo_seeds=seeds,
-                      identity={"kind": "expert"})
+                      identity={"kind": "expert"}, benchmark=bench,
+                      demo_scenes=_demo_scenes(prov, bench))
+
+
+def _demo_scenes(prov: dict[str, Any] | None, benchmark: str) -> str:
+    """Where a dataset's demonstrations started; LIBERO datasets recorded before collect said
+    so started in the fixed evaluation scenes."""
+    if prov is not None and prov.get("demo_scenes"):
+        return str(prov["demo_scenes"])
+    return "init" if benchmark == "libero" else "seeded"
 
 
 def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> PolicyInfo:
@@ -157,7 +198,8 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
     benchmark = of_dataset(prov, int(getattr(policy, "action_dim", 0) or 0), path)
     return PolicyInfo(tasks=tuple(policy.tasks), camera=camera_name(key, prov), camera_key=key,
                       image_size=size, dataset_root=dataset if prov is not None else "",
-                      codec=codec, demo_seeds=seeds, identity=identity, benchmark=benchmark)
+                      codec=codec, demo_seeds=seeds, identity=identity, benchmark=benchmark,
+                      demo_scenes=_demo_scenes(prov, benchmark))
 
 
 def check_request(info: PolicyInfo, tasks: tuple[str, ...], camera: str, where: str,
@@ -187,10 +229,30 @@ def check_request(info: PolicyInfo, tasks: tuple[str, ...], camera: str, where: 
 
 
 def check_seeds(info: PolicyInfo, tasks: tuple[str, ...], seeds: list[int]) -> None:
-    """Evaluation seeds must not replay a demonstration (or a tried demo seed)."""
+    """Evaluation episodes must not start in a demonstration's scene (or a tried demo seed's).
+
+    Meta-World: a seed is a scene. LIBERO: evaluation runs on the 50 fixed scenes per task
+    (seed mod 50); demonstrations start in sampled placements, so only a dataset collected in
+    the fixed scenes can clash.
+    """
     for task in tasks:
-        clash = sorted(set(seeds) & set(info.demo_seeds.get(task, [])))
+        demo = info.demo_seeds.get(task, [])
+        if info.benchmark == "libero":
+            from wam4d.envs.libero import N_INIT_SCENES, scene_ids
+
+            clash_scenes = sorted(scene_ids(seeds) & scene_ids(demo, info.demo_scenes),
+                                  key=lambda s: int(s.split(":")[1]))
+            if clash_scenes:
+                used = sorted({int(s) % N_INIT_SCENES for s in demo})
+                raise Wam4dError(
+                    f"evaluation seeds of {task} start in LIBERO scenes {', '.join(clash_scenes[:5])} "
+                    f"(seed mod {N_INIT_SCENES}), which demonstrations in {info.dataset_root} started "
+                    f"in (scenes {used[:10]}{' ...' if len(used) > 10 else ''}); collect the "
+                    "demonstrations again (new datasets start in sampled placements) or choose "
+                    "eval.seed and eval.episodes_per_task to avoid those scenes")
+            continue
+        clash = sorted(set(seeds) & set(demo))
         if clash:
             raise Wam4dError(
                 f"evaluation seeds {clash[:5]} of {task} were used for demonstrations in "
-                f"{info.dataset_root}; raise eval.seed above {max(info.demo_seeds[task])}")
+                f"{info.dataset_root}; raise eval.seed above {max(demo)}")

@@ -138,7 +138,7 @@ def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings:
             state = proprio(obs)
             kwargs: dict[str, Any] = {"flow_steps": settings.flow_steps, "seed": act_seed(seed, steps)}
             if privileged:
-                kwargs["privileged"] = obs
+                kwargs["privileged"] = benchmarks.privileged(settings.benchmark, env, obs)
             t0 = time.perf_counter()
             chunk = np.asarray(policy.act(image, state, instruction, **kwargs), dtype=np.float64)
             if settings.videopred:

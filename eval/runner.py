@@ -82,9 +82,9 @@ def prepare(cfg: EvalConfig) -> Context:
     """Load the policy, check tasks/camera/seeds against what it was trained on."""
     where = f"eval ({cfg.policy} {cfg.checkpoint if cfg.policy == 'checkpoint' else ''})".replace(" )", ")")
     if cfg.policy == "expert":
-        spec = PolicySpec("expert")
+        info = expert_info(cfg.dataset, cfg.camera, 128, cfg.benchmark)
+        spec = PolicySpec("expert", extra={"benchmark": info.benchmark})
         policy = spec.load()
-        info = expert_info(cfg.dataset, cfg.camera, 128)
     else:
         if not Path(cfg.checkpoint).exists():
             raise Wam4dError(f"{cfg.checkpoint}: checkpoint not found; train one with `wam4d train` "

@@ -9,9 +9,9 @@
 # 30-block DiT, Trace Anything as the teacher, AdamW (0.9, 0.95), lr 1e-4, weight decay 1e-2,
 # cosine with 5 % warm-up to 1 %, grad-clip 1, bf16, lambda_motion 0.005 and lambda_dest 0.01
 # (the official 0.01 * (1.0 L_dest + 0.5 L_motion)), projectors 2048 wide (P_h hidden 2048,
-# P_z hidden 3072). The benchmark is Meta-World's 50 v3 tasks rendered at 256 px (LIBERO's
-# assets cannot be installed here; swap `dataset:` for a LIBERO LeRobotDataset root and set
-# train.camera to its key to run the same comparison on LIBERO).
+# P_z hidden 3072). The benchmark is Meta-World's 50 v3 tasks rendered at 256 px; the same
+# comparison on LIBERO-Spatial and LIBERO-Object with the LIBERO-Plus table is
+# experiments/libero_gpu.yaml.
 #
 # Cost, estimated from the CPU experiment (not measured on a GPU): 5 arms x 3 seeds = 15
 # trainings of 30k steps at the xl preset, plus 15 x 50 tasks x 8 conditions x 50 episodes =

@@ -80,16 +80,17 @@ def test_libero_demos_reopen_with_lerobot(libero_dataset):
     assert prov["source"] == "libero" and prov["fps"] == 20
     assert prov["expert_success"][TASK] == {"successes": 2, "attempts": 2, "rate": 1.0}
     assert prov["unsolved_tasks"] == [] and prov["demo_seeds"][TASK] == [0, 1]
+    assert prov["demo_scenes"] == "sampled"  # never one of the fixed evaluation scenes
     assert set(prov["cameras"]) == set(CAMERAS)
     assert prov["environment"]["packages"]["mujoco"]
 
 
 def test_libero_frames_are_the_recorded_states(libero_dataset, scene):
-    """Frame 0 of episode 0 is the scene of seed 0 after reset; the sidecar matches the dataset."""
+    """Frame 0 of episode 0 is the sampled scene of seed 0 after reset; the sidecar matches the dataset."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset("wam4d/libero", root=libero_dataset, video_backend="pyav")
-    proprio = scene.reset(0)
+    proprio = scene.reset(0, scene="sampled")
     frame = (ds[0][AGENT].numpy().transpose(1, 2, 0) * 255).astype(int)
     other = (ds[int(ds.meta.episodes[0]["length"]) - 1][AGENT].numpy().transpose(1, 2, 0) * 255).astype(int)
     live = scene.render("agentview").astype(int)

@@ -212,7 +212,7 @@ def test_plan_shares_caches_and_redoes_only_what_changed(tmp_path, tiny_dataset)
         v == "done" for k, v in status.items() if k.startswith("extract"))
 
 
-@pytest.mark.parametrize("name", ["metaworld_cpu.yaml", "paper_gpu.yaml"])
+@pytest.mark.parametrize("name", ["metaworld_cpu.yaml", "paper_gpu.yaml", "libero_gpu.yaml"])
 def test_shipped_experiments_resolve(name, tmp_path):
     exp = load_experiment(ROOT / "experiments" / name)
     assert len(exp.seeds) >= 3 and exp.control in [a.name for a in exp.arms]

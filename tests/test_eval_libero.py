@@ -44,7 +44,7 @@ def _write_dataset(task, root: Path) -> Path:
     ds = LeRobotDataset.create(repo_id="local/libero_tiny", fps=task.fps, features=feats, root=root,
                                robot_type="panda", use_videos=False)
     rng = np.random.default_rng(0)
-    state = task.reset(0)
+    state = task.reset(0, scene="sampled")  # as collect starts demonstrations
     for _ in range(2):
         for _ in range(12):
             action = np.clip(rng.normal(0, 0.5, 7), -1, 1).astype(np.float32)
@@ -56,7 +56,7 @@ def _write_dataset(task, root: Path) -> Path:
     prov = {"schema": 1, "source": "libero", "benchmark": "libero", "tasks": [TASK],
             "instructions": {TASK: task.instruction}, "image_size": SIZE, "codec": "png",
             "cameras": {"agentview": {"key": "observation.images.agentview"}}, "fps": task.fps,
-            "demo_seeds": {TASK: [0]}, "tried_seeds": {TASK: [0]}}
+            "demo_seeds": {TASK: [0]}, "tried_seeds": {TASK: [0]}, "demo_scenes": "sampled"}
     (root / "meta" / "wam4d_collect.json").write_text(json.dumps(prov))
     return root
 
@@ -184,3 +184,23 @@ def test_checkpoint_on_the_wrong_benchmark(checkpoint, tmp_path):
         prepare(_cfg(checkpoint, tmp_path, tasks=("libero_spatial/12",)))
     ctx = prepare(_cfg(checkpoint, tmp_path))
     assert ctx.info.benchmark == "libero" and ctx.tasks == (TASK,) and ctx.settings().action_dim == 7
+
+
+def test_scripted_expert_through_the_eval_loop(checkpoint, tmp_path):
+    """eval.policy=expert on LIBERO: the demonstrations' expert, on a fixed evaluation scene."""
+    from wam4d.eval.analyses import rollouts
+    from wam4d.eval.runner import prepare
+
+    cfg = EvalConfig(policy="expert", benchmark="libero", tasks=(TASK,), output=str(tmp_path),
+                     episodes_per_task=1, horizon=250, execute_steps=1, flow_steps=1,
+                     videos_per_condition=0, workers=1, perturbations=())
+    ctx = prepare(cfg)
+    assert ctx.info.benchmark == "libero" and ctx.settings().action_dim == 7
+    summary = rollouts(ctx, resume=False, overwrite=False)
+    (rec,) = [json.loads(line) for line in (tmp_path / "rollouts" / "expert" / "clean" /
+                                             "episodes.jsonl").read_text().splitlines()]
+    assert rec["success"] and rec["seed"] == 100000 and rec["length"] < 250
+    assert summary["conditions"]["clean"]["overall"]["success_rate"] == 1.0
+    with pytest.raises(Wam4dError, match="eval.benchmark=metaworld but dataset"):
+        prepare(EvalConfig(policy="expert", benchmark="metaworld", dataset=str(checkpoint.parent / "dataset"),
+                           output=str(tmp_path / "x")))

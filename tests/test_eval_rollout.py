@@ -163,6 +163,32 @@ def test_eval_seeds_must_differ_from_demo_seeds(tmp_path, tiny_dataset):
         prepare(expert_cfg(tmp_path, tiny_dataset, seed=min(demo)))
 
 
+def test_libero_eval_scenes_are_checked_against_the_demo_scenes():
+    """LIBERO evaluates on 50 fixed scenes (seed mod 50): demos collected there clash by scene,
+    demos in sampled placements (what collect records now) never do."""
+    from wam4d.envs.libero import scene_ids
+    from wam4d.eval.policies import PolicyInfo, check_seeds
+
+    assert scene_ids([100000, 100049, 100050]) == {"init:0", "init:49"}
+    assert scene_ids([3], "sampled") == {"sampled:3"} and not scene_ids(range(200)) & scene_ids(
+        range(200), "sampled")
+    with pytest.raises(Wam4dError, match="unknown LIBERO scene source 'fixed'.*init, sampled"):
+        scene_ids([0], "fixed")
+    task = "libero_spatial/0"
+
+    def info(scenes: str) -> PolicyInfo:
+        return PolicyInfo(tasks=(task,), camera="agentview", camera_key="observation.images.agentview",
+                          image_size=64, dataset_root="/data/libero", codec="", identity={},
+                          demo_seeds={task: [0, 1, 2]}, benchmark="libero", demo_scenes=scenes)
+
+    eval_seeds = list(range(100000, 100005))  # scenes 0..4
+    with pytest.raises(Wam4dError, match=r"libero_spatial/0 start in LIBERO scenes init:0, init:1, "
+                                         r"init:2 .*/data/libero.*collect the demonstrations again"):
+        check_seeds(info("init"), (task,), eval_seeds)
+    check_seeds(info("init"), (task,), list(range(100003, 100050)))  # scenes 3..49: no clash
+    check_seeds(info("sampled"), (task,), eval_seeds)  # sampled placements: never an eval scene
+
+
 def test_bad_requests_name_the_valid_choices(tmp_path, tiny_dataset, capsys):
     with pytest.raises(Wam4dError, match="available: .*reach-v3"):
         prepare(expert_cfg(tmp_path, tiny_dataset, tasks=("reech-v3",)))

@@ -43,7 +43,17 @@ def test_libero_reset_step_render_is_seeded(task):
     assert np.abs(shadowed.astype(int) - agent).mean() > 0.5
     task.set_shadows(False)
     task.reset(1)
-    assert not np.allclose(task.data.qpos, q0)  # another initial scene
+    q1 = task.data.qpos.copy()
+    assert not np.allclose(q1, q0)  # another initial scene
+    task.reset(1, scene="sampled")  # a placement drawn from the seed: the demonstrations' scenes
+    sampled = task.data.qpos.copy()
+    assert not np.allclose(sampled, q1)  # not the fixed evaluation scene of that seed
+    task.reset(1, scene="sampled")
+    assert np.array_equal(task.data.qpos, sampled)  # seeded
+    task.reset(2, scene="sampled")
+    assert not np.allclose(task.data.qpos, sampled)
+    with pytest.raises(Wam4dError, match="unknown LIBERO scene source 'random'"):
+        task.reset(0, scene="random")
     with pytest.raises(Wam4dError, match=r"shape \(7,\)"):
         task.step(np.zeros(4))
     with pytest.raises(Wam4dError, match="not rendered"):
