@@ -58,6 +58,9 @@ ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip"]
 # Demonstrations start in placements the task's samplers draw from the seed, never in one of
 # the 50 fixed scenes evaluation runs on (envs/libero.py: scene_ids).
 DEMO_SCENES = "sampled"
+# Tasks whose goal the expert can express but never reached (collect/README.md says why).
+UNSOLVED = {"libero_spatial/4": "the bowl in the drawer is beyond the arm's reach with the hand pointing down",
+            "libero_spatial/6": "the hand strikes the cabinet's top above the bowl"}
 # The standard LIBERO suites (hf-libero also lists libero_100, whose task table it lacks).
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 _NAME = re.compile(r"^(?P<suite>[a-z0-9_]+)/(?P<id>\d+)$")
@@ -102,6 +105,10 @@ def check(cfg: CollectConfig) -> None:
     """Refuse a LIBERO collection that cannot run, before any worker starts."""
     check_cameras(cfg.cameras)
     check_tasks(cfg.tasks)
+    for task in cfg.tasks:
+        if task in UNSOLVED:
+            log.warning("collect.tasks: the scripted expert has never solved %s (%s); expect it among "
+                        "the unsolved tasks", task, UNSOLVED[task])
 
 
 def task_list() -> list[tuple[str, str]]:
@@ -117,6 +124,8 @@ def task_list() -> list[tuple[str, str]]:
                 goal_objects(bddl_problem(suite, i))
             except Wam4dError:
                 text += "  (no scripted expert for this goal)"
+            if f"{suite}/{i}" in UNSOLVED:
+                text += f"  (the scripted expert fails here: {UNSOLVED[f'{suite}/{i}']})"
             rows.append((f"{suite}/{i}", text))
     return rows
 

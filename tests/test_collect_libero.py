@@ -181,3 +181,5 @@ def test_list_tasks_names_libero_tasks(capsys):
     assert "libero_spatial/0 " in out and "libero_object/9 " in out
     assert "pick up the black bowl between the plate and the ramekin" in out
     assert "libero_10/0 " in out and "(no scripted expert for this goal)" in out
+    line = next(ln for ln in out.splitlines() if ln.lstrip().startswith("libero_spatial/4 "))
+    assert "the scripted expert fails here: the bowl in the drawer is beyond the arm's reach" in line
