@@ -98,6 +98,11 @@ def prepare(cfg: EvalConfig) -> Context:
     if not info.demo_seeds and cfg.policy == "checkpoint":
         log.warning("no collect provenance for the training data: cannot verify that evaluation "
                     "seeds differ from demonstration seeds")
+        if info.benchmark == "libero":
+            log.warning("the training data was not collected by wam4d: LeRobot's own LIBERO datasets "
+                        "hold robosuite's frames rotated by 180 degrees, which is wam4d's upright "
+                        "rendering mirrored left-right (collect/README.md), so such a policy would "
+                        "see mirrored images here")
     return ctx
 
 
