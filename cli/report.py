@@ -59,7 +59,10 @@ def dataset_section(root: Path) -> Section:
     rows = [[t, str(len(v)), str(sum(v)), str(prov["failed_attempts"].get(t, 0)), prov["instructions"][t]]
             for t, v in per_task.items()]
     s.tables.append((["task", "episodes", "frames", "failed attempts", "instruction"], rows, "dataset"))
-    s.paragraphs.append(f"Meta-World scripted experts; cameras {', '.join(prov['cameras'])} at "
+    from wam4d.envs.benchmarks import LABELS, of_dataset
+
+    bench = LABELS[of_dataset(prov, 0, str(root / "dataset"))]
+    s.paragraphs.append(f"{bench} scripted experts; cameras {', '.join(prov['cameras'])} at "
                         f"{prov['image_size']} px, {prov['fps']} fps, codec {prov['codec']}; "
                         f"collected in {prov['collect_seconds']:.0f} s.")
     return s
@@ -142,8 +145,8 @@ def eval_section(root: Path) -> Section:
     s.videos.sort(key=lambda v: order.get(v[2], len(order)))  # by task, conditions in suite order
     s.tables.append((["condition", "success", "95 % CI", "progress", "episodes"], rows, "success"))
     s.paragraphs.append(f"Model {summary['model']}, {summary['episodes_per_task']} episodes per task "
-                        f"per condition on {', '.join(summary['tasks'])}; evaluation seeds are disjoint "
-                        "from the demonstration seeds.")
+                        f"per condition on {', '.join(summary['tasks'])}; no evaluation episode starts "
+                        "in a demonstration's scene (checked by `wam4d eval`).")
     for png in (root / "eval" / "suite").glob("suite.png"):
         s.images.append((_rel(png, root), "success by perturbation dimension"))
     for png in sorted((root / "eval" / "viz-perturbations").rglob("all.png"))[:1]:

@@ -183,3 +183,10 @@ def test_list_tasks_names_libero_tasks(capsys):
     assert "libero_10/0 " in out and "(no scripted expert for this goal)" in out
     line = next(ln for ln in out.splitlines() if ln.lstrip().startswith("libero_spatial/4 "))
     assert "the scripted expert fails here: the bowl in the drawer is beyond the arm's reach" in line
+
+
+def test_run_report_names_the_benchmark(libero_dataset):
+    from wam4d.cli.report import dataset_section
+
+    section = dataset_section(libero_dataset.parent)
+    assert section.paragraphs[0].startswith("LIBERO scripted experts; cameras agentview, robot0_eye_in_hand")
