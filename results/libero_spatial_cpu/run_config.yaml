@@ -1,0 +1,206 @@
+stage: run
+config:
+  collect:
+    benchmark: libero
+    output: runs/libero_spatial_cpu/dataset
+    repo_id: wam4d/metaworld
+    tasks:
+    - libero_spatial/0
+    - libero_spatial/1
+    episodes_per_task: 20
+    seed: 0
+    max_attempts_per_episode: 3
+    horizon: 280
+    image_size: 128
+    cameras:
+    - agentview
+    codec: h264
+    sidecar: true
+    workers: 1
+  store:
+    dtype: float16
+    chunk_mib: 1.0
+    fsync: true
+    latents: false
+    latents_dir: ''
+  extract:
+    dataset: runs/libero_spatial_cpu/dataset
+    output: runs/libero_spatial_cpu/cache
+    teacher: geometric
+    teacher_args: {}
+    cameras: []
+    clip_policy: balanced_disjoint
+    clip_frames: 32
+    frame_stride: 1
+    video_backend: pyav
+  train:
+    dataset: runs/libero_spatial_cpu/dataset
+    cache: runs/libero_spatial_cpu/cache
+    cache_fingerprint: ''
+    output: runs/libero_spatial_cpu/train
+    mode: cached
+    teacher_weights: ''
+    backbone: wam_dit
+    preset: default
+    backbone_args: {}
+    attention: joint
+    pos_embed: rope
+    video_target: residual
+    video_prediction: x
+    camera: ''
+    state_key: observation.state
+    action_key: action
+    image_size: 64
+    patch: 8
+    future_frames: 2
+    frame_stride: 8
+    action_chunk: 8
+    steps: 600
+    batch_size: 32
+    grad_accum: 1
+    lr: 0.001
+    weight_decay: 0.01
+    betas:
+    - 0.9
+    - 0.95
+    warmup_frac: 0.05
+    min_lr_frac: 0.01
+    grad_clip: 1.0
+    ema: 0.999
+    latent_weight: 1.0
+    video_scale: 0.0
+    time_shift: 3.0
+    latent_loss: x
+    action_weight: 1.0
+    precision: auto
+    device: auto
+    parallel: ddp
+    activation_checkpointing: false
+    threads: 0
+    seed: 0
+    val_fraction: 0.1
+    val_every: 200
+    val_windows: 256
+    num_workers: 2
+    video_backend: pyav
+    log_every: 20
+    grad_ratio_every: 0
+    ckpt_every: 200
+    keep_last: 2
+    align:
+      layer: -1
+      block: ''
+      feature: ''
+      proj_dim: 128
+      student_hidden: 128
+      teacher_hidden: 128
+      projector_seed: 1234
+      variant: paper
+      tau_sim: 0.1
+      lambda_motion: 0.4
+      lambda_dest: 0.02
+      prenorm: null
+      src_topk: null
+      tau_src: null
+      dest_prior: null
+      tau_dest: null
+      dest_scale: null
+      motion_mask: null
+      motion_threshold: null
+  eval:
+    policy: checkpoint
+    checkpoint: runs/libero_spatial_cpu/train
+    benchmark: ''
+    dataset: ''
+    cache: ''
+    output: runs/libero_spatial_cpu/eval
+    name: ''
+    device: cpu
+    tasks: []
+    camera: ''
+    episodes_per_task: 5
+    seed: 100000
+    horizon: 200
+    execute_steps: 4
+    flow_steps: 10
+    perturbations:
+    - camera
+    - robot
+    - language
+    - light
+    - background
+    - noise
+    - layout
+    suite:
+    - camera
+    - robot
+    - language
+    - light
+    - background
+    - noise
+    - layout
+    randomize:
+    - camera
+    - robot
+    - language
+    - light
+    - background
+    - noise
+    - layout
+    level: 2
+    perturbation_seed: 0
+    videos_per_condition: 1
+    workers: 1
+    videopred_episodes: 4
+    videopred_flow_steps: 1
+    videopred_samples: 8
+    videopred_source: sim
+    probe_layer: -1
+    probe_hidden: 256
+    probe_steps: 300
+    probe_lr: 0.003
+    probe_tau: 0.1
+    probe_moving_share: 0.1
+    probe_target: auto
+    analysis_windows: 64
+    feature_t: 0.0
+    val_fraction: 0.25
+  bench:
+    train_run: runs/libero_spatial_cpu/train
+    output: runs/libero_spatial_cpu/bench
+    preset: ''
+    batch_size: 0
+    steps: 0
+    warmup_steps: 2
+    block_steps: 4
+    block_warmup: 1
+    blocks: 2
+    memory_steps: 2
+    teacher_weights: ''
+    modes:
+    - baseline
+    - cached
+    - online
+  run:
+    root: runs/libero_spatial_cpu
+    profile: quick
+    extract_ranks: 1
+environment:
+  time_utc: '2026-12-16T20:06:25+00:00'
+  host: vm
+  platform: Linux-6.18.44-fc-v2633-x86_64-with-glibc2.36
+  python: 3.11.7
+  cpu_count: 2
+  git_commit: 75c79cd2a48a011b31098916209ec23b05120125
+  packages:
+    wam4d: 0.1.0
+    torch: 2.10.0
+    lerobot: 0.4.4
+    zarr: 3.1.6
+    numpy: 2.2.6
+    mujoco: 3.3.0
+    metaworld: 3.1.1
+    opencv-python-headless: 4.12.0.88
+    pycolmap: 4.2.1
+    open3d: 0.20.0
+    diffusers: 0.35.2
