@@ -321,7 +321,7 @@ def markdown(result: dict[str, Any]) -> str:
     modes = result["modes"]
     mem_key = "peak_gpu_mb" if any("peak_gpu_mb" in m["memory"] for m in modes.values()) else "peak_rss_mb"
     base_mem = modes.get("baseline", {}).get("memory", {}).get(mem_key)
-    lines = ["| mode | time / step (s) [min-max] | peak memory (MiB) | vs baseline | "
+    lines = ["| mode | time / step (s) [min-max] | peak memory (MiB) | memory vs baseline | "
              "projected total (h) | extra trainable (MiB) | data wait | teacher share | teacher calls / step |",
              "|---|---|---|---|---|---|---|---|---|"]
     for name, m in modes.items():
