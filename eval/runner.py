@@ -82,7 +82,10 @@ def prepare(cfg: EvalConfig) -> Context:
     """Load the policy, check tasks/camera/seeds against what it was trained on."""
     where = f"eval ({cfg.policy} {cfg.checkpoint if cfg.policy == 'checkpoint' else ''})".replace(" )", ")")
     if cfg.policy == "expert":
-        info = expert_info(cfg.dataset, cfg.camera, 128, cfg.benchmark)
+        from wam4d.envs.benchmarks import looks_like
+
+        named = "libero" if cfg.tasks and all(looks_like("libero", t) for t in cfg.tasks) else ""
+        info = expert_info(cfg.dataset, cfg.camera, 128, cfg.benchmark or (named if not cfg.dataset else ""))
         spec = PolicySpec("expert", extra={"benchmark": info.benchmark})
         policy = spec.load()
     else:
@@ -99,10 +102,11 @@ def prepare(cfg: EvalConfig) -> Context:
         log.warning("no collect provenance for the training data: cannot verify that evaluation "
                     "seeds differ from demonstration seeds")
         if info.benchmark == "libero":
-            log.warning("the training data was not collected by wam4d: LeRobot's own LIBERO datasets "
-                        "hold robosuite's frames rotated by 180 degrees, which is wam4d's upright "
-                        "rendering mirrored left-right (collect/README.md), so such a policy would "
-                        "see mirrored images here")
+            log.warning("no wam4d collect provenance for the LIBERO training data: if the dataset moved, "
+                        "set eval.dataset to it; if wam4d did not collect it, note that LeRobot's own "
+                        "LIBERO datasets hold robosuite's frames rotated by 180 degrees, which is wam4d's "
+                        "upright rendering mirrored left-right (collect/README.md), so such a policy "
+                        "would see mirrored images here")
     return ctx
 
 

@@ -18,7 +18,8 @@
 #
 # Perturbations: camera, robot, language, noise and layout are LIBERO-Plus's own variants; light
 # and background are wam4d's runtime MuJoCo edits, its approximation of LIBERO-Plus's light and
-# background variants (their assets are not public), labelled so in every table.
+# background variants (their assets are not public), labelled so in every table. A layout variant
+# ships one initial scene: the 50 layout episodes of a task are repeated trials of that scene.
 #
 # The rest follows experiments/paper_gpu.yaml (the paper's optimiser, schedule, precision,
 # alignment block, projector widths and lambdas) at 256 px, where Trace Anything's 16 x 16 grid

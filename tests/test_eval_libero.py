@@ -201,6 +201,8 @@ def test_scripted_expert_through_the_eval_loop(checkpoint, tmp_path):
                                              "episodes.jsonl").read_text().splitlines()]
     assert rec["success"] and rec["seed"] == 100000 and rec["length"] < 250
     assert summary["conditions"]["clean"]["overall"]["success_rate"] == 1.0
+    named = prepare(EvalConfig(policy="expert", tasks=(TASK,), output=str(tmp_path / "n")))
+    assert named.info.benchmark == "libero"  # LIBERO task names pick LIBERO's expert
     with pytest.raises(Wam4dError, match="eval.benchmark=metaworld but dataset"):
         prepare(EvalConfig(policy="expert", benchmark="metaworld", dataset=str(checkpoint.parent / "dataset"),
                            output=str(tmp_path / "x")))
