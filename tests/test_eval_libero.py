@@ -206,3 +206,36 @@ def test_scripted_expert_through_the_eval_loop(checkpoint, tmp_path):
     with pytest.raises(Wam4dError, match="eval.benchmark=metaworld but dataset"):
         prepare(EvalConfig(policy="expert", benchmark="metaworld", dataset=str(checkpoint.parent / "dataset"),
                            output=str(tmp_path / "x")))
+
+
+def test_compare_runs_libero_arms(checkpoint, tmp_path):
+    """wam4d compare on a LIBERO dataset: two arms trained, each evaluated clean and under a
+    native LIBERO-Plus variant, and one report with the LIBERO-Plus dimension."""
+    import yaml
+
+    from wam4d.cli.commands import main
+
+    doc = {
+        "name": "libero_tiny", "description": "compare on LIBERO arms", "dataset": str(checkpoint.parent / "dataset"),
+        "work_dir": str(tmp_path / "work"), "results_dir": str(tmp_path / "results"),
+        "base": {"extract": {"teacher": "random", "clip_frames": 12},
+                 "train": {"preset": "tiny", "image_size": 32, "patch": 8, "future_frames": 2, "frame_stride": 2,
+                           "action_chunk": 4, "steps": 3, "batch_size": 4, "num_workers": 0, "log_every": 1,
+                           "val_every": 3, "ckpt_every": 3, "val_windows": 4, "val_fraction": 0.5, "threads": 1},
+                 "eval": {"episodes_per_task": 1, "horizon": 4, "execute_steps": 4, "flow_steps": 1,
+                          "workers": 1, "videos_per_condition": 0}},
+        "arms": [{"name": "baseline", "about": "no alignment",
+                  "overrides": {"train.align.lambda_motion": 0.0, "train.align.lambda_dest": 0.0}},
+                 {"name": "aligned", "about": "aligned to the random teacher", "overrides": {}}],
+        "control": "baseline", "roles": {"method": "aligned"}, "seeds": [0],
+        "conditions": {"perturbations": ["camera"], "level": 2}, "analyses": [],
+        "statistics": {"bootstrap": 200, "seed": 0}}
+    path = tmp_path / "libero_tiny.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    assert main(["compare", str(path)]) == 0
+    for arm in ("baseline", "aligned"):
+        rows = (tmp_path / "results" / "data" / "per_run" / f"{arm}-s0" / "suite.csv").read_text().splitlines()
+        assert {r.split(",")[0] for r in rows[1:]} == {"clean", "camera"} and TASK in rows[1]
+    report = (tmp_path / "results" / "report.md").read_text()
+    assert "**Status: complete** — 2 of 2 runs" in report
+    assert "libero_spatial/0" in report and "Camera" in report
