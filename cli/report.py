@@ -145,8 +145,8 @@ def eval_section(root: Path) -> Section:
     s.videos.sort(key=lambda v: order.get(v[2], len(order)))  # by task, conditions in suite order
     s.tables.append((["condition", "success", "95 % CI", "progress", "episodes"], rows, "success"))
     s.paragraphs.append(f"Model {summary['model']}, {summary['episodes_per_task']} episodes per task "
-                        f"per condition on {', '.join(summary['tasks'])}; no evaluation episode starts "
-                        "in a demonstration's scene (checked by `wam4d eval`).")
+                        f"per condition on {', '.join(summary['tasks'])}; `wam4d eval` refuses episodes that "
+                        "start in a demonstration's scene wherever the dataset's provenance records them.")
     for png in (root / "eval" / "suite").glob("suite.png"):
         s.images.append((_rel(png, root), "success by perturbation dimension"))
     for png in sorted((root / "eval" / "viz-perturbations").rglob("all.png"))[:1]:
