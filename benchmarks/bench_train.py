@@ -40,6 +40,15 @@ def build_inputs(work: Path) -> tuple[Path, Path]:
     return dataset, cache
 
 
+def run_child(cmd: list[str], name: str) -> dict:
+    """Run one measurement in a fresh process; its result is the last ``RESULT {json}`` line."""
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
+    if res.returncode or not line:
+        sys.exit(f"{name} failed:\n{res.stderr[-3000:]}")
+    return json.loads(line[-1][7:])
+
+
 def one_mode(args: argparse.Namespace) -> dict:
     from wam4d.config import load_pipeline
     from wam4d.train.trainer import Trainer
@@ -96,11 +105,7 @@ def main() -> None:
                str(args.steps), "--online-steps", str(args.online_steps)]
         for s in args.set:
             cmd += ["--set", s]
-        res = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
-        if res.returncode or not line:
-            sys.exit(f"{mode} failed:\n{res.stderr[-3000:]}")
-        rows.append(json.loads(line[-1][7:]))
+        rows.append(run_child(cmd, mode))
     print(f"{'mode':9} {'step s':>8} {'steps/s':>8} {'samples/s':>10} {'data wait':>10} "
           f"{'targets':>8} {'teacher/step':>12} {'peak MiB':>9} {'load':>5}")
     for r in rows:

@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -99,21 +98,17 @@ def main() -> None:
     if args.row:  # the child process: one row
         print("RESULT " + json.dumps(one_row(args)))
         return
-    if not (args.dataset and args.cache):
-        sys.path.insert(0, str(Path(__file__).parent))
-        from bench_train import build_inputs
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_train import build_inputs, run_child
 
+    if not (args.dataset and args.cache):
         args.dataset, args.cache = map(str, build_inputs(work))
     rows = []
     for name in args.rows:
         cmd = [sys.executable, __file__, "--row", name, "--dataset", args.dataset, "--cache",
                args.cache, "--work", str(work), "--warmup", str(args.warmup), "--steps",
                str(args.steps), "--batch", str(args.batch)]
-        res = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
-        if res.returncode or not line:
-            sys.exit(f"{name} failed:\n{res.stderr[-3000:]}")
-        rows.append(json.loads(line[-1][7:]))
+        rows.append(run_child(cmd, name))
     print(f"{'row':12} {'trainable M':>11} {'frozen M':>8} {'tokens':>6} {'step s':>7} "
           f"{'samples/s':>9} {'setup s':>7} {'peak MiB':>8} {'load':>5}")
     for r in rows:
