@@ -110,7 +110,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
     # motion_threshold: null  # relative teacher motion ||dz|| / ||z|| above which an entry moves; null = 1e-3
 
 eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
-  # policy: checkpoint  # 'expert' runs Meta-World's scripted policy through the same loop (sanity check)
+  # policy: checkpoint  # 'expert' runs the benchmark's scripted expert through the same loop (sanity check and reference row)
   # checkpoint: runs/default/train  # run directory or checkpoint file
   # benchmark: ''  # simulator benchmark; empty = the one the checkpoint's dataset was collected in (anything else is an error)
   # dataset: ''  # training dataset root; empty = the one the checkpoint records

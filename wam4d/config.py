@@ -202,7 +202,7 @@ class EvalConfig:
     """Stage 3: closed-loop rollouts, perturbations and analyses."""
 
     policy: Literal["checkpoint", "expert"] = field(
-        "checkpoint", doc="'expert' runs Meta-World's scripted policy through the same loop (sanity check)", result=("rollouts", "suite", "clean2rand", "videopred"))
+        "checkpoint", doc="'expert' runs the benchmark's scripted expert through the same loop (sanity check and reference row)", result=("rollouts", "suite", "clean2rand", "videopred"))
     checkpoint: str = field("runs/default/train", doc="run directory or checkpoint file", result=False)
     benchmark: Literal["", "metaworld", "libero"] = field(
         "", doc="simulator benchmark; empty = the one the checkpoint's dataset was collected in "
