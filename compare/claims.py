@@ -5,7 +5,8 @@ its interval) for each compared arm, and a verdict from the interval alone:
 *supports* (the interval excludes zero on the paper's side), *contradicts*
 (it excludes zero on the other side) or *cannot resolve* (it contains zero;
 the text then says whether an effect as large as the paper's is still inside
-the interval or already excluded). Verdicts on a partial experiment are
+the interval or already excluded). An interval of no width (both arms at the
+same floor or ceiling) is said to be one, not read as a precise zero. Verdicts on a partial experiment are
 marked provisional.
 """
 
@@ -68,6 +69,11 @@ def verdict(d: stats.Difference | None, claim: Claim) -> str:
     s = _scale(claim)
     if not (np.isfinite(d.lo) and np.isfinite(d.hi)):
         return f"cannot resolve: one seed gives no interval (Δ {s * d.mean:+.3g})"
+    if d.hi - d.lo <= 1e-12 * max(1.0, abs(d.mean)):
+        # Every resample gave the same difference: both arms sat at the same floor or ceiling on
+        # every paired episode (or seed), so the interval measures nothing about an effect.
+        return (f"cannot resolve: every resample gives Δ {s * d.mean:+.3g} {claim.unit} (the arms "
+                "share a floor or ceiling; the interval has no width)")
     if d.lo > 0:
         text = "**supports**"
         if claim.effect is not None:

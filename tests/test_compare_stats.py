@@ -130,6 +130,8 @@ def test_claim_verdicts_read_the_interval():
     assert "excludes an effect as large as the paper's" in verdict(small, claim)
     assert "is inside it too" in verdict(wide, claim)
     assert verdict(None, claim) == "not measured yet"
+    floor = stats.Difference(0.0, 0.0, 0.0, 1.0, 2, 10, "x")  # both arms 0/10 on every seed
+    assert "no width" in verdict(floor, claim) and "excludes" not in verdict(floor, claim)
 
 
 # -- the experiment file -------------------------------------------------------------
