@@ -187,16 +187,41 @@ def _prepare_output(cfg: CollectConfig, resume: bool, overwrite: bool) -> tuple[
         if previous.exists():
             old = json.loads(previous.read_text())
             old.setdefault("benchmark", "metaworld")  # recorded before there was a choice
-            mine = asdict(cfg)
+            mine = _parts_config(cfg)
             keys = ("benchmark", "image_size", "cameras", "codec", "sidecar", "seed", "horizon", "repo_id")
             diff = [k for k in keys if json.dumps(old.get(k)) != json.dumps(mine.get(k))]
             if diff:
                 raise Wam4dError(f"{parts}: cannot resume, collect.{diff[0]} changed "
                                  f"({old.get(diff[0])!r} -> {mine.get(diff[0])!r}); use --overwrite")
+            _check_demo_scenes(parts, old, mine["demo_scenes"])
     if not has_content(parts):
         claim_output(parts, "collect")
-    write_json_atomic(parts / "collect_config.json", asdict(cfg))
+    write_json_atomic(parts / "collect_config.json", _parts_config(cfg))
     return out, parts
+
+
+def _parts_config(cfg: CollectConfig) -> dict[str, Any]:
+    """What the parts folder records about how its episodes were made (checked on resume)."""
+    return {**asdict(cfg), "demo_scenes": benchmark(cfg).DEMO_SCENES}
+
+
+# Where parts recorded without a ``demo_scenes`` field started their episodes: Meta-World has
+# always used one scene per seed; LIBERO parts that old started in the fixed evaluation scenes.
+_DEMO_SCENES_BEFORE_RECORDED = {"metaworld": "seeded", "libero": "init"}
+
+
+def _check_demo_scenes(parts: Path, old: dict[str, Any], mine: str) -> None:
+    """Refuse to resume parts whose episodes started in other scenes than new ones would:
+    the assembled dataset records one ``demo_scenes`` for all of its episodes."""
+    recorded = "demo_scenes" in old
+    theirs = old["demo_scenes"] if recorded else _DEMO_SCENES_BEFORE_RECORDED.get(old["benchmark"])
+    if theirs != mine:
+        where = (f"its episodes started in {theirs!r} scenes" if recorded else
+                 f"its collect_config.json does not record where its episodes started ({old['benchmark']} "
+                 f"parts that old started in {theirs!r} scenes)")
+        raise Wam4dError(f"{parts}: cannot resume, {where} and new ones start in {mine!r} scenes (a "
+                         "dataset records one demo_scenes for all episodes); use --overwrite to record "
+                         "them all again")
 
 
 def remove_outputs(cfg: CollectConfig) -> None:

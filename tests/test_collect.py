@@ -151,6 +151,27 @@ def test_resume_after_interruption_equals_uninterrupted(tiny_dataset, tmp_path):
     assert dataset_id.identity(out)["digest"] == dataset_id.identity(tiny_dataset)["digest"]
 
 
+def test_resume_refuses_parts_that_started_in_other_scenes(tiny_dataset, tmp_path):
+    """Parts whose episodes started elsewhere (e.g. LIBERO's fixed scenes, before demonstrations
+    moved to sampled ones) are not mixed into one dataset that records a single demo_scenes."""
+    from wam4d.collect.job import _check_demo_scenes, collect
+
+    parts = tmp_path / "dataset.parts"
+    shutil.copytree(tiny_dataset.with_name("dataset.parts"), parts)
+    recorded = json.loads((parts / "collect_config.json").read_text())
+    assert recorded["demo_scenes"] == "seeded"
+    (parts / "collect_config.json").write_text(json.dumps({**recorded, "demo_scenes": "init"}))
+    before = sorted(p.name for p in parts.iterdir())
+    with pytest.raises(Wam4dError, match="started in 'init' scenes and new ones start in 'seeded'"):
+        collect(tiny_collect_config(tmp_path / "dataset"), resume=True)
+    assert sorted(p.name for p in parts.iterdir()) == before  # nothing removed or added
+    assert not (tmp_path / "dataset").exists()
+    # parts recorded before the field existed: Meta-World's were seeded, LIBERO's the fixed scenes
+    _check_demo_scenes(parts, {"benchmark": "metaworld"}, "seeded")
+    with pytest.raises(Wam4dError, match="does not record where its episodes started"):
+        _check_demo_scenes(parts, {"benchmark": "libero"}, "sampled")
+
+
 def test_collect_records_a_content_identity(tiny_dataset, tmp_path):
     record = json.loads((tiny_dataset / dataset_id.IDENTITY_FILE).read_text())
     assert read_collect_provenance(tiny_dataset)["identity"] == dataset_id.summary(record)
