@@ -228,6 +228,25 @@ def check_request(info: PolicyInfo, tasks: tuple[str, ...], camera: str, where: 
     return tasks
 
 
+def repeated_scenes(info: PolicyInfo, seeds: list[int]) -> str:
+    """A warning when evaluation seeds start in fewer scenes than there are episodes ('' if not).
+
+    LIBERO has 50 fixed scenes per task, so episode k and k + 50 start in the same scene; their
+    outcomes are not independent draws, and an interval that counts them as such is too narrow.
+    """
+    if info.benchmark != "libero":
+        return ""
+    from wam4d.envs.libero import N_INIT_SCENES, scene_ids
+
+    distinct = len(scene_ids(seeds))
+    if distinct >= len(seeds):
+        return ""
+    return (f"{len(seeds)} episodes per task start in only {distinct} LIBERO scenes (seed mod "
+            f"{N_INIT_SCENES}): episodes {N_INIT_SCENES} apart replay a scene, so the success "
+            f"intervals, which count episodes as independent, are too narrow; use at most "
+            f"{N_INIT_SCENES} episodes per task for LIBERO's protocol")
+
+
 def check_seeds(info: PolicyInfo, tasks: tuple[str, ...], seeds: list[int]) -> None:
     """Evaluation episodes must not start in a demonstration's scene (or a tried demo seed's).
 

@@ -26,6 +26,7 @@ from wam4d.eval.policies import (
     check_seeds,
     checkpoint_info,
     expert_info,
+    repeated_scenes,
 )
 from wam4d.eval.rollout import (
     Condition,
@@ -98,6 +99,8 @@ def prepare(cfg: EvalConfig) -> Context:
     tasks = check_request(info, cfg.tasks, cfg.camera, where, cfg.benchmark)
     ctx = Context(cfg, spec, info, policy, model_name(cfg), tasks)
     check_seeds(info, tasks, ctx.seeds())
+    if repeats := repeated_scenes(info, ctx.seeds()):
+        log.warning("%s", repeats)
     if not info.demo_seeds and cfg.policy == "checkpoint":
         log.warning("no collect provenance for the training data: cannot verify that evaluation "
                     "seeds differ from demonstration seeds")

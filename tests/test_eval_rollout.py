@@ -167,7 +167,7 @@ def test_libero_eval_scenes_are_checked_against_the_demo_scenes():
     """LIBERO evaluates on 50 fixed scenes (seed mod 50): demos collected there clash by scene,
     demos in sampled placements (what collect records now) never do."""
     from wam4d.envs.libero import scene_ids
-    from wam4d.eval.policies import PolicyInfo, check_seeds
+    from wam4d.eval.policies import PolicyInfo, check_seeds, repeated_scenes
 
     assert scene_ids([100000, 100049, 100050]) == {"init:0", "init:49"}
     assert scene_ids([3], "sampled") == {"sampled:3"} and not scene_ids(range(200)) & scene_ids(
@@ -187,6 +187,12 @@ def test_libero_eval_scenes_are_checked_against_the_demo_scenes():
         check_seeds(info("init"), (task,), eval_seeds)
     check_seeds(info("init"), (task,), list(range(100003, 100050)))  # scenes 3..49: no clash
     check_seeds(info("sampled"), (task,), eval_seeds)  # sampled placements: never an eval scene
+    # more than 50 episodes per task replay scenes: said, since the intervals assume independence
+    assert repeated_scenes(info("sampled"), list(range(100000, 100050))) == ""
+    assert "60 episodes per task start in only 50 LIBERO scenes" in repeated_scenes(
+        info("sampled"), list(range(100000, 100060)))
+    metaworld = dataclasses.replace(info("sampled"), benchmark="metaworld", demo_scenes="seeded")
+    assert repeated_scenes(metaworld, list(range(100000, 100060))) == ""  # a seed is a scene there
 
 
 def test_bad_requests_name_the_valid_choices(tmp_path, tiny_dataset, capsys):
