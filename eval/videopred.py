@@ -113,15 +113,11 @@ def write_table(root: Path) -> None:
 
 def demo_predictions(ctx: Any, out: Path) -> list[dict[str, Any]]:
     """Predictions from held-out demonstration frames vs the frames that followed them."""
-    from wam4d.train.data import WindowSpec, build_windows, evenly, inspect_dataset, load_episodes
+    from wam4d.eval.windows import open_training_dataset
+    from wam4d.train.data import WindowSpec, build_windows, evenly, load_episodes
 
     policy = ctx.policy
-    root = ctx.cfg.dataset or ctx.info.dataset_root or policy.dataset_root
-    if not root or not Path(root).exists():
-        raise Wam4dError(f"training dataset {root!r} not found; set eval.dataset to its root")
-    ds_meta = policy.meta.get("dataset", {})
-    info = inspect_dataset(root, policy.camera, ds_meta.get("state_key", "observation.state"),
-                           ds_meta.get("action_key", "action"))
+    root, info = open_training_dataset(ctx)
     held_out = list((policy.meta.get("split") or {}).get("val") or range(len(info.episode_lengths)))
     spec = WindowSpec(policy.future_frames, policy.frame_stride, policy.action_chunk)
     windows = evenly(build_windows(held_out, dict(enumerate(info.episode_lengths)), spec),

@@ -63,6 +63,19 @@ def open_cache(ctx: Any) -> tuple[Any, str, str, str]:
     return cache, str(path), view, feature
 
 
+def open_training_dataset(ctx: Any) -> tuple[str, Any]:
+    """The root of the policy's training dataset and what the trainer's loader reads of it."""
+    from wam4d.train.data import inspect_dataset
+
+    policy = ctx.policy
+    root = ctx.cfg.dataset or ctx.info.dataset_root or policy.dataset_root
+    if not root or not Path(root).exists():
+        raise Wam4dError(f"training dataset {root!r} not found; set eval.dataset to its root")
+    ds_meta = policy.meta.get("dataset", {})
+    return root, inspect_dataset(root, policy.camera, ds_meta.get("state_key", "observation.state"),
+                                 ds_meta.get("action_key", "action"))
+
+
 def load_window_tokens(ctx: Any, blocks: list[int], *, max_windows: int, t_flow: float = 0.0,
                        seed: int = 0, others: dict[str, Any] | None = None) -> WindowTokens:
     """WAM tokens of ``blocks`` and pooled teacher tokens for up to ``max_windows`` windows
@@ -70,16 +83,11 @@ def load_window_tokens(ctx: Any, blocks: list[int], *, max_windows: int, t_flow:
     import torch
 
     from wam4d.train.align import pool_grid
-    from wam4d.train.data import WindowSpec, build_windows, evenly, inspect_dataset, load_episodes
+    from wam4d.train.data import WindowSpec, build_windows, evenly, load_episodes
 
     policy = ctx.policy
     cache, cache_path, view, feature = open_cache(ctx)
-    root = ctx.cfg.dataset or ctx.info.dataset_root or policy.dataset_root
-    if not root or not Path(root).exists():
-        raise Wam4dError(f"training dataset {root!r} not found; set eval.dataset to its root")
-    ds_meta = policy.meta.get("dataset", {})
-    info = inspect_dataset(root, policy.camera, ds_meta.get("state_key", "observation.state"),
-                           ds_meta.get("action_key", "action"))
+    root, info = open_training_dataset(ctx)
     if cache.num_episodes != len(info.episode_lengths):
         raise Wam4dError(f"cache {cache_path} holds {cache.num_episodes} episodes, dataset {root} "
                          f"{len(info.episode_lengths)}: set eval.cache / eval.dataset to a matching pair")
