@@ -124,6 +124,12 @@ def _similarity_gap(a: Any) -> stats.Difference | None:
     return stats.paired_t(g, np.zeros_like(g))
 
 
+def _detectable(d: stats.Difference, claim: Claim) -> str:
+    """What the design could have detected, from the measured interval (all its variances)."""
+    mde = _scale(claim) * stats.detectable_from_interval(d.lo, d.hi)
+    return f"smallest true difference detected at 80 % power ≈ {mde:.3g} {claim.unit}"
+
+
 def _why(a: Any, claim: Claim, d: stats.Difference | None) -> str:
     if d is None:
         return ""
@@ -133,9 +139,11 @@ def _why(a: Any, claim: Claim, d: stats.Difference | None) -> str:
                 for c in (["clean"] if claim.condition == "clean" else list(a.exp.perturbations))]
         mde = stats.minimal_detectable(float(np.mean(base)) if base else 0.5, e * d.n_seeds)
         return (f"{d.n_seeds} seed(s) x {e} paired episodes; interval half-width "
-                f"{50 * (d.hi - d.lo):.1f} points; smallest difference this size detects "
-                f"(80 % power, independent episodes) ≈ {100 * mde:.0f} points")
+                f"{50 * (d.hi - d.lo):.1f} points; {_detectable(d, claim)}; independent episodes "
+                f"alone would detect ≈ {100 * mde:.0f} points")
     text = f"{d.n_seeds} seed(s); {d.method}"
+    if np.isfinite(d.lo) and np.isfinite(d.hi):
+        text += f"; {_detectable(d, claim)}"
     if claim.kind == "probe":
         top = [r["probes"][claim.condition]["top1"] for r in a.res.probe.values()]
         if top and min(top) >= 0.95:

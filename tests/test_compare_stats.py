@@ -119,6 +119,17 @@ def test_t_quantile_and_wilson_match_textbook_values():
         stats.t_quantile(0.9, 0)
 
 
+def test_detectable_differences():
+    """80 % power at the 5 % level: the effect must lie z_0.975 + z_0.8 = 2.80 standard errors out."""
+    # two arms near 50 % with 100 episodes each: SE of the difference sqrt(2 * 0.25 / 100) = 0.0707
+    assert stats.minimal_detectable(0.5, 100) == pytest.approx(2.8016 * math.sqrt(0.005), abs=1e-3)
+    assert stats.minimal_detectable(0.99, 100) == stats.minimal_detectable(0.95, 100)  # clipped
+    # an interval of half-width 0.1 is 1.96 SE: detectable 0.1 * 2.8016 / 1.96
+    assert stats.detectable_from_interval(-0.1, 0.1) == pytest.approx(0.14294, abs=1e-4)
+    assert stats.detectable_from_interval(0.3, 0.5) == pytest.approx(0.14294, abs=1e-4)  # width only
+    assert math.isnan(stats.detectable_from_interval(float("nan"), 0.1))
+
+
 def test_claim_verdicts_read_the_interval():
     claim = next(c for c in CLAIMS if c.key == "shift_average")  # paper: +8.8 points
     up = stats.Difference(0.05, 0.01, 0.09, 0.01, 3, 200, "x")

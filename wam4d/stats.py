@@ -185,6 +185,20 @@ def minimal_detectable(p: float, n_episodes: int, power_z: float = 0.8416,
     return (z + power_z) * math.sqrt(2 * p * (1 - p) / n_episodes)
 
 
+def detectable_from_interval(lo: float, hi: float, power_z: float = 0.8416,
+                             z: float = 1.959963984540054) -> float:
+    """Smallest true difference a design with this 95 % interval detects with 80 % power.
+
+    The interval's half-width is ``z`` standard errors, and detection at 80 % power needs the
+    effect ``z + power_z`` standard errors from zero (normal approximation). Unlike
+    :func:`minimal_detectable`, it carries every variance the interval does: a crossed
+    bootstrap's seed-to-seed spread as well as the episodes'.
+    """
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return float("nan")
+    return (z + power_z) * (hi - lo) / (2 * z)
+
+
 def mean_sd(values: list[float] | np.ndarray) -> tuple[float, float]:
     """Mean and sample standard deviation of finite values (sd nan for fewer than two)."""
     v = np.asarray(values, np.float64)
@@ -194,5 +208,6 @@ def mean_sd(values: list[float] | np.ndarray) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else float("nan")
 
 
-__all__ = ["CONFIDENCE", "Difference", "holm", "mean_sd", "minimal_detectable", "paired_bootstrap",
+__all__ = ["CONFIDENCE", "Difference", "detectable_from_interval", "holm", "mean_sd",
+           "minimal_detectable", "paired_bootstrap",
            "paired_t", "rate_interval", "t_cdf", "t_quantile"]
