@@ -81,6 +81,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/baseline/s0
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -221,6 +222,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/geometric/s0
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -361,6 +363,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/oracle/s0
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -501,6 +504,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/shuffled/s0
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -644,6 +648,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/baseline/s1
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -784,6 +789,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/geometric/s1
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -924,6 +930,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/oracle/s1
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -1064,6 +1071,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/shuffled/s1
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -1207,6 +1215,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/baseline/s2
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -1347,6 +1356,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/geometric/s2
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -1487,6 +1497,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/oracle/s2
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -1627,6 +1638,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/shuffled/s2
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -1770,6 +1782,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/baseline/s3
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -1910,6 +1923,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/geometric/s3
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -2050,6 +2064,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/oracle/s3
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -2190,6 +2205,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/shuffled/s3
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -2333,6 +2349,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/baseline/s4
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -2473,6 +2490,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/geometric/s4
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -2613,6 +2631,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/oracle/s4
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
@@ -2753,6 +2772,7 @@ runs:
     eval:
       policy: checkpoint
       checkpoint: runs/compare/metaworld_cpu_v2/train/shuffled/s4
+      benchmark: ''
       dataset: runs/compare/metaworld_cpu_v2/dataset
       cache: ''
       output: runs/compare/metaworld_cpu_v2/eval
