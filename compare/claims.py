@@ -6,8 +6,8 @@ its interval) for each compared arm, and a verdict from the interval alone:
 (it excludes zero on the other side) or *cannot resolve* (it contains zero;
 the text then says whether an effect as large as the paper's is still inside
 the interval or already excluded). An interval of no width (both arms at the
-same floor or ceiling) is said to be one, not read as a precise zero. Verdicts on a partial experiment are
-marked provisional.
+same floor or ceiling) is said to be one, not read as a precise zero.
+Verdicts on a partial experiment are marked provisional.
 """
 
 from __future__ import annotations
@@ -62,6 +62,10 @@ def _scale(claim: Claim) -> float:
     return 100.0 if claim.kind == "success" else 1.0
 
 
+def _no_width(d: stats.Difference) -> bool:
+    return bool(d.hi - d.lo <= 1e-12 * max(1.0, abs(d.mean)))
+
+
 def verdict(d: stats.Difference | None, claim: Claim) -> str:
     """Verdict of one measured difference (effect in the claim's unit; positive = the paper's side)."""
     if d is None or not np.isfinite(d.mean):
@@ -69,7 +73,7 @@ def verdict(d: stats.Difference | None, claim: Claim) -> str:
     s = _scale(claim)
     if not (np.isfinite(d.lo) and np.isfinite(d.hi)):
         return f"cannot resolve: one seed gives no interval (Δ {s * d.mean:+.3g})"
-    if d.hi - d.lo <= 1e-12 * max(1.0, abs(d.mean)):
+    if _no_width(d):
         # Every resample gave the same difference: both arms sat at the same floor or ceiling on
         # every paired episode (or seed), so the interval measures nothing about an effect.
         return (f"cannot resolve: every resample gives Δ {s * d.mean:+.3g} {claim.unit} (the arms "
@@ -127,6 +131,8 @@ def _similarity_gap(a: Any) -> stats.Difference | None:
 def _detectable(d: stats.Difference, claim: Claim) -> str:
     """What the design could have detected, from the measured interval (all its variances)."""
     mde = _scale(claim) * stats.detectable_from_interval(d.lo, d.hi)
+    if not np.isfinite(mde) or _no_width(d):  # no interval, or one that measures nothing
+        return "no interval to size the design from"
     return f"smallest true difference detected at 80 % power ≈ {mde:.3g} {claim.unit}"
 
 
@@ -142,8 +148,7 @@ def _why(a: Any, claim: Claim, d: stats.Difference | None) -> str:
                 f"{50 * (d.hi - d.lo):.1f} points; {_detectable(d, claim)}; independent episodes "
                 f"alone would detect ≈ {100 * mde:.0f} points")
     text = f"{d.n_seeds} seed(s); {d.method}"
-    if np.isfinite(d.lo) and np.isfinite(d.hi):
-        text += f"; {_detectable(d, claim)}"
+    text += f"; {_detectable(d, claim)}"
     if claim.kind == "probe":
         top = [r["probes"][claim.condition]["top1"] for r in a.res.probe.values()]
         if top and min(top) >= 0.95:

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from wam4d import stats
-from wam4d.compare.claims import CLAIMS, verdict
+from wam4d.compare.claims import CLAIMS, _detectable, verdict
 from wam4d.compare.plan import load_experiment, step_status
 from wam4d.compare.run import build_plan, load_state
 from wam4d.configtools import ConfigError
@@ -143,6 +143,8 @@ def test_claim_verdicts_read_the_interval():
     assert verdict(None, claim) == "not measured yet"
     floor = stats.Difference(0.0, 0.0, 0.0, 1.0, 2, 10, "x")  # both arms 0/10 on every seed
     assert "no width" in verdict(floor, claim) and "excludes" not in verdict(floor, claim)
+    assert _detectable(floor, claim) == "no interval to size the design from"  # not "≈ 0 points"
+    assert _detectable(small, claim).endswith("≈ 5 points")  # half-width 3.5 points x 1.43
 
 
 # -- the experiment file -------------------------------------------------------------
