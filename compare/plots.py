@@ -26,6 +26,12 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
+def arm_colour(arm: str, arms: list[str]) -> Any:
+    """One colour per arm, by its place in the experiment, so that every plot agrees."""
+    colours = _plt().rcParams["axes.prop_cycle"].by_key()["color"]
+    return colours[arms.index(arm) % len(colours)] if arm in arms else "black"
+
+
 def _empty(path: Path, text: str) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4, 1.2))
@@ -51,7 +57,8 @@ def success_plot(a: Any, path: Path) -> Path:
     from wam4d.eval.report import bar_plot
 
     return bar_plot(rows, a.conditions, path, title=f"{a.exp.name}: success per condition "
-                    "(all finished seeds, 95 % Wilson)", errors=errs)
+                    "(all finished seeds, 95 % Wilson)", errors=errs,
+                    colours={arm: arm_colour(arm, list(a.arms)) for arm in rows})
 
 
 def difference_plot(a: Any, path: Path) -> Path:
@@ -70,12 +77,11 @@ def difference_plot(a: Any, path: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 0.45 * len(conds) + 1.4))
     n = max(1, len(a.others))
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, j, arm, d in points:
         y = i + (j - (n - 1) / 2) * 0.8 / n
         lo, hi = 100 * d.lo, 100 * d.hi
         ax.errorbar([100 * d.mean], [y], xerr=[[100 * d.mean - lo], [hi - 100 * d.mean]], fmt="o",
-                    color=colours[j % len(colours)], capsize=2, ms=4,
+                    color=arm_colour(arm, list(a.arms)), capsize=2, ms=4,
                     label=arm if i == min(p[0] for p in points if p[1] == j) else None)
     ax.axvline(0, color="grey", lw=0.8)
     ax.set_yticks(range(len(conds)), [c.capitalize() for c in conds], fontsize=8)
@@ -85,15 +91,15 @@ def difference_plot(a: Any, path: Path) -> Path:
     return _save(fig, path)
 
 
-def similarity_plot(curves: dict[str, dict[str, Any]], path: Path) -> Path:
-    """Similarity to the reference teacher by block: features (dashed) and differences (solid)."""
+def similarity_plot(curves: dict[str, dict[str, Any]], path: Path, arms: list[str]) -> Path:
+    """Similarity to the reference teacher by block: features (dashed) and differences (solid);
+    ``arms`` (the experiment's order) fixes each arm's colour."""
     if not curves:
         return _empty(path, "no finished similarity run yet")
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.2, 3.4))
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for j, (arm, c) in enumerate(curves.items()):
-        col = colours[j % len(colours)]
+    for arm, c in curves.items():
+        col = arm_colour(arm, arms)
         ax.plot(c["blocks"], c["difference"], "o-", color=col, label=f"{arm}: frame differences")
         ax.plot(c["blocks"], c["absolute"], "s--", color=col, alpha=0.7, label=f"{arm}: features")
     ax.axhline(0, color="grey", lw=0.6)
@@ -104,17 +110,16 @@ def similarity_plot(curves: dict[str, dict[str, Any]], path: Path) -> Path:
     return _save(fig, path)
 
 
-def training_plot(train: dict[str, dict[str, Any]], path: Path) -> Path:
-    """Total training loss (and validation loss where logged) of every finished run."""
+def training_plot(train: dict[str, dict[str, Any]], path: Path, arms: list[str]) -> Path:
+    """Total training loss (and validation loss where logged) of every finished run;
+    ``arms`` (the experiment's order) fixes each arm's colour."""
     if not train:
         return _empty(path, "no finished training run yet")
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
-    arms = sorted({name.rsplit("-s", 1)[0] for name in train})
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for name, run in sorted(train.items()):
         arm = name.rsplit("-s", 1)[0]
-        col = colours[arms.index(arm) % len(colours)]
+        col = arm_colour(arm, arms)
         curve = run.get("curve", [])
         label = arm if name.endswith(f"-s{min(int(n.rsplit('-s', 1)[1]) for n in train if n.startswith(arm + '-s'))}") else None
         axes[0].plot([c["step"] for c in curve], [c.get("loss/total", np.nan) for c in curve], color=col,

@@ -315,8 +315,8 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
     plots = results / "plots"
     success_plot(a, plots / "success.png")
     difference_plot(a, plots / "differences.png")
-    similarity_plot(curves, plots / "similarity.png")
-    training_plot(res.train, plots / "training.png")
+    similarity_plot(curves, plots / "similarity.png", list(a.arms))
+    training_plot(res.train, plots / "training.png", list(a.arms))
     command = state.get("command") or f"wam4d compare {exp.path}"
     parts = [f"# {exp.name}: does the 4D-WAM alignment help?\n", exp.description + "\n", status,
              "\n## Reproduce / continue\n",

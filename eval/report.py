@@ -157,9 +157,11 @@ def image_grid(images: Sequence[Sequence[np.ndarray]], row_labels: Sequence[str]
 
 def bar_figure(rows: dict[str, dict[str, float]], columns: Sequence[str], ylabel: str = "success rate (%)",
                errors: dict[str, dict[str, tuple[float, float]]] | None = None,
-               reference: dict[str, float] | None = None) -> tuple[Any, Any]:
+               reference: dict[str, float] | None = None,
+               colours: dict[str, Any] | None = None) -> tuple[Any, Any]:
     """Grouped bars: one group per column, one bar per model (with optional CI whiskers), and a
-    dashed line per model at its ``reference`` rate (e.g. clean success) in the bar's colour."""
+    dashed line per model at its ``reference`` rate (e.g. clean success) in the bar's colour;
+    ``colours`` fixes a model's colour (else matplotlib's cycle)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -175,7 +177,8 @@ def bar_figure(rows: dict[str, dict[str, float]], columns: Sequence[str], ylabel
             lo = [h - 100 * errors[model].get(c, (np.nan, np.nan))[0] for h, c in zip(heights, columns, strict=True)]
             hi = [100 * errors[model].get(c, (np.nan, np.nan))[1] - h for h, c in zip(heights, columns, strict=True)]
             yerr = np.array([lo, hi])
-        bars = ax.bar(x + (i - (len(rows) - 1) / 2) * width, heights, width, label=model, yerr=yerr, capsize=2)
+        bars = ax.bar(x + (i - (len(rows) - 1) / 2) * width, heights, width, label=model, yerr=yerr, capsize=2,
+                      color=(colours or {}).get(model))
         if reference and model in reference:
             name = "clean" if len(rows) == 1 else f"{model}: clean"
             ax.axhline(100 * reference[model], color=bars.patches[0].get_facecolor(), ls="--", lw=1.2,
@@ -189,9 +192,9 @@ def bar_figure(rows: dict[str, dict[str, float]], columns: Sequence[str], ylabel
 def bar_plot(rows: dict[str, dict[str, float]], columns: Sequence[str], path: str | Path,
              ylabel: str = "success rate (%)", title: str = "",
              errors: dict[str, dict[str, tuple[float, float]]] | None = None,
-             reference: dict[str, float] | None = None) -> Path:
+             reference: dict[str, float] | None = None, colours: dict[str, Any] | None = None) -> Path:
     """:func:`bar_figure` saved as PNG."""
-    fig, ax = bar_figure(rows, columns, ylabel, errors, reference)
+    fig, ax = bar_figure(rows, columns, ylabel, errors, reference, colours)
     return _finish(fig, ax, path, title)
 
 

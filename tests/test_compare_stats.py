@@ -274,3 +274,22 @@ def test_video_arms_are_compared_on_their_margin_over_copying():
     old = _typed({"condition": "clean", "task": "t", "episode": "0", "seed": "1", "pairs": "4",
                   "psnr": "27.5", "copy_psnr": "", "ssim": "0.9", "copy_ssim": ""})
     assert video_value(Results({}, {}, {}, videopred={"a-s0": [row], "b-s0": [old]})) == "psnr"  # kept before copy
+
+
+def test_an_arm_keeps_its_colour_in_every_plot(tmp_path):
+    """Colours follow the experiment's arm order, not which arms happen to have data: the
+    forest plot (which leaves out the control) and the bars agree with the training curves."""
+    from matplotlib.colors import to_rgb
+    from matplotlib.image import imread
+
+    from wam4d.compare.plots import arm_colour
+    from wam4d.eval.report import bar_plot
+
+    arms = ["baseline", "geometric", "oracle", "shuffled"]
+    assert len({to_rgb(arm_colour(a, arms)) for a in arms}) == 4
+    # a bar chart with only the oracle drawn still paints it in the oracle's colour
+    path = bar_plot({"oracle": {"clean": 1.0}}, ["clean"], tmp_path / "bars.png",
+                    colours={"oracle": arm_colour("oracle", arms)})
+    img = imread(path)[..., :3]
+    want = np.array(to_rgb(arm_colour("oracle", arms)))
+    assert (np.abs(img - want).max(axis=-1) < 0.02).sum() > 500
