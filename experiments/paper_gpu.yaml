@@ -107,6 +107,11 @@ arms:
   - name: oracle
     about: 4D-WAM aligned to the simulator's exact trajectory fields
     overrides: {extract: {teacher: oracle, teacher_args: {patch: 16}}}
+  - name: geometric
+    about: >
+      4D-WAM aligned to the geometric teacher (trajectory fields estimated from RGB and the
+      simulator's depth, no learnt model): the CPU study's method, here beside Trace Anything
+    overrides: {extract: {teacher: geometric, teacher_args: {patch: 16}}}
   - name: shuffled
     about: >
       the null - the same losses and lambdas on Trace Anything's own cached features, each
