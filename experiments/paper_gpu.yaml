@@ -13,9 +13,9 @@
 # comparison on LIBERO-Spatial and LIBERO-Object with the LIBERO-Plus table is
 # experiments/libero_gpu.yaml.
 #
-# Cost, estimated from the CPU experiment (not measured on a GPU): 5 arms x 3 seeds = 15
-# trainings of 30k steps at the xl preset, plus 15 x 50 tasks x 8 conditions x 50 episodes =
-# 300k evaluation episodes. Expect days on one GPU; split the plan across machines by giving
+# Cost, estimated from the CPU experiment (not measured on a GPU): 8 arms x 3 seeds = 24
+# trainings of 30k steps (18 at the xl preset, 6 of the Wan2.2-TI2V-5B pair), plus 24 x 50
+# tasks x 8 conditions x 50 episodes = 480k evaluation episodes. Expect days on one GPU; split the plan across machines by giving
 # each its own copy of the work folder and the same experiment file (finished steps are
 # recognised by fingerprint, so merging the work folders' compare_state.json is a union).
 #
