@@ -35,6 +35,7 @@ extract:  # Stage 1: run a frozen teacher over the dataset into the feature cach
   # clip_frames: 32  # frames per teacher clip under balanced_disjoint (features depend on the clip)
   # frame_stride: 1  # take every k-th dataset frame
   # video_backend: pyav  # lerobot video decoder
+  # threads: 1  # threads of the teacher's arithmetic (torch, BLAS, OpenMP, OpenCV): fixed, so the cache's bits do not depend on OMP_NUM_THREADS or the ranks; recorded, kept on --resume
 
 train:  # Stage 2: train the world action model (baseline, cached or online).
   # dataset: runs/default/dataset  # LeRobotDataset root

@@ -39,6 +39,7 @@ from wam4d.store import claims, dataset_id
 from wam4d.store import layout as L
 from wam4d.store.cache import FeatureCache
 from wam4d.store.episodes import TOLERANCE_S, DatasetSource, episode_files
+from wam4d.threads import fixed_threads
 
 log = get_logger("wam4d.extract")
 
@@ -129,6 +130,7 @@ def make_plan(cfg: ExtractConfig) -> Plan:
             "normalisation": "uint8 RGB as decoded; any further preprocessing is the teacher's",
             "clip_policy": policy,
             "decoder": {"video_backend": cfg.video_backend, "tolerance_s": TOLERANCE_S},
+            "threads": cfg.threads,  # of the teacher's arithmetic (wam4d/threads.py)
         },
         "dataset": {
             "root": str(Path(cfg.dataset).resolve()),
@@ -336,19 +338,20 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
                    initial=len(cache.done_episodes()))
     work_start = time.perf_counter()
     queue = [(ep, False) for ep in sorted(todo)]
-    while queue:
-        ep, wait = queue.pop(0)
-        with claims.claimed(out, ep, wait=wait) as got:
-            if not got:  # another process is writing it: come back to it (and wait) at the end
-                queue.append((ep, True))
-                continue
-            if cache.is_done(ep):  # finished by another process meanwhile
-                summary.skipped.append(ep)
-            else:
-                _write_one(plan, cache, ep, summary)
-        progress.n = len(cache.done_episodes())
-        progress.set_postfix(failed=len(summary.failed), refresh=False)
-        progress.refresh()
+    with fixed_threads(cfg.threads):  # the cache's numbers must not depend on the process's threads
+        while queue:
+            ep, wait = queue.pop(0)
+            with claims.claimed(out, ep, wait=wait) as got:
+                if not got:  # another process is writing it: come back to it (and wait) at the end
+                    queue.append((ep, True))
+                    continue
+                if cache.is_done(ep):  # finished by another process meanwhile
+                    summary.skipped.append(ep)
+                else:
+                    _write_one(plan, cache, ep, summary)
+            progress.n = len(cache.done_episodes())
+            progress.set_postfix(failed=len(summary.failed), refresh=False)
+            progress.refresh()
     summary.work_seconds = time.perf_counter() - work_start
     summary.seconds = time.perf_counter() - start
     if dist is not None:  # rank 0's bar follows the other ranks until all are through

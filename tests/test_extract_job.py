@@ -13,18 +13,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from fixtures_extract import TINY_CLIP_FRAMES, tiny_extract_config
+from threadpoolctl import threadpool_limits
 
 from wam4d.cli.commands import main
 from wam4d.errors import Wam4dError
 from wam4d.extract.clips import build_clip, clip_of_frame
 from wam4d.extract.geometric import GeometricTeacher
 from wam4d.extract.job import SUMMARY_FILE, extract
+from wam4d.extract.random_teacher import RandomTeacher
 from wam4d.extract.teacher import split_clips
 from wam4d.store import claims
 from wam4d.store.cache import FeatureCache
 from wam4d.store.layout import record_path
 from wam4d.store.verify import stray_partials, verify_cache
+from wam4d.threads import thread_counts
 
 VIEW = "observation.images.corner3"
 ROOT = Path(__file__).resolve().parents[1]
@@ -192,6 +196,59 @@ def test_two_concurrent_resumes_write_every_episode_once(train_cache, tiny_datas
     assert sum(written) == 4, [o for o, _ in results]
     assert stray_partials(FeatureCache.open(out)) == [] and verify_cache(FeatureCache.open(out)).passed
     assert_same_cache(out, train_cache)
+
+
+def test_cache_bits_do_not_depend_on_the_thread_count(train_cache, tiny_dataset, tmp_path):
+    """The promise of store/README.md: on one machine a cache is the same bit for bit whatever
+    OMP_NUM_THREADS the job had. The random teacher's float32 product is split over BLAS threads,
+    which on some CPUs (AMD EPYC) rounds differently with their number; ``train_cache`` was
+    built inside pytest with the default thread pools."""
+    for n in ("1", "2"):
+        out = tmp_path / f"omp{n}"
+        res = subprocess.run([sys.executable, "-m", "wam4d.cli", *_args(tiny_dataset, out, *RANDOM)],
+                             cwd=ROOT, env={**_env(), "OMP_NUM_THREADS": n}, capture_output=True,
+                             text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+        assert FeatureCache.open(out).provenance["preprocessing"]["threads"] == 1
+        assert_same_cache(out, train_cache)
+
+
+def test_the_teacher_computes_on_extract_threads_in_every_pool(tiny_dataset, tmp_path, monkeypatch,
+                                                                capsys):
+    """Inside the job every pool (torch, BLAS, OpenMP, OpenCV) runs extract.threads threads, even
+    where the process has more; afterwards the process's own counts are back. A resume with
+    another count is refused, naming the recorded one."""
+    seen: list[dict] = []
+    encode = RandomTeacher.encode
+
+    def observed(self, clip):
+        seen.append(thread_counts())
+        return encode(self, clip)
+
+    monkeypatch.setattr(RandomTeacher, "encode", observed)
+    out = tmp_path / "cache"
+    torch_threads = torch.get_num_threads()
+    try:
+        with threadpool_limits(limits=2):
+            torch.set_num_threads(2)
+            before = thread_counts()
+            assert before["torch"] == 2 and max(n for *_, n in before["native"]) == 2
+            assert main(_args(tiny_dataset, out, *RANDOM)) == 0
+            assert thread_counts() == before
+    finally:
+        torch.set_num_threads(torch_threads)
+    assert len(seen) >= 4
+    assert all(c["torch"] == 1 and c["opencv"] == 1 and {n for *_, n in c["native"]} == {1} for c in seen)
+    assert FeatureCache.open(out).provenance["preprocessing"]["threads"] == 1
+    FeatureCache.open(out).drop_marker(3)
+    capsys.readouterr()
+    assert main(_args(tiny_dataset, out, *RANDOM, "--extract.threads=2", "--resume")) == 2
+    err = capsys.readouterr().err
+    assert "preprocessing.threads: cache has 1, expected 2" in err
+    seen.clear()
+    assert main(_args(tiny_dataset, tmp_path / "two", *RANDOM, "--extract.threads=2")) == 0
+    assert {c["torch"] for c in seen} == {2}
+    assert FeatureCache.open(tmp_path / "two").provenance["preprocessing"]["threads"] == 2
 
 
 def test_resume_refuses_another_dataset_and_warns_on_a_cache_without_identity(

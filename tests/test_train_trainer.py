@@ -128,6 +128,16 @@ def test_resume_drops_a_torn_last_metrics_line(cached_run, tmp_path, caplog):
         logger.removeHandler(caplog.handler)
     assert metrics.read_text() == whole
     assert "dropped its torn last line 3" in caplog.text
+    assert ck.load_checkpoint(run)["threads"] == cfg.threads == 1
+    assert "thread(s) per process" not in caplog.text  # resumed on the threads it had
+    logger.addHandler(caplog.handler)
+    try:
+        Trainer(dataclasses.replace(cfg, output=str(run), threads=2), resume=True)
+    finally:
+        logger.removeHandler(caplog.handler)
+        torch.set_num_threads(1)
+    assert "trained on 1 thread(s) per process, this run has 2" in caplog.text
+    assert "--train.threads=1 to keep it bitwise" in caplog.text
     metrics.write_text('{"step": 2}\n{"step": 3, "lo\n{"step": 4}\n')  # damage before the end
     with pytest.raises(Wam4dError, match=r"metrics.jsonl: line 2 is not a metrics record.*delete that line"):
         ck.trim_metrics(metrics, 4)

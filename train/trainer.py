@@ -62,7 +62,10 @@ class Trainer:
         self.rank = int(os.environ.get("RANK", "0"))
         self.device = self._device()
         self.owns_group = parallel.init_process_group(self.world, self.device, cfg.parallel)
-        torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // self.world))
+        # float32 sums split over another thread count round differently on some CPUs: a run
+        # continues bit for bit only on the threads it had (recorded in every checkpoint)
+        self.threads = cfg.threads or max(1, (os.cpu_count() or 1) // self.world)
+        torch.set_num_threads(self.threads)
         self.run_dir = Path(cfg.output)
         ckpt = self._prepare_dir(resume, overwrite)
         torch.manual_seed(cfg.seed)
@@ -169,7 +172,7 @@ class Trainer:
         """What a checkpoint holds besides weights and optimiser (the same on every rank)."""
         return {"step": self.step_idx, "scheduler": self.sched.state_dict(), "rng": ck.rng_state(),
                 "config": to_dict(self.cfg), "meta": self.parts.meta,
-                "mean_frame": self._mean_frame, "format": 1}
+                "mean_frame": self._mean_frame, "threads": self.threads, "format": 1}
 
     def state(self) -> dict[str, Any]:
         return {**self._run_state(), "model": self.model.state_dict(),
@@ -209,6 +212,13 @@ class Trainer:
             raise Wam4dError(f"--resume: {path} was trained with video target scale {had:.6g}, the "
                              f"training windows now give {scale:.6g} (train.dataset changed?); resume on "
                              "the data it was trained on, or start another run (--overwrite)")
+        had_threads = state.get("threads")
+        if had_threads is not None and had_threads != self.threads:
+            log.warning("--resume: %s was trained on %d thread(s) per process, this run has %d: on "
+                        "some CPUs the float32 sums then round differently, so the continuation "
+                        "matches an uninterrupted run only to rounding, not bit for bit; pass "
+                        "--train.threads=%d to keep it bitwise", path, had_threads, self.threads,
+                        had_threads)
         if self.sharded is not None:
             self.sharded.restore(path, state, self.opt)
         else:

@@ -86,6 +86,10 @@ class ExtractConfig:
                              "(features depend on the clip)")
     frame_stride: int = field(1, min=1, doc="take every k-th dataset frame")
     video_backend: Literal["pyav", "torchcodec"] = field("pyav", doc="lerobot video decoder")
+    threads: int = field(
+        1, min=1, doc="threads of the teacher's arithmetic (torch, BLAS, OpenMP, OpenCV): fixed, so the "
+        "cache's bits do not depend on OMP_NUM_THREADS or the ranks; recorded, kept on --resume",
+        result="unless-default")
 
 
 @dataclass(frozen=True)

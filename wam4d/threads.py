@@ -1,0 +1,49 @@
+"""A fixed thread count for arithmetic whose numbers must not depend on the process's.
+
+Matrix products and reductions are split over threads by every pool a teacher
+may use: numpy's OpenBLAS, torch's intra-op pool and its BLAS, OpenMP, OpenCV.
+How a sum is split decides its rounding, and on some CPUs (AMD EPYC, measured:
+13 of 47,104 cached values one float16 step apart) a float32 result then
+differs with the thread count. Inside :func:`fixed_threads` every one of those
+pools runs the same number of threads, whatever ``OMP_NUM_THREADS``, the core
+count or the number of ranks, so the same inputs give the same bits on one
+machine. Another CPU may still round differently (other SIMD kernels): across
+machines the promise is equality to the stored precision, not bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+
+def thread_counts() -> dict[str, Any]:
+    """The thread counts of the pools :func:`fixed_threads` sets, as the process sees them now."""
+    import cv2
+    import torch
+    from threadpoolctl import threadpool_info
+
+    return {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads(),
+            "native": sorted({(p["user_api"], p["internal_api"], p["num_threads"])
+                              for p in threadpool_info()})}
+
+
+@contextmanager
+def fixed_threads(n: int) -> Iterator[None]:
+    """Run the enclosed code with ``n`` threads in torch, BLAS/OpenMP and OpenCV; restore after."""
+    if n < 1:
+        raise ValueError(f"fixed_threads: n must be >= 1, got {n}")
+    import cv2
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch_before, cv_before = torch.get_num_threads(), cv2.getNumThreads()
+    torch.set_num_threads(n)
+    cv2.setNumThreads(n)
+    try:
+        with threadpool_limits(limits=n):
+            yield
+    finally:
+        torch.set_num_threads(torch_before)
+        cv2.setNumThreads(cv_before)
