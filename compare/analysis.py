@@ -2,8 +2,8 @@
 
 :class:`Analysis` holds the loaded results of an experiment and answers the
 questions every table asks (success per arm and condition, paired differences
-with crossed-bootstrap intervals, Holm-adjusted); the cell formatters keep
-every table alike.
+with the t interval over seed means, Holm-adjusted; the crossed bootstrap as a
+secondary figure); the cell formatters keep every table alike.
 """
 
 from __future__ import annotations
@@ -30,13 +30,15 @@ def md_table(header: list[str], rows: list[list[Any]]) -> str:
     return markdown_table(header, rows) if rows else "_no finished runs yet_\n"
 
 
-def diff_cell(d: stats.Difference | None, scale: float = 100.0, digits: int = 1) -> str:
+def diff_cell(d: stats.Difference | None, scale: float = 100.0, digits: int = 1,
+              mark: bool = True) -> str:
+    """``Δ [lo, hi]`` with **\\*** when the interval excludes zero (``mark``: a verdict)."""
     if d is None or not np.isfinite(d.mean):
         return "–"
     lo = "–" if not np.isfinite(d.lo) else f"{scale * d.lo:+.{digits}f}"
     hi = "–" if not np.isfinite(d.hi) else f"{scale * d.hi:+.{digits}f}"
-    mark = " **\\***" if d.distinguishable else ""
-    return f"{scale * d.mean:+.{digits}f} [{lo}, {hi}]{mark}"
+    star = " **\\***" if mark and d.distinguishable else ""
+    return f"{scale * d.mean:+.{digits}f} [{lo}, {hi}]{star}"
 
 
 class Analysis:
@@ -98,13 +100,24 @@ class Analysis:
 
     def difference(self, arm: str, other: str, condition: str, table: str = "suite",
                    value: str = "success") -> stats.Difference | None:
-        key = (arm, other, f"{table}:{condition}:{value}")
+        """The primary paired difference: t over the seed-level means (S - 1 df)."""
+        return self._paired("t", arm, other, condition, table, value)
+
+    def bootstrap(self, arm: str, other: str, condition: str, table: str = "suite",
+                  value: str = "success") -> stats.Difference | None:
+        """The crossed bootstrap of the same difference: a secondary figure, never a verdict
+        (too narrow at few seeds, see :mod:`wam4d.stats`)."""
+        return self._paired("bootstrap", arm, other, condition, table, value)
+
+    def _paired(self, method: str, arm: str, other: str, condition: str, table: str,
+                value: str) -> stats.Difference | None:
+        key = (arm, other, f"{table}:{condition}:{value}:{method}")
         if key not in self.diffs:
             a, b, strata, seeds = self.matrix(getattr(self.res, table), arm, other, condition, value)
             if not a.size:
                 return None
-            self.diffs[key] = stats.paired_bootstrap(a, b, strata, n_boot=self.exp.bootstrap,
-                                                     seed=self.exp.stats_seed)
+            self.diffs[key] = (stats.seed_t(a, b) if method == "t" else stats.paired_bootstrap(
+                a, b, strata, n_boot=self.exp.bootstrap, seed=self.exp.stats_seed))
         return self.diffs[key]
 
     # -- per-run metrics ---------------------------------------------------------------

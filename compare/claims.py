@@ -1,12 +1,14 @@
 """The paper's claims, each checked against the finished runs of a comparison.
 
 Every claim names the paper's numbers, the measured paired difference (with
-its interval) for each compared arm, and a verdict from the interval alone:
+its t interval over training seeds, S - 1 df) for each compared arm, and a
+verdict from that interval alone:
 *supports* (the interval excludes zero on the paper's side), *contradicts*
 (it excludes zero on the other side) or *cannot resolve* (it contains zero;
 the text then says whether an effect as large as the paper's is still inside
 the interval or already excluded). An interval of no width (both arms at the
-same floor or ceiling) is said to be one, not read as a precise zero.
+same floor or ceiling) is said to be one, not read as a precise zero. The
+crossed bootstrap is shown beside it as a secondary figure and decides nothing.
 Verdicts on a partial experiment are marked provisional.
 """
 
@@ -74,9 +76,9 @@ def verdict(d: stats.Difference | None, claim: Claim) -> str:
     if not (np.isfinite(d.lo) and np.isfinite(d.hi)):
         return f"cannot resolve: one seed gives no interval (Δ {s * d.mean:+.3g})"
     if _no_width(d):
-        # Every resample gave the same difference: both arms sat at the same floor or ceiling on
+        # Every seed gave the same difference: both arms sat at the same floor or ceiling on
         # every paired episode (or seed), so the interval measures nothing about an effect.
-        return (f"cannot resolve: every resample gives Δ {s * d.mean:+.3g} {claim.unit} (the arms "
+        return (f"cannot resolve: every seed gives Δ {s * d.mean:+.3g} {claim.unit} (the arms "
                 "share a floor or ceiling; the interval has no width)")
     if d.lo > 0:
         text = "**supports**"
@@ -128,12 +130,33 @@ def _similarity_gap(a: Any) -> stats.Difference | None:
     return stats.paired_t(g, np.zeros_like(g))
 
 
+def secondary(a: Any, claim: Claim, arm: str, other: str) -> stats.Difference | None:
+    """The crossed bootstrap of a success or video claim's difference (shown, never decisive)."""
+    exp = a.exp
+    if claim.kind == "success" and (claim.condition in ("clean", AVERAGE)
+                                    or claim.condition in exp.perturbations):
+        if claim.condition == AVERAGE and not exp.perturbations:
+            return None
+        return a.bootstrap(arm, other, claim.condition)
+    if claim.kind == "videopred":
+        return a.bootstrap(arm, other, AVERAGE if exp.perturbations else "clean", "videopred",
+                           video_value(a.res))
+    return None
+
+
 def _detectable(d: stats.Difference, claim: Claim) -> str:
-    """What the design could have detected, from the measured interval (all its variances)."""
-    mde = _scale(claim) * stats.detectable_from_interval(d.lo, d.hi)
+    """What the design could have detected, from the measured interval (its variance and df)."""
+    mde = _scale(claim) * stats.detectable_from_interval(d.lo, d.hi, d.df)
     if not np.isfinite(mde) or _no_width(d):  # no interval, or one that measures nothing
         return "no interval to size the design from"
     return f"smallest true difference detected at 80 % power ≈ {mde:.3g} {claim.unit}"
+
+
+def _method(d: stats.Difference) -> str:
+    """How the interval was made, with its df and unadjusted p-value where it has them."""
+    if not np.isfinite(d.df):
+        return d.method
+    return f"{d.method} ({d.df:g} df, p = {d.p:.2g} unadjusted)"
 
 
 def _why(a: Any, claim: Claim, d: stats.Difference | None) -> str:
@@ -144,10 +167,10 @@ def _why(a: Any, claim: Claim, d: stats.Difference | None) -> str:
         base = [a.rate(a.exp.control, c)[0] / max(1, a.rate(a.exp.control, c)[1])
                 for c in (["clean"] if claim.condition == "clean" else list(a.exp.perturbations))]
         mde = stats.minimal_detectable(float(np.mean(base)) if base else 0.5, e * d.n_seeds)
-        return (f"{d.n_seeds} seed(s) x {e} paired episodes; interval half-width "
+        return (f"{d.n_seeds} seed(s) x {e} paired episodes; {_method(d)}; interval half-width "
                 f"{50 * (d.hi - d.lo):.1f} points; {_detectable(d, claim)}; independent episodes "
                 f"alone would detect ≈ {100 * mde:.0f} points")
-    text = f"{d.n_seeds} seed(s); {d.method}"
+    text = f"{d.n_seeds} seed(s); {_method(d)}"
     text += f"; {_detectable(d, claim)}"
     if claim.kind == "probe":
         top = [r["probes"][claim.condition]["top1"] for r in a.res.probe.values()]
@@ -168,7 +191,7 @@ def claims_section(a: Any, complete: bool) -> str:
         if claim.kind == "similarity":
             d = _similarity_gap(a)
             rows.append([claim.text, claim.paper, f"`{exp.control}` (difference − feature similarity)",
-                         _cell(d, 1.0), verdict(d, claim), _why(a, claim, d)])
+                         _cell(d, 1.0), verdict(d, claim), "", _why(a, claim, d)])
             continue
         arms = order if claim.against == "control" else [x for x in order if x != exp.roles.get(
             "random_control")]
@@ -178,13 +201,18 @@ def claims_section(a: Any, complete: bool) -> str:
                              and "camera" not in exp.perturbations):
                 continue
             rows.append([claim.text, claim.paper, f"`{arm}` − `{other}`", _cell(d, _scale(claim)),
-                         verdict(d, claim), _why(a, claim, d)])
+                         verdict(d, claim), _cell(secondary(a, claim, arm, other), _scale(claim)),
+                         _why(a, claim, d)])
     note = ("" if complete else "**Provisional**: the experiment is not finished; these verdicts use "
             "the finished runs only and may change.\n\n")
-    return (note + "Verdicts come from the 95 % intervals alone (see the tables above for the methods). "
+    return (note + "Verdicts come from the 95 % t intervals over training seeds alone (S − 1 degrees "
+            "of freedom; the p-values, Holm's adjustment and the detectable differences use the same "
+            "interval). The crossed bootstrap is shown for comparison only: at few seeds it is too "
+            "narrow (it resamples only S seed values and uses no t quantile) and it decides nothing. "
             "`method` = the paper's form of 4D-WAM in this experiment"
             + (f" (`{method}`)" if method else "") + ".\n\n"
-            + markdown_table(["claim", "paper", "comparison", "Δ [95 % CI]", "verdict", "why"], rows))
+            + markdown_table(["claim", "paper", "comparison", "Δ [95 % CI]", "verdict",
+                              "crossed bootstrap (secondary)", "why"], rows))
 
 
 def _cell(d: stats.Difference | None, scale: float) -> str:
@@ -195,4 +223,4 @@ def _cell(d: stats.Difference | None, scale: float) -> str:
     return f"{scale * d.mean:+.3g} [{scale * d.lo:+.3g}, {scale * d.hi:+.3g}]"
 
 
-__all__ = ["CLAIMS", "Claim", "claims_section", "measure", "verdict"]
+__all__ = ["CLAIMS", "Claim", "claims_section", "measure", "secondary", "verdict"]

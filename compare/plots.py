@@ -86,7 +86,7 @@ def difference_plot(a: Any, path: Path) -> Path:
     ax.axvline(0, color="grey", lw=0.8)
     ax.set_yticks(range(len(conds)), [c.capitalize() for c in conds], fontsize=8)
     ax.invert_yaxis()
-    ax.set_xlabel(f"success difference to {a.exp.control} (points, 95 % crossed bootstrap)")
+    ax.set_xlabel(f"success difference to {a.exp.control} (points, 95 % t over seeds)")
     ax.legend(fontsize=7)
     return _save(fig, path)
 

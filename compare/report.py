@@ -108,8 +108,10 @@ def success_section(a: Analysis) -> str:
     out = ["### In distribution (clean)\n",
            "Success rate over all finished training seeds and episodes, 95 % Wilson interval "
            "(episodes treated as independent); per-seed rates; the paired difference to the "
-           f"control `{exp.control}` with its crossed-bootstrap 95 % interval (training seeds x "
-           "episodes); **\\*** = distinguishable from zero.\n"]
+           f"control `{exp.control}` with its 95 % t interval over the training seeds' mean "
+           "differences (S − 1 degrees of freedom; it carries the seed and the episode noise); "
+           "**\\*** = distinguishable from zero. Secondary, deciding nothing: the crossed bootstrap "
+           "(seeds x episodes resampled), too narrow at few seeds.\n"]
     rows = []
     tasks = sorted({r["task"] for rs in a.res.suite.values() for r in rs})
     for arm in a.arms:
@@ -126,10 +128,12 @@ def success_section(a: Analysis) -> str:
                 nt += len(rs)
             task_cells.append(pct_cell(kt / nt) if nt else "–")
         d = a.difference(arm, exp.control, "clean") if arm != exp.control else None
+        b = a.bootstrap(arm, exp.control, "clean") if arm != exp.control else None
         rows.append([f"`{arm}`", f"{pct_cell(k / n)} [{pct_cell(lo)}, {pct_cell(hi)}]", f"{k}/{n}", *task_cells,
-                     " / ".join(pct_cell(x) for x in per_seed), diff_cell(d) if d else "—"])
-    out.append(md_table(["arm", "success % [95 % CI]", "successes", *tasks, "per seed", "Δ vs control (points)"],
-                      rows))
+                     " / ".join(pct_cell(x) for x in per_seed), diff_cell(d) if d else "—",
+                     diff_cell(b, mark=False) if b else "—"])
+    out.append(md_table(["arm", "success % [95 % CI]", "successes", *tasks, "per seed", "Δ vs control (points)",
+                         "crossed bootstrap (secondary)"], rows))
     if exp.perturbations:
         out.append(f"\n### Under perturbation (level {exp.level})\n")
         out.append("Success % per perturbation dimension (all finished seeds); Average = mean of the "
@@ -145,27 +149,43 @@ def success_section(a: Analysis) -> str:
                 continue
             rows.append([f"`{arm}`", *cells, pct_cell(float(np.nanmean(vals)))])
         out.append(md_table(["arm", *[c.capitalize() for c in exp.perturbations], "Average"], rows))
-        out.append("\nPaired differences to the control (points, 95 % crossed-bootstrap interval):\n")
-        rows, pvals, cells_at = [], [], []
-        for arm in a.others:
-            row = [f"`{arm}` − `{exp.control}`"]
-            for c in ["clean", *exp.perturbations, AVERAGE]:
-                d = a.difference(arm, exp.control, c)
-                row.append(diff_cell(d))
-                if d is not None and c != AVERAGE:
-                    pvals.append(d.p)
-                    cells_at.append((arm, c))
-            rows.append(row)
-        out.append(md_table(["comparison", "Clean", *[c.capitalize() for c in exp.perturbations], "Average"],
-                          rows))
-        keep = stats.holm(pvals)
-        hits = [f"`{arm}` {c}" for (arm, c), k in zip(cells_at, keep, strict=True) if k]
-        if pvals:
-            out.append(f"\nAfter Holm's adjustment over these {len(pvals)} comparisons, distinguishable "
-                       f"from zero: {', '.join(hits) if hits else 'none'}.\n")
-        else:
-            out.append("\nNo paired comparison yet (an arm needs a finished run with the same training "
-                       "seed as the control).\n")
+        out.append("\nPaired differences to the control (points, 95 % t interval over training "
+                   "seeds, S − 1 df):\n")
+        out.append(_contrast_table(a, a.others, exp.control))
+        null = exp.roles.get("random_control", "")
+        against = [x for x in a.others if x != null]
+        if null in a.others and against:
+            out.append(f"\nPaired differences to the null `{null}` (the random control; same "
+                       "interval):\n")
+            out.append(_contrast_table(a, against, null))
+    return "\n".join(out)
+
+
+def _contrast_table(a: Analysis, arms: list[str], other: str) -> str:
+    """Paired differences of ``arms`` to ``other`` on every condition, with Holm's adjustment
+    over the table's per-condition p-values (the average is not a separate comparison)."""
+    exp = a.exp
+    rows, pvals, cells_at = [], [], []
+    for arm in arms:
+        row = [f"`{arm}` − `{other}`"]
+        for c in ["clean", *exp.perturbations, AVERAGE]:
+            d = a.difference(arm, other, c)
+            row.append(diff_cell(d))
+            if d is not None and c != AVERAGE:
+                pvals.append(d.p)
+                cells_at.append((arm, c))
+        rows.append(row)
+    out = [md_table(["comparison", "Clean", *[c.capitalize() for c in exp.perturbations], "Average"], rows)]
+    keep = stats.holm(pvals)
+    hits = [f"`{arm}` {c}" for (arm, c), k in zip(cells_at, keep, strict=True) if k]
+    if pvals:
+        best = min((p for p in pvals if np.isfinite(p)), default=float("nan"))
+        out.append(f"\nAfter Holm's adjustment over these {len(pvals)} comparisons (t p-values; the "
+                   f"smallest is {num_cell(best, 3)}), distinguishable from zero: "
+                   f"{', '.join(hits) if hits else 'none'}.\n")
+    else:
+        out.append(f"\nNo paired comparison yet (an arm needs a finished run with the same training "
+                   f"seed as `{other}`).\n")
     return "\n".join(out)
 
 
@@ -264,7 +284,8 @@ def videopred_section(a: Analysis) -> str:
             "learnt no motion). Mean ± sd over training seeds. Δ margin (perturbed): the arm's "
             "margin over copying minus the control's, per episode (each arm's rollouts visit its "
             "own states, so raw PSNR differences between arms also measure how predictable "
-            "those states are), paired over training seeds and episodes (crossed bootstrap).\n\n"
+            "those states are), averaged per training seed, with the 95 % t interval over seeds "
+            "(S − 1 df).\n\n"
             + md_table(["arm", "seeds", "PSNR clean", "copy PSNR clean", "SSIM clean", "copy SSIM clean",
                       "PSNR perturbed", "copy PSNR perturbed", "SSIM perturbed", "copy SSIM perturbed",
                       "Δ margin vs copy, perturbed (dB)"], rows))

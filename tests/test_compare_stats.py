@@ -75,6 +75,59 @@ def test_seed_variance_widens_the_interval():
     assert w1 > 1.5 * w0, (w0, w1)
 
 
+def synthetic_studies(rng, n, seeds, seed_sd, rates=(0.7, 0.4), per_task=50):
+    """``n`` two-arm studies [n, arm, seed, episode] with a true difference of 0: two tasks of
+    ``per_task`` episodes whose difficulty every arm and seed shares (the same scenes), and a
+    per-arm, per-seed shift of the success probability with SD ``seed_sd`` points."""
+    base = np.repeat(np.log(np.array(rates) / (1 - np.array(rates))), per_task)
+    p = 1 / (1 + np.exp(-(base + rng.normal(0, 1.0, size=(n, 1, 1, base.size)))))
+    p = np.clip(p + rng.normal(0, seed_sd / 100, size=(n, 2, seeds, 1)), 0, 1)
+    return (rng.random((n, 2, seeds, base.size)) < p).astype(np.float64)
+
+
+@pytest.mark.parametrize("seeds", [3, 5, 10])
+@pytest.mark.parametrize("seed_sd", [0, 5, 15])
+def test_the_primary_interval_covers_at_few_seeds(seeds, seed_sd):
+    """Coverage of the 95 % paired t over seed means (S - 1 df), 4000 simulated studies per
+    cell, 100 episodes per seed, true difference 0. Measured (this generator, these seeds):
+
+    ============  ==================  ==================  ==================
+    seed SD       S = 3               S = 5               S = 10
+    ============  ==================  ==================  ==================
+    0 points      t 95.0, boot 99.6   t 94.5, boot 99.7   t 94.8, boot 99.9
+    5 points      t 94.5, boot 96.8   t 95.5, boot 98.1   t 94.7, boot 98.4
+    15 points     t 94.9, boot 84.1   t 94.7, boot 88.8   t 95.4, boot 94.3
+    ============  ==================  ==================  ==================
+
+    "boot" is the crossed bootstrap this interval replaced (``paired_bootstrap``, 1000 draws,
+    the first 1000 studies of each cell): too narrow where the seed term dominates (as in
+    results/metaworld_cpu_v2) and too wide where it is absent (it counts the episode noise
+    twice, through its rows and its columns).
+    """
+    rng = np.random.default_rng(1000 * seeds + seed_sd)
+    y = synthetic_studies(rng, 4000, seeds, seed_sd)
+    m = (y[:, 0] - y[:, 1]).mean(axis=-1)                    # [study, seed] mean differences
+    half = stats.t_quantile(0.975, seeds - 1) * m.std(axis=1, ddof=1) / math.sqrt(seeds)
+    lo, hi = m.mean(axis=1) - half, m.mean(axis=1) + half
+    for i in range(5):  # the vectorised interval is the library's
+        d = stats.seed_t(y[i, 0], y[i, 1])
+        assert (d.lo, d.hi, d.df) == (pytest.approx(lo[i]), pytest.approx(hi[i]), seeds - 1)
+    coverage = float(np.mean((lo <= 0) & (0 <= hi)))
+    assert 0.93 <= coverage <= 0.97, coverage
+
+
+def test_seed_t_ignores_missing_episodes_and_gives_no_interval_from_one_seed():
+    arm = np.array([[1.0, 1.0, np.nan, 0.0], [1.0, 0.0, 1.0, 1.0], [0.0, 1.0, 1.0, 1.0]])
+    control = np.array([[0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0], [0.0, 1.0, 0.0, 1.0]])
+    d = stats.seed_t(arm, control)
+    means = [1 / 3, 1 / 4, 1 / 4]
+    assert d.mean == pytest.approx(np.mean(means)) and d.df == 2 and d.n_units == 4
+    half = stats.t_quantile(0.975, 2) * np.std(means, ddof=1) / math.sqrt(3)
+    assert (d.lo, d.hi) == (pytest.approx(d.mean - half), pytest.approx(d.mean + half))
+    one = stats.seed_t(arm[:1], control[:1])
+    assert math.isnan(one.lo) and not one.distinguishable and one.mean == pytest.approx(1 / 3)
+
+
 def test_missing_episodes_are_ignored_and_shapes_checked():
     arm = np.array([[1.0, 1.0, np.nan, 0.0]])
     control = np.array([[0.0, 1.0, 1.0, 0.0]])
@@ -120,14 +173,37 @@ def test_t_quantile_and_wilson_match_textbook_values():
 
 
 def test_detectable_differences():
-    """80 % power at the 5 % level: the effect must lie z_0.975 + z_0.8 = 2.80 standard errors out."""
+    """80 % power at the 5 % level: the effect must lie z_0.975 + z_0.8 = 2.80 standard errors out
+    with a normal estimate; with t at 4 df (5 seeds) ≈ 3.76 (noncentral t)."""
     # two arms near 50 % with 100 episodes each: SE of the difference sqrt(2 * 0.25 / 100) = 0.0707
     assert stats.minimal_detectable(0.5, 100) == pytest.approx(2.8016 * math.sqrt(0.005), abs=1e-3)
     assert stats.minimal_detectable(0.99, 100) == stats.minimal_detectable(0.95, 100)  # clipped
-    # an interval of half-width 0.1 is 1.96 SE: detectable 0.1 * 2.8016 / 1.96
+    # an interval of half-width 0.1 is 1.96 SE (normal): detectable 0.1 * 2.8016 / 1.96
     assert stats.detectable_from_interval(-0.1, 0.1) == pytest.approx(0.14294, abs=1e-4)
     assert stats.detectable_from_interval(0.3, 0.5) == pytest.approx(0.14294, abs=1e-4)  # width only
     assert math.isnan(stats.detectable_from_interval(float("nan"), 0.1))
+    assert stats.detectable(1.0, 4) == pytest.approx(3.761, abs=1e-3)
+    # at 4 df a half-width of t_0.975(4) SE: the same 3.76 SE
+    assert stats.detectable_from_interval(-2.776445, 2.776445, 4) == pytest.approx(3.761, abs=1e-3)
+    assert stats.t_power(stats.detectable(1.0, 4), 1.0, 4) == pytest.approx(0.8, abs=1e-6)
+    assert stats.t_power(0.0, 1.0, 4) == pytest.approx(0.05, abs=1e-9)  # the test's size
+
+
+def test_seeds_needed_uses_t_and_the_components_split_the_variance():
+    """The v2 study's figures (issue 33): SD 14.7 of the seed-level difference needs 24 seeds to
+    detect 8.8 points at 80 % power with t (22 with the normal approximation), 18.6 needs 38."""
+    assert stats.seeds_needed(8.8, 14.7 ** 2) == 24
+    assert stats.seeds_needed(8.8, 18.6 ** 2) == 38
+    assert stats.seeds_needed(8.8, 0.0) == 2 and stats.seeds_needed(1e-6, 1.0, limit=50) == 51
+    lo, hi = stats.sd_interval(10.0, 4)
+    assert (lo, hi) == (pytest.approx(5.991, abs=1e-3), pytest.approx(28.735, abs=1e-3))
+    # a known seed term and episode noise come back from their components
+    rng = np.random.default_rng(3)
+    arm = rng.normal(0, 2.0, (400, 1)) + rng.normal(0, 5.0, (400, 50))
+    c = stats.variance_components(arm, np.zeros_like(arm))
+    assert c.n_seeds == 400 and c.n_units == 50
+    assert c.seed_sd == pytest.approx(2.0, rel=0.1) and c.episode_sd == pytest.approx(5.0, rel=0.02)
+    assert c.seed_mean_var(50) == pytest.approx(c.seed_mean_sd ** 2, rel=1e-9)
 
 
 def test_claim_verdicts_read_the_interval():
