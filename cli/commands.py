@@ -269,7 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "compare", "train and evaluate the arms of an experiment; one report", [
         "wam4d compare experiments/metaworld_cpu.yaml --dry-run",
         "wam4d compare experiments/metaworld_cpu.yaml            # run or resume it",
-        "wam4d compare experiments/metaworld_cpu.yaml --report-only"])
+        "wam4d compare experiments/metaworld_cpu.yaml --report-only",
+        "wam4d compare experiments/metaworld_cpu_v2.yaml --power-from results/metaworld_cpu_v2/study"])
     p.add_argument("experiment", type=Path, help="EXPERIMENT.yaml (see experiments/README.md)")
     p.add_argument("--out", type=Path, default=None,
                    help="results folder (report, plots, data); default: the experiment's results_dir")
@@ -278,6 +279,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="list every step and whether it is finished; run nothing")
     g.add_argument("--report-only", action="store_true",
                    help="rebuild the report from the finished steps; run nothing")
+    g.add_argument("--power-from", type=Path, default=None, metavar="RESULTS_DIR",
+                   help="size this experiment from a finished pilot or study's kept runs: seed and "
+                        "episode variance per contrast, seeds and episodes per task for 80 %% power "
+                        "(paired t over seeds); run nothing")
+    p.add_argument("--effect", type=float, default=8.8, metavar="POINTS",
+                   help="with --power-from: the success difference to detect, in points (default "
+                        "8.8, the paper's LIBERO-Plus average gain)")
     p.add_argument("--commit", action="store_true",
                    help="git-commit the results folder after every finished evaluation step")
     p.set_defaults(target="wam4d.compare.run:cli_compare", section=None)

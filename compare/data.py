@@ -178,6 +178,11 @@ def _typed(row: dict[str, str]) -> dict[str, Any]:
     return out
 
 
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """The typed rows of one kept CSV (suite.csv or videopred.csv)."""
+    return [_typed(r) for r in _read_csv(path)]
+
+
 def load_results(plan: Any, done: set[str]) -> Results:
     """Data of the finished steps in ``done`` (data of unfinished or stale steps is ignored)."""
     data = data_dir(plan)
@@ -199,9 +204,9 @@ def load_results(plan: Any, done: set[str]) -> Results:
             if p.exists():
                 res.caches[Path(step.output).name] = json.loads(p.read_text())
         elif step.kind == "suite":
-            res.suite[name] = [_typed(r) for r in _read_csv(run / KEPT_FILES["suite"])]
+            res.suite[name] = read_rows(run / KEPT_FILES["suite"])
         elif step.kind == "videopred":
-            res.videopred[name] = [_typed(r) for r in _read_csv(run / KEPT_FILES["videopred"])]
+            res.videopred[name] = read_rows(run / KEPT_FILES["videopred"])
         elif step.kind in ("probe", "similarity", "train"):
             getattr(res, step.kind)[name] = json.loads((run / KEPT_FILES[step.kind]).read_text())
     return res
@@ -229,7 +234,7 @@ def units_of(runs: dict[str, list[dict[str, Any]]], names: list[str], condition:
     return sorted(common or set())
 
 
-__all__ = ["Results", "data_dir", "harvest", "load_results", "outcome_matrix", "units_of"]
+__all__ = ["Results", "data_dir", "harvest", "load_results", "outcome_matrix", "read_rows", "units_of"]
 
 
 def video_value(res: Results) -> str:

@@ -363,12 +363,18 @@ def command_line(args: argparse.Namespace) -> str:
 
 
 def cli_compare(section: Any, args: argparse.Namespace) -> int:
-    """Handler of ``wam4d compare EXPERIMENT.yaml [--out DIR] [--dry-run | --report-only]``."""
+    """Handler of ``wam4d compare EXPERIMENT.yaml [--out DIR] [--dry-run | --report-only |
+    --power-from RESULTS_DIR [--effect POINTS]]``."""
     from wam4d.compare.data import harvest
     from wam4d.compare.report import write_report
 
     exp = load_experiment(args.experiment, getattr(args, "out", None))
     command = command_line(args)
+    if getattr(args, "power_from", None):
+        from wam4d.compare.power import power_report
+
+        print(power_report(exp, args.power_from, float(args.effect)))
+        return 0
     if getattr(args, "dry_run", False):
         plan, state = build_plan(exp), load_state(exp.work_dir)
         adopt_kept_runs(plan, state)  # what a run would take from the results folder (nothing saved)

@@ -187,6 +187,12 @@ def test_detectable_differences():
     assert stats.detectable_from_interval(-2.776445, 2.776445, 4) == pytest.approx(3.761, abs=1e-3)
     assert stats.t_power(stats.detectable(1.0, 4), 1.0, 4) == pytest.approx(0.8, abs=1e-6)
     assert stats.t_power(0.0, 1.0, 4) == pytest.approx(0.05, abs=1e-9)  # the test's size
+    # far in the tail scipy's noncentral t gives nan; the quadrature that replaces it agrees
+    assert stats._t_power_quad(2.776445, 4, 3.0) == pytest.approx(stats.t_power(3.0, 1.0, 4), abs=1e-7)
+    se = math.sqrt(0.183 ** 2 / 100 / 3)  # v1's perturbed average at 3 seeds: nct.sf is nan here
+    crit = stats.t_quantile(0.975, 2)
+    assert stats.t_power(0.088, se, 2) == pytest.approx(stats._t_power_quad(crit, 2, 0.088 / se))
+    assert 0.96 < stats.t_power(0.088, se, 2) < 0.97
 
 
 def test_seeds_needed_uses_t_and_the_components_split_the_variance():
@@ -369,3 +375,44 @@ def test_an_arm_keeps_its_colour_in_every_plot(tmp_path):
     img = imread(path)[..., :3]
     want = np.array(to_rgb(arm_colour("oracle", arms)))
     assert (np.abs(img - want).max(axis=-1) < 0.02).sum() > 500
+
+
+def _row(text, contrast, condition):
+    line = next(x for x in text.splitlines() if x.startswith(f"| {contrast} | {condition} |"))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def test_power_from_the_v2_study(capsys):
+    """``--power-from`` on the committed v2 study: the seed-level SDs, and the seeds that t needs
+    to detect the paper's +8.8 points (24 for the oracle, 38-39 for the method and the null)."""
+    from wam4d.cli.commands import main
+
+    study = ROOT / "results" / "metaworld_cpu_v2" / "study"
+    assert main(["compare", str(ROOT / "experiments" / "metaworld_cpu_v2.yaml"), "--power-from",
+                 str(study)]) == 0
+    out = capsys.readouterr().out
+    oracle = _row(out, "oracle − baseline", "average")
+    assert oracle[2:5] == ["5", "+2.7", "14.7 [8.8, 42.3]"] and oracle[8] == "24"
+    assert _row(out, "geometric − baseline", "average")[8] == "38"
+    assert _row(out, "shuffled − baseline", "average")[8] == "39"
+    # the seed term dominates: unlimited episodes barely help, and 5 seeds never get there
+    assert int(oracle[10]) >= 20 and oracle[11].startswith("none")
+    null = _row(out, "oracle − shuffled", "average")  # the tightest contrast
+    assert null[4].startswith("6.0 [") and int(null[8]) <= 6
+    assert "WARNING" not in out and "to detect 8.8 points" in out
+    # an effect twice as large needs about a quarter of the seeds
+    assert main(["compare", str(ROOT / "experiments" / "metaworld_cpu_v2.yaml"), "--power-from",
+                 str(study), "--effect", "17.6"]) == 0
+    assert 6 <= int(_row(capsys.readouterr().out, "oracle − baseline", "average")[8]) <= 8
+
+
+def test_power_from_a_one_seed_pilot_warns(capsys):
+    from wam4d.cli.commands import main
+
+    pilot = ROOT / "results" / "metaworld_cpu_v2" / "pilot"
+    assert main(["compare", str(ROOT / "experiments" / "metaworld_cpu_v2.yaml"), "--power-from",
+                 str(pilot)]) == 0
+    out = capsys.readouterr().out
+    assert "WARNING: some variances come from fewer than 5 seeds" in out
+    assert _row(out, "oracle − baseline", "average")[4:6] == ["– (one seed)", "unknown"]
+    assert "without kept runs there (not sized): geometric" in out

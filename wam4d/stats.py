@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 from scipy import stats as sps
+from scipy.integrate import quad
 from scipy.optimize import brentq
 
 CONFIDENCE = 0.95
@@ -240,7 +241,17 @@ def t_power(effect: float, se: float, df: float, confidence: float = CONFIDENCE)
     c, ncp = _critical(df, confidence), abs(effect) / se
     if not np.isfinite(df):
         return float(sps.norm.sf(c - ncp) + sps.norm.cdf(-c - ncp))
-    return float(sps.nct.sf(c, df, ncp) + sps.nct.cdf(-c, df, ncp))
+    p = float(sps.nct.sf(c, df, ncp) + sps.nct.cdf(-c, df, ncp))
+    return p if np.isfinite(p) else _t_power_quad(c, df, ncp)  # scipy's nct: nan far in its tail
+
+
+def _t_power_quad(c: float, df: float, ncp: float) -> float:
+    """P(|T'| > c) for T' = (Z + ncp) / sqrt(W / df), W ~ chi2(df), by quadrature over W."""
+    def given(w: float) -> float:
+        r = c * math.sqrt(w / df)
+        return float(sps.chi2.pdf(w, df) * (sps.norm.sf(r - ncp) + sps.norm.cdf(-r - ncp)))
+
+    return float(min(1.0, quad(given, 0, np.inf, limit=200)[0]))
 
 
 def detectable(se: float, df: float, power: float = POWER, confidence: float = CONFIDENCE) -> float:
