@@ -374,6 +374,7 @@ class Plan:
     reference_cache: str
     runs: list[tuple[str, int]]   # (arm, seed) in plan order
     sections: dict[str, dict[str, Any]]  # "arm/seed" -> resolved sections (for the record)
+    stale: int = 0                # read back from a results folder: steps today's code would redo
 
     def step(self, key: str) -> Step:
         return next(s for s in self.steps if s.key == key)

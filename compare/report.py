@@ -340,7 +340,7 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
     training_plot(res.train, plots / "training.png", list(a.arms))
     command = state.get("command") or f"wam4d compare {exp.path}"
     parts = [f"# {exp.name}: does the 4D-WAM alignment help?\n", exp.description + "\n", status,
-             "\n## Reproduce / continue\n",
+             "\n## Reproduce / continue\n", *(_stale_note(plan, command, results) if plan.stale else [
              f"```bash\n{command}\n```\n",
              "The same command continues an interrupted experiment: finished steps are recognised by "
              "their fingerprints and skipped. In a fresh clone (no work folder) the runs kept in "
@@ -348,7 +348,7 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
              f"rebuilt first (deterministically). `{command} --report-only` rebuilds this report from "
              f"`{results}/data`; `{command} --dry-run` lists every step and whether it is finished. "
              "Experiment file: `experiment.yaml` (a copy), resolved sections of every run: "
-             "`resolved.yaml`, software and hardware: `environment.json`.\n",
+             "`resolved.yaml`, software and hardware: `environment.json`.\n"]),
              "\n## Setup\n", setup_section(a),
              "\n## Success rates\n", success_section(a),
              "\n![success](plots/success.png)\n\n![differences](plots/differences.png)\n",
@@ -369,6 +369,17 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
     return results / "report.md"
 
 
+def _stale_note(plan: Any, command: str, results: Path) -> list[str]:
+    """Reproduce section of a report rebuilt from the record of runs made by earlier code."""
+    return [f"```bash\n{command} --report-only\n```\n",
+            f"rebuilds this report from `{results}/data` and its record (`data/state.json`, "
+            f"`resolved.yaml`: the sections every run was made with) in seconds, running nothing. "
+            f"The runs were made by an earlier version of the code: {plan.stale} of their "
+            f"{len(plan.steps)} steps fingerprint differently today, so `{command}` would redo them "
+            "rather than continue (`--dry-run` lists them). Experiment file: `experiment.yaml` (a "
+            "copy), software and hardware of this rebuild: `environment.json`.\n"]
+
+
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -379,14 +390,20 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def _write_records(plan: Any, state: dict[str, Any], done: set[str], results: Path,
-                   env: dict[str, Any]) -> None:
+def _write_plan_records(plan: Any, results: Path) -> None:
+    """The experiment file's copy and the resolved sections of every run."""
     exp = plan.exp
     (results / "experiment.yaml").write_text(Path(exp.path).read_text())
     resolved = {"experiment": str(exp.path), "work_dir": str(exp.work_dir), "dataset": plan.dataset,
                 "reference_cache": plan.reference_cache, "runs": plan.sections,
                 "caches": {Path(p).name: to_dict(plan.step(k).section) for p, k in plan.caches.items()}}
     (results / "resolved.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
+
+
+def _write_records(plan: Any, state: dict[str, Any], done: set[str], results: Path,
+                   env: dict[str, Any]) -> None:
+    if not plan.stale:  # a plan read back from the record leaves the record as it is
+        _write_plan_records(plan, results)
     env_path = results / "environment.json"
     env["cpu_model"] = _cpu_model()
     try:

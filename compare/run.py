@@ -381,6 +381,8 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
         print_plan(plan, state)
         return 0
     if getattr(args, "report_only", False):
+        from wam4d.compare.kept import redo_count
+
         plan = build_plan(exp)
         if (exp.work_dir / STATE_FILE).exists():
             state = load_state(exp.work_dir)
@@ -393,6 +395,14 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
                 raise Wam4dError(f"{exp.work_dir / STATE_FILE} and {kept} are missing: nothing "
                                  f"to report; run `{command}` first")
             state = {"started": {}, **json.loads(kept.read_text())}
+            stale = redo_count(plan, state)
+            if stale:  # made by earlier code: report from the record, not from today's plan
+                from wam4d.compare.kept import kept_plan
+
+                log.warning("%s: %d kept steps would be redone by `%s` (made by earlier code); the "
+                            "report is rebuilt from the record in %s", exp.path, stale, command,
+                            exp.results_dir)
+                plan = kept_plan(exp, stale)
         state.setdefault("command", command)
         print(f"report: {write_report(plan, state)}")
         return 0
