@@ -167,9 +167,11 @@ def _why(a: Any, claim: Claim, d: stats.Difference | None) -> str:
         base = [a.rate(a.exp.control, c)[0] / max(1, a.rate(a.exp.control, c)[1])
                 for c in (["clean"] if claim.condition == "clean" else list(a.exp.perturbations))]
         mde = stats.minimal_detectable(float(np.mean(base)) if base else 0.5, e * d.n_seeds)
-        return (f"{d.n_seeds} seed(s) x {e} paired episodes; {_method(d)}; interval half-width "
-                f"{50 * (d.hi - d.lo):.1f} points; {_detectable(d, claim)}; independent episodes "
-                f"alone would detect ≈ {100 * mde:.0f} points")
+        half = (f"interval half-width {50 * (d.hi - d.lo):.1f} points; "
+                if np.isfinite(d.hi - d.lo) else "")
+        return (f"{d.n_seeds} seed(s) x {e} paired episodes; {_method(d)}; {half}"
+                f"{_detectable(d, claim)}; independent episodes alone would detect ≈ "
+                f"{100 * mde:.0f} points")
     text = f"{d.n_seeds} seed(s); {_method(d)}"
     text += f"; {_detectable(d, claim)}"
     if claim.kind == "probe":
