@@ -133,9 +133,9 @@ def power_report(exp: Experiment, results: Path, effect: float) -> str:
     lines.append(markdown_table(header, rows))
     if few > 0:
         lines.append(f"WARNING: some variances come from fewer than {MIN_SEEDS} seeds. A seed SD from S "
-                     "seeds has S - 1 degrees of freedom: its 95 % interval (above) spans a factor of "
-                     "≈ 5 at 3 seeds and ≈ 2.9 at 5; size the design from its top, or measure more "
-                     "seeds first. With one seed the seed term is not measured at all.")
+                     "seeds has S - 1 degrees of freedom: its 95 % interval (above) reaches 6.3x the "
+                     "estimate at 3 seeds and 2.9x at 5; size the design from its top, or measure "
+                     "more seeds first. With one seed the seed term is not measured at all.")
     return "\n".join(lines)
 
 
