@@ -184,3 +184,38 @@ def test_control_caveat_flags_a_control_on_other_batches(tmp_path, tiny_dataset)
     doc["arms"][0]["overrides"] = {"train.align.lambda_motion": 0.0, "train.align.lambda_dest": 0.0}
     path.write_text(yaml.safe_dump(doc))
     assert caveat() == ""
+
+
+def _claims_row(report, comparison, claim):
+    line = next(x for x in report.splitlines() if x.startswith(f"| {claim}") and f"| {comparison} |" in x)
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+@pytest.mark.parametrize("name, results, runs", [
+    ("metaworld_cpu_v2", "metaworld_cpu_v2/study", "20 of 20"),
+    ("metaworld_cpu", "metaworld_cpu", "12 of 12")])
+def test_committed_reports_rebuild_from_their_kept_data(tmp_path, name, results, runs):
+    """``--report-only`` rebuilds a committed report from its kept data alone, running nothing;
+    one made by earlier code (metaworld_cpu: its steps fingerprint differently today) from its
+    record, saying so. The rebuilt v2 study reads t over seeds (issue 33's acceptance row)."""
+    out = tmp_path / "results"
+    shutil.copytree(ROOT / "results" / results, out)
+    before = {p: p.read_bytes() for p in (out / "data").rglob("*") if p.is_file()}
+    assert main(["compare", str(ROOT / "experiments" / f"{name}.yaml"), "--out", str(out),
+                 "--report-only"]) == 0
+    assert {p: p.read_bytes() for p in (out / "data").rglob("*") if p.is_file()} == before
+    report = (out / "report.md").read_text()
+    assert f"**Status: complete** — {runs} runs" in report
+    committed = (ROOT / "results" / results / "report.md").read_text()
+    claims = report[report.index("## The paper's claims"):report.index("## Budget and notes")]
+    assert claims == committed[committed.index("## The paper's claims"):committed.index("## Budget and notes")]
+    if name == "metaworld_cpu":
+        assert f"wam4d compare experiments/{name}.yaml --report-only\n```" in report
+        assert "fingerprint differently today" in report
+        return
+    row = _claims_row(report, "`geometric` − `shuffled`", "The gain needs the 4D teacher")
+    lo, hi = (float(x) for x in row[3].split("[")[1].rstrip("]").split(","))
+    assert hi - lo >= 22 and row[3].startswith("-13.4 [-26.6, -0.267]"), row
+    assert row[5].startswith("-13.5 [-22.8, -5.05]")  # the crossed bootstrap: secondary only
+    assert "paired t over seed means (4 df, p = 0.047 unadjusted)" in row[6]
+    assert "Paired differences to the null `shuffled`" in report

@@ -92,6 +92,16 @@ def rate_interval(successes: int, n: int) -> tuple[float, float]:
     return (0.0 if k == 0 else float(ci.low)), (1.0 if k == n else float(ci.high))
 
 
+def paired_matrix(arm: np.ndarray, control: np.ndarray) -> np.ndarray:
+    """``arm - control`` as [seeds, episodes] (a single row when given [E]); shapes must agree."""
+    a, c = np.asarray(arm, np.float64), np.asarray(control, np.float64)
+    if a.ndim == 1:
+        a, c = a[None], c[None]
+    if a.shape != c.shape or a.ndim != 2:
+        raise ValueError(f"arm {a.shape} and control {c.shape} must both be [seeds, episodes]")
+    return a - c
+
+
 def _strata_index(strata: np.ndarray) -> list[np.ndarray]:
     return [np.flatnonzero(strata == g) for g in np.unique(strata)]
 
@@ -102,12 +112,7 @@ def paired_bootstrap(arm: np.ndarray, control: np.ndarray, strata: np.ndarray | 
     """Mean paired difference of ``arm`` and ``control`` (both [S, E], NaN = missing) with a
     crossed bootstrap interval over training seeds (rows) and episodes (columns, resampled
     within ``strata`` [E], e.g. the task of each episode)."""
-    a, c = np.asarray(arm, np.float64), np.asarray(control, np.float64)
-    if a.ndim == 1:
-        a, c = a[None], c[None]
-    if a.shape != c.shape or a.ndim != 2:
-        raise ValueError(f"arm {a.shape} and control {c.shape} must both be [seeds, episodes]")
-    d = a - c
+    d = paired_matrix(arm, control)
     s, e = d.shape
     strata = np.zeros(e, np.int64) if strata is None else np.asarray(strata)
     if strata.shape != (e,):
@@ -183,12 +188,7 @@ def paired_t(arm: np.ndarray, control: np.ndarray, confidence: float = CONFIDENC
 def seed_means(arm: np.ndarray, control: np.ndarray) -> np.ndarray:
     """Per-seed mean paired difference [S] of ``arm`` and ``control`` [S, E] (NaN = missing;
     a seed with no paired episode gives NaN)."""
-    a, c = np.asarray(arm, np.float64), np.asarray(control, np.float64)
-    if a.ndim == 1:
-        a, c = a[None], c[None]
-    if a.shape != c.shape or a.ndim != 2:
-        raise ValueError(f"arm {a.shape} and control {c.shape} must both be [seeds, episodes]")
-    d = a - c
+    d = paired_matrix(arm, control)
     ok = np.isfinite(d)
     with np.errstate(invalid="ignore"):
         return np.where(ok, d, 0.0).sum(axis=1) / ok.sum(axis=1)
@@ -305,9 +305,8 @@ class Components:
 
 def variance_components(arm: np.ndarray, control: np.ndarray) -> Components:
     """Seed and episode variance components of the paired difference (one-way, seeds random)."""
-    a, c = np.asarray(arm, np.float64), np.asarray(control, np.float64)
-    m = seed_means(a, c)
-    d = a - c
+    m = seed_means(arm, control)
+    d = paired_matrix(arm, control)
     ok = np.isfinite(d) & np.isfinite(m)[:, None]
     n_s = int(np.isfinite(m).sum())
     units = ok.sum(axis=1)
