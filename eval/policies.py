@@ -112,7 +112,7 @@ class PolicyInfo:
     dataset_root: str               # '' when unknown
     codec: str                      # training video codec ('' when unknown)
     demo_seeds: dict[str, list[int]]
-    identity: dict[str, Any]        # what names the model (path, step, fingerprint)
+    identity: dict[str, Any]        # what names the model (path, step, checkpoint sha256)
     benchmark: str = "metaworld"    # wam4d.envs.benchmarks name (from the dataset's provenance)
     demo_scenes: str = "seeded"     # where the demonstrations started (collect's DEMO_SCENES)
 
@@ -190,7 +190,7 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
     meta_ds = (getattr(policy, "meta", None) or {}).get("dataset", {})
     codec = str(meta_ds.get("codec") or (prov or {}).get("codec", ""))
     identity = {"kind": "checkpoint", "path": str(Path(getattr(policy, "path", path)).resolve())}
-    for attr in ("step", "fingerprint", "mode"):
+    for attr in ("step", "sha256", "fingerprint", "mode"):
         if getattr(policy, attr, None) is not None:
             identity[attr] = getattr(policy, attr)
     from wam4d.envs.benchmarks import of_dataset

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from wam4d.eval.metrics import distribution_metrics
+from wam4d.fingerprint import digest
 
 PRIOR_UNIFORM = 1e-3
 TIE_ORDER_SEED = 0
@@ -127,4 +128,6 @@ def untrained_policy(policy: Any) -> tuple[Any, int]:
         torch.manual_seed(seed)
         model = BACKBONES.get(policy.meta.get("backbone", "wam_dit"))("default", **dataclasses.asdict(policy.cfg))
     weights = model.state_dict()
-    return Policy({**state, "model": weights, "ema": weights}, policy.path, str(policy.device)), seed
+    untrained = digest({"untrained_from": policy.sha256, "seed": seed})  # not the checkpoint's bytes
+    return Policy({**state, "model": weights, "ema": weights}, policy.path, str(policy.device),
+                  untrained), seed

@@ -172,3 +172,35 @@ def test_probes_and_similarity_from_checkpoint_and_cache(tmp_path, tiny_checkpoi
     vals = np.array([[v["absolute"], v["difference"]] for v in sim["layers"].values()])
     assert np.isfinite(vals).all() and (np.abs(vals) <= 1 + 1e-9).all()
     assert (tmp_path / "eval" / "similarity" / "similarity.png").exists()
+
+
+def test_resume_refuses_a_model_retrained_at_the_same_path_and_step(tmp_path, tiny_checkpoint):
+    """A run trained again into the same folder (--overwrite) has the old path and step but other
+    weights: the checkpoint's SHA-256 names the model, so its episodes are not mixed with the
+    old model's, and every eval record carries it."""
+    import shutil
+
+    import torch
+
+    from wam4d.eval.analyses import rollouts
+    from wam4d.train import checkpoint as ck
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_checkpoint, run)
+    cfg = ckpt_cfg(tmp_path, run, episodes_per_task=1, videos_per_condition=0, perturbations=())
+    rollouts(prepare(cfg), resume=False, overwrite=False)
+    out = tmp_path / "eval" / "rollouts" / "tiny"
+    path = ck.resolve(run)
+    recorded = json.loads((out / "run.json").read_text())["policy_identity"]
+    assert recorded["sha256"] == ck.file_sha256(path) and recorded["step"] == 4
+    assert f"sha256: {recorded['sha256']}" in (out / "eval_config.yaml").read_text()
+    state = ck.load_checkpoint(path)
+    with torch.no_grad():
+        for weights in (state["model"], state["ema"]):
+            weights["action_in.weight"] += 0.01  # what another training run gives
+    for stale in path.parent.glob("step_*"):
+        stale.unlink()
+    assert ck.save_checkpoint(run, 4, state, 1) == path  # the same path and step
+    with pytest.raises(Wam4dError, match="cannot resume, policy_identity changed"):
+        rollouts(prepare(cfg), resume=True, overwrite=False)
+    assert len(read_episodes(out / "clean")) == 2  # the old model's episodes, nothing added

@@ -177,20 +177,22 @@ def _write_text_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def verify_checkpoint(path: Path) -> None:
-    """Refuse a checkpoint whose bytes differ from the SHA-256 recorded beside it."""
+def verify_checkpoint(path: Path) -> str:
+    """Refuse a checkpoint whose bytes differ from the SHA-256 recorded beside it; return the
+    SHA-256 of its bytes (what names the model in results: a path and step can be retrained)."""
     recorded = hash_path(path)
+    got = file_sha256(path)
     if not recorded.exists():
         log.warning("%s: no %s beside it (written before checkpoints carried a checksum); "
                     "loading it unverified", path, recorded.name)
-        return
+        return got
     want = recorded.read_text().split()[:1]
-    got = file_sha256(path)
     if want != [got]:
         raise Wam4dError(f"{path}: checkpoint is corrupt: its SHA-256 {got[:16]}... differs from "
                          f"the one recorded in {recorded.name} when it was written "
                          f"({(want or ['nothing'])[0][:16]}...); delete both files to fall back to "
                          "the previous checkpoint, or retrain")
+    return got
 
 
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
@@ -225,10 +227,16 @@ def resolve(path: str | Path) -> Path:
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
                     mmap: bool = False) -> dict[str, Any]:
     """A verified checkpoint's contents (``mmap``: tensors read from the file when used)."""
+    return load_verified(path, map_location, mmap)[0]
+
+
+def load_verified(path: str | Path, map_location: str | torch.device = "cpu",
+                  mmap: bool = False) -> tuple[dict[str, Any], str]:
+    """A verified checkpoint's contents and the SHA-256 of the bytes they were read from."""
     path = resolve(path)
-    verify_checkpoint(path)
+    sha256 = verify_checkpoint(path)
     try:
-        return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
+        return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap), sha256
     except Exception as err:  # a truncated or foreign file
         raise Wam4dError(f"{path}: cannot read the checkpoint ({type(err).__name__}: {err}); "
                          "delete it to fall back to the previous one") from None

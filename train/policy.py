@@ -17,7 +17,7 @@ import torch
 
 from wam4d.fingerprint import digest
 from wam4d.train import rebuild_backbone
-from wam4d.train.checkpoint import load_checkpoint, resolve
+from wam4d.train.checkpoint import file_sha256, load_verified, resolve
 from wam4d.train.data import Stats, normalise_frames, preprocess, resize_frames, to_uint8
 from wam4d.train.text import embed_text
 
@@ -25,9 +25,10 @@ from wam4d.train.text import embed_text
 class Policy:
     """Inference wrapper around a trained backbone (see the module docstring)."""
 
-    def __init__(self, state: dict[str, Any], path: Path, device: str = "cpu"):
+    def __init__(self, state: dict[str, Any], path: Path, device: str = "cpu", sha256: str = ""):
         meta = state["meta"]
         self.path = path
+        self.sha256 = sha256 or file_sha256(Path(path))  # the model's identity: its bytes
         self.meta = meta
         self.device = torch.device(device)
         self.model = rebuild_backbone(meta.get("backbone", "wam_dit"), meta["model_config"])
@@ -59,7 +60,8 @@ class Policy:
         self.action_dim = mcfg.action_dim
         self.mode = meta["mode"]
         self.cache_fingerprint = (meta.get("cache") or {}).get("fingerprint")
-        self.fingerprint = digest({"path": str(path), "step": self.step})
+        # a path and step can be retrained (--overwrite): the bytes name the model
+        self.fingerprint = digest({"path": str(path), "step": self.step, "sha256": self.sha256})
         self._text_cache: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------ inputs
@@ -161,4 +163,5 @@ class Policy:
 def load_policy(path: str | Path, device: str = "cpu") -> Policy:
     """A :class:`Policy` from a run directory (its latest checkpoint) or a checkpoint file."""
     ckpt = resolve(path)
-    return Policy(load_checkpoint(ckpt, map_location=device), ckpt, device)
+    state, sha256 = load_verified(ckpt, map_location=device)
+    return Policy(state, ckpt, device, sha256)
