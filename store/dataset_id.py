@@ -2,8 +2,12 @@
 with the dataset it was extracted from.
 
 The identity covers every file under ``meta/`` (except wam4d's own
-``meta/wam4d_*`` records), ``data/``, ``videos/`` and ``images/``: each file's
-path, size and sha256 (of JSON files: of their content with sorted keys).
+``meta/wam4d_*`` records), ``data/``, ``videos/``, ``images/`` and the
+simulator geometry sidecar ``geometry.zarr/`` (the oracle and geometric
+teachers read its depth and poses): each file's path, size and sha256 (of JSON
+files: of their content with sorted keys). Records of schema 1 did not cover
+the sidecar; compared with one, only the files it covered are compared
+(:func:`changed_files`, :func:`uncovered`).
 ``digest`` = the first 20 hex digits of sha256 over the sorted ``path, size,
 sha256`` lines. LeRobot datasets carry no content fingerprint of their own.
 
@@ -23,10 +27,13 @@ import os
 from pathlib import Path
 from typing import Any
 
+from wam4d.store.geometry import SIDECAR_NAME, episode_key
+
 IDENTITY_FILE = Path("meta") / "wam4d_identity.json"  # in the dataset (written by collect)
 CACHE_RECORD = "dataset_identity.json"  # in a feature cache: the dataset it was extracted from
-COVERED = ("meta", "data", "videos", "images")
-SCHEMA = 1
+COVERED = ("meta", "data", "videos", "images", SIDECAR_NAME)
+SCHEMA = 2
+COVERED_BY_SCHEMA = {1: ("meta", "data", "videos", "images"), 2: COVERED}
 
 
 def _files(root: Path) -> list[Path]:
@@ -63,7 +70,7 @@ def _known(records: list[dict[str, Any] | None]) -> dict[str, dict[str, Any]]:
     """Per-file entries of earlier identity records (the first record wins)."""
     known: dict[str, dict[str, Any]] = {}
     for rec in records:
-        if isinstance(rec, dict) and rec.get("schema") == SCHEMA:
+        if isinstance(rec, dict) and rec.get("schema") in COVERED_BY_SCHEMA:
             for rel, entry in (rec.get("files") or {}).items():
                 known.setdefault(rel, entry)
     return known
@@ -91,12 +98,30 @@ def compute(root: str | Path, known: list[dict[str, Any] | None] = ()) -> dict[s
             "bytes": sum(e["size"] for e in files.values()), "files": files}
 
 
+def _covers(record: dict[str, Any]) -> tuple[str, ...]:
+    return COVERED_BY_SCHEMA.get(record.get("schema"), COVERED)
+
+
 def changed_files(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
-    """Files added, removed or with other content between two identity records."""
+    """Files added, removed or with other content between two identity records (only among
+    the folders both records cover: an older record did not cover the sidecar)."""
+    tops = set(_covers(old)) & set(_covers(new))
     a, b = old.get("files") or {}, new.get("files") or {}
     key = ("size", "sha256")
-    return sorted(f for f in set(a) | set(b)
-                  if [(a.get(f) or {}).get(k) for k in key] != [(b.get(f) or {}).get(k) for k in key])
+    return sorted(f for f in set(a) | set(b) if f.split("/", 1)[0] in tops
+                  and [(a.get(f) or {}).get(k) for k in key] != [(b.get(f) or {}).get(k) for k in key])
+
+
+def uncovered(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """Top-level folders holding files of ``new`` that ``old`` (an older schema) never covered."""
+    tops = {f.split("/", 1)[0] for f in new.get("files") or {}}
+    return sorted(tops - set(_covers(old)))
+
+
+def sidecar_files(record: dict[str, Any], episode: int) -> set[str]:
+    """The files of ``record`` that hold the sidecar geometry of ``episode`` alone."""
+    prefix = f"{SIDECAR_NAME}/{episode_key(episode)}/"
+    return {f for f in record.get("files") or {} if f.startswith(prefix)}
 
 
 def summary(record: dict[str, Any]) -> dict[str, Any]:

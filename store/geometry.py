@@ -10,6 +10,11 @@ import numpy as np
 SIDECAR_NAME = "geometry.zarr"  # the sidecar's folder, beside the dataset it describes
 
 
+def episode_key(index: int) -> str:
+    """The sidecar group of episode ``index``."""
+    return f"episode_{index:06d}"
+
+
 @dataclass
 class ClipGeometry:
     """Simulator geometry of a clip (frames aligned with ``Clip.frame_ids``)."""

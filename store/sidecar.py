@@ -34,13 +34,11 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from wam4d.store.geometry import episode_key
+
 SCHEMA = 1
 
 
-
-
-def episode_key(index: int) -> str:
-    return f"episode_{index:06d}"
 
 
 @dataclass

@@ -131,8 +131,12 @@ def check_dataset_identity(cache: FeatureCache, root: str) -> None:
                     "`wam4d extract --overwrite` to have it checked)", cache.path, root)
         return
     now = dataset_id.identity(root, cache.path / dataset_id.CACHE_RECORD)
-    if now["digest"] != had.get("digest"):
-        changed = dataset_id.changed_files(had, now)
+    if unchecked := dataset_id.uncovered(had, now):
+        log.warning("train.cache: %s recorded its dataset before wam4d's identities covered %s; "
+                    "those files cannot be checked against it (rebuild the cache with `wam4d "
+                    "extract --overwrite` to have them checked)", cache.path, ", ".join(unchecked))
+    changed = dataset_id.changed_files(had, now)
+    if changed:
         raise Wam4dError(
             f"train.cache: {cache.path} was extracted from another dataset: {dataset_id.describe(had)}; "
             f"train.dataset is {dataset_id.describe(now)} (re-collected or changed since: "
