@@ -151,10 +151,12 @@ def match_dataset(plan: Plan, out: Path) -> bool:
 
     Files that changed since the cache recorded its dataset (store/dataset_id.py)
     may only be ones that episodes without a done marker alone refer to (a
-    repaired video of a failed episode); anything else -- another dataset, a
-    re-collection, metadata -- is refused, naming both. Returns whether the
-    cache may record the dataset's identity now: not for a cache from before
-    identities were recorded (it cannot be checked; resumed with a warning).
+    repaired video or sidecar geometry of a failed episode); anything else --
+    another dataset, a re-collection, metadata, a finished episode's geometry --
+    is refused, naming both. Returns whether the cache may record the dataset's
+    identity now: not for a cache from before identities were recorded, nor
+    for one whose record did not cover the sidecar (neither can be checked in
+    full; resumed with a warning).
     """
     try:
         old = FeatureCache.open(out)
@@ -166,10 +168,18 @@ def match_dataset(plan: Plan, out: Path) -> bool:
                     "against %s (only the episode lengths are); rebuild it with --overwrite to "
                     "have it checked", out, plan.identity["root"])
         return False
+    vouch = True
+    if unchecked := dataset_id.uncovered(had, plan.identity):
+        log.warning("%s recorded its dataset before wam4d's identities covered %s: those files "
+                    "cannot be checked against it (the rest is); rebuild it with --overwrite to "
+                    "have them checked", out, ", ".join(unchecked))
+        vouch = False  # its record stays the older one: nothing vouches for those files now
     changed = dataset_id.changed_files(had, plan.identity)
     if not changed:
-        return True
+        return vouch
     files = episode_files(plan.source.root, plan.source.info)
+    for ep in files:  # an episode's own sidecar geometry is its input as much as its frames
+        files[ep] |= dataset_id.sidecar_files(had, ep) | dataset_id.sidecar_files(plan.identity, ep)
     referenced = set().union(*files.values())
     hit = [e for e in old.done_episodes()
            if files.get(e, set()) & set(changed) or not set(changed) <= referenced]
@@ -183,7 +193,7 @@ def match_dataset(plan: Plan, out: Path) -> bool:
             "with --overwrite")
     log.info("%d changed dataset file(s) (%s) belong only to episodes not finished yet; resuming",
              len(changed), ", ".join(changed[:3]))
-    return True
+    return vouch
 
 
 # -- distribution -----------------------------------------------------------
@@ -305,7 +315,10 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
         if has_content(out) and not (resume or overwrite):
             raise Wam4dError(f"{out}: output already exists; pass --resume to finish it or "
                              "--overwrite to start again")
-        if overwrite:
+        if overwrite and (out / claims.LOCK_NAME).is_file():  # never under a live writer
+            with claims.all_claimed(out):
+                remove_output(out, "extract", inputs=[cfg.dataset])
+        elif overwrite:
             remove_output(out, "extract", inputs=[cfg.dataset])
         fresh = not has_content(out)
         records = [L.beside(out, name) for name in (L.EXTRACT_CONFIG, SUMMARY_FILE)]

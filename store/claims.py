@@ -19,6 +19,8 @@ from __future__ import annotations
 import errno
 import fcntl
 import os
+import socket
+import struct
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -32,10 +34,22 @@ _LOCK = threading.Lock()
 _FILES: dict[str, tuple[int, int, set[int]]] = {}  # real path -> (pid, fd, episodes held)
 
 
+def _same_file(fd: int, path: str) -> bool:
+    try:
+        a, b = os.fstat(fd), os.stat(path)
+    except OSError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
 def _entry(cache: Path) -> tuple[int, set[int]]:
-    """(fd, held episodes) of this process for the cache's lock file (opened once)."""
+    """(fd, held episodes) of this process for the cache's lock file (opened once, and again
+    when the cache was deleted and built anew at the same path: the old file's claims are void)."""
     key = os.path.realpath(cache / LOCK_NAME)
     pid, fd, held = _FILES.get(key, (-1, -1, set()))
+    if pid == os.getpid() and not _same_file(fd, key):
+        os.close(fd)
+        pid = -1
     if pid != os.getpid():  # first use, or a forked child (it holds none of its parent's claims)
         fd = os.open(key, os.O_RDWR | os.O_CREAT, 0o644)
         held = set()
@@ -69,6 +83,53 @@ def release(cache: str | Path, episode: int) -> None:
         if int(episode) in held:
             fcntl.lockf(fd, fcntl.LOCK_UN, 1, int(episode), os.SEEK_SET)
             held.discard(int(episode))
+
+
+# struct flock of Linux (64-bit off_t): l_type, l_whence, l_start, l_len, l_pid
+_FLOCK = "hhqqi4x"
+
+
+def holders(cache: str | Path) -> dict[int, int]:
+    """Episodes whose claim another process holds now, with its PID (``F_GETLK``; this
+    process's own claims never conflict with it, so they are not listed)."""
+    with _LOCK:
+        fd, _ = _entry(Path(cache))
+    out: dict[int, int] = {}
+    start = 0
+    while True:
+        probe = struct.pack(_FLOCK, fcntl.F_WRLCK, os.SEEK_SET, start, 0, 0)
+        kind, _, first, length, pid = struct.unpack(_FLOCK, fcntl.fcntl(fd, fcntl.F_GETLK, probe))
+        if kind == fcntl.F_UNLCK:
+            return out
+        if length == 0:  # to the end of the file: every episode from there
+            out[first] = pid
+            return out
+        out.update({e: pid for e in range(first, first + length)})
+        start = first + length
+
+
+@contextmanager
+def all_claimed(cache: str | Path) -> Iterator[None]:
+    """Hold the claims of every episode for the block (deleting the cache), or refuse naming
+    the episodes and processes that hold some."""
+    with _LOCK:
+        fd, held = _entry(Path(cache))
+    try:
+        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, 0, 0, os.SEEK_SET)
+    except OSError as err:
+        if err.errno not in (errno.EACCES, errno.EAGAIN):
+            raise
+        busy = holders(cache)
+        listed = ", ".join(f"episode {e} (process {p})" for e, p in sorted(busy.items())[:8])
+        raise Wam4dError(f"{cache}: another process is writing this cache: {listed or 'a claim'} "
+                         f"on {socket.gethostname()} holds it; let it finish or stop it, then run "
+                         "again") from None
+    try:
+        yield
+    finally:
+        with _LOCK:
+            fcntl.lockf(fd, fcntl.LOCK_UN, 0, 0, os.SEEK_SET)  # this process's claims with it
+            held.clear()
 
 
 def holds(cache: str | Path, episode: int) -> bool:

@@ -251,6 +251,33 @@ def test_the_teacher_computes_on_extract_threads_in_every_pool(tiny_dataset, tmp
     assert FeatureCache.open(tmp_path / "two").provenance["preprocessing"]["threads"] == 2
 
 
+def test_overwrite_refuses_a_cache_another_process_is_writing(train_cache, tiny_dataset, tmp_path, capsys):
+    """--overwrite deleted and rebuilt a cache while another process held an episode's claim;
+    now it names the episode and the process, and deletes nothing until the writer is gone."""
+    out = tmp_path / "cache"
+    assert main(_args(tiny_dataset, out, *RANDOM)) == 0
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from wam4d.store import claims; "
+         f"assert claims.acquire({str(out)!r}, 3); print('held', flush=True); time.sleep(120)"],
+        cwd=ROOT, env=_env(), stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert claims.holders(out) == {3: holder.pid}
+        before = sorted(p.relative_to(out) for p in out.rglob("*"))
+        assert main(_args(tiny_dataset, out, *RANDOM, "--overwrite")) == 2
+        err = capsys.readouterr().err
+        assert f"another process is writing this cache: episode 3 (process {holder.pid})" in err
+        assert sorted(p.relative_to(out) for p in out.rglob("*")) == before  # nothing deleted
+    finally:
+        holder.kill()
+        holder.wait()
+    assert claims.holders(out) == {}
+    assert main(_args(tiny_dataset, out, *RANDOM, "--overwrite")) == 0
+    assert_same_cache(out, train_cache)
+    assert claims.acquire(out, 3) and claims.holders(out) == {}  # the new cache's lock file
+    claims.release(out, 3)
+
+
 def test_resume_refuses_another_dataset_and_warns_on_a_cache_without_identity(
         train_cache, tiny_dataset, recollected_dataset, tmp_path, capsys, caplog):
     out = tmp_path / "cache"
@@ -271,6 +298,57 @@ def test_resume_refuses_another_dataset_and_warns_on_a_cache_without_identity(
     assert "extracted before wam4d recorded dataset identities" in caplog.text
     assert "0 episodes written, 4 already done" in capsys.readouterr().out
     assert not (out / "dataset_identity.json").exists()  # still unknown: not vouched for now
+
+
+def test_the_geometry_sidecar_is_part_of_the_dataset_identity(tiny_dataset, tmp_path, capsys, caplog):
+    """A finished episode's depth changed under the cache: --resume and training refuse it
+    (they used to re-extract the unfinished episode from the new geometry and keep the others
+    from the old); a change to an unfinished episode's own geometry alone is a repair, as a
+    repaired video is. A record from before the sidecar was covered is checked on the rest."""
+    import zarr
+
+    from wam4d.store import dataset_id
+    from wam4d.train.build import check_dataset_identity
+
+    data, out = tmp_path / "dataset", tmp_path / "cache"
+    shutil.copytree(tiny_dataset, data)
+    assert main(_args(data, out)) == 0  # the geometric teacher reads the sidecar's depth
+    record = json.loads((out / dataset_id.CACHE_RECORD).read_text())
+    assert record["schema"] == 2 and dataset_id.sidecar_files(record, 1)
+    args = _args(data, out, "--resume")
+
+    def change_depth(ep: int) -> None:
+        depth = zarr.open_array(str(data / f"geometry.zarr/episode_{ep:06d}/corner3/depth"), mode="r+")
+        depth[0] = depth[0] * 1.01
+
+    FeatureCache.open(out).drop_marker(0)
+    change_depth(1)  # finished episode 1's geometry
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "--resume cannot mix datasets" in err and "geometry.zarr/episode_000001/" in err
+    assert "finished episodes [1]" in err and FeatureCache.open(out).done_episodes() == [1, 2, 3]
+    with pytest.raises(Wam4dError, match="was extracted from another dataset.*geometry.zarr/episode_000001"):
+        check_dataset_identity(FeatureCache.open(out), str(data))
+
+    shutil.rmtree(data)
+    shutil.copytree(tiny_dataset, data)
+    change_depth(0)  # the unfinished episode's own geometry: re-extracted from the new one
+    assert main(args) == 0 and FeatureCache.open(out).done_episodes() == [0, 1, 2, 3]
+    assert "1 episodes written, 3 already done" in capsys.readouterr().out
+    check_dataset_identity(FeatureCache.open(out), str(data))  # the cache now records it
+
+    old = {**record, "schema": 1, "files": {f: e for f, e in record["files"].items()
+                                            if not f.startswith("geometry.zarr/")}}
+    (out / dataset_id.CACHE_RECORD).write_text(json.dumps(old))  # as caches recorded it before
+    logging.getLogger("wam4d").addHandler(caplog.handler)
+    try:
+        check_dataset_identity(FeatureCache.open(out), str(data))
+        FeatureCache.open(out).drop_marker(3)
+        assert main(args) == 0
+    finally:
+        logging.getLogger("wam4d").removeHandler(caplog.handler)
+    assert caplog.text.count("before wam4d's identities covered geometry.zarr") == 2
+    assert json.loads((out / dataset_id.CACHE_RECORD).read_text()) == old  # not vouched for now
 
 
 @pytest.mark.parametrize("gone", ["videos", "data", "meta/episodes",
