@@ -12,7 +12,8 @@ seeds are recorded for evaluation to avoid. A slot is recorded by one worker
 process into its own one-episode LeRobotDataset under ``<output>.parts/``,
 with its geometry sidecar and a done marker written last. When all slots are
 settled, the parts are merged in slot order with lerobot's
-``aggregate_datasets`` into ``<output>.assembling`` (after checking that every
+``aggregate_datasets`` into ``<output>.assembling/dataset`` (a scratch folder
+collect marks as its own; after checking that every
 part's videos hold the codec they declare, ``store/video_codecs.py``: the merge
 copies packets as they are); its image statistics are
 recomputed in float over the decoded frames (``store/image_stats.py``), and
@@ -41,7 +42,14 @@ import numpy as np
 from wam4d.collect.recording import Recording
 from wam4d.config import CollectConfig
 from wam4d.errors import Wam4dError
-from wam4d.outputs import check_removable, claim_output, has_content, remove_output
+from wam4d.outputs import (
+    check_removable,
+    check_scratch,
+    claim_output,
+    has_content,
+    remove_output,
+    remove_scratch,
+)
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import environment, write_json_atomic, write_resolved_config
 from wam4d.store import dataset_id
@@ -182,6 +190,7 @@ def _prepare_output(cfg: CollectConfig, resume: bool, overwrite: bool) -> tuple[
     elif (out.exists() or parts.exists()) and not resume:
         raise Wam4dError(f"{out}: output already exists; pass --resume to add the missing episodes "
                          "or --overwrite to start again")
+    check_scratch(scratch_path(out), "collect", out)  # refused now, not after the episodes
     if resume and parts.exists():
         previous = parts / "collect_config.json"
         if previous.exists():
@@ -227,19 +236,23 @@ def _check_demo_scenes(parts: Path, old: dict[str, Any], mine: str) -> None:
 def remove_outputs(cfg: CollectConfig) -> None:
     """Delete what collect wrote (``--overwrite``): the dataset and its ``.parts`` folder.
 
-    Both must carry collect's output marker (nothing else is deleted);
-    ``<output>.assembling`` is scratch that lerobot creates and a complete merge
-    renames to the dataset, so a leftover of an interrupted merge just goes.
+    Both must carry collect's output marker, and the leftover ``<output>.assembling``
+    of an interrupted merge the marker collect writes into it (:func:`assemble`):
+    everything is checked before anything is deleted, and nothing else is.
     """
     out = Path(cfg.output)
     marked = (out, out.with_name(out.name + ".parts"))
     for path in marked:
         check_removable(path, "collect")
+    check_scratch(scratch_path(out), "collect", out)
     for path in marked:
         remove_output(path, "collect")
-    scratch = out.with_name(out.name + ".assembling")
-    if scratch.exists():
-        shutil.rmtree(scratch)
+    remove_scratch(scratch_path(out), "collect", out)
+
+
+def scratch_path(out: Path) -> Path:
+    """Where :func:`assemble` merges the parts before the dataset is renamed to ``out``."""
+    return out.with_name(out.name + ".assembling")
 
 
 def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str, Any]],
@@ -253,12 +266,13 @@ def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str,
         tried = ", ".join(f"{t} ({sum(m['attempts'] for m in markers if m['task'] == t)} attempts)"
                           for t in cfg.tasks)
         raise Wam4dError(f"no demonstration succeeded: {tried}; nothing to write (check collect.horizon)")
-    tmp = out.with_name(out.name + ".assembling")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    scratch = scratch_path(out)
+    remove_scratch(scratch, "collect", out)  # an interrupted merge's, if collect marked it
     roots = [parts / f"slot_{m['slot']:06d}" / "dataset" for m in kept]
     check_video_codecs(roots, f"delete that part's folder ({parts}/slot_NNNNNN, as in the path) and "
                        "run `wam4d collect --resume` to record it again")
+    claim_output(scratch, "collect", final=out)
+    tmp = scratch / "dataset"  # lerobot creates it: marked once complete
     aggregate_datasets([cfg.repo_id] * len(roots), cfg.repo_id, roots=roots, aggr_root=tmp)
     rewrite_image_stats(tmp)  # lerobot 0.4.4 computes them on uint8 (std ~100x too small)
     episodes = []
@@ -276,9 +290,10 @@ def assemble(cfg: CollectConfig, parts: Path, out: Path, markers: list[dict[str,
     prov["identity"] = dataset_id.summary(dataset_id.record(tmp))  # what caches are checked against
     write_json_atomic(tmp / COLLECT_PROVENANCE, prov)
     write_resolved_config(tmp, "collect", cfg)
-    claim_output(tmp, "collect")
+    claim_output(tmp, "collect", final=out)
     remove_output(out, "collect")  # a dataset assembled before, from fewer parts
     os.replace(tmp, out)
+    remove_scratch(scratch, "collect", out)
     return prov
 
 

@@ -4,6 +4,7 @@ import json
 import shutil
 
 import pytest
+from fixtures_collect import tiny_collect_config
 
 from wam4d.cli.commands import main
 from wam4d.errors import Wam4dError
@@ -76,10 +77,102 @@ def test_an_interrupted_delete_is_finished_next_time(tmp_path):
     run = tmp_path / "run"
     claim_output(run, "train")
     trash = tmp_path / ("run" + TRASH_SUFFIX)
-    trash.mkdir()  # what a kill during an earlier delete leaves
-    (trash / "step_0000002.pt").write_bytes(b"x")
+    claim_output(trash, "train", final=run)  # what a kill during an earlier delete leaves: the
+    (trash / "step_0000002.pt").write_bytes(b"x")  # output renamed aside, its marker inside
     remove_output(run, "train")
     assert not run.exists() and not trash.exists()
+
+
+def test_an_unmarked_or_linked_trash_folder_is_refused_never_deleted(tmp_path, tiny_dataset, capsys):
+    """Drill 2: a user's folder named like the scratch of an interrupted delete survives;
+    drill 12: a symbolic link there is named, not a raw OSError."""
+    out = tmp_path / "cache"
+    trash = foreign_folder(tmp_path / ("cache" + TRASH_SUFFIX))
+    code = main(["extract", "--overwrite", f"--extract.dataset={tiny_dataset}", f"--extract.output={out}",
+                 "--extract.teacher=random", "--extract.clip_frames=8", "--store.fsync=false"])
+    err = capsys.readouterr().err
+    assert code == 2 and f"{trash}: refusing to delete it" in err and "move it away" in err
+    assert (trash / "thesis.tex").read_text() == "\\chapter{Results}\n" and not out.exists()
+    claim_output(trash, "extract", final=tmp_path / "elsewhere")  # wam4d's, but for another output
+    with pytest.raises(Wam4dError, match="was written for .*elsewhere"):
+        remove_output(out, "extract")
+    (trash / MARKER).unlink()
+    claim_output(out, "extract")
+    with pytest.raises(Wam4dError, match=f"{trash}: refusing to delete it: .*has no {MARKER}"):
+        remove_output(out, "extract")
+    assert (out / MARKER).exists() and (trash / "thesis.tex").exists()
+    shutil.move(trash, tmp_path / "kept")
+    trash.symlink_to(tmp_path / "kept")
+    with pytest.raises(Wam4dError, match=f"{trash}: refusing to delete it: it is a symbolic link"):
+        remove_output(out, "extract")
+    assert (tmp_path / "kept" / "thesis.tex").exists() and out.is_dir()
+
+
+def test_an_unmarked_assembling_folder_is_refused_by_collect_and_assemble(tiny_dataset, tmp_path, capsys):
+    """Drill 2: `<out>.assembling` is deleted only when collect marked it for that dataset."""
+    from wam4d.collect.job import assemble
+
+    out = tmp_path / "dataset"
+    scratch = foreign_folder(tmp_path / "dataset.assembling")
+    code = main(["collect", "--overwrite", f"--collect.output={out}", "--collect.tasks=[reach-v3]",
+                 "--collect.episodes_per_task=1", "--collect.workers=1"])
+    err = capsys.readouterr().err
+    assert code == 2 and f"{scratch}: refusing to delete it" in err and not out.exists()
+    assert (scratch / "thesis.tex").exists()
+    parts = tiny_dataset.with_name("dataset.parts")
+    markers = [json.loads((parts / f"slot_{k:06d}" / "done.json").read_text()) for k in (0, 1)]
+    with pytest.raises(Wam4dError, match=f"{scratch}: refusing to delete it: .*has no {MARKER}"):
+        assemble(tiny_collect_config(out), parts, out, markers, 0.0)  # as --resume does
+    assert (scratch / "thesis.tex").exists() and not out.exists()
+    shutil.rmtree(scratch)
+    claim_output(scratch, "collect", final=out)  # an interrupted merge's leftover: collect's own
+    (scratch / "dataset").mkdir()
+    (scratch / "dataset" / "half.parquet").write_bytes(b"x")
+    assemble(tiny_collect_config(out), parts, out, markers, 0.0)
+    assert not scratch.exists() and (out / "meta" / "info.json").is_file()
+    assert json.loads((out / MARKER).read_text()) == {"stage": "collect", "path": str(out.resolve())}
+    remove_output(out, "collect")  # its marker vouches for it where it lies
+    assert not out.exists()
+
+
+def test_a_marker_copied_into_another_folder_vouches_for_nothing(tiny_cache, tiny_dataset, tmp_path, capsys):
+    """Drill 6: a cache's marker copied into a user's folder does not make it deletable."""
+    thesis = foreign_folder(tmp_path / "thesis")
+    shutil.copy(tiny_cache / MARKER, thesis / MARKER)
+    assert output_stage(thesis) == "extract"
+    code = main(["extract", "--overwrite", f"--extract.dataset={tiny_dataset}", f"--extract.output={thesis}",
+                 "--extract.teacher=random", "--extract.clip_frames=8", "--store.fsync=false"])
+    err = capsys.readouterr().err
+    assert code == 2 and f"{thesis}: refusing to delete it: its {MARKER} was written for" in err
+    assert str(tiny_cache.resolve()) in err and "copied or moved here" in err
+    assert (thesis / "thesis.tex").read_text() == "\\chapter{Results}\n"
+    (tmp_path / "real").mkdir()
+    (tmp_path / "alias").symlink_to(tmp_path / "real")  # the recorded path is the real one
+    claim_output(tmp_path / "alias" / "run", "train")
+    assert json.loads((tmp_path / "real" / "run" / MARKER).read_text())["path"] == str(
+        (tmp_path / "real" / "run").resolve())
+    remove_output(tmp_path / "alias" / "run", "train")
+    assert not (tmp_path / "real" / "run").exists()
+    legacy = tmp_path / "old_dataset"  # collect marked datasets in their scratch until 2026-12
+    claim_output(legacy, "collect", final=tmp_path / "old_dataset.assembling")
+    (legacy / "data.parquet").write_bytes(b"x")
+    remove_output(legacy, "collect")
+    assert not legacy.exists()
+
+
+def test_another_output_nested_inside_is_refused_and_named(tmp_path):
+    """Drill 6: deleting a marked folder would delete another stage's output inside it."""
+    run = tmp_path / "run"
+    claim_output(run, "train")
+    (run / "metrics.jsonl").write_text("{}\n")
+    claim_output(run / "sub" / "cache", "extract")
+    (run / "sub" / "cache" / "zarr.json").write_text("{}")
+    with pytest.raises(Wam4dError) as err:
+        remove_output(run, "train")
+    msg = str(err.value)
+    assert f"it holds {run / 'sub' / 'cache'}, the output of `wam4d extract`" in msg
+    assert "move that folder out first" in msg
+    assert (run / "sub" / "cache" / "zarr.json").exists() and (run / "metrics.jsonl").exists()
 
 
 def test_train_overwrite_refuses_a_foreign_folder(tiny_dataset, tmp_path, capsys):

@@ -13,6 +13,7 @@ from fixtures_train import tiny_train_config
 from wam4d.config import AlignConfig
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
+from wam4d.outputs import claim_output
 from wam4d.store.cache import FeatureCache
 from wam4d.store.episodes import split_episodes
 from wam4d.store.reader import CorruptCacheError
@@ -104,6 +105,9 @@ def test_run_dir_protection_overwrite_and_nan_loss(cached_run, tmp_path, tiny_da
         Trainer(cfg)
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
+    with pytest.raises(Wam4dError, match="was written for .*copied or moved here"):
+        Trainer(tiny_train_config(copy, tiny_dataset, steps=2), overwrite=True)  # its marker is out's
+    claim_output(copy, "train")
     trainer = Trainer(tiny_train_config(copy, tiny_dataset, steps=2), overwrite=True)
     assert not (copy / "checkpoints").exists() and trainer.step_idx == 0
     with torch.no_grad():
