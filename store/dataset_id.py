@@ -27,6 +27,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from wam4d.errors import Wam4dError
 from wam4d.store.geometry import SIDECAR_NAME, episode_key
 
 IDENTITY_FILE = Path("meta") / "wam4d_identity.json"  # in the dataset (written by collect)
@@ -76,12 +77,14 @@ def _known(records: list[dict[str, Any] | None]) -> dict[str, dict[str, Any]]:
     return known
 
 
-def compute(root: str | Path, known: list[dict[str, Any] | None] = ()) -> dict[str, Any]:
+def compute(root: str | Path, known: list[dict[str, Any] | None] = (), *,
+            rehash: bool = False) -> dict[str, Any]:
     """The identity record of the dataset at ``root``: ``digest``, ``num_files``, ``bytes`` and
-    ``files`` ({path: size, mtime_ns, sha256}); files unchanged since a ``known`` record are
-    not read again."""
+    ``files`` ({path: size, mtime_ns, sha256}); files unchanged in size and modification time
+    since a ``known`` record are not read again, unless ``rehash`` (every byte is read: bit rot
+    keeps both)."""
     root = Path(root)
-    memo = _known(list(known))
+    memo = {} if rehash else _known(list(known))
     files: dict[str, dict[str, Any]] = {}
     for path in _files(root):
         rel = path.relative_to(root).as_posix()
@@ -152,12 +155,36 @@ def write_record(path: str | Path, record: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def identity(root: str | Path, *extra_records: str | Path) -> dict[str, Any]:
+def identity(root: str | Path, *extra_records: str | Path, rehash: bool = False) -> dict[str, Any]:
     """The dataset's identity record, re-using the dataset's own record and ``extra_records``
-    (e.g. the one a cache keeps) for files that did not change."""
+    (e.g. the one a cache keeps) for files that did not change (``rehash``: none re-used)."""
     root = Path(root)
     records = [read_record(root / IDENTITY_FILE), *(read_record(p) for p in extra_records)]
-    return compute(root, records)
+    return compute(root, records, rehash=rehash)
+
+
+def silently_changed(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """Files whose content differs between two records while their size and modification time
+    do not: damage (bit rot, a faulty copy) that the size and mtime shortcut cannot see."""
+    a, b = old.get("files") or {}, new.get("files") or {}
+    return sorted(f for f in set(a) & set(b) if a[f].get("size") == b[f].get("size")
+                  and a[f].get("mtime_ns") == b[f].get("mtime_ns")
+                  and a[f].get("sha256") != b[f].get("sha256"))
+
+
+def verify(root: str | Path, *records: str | Path) -> dict[str, Any]:
+    """Re-hash every file of the dataset and refuse one whose bytes changed while its size and
+    modification time stayed those of its own record or of ``records``; returns the identity."""
+    root = Path(root)
+    now = compute(root, rehash=True)
+    for path in (root / IDENTITY_FILE, *records):
+        rec = read_record(path)
+        if rec is not None and (bad := silently_changed(rec, now)):
+            raise Wam4dError(
+                f"{root}: {len(bad)} file(s) changed content without changing size or modification "
+                f"time since {path} recorded them ({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''}): "
+                "bit rot or a faulty copy; restore them from a good copy or collect the dataset again")
+    return now
 
 
 def record(root: str | Path) -> dict[str, Any]:

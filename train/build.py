@@ -10,6 +10,7 @@ has the camera as a view and a teacher grid that pools onto the WAM grid.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -97,8 +98,9 @@ def check_section(cfg: TrainConfig) -> None:
         raise ConfigError(f"train.image_size {cfg.image_size} is not a multiple of train.patch {cfg.patch}")
 
 
-def open_cache(cfg: TrainConfig, info: DatasetInfo) -> FeatureCache:
-    """Open ``train.cache`` and check it against the config and the dataset."""
+def open_cache(cfg: TrainConfig, info: DatasetInfo, ident: dict[str, Any] | None = None) -> FeatureCache:
+    """Open ``train.cache`` and check it against the config and the dataset (``ident``: the
+    dataset's identity, when already computed)."""
     from wam4d.store.cache import FeatureCache
 
     if not Path(cfg.cache).exists():
@@ -110,7 +112,7 @@ def open_cache(cfg: TrainConfig, info: DatasetInfo) -> FeatureCache:
         raise Wam4dError(f"train.cache_fingerprint {cfg.cache_fingerprint!r} does not match: {err}"
                          ) from None
     ds = cache.provenance.get("dataset", {})
-    check_dataset_identity(cache, info.root)
+    check_dataset_identity(cache, info.root, ident)
     lengths = ds.get("episode_lengths")
     if lengths is not None and list(lengths) != info.episode_lengths:
         raise Wam4dError(f"train.cache: {cfg.cache} was extracted from a dataset with episode lengths "
@@ -122,15 +124,16 @@ def open_cache(cfg: TrainConfig, info: DatasetInfo) -> FeatureCache:
     return cache
 
 
-def check_dataset_identity(cache: FeatureCache, root: str) -> None:
-    """Refuse a cache extracted from another dataset (or from this one before it changed)."""
+def check_dataset_identity(cache: FeatureCache, root: str, now: dict[str, Any] | None = None) -> None:
+    """Refuse a cache extracted from another dataset (or from this one before it changed);
+    ``now``: the dataset's identity, when already computed."""
     had = dataset_id.read_record(cache.path / dataset_id.CACHE_RECORD)
     if had is None:
         log.warning("train.cache: %s was extracted before wam4d recorded dataset identities; it "
                     "cannot be checked against %s beyond its episode lengths (rebuild it with "
                     "`wam4d extract --overwrite` to have it checked)", cache.path, root)
         return
-    now = dataset_id.identity(root, cache.path / dataset_id.CACHE_RECORD)
+    now = now or dataset_id.identity(root, cache.path / dataset_id.CACHE_RECORD)
     if unchecked := dataset_id.uncovered(had, now):
         log.warning("train.cache: %s recorded its dataset before wam4d's identities covered %s; "
                     "those files cannot be checked against it (rebuild the cache with `wam4d "
@@ -285,7 +288,8 @@ def build_run(cfg: TrainConfig) -> RunParts:
     check_section(cfg)
     info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key)
     hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
-    cache = open_cache(cfg, info) if cfg.mode != "baseline" else None
+    ident = verify_dataset(cfg, info)
+    cache = open_cache(cfg, info, ident) if cfg.mode != "baseline" else None
     # the model (and its blocks) is built and checked before the episodes are decoded
     model = build_model(cfg, info, hw)
     alignment = build_alignment(cfg, model, cache, info.camera)
@@ -293,7 +297,20 @@ def build_run(cfg: TrainConfig) -> RunParts:
     if cache is not None and cfg.mode == "cached":
         verify_cache_data(cache, train_eps + val_eps)
     arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
-    return assemble_run(cfg, info, hw, model, alignment, cache, train_eps, val_eps, arrays)
+    parts = assemble_run(cfg, info, hw, model, alignment, cache, train_eps, val_eps, arrays)
+    parts.meta["dataset"]["identity"] = dataset_id.summary(ident)  # what --resume checks
+    return parts
+
+
+def verify_dataset(cfg: TrainConfig, info: DatasetInfo) -> dict[str, Any]:
+    """Every byte of the training dataset hashed before training on it (bit rot keeps a file's
+    size and modification time, so no shortcut can vouch for it); its identity record."""
+    records = [Path(cfg.cache) / dataset_id.CACHE_RECORD] if cfg.mode != "baseline" else []
+    start = time.perf_counter()
+    ident = dataset_id.verify(info.root, *records)
+    log.info("train.dataset: %d files (%.1f MiB) verified in %.1f s", ident["num_files"],
+             ident["bytes"] / 2**20, time.perf_counter() - start)
+    return ident
 
 
 def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model: nn.Module,

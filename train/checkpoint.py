@@ -7,7 +7,9 @@ statistics, cache fingerprint, P_z hash). Files are written under a temporary
 name, fsynced and renamed; the file's SHA-256 goes beside it
 (``step_XXXXXXX.pt.sha256``) and is checked on every load, so a damaged file is
 refused instead of being trained or evaluated on; ``checkpoints/latest.json``
-then points at the newest one. Only the last ``keep`` are kept.
+then points at the newest one. Only the last ``keep`` are kept. A checkpoint of
+``format`` 2 or later was written with its ``.sha256``: without it, it is
+refused (only older ones load unverified, with a warning).
 
 A run with ``train.parallel: fsdp`` also writes ``step_XXXXXXX.dcp/``, its
 sharded state (model, aligner, optimiser, EMA) in ``torch.distributed.checkpoint``
@@ -42,6 +44,8 @@ log = get_logger("wam4d.train")
 CKPT_DIR = "checkpoints"
 LATEST = "latest.json"
 HASH_SUFFIX = ".sha256"
+FORMAT = 2  # of the checkpoint's contents (``state["format"]``)
+SHA256_FORMAT = 2  # from this format on a checkpoint is always written with its .sha256
 SHARDED_SUFFIX = ".dcp"
 _NAME = re.compile(r"step_(\d{7,})\.pt$")
 
@@ -183,9 +187,7 @@ def verify_checkpoint(path: Path) -> str:
     recorded = hash_path(path)
     got = file_sha256(path)
     if not recorded.exists():
-        log.warning("%s: no %s beside it (written before checkpoints carried a checksum); "
-                    "loading it unverified", path, recorded.name)
-        return got
+        return got  # load_verified decides from the checkpoint's format
     want = recorded.read_text().split()[:1]
     if want != [got]:
         raise Wam4dError(f"{path}: checkpoint is corrupt: its SHA-256 {got[:16]}... differs from "
@@ -236,10 +238,19 @@ def load_verified(path: str | Path, map_location: str | torch.device = "cpu",
     path = resolve(path)
     sha256 = verify_checkpoint(path)
     try:
-        return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap), sha256
+        state = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as err:  # a truncated or foreign file
         raise Wam4dError(f"{path}: cannot read the checkpoint ({type(err).__name__}: {err}); "
                          "delete it to fall back to the previous one") from None
+    if not hash_path(path).exists():
+        fmt = state.get("format", 0) if isinstance(state, dict) else 0
+        if isinstance(fmt, int) and fmt >= SHA256_FORMAT:
+            raise Wam4dError(f"{path}: its {hash_path(path).name} is missing, so its bytes cannot be "
+                             "verified (this checkpoint was written with one); restore that file, "
+                             "or delete the checkpoint to fall back to the previous one")
+        log.warning("%s: no %s beside it (written before checkpoints carried a checksum); "
+                    "loaded unverified", path, hash_path(path).name)
+    return state, sha256
 
 
 def trim_metrics(path: Path, step: int) -> None:
