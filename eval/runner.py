@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from wam4d.config import EvalConfig
+from wam4d.configtools import path_component
 from wam4d.errors import Wam4dError
 from wam4d.eval.metrics import summarize
 from wam4d.eval.perturb import IMAGE_DRAWS
@@ -39,7 +40,7 @@ from wam4d.eval.rollout import (
     run_jobs,
 )
 from wam4d.fingerprint import resume_checked
-from wam4d.outputs import claim_output, has_content, remove_output
+from wam4d.outputs import check_apart, claim_output, has_content, remove_output
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
 
@@ -71,17 +72,20 @@ class Context:
 
 
 def model_name(cfg: EvalConfig) -> str:
+    """The model's folder name under every analysis (checked: one name, never a path)."""
     if cfg.name:
-        return cfg.name
+        return path_component(cfg.name, "eval.name")
     if cfg.policy == "expert":
         return "expert"
     path = Path(cfg.checkpoint)
-    return (path.parent.name if path.is_file() else path.name) or "model"
+    name = (path.parent.name if path.is_file() else path.name) or "model"
+    return path_component(name, "eval.name (empty: the checkpoint's folder name, so set it)")
 
 
 def prepare(cfg: EvalConfig) -> Context:
     """Load the policy, check tasks/camera/seeds against what it was trained on."""
     where = f"eval ({cfg.policy} {cfg.checkpoint if cfg.policy == 'checkpoint' else ''})".replace(" )", ")")
+    name = model_name(cfg)  # checked before the policy loads
     if cfg.policy == "expert":
         from wam4d.envs.benchmarks import looks_like
 
@@ -97,7 +101,11 @@ def prepare(cfg: EvalConfig) -> Context:
         policy = spec.load()
         info = checkpoint_info(policy, cfg.checkpoint, cfg.dataset)
     tasks = check_request(info, cfg.tasks, cfg.camera, where, cfg.benchmark)
-    ctx = Context(cfg, spec, info, policy, model_name(cfg), tasks)
+    check_apart(cfg.output, "eval.output", {  # before anything is written
+        "eval.checkpoint": cfg.checkpoint if cfg.policy == "checkpoint" else "",
+        "eval.dataset" if cfg.dataset else "the checkpoint's dataset (eval.dataset)":
+            cfg.dataset or info.dataset_root or "", "eval.cache": cfg.cache})
+    ctx = Context(cfg, spec, info, policy, name, tasks)
     check_seeds(info, tasks, ctx.seeds())
     if repeats := repeated_scenes(info, ctx.seeds()):
         log.warning("%s", repeats)

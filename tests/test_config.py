@@ -127,3 +127,34 @@ def test_repository_pipeline_yaml_is_the_generated_one():
 
     render = runpy.run_path(str(ROOT / "scripts" / "gen_pipeline_yaml.py"))["render"]
     assert (ROOT / "pipeline.yaml").read_text() == render(), "run scripts/gen_pipeline_yaml.py"
+
+
+@pytest.mark.parametrize("bad", ["", ".", "..", "../../escaped", "a/b", "a\\b", "/abs", "a\0b", " .. "])
+def test_a_name_used_as_a_folder_must_be_one_plain_name(bad):
+    from wam4d.configtools import path_component
+
+    with pytest.raises(ConfigError, match=r"^eval\.name: .* names a folder, but .*not a path$"):
+        path_component(bad, "eval.name")
+    for good in ("baseline-s1", "4d-wam", "v1.2", "..x"):
+        assert path_component(good, "eval.name") == good
+
+
+def test_eval_name_cannot_escape_eval_output(tmp_path, capsys):
+    """Drill 10: --eval.name=../../escaped wrote results two folders above eval.output."""
+    out = tmp_path / "a" / "b" / "eval"
+    code = main(["eval", "rollouts", "--eval.policy=expert", "--eval.tasks=[reach-v3]", f"--eval.output={out}",
+                 "--eval.name=../../escaped", "--eval.episodes_per_task=1", "--eval.horizon=8",
+                 "--eval.perturbations=[]", "--eval.workers=1", "--eval.videos_per_condition=0"])
+    err = capsys.readouterr().err
+    assert code == 2 and "eval.name: '../../escaped' names a folder, but it holds a path separator" in err
+    assert list(tmp_path.rglob("*")) == []  # nothing written, inside eval.output or above it
+
+
+def test_integers_have_an_upper_bound(capsys):
+    """Drill 12: train.steps=2**70 was accepted."""
+    assert main(["train", f"--train.steps={2**70}"]) == 2
+    err = capsys.readouterr().err
+    assert f"train.steps: {2**70} is out of range; wam4d's integers lie within" in err
+    with pytest.raises(ConfigError, match=r"eval\.seed: -?\d+ is out of range"):
+        load_pipeline(None, [f"eval.seed={2**31}"])
+    assert load_pipeline(None, [f"train.seed={2**31 - 1}"]).train.seed == 2**31 - 1

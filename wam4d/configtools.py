@@ -3,25 +3,34 @@
 Every section of ``pipeline.yaml`` is a frozen dataclass. :func:`build` turns a
 mapping into one, failing loudly on unknown keys (listing the valid ones), on
 values of the wrong type and on values outside the range a field declares in
-its metadata (``min``, ``max``, ``choices``); a float must be finite. Nested
+its metadata (``min``, ``max``, ``choices``); a float must be finite and an
+integer within :data:`INT_LIMIT` whatever its field declares. Nested
 dataclasses, tuples, ``Literal`` and optional fields are supported; that is all
 the pipeline needs. :func:`load_yaml` reads a config file strictly: a syntax
 error or a key given twice names the file and the line, and ``1e-3`` is a number
-(plain YAML 1.1 reads it as a string, as it wants a dot: ``1.0e-3``).
+(plain YAML 1.1 reads it as a string, as it wants a dot: ``1.0e-3``);
+:func:`read_config_text` refuses a folder or a binary file by name.
+:func:`path_component` checks a value used as one folder name (``eval.name``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
 from functools import cache
+from pathlib import Path
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
 T = TypeVar("T")
+
+# No integer field holds more: seeds, counts and sizes go to C ints, numpy and torch (a 32-bit
+# signed range); a field that needs a tighter bound declares ``max``.
+INT_LIMIT = 2**31 - 1
 
 
 class ConfigError(ValueError):
@@ -100,6 +109,9 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        if abs(value) > INT_LIMIT:
+            raise ConfigError(f"{where}: {value!r} is out of range; wam4d's integers lie within "
+                              f"-{INT_LIMIT}..{INT_LIMIT}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
@@ -227,6 +239,39 @@ def _strict_loader() -> type:
                                        re.compile(r"^[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)[eE][-+]?[0-9]+$"),
                                        list("-+0123456789."))
     return StrictLoader
+
+
+def read_config_text(path: str | Path) -> str:
+    """The text of the YAML file ``path``; a missing file, a folder, unreadable or non-text
+    bytes are a :class:`ConfigError` naming the file and the fix."""
+    path = Path(path)
+    fix = ("give --config a pipeline.yaml file (./pipeline.yaml, read when --config is not "
+           "given, must be one too)")
+    if not path.exists():
+        raise ConfigError(f"{path}: config file not found")
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a directory, not a config file; {fix}")
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: is not a text (UTF-8) YAML file (byte {err.start} cannot be "
+                          f"decoded); {fix}") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be read ({err.strerror or err}); {fix}") from None
+
+
+def path_component(value: str, where: str) -> str:
+    """``value`` when it can name one folder inside another; else a :class:`ConfigError`
+    naming ``where``: it must not be empty, ``.`` or ``..``, nor hold a path separator or
+    NUL (``../../x`` would put results outside their folder)."""
+    seps = {"/", "\\", os.sep, os.altsep or "/", "\0"}
+    why = ("it is empty" if not value.strip() else
+           "it is not a name but the folder itself or its parent" if value.strip() in (".", "..") else
+           "it holds a path separator or NUL" if any(c in value for c in seps) else "")
+    if why:
+        raise ConfigError(f"{where}: {value!r} names a folder, but {why}; give one plain name "
+                          "(letters, digits, '_', '-', '.'), not a path")
+    return value
 
 
 def load_yaml(text: str, where: str) -> Any:
