@@ -99,6 +99,20 @@ def test_variants_by_name_and_level():
     assert lp.env_name(name, []) == ""
 
 
+def test_layout_scenes_load_without_unpickling_code():
+    """LIBERO-Plus's layout scenes (torch-saved numpy arrays) load with weights_only=True."""
+    root = lp._path("init_states") / "libero_newobj"
+    files = sorted(root.rglob("*.pruned_init"))
+    assert len(files) > 100
+    for path in files[:: len(files) // 40]:
+        state = lp.load_init_state(path)
+        assert state.dtype == np.float64 and state.ndim == 1 and state.size > 9
+        assert np.isfinite(state).all()
+    lay = lp.choose("layout", "libero_spatial", 0, 3, 7)
+    scene = lp.load_init_state(root / "libero_spatial" / f"{lay.name}.pruned_init")
+    assert scene.size > 9
+
+
 def test_variant_errors():
     with pytest.raises(Wam4dError, match=r"unknown LIBERO-Plus variant 'nope'.*_view_"):
         lp.find("libero_spatial", 0, "nope")
