@@ -10,8 +10,11 @@ out). Paths that chain the stages are set by the run, with a warning when
 that replaces a given value.
 
 A stage counts as finished when ``<root>/run_state.json`` holds its
-fingerprint (a hash of its resolved section and of the fingerprints of the
-stages before it) marked done. A stage that was started with the same
+fingerprint (a hash of its resolved section, its code version
+(:mod:`wam4d.code_version`) and the fingerprints of the stages before it)
+marked done, and its outputs are still the ones recorded then (every file's
+path, size and modification time): a deleted checkpoint or a dataset collected
+again by hand makes the stage run again, and every later one. A stage that was started with the same
 fingerprint but not finished (the run was interrupted) is resumed, keeping
 what it had written. A stage whose fingerprint changed has its old output
 deleted first (only folders that wam4d marked as that stage's output; see
@@ -34,6 +37,7 @@ from typing import Any
 
 import yaml
 
+from wam4d.code_version import CODE_VERSIONS, code_identity
 from wam4d.config import PipelineConfig
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
@@ -111,14 +115,27 @@ def resolve(cfg: PipelineConfig, given: frozenset[str] = frozenset()) -> Pipelin
     return dataclasses.replace(cfg, **sections)
 
 
-def fingerprint(section: Any, upstream: str) -> str:
+def fingerprint(section: Any, upstream: str, stage: str = "") -> str:
     """A stage's identity: its section's result fields, as ``wam4d compare`` counts them (the
-    eval stage runs the suite, so its rollout identity), and the fingerprint of the stages
-    before it."""
+    eval stage runs the suite, so its rollout identity), its code version once bumped, and the
+    fingerprint of the stages before it."""
     from wam4d.compare.plan import section_identity
 
     parts = section if isinstance(section, tuple) else (section,)
-    return digest({"section": [section_identity("suite", s) for s in parts], "upstream": upstream})
+    code = code_identity(stage) if stage in CODE_VERSIONS else {}
+    return digest({"section": [section_identity("suite", s) for s in parts], "upstream": upstream,
+                   **code})
+
+
+def outputs_identity(paths: list[Path]) -> str:
+    """Every file under ``paths``: relative path, size and modification time (stat only, no
+    reads), so a deleted, added or rewritten output file changes it."""
+    entries = []
+    for root in paths:
+        files = sorted(root.rglob("*")) if root.is_dir() else [root] if root.exists() else []
+        entries.append([str(root), [(str(f.relative_to(root)) if root.is_dir() else "", f.stat().st_size,
+                                     f.stat().st_mtime_ns) for f in files if f.is_file()]])
+    return digest(entries)
 
 
 def extract_stage(cfg: PipelineConfig, resume: bool) -> int:
@@ -144,6 +161,7 @@ class Stage:
     section: Any
     run: Callable[[bool], int]  # (resume) -> exit code
     clear: Callable[[], None] = lambda: None  # delete the output of an outdated run
+    outputs: tuple[Path, ...] = ()  # what it writes, checked before it is skipped
 
 
 def _stages(cfg: PipelineConfig) -> dict[str, Stage]:
@@ -191,15 +209,21 @@ def _stages(cfg: PipelineConfig) -> dict[str, Stage]:
 
         remove_output(Path(cfg.eval.output) / "suite" / model_name(cfg.eval), "eval", [cfg.eval.checkpoint])
 
+    from wam4d.eval.runner import model_name
+
+    root = Path(cfg.run.root)
     return {
-        "collect": Stage(cfg.collect, collect, clear_collect),
+        "collect": Stage(cfg.collect, collect, clear_collect, (Path(cfg.collect.output),)),
         "extract": Stage((cfg.extract, cfg.store), lambda resume: extract_stage(cfg, resume),
-                         lambda: remove_output(cfg.extract.output, "extract", [cfg.extract.dataset])),
+                         lambda: remove_output(cfg.extract.output, "extract", [cfg.extract.dataset]),
+                         (Path(cfg.extract.output),)),
         "train": Stage(cfg.train, train,
-                       lambda: remove_output(cfg.train.output, "train", [cfg.train.dataset, cfg.train.cache])),
-        "eval": Stage(cfg.eval, evaluate, clear_eval),
-        "bench": Stage(cfg.bench, bench),
-        "report": Stage(cfg.run, report),
+                       lambda: remove_output(cfg.train.output, "train", [cfg.train.dataset, cfg.train.cache]),
+                       (Path(cfg.train.output) / "checkpoints",)),
+        "eval": Stage(cfg.eval, evaluate, clear_eval,
+                      (Path(cfg.eval.output) / "suite" / model_name(cfg.eval),)),
+        "bench": Stage(cfg.bench, bench, outputs=(Path(cfg.bench.output),)),
+        "report": Stage(cfg.run, report, outputs=(root / "report.md", root / "report.html")),
     }
 
 
@@ -218,10 +242,16 @@ def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None,
     redo = STAGES.index(from_stage) if from_stage else len(STAGES)
     upstream = ""
     for i, (name, stage) in enumerate(_stages(cfg).items()):
-        fp = fingerprint(stage.section, upstream)
+        fp = fingerprint(stage.section, upstream, name)
         record = state["stages"].get(name, {})
         same = i < redo and record.get("fingerprint") == fp
-        if same and record.get("status", "done") == "done":
+        done = same and record.get("status", "done") == "done"
+        if done and record.get("outputs", outputs_identity(list(stage.outputs))) != \
+                outputs_identity(list(stage.outputs)):
+            print(f"[run] {name:8s} its outputs changed since it finished "
+                  f"({', '.join(map(str, stage.outputs))}): running it again", flush=True)
+            same = done = False
+        if done:
             print(f"[run] {name:8s} up to date ({record.get('seconds', 0):.0f} s when run), skipped")
             upstream = fp
             continue
@@ -241,7 +271,8 @@ def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None,
         if code:
             raise Wam4dError(f"stage {name} failed (exit status {code}); fix it and re-run "
                              "`wam4d run` (finished stages are kept, this one resumes)")
-        state["stages"][name] = {"fingerprint": fp, "status": "done", "seconds": round(time.time() - start, 1)}
+        state["stages"][name] = {"fingerprint": fp, "status": "done", "seconds": round(time.time() - start, 1),
+                                 "outputs": outputs_identity(list(stage.outputs))}
         write_json_atomic(state_path, state)
         print(f"[run] {name:8s} done in {state['stages'][name]['seconds']:.0f} s")
         upstream = fp

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from wam4d.code_version import code_identity
 from wam4d.config import PERTURBATION_NAMES, EvalConfig, PipelineConfig
 from wam4d.configtools import ConfigError, build, load_yaml, to_dict
 from wam4d.eval import ANALYSES as EVAL_ANALYSES
@@ -335,10 +336,15 @@ def section_identity(kind: str, section: Any) -> dict[str, Any]:
     return d
 
 
+def code_stage(kind: str) -> str:
+    """The stage whose code makes a step of ``kind`` (:mod:`wam4d.code_version`)."""
+    return kind if kind in ("collect", "extract", "train") else "eval"
+
+
 def step_fingerprint(kind: str, sections: list[Any], upstream: list[str]) -> str:
     return digest({"kind": kind, "sections": [section_identity(k, s) for k, s in
                                               zip(_kinds(kind, sections), sections, strict=True)],
-                   "upstream": upstream})
+                   "upstream": upstream, **code_identity(code_stage(kind))})
 
 
 def _kinds(kind: str, sections: list[Any]) -> list[str]:
@@ -346,7 +352,8 @@ def _kinds(kind: str, sections: list[Any]) -> list[str]:
 
 
 __all__ = ["ANALYSES", "Arm", "Experiment", "arm_config", "control_caveat", "digest", "load_experiment",
-           "reference_extract", "section_identity", "shuffled_source", "step_fingerprint", "with_source"]
+           "code_stage", "reference_extract", "section_identity", "shuffled_source", "step_fingerprint",
+           "with_source"]
 
 
 @dataclass

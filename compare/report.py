@@ -332,6 +332,7 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
     res = load_results(plan, done)
     a = Analysis(plan, res)
     status, complete = status_section(plan, state, done)
+    status += code_note(plan, state, done)
     curves = similarity_curves(a)
     plots = results / "plots"
     success_plot(a, plots / "success.png")
@@ -367,6 +368,31 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
     (results / "report.md").write_text("\n".join(parts))
     _write_records(plan, state, done, results, env)
     return results / "report.md"
+
+
+def code_note(plan: Any, state: dict[str, Any], done: set[str]) -> str:
+    """Which code versions (wam4d/code_version.py) made the finished steps; a warning when one
+    stage's steps come from more than one (a statistic over them would mix code)."""
+    from wam4d.compare.plan import code_stage
+
+    seen: dict[str, dict[int, int]] = {}
+    for step in plan.steps:
+        if step.key in done:
+            stage = code_stage(step.kind)
+            v = int((state["steps"].get(step.key, {}).get("code") or {}).get(stage, 1))  # before: 1
+            seen.setdefault(stage, {}).setdefault(v, 0)
+            seen[stage][v] += 1
+    if not seen:
+        return ""
+    mixed = {s: vs for s, vs in seen.items() if len(vs) > 1}
+    line = "Code versions of the finished steps: " + ", ".join(
+        f"{s} {'/'.join(str(v) for v in sorted(vs))}" for s, vs in sorted(seen.items())) + ".\n"
+    if mixed:
+        line += ("\n**Mixed code.** " + "; ".join(
+            f"{s} steps come from versions " + ", ".join(f"{v} ({n} steps)" for v, n in sorted(vs.items()))
+            for s, vs in sorted(mixed.items())) + ": results made by different code are compared in "
+            "one statistic here.\n")
+    return "\n" + line
 
 
 def _stale_note(plan: Any, command: str, results: Path) -> list[str]:

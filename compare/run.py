@@ -33,11 +33,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+from wam4d.code_version import version
 from wam4d.compare.plan import (
     Experiment,
     Plan,
     Step,
     arm_config,
+    code_stage,
     control_caveat,
     digest,
     finished_keys,
@@ -324,7 +326,9 @@ def run_experiment(exp: Experiment, *, command: str, commit: bool = False) -> di
         if status == "resume" and prev.get("fingerprint") == step.fingerprint:
             seconds += float(prev.get("seconds", 0.0))  # grown evaluation: time of both sittings
             cpu += float(prev.get("cpu_seconds", 0.0))
+        stage = code_stage(step.kind)
         state["steps"][step.key] = {"fingerprint": step.fingerprint, "grow": step.grow,
+                                    "code": {stage: version(stage)},
                                     "seconds": round(seconds, 1), "cpu_seconds": round(cpu, 1),
                                     "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         save_state(work, state)

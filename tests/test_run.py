@@ -230,3 +230,35 @@ def test_from_train_redoes_train_and_later(tiny_run, capsys):
     new = {p.name: p.stat().st_mtime_ns for p in (tiny_run / "train" / "checkpoints").glob("*")}
     assert any(new.get(k) != v for k, v in ckpts.items())
     assert (tiny_run / "dataset" / "meta" / "wam4d_collect.json").stat().st_mtime_ns == dataset_mtime
+
+
+def test_a_deleted_checkpoint_runs_train_and_later_again(tiny_run, capsys):
+    """The recorded state alone said "up to date" after train/checkpoints was deleted; a stage is
+    skipped only when its outputs are still the ones it finished with."""
+    import shutil
+
+    shutil.rmtree(tiny_run / "train" / "checkpoints")
+    assert run(tiny_run) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"\[run\] train\s+its outputs changed since it finished", out)
+    for s in ("collect", "extract"):
+        assert re.search(rf"\[run\] {s}\s+up to date", out), s
+    for s in ("train", "eval", "bench", "report"):
+        assert re.search(rf"\[run\] {s}\s+done in", out), s
+    assert list((tiny_run / "train" / "checkpoints").glob("step_*.pt"))
+
+
+def test_a_bumped_code_version_runs_its_stage_and_later_again(tiny_run, capsys, monkeypatch):
+    """A fix to the evaluation's code (its version bumped) makes the recorded suite stale."""
+    from wam4d import code_version
+
+    monkeypatch.setitem(code_version.CODE_VERSIONS, "eval", 2)
+    assert run(tiny_run) == 0
+    out = capsys.readouterr().out
+    for s in ("collect", "extract", "train"):
+        assert re.search(rf"\[run\] {s}\s+up to date", out), s
+    for s in ("eval", "bench", "report"):
+        assert re.search(rf"\[run\] {s}\s+done in", out), s
+    assert run(tiny_run) == 0  # and now it is the recorded state
+    out = capsys.readouterr().out
+    assert all(re.search(rf"\[run\] {s}\s+up to date", out) for s in STAGES), out
