@@ -51,6 +51,29 @@ def test_act_is_seeded_unnormalised_and_batched(policy, tiny_dataset):
         policy.act(image[:64], state, "press the button")
 
 
+def test_a_batch_with_one_seed_per_row_draws_each_row_s_own_noise(policy, tiny_dataset):
+    """Rows of a batch are different episodes: row b starts from the noise act(seed[b]) draws,
+    so it equals the single call up to float rounding (bit for bit in a batch of one), and the
+    result of a row does not depend on the others."""
+    image, state = _obs(tiny_dataset)
+    other = np.ascontiguousarray(image[::-1])
+    one = policy.act(image, state, "press the button", flow_steps=3, seed=7)
+    alone = policy.act_batch(image[None], state[None], ["press the button"], flow_steps=3, seed=[7])
+    assert np.array_equal(alone[0], one)
+    singles = [policy.act(img, state, "reach the goal position", flow_steps=3, seed=s)
+               for img, s in ((image, 7), (other, 9))]
+    batch = policy.act_batch(np.stack([image, other]), np.stack([state, state]),
+                             ["reach the goal position"] * 2, flow_steps=3, seed=[7, 9])
+    swapped = policy.act_batch(np.stack([other, image]), np.stack([state, state]),
+                               ["reach the goal position"] * 2, flow_steps=3, seed=[9, 7])
+    for b in range(2):
+        np.testing.assert_allclose(batch[b], singles[b], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(swapped[1 - b], singles[b], rtol=0, atol=1e-5)
+    assert np.abs(singles[0] - singles[1]).max() > 1e-2  # the rows really differ
+    with pytest.raises(ValueError, match="2 generators for a batch of 1"):
+        policy.act_batch(image[None], state[None], ["press the button"], seed=[1, 2])
+
+
 def test_video_prediction_and_block_features(policy, tiny_dataset):
     image, state = _obs(tiny_dataset)
     video = policy.predict_video(image, state, "reach the goal position", flow_steps=2)

@@ -9,6 +9,8 @@ velocities; these methods are then the same for all of them.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 
 # Smallest flow time used to turn a predicted clean target into a velocity
@@ -43,20 +45,28 @@ class FlowBackbone:
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, state: torch.Tensor, text: torch.Tensor, *,
-               steps: int = 10, generator: torch.Generator | None = None
+               steps: int = 10, generator: torch.Generator | Sequence[torch.Generator] | None = None
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Euler integration from noise (t = 1) to data (t = 0) for ``steps`` steps.
 
         Returns (future latents [B, Ff, N, P], normalised actions [B, chunk, A]);
-        a residual target is added back to the current frame.
+        a residual target is added back to the current frame. ``generator`` may be one
+        per row: row b's noise is then what a batch of one draws from ``generator[b]``,
+        so a batched call starts from the same noise as its rows called one by one.
         """
         if steps < 1:
             raise ValueError(f"flow steps must be >= 1, got {steps}")
         b, cfg = cond.shape[0], self.cfg
         dev, dt = cond.device, cond.dtype
-        video = torch.randn((b, *self.video_noise_shape), generator=generator, device=dev, dtype=dt)
-        act = torch.randn((b, cfg.action_chunk, cfg.action_dim), generator=generator,
-                          device=dev, dtype=dt)
+        shapes = ((*self.video_noise_shape,), (cfg.action_chunk, cfg.action_dim))
+        if isinstance(generator, Sequence):
+            if len(generator) != b:
+                raise ValueError(f"{len(generator)} generators for a batch of {b}")
+            rows = [[torch.randn((1, *s), generator=g, device=dev, dtype=dt) for s in shapes]
+                    for g in generator]
+            video, act = (torch.cat(parts) for parts in zip(*rows, strict=True))
+        else:
+            video, act = (torch.randn((b, *s), generator=generator, device=dev, dtype=dt) for s in shapes)
         times = torch.linspace(1.0, 0.0, steps + 1, device=dev)
         for i in range(steps):
             t = times[i].expand(b)

@@ -9,6 +9,7 @@ the very transform of the training data pipeline.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -96,11 +97,19 @@ class Policy:
     # ------------------------------------------------------------ inference
     @torch.no_grad()
     def act_batch(self, images: np.ndarray, states: np.ndarray, instructions: list[str], *,
-                  flow_steps: int = 10, seed: int = 0) -> np.ndarray:
-        """Action chunks [B, chunk, A] (unnormalised) for a batch of observations."""
+                  flow_steps: int = 10, seed: int | Sequence[int] = 0) -> np.ndarray:
+        """Action chunks [B, chunk, A] (unnormalised) for a batch of observations.
+
+        ``seed`` is one for the batch, or one per observation: row b then starts from the
+        noise :meth:`act` draws for ``seed[b]`` (rows of a batch belong to different
+        episodes, whose noise must not depend on what else is in the batch)."""
         cond, state, text = self._inputs(images, states, instructions)
-        gen = torch.Generator(device=self.device).manual_seed(int(seed))
-        _, act = self.model.sample(cond, state, text, steps=flow_steps, generator=gen)
+        gens: torch.Generator | list[torch.Generator]
+        if isinstance(seed, Sequence):
+            gens = [torch.Generator(device=self.device).manual_seed(int(s)) for s in seed]
+        else:
+            gens = torch.Generator(device=self.device).manual_seed(int(seed))
+        _, act = self.model.sample(cond, state, text, steps=flow_steps, generator=gens)
         return self.stats.denorm_action(act.float().cpu().numpy())
 
     def act(self, image: np.ndarray, state: np.ndarray, instruction: str, *, flow_steps: int = 10,
