@@ -1,6 +1,14 @@
-"""Rollout loop overhead: closed-loop steps/s vs raw MuJoCo step + render at the same size.
+"""Rollout loop overhead (steps/s vs raw MuJoCo step + render), and evaluation throughput.
 
     .venv/bin/python benchmarks/bench_eval.py [--checkpoint RUN_DIR] [--steps 300] [--rounds 3]
+    .venv/bin/python benchmarks/bench_eval.py --batch-envs 1 4 8 16 --checkpoint RUN_DIR \
+        [--eval-tasks T ...] [--episodes-per-task 5] [--workers 0] [--horizon 200]
+
+Throughput (``--batch-envs``): the clean condition of ``wam4d eval`` on the checkpoint
+(or ``--expert``), once per ``eval.batch_envs`` value, each into a fresh folder: episodes
+per minute of wall time (policy loading and simulator start-up included, as a user
+sees them), the success rate, and whether every episode's success and length equal the
+first value's. Measure on an idle machine: the figures of a loaded one are not comparable.
 
 In one process (evaluation runs one such process per core), per task:
 
@@ -103,8 +111,57 @@ def loop_rate(task: MetaWorldTask, policy: object, steps: int, cam: str, size: i
     return n / wall, n / (wall - pol), pol / wall
 
 
+def throughput(args: argparse.Namespace) -> None:
+    """Episodes per minute of ``wam4d eval``'s clean condition at each ``--batch-envs`` value."""
+    import tempfile
+    from pathlib import Path
+
+    from wam4d.config import EvalConfig
+    from wam4d.eval.analyses import rollouts
+    from wam4d.eval.rollout import read_episodes
+    from wam4d.eval.runner import prepare
+
+    base = dict(policy="expert" if args.expert else "checkpoint", checkpoint=args.checkpoint,
+                benchmark=args.benchmark, tasks=tuple(args.eval_tasks), workers=args.workers,
+                episodes_per_task=args.episodes_per_task, horizon=args.horizon, perturbations=(),
+                videos_per_condition=0)
+    rows, first = [], None
+    with tempfile.TemporaryDirectory(prefix="bench_eval_") as tmp:
+        for k in args.batch_envs:
+            out = Path(tmp) / f"k{k}"
+            start = time.perf_counter()
+            ctx = prepare(EvalConfig(**base, batch_envs=k, output=str(out)))
+            rollouts(ctx, resume=False, overwrite=False)
+            wall = time.perf_counter() - start
+            eps = {(r["task"], r["episode"]): (r["success"], r["length"])
+                   for r in read_episodes(out / "rollouts" / ctx.model / "clean")}
+            first = eps if first is None else first
+            rows.append({"batch_envs": k, "episodes": len(eps), "wall_s": round(wall, 1),
+                         "episodes_per_min": round(60 * len(eps) / wall, 2),
+                         "success_rate": sum(s for s, _ in eps.values()) / len(eps),
+                         "same_outcomes_as_first": eps == first})
+    print("| K | episodes | wall (s) | episodes / min | success | same outcomes as K = "
+          f"{args.batch_envs[0]} |\n|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['batch_envs']} | {r['episodes']} | {r['wall_s']} | {r['episodes_per_min']} | "
+              f"{100 * r['success_rate']:.1f} % | {r['same_outcomes_as_first']} |")
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w") as fh:
+        json.dump({"throughput": rows, "config": base, "cpu_count": os.cpu_count(),
+                   "load_average": os.getloadavg()}, fh, indent=2)
+    print(f"wrote {args.out}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(allow_abbrev=False)
+    ap.add_argument("--batch-envs", type=int, nargs="+", default=[],
+                    help="measure evaluation throughput at these eval.batch_envs values instead")
+    ap.add_argument("--expert", action="store_true", help="throughput of the scripted expert")
+    ap.add_argument("--benchmark", default="", help="throughput: eval.benchmark (with --expert)")
+    ap.add_argument("--eval-tasks", nargs="*", default=[], help="throughput: eval.tasks")
+    ap.add_argument("--episodes-per-task", type=int, default=5)
+    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--horizon", type=int, default=200)
     ap.add_argument("--tasks", nargs="+", default=["reach-v3", "push-v3"])
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--size", type=int, default=128)
@@ -113,6 +170,9 @@ def main() -> None:
     ap.add_argument("--out", default="runs/bench_eval.json")
     args = ap.parse_args()
     warnings.filterwarnings("ignore")
+    if args.batch_envs:
+        throughput(args)
+        return
     import torch
 
     torch.set_num_threads(1)

@@ -1,5 +1,9 @@
 """Closed-loop episodes in Meta-World or LIBERO, run by one worker process per core.
 
+Each worker steps ``eval.batch_envs`` environments in lockstep (:func:`lockstep`) and asks
+the policy once for all of them; episodes are the same whatever that number
+(:mod:`wam4d.eval.episode`).
+
 Observation at step t: the task's own upright render of the policy's camera at
 the dataset's resolution (the same :class:`~wam4d.envs.metaworld.MetaWorldTask` or
 :class:`~wam4d.envs.libero.LiberoTask` code that wrote the demonstrations; the
@@ -27,21 +31,17 @@ seed, so the replay is the same episode). A replay's record goes to
 
 from __future__ import annotations
 
+import copy
 import json
-import multiprocessing as mp
 import os
-import time
 import warnings
-import zlib
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from wam4d.errors import Wam4dError
-from wam4d.eval.metrics import ProgressTracker
+from wam4d.eval.episode import Episode, EpisodeRun, Settings, act_seed, decide, run_episode  # noqa: F401 (re-exported)
 from wam4d.eval.perturb import PerturbedTask, build_all
 from wam4d.eval.policies import PolicySpec
 from wam4d.progress import bar
@@ -66,22 +66,6 @@ class Condition:
 
 
 @dataclass(frozen=True)
-class Settings:
-    """How episodes are run (the same for every condition of a run)."""
-
-    camera: str
-    image_size: int
-    horizon: int
-    execute_steps: int
-    flow_steps: int
-    videopred: bool = False
-    videopred_flow_steps: int = 1  # denoising steps of the predicted frames (1 = the mean prediction)
-    videopred_samples: int = 1  # noise draws averaged per predicted frame
-    benchmark: str = "metaworld"  # wam4d.envs.benchmarks: which simulator and task names
-    action_dim: int = 4  # the benchmark's action size (a policy's chunk must match it)
-
-
-@dataclass(frozen=True)
 class Job:
     condition: Condition
     task: str
@@ -90,88 +74,6 @@ class Job:
     video: str = ""  # mp4 path to write, '' = none
     out_dir: str = ""
     replay: bool = False  # a finished episode run again for its video (record -> videos.jsonl)
-
-
-@dataclass
-class Episode:
-    """What one episode produced (``frames`` only when asked for)."""
-
-    record: dict[str, Any]
-    frames: list[np.ndarray] = field(default_factory=list)
-    states: list[np.ndarray] = field(default_factory=list)
-    predictions: list[tuple[int, np.ndarray]] = field(default_factory=list)
-
-
-def act_seed(seed: int, step: int) -> int:
-    return zlib.crc32(f"{seed}:{step}".encode()) & 0x7FFFFFFF
-
-
-def run_episode(env: PerturbedTask, policy: Any, task: str, seed: int, settings: Settings, *,
-                keep_frames: bool = False) -> Episode:
-    """One closed-loop episode; returns its record (success, progress, length, ...)."""
-    from functools import partial
-
-    from wam4d.envs import benchmarks
-
-    proprio = partial(benchmarks.proprio, settings.benchmark)
-    if hasattr(policy, "reset"):
-        policy.reset(task=task, seed=seed)
-    obs = env.reset(seed)
-    instruction = env.instruction
-    tracker = ProgressTracker()
-    frames: list[np.ndarray] = []
-    states: list[np.ndarray] = []
-    preds: list[tuple[int, np.ndarray]] = []
-    queue: list[np.ndarray] = []
-    privileged = bool(getattr(policy, "needs_privileged", False))
-    start, act_time, decisions, steps, ret = time.perf_counter(), 0.0, 0, 0, 0.0
-    truncated = False
-    limit = min(settings.horizon, int(getattr(env, "max_steps", settings.horizon)))
-    while steps < limit:
-        # Render only where the image is used: at a decision, or for a kept frame.
-        # Rendering is the dearest part of a step and leaves the simulation untouched.
-        image = env.render(settings.camera) if keep_frames or not queue else None
-        if keep_frames:
-            frames.append(image)
-            states.append(proprio(obs))
-        if not queue:
-            state = proprio(obs)
-            kwargs: dict[str, Any] = {"flow_steps": settings.flow_steps, "seed": act_seed(seed, steps)}
-            if privileged:
-                kwargs["privileged"] = benchmarks.privileged(settings.benchmark, env, obs)
-            t0 = time.perf_counter()
-            chunk = np.asarray(policy.act(image, state, instruction, **kwargs), dtype=np.float64)
-            if settings.videopred:
-                preds.append((steps, np.asarray(policy.predict_video(
-                    image, state, instruction, flow_steps=settings.videopred_flow_steps,
-                    samples=settings.videopred_samples, seed=kwargs["seed"]))))
-            act_time += time.perf_counter() - t0
-            decisions += 1
-            if (chunk.ndim != 2 or chunk.shape[1] != settings.action_dim or not len(chunk)
-                    or not np.isfinite(chunk).all()):
-                raise Wam4dError(f"policy returned an action chunk of shape {chunk.shape} (need "
-                                 f"[chunk, {settings.action_dim}], finite) for {task} seed {seed}")
-            queue = list(chunk[: settings.execute_steps])
-        obs, reward, info = env.step(np.clip(queue.pop(0), -1.0, 1.0))
-        ret += reward
-        steps += 1
-        tracker.update(info)
-        if tracker.success:
-            break
-        if info.get("truncated"):
-            truncated = True
-            break
-    if keep_frames:
-        frames.append(env.render(settings.camera))
-    wall = time.perf_counter() - start
-    record = {
-        "task": task, "seed": int(seed), "success": tracker.success, "progress": tracker.score,
-        "subgoals": dict(tracker.reached), "length": steps, "return": round(ret, 4),
-        "truncated": truncated, "instruction": instruction, "decisions": decisions,
-        "seconds": round(wall, 4), "policy_seconds": round(act_time, 4),
-        "perturbations": env.describe(),
-    }
-    return Episode(record, frames, states, preds)
 
 
 # -- worker processes -------------------------------------------------------------
@@ -188,39 +90,57 @@ def _init_worker(spec: PolicySpec, settings: Settings, policy: Any = None, proce
 
         torch.set_num_threads(1)
     _WORKER.clear()
-    _WORKER.update(policy=policy if policy is not None else spec.load(), settings=settings, envs={})
+    _WORKER.update(policy=policy if policy is not None else spec.load(), settings=settings, envs={},
+                   copies={})
 
 
-def _task_env(task: str, scene: str = "") -> Any:
-    """This worker's task in ``scene`` ('' = its own; LIBERO-Plus scene variants otherwise),
-    kept for the next episodes. A LIBERO scene takes 10-40 s to build and holds about 1.5 GB,
-    so one scene per task is kept: asking for another closes it (jobs come condition by
-    condition, so each scene is built once per condition)."""
+def _task_env(task: str, scene: str = "", slot: int = 0) -> Any:
+    """Slot ``slot``'s task in ``scene`` ('' = its own; LIBERO-Plus scene variants otherwise),
+    kept for the slot's next episodes. A LIBERO scene takes 10-40 s to build and holds about
+    1.5 GB, so one scene per task and slot is kept: asking for another closes it (jobs come
+    condition by condition, so each scene is built once per condition and slot)."""
     from wam4d.envs.benchmarks import make_task
 
     envs = _WORKER["envs"]
-    if (task, scene) not in envs:
-        for key in [k for k in envs if k[0] == task]:
+    if (slot, task, scene) not in envs:
+        for key in [k for k in envs if k[:2] == (slot, task)]:
             envs.pop(key).close()
         s: Settings = _WORKER["settings"]
-        envs[task, scene] = make_task(s.benchmark, task, s.image_size, (s.camera,), scene)
-    return envs[task, scene]
+        envs[slot, task, scene] = make_task(s.benchmark, task, s.image_size, (s.camera,), scene)
+    return envs[slot, task, scene]
 
 
-def condition_env(task: str, perturbations: list[Any], benchmark: str) -> PerturbedTask:
+def condition_env(task: str, perturbations: list[Any], benchmark: str, slot: int = 0) -> PerturbedTask:
     """The perturbed task of one job (a LIBERO-Plus scene variant where one is asked for)."""
     from wam4d.eval.perturb_libero import perturbed, scene
 
     name = scene(perturbations, task) if benchmark == "libero" else ""
-    return perturbed(_task_env(task, name), perturbations, benchmark)
+    return perturbed(_task_env(task, name, slot), perturbations, benchmark)
 
 
-def _run_job(job: Job) -> dict[str, Any]:
-    """Run one job in this worker; write its video; return its record."""
+def _slot_policy(slot: int) -> Any:
+    """The policy of slot ``slot``: the worker's, or for a policy that keeps per-episode state
+    (it has ``reset``, as the scripted experts), a copy per further slot."""
+    policy = _WORKER["policy"]
+    if slot == 0 or not hasattr(policy, "reset"):
+        return policy
+    if slot not in _WORKER["copies"]:
+        _WORKER["copies"][slot] = copy.deepcopy(policy)
+    return _WORKER["copies"][slot]
+
+
+def start_job(job: Job, slot: int = 0) -> EpisodeRun:
+    """The episode of ``job``, reset and ready to run in slot ``slot`` of this worker."""
     settings: Settings = _WORKER["settings"]
-    env = condition_env(job.task, job.condition.build(settings.benchmark), settings.benchmark)
+    env = condition_env(job.task, job.condition.build(settings.benchmark), settings.benchmark, slot)
     keep = bool(job.video) or settings.videopred
-    ep = run_episode(env, _WORKER["policy"], job.task, job.seed, settings, keep_frames=keep)
+    return EpisodeRun(env, _slot_policy(slot), job.task, job.seed, settings, keep_frames=keep)
+
+
+def _finish_job(job: Job, run: EpisodeRun) -> dict[str, Any]:
+    """The record of a finished job; its video written."""
+    settings: Settings = _WORKER["settings"]
+    ep = run.finish()
     rec = {"condition": job.condition.name, "episode": job.episode, **ep.record}
     if job.video:
         from wam4d.eval.report import write_mp4
@@ -238,6 +158,36 @@ def _run_job(job: Job) -> dict[str, Any]:
     return rec
 
 
+def lockstep(jobs: Iterator[Job], k: int) -> Iterator[dict[str, Any]]:
+    """Run ``jobs`` on ``k`` slots of this worker, yielding each record as its episode ends.
+
+    Every slot steps to its next decision, then one policy call answers all of them
+    (:func:`~wam4d.eval.episode.decide`); a finished episode's slot takes the next job. An
+    episode is a function of its job alone (seeds, perturbations, sensor noise and policy
+    noise are its own), so only the policy's batched arithmetic depends on ``k``."""
+    slots: list[tuple[Job, EpisodeRun] | None] = [None] * k
+    more = True
+    while True:
+        for i in range(k):
+            if slots[i] is None and more:
+                job = next(jobs, None)
+                more = job is not None
+                if job is not None:
+                    slots[i] = (job, start_job(job, i))
+        live = [(i, s) for i, s in enumerate(slots) if s is not None]
+        if not live:
+            return
+        waiting = []
+        for i, (job, run) in live:
+            if run.advance():
+                waiting.append(run)
+            else:
+                slots[i] = None
+                yield _finish_job(job, run)
+        if waiting:
+            decide(waiting, _WORKER["policy"])
+
+
 def close_worker() -> None:
     for env in _WORKER.get("envs", {}).values():
         env.close()
@@ -249,14 +199,13 @@ def _iter_results(jobs: list[Job], spec: PolicySpec, settings: Settings, workers
     if workers <= 1:
         _init_worker(spec, settings, policy, process=False)
         try:
-            for job in jobs:
-                yield _run_job(job)
+            yield from lockstep(iter(jobs), settings.batch_envs)
         finally:
             close_worker()
         return
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(spec, settings)) as pool:
-        yield from pool.imap_unordered(_run_job, jobs, chunksize=1)
+    from wam4d.eval.pool import run_pool
+
+    yield from run_pool(jobs, spec, settings, workers, policy)
 
 
 def episodes_path(cond_dir: str | Path) -> Path:
@@ -372,14 +321,16 @@ def condition_videos(cond_dir: Path, tasks: tuple[str, ...], n_seeds: int,
 
 def run_jobs(jobs: list[Job], spec: PolicySpec, settings: Settings, cond_dirs: dict[str, Path],
              workers: int, desc: str = "rollouts", policy: Any = None) -> None:
-    """Run ``jobs`` on ``workers`` processes, appending each record to its condition's file.
+    """Run ``jobs`` on ``workers`` processes of ``settings.batch_envs`` slots each (no more
+    processes than the jobs fill), appending each record to its condition's file.
 
     With one worker the jobs run in this process, on ``policy`` when given (else
-    ``spec`` is loaded); worker processes always load their own copy from ``spec``.
+    ``spec`` is loaded); worker processes load their own copy from ``spec``, or with
+    ``settings.policy_host`` 'main' ask this process's ``policy`` (:mod:`wam4d.eval.pool`).
     """
     if not jobs:
         return
-    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    workers = max(1, min(workers or os.cpu_count() or 1, -(-len(jobs) // settings.batch_envs)))
     for d in cond_dirs.values():
         Path(d).mkdir(parents=True, exist_ok=True)
     progress = bar(total=len(jobs), desc=desc, unit="ep")

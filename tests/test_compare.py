@@ -85,8 +85,8 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
 
     # 2) killed inside an evaluation: the third episode of baseline seed 1's suite fails
     monkeypatch.setattr(compare, "_train", Counter(train.fn))
-    episodes = Counter(rollout.run_episode, fail_at=3)
-    monkeypatch.setattr(rollout, "run_episode", episodes)
+    episodes = Counter(rollout.start_job, fail_at=3)
+    monkeypatch.setattr(rollout, "start_job", episodes)
     with pytest.raises(Wam4dError, match="injected"):
         compare.run_experiment(exp, command="wam4d compare tiny.yaml")
     kept = rollout.read_episodes(work / "eval" / "suite" / "baseline-s1" / "clean")
@@ -96,7 +96,7 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     train3 = Counter(train.fn)
     episodes3 = Counter(episodes.fn)
     monkeypatch.setattr(compare, "_train", train3)
-    monkeypatch.setattr(rollout, "run_episode", episodes3)
+    monkeypatch.setattr(rollout, "start_job", episodes3)
     compare.run_experiment(exp, command="wam4d compare tiny.yaml")
     assert [c[0].output for c in train3.calls] == [str(work / "train" / "rand" / "s1")]
     # baseline-s1: 2 missing suite episodes + 2 videopred; rand-s1: 4 suite + 2 videopred
@@ -155,7 +155,7 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     assert plan.count(", kept)") == 15 and "fresh   train/rand/s1" in plan
     train4, episodes4 = Counter(train.fn), Counter(episodes.fn)
     monkeypatch.setattr(compare, "_train", train4)
-    monkeypatch.setattr(rollout, "run_episode", episodes4)
+    monkeypatch.setattr(rollout, "start_job", episodes4)
     compare.run_experiment(exp, command="wam4d compare tiny.yaml")
     assert [c[0].output for c in train4.calls] == [str(work / "train" / "rand" / "s1")]
     assert len(episodes4.calls) == 4 + 2  # rand-s1's suite and video prediction

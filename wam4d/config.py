@@ -236,6 +236,13 @@ class EvalConfig:
         2, min=0, doc="rollout mp4s per task in each condition: the first success and the first failure, "
         "then the second of each (0 = none)", result=False, resume=True)
     workers: int = field(0, min=0, doc="rollout worker processes; 0 = one per core", result=False, resume=True)
+    batch_envs: int = field(
+        1, min=1, doc="environments each rollout worker steps together, with one batched policy call for "
+        "their observations (eval/README.md: how outcomes depend on it)", result=False, resume=True)
+    policy_host: Literal["auto", "worker", "main"] = field(
+        "auto", doc="where the policy runs with worker processes: a copy in each ('worker'), or one in "
+        "the main process answering every worker's environments in one batched call ('main'); "
+        "auto = main on a CUDA device", result=False, resume=True)
     videopred_episodes: int = field(4, min=1, doc="'videopred': episodes per task per condition", result=False, resume=True)
     videopred_flow_steps: int = field(
         1, min=0, doc="'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)", result=("videopred",))
