@@ -59,6 +59,8 @@ def test_unmarked_folder_is_refused_with_what_to_do(tmp_path):
     with pytest.raises(Wam4dError, match="it is a symbolic link"):
         remove_output(tmp_path / "alias", "train")
     assert run.is_dir()
+    with pytest.raises(Wam4dError, match="it is the file system's root"):
+        remove_output("/", "train")
 
 
 def test_an_input_of_the_command_is_never_deleted_even_when_marked(tmp_path):
@@ -206,3 +208,27 @@ def test_extract_overwrite_never_deletes_its_own_dataset(tiny_dataset, tmp_path,
     assert sorted(p.relative_to(dataset) for p in dataset.rglob("*")) == before
     marker = json.loads((dataset / MARKER).read_text())
     assert marker["stage"] == "collect"
+
+
+
+def snapshot(root):
+    return sorted((str(p.relative_to(root)), p.stat().st_size) for p in root.rglob("*"))
+
+
+def refused_writing_nothing(argv, says, root, capsys):
+    """``wam4d argv`` exits 2 with ``says`` and leaves everything under ``root`` as it was."""
+    before = snapshot(root)
+    assert main(argv) == 2, argv
+    err = capsys.readouterr().err
+    assert says in err and "a stage never writes into its own input" in err, err
+    assert snapshot(root) == before, argv  # nothing written
+
+
+def test_eval_never_writes_into_its_input(tiny_dataset, tmp_path, capsys):
+    """Drill 9: an eval output inside the dataset it reads is refused before anything is written."""
+    ds = tmp_path / "data" / "dataset"
+    shutil.copytree(tiny_dataset, ds)
+    refused_writing_nothing(["eval", "rollouts", "--eval.policy=expert", f"--eval.dataset={ds}",
+                             f"--eval.output={ds}/eval", "--eval.episodes_per_task=1", "--eval.horizon=8",
+                             "--eval.perturbations=[]", "--eval.workers=1", "--eval.videos_per_condition=0"],
+                            f"eval.output: {ds}/eval lies inside eval.dataset ({ds})", tmp_path, capsys)

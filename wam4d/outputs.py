@@ -121,8 +121,11 @@ def check_removable(path: str | Path, stage: str, inputs: Iterable[str | Path] =
     if path.is_symlink():
         raise Wam4dError(f"{path}: refusing to delete it: it is a symbolic link; give the output "
                          "folder's own path")
-    check_scratch(path.with_name(path.name + TRASH_SUFFIX), stage, path)
     target = path.resolve()
+    if not target.name:
+        raise Wam4dError(f"{path}: refusing to delete it: it is the file system's root; choose "
+                         "another output path")
+    check_scratch(trash_path(target), stage, target)
     if not target.exists():
         return
     _check_inputs(path, target, stage, inputs)
@@ -182,12 +185,17 @@ def remove_output(path: str | Path, stage: str, inputs: Iterable[str | Path] = (
     """
     inputs = list(inputs)
     check_removable(path, stage, inputs)
-    target = Path(path)
-    trash = target.with_name(target.name + TRASH_SUFFIX)
+    target = Path(path).resolve()
+    trash = trash_path(target)
     remove_scratch(trash, stage, target)
     if target.exists():
         os.replace(target, trash)
         _delete(trash)
+
+
+def trash_path(target: Path) -> Path:
+    """Where :func:`remove_output` renames the folder ``target`` (a real path) before deleting it."""
+    return target.with_name(target.name + TRASH_SUFFIX)
 
 
 def _delete(folder: Path) -> None:
