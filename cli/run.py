@@ -37,6 +37,7 @@ from typing import Any
 
 import yaml
 
+from wam4d import writer_lock
 from wam4d.code_version import CODE_VERSIONS, code_identity
 from wam4d.config import PipelineConfig
 from wam4d.configtools import to_dict
@@ -235,7 +236,7 @@ def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None,
     """
     cfg = resolve(cfg, given)
     root = Path(cfg.run.root)
-    root.mkdir(parents=True, exist_ok=True)
+    writer_lock.hold(root, "run.root")  # one `wam4d run` per root: run_state.json has one writer
     state_path = root / "run_state.json"
     state = json.loads(state_path.read_text()) if state_path.exists() else {"stages": {}}
     write_resolved_config(root, "run", cfg)

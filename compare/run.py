@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from wam4d import writer_lock
 from wam4d.code_version import version
 from wam4d.compare.plan import (
     Experiment,
@@ -298,7 +299,7 @@ def run_experiment(exp: Experiment, *, command: str, commit: bool = False) -> di
     if caveat:
         log.warning("%s: %s", exp.path, caveat)
     work = exp.work_dir
-    work.mkdir(parents=True, exist_ok=True)
+    writer_lock.hold(work, "compare work folder")  # one compare per work folder (compare_state.json)
     state = load_state(work)
     state["command"] = command
     adopted = adopt_kept_runs(plan, state)

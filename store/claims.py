@@ -27,6 +27,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from wam4d.errors import Wam4dError
+from wam4d.writer_lock import same_file
 
 LOCK_NAME = "claims.lock"
 
@@ -34,20 +35,12 @@ _LOCK = threading.Lock()
 _FILES: dict[str, tuple[int, int, set[int]]] = {}  # real path -> (pid, fd, episodes held)
 
 
-def _same_file(fd: int, path: str) -> bool:
-    try:
-        a, b = os.fstat(fd), os.stat(path)
-    except OSError:
-        return False
-    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
-
-
 def _entry(cache: Path) -> tuple[int, set[int]]:
     """(fd, held episodes) of this process for the cache's lock file (opened once, and again
     when the cache was deleted and built anew at the same path: the old file's claims are void)."""
     key = os.path.realpath(cache / LOCK_NAME)
     pid, fd, held = _FILES.get(key, (-1, -1, set()))
-    if pid == os.getpid() and not _same_file(fd, key):
+    if pid == os.getpid() and not same_file(fd, key):
         os.close(fd)
         pid = -1
     if pid != os.getpid():  # first use, or a forked child (it holds none of its parent's claims)

@@ -25,6 +25,7 @@ from typing import Any
 
 from wam4d.errors import Wam4dError
 from wam4d.provenance import write_json_atomic
+from wam4d.writer_lock import LOCK_NAME
 
 MARKER = "wam4d_output.json"
 TRASH_SUFFIX = ".wam4d-deleting"
@@ -61,13 +62,13 @@ def output_stage(path: str | Path) -> str | None:
 
 
 def has_content(path: str | Path) -> bool:
-    """True when ``path`` exists and holds anything besides the marker."""
+    """True when ``path`` exists and holds anything besides the marker and the writer lock."""
     path = Path(path)
     if not path.exists():
         return False
     if not path.is_dir():
         return True
-    return any(p.name != MARKER for p in path.iterdir())
+    return any(p.name not in (MARKER, LOCK_NAME) for p in path.iterdir())
 
 
 def marker_problem(folder: str | Path, stage: str, made_for: str | Path | None = None) -> str | None:
