@@ -140,7 +140,7 @@ STAGE_HELP = {  # command words -> (sections listed, a few keys as help shows th
     ("extract",): (("extract", "store"), ["--extract.teacher STR teacher name",
                                           "--store.dtype {float16,bfloat16,float32}"]),
     ("extract", "viz"): (("extract",), ["--extract.clip_frames INT"]),
-    ("train",): (("train", "train.align"), ["--train.steps INT optimisation steps (default: 2000, >= 1)",
+    ("train",): (("train", "train.align"), ["--train.steps INT optimisation steps (default: 2000, >= 1, <= 100000000)",
                                             "--train.lr FLOAT peak learning rate",
                                             "--train.align.layer INT 0-based block index"]),
     ("eval",): (("eval",), ["--eval.level INT perturbation level (1 mild ... 5 severe) "

@@ -158,3 +158,26 @@ def test_integers_have_an_upper_bound(capsys):
     with pytest.raises(ConfigError, match=r"eval\.seed: -?\d+ is out of range"):
         load_pipeline(None, [f"eval.seed={2**31}"])
     assert load_pipeline(None, [f"train.seed={2**31 - 1}"]).train.seed == 2**31 - 1
+
+
+def test_a_config_that_is_not_a_text_file_is_named(tmp_path, monkeypatch, capsys):
+    """Drill 12: --config given a directory or a binary file, or ./pipeline.yaml a directory,
+    gave a raw IsADirectoryError / UnicodeDecodeError."""
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    binary = tmp_path / "model.yaml"
+    binary.write_bytes(bytes(range(128, 256)) * 4)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "pipeline.yaml").mkdir()
+    for argv, says in [(["--config", str(folder)], f"{folder}: is a directory, not a config file"),
+                       (["--config", str(binary)], f"{binary}: is not a text (UTF-8) YAML file"),
+                       ([], "pipeline.yaml: is a directory, not a config file")]:
+        for command in (["train"], ["eval", "rollouts"], ["run"]):
+            assert main([*command, *argv]) == 2
+            err = capsys.readouterr().err
+            assert says in err and "give --config a pipeline.yaml file" in err, err
+
+
+def test_train_steps_has_a_sane_maximum():
+    with pytest.raises(ConfigError, match=r"train\.steps: 1000000000 is above the maximum 100000000"):
+        load_pipeline(None, ["train.steps=1000000000"])

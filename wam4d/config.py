@@ -20,6 +20,7 @@ from wam4d.configtools import (
     check_sections,
     field,
     load_yaml,
+    read_config_text,
     to_dict,
 )
 
@@ -157,7 +158,7 @@ class TrainConfig:
     future_frames: int = field(2, min=1, doc="predicted future video frames")
     frame_stride: int = field(8, min=1, doc="dataset frames between video frames (window: future_frames * frame_stride)")
     action_chunk: int = field(8, min=1, doc="actions predicted per chunk (<= future_frames * frame_stride)")
-    steps: int = field(2000, min=1, doc="optimisation steps", resume=True)
+    steps: int = field(2000, min=1, max=10**8, doc="optimisation steps", resume=True)
     batch_size: int = field(64, min=1, doc="per-process micro-batch size")
     grad_accum: int = field(1, min=1, doc="micro-batches per optimiser step")
     lr: float = field(1e-3, min=0.0, doc="peak learning rate (1e-3: the default preset's video branch learns motion within 600 steps; 3e-4 does not)")
@@ -321,9 +322,7 @@ def load_pipeline(path: str | Path | None = None, overrides: list[str] | tuple[s
     raw: dict[str, Any] = {}
     if path is not None:
         path = Path(path)
-        if not path.exists():
-            raise ConfigError(f"{path}: config file not found")
-        loaded = load_yaml(path.read_text(), str(path)) or {}
+        loaded = load_yaml(read_config_text(path), str(path)) or {}
         if not isinstance(loaded, dict):
             raise ConfigError(f"{path}: expected a mapping of sections at the top level")
         check_sections(PipelineConfig, loaded, str(path))
@@ -348,7 +347,7 @@ def given_keys(path: str | Path | None, overrides: list[str] | tuple[str, ...] =
                 walk(f"{prefix}.{k}" if prefix else str(k), v)
 
     if path is not None and Path(path).exists():
-        loaded = load_yaml(Path(path).read_text(), str(path)) or {}
+        loaded = load_yaml(read_config_text(path), str(path)) or {}
         if isinstance(loaded, dict):
             walk("", loaded)
     for text in overrides:
