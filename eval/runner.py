@@ -15,6 +15,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from wam4d import writer_lock
+from wam4d.code_version import code_identity
 from wam4d.config import EvalConfig
 from wam4d.configtools import path_component
 from wam4d.errors import Wam4dError
@@ -29,6 +31,7 @@ from wam4d.eval.policies import (
     expert_info,
     repeated_scenes,
 )
+from wam4d.eval.pool import policy_host
 from wam4d.eval.rollout import (
     Condition,
     Job,
@@ -68,7 +71,8 @@ class Context:
                         execute_steps=c.execute_steps, flow_steps=c.flow_steps, videopred=videopred,
                         videopred_flow_steps=c.videopred_flow_steps or c.flow_steps,
                         videopred_samples=c.videopred_samples, benchmark=self.info.benchmark,
-                        action_dim=self.info.action_dim)
+                        action_dim=self.info.action_dim, batch_envs=c.batch_envs,
+                        policy_host=policy_host(c.policy, c.policy_host, c.device, videopred))
 
 
 def model_name(cfg: EvalConfig) -> str:
@@ -136,7 +140,7 @@ def _fingerprint(ctx: Context, analysis: str, conditions: list[Condition]) -> di
     c = asdict(ctx.cfg)
     return {"analysis": analysis, "model": ctx.model, "policy_identity": ctx.info.identity,
             **{k: c[k] for k in resume_checked(EvalConfig, analysis)}, "tasks": list(ctx.tasks),
-            "image_draws": IMAGE_DRAWS,
+            "image_draws": IMAGE_DRAWS, "code": code_identity("eval").get("code", {}),
             **({"benchmark": ctx.info.benchmark} if ctx.info.benchmark != "metaworld" else {}),
             "conditions": [asdict(x) for x in conditions]}
 
@@ -147,6 +151,8 @@ def open_run(ctx: Context, analysis: str, conditions: list[Condition], *, resume
     out = run_dir(ctx, analysis)
     meta = out / "run.json"
     fp = json.loads(json.dumps(_fingerprint(ctx, analysis, conditions)))
+    if out.is_dir():  # results there: no second writer, and no delete under one
+        writer_lock.hold(out, f"eval {analysis}")
     if overwrite:
         remove_output(out, "eval", _inputs(ctx))
     elif has_content(out):
@@ -156,6 +162,7 @@ def open_run(ctx: Context, analysis: str, conditions: list[Condition], *, resume
         if meta.exists():
             old = json.loads(meta.read_text())
             old.setdefault("image_draws", 1)  # runs from before image_draws was recorded
+            old.setdefault("code", {})  # and before code versions were (all at version 1)
             diff = [k for k in fp if k in old and old[k] != fp[k] and k != "conditions"]
             old_conds = {c["name"]: c for c in old.get("conditions", [])}
             diff += [f"condition {c['name']}" for c in fp["conditions"]
@@ -163,6 +170,7 @@ def open_run(ctx: Context, analysis: str, conditions: list[Condition], *, resume
             if diff:
                 raise Wam4dError(f"{out}: cannot resume, {diff[0]} changed since the first run "
                                  f"(was {old.get(diff[0].split()[-1], '?')!r}); use --overwrite")
+    writer_lock.hold(out, f"eval {analysis}")  # (again, when --overwrite made it anew)
     if not has_content(out):
         claim_output(out, "eval")
     write_json_atomic(meta, fp)

@@ -27,12 +27,13 @@ from typing import Any
 
 import numpy as np
 
+from wam4d.code_version import code_identity
 from wam4d.config import ExtractConfig, StoreConfig
 from wam4d.errors import Wam4dError
 from wam4d.extract import TEACHERS
 from wam4d.extract.clips import read_clip
 from wam4d.extract.teacher import Clip, Teacher, clip_policy, plan_clips
-from wam4d.outputs import claim_output, has_content, remove_output
+from wam4d.outputs import check_apart, claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
 from wam4d.store import claims, dataset_id
@@ -124,6 +125,7 @@ def make_plan(cfg: ExtractConfig) -> Plan:
     ident = dataset_id.identity(cfg.dataset, Path(cfg.output) / dataset_id.CACHE_RECORD)
     provenance = {
         "schema": PROVENANCE_SCHEMA,
+        **code_identity("extract"),  # the code's version once bumped (wam4d/code_version.py)
         "teacher": teacher.fingerprint(),
         "preprocessing": {
             "input_size": {key: list(source.frame_shape(key)) for key in cameras},
@@ -303,6 +305,9 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
             overwrite: bool = False) -> Summary:
     """Run (or resume) the extraction; returns the summary over all ranks."""
     store = store or StoreConfig()
+    weights = cfg.teacher_args.get("weights")
+    check_apart(cfg.output, "extract.output", {"extract.dataset": cfg.dataset, **(
+        {"extract.teacher_args.weights": weights} if isinstance(weights, str) else {})})
     start = time.perf_counter()
     dist = _dist()
     rank = int(os.environ.get("RANK", "0"))

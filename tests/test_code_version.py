@@ -61,3 +61,40 @@ def test_a_compare_report_says_when_its_steps_come_from_different_code(monkeypat
     before = step_fingerprint("train", [TrainConfig()], ["x"])
     monkeypatch.setitem(cv.CODE_VERSIONS, "train", 2)
     assert step_fingerprint("train", [TrainConfig()], ["x"]) != before  # old steps are stale now
+
+
+def test_a_bumped_version_refuses_to_continue_results_of_the_old_code(
+        monkeypatch, tmp_path, tiny_dataset, capsys):
+    """A resumed extraction, training or evaluation would mix two versions of the code."""
+    from fixtures_train import tiny_train_config
+
+    from wam4d.cli.commands import main
+    from wam4d.config import EvalConfig
+    from wam4d.errors import Wam4dError
+    from wam4d.eval.analyses import rollouts
+    from wam4d.eval.runner import prepare
+    from wam4d.store.cache import FeatureCache
+    from wam4d.train.trainer import Trainer, train
+
+    cache = tmp_path / "cache"
+    args = ["extract", f"--extract.dataset={tiny_dataset}", f"--extract.output={cache}",
+            "--extract.teacher=random", '--extract.teacher_args={"patch": 16, "dim": 16}',
+            "--extract.clip_frames=16", "--store.fsync=false"]
+    assert main(args) == 0
+    run = tmp_path / "run"
+    train(tiny_train_config(run, tiny_dataset, steps=2, ckpt_every=2))
+    ev = EvalConfig(policy="expert", dataset=str(tiny_dataset), tasks=("reach-v3",), episodes_per_task=1,
+                    horizon=20, workers=1, output=str(tmp_path / "eval"), videos_per_condition=0,
+                    perturbations=())
+    rollouts(prepare(ev), resume=False, overwrite=False)
+    for stage in ("extract", "train", "eval"):
+        monkeypatch.setitem(cv.CODE_VERSIONS, stage, 2)
+    FeatureCache.open(cache).drop_marker(0)
+    capsys.readouterr()
+    assert main([*args, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert """code: cache has '<missing>', expected {"extract": 2}""" in err
+    with pytest.raises(Wam4dError, match="trained by train code version 1, this wam4d has version 2"):
+        Trainer(tiny_train_config(run, tiny_dataset, steps=4), resume=True)
+    with pytest.raises(Wam4dError, match="cannot resume, code changed"):
+        rollouts(prepare(ev), resume=True, overwrite=False)

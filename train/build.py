@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from torch import nn
 
+from wam4d.code_version import version
 from wam4d.config import TrainConfig
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
@@ -299,6 +300,7 @@ def build_run(cfg: TrainConfig) -> RunParts:
     arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
     parts = assemble_run(cfg, info, hw, model, alignment, cache, train_eps, val_eps, arrays)
     parts.meta["dataset"]["identity"] = dataset_id.summary(ident)  # what --resume checks
+    parts.meta["code"] = {"train": version("train")}  # wam4d/code_version.py
     return parts
 
 

@@ -21,11 +21,13 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
+from wam4d import writer_lock
+from wam4d.code_version import version
 from wam4d.config import StoreConfig, TrainConfig
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
 from wam4d.fingerprint import resumable_fields
-from wam4d.outputs import check_removable, claim_output, has_content, remove_output
+from wam4d.outputs import check_apart, check_removable, claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_resolved_config
 from wam4d.train import checkpoint as ck
@@ -67,6 +69,9 @@ class Trainer:
         self.threads = cfg.threads or max(1, (os.cpu_count() or 1) // self.world)
         torch.set_num_threads(self.threads)
         self.run_dir = Path(cfg.output)
+        check_apart(cfg.output, "train.output", self._inputs())  # before anything is written
+        if self.rank == 0 and self.run_dir.is_dir():  # a run there: no second writer, no delete under it
+            writer_lock.hold(self.run_dir, "train.output")
         ckpt = self._prepare_dir(resume, overwrite)
         torch.manual_seed(cfg.seed)
         self.parts = parts or build_run(cfg)
@@ -148,6 +153,12 @@ class Trainer:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
+    def _inputs(self) -> dict[str, str]:
+        """What the run reads, by config field: its output must lie apart from each."""
+        c = self.cfg
+        return {"train.dataset": c.dataset, **({"train.cache": c.cache} if c.mode != "baseline" else {}),
+                **({"train.teacher_weights": c.teacher_weights} if c.mode == "online" else {})}
+
     def _prepare_dir(self, resume: bool, overwrite: bool) -> Path | None:
         d, inputs = self.run_dir, [self.cfg.dataset, self.cfg.cache]
         used = has_content(d)
@@ -172,7 +183,7 @@ class Trainer:
         """What a checkpoint holds besides weights and optimiser (the same on every rank)."""
         return {"step": self.step_idx, "scheduler": self.sched.state_dict(), "rng": ck.rng_state(),
                 "config": to_dict(self.cfg), "meta": self.parts.meta,
-                "mean_frame": self._mean_frame, "threads": self.threads, "format": 1}
+                "mean_frame": self._mean_frame, "threads": self.threads, "format": ck.FORMAT}
 
     def state(self) -> dict[str, Any]:
         return {**self._run_state(), "model": self.model.state_dict(),
@@ -206,6 +217,24 @@ class Trainer:
         if old_fp != new_fp:
             raise Wam4dError(f"--resume: {path} was trained on cache {old_fp}, train.cache now has "
                              f"{new_fp}; resume with the original cache")
+        had_code = (state["meta"].get("code") or {}).get("train", 1)  # 1: before versions existed
+        if had_code != version("train"):
+            raise Wam4dError(f"--resume: {path} was trained by train code version {had_code}, this "
+                             f"wam4d has version {version('train')} (wam4d/code_version.py): the run "
+                             "would mix two trainers; start another run (--overwrite), or resume with "
+                             "the wam4d that began it")
+        was = (state["meta"].get("dataset") or {}).get("identity")
+        now_id = self.parts.meta["dataset"].get("identity")
+        if was is None:
+            log.warning("--resume: %s recorded no dataset identity (written before checkpoints "
+                        "did): it cannot be checked that train.dataset is the data it was trained "
+                        "on", path)
+        elif now_id is not None and was.get("digest") != now_id.get("digest"):
+            raise Wam4dError(
+                f"--resume: {path} was trained on a dataset with identity {was.get('digest')} "
+                f"({was.get('num_files')} files), train.dataset {self.cfg.dataset} now has "
+                f"{now_id.get('digest')} ({now_id.get('num_files')} files): re-collected or changed "
+                "since; resume on the data it was trained on, or start another run (--overwrite)")
         had = (state["meta"].get("model_config") or {}).get("target_scale", 1.0)
         scale = self.model.cfg.target_scale
         if abs(had - scale) > 1e-9 * max(1.0, abs(had)):
@@ -367,6 +396,7 @@ class Trainer:
         cfg = self.cfg
         stop = min(cfg.steps, until if until is not None else cfg.steps)
         if self.rank == 0:
+            writer_lock.hold(self.run_dir, "train.output")  # (again, when --overwrite made it anew)
             if not has_content(self.run_dir):
                 claim_output(self.run_dir, "train")
             write_resolved_config(self.run_dir, "train", cfg, extra={"run": self.parts.meta})
