@@ -204,7 +204,8 @@ def test_extract_overwrite_never_deletes_its_own_dataset(tiny_dataset, tmp_path,
                      f"--extract.output={output}", "--extract.teacher=random"])
         assert code == 2
         err = capsys.readouterr().err
-        assert "is or contains" in err and "an input of this `wam4d extract`" in err
+        assert f"extract.output: {output} {'is' if output == dataset else 'contains'} extract.dataset" in err
+        assert "a stage never writes into its own input" in err
     assert sorted(p.relative_to(dataset) for p in dataset.rglob("*")) == before
     marker = json.loads((dataset / MARKER).read_text())
     assert marker["stage"] == "collect"
@@ -232,3 +233,33 @@ def test_eval_never_writes_into_its_input(tiny_dataset, tmp_path, capsys):
                              f"--eval.output={ds}/eval", "--eval.episodes_per_task=1", "--eval.horizon=8",
                              "--eval.perturbations=[]", "--eval.workers=1", "--eval.videos_per_condition=0"],
                             f"eval.output: {ds}/eval lies inside eval.dataset ({ds})", tmp_path, capsys)
+
+
+def test_extract_never_writes_into_its_dataset(tiny_dataset, tmp_path, capsys):
+    """Drill 9: an extract cache inside the dataset it reads is refused before anything is written."""
+    ds = tmp_path / "data" / "dataset"
+    shutil.copytree(tiny_dataset, ds)
+    refused_writing_nothing(["extract", "--resume", f"--extract.dataset={ds}", f"--extract.output={ds}/cache",
+                             "--extract.teacher=random", "--extract.clip_frames=8", "--store.fsync=false"],
+                            f"extract.output: {ds}/cache lies inside extract.dataset ({ds})", tmp_path, capsys)
+
+
+TINY_TRAIN = ["--train.mode=baseline", "--train.preset=tiny", "--train.image_size=32", "--train.patch=8",
+              "--train.future_frames=2", "--train.frame_stride=2", "--train.action_chunk=4",
+              "--train.steps=2", "--train.batch_size=4", "--train.num_workers=0", "--train.val_windows=8",
+              "--train.threads=1", "--train.val_fraction=0.25", "--train.ckpt_every=2",
+              "--train.val_every=2", "--train.log_every=2"]
+
+
+def test_train_never_writes_into_its_dataset(tiny_dataset, tmp_path, capsys):
+    """Drill 9: `train --train.dataset=ds --train.output=ds --resume` wrote checkpoints/, tb/ and
+    metrics.jsonl into the dataset."""
+    ds = tmp_path / "data" / "dataset"
+    shutil.copytree(tiny_dataset, ds)
+    train = ["train", f"--train.dataset={ds}", *TINY_TRAIN]
+    refused_writing_nothing([*train, f"--train.output={ds}", "--resume"],
+                            f"train.output: {ds} is train.dataset ({ds})", tmp_path, capsys)
+    refused_writing_nothing([*train, f"--train.output={ds}/run"],
+                            f"train.output: {ds}/run lies inside train.dataset ({ds})", tmp_path, capsys)
+    refused_writing_nothing([*train, f"--train.output={ds.parent}", "--overwrite"],
+                            f"train.output: {ds.parent} contains train.dataset ({ds})", tmp_path, capsys)
