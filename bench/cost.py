@@ -23,14 +23,22 @@ Anything included, rebuilt from the arguments the cache records). Method:
   otherwise hide every difference between the modes' steps;
 - extra trainable parameters = trainable parameters beyond the backbone (P_h).
 
-The goal the cached mode is judged against (:data:`TIME_GOAL`): a cached step
-costs at most 1.5 % more than a baseline step, cached/baseline <= 1.015. The
-verdict is ``holds`` (the whole min-max interval is at or below 1.015),
-``fails`` (all of it above) or ``undecided``; a warning is logged and written
-(``warnings`` in ``cost.json``, a line in ``cost.md``, the run report) when the
-interval is wider than the goal's band of +-1.5 % (max - min > 0.03), or when a
-single block gives no interval at all: such a measurement cannot tell whether
-the goal holds.
+The goal the cached mode is judged against: a cached step costs at most
+:data:`TIME_GOAL` (1.5 %) more than a baseline step on top of the model's own
+*floor*, the share of a step's multiply-adds that the alignment adds
+(projectors and the losses' matrix products, counted on one step of each mode,
+:mod:`wam4d.bench.arithmetic`): cached/baseline <= 1 + floor + 0.015. The
+floor is about 0.3 % at the ``base`` preset and up, where the limit stays near the
+paper's 1.5 %, and about 4 % at ``default``, whose projectors are as wide as
+its blocks: there a cost of 1.5 % is below what the method's arithmetic
+allows, and judging it so would report a failure that no implementation can
+avoid. A result without a counted floor (recorded before it was) is judged
+against 1.015 and says so. The verdict is ``holds`` (the whole min-max interval
+is at or below the limit), ``fails`` (all of it above) or ``undecided``; a
+warning is logged and written (``warnings`` in ``cost.json``, a line in
+``cost.md``, the run report) when the interval is wider than the goal's band of
++-1.5 % (max - min > 0.03), or when a single block gives no interval at all:
+such a measurement cannot tell whether the goal holds.
 
 Output: ``cost.md`` (the paper's table shape) and ``cost.json`` with the
 hardware (CPU model, cores, RAM, GPU), versions and full configuration.
@@ -54,6 +62,7 @@ from typing import Any
 from wam4d.config import BenchConfig, TrainConfig
 from wam4d.configtools import build, to_dict
 from wam4d.errors import Wam4dError
+from wam4d.outputs import check_apart
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import (
     describe_hardware,
@@ -65,8 +74,9 @@ from wam4d.provenance import (
 
 log = get_logger("wam4d.bench")
 
-# The goal: a cached step costs at most this fraction more than a baseline step (the paper
-# reports +2.7 %; results/bench_cost/README.md judges its measurements against 1.5 %).
+# The goal: a cached step costs at most this fraction more than a baseline step, beyond the
+# alignment's own arithmetic (the paper reports +2.7 %; results/bench_cost/README.md judges
+# its measurements against 1.5 %).
 TIME_GOAL = 0.015
 
 
@@ -127,7 +137,11 @@ def _sync(trainer: Any) -> None:
 def time_modes(cfg: TrainConfig, bench: BenchConfig, out: Path,
                build_parts: PartsBuilder | None = None) -> dict[str, Any]:
     """Interleaved timing of every mode in this process."""
+    from wam4d.bench.arithmetic import step_macs
+
     trainers = {m: _trainer(cfg, m, out, build_parts) for m in bench.modes}
+    # one counted step per mode the floor compares (untimed: it is a warm-up step too)
+    macs = {m: step_macs(t) for m, t in trainers.items() if m in ("baseline", "cached")}
     total = len(bench.modes) * (bench.warmup_steps + bench.blocks * (bench.block_warmup + bench.block_steps))
     progress = bar(total=total, desc="bench cost", unit="step")
     for trainer in trainers.values():
@@ -160,7 +174,7 @@ def time_modes(cfg: TrainConfig, bench: BenchConfig, out: Path,
     progress.close()
     params = {m: _param_counts(t) for m, t in trainers.items()}
     teacher = next((t.online.teacher.fingerprint() for t in trainers.values() if t.online), None)
-    return {"blocks": blocks, "params": params, "teacher": teacher}
+    return {"blocks": blocks, "params": params, "teacher": teacher, "macs": macs}
 
 
 def _param_counts(trainer: Any) -> dict[str, float]:
@@ -270,7 +284,10 @@ def summarise(timing: dict[str, Any], memory: dict[str, dict[str, float]], cfg: 
         if num in blocks and den in blocks:
             ratios[f"{num}/{den}"] = _spread([a["step_s"] / b["step_s"]
                                               for a, b in zip(blocks[num], blocks[den], strict=True)])
+    from wam4d.bench.arithmetic import floor
+
     return {"modes": modes, "ratios": ratios, "teacher": timing.get("teacher"),
+            "arithmetic": floor(timing.get("macs", {})),
             "train_config": to_dict(cfg), "bench_config": to_dict(bench),
             "hardware": _hardware(), "environment": environment()}
 
@@ -286,17 +303,33 @@ def _hardware() -> dict[str, Any]:
 
 
 def judge(result: dict[str, Any]) -> dict[str, Any] | None:
-    """cached/baseline against :data:`TIME_GOAL`: verdict and whether the interval can tell."""
+    """cached/baseline against the goal on top of the model's floor (module docstring):
+    verdict, what it was judged against (``basis``) and whether the interval can tell."""
     ratio = result["ratios"].get("cached/baseline")
     if ratio is None:
         return None
-    limit = 1 + TIME_GOAL
+    floor = (result.get("arithmetic") or {}).get("floor")
+    limit = round(1 + TIME_GOAL + max(floor or 0.0, 0.0), 4)
+    goal = f"{100 * TIME_GOAL:g} %"
+    if floor is None:
+        basis = f"the {goal} goal alone (no arithmetic floor recorded with this measurement)"
+    else:
+        basis = (f"the {goal} goal on top of this model's floor: the alignment adds {100 * floor:.1f} % "
+                 f"to a step's multiply-adds (projectors and loss products, counted on one step of "
+                 f"each mode), a cost no implementation avoids at this size")
     blocks = int(result.get("bench_config", {}).get("blocks", 0)) or None
     verdict = "holds" if ratio["max"] <= limit else "fails" if ratio["min"] > limit else "undecided"
     if blocks == 1:
         verdict = "undecided"
-    return {"ratio": "cached/baseline", "limit": limit, "verdict": verdict, "blocks": blocks,
+    short = goal if floor is None else f"{goal} above this model's {100 * floor:.1f} % floor"
+    return {"ratio": "cached/baseline", "limit": limit, "floor": floor, "basis": basis, "short": short,
+            "verdict": verdict, "blocks": blocks,
             "too_wide": blocks == 1 or ratio["max"] - ratio["min"] > 2 * TIME_GOAL, **ratio}
+
+
+def goal_line(j: dict[str, Any]) -> str:
+    """The verdict as one sentence that says what it judged against."""
+    return f"cached/baseline <= {j['limit']:g}, {j['basis']}"
 
 
 def cost_warnings(result: dict[str, Any]) -> list[str]:
@@ -304,7 +337,7 @@ def cost_warnings(result: dict[str, Any]) -> list[str]:
     j = judge(result)
     if j is None or not j["too_wide"]:
         return []
-    goal = f"the goal (cached within {100 * TIME_GOAL:g} % of baseline, ratio <= {j['limit']:g})"
+    goal = f"the goal (cached/baseline <= {j['limit']:g}: {j['short']})"
     if j["blocks"] == 1:
         return [f"bench cost: cached/baseline {j['median']:.3f} from a single block: no interval, so "
                 f"it cannot be judged against {goal}; set bench.blocks >= 3"]
@@ -345,7 +378,7 @@ def markdown(result: dict[str, Any]) -> str:
               f"Hardware: {describe_hardware(hw)}. Memory: {_memory_note(modes, mem_key)}."]
     j = judge(result)
     if j is not None:
-        lines += ["", f"Goal: cached/baseline <= {j['limit']:g}: **{j['verdict']}**."]
+        lines += ["", f"Goal: {goal_line(j)}: **{j['verdict']}**."]
     lines += [f"\n**Warning:** {w}" for w in cost_warnings(result)]
     return "\n".join(lines) + "\n"
 
@@ -372,8 +405,11 @@ def bench_cost(bench: BenchConfig, overwrite: bool = False) -> dict[str, Any]:
     out = Path(bench.output)
     if (out / "cost.json").exists() and not overwrite:
         raise Wam4dError(f"{out}/cost.json exists; pass --overwrite to measure again")
-    out.mkdir(parents=True, exist_ok=True)
     cfg = run_config(bench)
+    check_apart(out, "bench.output", {"bench.train_run": bench.train_run,
+                                      "the run's train.dataset": cfg.dataset,
+                                      "the run's train.cache": cfg.cache if set(bench.modes) - {"baseline"} else ""})
+    out.mkdir(parents=True, exist_ok=True)
     write_resolved_config(out, "bench", bench, extra={"train_config": cfg})
     memory = probe_in_subprocesses(cfg, bench.modes, bench.memory_steps, out)
     timing = time_modes(cfg, bench, out)

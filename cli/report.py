@@ -180,7 +180,7 @@ def add_videos(s: Section, root: Path, condition: str, clips: list[Any]) -> None
 
 
 def cost_section(root: Path) -> Section:
-    from wam4d.bench.cost import cost_warnings, judge
+    from wam4d.bench.cost import cost_warnings, goal_line, judge
     from wam4d.provenance import describe_hardware
 
     s = Section("Training cost: baseline vs cached vs online")
@@ -201,8 +201,7 @@ def cost_section(root: Path) -> Section:
         f"{k} {v['median']:.3f} [{v['min']:.3f}-{v['max']:.3f}]" for k, v in res["ratios"].items()))
     goal = judge(res)
     if goal is not None:
-        s.paragraphs.append(f"Goal: cached/baseline step time &le; {goal['limit']:g} (a cached step costs "
-                            f"at most {100 * (goal['limit'] - 1):g} % more): <b>{goal['verdict']}</b> "
+        s.paragraphs.append(f"Goal: {html.escape(goal_line(goal))}: <b>{goal['verdict']}</b> "
                             f"over {goal['blocks'] or '?'} block(s).")
     s.paragraphs.append("Hardware: " + html.escape(describe_hardware(res.get("hardware", {}))) + ".")
     s.warnings += cost_warnings(res)

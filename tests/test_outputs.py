@@ -263,3 +263,18 @@ def test_train_never_writes_into_its_dataset(tiny_dataset, tmp_path, capsys):
                             f"train.output: {ds}/run lies inside train.dataset ({ds})", tmp_path, capsys)
     refused_writing_nothing([*train, f"--train.output={ds.parent}", "--overwrite"],
                             f"train.output: {ds.parent} contains train.dataset ({ds})", tmp_path, capsys)
+
+
+def test_bench_never_writes_into_the_run_it_measures(tiny_checkpoint, tmp_path):
+    """Drill 9: the cost benchmark's output inside the train run it reads is refused first."""
+    from wam4d.bench.cost import bench_cost
+    from wam4d.config import BenchConfig
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_checkpoint, run)
+    before = snapshot(tmp_path)
+    cfg = BenchConfig(train_run=str(run), output=str(run / "bench"), modes=("baseline",), warmup_steps=0,
+                      block_steps=1, block_warmup=0, blocks=1, memory_steps=1)
+    with pytest.raises(Wam4dError, match=f"bench.output: {run}/bench lies inside bench.train_run"):
+        bench_cost(cfg)
+    assert snapshot(tmp_path) == before

@@ -108,6 +108,9 @@ def test_cost_table_has_three_modes_and_paired_ratios(tiny_run):
     assert cost["modes"]["online"]["teacher_calls_per_step"] > 0
     assert cost["modes"]["cached"]["teacher_calls_per_step"] == 0
     assert cost["modes"]["cached"]["extra_trainable_mib"] > 0 == cost["modes"]["baseline"]["extra_trainable_mib"]
+    arithmetic = cost["arithmetic"]  # one counted step per mode: the floor of cached/baseline
+    assert arithmetic["cached_macs"] > arithmetic["baseline_macs"] > 0
+    assert arithmetic["floor"] == pytest.approx(arithmetic["cached_macs"] / arithmetic["baseline_macs"] - 1)
     for mode in cost["modes"].values():
         assert mode["memory"]["peak_rss_mb"] > 0 and mode["step_s"]["median"] > 0
         # the peak is of the training steps, not of start-up (which is the same for every mode)
@@ -115,27 +118,55 @@ def test_cost_table_has_three_modes_and_paired_ratios(tiny_run):
 
 
 def test_a_cost_ratio_without_a_usable_interval_is_reported(resumed_run):
-    """The tiny profile measures one block: no interval, so the goal cannot be judged."""
+    """The tiny profile measures one block: no interval, so the goal cannot be judged. The goal
+    is the tiny preset's own: 1.5 % on top of the share of multiply-adds the alignment adds."""
     root, *_, logged = resumed_run
     cost = json.loads((root / "bench" / "cost.json").read_text())
-    assert cost["goal"]["verdict"] == "undecided" and cost["goal"]["limit"] == 1.015
+    floor = cost["arithmetic"]["floor"]
+    assert cost["goal"]["verdict"] == "undecided" and cost["goal"]["floor"] == floor > 0.015
+    assert cost["goal"]["limit"] == round(1.015 + floor, 4)
     assert len(cost["warnings"]) == 1 and "from a single block: no interval" in cost["warnings"][0]
     assert cost["warnings"][0] in logged
-    assert f"**Warning:** {cost['warnings'][0]}" in (root / "bench" / "cost.md").read_text()
+    md = (root / "bench" / "cost.md").read_text()
+    assert f"**Warning:** {cost['warnings'][0]}" in md
+    said = (f"Goal: cached/baseline <= {cost['goal']['limit']:g}, the 1.5 % goal on top of this "
+            f"model's floor: the alignment adds {100 * floor:.1f} % to a step's multiply-adds")
+    assert said in md and said in (root / "report.md").read_text()
 
 
 def test_a_cost_interval_wider_than_the_goal_is_reported_and_a_narrow_one_is_not():
-    """On the recorded base-preset measurement (5 blocks, 0.939-1.053) and on it made narrow."""
+    """On the recorded base-preset measurement (5 blocks, 0.939-1.053) and on it made narrow;
+    recorded before floors were counted, it is judged against 1.5 % alone and says so."""
     from wam4d.bench.cost import cost_warnings, judge
 
     recorded = json.loads((ROOT / "results" / "bench_cost" / "base_cpu" / "cost.json").read_text())
     wide = cost_warnings(recorded)
     assert len(wide) == 1 and "1.008 [0.939-1.053] over 5 blocks: the interval is wider than" in wide[0]
     assert "cannot tell whether the goal holds" in wide[0] and judge(recorded)["verdict"] == "undecided"
+    assert judge(recorded)["limit"] == 1.015 and "no arithmetic floor recorded" in judge(recorded)["basis"]
     narrow = {**recorded, "ratios": {"cached/baseline": {"median": 1.004, "min": 0.998, "max": 1.012}}}
     assert cost_warnings(narrow) == [] and judge(narrow)["verdict"] == "holds"
     above = {**recorded, "ratios": {"cached/baseline": {"median": 1.124, "min": 1.072, "max": 1.176}}}
     assert judge(above)["verdict"] == "fails" and "only the verdict (fails" in cost_warnings(above)[0]
+
+
+def test_each_preset_is_judged_against_its_own_floor():
+    """The default preset's projectors are 3.9 % of its step's multiply-adds: a cached step 2-5 %
+    dearer than baseline fails the 1.5 % goal of wider models but is within this preset's, and a
+    cost beyond floor + 1.5 % still fails, naming the floor. base (0.3 %) keeps about 1.5 %."""
+    from wam4d.bench.cost import goal_line, judge
+
+    ratio = {"cached/baseline": {"median": 1.035, "min": 1.02, "max": 1.05}}
+    default = {"ratios": ratio, "bench_config": {"blocks": 12}, "arithmetic": {"floor": 0.0387}}
+    assert judge({**default, "arithmetic": None})["verdict"] == "fails"  # against 1.015
+    j = judge(default)
+    assert j["verdict"] == "holds" and j["limit"] == 1.0537
+    assert goal_line(j).startswith("cached/baseline <= 1.0537, the 1.5 % goal on top of this model's "
+                                   "floor: the alignment adds 3.9 % to a step's multiply-adds")
+    loaded = {**default, "ratios": {"cached/baseline": {"median": 1.202, "min": 1.162, "max": 1.242}}}
+    assert judge(loaded)["verdict"] == "fails"
+    base = {**default, "arithmetic": {"floor": 0.0031}}
+    assert judge(base)["limit"] == 1.0181 and judge(base)["verdict"] == "fails"
 
 
 def test_train_warnings_of_the_tiny_run_are_logged_and_reported(resumed_run):
