@@ -46,7 +46,7 @@ from typing import Any
 
 from wam4d.code_version import code_identity
 from wam4d.config import PERTURBATION_NAMES, EvalConfig, PipelineConfig
-from wam4d.configtools import ConfigError, build, load_yaml, to_dict
+from wam4d.configtools import ConfigError, build, load_yaml, path_component, to_dict
 from wam4d.eval import ANALYSES as EVAL_ANALYSES
 from wam4d.eval.perturb import IMAGE_DRAWS
 from wam4d.fingerprint import digest, identity
@@ -167,6 +167,7 @@ def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> 
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; valid: {', '.join(sorted(TOP_KEYS))}")
     name = str(doc.get("name") or path.stem)
+    path_component(name, f"{where}: name")  # names the results folder: `..` would be its parent
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise ConfigError(f"{where}: name {name!r} may only hold letters, digits, '_', '-', '.'")
     base: dict[str, Any] = {}

@@ -1,7 +1,7 @@
 """The rollout worker processes, with the policy in each of them or in this process.
 
 Every worker takes jobs from one shared queue and runs them in lockstep on its
-``eval.batch_envs`` slots (:func:`wam4d.eval.rollout.lockstep`), sending each
+``eval.batch_envs`` slots (:func:`wam4d.eval.worker.lockstep`), sending each
 record back as its episode ends. Where the policy runs (``Settings.policy_host``):
 
 - ``worker``: each worker loads its own copy (one torch thread) and answers its
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from wam4d.eval import rollout
+from wam4d.eval import worker
 from wam4d.eval.episode import Settings
 from wam4d.eval.policies import PolicySpec
 
@@ -62,7 +62,7 @@ def policy_host(policy: str, host: str, device: str, videopred: bool = False) ->
     return host
 
 
-def _queued(jobs: Any) -> Iterator[rollout.Job]:
+def _queued(jobs: Any) -> Iterator[worker.Job]:
     while (job := jobs.get()) is not None:
         yield job
 
@@ -72,8 +72,8 @@ def _serve(index: int, spec: PolicySpec, settings: Settings, jobs: Any, results:
     """A worker process: jobs from ``jobs`` until its end mark, records into ``results``."""
     try:
         remote = RemotePolicy(index, results, answers) if answers is not None else None
-        rollout._init_worker(spec, settings, remote)
-        for rec in rollout.lockstep(_queued(jobs), settings.batch_envs):
+        worker._init_worker(spec, settings, remote)
+        for rec in worker.lockstep(_queued(jobs), settings.batch_envs):
             results.put(("record", rec))
         results.put(("done", index))
     except BaseException as err:  # the parent raises it (as it is, where it pickles)
@@ -83,7 +83,7 @@ def _serve(index: int, spec: PolicySpec, settings: Settings, jobs: Any, results:
             err = RuntimeError(f"{type(err).__name__}: {err}")
         results.put(("error", err))
     finally:
-        rollout.close_worker()
+        worker.close_worker()
 
 
 def _answer(policy: Any, asks: dict[int, tuple[Any, ...]], answers: list[Any]) -> None:
@@ -100,7 +100,7 @@ def _answer(policy: Any, asks: dict[int, tuple[Any, ...]], answers: list[Any]) -
     asks.clear()
 
 
-def run_pool(jobs: list[rollout.Job], spec: PolicySpec, settings: Settings, workers: int,
+def run_pool(jobs: list[worker.Job], spec: PolicySpec, settings: Settings, workers: int,
              policy: Any = None) -> Iterator[dict[str, Any]]:
     """Records of ``jobs`` run by ``workers`` processes, in the order they finish."""
     ctx = mp.get_context("spawn")

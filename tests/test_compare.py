@@ -13,6 +13,7 @@ import yaml
 
 import wam4d.compare.run as compare
 import wam4d.eval.rollout as rollout
+import wam4d.eval.worker as worker
 from wam4d.cli.commands import main
 from wam4d.compare.plan import load_experiment
 from wam4d.errors import Wam4dError
@@ -85,8 +86,8 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
 
     # 2) killed inside an evaluation: the third episode of baseline seed 1's suite fails
     monkeypatch.setattr(compare, "_train", Counter(train.fn))
-    episodes = Counter(rollout.start_job, fail_at=3)
-    monkeypatch.setattr(rollout, "start_job", episodes)
+    episodes = Counter(worker.start_job, fail_at=3)
+    monkeypatch.setattr(worker, "start_job", episodes)
     with pytest.raises(Wam4dError, match="injected"):
         compare.run_experiment(exp, command="wam4d compare tiny.yaml")
     kept = rollout.read_episodes(work / "eval" / "suite" / "baseline-s1" / "clean")
@@ -96,7 +97,7 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     train3 = Counter(train.fn)
     episodes3 = Counter(episodes.fn)
     monkeypatch.setattr(compare, "_train", train3)
-    monkeypatch.setattr(rollout, "start_job", episodes3)
+    monkeypatch.setattr(worker, "start_job", episodes3)
     compare.run_experiment(exp, command="wam4d compare tiny.yaml")
     assert [c[0].output for c in train3.calls] == [str(work / "train" / "rand" / "s1")]
     # baseline-s1: 2 missing suite episodes + 2 videopred; rand-s1: 4 suite + 2 videopred
@@ -155,7 +156,7 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     assert plan.count(", kept)") == 15 and "fresh   train/rand/s1" in plan
     train4, episodes4 = Counter(train.fn), Counter(episodes.fn)
     monkeypatch.setattr(compare, "_train", train4)
-    monkeypatch.setattr(rollout, "start_job", episodes4)
+    monkeypatch.setattr(worker, "start_job", episodes4)
     compare.run_experiment(exp, command="wam4d compare tiny.yaml")
     assert [c[0].output for c in train4.calls] == [str(work / "train" / "rand" / "s1")]
     assert len(episodes4.calls) == 4 + 2  # rand-s1's suite and video prediction
@@ -184,6 +185,23 @@ def test_control_caveat_flags_a_control_on_other_batches(tmp_path, tiny_dataset)
     doc["arms"][0]["overrides"] = {"train.align.lambda_motion": 0.0, "train.align.lambda_dest": 0.0}
     path.write_text(yaml.safe_dump(doc))
     assert caveat() == ""
+
+
+def test_an_experiment_name_cannot_make_its_folders_escape(tmp_path, tiny_dataset):
+    """An experiment named `..` set results_dir to the working directory (and --commit would
+    `git add` all of it)."""
+    from wam4d.configtools import ConfigError
+
+    path = tiny_experiment(tmp_path, tiny_dataset)
+    doc = yaml.safe_load(path.read_text())
+    for bad in ("..", "."):
+        doc["name"] = bad
+        path.write_text(yaml.safe_dump(doc))
+        with pytest.raises(ConfigError, match="name"):
+            load_experiment(path)
+    doc["name"] = "tiny.v2"
+    path.write_text(yaml.safe_dump(doc))
+    assert load_experiment(path).name == "tiny.v2"
 
 
 def _claims_row(report, comparison, claim):
