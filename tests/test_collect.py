@@ -179,9 +179,10 @@ def test_collect_records_a_content_identity(tiny_dataset, tmp_path):
     files = set(record["files"])
     assert {"meta/info.json", "data/chunk-000/file-000.parquet",
             f"videos/{CAM}/chunk-000/file-000.mp4"} <= files
-    assert not any(f.startswith("meta/wam4d_") or f.startswith("geometry.zarr") for f in files)
+    assert not any(f.startswith("meta/wam4d_") for f in files)
+    assert "geometry.zarr/episode_000000/corner3/depth/zarr.json" in files  # the teachers read it
     copy = tmp_path / "dataset"
-    shutil.copytree(tiny_dataset, copy, ignore=shutil.ignore_patterns("geometry.zarr"))
+    shutil.copytree(tiny_dataset, copy)
     assert dataset_id.identity(copy)["digest"] == record["digest"]  # the same dataset elsewhere
     os.utime(copy / "meta/info.json", ns=(1, 1))  # touched, same bytes: re-hashed, same identity
     assert dataset_id.identity(copy)["digest"] == record["digest"]

@@ -129,9 +129,10 @@ def test_corrupt_checkpoint_is_refused_naming_the_file(tiny_checkpoint, tmp_path
     assert ck.load_checkpoint(run)["step"] < int(path.stem.split("_")[1])
 
 
-def test_checkpoint_without_a_recorded_hash_still_loads(tiny_checkpoint, tmp_path):
+def test_checkpoint_from_before_hashes_still_loads(tiny_checkpoint, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(tiny_checkpoint, run)
     path = ck.latest_checkpoint(run)
-    ck.hash_path(path).unlink()  # as written before checkpoints carried one
+    ck.hash_path(path).unlink()  # as written before checkpoints carried one (format 1)
+    torch.save({**torch.load(path, weights_only=True), "format": 1}, path)
     assert ck.load_checkpoint(path)["step"] == 4
