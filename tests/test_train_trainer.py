@@ -221,6 +221,8 @@ def test_sweeps_from_the_cli(tmp_path, tiny_dataset):
                                       "layer=2_lambda_dest=0", "layer=2_lambda_dest=0.01"]
     assert combos[1][1].align.lambda_dest == 0.01 and combos[2][1].align.layer == 2
     assert combos[3][1].output == str(tmp_path / "sw" / "layer=2_lambda_dest=0.01")
+    with pytest.raises(ConfigError, match="the run folder.*holds a path separator"):
+        sweep_configs(base, ["cache=../../elsewhere,x"])  # a value would put a run outside train.output
     cfg = tiny_train_config(tmp_path / "cli", tiny_dataset, steps=1)
     args = [f"--train.{k}={v}" for k, v in (("dataset", cfg.dataset), ("output", cfg.output),
                                               ("mode", "baseline"), ("preset", "tiny"),

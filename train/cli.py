@@ -19,7 +19,7 @@ log = get_logger("wam4d.train")
 def sweep_configs(cfg: TrainConfig, sweeps: list[str]) -> list[tuple[str, TrainConfig]]:
     """``["align.layer=1,2", "align.lambda_dest=0,0.01"]`` -> one config per combination."""
     from wam4d.config import parse_override
-    from wam4d.configtools import apply_override, build
+    from wam4d.configtools import apply_override, build, path_component
 
     axes = []
     for text in sweeps:
@@ -29,7 +29,8 @@ def sweep_configs(cfg: TrainConfig, sweeps: list[str]) -> list[tuple[str, TrainC
     out = []
     for combo in itertools.product(*axes):
         raw = to_dict(cfg)
-        name = "_".join(f"{k.split('.')[-1]}={v}" for k, v in combo)
+        name = path_component("_".join(f"{k.split('.')[-1]}={v}" for k, v in combo),
+                              f"--sweep {', '.join(sweeps)}: the run folder")  # one folder in train.output
         for k, v in combo:
             apply_override(raw, k, v)
         raw["output"] = str(Path(cfg.output) / name)
