@@ -211,12 +211,13 @@ def _stages(cfg: PipelineConfig) -> dict[str, Stage]:
         remove_output(Path(cfg.eval.output) / "suite" / model_name(cfg.eval), "eval", [cfg.eval.checkpoint])
 
     from wam4d.eval.runner import model_name
+    from wam4d.extract.job import remove_cache
 
     root = Path(cfg.run.root)
     return {
         "collect": Stage(cfg.collect, collect, clear_collect, (Path(cfg.collect.output),)),
         "extract": Stage((cfg.extract, cfg.store), lambda resume: extract_stage(cfg, resume),
-                         lambda: remove_output(cfg.extract.output, "extract", [cfg.extract.dataset]),
+                         lambda: remove_cache(cfg.extract.output, cfg.extract.dataset),
                          (Path(cfg.extract.output),)),
         "train": Stage(cfg.train, train,
                        lambda: remove_output(cfg.train.output, "train", [cfg.train.dataset, cfg.train.cache]),
@@ -264,7 +265,9 @@ def run_pipeline(cfg: PipelineConfig, from_stage: str | None = None,
             print(f"[run] {name:8s} resuming the interrupted run ...", flush=True)
         else:
             stage.clear()  # not yet recorded as started: an interrupted clear is redone
-            print(f"[run] {name:8s} running ...", flush=True)
+            why = (" (its configuration, code version or an earlier stage changed)"
+                   if record.get("fingerprint") not in (None, fp) else "")
+            print(f"[run] {name:8s} running{why} ...", flush=True)
         state["stages"][name] = {"fingerprint": fp, "status": "started"}
         write_json_atomic(state_path, state)
         start = time.time()

@@ -198,6 +198,14 @@ def match_dataset(plan: Plan, out: Path) -> bool:
     return vouch
 
 
+def remove_cache(out: str | Path, dataset: str | Path) -> None:
+    """Delete a cache wam4d extracted (refused otherwise, :func:`wam4d.outputs.remove_output`)
+    with the records it keeps beside it, so that a new cache can be built at ``out``."""
+    remove_output(out, "extract", inputs=[dataset])
+    for name in (L.EXTRACT_CONFIG, SUMMARY_FILE):
+        L.beside(out, name).unlink(missing_ok=True)
+
+
 # -- distribution -----------------------------------------------------------
 def _dist() -> Any:
     """torch.distributed when running under torchrun with WORLD_SIZE > 1, else None."""

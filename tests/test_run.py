@@ -290,6 +290,18 @@ def test_a_bumped_code_version_runs_its_stage_and_later_again(tiny_run, capsys, 
         assert re.search(rf"\[run\] {s}\s+up to date", out), s
     for s in ("eval", "bench", "report"):
         assert re.search(rf"\[run\] {s}\s+done in", out), s
+    assert re.search(r"\[run\] eval\s+running \(its configuration, code version or an earlier", out)
     assert run(tiny_run) == 0  # and now it is the recorded state
     out = capsys.readouterr().out
     assert all(re.search(rf"\[run\] {s}\s+up to date", out) for s in STAGES), out
+
+
+def test_from_extract_rebuilds_the_cache_and_its_records(tiny_run, capsys):
+    """Redoing extract deleted the cache but left its records beside it, which the new cache
+    then refused to replace: the run root stayed without a cache."""
+    assert run(tiny_run, "--from", "extract") == 0
+    out = capsys.readouterr().out
+    assert re.search(r"\[run\] collect\s+up to date", out)
+    for s in ("extract", "train", "eval", "bench", "report"):
+        assert re.search(rf"\[run\] {s}\s+done in", out), s
+    assert (tiny_run / "cache.extract_summary.json").exists()
