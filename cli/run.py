@@ -45,6 +45,7 @@ from wam4d.errors import Wam4dError
 from wam4d.fingerprint import digest
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
+from wam4d.threads import usable_cores
 
 log = get_logger("wam4d.run")
 
@@ -141,7 +142,7 @@ def outputs_identity(paths: list[Path]) -> str:
 
 def extract_stage(cfg: PipelineConfig, resume: bool) -> int:
     """Extraction, over one torchrun rank per core (``run.extract_ranks``) when that is > 1."""
-    ranks = cfg.run.extract_ranks or os.cpu_count() or 1
+    ranks = cfg.run.extract_ranks or usable_cores()
     if ranks <= 1:
         from wam4d.extract.job import extract, report
 

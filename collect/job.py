@@ -58,6 +58,7 @@ from wam4d.store.geometry import SIDECAR_NAME
 from wam4d.store.image_stats import rewrite_image_stats
 from wam4d.store.sidecar import CameraFrames, EpisodeGeometry, Sidecar, episode_key
 from wam4d.store.video_codecs import check_video_codecs
+from wam4d.threads import usable_cores
 
 log = get_logger("wam4d.collect")
 
@@ -339,7 +340,7 @@ def collect(cfg: CollectConfig, *, resume: bool = False, overwrite: bool = False
     slots = plan_slots(cfg)
     markers = {s.index: m for s in slots if (m := _read_marker(parts, s)) is not None}
     todo = [s for s in slots if s.index not in markers]
-    workers = min(cfg.workers or os.cpu_count() or 1, max(len(todo), 1))
+    workers = min(cfg.workers or usable_cores(), max(len(todo), 1))
     start = time.time()
     if todo:
         log.info("recording %d episodes (%d already done) with %d worker(s)", len(todo),

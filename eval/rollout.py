@@ -50,6 +50,7 @@ from wam4d.eval.worker import (  # noqa: F401 (re-exported)
     lockstep,
 )
 from wam4d.progress import bar
+from wam4d.threads import usable_cores
 
 
 def _iter_results(jobs: list[Job], spec: PolicySpec, settings: Settings, workers: int,
@@ -186,7 +187,7 @@ def run_jobs(jobs: list[Job], spec: PolicySpec, settings: Settings, cond_dirs: d
     """
     if not jobs:
         return
-    workers = max(1, min(workers or os.cpu_count() or 1, -(-len(jobs) // settings.batch_envs)))
+    workers = max(1, min(workers or usable_cores(), -(-len(jobs) // settings.batch_envs)))
     for d in cond_dirs.values():
         Path(d).mkdir(parents=True, exist_ok=True)
     progress = bar(total=len(jobs), desc=desc, unit="ep")

@@ -30,6 +30,7 @@ from wam4d.fingerprint import resumable_fields
 from wam4d.outputs import check_apart, check_removable, claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_resolved_config
+from wam4d.threads import usable_cores, wait_policy_warning
 from wam4d.train import checkpoint as ck
 from wam4d.train import parallel
 from wam4d.train.build import RunParts, build_run
@@ -66,8 +67,10 @@ class Trainer:
         self.owns_group = parallel.init_process_group(self.world, self.device, cfg.parallel)
         # float32 sums split over another thread count round differently on some CPUs: a run
         # continues bit for bit only on the threads it had (recorded in every checkpoint)
-        self.threads = cfg.threads or max(1, (os.cpu_count() or 1) // self.world)
+        self.threads = cfg.threads or max(1, usable_cores() // self.world)
         torch.set_num_threads(self.threads)
+        if (why := wait_policy_warning()) and self.rank == 0:
+            log.warning("%s", why)
         self.run_dir = Path(cfg.output)
         check_apart(cfg.output, "train.output", self._inputs())  # before anything is written
         if self.rank == 0 and self.run_dir.is_dir():  # a run there: no second writer, no delete under it

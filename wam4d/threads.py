@@ -47,3 +47,33 @@ def fixed_threads(n: int) -> Iterator[None]:
     finally:
         torch.set_num_threads(torch_before)
         cv2.setNumThreads(cv_before)
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity, as taskset or a container sets it)."""
+    import os
+
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+def wait_policy_warning() -> str | None:
+    """Why this process's OpenMP threads may spin beside other jobs, or None when they sleep.
+
+    ``wam4d/__init__`` sets ``OMP_WAIT_POLICY=PASSIVE`` before torch loads; a script that
+    imported torch first, or a user's ``OMP_WAIT_POLICY=ACTIVE``, keeps spinning waits.
+    """
+    import os
+
+    import wam4d
+
+    policy = os.environ.get("OMP_WAIT_POLICY", "").upper()
+    if wam4d.LATE_WAIT_POLICY:
+        return ("torch was imported before wam4d, so its OpenMP threads spin while they wait and "
+                "this job slows 10x or more beside another busy process; import wam4d first or "
+                "set OMP_WAIT_POLICY=PASSIVE (results/bench_shared)")
+    if policy not in ("PASSIVE", "FALSE"):
+        return (f"OMP_WAIT_POLICY={policy}: OpenMP threads spin while they wait, and this job slows "
+                "10x or more beside another busy process (results/bench_shared)")
+    return None
