@@ -111,8 +111,8 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
     # motion_threshold: null  # relative teacher motion ||dz|| / ||z|| above which an entry moves; null = 1e-3
 
 eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
-  # policy: checkpoint  # 'expert' runs the benchmark's scripted expert through the same loop (sanity check and reference row)
-  # checkpoint: runs/default/train  # run directory or checkpoint file
+  # policy: checkpoint  # 'checkpoint': a wam4d checkpoint; 'lerobot': a LeRobot pretrained-policy folder (lerobot-train's checkpoints/<step>/pretrained_model, eval/README.md); 'expert' runs the benchmark's scripted expert through the same loop (sanity check and reference row)
+  # checkpoint: runs/default/train  # run directory or checkpoint file; with policy=lerobot a pretrained_model folder (or a lerobot-train output_dir: its checkpoints/last)
   # benchmark: ''  # simulator benchmark; empty = the one the checkpoint's dataset was collected in (anything else is an error)
   # dataset: ''  # training dataset root; empty = the one the checkpoint records
   # cache: ''  # feature cache for probe/similarity; empty = the checkpoint's

@@ -61,6 +61,10 @@ def inputs_of(command: str, cfg: PipelineConfig, args: argparse.Namespace) -> li
                              "train one with `wam4d train` or set --eval.checkpoint=PATH to a run "
                              "directory or checkpoint file (or --eval.policy=expert for the "
                              "scripted expert)"))
+        elif e.policy == "lerobot":
+            out.append(Input("eval.checkpoint", e.checkpoint, "path",
+                             "set --eval.checkpoint=PATH to a LeRobot pretrained-policy folder "
+                             "(lerobot-train writes <output_dir>/checkpoints/<step>/pretrained_model)"))
         if e.dataset:
             out.append(_dataset("eval.dataset", e.dataset))
         if e.cache:

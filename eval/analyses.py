@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from wam4d.config import EvalConfig
+from wam4d.errors import Wam4dError
 from wam4d.eval import ANALYSES
 from wam4d.eval.runner import (
     Context,
@@ -205,6 +206,9 @@ def evaluate(cfg: EvalConfig, analysis: str = "rollouts", *, resume: bool = Fals
     empty means the one the checkpoint was trained on.
     """
     ANALYSES.check(analysis)
+    if analysis in ("probe", "similarity") and cfg.policy != "checkpoint":
+        raise Wam4dError(f"eval {analysis} reads the block tokens of a wam4d checkpoint; "
+                         f"eval.policy={cfg.policy} has none (use eval.policy=checkpoint)")
     ctx = prepare(cfg)
     ctx.feature = feature
     return ANALYSES.get(analysis)(ctx, resume=resume, overwrite=overwrite)

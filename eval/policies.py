@@ -7,7 +7,8 @@ observation as ``privileged=`` (only the scripted expert does), and
 ``predict_video`` for video-prediction analyses.
 
 :class:`PolicySpec` is the picklable recipe a worker process uses to build
-its own copy (a checkpoint path or the scripted expert).
+its own copy (a checkpoint path, a LeRobot pretrained-policy folder
+(:mod:`wam4d.eval.lerobot_policy`) or the scripted expert).
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ EXPERTS = {"metaworld": ExpertPolicy, "libero": LiberoExpertPolicy}
 
 @dataclass(frozen=True)
 class PolicySpec:
-    """How to build a policy in any process: ``kind`` is 'checkpoint' or 'expert'."""
+    """How to build a policy in any process: ``kind`` is 'checkpoint', 'lerobot' or 'expert'."""
 
     kind: str
     path: str = ""
@@ -98,7 +99,11 @@ class PolicySpec:
             from wam4d.train.policy import load_policy
 
             return load_policy(self.path, device=self.device)
-        raise Wam4dError(f"unknown policy kind {self.kind!r}; use 'checkpoint' or 'expert'")
+        if self.kind == "lerobot":
+            from wam4d.eval.lerobot_policy import load_lerobot_policy
+
+            return load_lerobot_policy(self.path, device=self.device)
+        raise Wam4dError(f"unknown policy kind {self.kind!r}; use 'checkpoint', 'lerobot' or 'expert'")
 
 
 @dataclass(frozen=True)
@@ -199,6 +204,43 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
     return PolicyInfo(tasks=tuple(policy.tasks), camera=camera_name(key, prov), camera_key=key,
                       image_size=size, dataset_root=dataset if prov is not None else "",
                       codec=codec, demo_seeds=seeds, identity=identity, benchmark=benchmark,
+                      demo_scenes=_demo_scenes(prov, benchmark))
+
+
+def lerobot_info(policy: Any, path: str, dataset_override: str = "") -> PolicyInfo:
+    """Facts about a loaded LeRobot policy, its training data read from ``train_config.json``
+    and the dataset's wam4d collect provenance (``eval.dataset`` overrides the dataset)."""
+    from wam4d.envs.benchmarks import of_dataset
+    from wam4d.eval.lerobot_policy import STATE_KEY, identity, training_dataset
+    from wam4d.store.dataset_meta import read_info
+
+    folder = policy.folder
+    dataset = dataset_override or training_dataset(folder)
+    if dataset_override and not Path(dataset_override).exists():
+        raise Wam4dError(f"eval.dataset: {dataset_override} does not exist")
+    prov, seeds = _dataset_facts(dataset)
+    _, h, w = policy.image_shape
+    if h != w:
+        raise Wam4dError(f"{folder}: trained on {h}x{w} frames; simulator rendering is square")
+    where = f"eval.checkpoint {path}"
+    if prov is not None:
+        if int(prov.get("image_size", h)) != h:
+            raise Wam4dError(f"{where}: the policy reads {h} px frames but dataset {dataset} holds "
+                             f"{prov['image_size']} px; set eval.dataset to its training dataset")
+        feats = read_info(dataset).get("features", {})
+        if policy.image_key not in feats:
+            raise Wam4dError(f"{where}: the policy reads {policy.image_key}, which dataset {dataset} "
+                             "does not hold; set eval.dataset to its training dataset")
+        state = feats.get(STATE_KEY, {}).get("shape", [0])
+        if policy.state_dim and int(state[0]) != policy.state_dim:
+            raise Wam4dError(f"{where}: the policy's {STATE_KEY} has {policy.state_dim} values, dataset "
+                             f"{dataset}'s {state[0]}; set eval.dataset to its training dataset")
+    benchmark = of_dataset(prov, policy.action_dim, where)
+    return PolicyInfo(tasks=tuple((prov or {}).get("tasks", ())),
+                      camera=camera_name(policy.image_key, prov), camera_key=policy.image_key,
+                      image_size=h, dataset_root=dataset if prov is not None else "",
+                      codec=str((prov or {}).get("codec", "")), demo_seeds=seeds,
+                      identity=identity(folder, policy.doc), benchmark=benchmark,
                       demo_scenes=_demo_scenes(prov, benchmark))
 
 

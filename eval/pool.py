@@ -53,9 +53,10 @@ class RemotePolicy:
 
 def policy_host(policy: str, host: str, device: str, videopred: bool = False) -> str:
     """Where the policy of worker processes runs: ``eval.policy_host``, with ``auto`` = ``main``
-    on a CUDA device. The scripted experts read the simulator and video prediction scores each
-    episode with the policy, so both stay in the workers."""
-    if policy == "expert" or videopred:
+    on a CUDA device. The scripted experts read the simulator, a LeRobot policy keeps each
+    episode's observation history and action queue, and video prediction scores each episode
+    with the policy, so these stay in the workers."""
+    if policy in ("expert", "lerobot") or videopred:
         return "worker"
     if host == "auto":
         return "main" if device.startswith("cuda") else "worker"

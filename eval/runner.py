@@ -29,6 +29,7 @@ from wam4d.eval.policies import (
     check_seeds,
     checkpoint_info,
     expert_info,
+    lerobot_info,
     repeated_scenes,
 )
 from wam4d.eval.pool import policy_host
@@ -82,13 +83,18 @@ def model_name(cfg: EvalConfig) -> str:
     if cfg.policy == "expert":
         return "expert"
     path = Path(cfg.checkpoint)
-    name = (path.parent.name if path.is_file() else path.name) or "model"
+    if cfg.policy == "lerobot":
+        from wam4d.eval.lerobot_policy import model_folder_name
+
+        name = model_folder_name(path)
+    else:
+        name = (path.parent.name if path.is_file() else path.name) or "model"
     return path_component(name, "eval.name (empty: the checkpoint's folder name, so set it)")
 
 
 def prepare(cfg: EvalConfig) -> Context:
     """Load the policy, check tasks/camera/seeds against what it was trained on."""
-    where = f"eval ({cfg.policy} {cfg.checkpoint if cfg.policy == 'checkpoint' else ''})".replace(" )", ")")
+    where = f"eval ({cfg.policy} {cfg.checkpoint if cfg.policy != 'expert' else ''})".replace(" )", ")")
     name = model_name(cfg)  # checked before the policy loads
     if cfg.policy == "expert":
         from wam4d.envs.benchmarks import looks_like
@@ -97,6 +103,10 @@ def prepare(cfg: EvalConfig) -> Context:
         info = expert_info(cfg.dataset, cfg.camera, 128, cfg.benchmark or (named if not cfg.dataset else ""))
         spec = PolicySpec("expert", extra={"benchmark": info.benchmark})
         policy = spec.load()
+    elif cfg.policy == "lerobot":
+        spec = PolicySpec("lerobot", cfg.checkpoint, cfg.device)
+        policy = spec.load()  # refuses a missing folder or privileged inputs before loading
+        info = lerobot_info(policy, cfg.checkpoint, cfg.dataset)
     else:
         if not Path(cfg.checkpoint).exists():
             raise Wam4dError(f"{cfg.checkpoint}: checkpoint not found; train one with `wam4d train` "
@@ -106,14 +116,14 @@ def prepare(cfg: EvalConfig) -> Context:
         info = checkpoint_info(policy, cfg.checkpoint, cfg.dataset)
     tasks = check_request(info, cfg.tasks, cfg.camera, where, cfg.benchmark)
     check_apart(cfg.output, "eval.output", {  # before anything is written
-        "eval.checkpoint": cfg.checkpoint if cfg.policy == "checkpoint" else "",
+        "eval.checkpoint": cfg.checkpoint if cfg.policy != "expert" else "",
         "eval.dataset" if cfg.dataset else "the checkpoint's dataset (eval.dataset)":
             cfg.dataset or info.dataset_root or "", "eval.cache": cfg.cache})
     ctx = Context(cfg, spec, info, policy, name, tasks)
     check_seeds(info, tasks, ctx.seeds())
     if repeats := repeated_scenes(info, ctx.seeds()):
         log.warning("%s", repeats)
-    if not info.demo_seeds and cfg.policy == "checkpoint":
+    if not info.demo_seeds and cfg.policy != "expert":
         log.warning("no collect provenance for the training data: cannot verify that evaluation "
                     "seeds differ from demonstration seeds")
         if info.benchmark == "libero":
@@ -133,7 +143,7 @@ def _inputs(ctx: Context) -> list[str]:
     """What an evaluation reads: an ``--overwrite`` of its output must never delete these."""
     c = ctx.cfg
     paths = [c.dataset, c.cache, ctx.info.dataset_root]
-    return [p for p in paths + ([c.checkpoint] if c.policy == "checkpoint" else []) if p]
+    return [p for p in paths + ([c.checkpoint] if c.policy != "expert" else []) if p]
 
 
 def _fingerprint(ctx: Context, analysis: str, conditions: list[Condition]) -> dict[str, Any]:

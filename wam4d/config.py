@@ -206,9 +206,14 @@ class TrainConfig:
 class EvalConfig:
     """Stage 3: closed-loop rollouts, perturbations and analyses."""
 
-    policy: Literal["checkpoint", "expert"] = field(
-        "checkpoint", doc="'expert' runs the benchmark's scripted expert through the same loop (sanity check and reference row)", result=("rollouts", "suite", "clean2rand", "videopred"))
-    checkpoint: str = field("runs/default/train", doc="run directory or checkpoint file", result=False)
+    policy: Literal["checkpoint", "lerobot", "expert"] = field(
+        "checkpoint", doc="'checkpoint': a wam4d checkpoint; 'lerobot': a LeRobot pretrained-policy folder "
+        "(lerobot-train's checkpoints/<step>/pretrained_model, eval/README.md); 'expert' runs the "
+        "benchmark's scripted expert through the same loop (sanity check and reference row)",
+        result=("rollouts", "suite", "clean2rand", "videopred"))
+    checkpoint: str = field("runs/default/train", doc="run directory or checkpoint file; with "
+                            "policy=lerobot a pretrained_model folder (or a lerobot-train output_dir: "
+                            "its checkpoints/last)", result=False)
     benchmark: Literal["", "metaworld", "libero"] = field(
         "", doc="simulator benchmark; empty = the one the checkpoint's dataset was collected in "
         "(anything else is an error)", result=False)
