@@ -28,7 +28,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from wam4d.cli.inputs import check_inputs
+from wam4d.cli.inputs import check_inputs, with_extract_weights
 from wam4d.cli.keyhelp import HelpFormatter, add_key_groups
 from wam4d.config import ConfigError, PipelineConfig, given_keys, load_pipeline
 from wam4d.errors import Wam4dError
@@ -350,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
         sections: list[Any] = [None]
         if args.section is not None:
             path = getattr(args, "config", None) or default_config_path()
-            cfg: PipelineConfig = load_pipeline(path, overrides)
+            cfg: PipelineConfig = with_extract_weights(load_pipeline(path, overrides))
             names = args.section if isinstance(args.section, tuple) else (args.section,)
             sections = [cfg] if args.section == "*" else [getattr(cfg, n) for n in names]
             args.given = given_keys(path, overrides)

@@ -6,13 +6,14 @@ minute on a busy machine); a mistyped dataset path should not wait for that.
 exists and is the kind of thing expected (a dataset root with ``meta/info.json``,
 a feature cache with its ``zarr.json``, a run directory or checkpoint file). The
 stage still checks the contents (complete dataset layout, cache identity,
-checkpoint integrity) when it opens them.
+checkpoint integrity) when it opens them. :func:`with_extract_weights` gives the
+train stage the one input it may take from another section.
 """
 
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -99,3 +100,14 @@ def check_inputs(command: str, cfg: Any, args: argparse.Namespace) -> None:
         why = problem(item)
         if why is not None:
             raise Wam4dError(f"{item.field}: {why}; {item.fix}")
+
+
+def with_extract_weights(cfg: PipelineConfig) -> PipelineConfig:
+    """``cfg`` with an empty ``train.teacher_weights`` set to ``extract.teacher_args.weights`` when
+    the extract section describes the training cache (``extract.output`` is ``train.cache``): a
+    weights file that moved is then given once, where the teacher is configured."""
+    weights = cfg.extract.teacher_args.get("weights")
+    same = Path(cfg.extract.output).absolute() == Path(cfg.train.cache).absolute()
+    if cfg.train.teacher_weights or not weights or not isinstance(weights, str) or not same:
+        return cfg
+    return replace(cfg, train=replace(cfg.train, teacher_weights=weights))

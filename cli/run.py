@@ -42,7 +42,7 @@ from wam4d.code_version import CODE_VERSIONS, code_identity
 from wam4d.config import PipelineConfig
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
-from wam4d.fingerprint import digest
+from wam4d.fingerprint import digest, section_identity
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
 from wam4d.threads import usable_cores
@@ -121,8 +121,6 @@ def fingerprint(section: Any, upstream: str, stage: str = "") -> str:
     """A stage's identity: its section's result fields, as ``wam4d compare`` counts them (the
     eval stage runs the suite, so its rollout identity), its code version once bumped, and the
     fingerprint of the stages before it."""
-    from wam4d.compare.plan import section_identity
-
     parts = section if isinstance(section, tuple) else (section,)
     code = code_identity(stage) if stage in CODE_VERSIONS else {}
     return digest({"section": [section_identity("suite", s) for s in parts], "upstream": upstream,

@@ -45,13 +45,11 @@ from pathlib import Path
 from typing import Any
 
 from wam4d.code_version import code_identity
-from wam4d.config import PERTURBATION_NAMES, EvalConfig, PipelineConfig
+from wam4d.config import PERTURBATION_NAMES, PipelineConfig
 from wam4d.configtools import ConfigError, build, load_yaml, path_component, to_dict
 from wam4d.eval import ANALYSES as EVAL_ANALYSES
-from wam4d.eval.perturb import IMAGE_DRAWS
-from wam4d.fingerprint import digest, identity
+from wam4d.fingerprint import digest, section_identity
 
-ROLLOUT_KINDS = ("rollouts", "suite", "clean2rand", "videopred")  # analyses that roll policies out
 # The eval analyses (names of ``wam4d.eval.ANALYSES``) an experiment may run for every run,
 # beside the perturbation suite it always runs.
 ANALYSES = tuple(a for a in EVAL_ANALYSES.names() if a in ("probe", "similarity", "videopred"))
@@ -325,17 +323,6 @@ def control_caveat(exp: Experiment, train_sections: dict[str, dict[str, Any]]) -
 
 
 # -- fingerprints -------------------------------------------------------------------
-
-def section_identity(kind: str, section: Any) -> dict[str, Any]:
-    """The part of a step's section its result depends on (as its fields declare,
-    :mod:`wam4d.fingerprint`); an eval step's fields are those of its analysis."""
-    d = identity(section, kind if isinstance(section, EvalConfig) else None)
-    if isinstance(section, EvalConfig) and kind in ROLLOUT_KINDS:
-        d["image_draws"] = IMAGE_DRAWS  # how perturbations are drawn (eval/perturb.py)
-    if kind == "train" and d.get("mode") == "baseline":
-        d.pop("align", None)  # alignment settings are unused without a teacher
-    return d
-
 
 def code_stage(kind: str) -> str:
     """The stage whose code makes a step of ``kind`` (:mod:`wam4d.code_version`)."""

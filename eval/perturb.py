@@ -192,10 +192,8 @@ def texture_slice(model: Any, tid: int) -> tuple[int, int]:
 
 # -- the wrapper -----------------------------------------------------------------
 
-# How image perturbations are drawn, part of every rollout result's identity: 2 = one generator
-# per (episode, step); 1 (before) drew from one generator per episode in render order, so a
-# filmed episode (rendered every step) saw other noise than an unfilmed one.
-IMAGE_DRAWS = 2
+# How image perturbations are drawn is part of every rollout result's identity: a change to the
+# draws below bumps wam4d.fingerprint.IMAGE_DRAWS.
 
 
 class PerturbedTask:

@@ -21,7 +21,6 @@ from wam4d.config import EvalConfig
 from wam4d.configtools import path_component
 from wam4d.errors import Wam4dError
 from wam4d.eval.metrics import summarize
-from wam4d.eval.perturb import IMAGE_DRAWS
 from wam4d.eval.policies import (
     PolicyInfo,
     PolicySpec,
@@ -43,7 +42,7 @@ from wam4d.eval.rollout import (
     read_episodes,
     run_jobs,
 )
-from wam4d.fingerprint import resume_checked
+from wam4d.fingerprint import IMAGE_DRAWS, resume_checked
 from wam4d.outputs import check_apart, claim_output, has_content, remove_output
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config

@@ -7,9 +7,15 @@ import dataclasses
 
 from wam4d.cli.run import fingerprint as run_fingerprint
 from wam4d.cli.run import resolve
-from wam4d.compare.plan import section_identity
 from wam4d.config import EvalConfig, PipelineConfig, TrainConfig, given_keys, load_pipeline
-from wam4d.fingerprint import digest, identity, result_fields, resumable_fields, resume_checked
+from wam4d.fingerprint import (
+    digest,
+    identity,
+    result_fields,
+    resumable_fields,
+    resume_checked,
+    section_identity,
+)
 from wam4d.train.trainer import RESUMABLE
 
 

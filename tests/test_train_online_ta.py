@@ -16,6 +16,7 @@ from fixtures_extract import write_lerobot_dataset
 from fixtures_train import tiny_train_config
 
 from wam4d.cli.commands import main
+from wam4d.cli.inputs import with_extract_weights
 from wam4d.config import BenchConfig, ExtractConfig, StoreConfig, load_pipeline
 from wam4d.errors import Wam4dError
 from wam4d.extract.job import extract
@@ -139,12 +140,14 @@ def test_moved_weights_load_from_the_command_line_and_the_extract_section(
         assert main(argv) == 0, capsys.readouterr().err
         assert json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])["teacher_calls"] >= 1
         # the same file given where the teacher is configured: extract.teacher_args.weights
-        section = load_pipeline(None, [f"--extract.output={cache}",
-                                       f"--extract.teacher_args={json.dumps({'weights': str(moved)})}",
-                                       f"--train.cache={cache}"]).train
+        given = [f"--extract.output={cache}", f"--extract.teacher_args={json.dumps({'weights': str(moved)})}",
+                 f"--train.cache={cache}"]
+        assert load_pipeline(None, given).train.teacher_weights == ""  # the config wires no section
+        section = with_extract_weights(load_pipeline(None, given)).train  # the CLI gives it to train
         assert section.teacher_weights == str(moved)
-        other = load_pipeline(None, [f"--extract.teacher_args={json.dumps({'weights': str(moved)})}",
-                                     f"--train.cache={tmp_path / 'another_cache'}"]).train
+        other = with_extract_weights(load_pipeline(None, [
+            f"--extract.teacher_args={json.dumps({'weights': str(moved)})}",
+            f"--train.cache={tmp_path / 'another_cache'}"])).train
         assert other.teacher_weights == ""  # that extract section describes another cache
         cfg = tiny_train_config(tmp_path / "cmp", ta_dataset, cache, teacher_weights=section.teacher_weights,
                                 **SMALL)

@@ -9,7 +9,7 @@ Paths in a section are relative to the working directory unless absolute.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -335,7 +335,7 @@ def load_pipeline(path: str | Path | None = None, overrides: list[str] | tuple[s
     for text in overrides:
         key, value = parse_override(text)
         apply_override(raw, key, value)
-    return with_extract_weights(build(PipelineConfig, raw, str(path) if path else "pipeline"))
+    return build(PipelineConfig, raw, str(path) if path else "pipeline")
 
 
 def given_keys(path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()) -> frozenset[str]:
@@ -361,19 +361,6 @@ def given_keys(path: str | Path | None, overrides: list[str] | tuple[str, ...] =
         keys.update(".".join(parts[:i]) for i in range(2, len(parts) + 1))
         walk(key, value)
     return frozenset(keys)
-
-
-def with_extract_weights(cfg: PipelineConfig) -> PipelineConfig:
-    """``train.teacher_weights`` defaults to ``extract.teacher_args.weights`` when the extract
-    section describes the training cache (``extract.output`` is ``train.cache``): a weights
-    file that moved is then given once, where the teacher is configured."""
-    weights = cfg.extract.teacher_args.get("weights")
-    same = Path(cfg.extract.output).absolute() == Path(cfg.train.cache).absolute()
-    if cfg.train.teacher_weights or not weights or not isinstance(weights, str) or not same:
-        return cfg
-    return replace(cfg, train=replace(cfg.train, teacher_weights=weights))
-
-
 
 
 __all__ = [

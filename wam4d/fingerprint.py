@@ -27,7 +27,14 @@ import hashlib
 import json
 from typing import Any
 
+from wam4d.config import EvalConfig
 from wam4d.configtools import to_dict
+
+# How image perturbations are drawn (eval/perturb.py), part of every rollout result's identity:
+# 2 = one generator per (episode, step); 1 (before) drew from one generator per episode in render
+# order, so a filmed episode (rendered every step) saw other noise than an unfilmed one.
+IMAGE_DRAWS = 2
+ROLLOUT_KINDS = ("rollouts", "suite", "clean2rand", "videopred")  # analyses that roll policies out
 
 
 def digest(obj: Any, *, length: int = 16, compact: bool = False) -> str:
@@ -84,10 +91,23 @@ def identity(section: Any, kind: str | None = None) -> dict[str, Any]:
     return out
 
 
+def section_identity(kind: str, section: Any) -> dict[str, Any]:
+    """The part of a section that a result of ``kind`` depends on (as its fields declare); an eval
+    section's fields are those of analysis ``kind``. ``wam4d compare``'s steps and ``wam4d run``'s
+    stages both use it."""
+    d = identity(section, kind if isinstance(section, EvalConfig) else None)
+    if isinstance(section, EvalConfig) and kind in ROLLOUT_KINDS:
+        d["image_draws"] = IMAGE_DRAWS
+    if kind == "train" and d.get("mode") == "baseline":
+        d.pop("align", None)  # alignment settings are unused without a teacher
+    return d
+
+
 def _default(f: dataclasses.Field) -> Any:
     if f.default is not dataclasses.MISSING:
         return f.default
     return f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING
 
 
-__all__ = ["defines", "digest", "identity", "result_fields", "resumable_fields", "resume_checked"]
+__all__ = ["IMAGE_DRAWS", "ROLLOUT_KINDS", "defines", "digest", "identity", "result_fields",
+           "resumable_fields", "resume_checked", "section_identity"]
