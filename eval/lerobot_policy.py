@@ -162,14 +162,14 @@ class LeRobotPolicy:
     action_chunk = 1
 
     def __init__(self, folder: Path, device: str = "cpu") -> None:
-        from lerobot.configs.policies import PreTrainedConfig
-        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
         self.folder = folder
         self.doc = read_config(folder)
         self.image_key, self.image_shape, self.state_dim, self.action_dim = check_features(
-            self.doc, folder / CONFIG_FILE)
+            self.doc, folder / CONFIG_FILE)  # before lerobot is imported
         self.device = device
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
         config = PreTrainedConfig.from_pretrained(str(folder))
         config.device = device
         config.pretrained_path = str(folder)
@@ -231,24 +231,35 @@ class LeRobotPolicy:
 
 def load_lerobot_policy(path: str | Path, device: str = "cpu") -> LeRobotPolicy:
     """The LeRobot policy that ``path`` names (see :func:`resolve_folder`), checked first."""
-    folder = resolve_folder(path)
-    check_features(read_config(folder), folder / CONFIG_FILE)  # before lerobot is imported
-    return LeRobotPolicy(folder, device)
+    return LeRobotPolicy(resolve_folder(path), device)
 
 
 def training_dataset(folder: Path) -> str:
-    """The dataset root the policy was trained on, from ``train_config.json`` ('' if unknown)."""
+    """The dataset root the policy was trained on, from ``train_config.json`` ('' if it has
+    none). A relative root is taken from where lerobot-train ran: the run folder less its
+    recorded (relative) ``output_dir``."""
     path = folder / TRAIN_CONFIG_FILE
     if not path.is_file():
         return ""
     try:
-        ds = dict(json.loads(path.read_text()).get("dataset") or {})
-    except ValueError:
-        return ""
-    if ds.get("root"):
-        return str(ds["root"])
-    if ds.get("repo_id"):
+        doc = dict(json.loads(path.read_text()))
+    except ValueError as err:
+        raise Wam4dError(f"{path}: not readable JSON ({err})") from None
+    ds = dict(doc.get("dataset") or {})
+    if not ds.get("root"):
+        if not ds.get("repo_id"):
+            return ""
         from lerobot.utils.constants import HF_LEROBOT_HOME
 
-        return str(Path(HF_LEROBOT_HOME) / str(ds["repo_id"]))
-    return ""
+        root = Path(HF_LEROBOT_HOME) / str(ds["repo_id"])
+    else:
+        root = Path(str(ds["root"]))
+    out = Path(str(doc.get("output_dir") or ""))
+    run = folder.parent.parent.parent  # <output_dir>/checkpoints/<step>/pretrained_model
+    if (not root.is_absolute() and not root.exists() and folder.parent.parent.name == "checkpoints"
+            and out.parts and not out.is_absolute() and run.parts[-len(out.parts):] == out.parts):
+        root = Path(*run.parts[:-len(out.parts)]) / root
+    if not root.exists():
+        raise Wam4dError(f"{path}: the training dataset {ds.get('root') or ds.get('repo_id')} is not "
+                         f"at {root}; set eval.dataset to its root")
+    return str(root)

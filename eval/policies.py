@@ -215,9 +215,9 @@ def lerobot_info(policy: Any, path: str, dataset_override: str = "") -> PolicyIn
     from wam4d.store.dataset_meta import read_info
 
     folder = policy.folder
-    dataset = dataset_override or training_dataset(folder)
     if dataset_override and not Path(dataset_override).exists():
         raise Wam4dError(f"eval.dataset: {dataset_override} does not exist")
+    dataset = dataset_override or training_dataset(folder)
     prov, seeds = _dataset_facts(dataset)
     _, h, w = policy.image_shape
     if h != w:

@@ -20,7 +20,12 @@ from wam4d.config import EvalConfig
 from wam4d.errors import Wam4dError
 from wam4d.eval.analyses import evaluate
 from wam4d.eval.episode import act_seed
-from wam4d.eval.lerobot_policy import anchor_features_json, load_lerobot_policy, model_folder_name
+from wam4d.eval.lerobot_policy import (
+    anchor_features_json,
+    load_lerobot_policy,
+    model_folder_name,
+    training_dataset,
+)
 from wam4d.eval.rollout import read_episodes
 from wam4d.eval.runner import prepare
 
@@ -143,3 +148,18 @@ def test_privileged_inputs_and_missing_files_are_refused(tmp_path, anchor, capsy
     assert "eval.checkpoint:" in capsys.readouterr().err
     with pytest.raises(Wam4dError, match="reads the block tokens of a wam4d checkpoint"):
         evaluate(lerobot_cfg(tmp_path, folder), "probe")
+
+
+def test_training_dataset_is_found_from_where_lerobot_train_ran(tmp_path):
+    """train_config.json keeps a relative dataset root as given; it is found beside the run."""
+    work = tmp_path / "work"
+    folder = work / "runs" / "anchor" / "checkpoints" / "000010" / "pretrained_model"
+    folder.mkdir(parents=True)
+    (work / "data" / "ds").mkdir(parents=True)
+    (folder / "train_config.json").write_text(json.dumps(
+        {"dataset": {"repo_id": "wam4d/metaworld", "root": "data/ds"}, "output_dir": "runs/anchor"}))
+    assert training_dataset(folder) == str(work / "data" / "ds")
+    assert model_folder_name(folder) == "anchor-000010"
+    shutil.rmtree(work / "data")
+    with pytest.raises(Wam4dError, match="training dataset data/ds is not at .*; set eval.dataset"):
+        training_dataset(folder)
