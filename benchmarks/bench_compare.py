@@ -41,8 +41,8 @@ def main() -> None:
     p.add_argument("--preset", default="default")
     args = p.parse_args()
 
+    from wam4d.analysis.run import evaluate as run_analysis
     from wam4d.config import EvalConfig, TrainConfig
-    from wam4d.eval.analyses import evaluate as run_analysis
     from wam4d.train.trainer import train
 
     work, out = Path(args.work), Path(args.out)

@@ -1,7 +1,7 @@
 """How many probe sources move: the share of landing-probe sources whose points leave their cell.
 
 Rebuilds the trajectory fields of a cache's windows (the probe's own code,
-``wam4d.eval.probe_targets``) and prints, per grid and probe kind, the share of
+``wam4d.analysis.probe_targets``) and prints, per grid and probe kind, the share of
 sources that the old rule (half of the points moved a whole cell) and the
 ``eval.probe_moving_share`` rule at several shares count as moving, and the
 mean share of landed mass that leaves its own cell.
@@ -28,7 +28,7 @@ def main() -> None:
     p.add_argument("--shares", default="0.05,0.1,0.25,0.5", help="moving shares to count")
     args = p.parse_args()
 
-    from wam4d.eval.probe_targets import ClipFields, field_targets
+    from wam4d.analysis.probe_targets import ClipFields, field_targets
     from wam4d.store.cache import FeatureCache
 
     cache = FeatureCache.open(args.cache)

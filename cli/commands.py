@@ -28,11 +28,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from wam4d.analysis import ANALYSES, ANALYSIS_SUMMARIES
 from wam4d.cli.inputs import check_inputs, with_extract_weights
 from wam4d.cli.keyhelp import HelpFormatter, add_key_groups
 from wam4d.config import ConfigError, PipelineConfig, given_keys, load_pipeline
 from wam4d.errors import Wam4dError
-from wam4d.eval import ANALYSES, ANALYSIS_SUMMARIES
 from wam4d.registry import UnknownNameError
 
 EPILOG = (
@@ -243,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("analysis", nargs="?", default="rollouts", choices=ANALYSES.names(),
                    metavar="ANALYSIS", help="what to run, one of the analyses above "
                                             "(default: rollouts)")
-    p.set_defaults(target="wam4d.eval.analyses:cli_eval", section="eval")
+    p.set_defaults(target="wam4d.analysis.run:cli_eval", section="eval")
 
     p = _command(sub, "bench", "benchmarks (cost: baseline vs cached vs online step)", [
         "wam4d bench cost",

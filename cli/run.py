@@ -180,7 +180,7 @@ def _stages(cfg: PipelineConfig) -> dict[str, Stage]:
         return 0
 
     def evaluate(resume: bool) -> int:
-        from wam4d.eval.analyses import evaluate
+        from wam4d.analysis.run import evaluate
 
         evaluate(cfg.eval, "suite", resume=resume)
         evaluate(cfg.eval, "viz-perturbations", resume=resume)

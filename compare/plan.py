@@ -44,13 +44,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from wam4d.analysis import ANALYSES as EVAL_ANALYSES
 from wam4d.code_version import code_identity
 from wam4d.config import PERTURBATION_NAMES, PipelineConfig
 from wam4d.configtools import ConfigError, build, load_yaml, path_component, to_dict
-from wam4d.eval import ANALYSES as EVAL_ANALYSES
 from wam4d.fingerprint import digest, section_identity
 
-# The eval analyses (names of ``wam4d.eval.ANALYSES``) an experiment may run for every run,
+# The eval analyses (names of ``wam4d.analysis.ANALYSES``) an experiment may run for every run,
 # beside the perturbation suite it always runs.
 ANALYSES = tuple(a for a in EVAL_ANALYSES.names() if a in ("probe", "similarity", "videopred"))
 SECTIONS = ("collect", "store", "extract", "train", "eval")

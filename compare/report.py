@@ -213,7 +213,7 @@ def moving_rule(a: Analysis) -> str:
 
 
 def probe_section(a: Analysis) -> str:
-    from wam4d.eval.probe_baselines import BASELINES, LABELS
+    from wam4d.analysis.probe_baselines import BASELINES, LABELS
 
     if not a.res.probe:
         return "_no finished probe runs yet_\n"

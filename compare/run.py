@@ -86,7 +86,7 @@ def _train(cfg: Any, store: Any, resume: bool, overwrite: bool) -> None:
 
 
 def _evaluate(kind: str, cfg: Any, resume: bool, overwrite: bool) -> None:
-    from wam4d.eval.analyses import evaluate
+    from wam4d.analysis.run import evaluate
 
     feature = reference_feature(cfg.cache) if kind in ("probe", "similarity") else ""
     evaluate(cfg, kind, resume=resume, overwrite=overwrite, feature=feature)

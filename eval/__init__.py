@@ -1,6 +1,7 @@
-"""The eval stage: closed-loop rollouts under perturbations, video prediction, probes, similarity.
+"""The eval stage: closed-loop rollouts of a policy, clean and under perturbations, and suites.
 
-Perturbations and analyses are registered here by name and imported on first use."""
+Perturbations are registered here by name and imported on first use; the analyses
+``wam4d eval`` runs are named in :data:`wam4d.analysis.ANALYSES`."""
 
 from wam4d.registry import Registry
 
@@ -21,25 +22,3 @@ PERTURBATIONS = Registry("perturbation", {
     "libero/noise": "wam4d.eval.perturb_libero:NativeNoise",
     "libero/layout": "wam4d.eval.perturb_libero:NativeLayout",
 })
-
-# Every analysis ``wam4d eval`` runs, by name: (ctx, *, resume, overwrite) -> result.
-ANALYSES = Registry("analysis", {
-    "rollouts": "wam4d.eval.analyses:rollouts",
-    "suite": "wam4d.eval.analyses:suite",
-    "clean2rand": "wam4d.eval.analyses:clean2rand",
-    "viz-perturbations": "wam4d.eval.analyses:viz_pictures",
-    "videopred": "wam4d.eval.videopred:run_videopred",
-    "probe": "wam4d.eval.probes:run_probe",
-    "similarity": "wam4d.eval.similarity:run_similarity",
-})
-
-# One line per analysis for ``wam4d eval --help`` (what it runs).
-ANALYSIS_SUMMARIES = {
-    "rollouts": "clean plus one condition per eval.perturbations",
-    "suite": "clean plus every eval.suite dimension at eval.level (the LIBERO-Plus table)",
-    "clean2rand": "clean, and every eval.randomize perturbation at once",
-    "viz-perturbations": "a picture grid per perturbation (no policy)",
-    "videopred": "PSNR / SSIM of predicted against simulated (or held-out demo) frames",
-    "probe": "trajectory probes on frozen WAM tokens (needs the cache)",
-    "similarity": "every block's token similarity to the teacher's (needs the cache)",
-}

@@ -1,22 +1,17 @@
-"""The eval stage's analyses by name (rollouts, the perturbation suite, clean->randomised,
-pictures, video prediction, probes, similarity) and :func:`evaluate`, the stage's API."""
+"""The eval stage's analyses (rollouts, the perturbation suite, clean->randomised, pictures),
+run by name through :func:`wam4d.analysis.run.evaluate`."""
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from wam4d.config import EvalConfig
-from wam4d.errors import Wam4dError
-from wam4d.eval import ANALYSES
 from wam4d.eval.runner import (
     Context,
     clean_condition,
     collect_models,
-    prepare,
     run_conditions,
     single_conditions,
 )
@@ -196,29 +191,3 @@ def _print(summary: dict[str, Any]) -> None:
 def viz_pictures(ctx: Context, *, resume: bool, overwrite: bool) -> Path:
     """Pictures are cheap and redrawn every time; ``resume`` / ``overwrite`` do not apply."""
     return viz_perturbations(ctx)
-
-
-def evaluate(cfg: EvalConfig, analysis: str = "rollouts", *, resume: bool = False,
-             overwrite: bool = False, feature: str = "") -> Any:
-    """Run one analysis of ``ANALYSES`` on the checkpoint ``cfg`` names: the eval stage's API.
-
-    ``feature`` is the cache feature the token analyses (probe, similarity) read;
-    empty means the one the checkpoint was trained on.
-    """
-    ANALYSES.check(analysis)
-    if analysis in ("probe", "similarity") and cfg.policy != "checkpoint":
-        raise Wam4dError(f"eval {analysis} reads the block tokens of a wam4d checkpoint; "
-                         f"eval.policy={cfg.policy} has none (use eval.policy=checkpoint)")
-    ctx = prepare(cfg)
-    ctx.feature = feature
-    return ANALYSES.get(analysis)(ctx, resume=resume, overwrite=overwrite)
-
-
-def cli_eval(section: EvalConfig, args: argparse.Namespace) -> int:
-    """Handler of ``wam4d eval [ANALYSIS]``."""
-    if getattr(args, "list_perturbations", False):
-        print(perturbation_listing())
-        return 0
-    evaluate(section, getattr(args, "analysis", None) or "rollouts",
-             resume=bool(getattr(args, "resume", False)), overwrite=bool(getattr(args, "overwrite", False)))
-    return 0

@@ -143,33 +143,3 @@ def mean_psnr(values: Iterable[float]) -> float:
     """Average of PSNR values with exact matches counted as :data:`PSNR_CAP_DB`."""
     vals = [min(v, PSNR_CAP_DB) for v in values]
     return float(np.mean(vals)) if vals else float("nan")
-
-
-# -- distribution metrics (probes) -------------------------------------------------
-
-def distribution_metrics(target: np.ndarray, pred_logits: np.ndarray,
-                         ks: tuple[int, ...] = (1, 5, 10)) -> dict[str, float]:
-    """Compare predicted score distributions with target distributions, row-wise.
-
-    ``target`` [M, N] rows sum to 1; ``pred_logits`` [M, N]. Returns mean
-    KL(target || pred), cross-entropy H(target, pred) in nats, Top-k (is the
-    target's most likely candidate among the k highest predictions) and the mean
-    1-based rank of that candidate in the prediction.
-    """
-    t = np.asarray(target, np.float64)
-    z = np.asarray(pred_logits, np.float64)
-    if t.shape != z.shape or t.ndim != 2:
-        raise ValueError(f"target {t.shape} and predictions {z.shape} must both be [M, N]")
-    z = z - z.max(axis=1, keepdims=True)
-    logp = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tlogt = np.where(t > 0, t * np.log(np.where(t > 0, t, 1.0)), 0.0)
-    ce = -(t * logp).sum(axis=1)
-    kl = tlogt.sum(axis=1) + ce
-    best = t.argmax(axis=1)
-    best_score = z[np.arange(len(z)), best]
-    rank = 1 + (z > best_score[:, None]).sum(axis=1)
-    out = {"kl": float(kl.mean()), "ce": float(ce.mean()), "rank": float(rank.mean())}
-    for k in ks:
-        out[f"top{k}"] = float((rank <= k).mean())
-    return out

@@ -160,7 +160,7 @@ class Graph:
 
 
 def resolve(name: str, project: Project, bound: dict[str, set[str]]) -> str | None:
-    """The module ``name`` refers to (``wam4d.eval.ANALYSES`` -> ``wam4d.eval``); None when no
+    """The module ``name`` refers to (``wam4d.analysis.ANALYSES`` -> ``wam4d.analysis``); None when no
     such module exists (an attribute of a package must be bound in its ``__init__``)."""
     parts = name.split(".")
     for i in range(len(parts), 0, -1):

@@ -265,7 +265,7 @@ def test_positionals_and_options_are_explained(words, text, capsys):
 
 
 def test_every_analysis_is_described():
-    from wam4d.eval import ANALYSES, ANALYSIS_SUMMARIES
+    from wam4d.analysis import ANALYSES, ANALYSIS_SUMMARIES
 
     assert sorted(ANALYSIS_SUMMARIES) == ANALYSES.names()
 

@@ -7,15 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from wam4d.analysis.probes import run_probe
+from wam4d.analysis.similarity import run_similarity
+from wam4d.analysis.videopred import run_videopred
 from wam4d.config import EvalConfig
 from wam4d.errors import Wam4dError
 from wam4d.eval.analyses import clean2rand, suite
 from wam4d.eval.perturb import DIMENSIONS
-from wam4d.eval.probes import run_probe
 from wam4d.eval.rollout import read_episodes
 from wam4d.eval.runner import prepare
-from wam4d.eval.similarity import run_similarity
-from wam4d.eval.videopred import run_videopred
 from wam4d.store.dataset_meta import read_collect_provenance
 
 

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from fixtures_collect import tiny_collect_config
 
+from wam4d.analysis.run import evaluate
 from wam4d.cli.commands import main
 from wam4d.config import EvalConfig
 from wam4d.errors import Wam4dError
-from wam4d.eval.analyses import evaluate
 from wam4d.eval.episode import act_seed
 from wam4d.eval.lerobot_policy import (
     anchor_features_json,

@@ -160,7 +160,7 @@ def test_own_light_background_and_native_noise(task):
 
 
 def test_suite_on_libero_with_native_variants(checkpoint, task, tmp_path):
-    from wam4d.eval.analyses import evaluate
+    from wam4d.analysis.run import evaluate
 
     task.close()  # a LIBERO task holds 1-3 GB: the suite builds its own (clean + one scene)
     out = tmp_path / "eval"

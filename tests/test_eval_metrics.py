@@ -6,16 +6,22 @@ import math
 import numpy as np
 import pytest
 
+from wam4d.analysis.probe_baselines import distribution_metrics
+from wam4d.analysis.probes import (
+    PROBE_KINDS,
+    ProbeSettings,
+    correspondence,
+    cosine_targets,
+    run_probes,
+)
+from wam4d.analysis.similarity import layer_similarity
 from wam4d.eval.metrics import (
     ProgressTracker,
-    distribution_metrics,
     mean_psnr,
     psnr,
     ssim,
     summarize,
 )
-from wam4d.eval.probes import PROBE_KINDS, ProbeSettings, correspondence, cosine_targets, run_probes
-from wam4d.eval.similarity import layer_similarity
 from wam4d.stats import rate_interval
 
 

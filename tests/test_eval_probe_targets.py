@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from wam4d.eval.probe_baselines import ProbeSet, chance, position_baselines
-from wam4d.eval.probe_targets import PROBE_KINDS, field_targets, landing
-from wam4d.eval.probes import ProbeSettings, run_probes
+from wam4d.analysis.probe_baselines import ProbeSet, chance, position_baselines
+from wam4d.analysis.probe_targets import PROBE_KINDS, field_targets, landing
+from wam4d.analysis.probes import ProbeSettings, run_probes
 from wam4d.extract import bspline
 from wam4d.extract.fields import TrajectoryField, query_grid, rays
 
@@ -141,8 +141,8 @@ def test_a_probe_needs_motion_in_the_tokens_to_pass_on_moving_sources():
 
 
 def test_the_target_form_follows_the_teacher():
+    from wam4d.analysis.probe_targets import choose_form
     from wam4d.errors import Wam4dError
-    from wam4d.eval.probe_targets import choose_form
 
     assert choose_form("auto", "oracle") == choose_form("auto", "geometric") == "landing"
     assert choose_form("auto", "trace_anything") == choose_form("auto", "shuffled") == "cosine"

@@ -46,7 +46,8 @@ from import_graph import (
 ROOT = Path(__file__).resolve().parents[1]
 
 # Rank of every package; a module may import its own package or a lower rank only.
-# Packages of equal rank (eval and bench) may not import each other.
+# Packages of equal rank (eval and bench) may not import each other. The analyses read
+# the eval stage's runs (its context, output folders and rollouts), so they sit above it.
 LAYERS = {
     "wam4d": 0,
     "wam4d.store": 1,
@@ -56,8 +57,9 @@ LAYERS = {
     "wam4d.train": 5,
     "wam4d.eval": 6,
     "wam4d.bench": 6,
-    "wam4d.compare": 7,
-    "wam4d.cli": 8,
+    "wam4d.analysis": 7,
+    "wam4d.compare": 8,
+    "wam4d.cli": 9,
 }
 HEAVY = ("torch", "mujoco", "lerobot", "diffusers", "metaworld", "robosuite", "open3d", "pycolmap")
 STARTUP = ("wam4d.cli.commands", "wam4d.config")  # what the CLI loads before a stage runs

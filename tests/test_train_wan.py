@@ -244,8 +244,8 @@ def test_bf16_autocast_step(tmp_path, tiny_dataset, train_cache):
 
 def test_one_eval_episode_on_metaworld_with_video_decoded_through_the_vae(cached_run, tmp_path):
     """``wam4d eval`` on a ``wan`` checkpoint: a clean rollout and its video prediction."""
+    from wam4d.analysis.run import evaluate
     from wam4d.config import EvalConfig
-    from wam4d.eval.analyses import evaluate
     from wam4d.eval.rollout import read_episodes
 
     out, _ = cached_run

@@ -249,6 +249,8 @@ class EvalConfig:
         "auto", doc="where the policy runs with worker processes: a copy in each ('worker'), or one in "
         "the main process answering every worker's environments in one batched call ('main'); "
         "auto = main on a CUDA device", result=False, resume=True)
+    # The analyses of wam4d.analysis (video prediction, probes, similarity) from here on; their
+    # keys stay in this section, where results and studies recorded them.
     videopred_episodes: int = field(4, min=1, doc="'videopred': episodes per task per condition", result=False, resume=True)
     videopred_flow_steps: int = field(
         1, min=0, doc="'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)", result=("videopred",))

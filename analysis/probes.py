@@ -8,14 +8,14 @@ block (the WAM stays frozen; only the probe is trained):
 * ``dest`` (source-to-destination): from the token of position i in the first
   frame, predict a distribution over the N positions of the last frame.
 
-Targets (:mod:`wam4d.eval.probe_targets`): for the trajectory-field teachers,
+Targets (:mod:`wam4d.analysis.probe_targets`): for the trajectory-field teachers,
 where the source token's points land (the fraction in each cell); otherwise
 the paper's softmax of teacher-feature cosines. The probe is a small MLP
 (LayerNorm -> Linear -> GELU -> Linear to N scores) trained with the soft
 cross-entropy on training episodes and scored on held-out episodes with
-:func:`wam4d.eval.metrics.distribution_metrics` (KL, CE, Top-1/5/10, mean
+:func:`wam4d.analysis.probe_baselines.distribution_metrics` (KL, CE, Top-1/5/10, mean
 rank), over all sources and over the moving ones. Beside every model the
-summary holds the baselines of :mod:`wam4d.eval.probe_baselines` on the same
+summary holds the baselines of :mod:`wam4d.analysis.probe_baselines` on the same
 held-out sources: position only (own cell; train prior), the untrained WAM and
 chance.
 """
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from wam4d.eval.probe_baselines import (
+from wam4d.analysis.probe_baselines import (
     BASELINES,
     LABELS,
     ProbeSet,
@@ -35,7 +35,7 @@ from wam4d.eval.probe_baselines import (
     scored,
     untrained_policy,
 )
-from wam4d.eval.probe_targets import (
+from wam4d.analysis.probe_targets import (
     PROBE_KINDS,
     Targets,
     choose_form,
@@ -148,9 +148,9 @@ def run_probes(h_train: np.ndarray, t_train: dict[str, Targets], h_val: np.ndarr
 
 def run_probe(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
     """Both probes on the aligned block of a checkpoint, with baselines; JSON, markdown table, plot."""
+    from wam4d.analysis.windows import load_window_tokens, open_cache
     from wam4d.errors import Wam4dError
     from wam4d.eval.runner import aligned_block, collect_models, open_analysis
-    from wam4d.eval.windows import load_window_tokens, open_cache
     from wam4d.provenance import write_json_atomic
     from wam4d.store.episodes import split_episodes
 

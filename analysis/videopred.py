@@ -27,8 +27,40 @@ from pathlib import Path
 from typing import Any
 
 from wam4d.errors import Wam4dError
-from wam4d.eval.video_scores import BASELINES, aggregate, score_predictions
+from wam4d.eval.video_scores import score_predictions
 from wam4d.provenance import write_json_atomic
+
+# The predictors every model row is shown beside, as (key, label).
+BASELINES = (("copy", "copy current frame"), ("mean", "training mean frame"))
+
+
+def _pooled(scores: list[dict[str, Any]], prefix: str) -> dict[str, Any]:
+    """Pair-weighted PSNR / SSIM per horizon and overall of one predictor."""
+    h = max((len(s["pairs"]) for s in scores), default=0)
+    pairs = [sum(s["pairs"][k] for s in scores if k < len(s["pairs"])) for k in range(h)]
+    ps = [sum(s[f"{prefix}psnr_sum"][k] for s in scores if k < len(s["pairs"])) for k in range(h)]
+    ss = [sum(s[f"{prefix}ssim_sum"][k] for s in scores if k < len(s["pairs"])) for k in range(h)]
+    total = sum(pairs)
+    return {"pairs": pairs,
+            "psnr_by_horizon": [p / n if n else float("nan") for p, n in zip(ps, pairs, strict=True)],
+            "ssim_by_horizon": [s / n if n else float("nan") for s, n in zip(ss, pairs, strict=True)],
+            "psnr": sum(ps) / total if total else float("nan"),
+            "ssim": sum(ss) / total if total else float("nan")}
+
+
+def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """Pair-weighted mean PSNR / SSIM per horizon and overall over episode scores, with the
+    baselines on the same pairs under ``baselines`` and the model's margin over copying
+    the current frame per horizon (``margin_vs_copy_db``)."""
+    scores = [e["videopred"] for e in episodes if e.get("videopred")]
+    out = _pooled(scores, "")
+    out["baselines"] = {key: _pooled(scores, f"{key}_") for key, _ in BASELINES
+                        if scores and all(f"{key}_psnr_sum" in s for s in scores)}
+    copy = out["baselines"].get("copy")
+    if copy:
+        out["margin_vs_copy_db"] = [m - c for m, c in zip(out["psnr_by_horizon"],
+                                                          copy["psnr_by_horizon"], strict=True)]
+    return out
 
 
 def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
@@ -113,7 +145,7 @@ def write_table(root: Path) -> None:
 
 def demo_predictions(ctx: Any, out: Path) -> list[dict[str, Any]]:
     """Predictions from held-out demonstration frames vs the frames that followed them."""
-    from wam4d.eval.windows import open_training_dataset
+    from wam4d.analysis.windows import open_training_dataset
     from wam4d.train.data import WindowSpec, build_windows, evenly, load_episodes
 
     policy = ctx.policy

@@ -215,7 +215,7 @@ def choose_form(requested: str, teacher: str | None) -> str:
 
 def window_targets(tokens: Any, form: str, tau: float, grid: tuple[int, int],
                    moving_share: float = MOVING_SHARE) -> dict[str, Targets]:
-    """Targets of both probe kinds for the windows of :class:`~wam4d.eval.windows.WindowTokens`."""
+    """Targets of both probe kinds for the windows of :class:`~wam4d.analysis.windows.WindowTokens`."""
     if form == "cosine":
         return {kind: cosine_targets(tokens.z, kind, tau) for kind in PROBE_KINDS}
     from wam4d.progress import bar
