@@ -36,7 +36,7 @@ from wam4d.extract.teacher import Clip, Teacher, clip_policy, plan_clips
 from wam4d.outputs import check_apart, claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_json_atomic, write_resolved_config
-from wam4d.store import claims, dataset_id
+from wam4d.store import dataset_id, episode_locks
 from wam4d.store import layout as L
 from wam4d.store.cache import FeatureCache
 from wam4d.store.episodes import TOLERANCE_S, DatasetSource, episode_files
@@ -328,8 +328,8 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
         if has_content(out) and not (resume or overwrite):
             raise Wam4dError(f"{out}: output already exists; pass --resume to finish it or "
                              "--overwrite to start again")
-        if overwrite and (out / claims.LOCK_NAME).is_file():  # never under a live writer
-            with claims.all_claimed(out):
+        if overwrite and (out / episode_locks.LOCK_NAME).is_file():  # never under a live writer
+            with episode_locks.all_claimed(out):
                 remove_output(out, "extract", inputs=[cfg.dataset])
         elif overwrite:
             remove_output(out, "extract", inputs=[cfg.dataset])
@@ -367,7 +367,7 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
     with fixed_threads(cfg.threads):  # the cache's numbers must not depend on the process's threads
         while queue:
             ep, wait = queue.pop(0)
-            with claims.claimed(out, ep, wait=wait) as got:
+            with episode_locks.claimed(out, ep, wait=wait) as got:
                 if not got:  # another process is writing it: come back to it (and wait) at the end
                     queue.append((ep, True))
                     continue

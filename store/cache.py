@@ -23,7 +23,7 @@ import zarr
 from zarr.codecs import Crc32cCodec
 
 from wam4d.errors import Wam4dError
-from wam4d.store import claims
+from wam4d.store import episode_locks
 from wam4d.store import layout as L
 from wam4d.store.identity import CacheMismatchError, canonical, diff, fingerprint
 from wam4d.store.reader import CacheReader
@@ -243,7 +243,7 @@ class FeatureCache:
 
         Everything is checked before anything is written; the marker comes last,
         after the shard files are renamed into place (and fsynced unless disabled).
-        The episode's claim (:mod:`wam4d.store.claims`) is held throughout: an episode
+        The episode's claim (:mod:`wam4d.store.episode_locks`) is held throughout: an episode
         another process is writing is refused.
         """
         ep = self._check_ep(ep)
@@ -266,7 +266,7 @@ class FeatureCache:
                                      spec.chunk_frames, spec.shard_frames, spec.fill, check=self.dtype))
                 inputs.append(values)
                 names.append((label, spec.key))
-        with claims.required(self.path, ep):
+        with episode_locks.required(self.path, ep):
             self.drop_marker(ep)
             self.cleanup(ep)
             try:

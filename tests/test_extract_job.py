@@ -24,7 +24,7 @@ from wam4d.extract.geometric import GeometricTeacher
 from wam4d.extract.job import SUMMARY_FILE, extract
 from wam4d.extract.random_teacher import RandomTeacher
 from wam4d.extract.teacher import split_clips
-from wam4d.store import claims
+from wam4d.store import episode_locks
 from wam4d.store.cache import FeatureCache
 from wam4d.store.layout import record_path
 from wam4d.store.verify import stray_partials, verify_cache
@@ -175,7 +175,7 @@ def test_two_concurrent_resumes_write_every_episode_once(train_cache, tiny_datas
     shutil.copytree(train_cache, out)
     for ep in range(4):
         FeatureCache.open(out).drop_marker(ep)
-    assert claims.acquire(out, 0)  # held here until both have done what they can without it
+    assert episode_locks.acquire(out, 0)  # held here until both have done what they can without it
     cmd = [sys.executable, "-m", "wam4d.cli", *_args(tiny_dataset, out, *RANDOM, "--resume")]
     # one BLAS thread each, as `wam4d run` gives its extraction ranks: two processes with a
     # thread pool per core each oversubscribe the machine (OpenBLAS workers spin-wait)
@@ -189,7 +189,7 @@ def test_two_concurrent_resumes_write_every_episode_once(train_cache, tiny_datas
             assert time.time() < deadline
             time.sleep(0.1)
     finally:
-        claims.release(out, 0)
+        episode_locks.release(out, 0)
     results = [p.communicate(timeout=240) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _, err in results]
     written = [int(re.search(r"extract: (\d+) episodes written", o).group(1)) for o, _ in results]
@@ -257,12 +257,12 @@ def test_overwrite_refuses_a_cache_another_process_is_writing(train_cache, tiny_
     out = tmp_path / "cache"
     assert main(_args(tiny_dataset, out, *RANDOM)) == 0
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from wam4d.store import claims; "
-         f"assert claims.acquire({str(out)!r}, 3); print('held', flush=True); time.sleep(120)"],
+        [sys.executable, "-c", "import sys, time; from wam4d.store import episode_locks; "
+         f"assert episode_locks.acquire({str(out)!r}, 3); print('held', flush=True); time.sleep(120)"],
         cwd=ROOT, env=_env(), stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        assert claims.holders(out) == {3: holder.pid}
+        assert episode_locks.holders(out) == {3: holder.pid}
         before = sorted(p.relative_to(out) for p in out.rglob("*"))
         assert main(_args(tiny_dataset, out, *RANDOM, "--overwrite")) == 2
         err = capsys.readouterr().err
@@ -271,11 +271,11 @@ def test_overwrite_refuses_a_cache_another_process_is_writing(train_cache, tiny_
     finally:
         holder.kill()
         holder.wait()
-    assert claims.holders(out) == {}
+    assert episode_locks.holders(out) == {}
     assert main(_args(tiny_dataset, out, *RANDOM, "--overwrite")) == 0
     assert_same_cache(out, train_cache)
-    assert claims.acquire(out, 3) and claims.holders(out) == {}  # the new cache's lock file
-    claims.release(out, 3)
+    assert episode_locks.acquire(out, 3) and episode_locks.holders(out) == {}  # the new cache's lock file
+    episode_locks.release(out, 3)
 
 
 def test_resume_refuses_another_dataset_and_warns_on_a_cache_without_identity(

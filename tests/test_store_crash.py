@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from wam4d.errors import Wam4dError
-from wam4d.store import claims
+from wam4d.store import episode_locks
 from wam4d.store.cache import FeatureCache
 from wam4d.store.verify import stray_partials, verify_cache
 
@@ -176,7 +176,7 @@ def test_an_episode_in_flight_is_refused_to_a_second_writer(tmp_path, tmp_path_f
         cache = open_cache(path)
         shard = cache.spec(VIEW, "features").shard(path, 0)
         before = shard.stat()
-        assert not claims.acquire(path, 0)
+        assert not episode_locks.acquire(path, 0)
         with pytest.raises(Wam4dError, match="episode 0 is being written by another process"):
             cache.write_episode(0, *episode(0))
         after = shard.stat()  # the first writer's file was neither replaced nor deleted
@@ -185,8 +185,8 @@ def test_an_episode_in_flight_is_refused_to_a_second_writer(tmp_path, tmp_path_f
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
-    assert claims.acquire(path, 0, wait=True)  # the kernel dropped the dead writer's claim
-    claims.release(path, 0)
+    assert episode_locks.acquire(path, 0, wait=True)  # the kernel dropped the dead writer's claim
+    episode_locks.release(path, 0)
     cache.write_episode(0, *episode(0))
     assert _checksums(cache) == {e: reference[e] for e in (0, 1)}
 

@@ -1,4 +1,4 @@
-"""Per-episode write claims on a feature cache: OS record locks, one byte per episode.
+"""Per-episode write locks on a feature cache (an episode's claim): OS record locks, one byte per episode.
 
 A writer holds the claim of an episode while it writes that episode (stray
 ``.partial`` clean-up, shards, done marker), so two processes never write the
