@@ -59,7 +59,7 @@ def dataset_section(root: Path) -> Section:
     rows = [[t, str(len(v)), str(sum(v)), str(prov["failed_attempts"].get(t, 0)), prov["instructions"][t]]
             for t, v in per_task.items()]
     s.tables.append((["task", "episodes", "frames", "failed attempts", "instruction"], rows, "dataset"))
-    from wam4d.envs.benchmarks import LABELS, of_dataset
+    from wam4d.envs.simulators import LABELS, of_dataset
 
     bench = LABELS[of_dataset(prov, 0, str(root / "dataset"))]
     s.paragraphs.append(f"{bench} scripted experts; cameras {', '.join(prov['cameras'])} at "

@@ -125,7 +125,7 @@ def clean2rand(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str, Any]
 
 def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
     """One picture per dimension: rows = levels (clean first), columns = episode seeds."""
-    from wam4d.envs.benchmarks import make_task
+    from wam4d.envs.simulators import make_task
     from wam4d.eval.perturb import DIMENSIONS, LEVELS, build
     from wam4d.eval.perturb_libero import perturbed, scene
     from wam4d.eval.report import image_grid, text_tile

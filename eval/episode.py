@@ -36,7 +36,7 @@ class Settings:
     videopred: bool = False
     videopred_flow_steps: int = 1  # denoising steps of the predicted frames (1 = the mean prediction)
     videopred_samples: int = 1  # noise draws averaged per predicted frame
-    benchmark: str = "metaworld"  # wam4d.envs.benchmarks: which simulator and task names
+    benchmark: str = "metaworld"  # wam4d.envs.simulators: which simulator and task names
     action_dim: int = 4  # the benchmark's action size (a policy's chunk must match it)
     batch_envs: int = 1  # environments a worker steps together (one policy call for all of them)
     policy_host: str = "worker"  # where worker processes' policy runs: 'worker' or 'main' (eval/pool.py)
@@ -61,7 +61,7 @@ class EpisodeRun:
 
     def __init__(self, env: PerturbedTask, policy: Any, task: str, seed: int, settings: Settings, *,
                  keep_frames: bool = False) -> None:
-        from wam4d.envs import benchmarks
+        from wam4d.envs import simulators
 
         self.env, self.policy, self.task, self.seed, self.settings = env, policy, task, seed, settings
         self.keep = keep_frames
@@ -78,7 +78,7 @@ class EpisodeRun:
         self.decisions, self.steps, self.ret = 0, 0, 0.0
         self.truncated = self.ended = False
         self.limit = min(settings.horizon, int(getattr(env, "max_steps", settings.horizon)))
-        self._proprio = lambda obs: benchmarks.proprio(settings.benchmark, obs)
+        self._proprio = lambda obs: simulators.proprio(settings.benchmark, obs)
 
     def advance(self) -> bool:
         """Step through the queued actions; True when the policy must be asked (the camera
@@ -98,11 +98,11 @@ class EpisodeRun:
 
     def request(self) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
         """What the policy is asked with now: image, state and the keyword arguments of ``act``."""
-        from wam4d.envs import benchmarks
+        from wam4d.envs import simulators
 
         kwargs: dict[str, Any] = {"flow_steps": self.settings.flow_steps, "seed": act_seed(self.seed, self.steps)}
         if self.privileged:
-            kwargs["privileged"] = benchmarks.privileged(self.settings.benchmark, self.env, self.obs)
+            kwargs["privileged"] = simulators.privileged(self.settings.benchmark, self.env, self.obs)
         assert self.image is not None, "request() before advance() stopped at a decision"
         return self.image, self._proprio(self.obs), kwargs
 

@@ -48,7 +48,7 @@ class NativeVariant(Perturbation):
     def variant(self, task: str) -> Any:
         """The :class:`~wam4d.envs.libero_plus.Variant` of task ``task`` (``suite/id``)."""
         from wam4d.envs import libero_plus
-        from wam4d.envs.benchmarks import libero_task
+        from wam4d.envs.simulators import libero_task
 
         suite, tid = libero_task(task)
         return libero_plus.choose(self.name, suite, tid, self.level, self.seed)

@@ -118,12 +118,12 @@ class PolicyInfo:
     codec: str                      # training video codec ('' when unknown)
     demo_seeds: dict[str, list[int]]
     identity: dict[str, Any]        # what names the model (path, step, checkpoint sha256)
-    benchmark: str = "metaworld"    # wam4d.envs.benchmarks name (from the dataset's provenance)
+    benchmark: str = "metaworld"    # wam4d.envs.simulators name (from the dataset's provenance)
     demo_scenes: str = "seeded"     # where the demonstrations started (collect's DEMO_SCENES)
 
     @property
     def action_dim(self) -> int:
-        from wam4d.envs.benchmarks import ACTION_DIMS
+        from wam4d.envs.simulators import ACTION_DIMS
 
         return ACTION_DIMS[self.benchmark]
 
@@ -145,7 +145,7 @@ def _dataset_facts(root: str) -> tuple[dict[str, Any] | None, dict[str, list[int
 def expert_info(dataset: str, camera: str, image_size: int, benchmark: str = "") -> PolicyInfo:
     """Facts for the scripted expert of ``benchmark`` (empty: the dataset's, else Meta-World):
     rendering from ``dataset``'s provenance when given."""
-    from wam4d.envs.benchmarks import LABELS, of_dataset
+    from wam4d.envs.simulators import LABELS, of_dataset
 
     prov, seeds = _dataset_facts(dataset)
     bench = of_dataset(prov, 0, f"eval.dataset {dataset}") if prov is not None else benchmark or "metaworld"
@@ -198,7 +198,7 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
     for attr in ("step", "sha256", "fingerprint", "mode"):
         if getattr(policy, attr, None) is not None:
             identity[attr] = getattr(policy, attr)
-    from wam4d.envs.benchmarks import of_dataset
+    from wam4d.envs.simulators import of_dataset
 
     benchmark = of_dataset(prov, int(getattr(policy, "action_dim", 0) or 0), path)
     return PolicyInfo(tasks=tuple(policy.tasks), camera=camera_name(key, prov), camera_key=key,
@@ -210,7 +210,7 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
 def lerobot_info(policy: Any, path: str, dataset_override: str = "") -> PolicyInfo:
     """Facts about a loaded LeRobot policy, its training data read from ``train_config.json``
     and the dataset's wam4d collect provenance (``eval.dataset`` overrides the dataset)."""
-    from wam4d.envs.benchmarks import of_dataset
+    from wam4d.envs.simulators import of_dataset
     from wam4d.eval.lerobot_policy import STATE_KEY, identity, training_dataset
     from wam4d.store.dataset_meta import read_info
 
@@ -248,7 +248,7 @@ def check_request(info: PolicyInfo, tasks: tuple[str, ...], camera: str, where: 
                   benchmark: str = "") -> tuple[str, ...]:
     """Requested benchmark (empty = the policy's), tasks (empty = the policy's) and camera
     checked against the policy."""
-    from wam4d.envs.benchmarks import ACTION_DIMS, LABELS, check_tasks
+    from wam4d.envs.simulators import ACTION_DIMS, LABELS, check_tasks
 
     if benchmark and benchmark != info.benchmark:
         raise Wam4dError(f"{where}: eval.benchmark={benchmark} but the policy was trained on "

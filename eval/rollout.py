@@ -8,7 +8,7 @@ Observation at step t: the task's own upright render of the policy's camera at
 the dataset's resolution (the same :class:`~wam4d.envs.metaworld.MetaWorldTask` or
 :class:`~wam4d.envs.libero.LiberoTask` code that wrote the demonstrations; the
 policy resizes with the trainer's code) and the 8-d state
-(:func:`wam4d.envs.benchmarks.proprio`); the policy returns an action chunk, of which the first
+(:func:`wam4d.envs.simulators.proprio`); the policy returns an action chunk, of which the first
 ``execute_steps`` actions are executed (clipped to [-1, 1], as in collection)
 before it is asked again. The camera is rendered only at these decisions (and
 for every step of an episode whose frames are kept), because rendering costs

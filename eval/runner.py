@@ -96,7 +96,7 @@ def prepare(cfg: EvalConfig) -> Context:
     where = f"eval ({cfg.policy} {cfg.checkpoint if cfg.policy != 'expert' else ''})".replace(" )", ")")
     name = model_name(cfg)  # checked before the policy loads
     if cfg.policy == "expert":
-        from wam4d.envs.benchmarks import looks_like
+        from wam4d.envs.simulators import looks_like
 
         named = "libero" if cfg.tasks and all(looks_like("libero", t) for t in cfg.tasks) else ""
         info = expert_info(cfg.dataset, cfg.camera, 128, cfg.benchmark or (named if not cfg.dataset else ""))

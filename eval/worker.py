@@ -74,7 +74,7 @@ def _task_env(task: str, scene: str = "", slot: int = 0) -> Any:
     kept for the slot's next episodes. A LIBERO scene takes 10-40 s to build and holds about
     1.5 GB, so one scene per task and slot is kept: asking for another closes it (jobs come
     condition by condition, so each scene is built once per condition and slot)."""
-    from wam4d.envs.benchmarks import make_task
+    from wam4d.envs.simulators import make_task
 
     envs = _WORKER["envs"]
     if (slot, task, scene) not in envs:

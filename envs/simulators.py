@@ -1,4 +1,4 @@
-"""The simulated benchmarks the eval stage runs, behind one small interface.
+"""Each ``benchmark``'s simulator (metaworld, libero) behind one small interface.
 
 ``metaworld`` (:mod:`wam4d.envs.metaworld`, tasks like ``reach-v3``, 4-d
 actions) and ``libero`` (:mod:`wam4d.envs.libero`, tasks named
