@@ -135,6 +135,7 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   # workers: 0  # rollout worker processes; 0 = one per core
   # batch_envs: 1  # environments each rollout worker steps together, with one batched policy call for their observations (eval/README.md: how outcomes depend on it)
   # policy_host: auto  # where the policy runs with worker processes: a copy in each ('worker'), or one in the main process answering every worker's environments in one batched call ('main'); auto = main on a CUDA device
+  # shard: ''  # this process's share of the rollouts as 'RANK/WORLD' (a Slurm array task, a Ray task: eval/README.md); empty = torchrun's RANK and WORLD_SIZE, or all of them
   # videopred_episodes: 4  # 'videopred': episodes per task per condition
   # videopred_flow_steps: 1  # 'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)
   # videopred_samples: 8  # 'videopred': noise draws averaged per prediction (the Monte-Carlo mean E[x | now])

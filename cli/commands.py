@@ -33,6 +33,7 @@ from wam4d.cli.inputs import check_inputs, with_extract_weights
 from wam4d.cli.keyhelp import HelpFormatter, add_key_groups
 from wam4d.config import ConfigError, PipelineConfig, given_keys, load_pipeline
 from wam4d.errors import Wam4dError
+from wam4d.eval.shards import ShardDone
 from wam4d.registry import UnknownNameError
 
 EPILOG = (
@@ -360,6 +361,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"{' '.join(overrides)}: this command reads no pipeline.yaml, so it "
                               "takes no --SECTION.KEY overrides; leave them out")
         result = _handler(args.target)(*sections, args)
+    except ShardDone as done:  # this rank's share of a sharded eval is recorded
+        print(f"{prog}: {done}", file=sys.stderr)
+        return 0
     except (ConfigError, UnknownNameError, Wam4dError) as err:
         print(f"{prog}: error: {err}", file=sys.stderr)
         return 2

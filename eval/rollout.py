@@ -123,13 +123,16 @@ def pick_videos(records: list[dict[str, Any]], per_task: int) -> dict[str, list[
 
 
 def plan_jobs(conditions: list[Condition], tasks: tuple[str, ...], seeds: list[int],
-              cond_dirs: dict[str, Path], videos: int) -> list[Job]:
-    """Every (condition, task, episode) not yet recorded; episode 0 of every task keeps its
-    frames when videos are asked for (it is always picked, see :func:`pick_videos`)."""
+              cond_dirs: dict[str, Path], videos: int,
+              recorded: dict[str, set[tuple[str, int]]] | None = None) -> list[Job]:
+    """Every (condition, task, episode) not yet recorded (in ``recorded``, by condition, where
+    given, else in the condition's folder); episode 0 of every task keeps its frames when
+    videos are asked for (it is always picked, see :func:`pick_videos`)."""
     jobs = []
     for cond in conditions:
         d = cond_dirs[cond.name]
-        done = {(r["task"], r["episode"]) for r in read_episodes(d)}
+        done = ({(r["task"], r["episode"]) for r in read_episodes(d)} if recorded is None
+                else recorded.get(cond.name, set()))
         for k, seed in enumerate(seeds):
             for task in tasks:
                 if (task, k) in done:

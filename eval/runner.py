@@ -11,6 +11,7 @@ same output adds a row.
 from __future__ import annotations
 
 import json
+import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from wam4d.code_version import code_identity
 from wam4d.config import EvalConfig
 from wam4d.configtools import path_component
 from wam4d.errors import Wam4dError
+from wam4d.eval import shards
 from wam4d.eval.metrics import summarize
 from wam4d.eval.policies import (
     PolicyInfo,
@@ -155,14 +157,16 @@ def _fingerprint(ctx: Context, analysis: str, conditions: list[Condition]) -> di
 
 
 def open_run(ctx: Context, analysis: str, conditions: list[Condition], *, resume: bool,
-             overwrite: bool) -> Path:
-    """Create (or check, when resuming) ``<output>/<analysis>/<model>``."""
+             overwrite: bool, shard: shards.Shard | None = None) -> Path:
+    """Create (or check, when resuming) ``<output>/<analysis>/<model>``; shard folders left
+    there must match (:mod:`wam4d.eval.shards`)."""
     out = run_dir(ctx, analysis)
     meta = out / "run.json"
     fp = json.loads(json.dumps(_fingerprint(ctx, analysis, conditions)))
     if out.is_dir():  # results there: no second writer, and no delete under one
         writer_lock.hold(out, f"eval {analysis}")
     if overwrite:
+        shards.idle(out)  # nor under a shard being written
         remove_output(out, "eval", _inputs(ctx))
     elif has_content(out):
         if not resume:
@@ -172,14 +176,11 @@ def open_run(ctx: Context, analysis: str, conditions: list[Condition], *, resume
             old = json.loads(meta.read_text())
             old.setdefault("image_draws", 1)  # runs from before image_draws was recorded
             old.setdefault("code", {})  # and before code versions were (all at version 1)
-            diff = [k for k in fp if k in old and old[k] != fp[k] and k != "conditions"]
-            old_conds = {c["name"]: c for c in old.get("conditions", [])}
-            diff += [f"condition {c['name']}" for c in fp["conditions"]
-                     if c["name"] in old_conds and old_conds[c["name"]] != c]
-            if diff:
+            if diff := shards.fingerprint_diff(old, fp):
                 raise Wam4dError(f"{out}: cannot resume, {diff[0]} changed since the first run "
                                  f"(was {old.get(diff[0].split()[-1], '?')!r}); use --overwrite")
     writer_lock.hold(out, f"eval {analysis}")  # (again, when --overwrite made it anew)
+    shards.check_shards(out, fp)
     if not has_content(out):
         claim_output(out, "eval")
     write_json_atomic(meta, fp)
@@ -191,23 +192,34 @@ def open_run(ctx: Context, analysis: str, conditions: list[Condition], *, resume
         "analysis": analysis, "model": ctx.model, "policy": ctx.info.identity,
         "dataset": ctx.info.dataset_root, "camera": ctx.info.camera_key,
         "image_size": ctx.info.image_size, "training_codec": ctx.info.codec, "codec_gap": gap,
-        "eval_seeds": ctx.seeds(), "tasks": list(ctx.tasks)})
+        "eval_seeds": ctx.seeds(), "tasks": list(ctx.tasks),
+        "world_size": (shard or shards.Shard()).world, "launcher": (shard or shards.Shard()).launcher})
     return out
 
 
 def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, resume: bool = False,
                    overwrite: bool = False, episodes: int | None = None,
                    videopred: bool = False) -> dict[str, Any]:
-    """Run every missing episode of ``conditions``; write and return the summary."""
-    out = open_run(ctx, analysis, conditions, resume=resume, overwrite=overwrite)
-    dirs = {c.name: out / c.name for c in conditions}
+    """Run every missing episode of ``conditions``; write and return the summary. Under
+    torchrun (or with ``eval.shard``) this process runs its share only: every rank but the
+    owner raises :class:`~wam4d.eval.shards.ShardDone` once its share is recorded."""
+    shard = shards.current(ctx.cfg.shard)
     seeds = ctx.seeds(episodes)
     videos = 0 if videopred else ctx.cfg.videos_per_condition
-    jobs = by_scene(plan_jobs(conditions, ctx.tasks, seeds, dirs, videos), ctx.info.benchmark)
-    log.info("%s: %d episodes to run (%d conditions x %d tasks x %d seeds) into %s", analysis, len(jobs),
-             len(conditions), len(ctx.tasks), len(seeds), out)
-    run_jobs(jobs, ctx.spec, ctx.settings(videopred), dirs, ctx.cfg.workers, desc=analysis,
-             policy=ctx.policy)
+    if shard.world > 1:
+        out = run_share(ctx, analysis, conditions, shard, seeds, videos, videopred,
+                        resume=resume, overwrite=overwrite)
+        dirs = {c.name: out / c.name for c in conditions}
+    else:
+        out = open_run(ctx, analysis, conditions, resume=resume, overwrite=overwrite)
+        dirs = {c.name: out / c.name for c in conditions}
+        if folded := shards.merge(out, list(dirs)):
+            log.info("%s: %d episodes taken from the shard folders of an earlier run", analysis, folded)
+        jobs = by_scene(plan_jobs(conditions, ctx.tasks, seeds, dirs, videos), ctx.info.benchmark)
+        log.info("%s: %d episodes to run (%d conditions x %d tasks x %d seeds) into %s", analysis,
+                 len(jobs), len(conditions), len(ctx.tasks), len(seeds), out)
+        run_jobs(jobs, ctx.spec, ctx.settings(videopred), dirs, ctx.cfg.workers, desc=analysis,
+                 policy=ctx.policy)
     if videos:  # outcomes are known now: replay the picked episodes that have no video yet
         replays = by_scene(plan_video_jobs(conditions, ctx.tasks, len(seeds), dirs, videos),
                            ctx.info.benchmark)
@@ -223,6 +235,71 @@ def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, 
     (out / "summary.md").write_text(f"# {analysis}: {ctx.model}\n\n" + rollout_table(summary)
                                     + (f"\n{note}\n" if note else ""))
     return summary
+
+
+def run_share(ctx: Context, analysis: str, conditions: list[Condition], shard: shards.Shard,
+              seeds: list[int], videos: int, videopred: bool, *, resume: bool, overwrite: bool) -> Path:
+    """Run this rank's share of the episodes into its shard folder (:mod:`wam4d.eval.shards`);
+    the owner (torchrun's rank 0) then waits for every rank and merges. Returns the run folder."""
+    out = run_dir(ctx, analysis)
+    fp = json.loads(json.dumps(_fingerprint(ctx, analysis, conditions)))
+    names = [c.name for c in conditions]
+    if shard.launcher == "torchrun":
+        def own() -> str:
+            open_run(ctx, analysis, conditions, resume=resume, overwrite=overwrite, shard=shard)
+            shards.merge(out, names)
+            return uuid.uuid4().hex
+
+        round_id = shards.owner_first(shard, own)
+    else:
+        _check_explicit(ctx, out, fp, shard, resume=resume, overwrite=overwrite)
+        round_id = "explicit"
+    dirs = {n: out / n for n in names}
+    full = plan_jobs(conditions, ctx.tasks, seeds, dirs, videos, recorded={})
+    done = {n: {(r["task"], r["episode"]) for r in shards.recorded(out, n)} for n in names}
+    ranks = shards.assign([(j.condition.name, j.task, j.episode) for j in full], shard.world,
+                          ctx.info.benchmark)
+    mine = [j for j, r in zip(full, ranks, strict=True)
+            if r == shard.rank and (j.task, j.episode) not in done[j.condition.name]]
+    root = shards.open_share(out, shard, fp)
+    log.info("%s: rank %d of %d runs %d of the %d episodes (%d recorded) into %s", analysis, shard.rank,
+             shard.world, len(mine), len(full), sum(map(len, done.values())), root)
+    run_jobs(by_scene(mine, ctx.info.benchmark), ctx.spec, ctx.settings(videopred),
+             {n: root / n for n in names}, shards.local_workers(ctx.cfg.workers, shard),
+             desc=f"{analysis} [rank {shard.rank}/{shard.world}]", policy=ctx.policy)
+    shards.close_share(out, shard, round_id, len(mine))
+    if not shard.owner:
+        then = ("rank 0 merges them" if shard.launcher == "torchrun" else
+                "once every shard has finished, run the same command without eval.shard and with "
+                "--resume: it merges the shards, replays the episodes picked for videos and writes "
+                "the summary")
+        raise shards.ShardDone(f"eval {analysis} shard {shard.rank}/{shard.world}: {len(mine)} episodes "
+                               f"recorded in {root}; {then}")
+    shards.wait_for_ranks(out, shard, round_id)
+    shards.merge(out, names)
+    return out
+
+
+def _check_explicit(ctx: Context, out: Path, fp: dict[str, Any], shard: shards.Shard, *,
+                    resume: bool, overwrite: bool) -> None:
+    """An ``eval.shard`` process writes its shard folder only: the run's and the other shards'
+    fingerprints must match its own, and finished results need ``--resume``."""
+    if overwrite:
+        raise Wam4dError(f"eval.shard={ctx.cfg.shard} with --overwrite: a shard would delete the "
+                         "others' episodes; start again with one run without eval.shard and "
+                         "--overwrite (or delete the folder), then launch the shards")
+    mine = shards.shard_root(out, shard.rank)
+    started = (out / "run.json").exists() or any(
+        shards.read_jsonl(p) for p in mine.glob("*/episodes.jsonl"))
+    if started and not resume:
+        raise Wam4dError(f"{out}: results already exist; pass --resume to add the missing episodes")
+    if (out / "run.json").exists() and (diff := shards.fingerprint_diff(
+            json.loads((out / "run.json").read_text()), fp)):
+        raise Wam4dError(f"{out}: cannot run shard {shard.rank}/{shard.world}, {diff[0]} differs from "
+                         "the run's (run.json); every shard of a run must share its config")
+    shards.check_shards(out, fp)
+    if not has_content(out):
+        claim_output(out, "eval")
 
 
 def by_scene(jobs: list[Job], benchmark: str) -> list[Job]:
@@ -269,6 +346,11 @@ def open_analysis(ctx: Context, analysis: str, result: str, *, resume: bool,
     """Output folder of a one-shot analysis; with --resume a finished result is returned as is."""
     out = run_dir(ctx, analysis)
     done = out / result
+    shard = shards.current(ctx.cfg.shard)
+    if shard.launcher == "explicit":
+        raise Wam4dError(f"eval {analysis} is not sharded: run it without eval.shard")
+    if not shard.owner:  # under torchrun rank 0 computes it alone
+        raise shards.ShardDone(f"eval {analysis}: rank 0 computes it; rank {shard.rank} has nothing to do")
     if overwrite:
         remove_output(out, "eval", _inputs(ctx))
     elif done.exists():

@@ -249,6 +249,9 @@ class EvalConfig:
         "auto", doc="where the policy runs with worker processes: a copy in each ('worker'), or one in "
         "the main process answering every worker's environments in one batched call ('main'); "
         "auto = main on a CUDA device", result=False, resume=True)
+    shard: str = field(
+        "", doc="this process's share of the rollouts as 'RANK/WORLD' (a Slurm array task, a Ray task: "
+        "eval/README.md); empty = torchrun's RANK and WORLD_SIZE, or all of them", result=False, resume=True)
     # The analyses of wam4d.analysis (video prediction, probes, similarity) from here on; their
     # keys stay in this section, where results and studies recorded them.
     videopred_episodes: int = field(4, min=1, doc="'videopred': episodes per task per condition", result=False, resume=True)
