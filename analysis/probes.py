@@ -222,7 +222,7 @@ def _baseline_rows(models: dict[str, dict[str, Any]], kind: str, subset: str) ->
 
 def probe_table(models: dict[str, dict[str, Any]]) -> str:
     """The paper's probe table, all sources and moving sources, with the baselines as extra rows."""
-    from wam4d.eval.report import markdown_table
+    from wam4d.figures import markdown_table
 
     text = "# Trajectory probes (held-out episodes)\n"
     forms = sorted({str((s.get("target") or {}).get("form", "cosine")) for s in models.values()})
@@ -243,7 +243,7 @@ def probe_table(models: dict[str, dict[str, Any]]) -> str:
 
 
 def _probe_plot(summary: dict[str, Any], path: Any, title: str) -> None:
-    from wam4d.eval.report import bar_plot
+    from wam4d.figures import bar_plot
 
     rows = {kind: {k: summary["probes"][kind][k] for k in ("top1", "top5", "top10")} for kind in PROBE_KINDS}
     for name in ("position_prior", "untrained"):

@@ -68,8 +68,8 @@ def layer_similarity(h: np.ndarray, z: np.ndarray) -> dict[str, float]:
 def run_similarity(ctx: Any, *, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
     """Similarity of every block's video tokens to the teacher's; JSON, table, line plot."""
     from wam4d.analysis.windows import load_window_tokens
-    from wam4d.eval.report import line_plot, markdown_table
     from wam4d.eval.runner import collect_models, open_analysis
+    from wam4d.figures import line_plot, markdown_table
     from wam4d.provenance import write_json_atomic
 
     cfg = ctx.cfg

@@ -65,9 +65,9 @@ def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
 
 def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     """Rollouts with predictions under clean + every suite perturbation; JSON, table, plot."""
-    from wam4d.eval.report import line_plot
     from wam4d.eval.rollout import read_episodes
     from wam4d.eval.runner import open_analysis, run_conditions, run_dir, single_conditions
+    from wam4d.figures import line_plot
 
     if not hasattr(ctx.policy, "predict_video"):
         raise Wam4dError(f"eval.policy={ctx.cfg.policy}: videopred needs a policy that predicts video "
@@ -120,7 +120,7 @@ def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
 
 def write_table(root: Path) -> None:
     """``videopred.md``: every model of ``root`` with its two baseline rows, per horizon."""
-    from wam4d.eval.report import markdown_table
+    from wam4d.figures import markdown_table
 
     rows = []
     for path in sorted(root.glob("*/videopred.json")):

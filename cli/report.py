@@ -90,7 +90,7 @@ def cache_section(root: Path) -> Section:
 
 
 def training_section(root: Path, out: Path) -> Section:
-    from wam4d.eval.report import outside_legend
+    from wam4d.figures import outside_legend
     from wam4d.train.checks import read_metrics, run_warnings
 
     s = Section("Training")

@@ -25,7 +25,7 @@ def num_cell(x: float, digits: int = 3) -> str:
 
 
 def md_table(header: list[str], rows: list[list[Any]]) -> str:
-    from wam4d.eval.report import markdown_table
+    from wam4d.figures import markdown_table
 
     return markdown_table(header, rows) if rows else "_no finished runs yet_\n"
 

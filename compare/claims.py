@@ -183,7 +183,7 @@ def _why(a: Any, claim: Claim, d: stats.Difference | None) -> str:
 
 def claims_section(a: Any, complete: bool) -> str:
     """Markdown: one row per claim and compared arm, with verdict and the reason."""
-    from wam4d.eval.report import markdown_table
+    from wam4d.figures import markdown_table
 
     exp = a.exp
     method = exp.roles.get("method", "")

@@ -54,7 +54,7 @@ def success_plot(a: Any, path: Path) -> Path:
                 errs.setdefault(arm, {})[c] = (lo, hi)
     if not rows:
         return _empty(path, "no finished evaluation yet")
-    from wam4d.eval.report import bar_plot
+    from wam4d.figures import bar_plot
 
     return bar_plot(rows, a.conditions, path, title=f"{a.exp.name}: success per condition "
                     "(all finished seeds, 95 % Wilson)", errors=errs,

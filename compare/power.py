@@ -128,7 +128,7 @@ def power_report(exp: Experiment, results: Path, effect: float) -> str:
                          *_sized(comp, tasks, effect / 100, n_plan, e_plan)])
     if not rows:
         raise Wam4dError(f"{results}: no contrast of {exp.path} has paired runs there")
-    from wam4d.eval.report import markdown_table
+    from wam4d.figures import markdown_table
 
     lines.append(markdown_table(header, rows))
     if few > 0:

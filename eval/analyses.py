@@ -71,7 +71,7 @@ def model_tables(root: Path, analysis: str, columns: list[str], title: str,
                  rename: dict[str, str] | None = None, average: bool = True,
                  note: str = "") -> dict[str, Any]:
     """The table over every model evaluated into ``root`` (rows = models); ``note`` goes below it."""
-    from wam4d.eval.report import bar_plot, model_table
+    from wam4d.figures import bar_plot, model_table
 
     rename = rename or {}
     rows, errs = {}, {}
@@ -128,7 +128,7 @@ def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
     from wam4d.envs.simulators import make_task
     from wam4d.eval.perturb import DIMENSIONS, LEVELS, build
     from wam4d.eval.perturb_libero import perturbed, scene
-    from wam4d.eval.report import image_grid, text_tile
+    from wam4d.figures import image_grid, text_tile
 
     out = Path(ctx.cfg.output) / "viz-perturbations"
     bench, task_name, cam = ctx.info.benchmark, ctx.tasks[0], ctx.info.camera
@@ -183,7 +183,7 @@ def viz_perturbations(ctx: Context, seeds: int = 4) -> Path:
 
 
 def _print(summary: dict[str, Any]) -> None:
-    from wam4d.eval.report import rollout_table
+    from wam4d.figures import rollout_table
 
     print(rollout_table(summary))
 

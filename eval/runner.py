@@ -229,7 +229,7 @@ def run_conditions(ctx: Context, analysis: str, conditions: list[Condition], *, 
     summary = summarize_run(ctx, conditions, dirs, len(seeds), videos)
     write_json_atomic(out / "summary.json", summary)
     from wam4d.eval.perturb_libero import labels
-    from wam4d.eval.report import rollout_table
+    from wam4d.figures import rollout_table
 
     _, note = labels(sorted({n for c in conditions for n in c.perturbations}), ctx.info.benchmark)
     (out / "summary.md").write_text(f"# {analysis}: {ctx.model}\n\n" + rollout_table(summary)

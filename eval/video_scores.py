@@ -42,7 +42,7 @@ def score_predictions(frames: list[np.ndarray], predictions: list[tuple[int, np.
         if targets and targets[-1] < len(frames):
             shown.append((step, pred))
     if out_dir and name and shown:
-        from wam4d.eval.report import image_grid
+        from wam4d.figures import image_grid
 
         step, pred = shown[len(shown) // 2]
         now = policy.resize(frames[step])

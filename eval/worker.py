@@ -118,7 +118,7 @@ def _finish_job(job: Job, run: EpisodeRun) -> dict[str, Any]:
     ep = run.finish()
     rec = {"condition": job.condition.name, "episode": job.episode, **ep.record}
     if job.video:
-        from wam4d.eval.report import write_mp4
+        from wam4d.figures import write_mp4
 
         write_mp4(job.video, ep.frames, fps=VIDEO_FPS)
         rec["video"] = job.video

@@ -365,7 +365,7 @@ def test_an_arm_keeps_its_colour_in_every_plot(tmp_path):
     from matplotlib.image import imread
 
     from wam4d.compare.plots import arm_colour
-    from wam4d.eval.report import bar_plot
+    from wam4d.figures import bar_plot
 
     arms = ["baseline", "geometric", "oracle", "shuffled"]
     assert len({to_rgb(arm_colour(a, arms)) for a in arms}) == 4

@@ -13,9 +13,9 @@ from wam4d.errors import Wam4dError
 from wam4d.eval.analyses import rollouts, viz_perturbations
 from wam4d.eval.perturb import DIMENSIONS, PerturbedTask
 from wam4d.eval.policies import ExpertPolicy
-from wam4d.eval.report import markdown_table, read_mp4
 from wam4d.eval.rollout import VIDEO_FPS, Settings, pick_videos, read_episodes, run_episode
 from wam4d.eval.runner import prepare
+from wam4d.figures import markdown_table, read_mp4
 from wam4d.store.dataset_meta import read_collect_provenance
 
 CAM = "observation.images.corner3"
@@ -234,7 +234,7 @@ def test_markdown_table_keeps_one_row_per_record():
 
 def test_suite_bars_have_a_clean_reference_and_the_legend_covers_nothing(tmp_path):
     """Each model's clean rate is a dashed line in its bars' colour; the legend sits beside the axes."""
-    from wam4d.eval.report import _finish, bar_figure
+    from wam4d.figures import _finish, bar_figure
 
     rows = {"4d-wam": {"clean": 0.8, "camera": 0.5, "noise": 0.7},
             "baseline": {"clean": 0.6, "camera": 0.2, "noise": 0.4}}

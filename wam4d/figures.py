@@ -1,4 +1,4 @@
-"""Evaluation outputs a person reads: markdown tables, mp4 videos, picture grids, plots."""
+"""Tables, videos, picture grids and plots a person reads: markdown, mp4, matplotlib PNGs."""
 
 from __future__ import annotations
 
