@@ -56,6 +56,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # action_key: action  # dataset feature predicted as actions
   # image_size: 64  # model input height (px); width keeps the aspect ratio
   # patch: 8  # pixels per token side
+  # augment_shift: 0  # random-shift augmentation: each training window moves by up to this many pixels (model resolution) in x and y, edges replicated, its cached teacher tokens with it; 0 = off (validation windows are never shifted)
   # future_frames: 2  # predicted future video frames
   # frame_stride: 8  # dataset frames between video frames (window: future_frames * frame_stride)
   # action_chunk: 8  # actions predicted per chunk (<= future_frames * frame_stride)

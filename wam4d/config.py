@@ -155,6 +155,10 @@ class TrainConfig:
     action_key: str = field("action", doc="dataset feature predicted as actions")
     image_size: int = field(64, min=8, doc="model input height (px); width keeps the aspect ratio")
     patch: int = field(8, min=1, doc="pixels per token side")
+    augment_shift: int = field(
+        0, min=0, max=64, doc="random-shift augmentation: each training window moves by up to this many "
+        "pixels (model resolution) in x and y, edges replicated, its cached teacher tokens with it; "
+        "0 = off (validation windows are never shifted)", result="unless-default")
     future_frames: int = field(2, min=1, doc="predicted future video frames")
     frame_stride: int = field(8, min=1, doc="dataset frames between video frames (window: future_frames * frame_stride)")
     action_chunk: int = field(8, min=1, doc="actions predicted per chunk (<= future_frames * frame_stride)")
