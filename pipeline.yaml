@@ -54,6 +54,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # camera: ''  # camera key; empty = the dataset's first camera
   # state_key: observation.state  # dataset feature fed as proprio state
   # action_key: action  # dataset feature predicted as actions
+  # state_dims: []  # indices of the state feature the model sees ([] = all); e.g. [0, 1, 2, 3] keeps Meta-World's hand xyz and gripper and drops the previous step's copy, whose velocity lets a policy copy its last action instead of looking (train/README.md)
   # image_size: 64  # model input height (px); width keeps the aspect ratio
   # patch: 8  # pixels per token side
   # augment_shift: 0  # random-shift augmentation: each training window moves by up to this many pixels (model resolution) in x and y, edges replicated, its cached teacher tokens with it; 0 = off (validation windows are never shifted)

@@ -151,3 +151,23 @@ def test_other_layout_trains_cached_with_pooling_and_acts(foreign_dataset, tmp_p
                             state_key="observation.joints", image_size=32, steps=1)
     with pytest.raises(Wam4dError, match="grid 6x8 cannot be pooled onto the WAM grid 4x5"):
         train(bad)
+
+
+def test_the_model_sees_only_the_state_values_asked_for(tmp_path, tiny_dataset):
+    from wam4d.train.policy import load_policy
+    from wam4d.train.trainer import train
+
+    with pytest.raises(Wam4dError, match=r"train.state_dims: \[0, 8\].*0: hand_x"):
+        train(tiny_train_config(tmp_path / "bad", tiny_dataset, state_dims=(0, 8)))
+    train(tiny_train_config(tmp_path / "run", tiny_dataset, steps=2, state_dims=(0, 1, 2, 3)))
+    policy = load_policy(tmp_path / "run")
+    assert policy.model.cfg.state_dim == 4 and policy.state_dim == 8 and policy.state_index == [0, 1, 2, 3]
+    assert len(policy.stats.state_mean) == 4
+    image = np.zeros((*policy.dataset_hw, 3), dtype=np.uint8)
+    state = np.arange(8, dtype=np.float32)
+    other = state.copy()
+    other[4:] = -5.0  # the previous step's copy: not seen
+    act = [policy.act(image, s, policy.instructions[0], flow_steps=2, seed=1) for s in (state, other)]
+    assert np.array_equal(act[0], act[1])
+    with pytest.raises(ValueError, match="8-d state"):
+        policy.act(image, state[:4], policy.instructions[0], flow_steps=2)

@@ -287,7 +287,7 @@ def build_alignment(cfg: TrainConfig, model: nn.Module, cache: Any, view: str) -
 def build_run(cfg: TrainConfig) -> RunParts:
     """Inspect, check and load everything; no step has run yet."""
     check_section(cfg)
-    info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key)
+    info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key, cfg.state_dims)
     hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
     ident = verify_dataset(cfg, info)
     cache = open_cache(cfg, info, ident) if cfg.mode != "baseline" else None
@@ -380,6 +380,8 @@ def run_meta(p: RunParts) -> dict[str, Any]:
         "dataset": {"root": str(Path(info.root).resolve()), "repo_id": info.repo_id, "fps": info.fps,
                     "camera": info.camera, "frame_hw": list(info.frame_hw), "codec": info.codec,
                     "state_key": info.state_key, "action_key": info.action_key,
+                    **({"state_dims": list(info.state_index), "state_size": info.state_size}
+                       if info.state_index else {}),
                     "episodes": len(info.episode_lengths)},
         "tasks": list(info.tasks) or instructions,
         "instructions": instructions,

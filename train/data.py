@@ -78,16 +78,20 @@ class DatasetInfo:
     frame_hw: tuple[int, int]
     state_key: str
     action_key: str
-    state_dim: int
+    state_dim: int  # values the model sees (after state_index)
     action_dim: int
     episode_lengths: list[int]
     tasks: list[str]  # task names (collect provenance) or instruction strings
     codec: str = ""
     collect: dict[str, Any] | None = field(default=None, repr=False)
+    state_index: tuple[int, ...] = ()  # the state values kept, of state_size; () = all
+    state_size: int = 0  # values of the dataset's state feature
 
 
-def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: str) -> DatasetInfo:
-    """Read ``meta/info.json`` (+ wam4d collect provenance when present); check the keys."""
+def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: str,
+                    state_dims: tuple[int, ...] = ()) -> DatasetInfo:
+    """Read ``meta/info.json`` (+ wam4d collect provenance when present); check the keys.
+    ``state_dims``: the indices of the state feature the model sees (``()`` = all)."""
     from wam4d.store.episodes import check_layout
 
     root = Path(root)
@@ -110,6 +114,8 @@ def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: s
         if key not in feats:
             raise Wam4dError(f"train.{name}: dataset {root} has no feature {key!r}; features: "
                              f"{', '.join(k for k in feats if k not in cams)}")
+    size = int(np.prod(feats[state_key]["shape"]))
+    index = _state_index(state_dims, size, feats[state_key].get("names"), root)
     shape = feats[cam]["shape"]
     names = feats[cam].get("names") or ["height", "width", "channels"]
     hw = (int(shape[0]), int(shape[1])) if names[0] == "height" else (int(shape[1]), int(shape[2]))
@@ -119,11 +125,25 @@ def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: s
     return DatasetInfo(root=str(root), repo_id=str((prov or {}).get("repo_id", root.name)),
                        fps=float(info["fps"]), camera=cam, cameras=cams, frame_hw=hw,
                        state_key=state_key, action_key=action_key,
-                       state_dim=int(np.prod(feats[state_key]["shape"])),
+                       state_dim=len(index) if index else size, state_index=index, state_size=size,
                        action_dim=int(np.prod(feats[action_key]["shape"])),
                        episode_lengths=lengths, tasks=tasks,
                        codec=str((prov or {}).get("codec", feats[cam].get("info", {}).get("video.codec", ""))),
                        collect=prov)
+
+
+def _state_index(dims: tuple[int, ...], size: int, names: Any, root: Path) -> tuple[int, ...]:
+    """The checked ``train.state_dims`` (indices into a state of ``size`` values)."""
+    dims = tuple(int(d) for d in dims)
+    if not dims:
+        return ()
+    flat = list(names) if isinstance(names, list) and len(names) == size else [str(i) for i in range(size)]
+    bad = [d for d in dims if not 0 <= d < size]
+    if bad or len(set(dims)) != len(dims):
+        listing = ", ".join(f"{i}: {n}" for i, n in enumerate(flat))
+        raise Wam4dError(f"train.state_dims: {list(dims)} must be distinct indices of the {size}-value "
+                         f"state of {root} ({listing})")
+    return dims
 
 
 def _episode_lengths(root: Path, info: dict[str, Any]) -> list[int]:
@@ -185,7 +205,8 @@ def load_episodes(info: DatasetInfo, episodes: list[int], hw: tuple[int, int],
             raise Wam4dError(f"train.dataset: episode {ep} camera {info.camera} decoded "
                              f"{len(frames)} frames for {len(rows)} rows")
         out.frames[ep] = resize_frames(frames, hw)
-        out.state[ep] = cols[info.state_key][rows].reshape(len(rows), -1)
+        state = cols[info.state_key][rows].reshape(len(rows), -1)
+        out.state[ep] = state[:, list(info.state_index)] if info.state_index else state
         out.action[ep] = cols[info.action_key][rows].reshape(len(rows), -1)
         out.instruction[ep] = str(task_names[int(task_col[rows[0]])])
     return out

@@ -57,7 +57,9 @@ class Policy:
         self.action_chunk = mcfg.action_chunk
         self.future_frames = mcfg.future_frames
         self.frame_stride = int(state["config"]["frame_stride"])
-        self.state_dim = mcfg.state_dim
+        # the model may see only some of the state's values (train.state_dims); callers pass all
+        self.state_index: list[int] = list(ds.get("state_dims") or [])
+        self.state_dim = int(ds.get("state_size") or mcfg.state_dim)
         self.action_dim = mcfg.action_dim
         self.mode = meta["mode"]
         self.cache_fingerprint = (meta.get("cache") or {}).get("fingerprint")
@@ -90,6 +92,8 @@ class Policy:
         states = np.asarray(states, dtype=np.float32).reshape(len(images), -1)
         if states.shape[1] != self.state_dim:
             raise ValueError(f"policy expects a {self.state_dim}-d state, got {states.shape[1]}")
+        if self.state_index:
+            states = states[:, self.state_index]
         state = torch.from_numpy(self.stats.norm_state(states)).to(self.device)
         text = torch.stack([self._text(s) for s in instructions]).to(self.device)
         return cond, state, text

@@ -153,6 +153,10 @@ class TrainConfig:
     camera: str = field("", doc="camera key; empty = the dataset's first camera")
     state_key: str = field("observation.state", doc="dataset feature fed as proprio state")
     action_key: str = field("action", doc="dataset feature predicted as actions")
+    state_dims: tuple[int, ...] = field(
+        [], doc="indices of the state feature the model sees ([] = all); e.g. [0, 1, 2, 3] keeps "
+        "Meta-World's hand xyz and gripper and drops the previous step's copy, whose velocity lets a "
+        "policy copy its last action instead of looking (train/README.md)", result="unless-default")
     image_size: int = field(64, min=8, doc="model input height (px); width keeps the aspect ratio")
     patch: int = field(8, min=1, doc="pixels per token side")
     augment_shift: int = field(
