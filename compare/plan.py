@@ -152,9 +152,8 @@ def _mapping(value: Any, where: str) -> dict[str, Any]:
     return value
 
 
-def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> Experiment:
-    """Read and check an experiment file; every error names the file and the field."""
-    path = Path(path)
+def _read_document(path: Path) -> dict[str, Any]:
+    """The experiment file's top-level mapping, its keys checked."""
     if not path.exists():
         raise ConfigError(f"{path}: experiment file not found")
     doc = load_yaml(path.read_text(), str(path)) or {}
@@ -164,44 +163,66 @@ def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> 
     unknown = sorted(set(doc) - TOP_KEYS)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; valid: {', '.join(sorted(TOP_KEYS))}")
+    return doc
+
+
+def _experiment_name(doc: dict[str, Any], path: Path, where: str) -> str:
+    """The experiment's name (the file's stem by default); it names the results folder."""
     name = str(doc.get("name") or path.stem)
     path_component(name, f"{where}: name")  # names the results folder: `..` would be its parent
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise ConfigError(f"{where}: name {name!r} may only hold letters, digits, '_', '-', '.'")
+    return name
+
+
+def _base_settings(doc: dict[str, Any], where: str) -> dict[str, Any]:
+    """The pipeline settings every arm starts from; only the stage sections may be set."""
     base: dict[str, Any] = {}
     _merge(base, _mapping(doc.get("base"), f"{where}: base"), PipelineConfig, f"{where}: base")
     bad = sorted(set(base) - set(SECTIONS))
     if bad:
         raise ConfigError(f"{where}: base: section(s) {', '.join(bad)} cannot be set here; "
                           f"use {', '.join(SECTIONS)}")
+    return base
+
+
+def _read_arm(a: Any, w: str) -> Arm:
+    """One arm: a name and overrides of the stage sections that arms may differ in."""
+    a = _mapping(a, w)
+    extra = sorted(set(a) - {"name", "about", "overrides"})
+    if extra:
+        raise ConfigError(f"{w}: unknown key(s) {', '.join(extra)}; an arm has name, about, overrides")
+    arm_name = str(a.get("name", ""))
+    if not re.fullmatch(r"[A-Za-z0-9_]+", arm_name):
+        raise ConfigError(f"{w}: name {arm_name!r}: use letters, digits and '_'")
+    over: dict[str, Any] = {}
+    _merge(over, _mapping(a.get("overrides"), f"{w}.overrides"), PipelineConfig, f"{w}.overrides")
+    wrong = sorted(set(over) - set(SECTIONS))
+    if wrong:
+        raise ConfigError(f"{w} ({arm_name}): section(s) {', '.join(wrong)} cannot be set for "
+                          f"an arm; use {', '.join(SECTIONS)}")
+    keys = _dotted(over, PipelineConfig)
+    shared = sorted(k for k in keys if k.startswith("collect.") or k in SHARED_EVAL)
+    if shared:
+        raise ConfigError(f"{w} ({arm_name}): {shared[0]} is shared by every arm (same demos, same "
+                          "evaluation); set it under base")
+    return Arm(arm_name, str(a.get("about", "")), over)
+
+
+def _read_arms(doc: dict[str, Any], where: str) -> list[Arm]:
+    """At least two arms with distinct names."""
     arms_doc = doc.get("arms")
     if not isinstance(arms_doc, list) or len(arms_doc) < 2:
         raise ConfigError(f"{where}: arms: need a list of at least two arms (a control and one more)")
-    arms = []
-    for i, a in enumerate(arms_doc):
-        w = f"{where}: arms[{i}]"
-        a = _mapping(a, w)
-        extra = sorted(set(a) - {"name", "about", "overrides"})
-        if extra:
-            raise ConfigError(f"{w}: unknown key(s) {', '.join(extra)}; an arm has name, about, overrides")
-        arm_name = str(a.get("name", ""))
-        if not re.fullmatch(r"[A-Za-z0-9_]+", arm_name):
-            raise ConfigError(f"{w}: name {arm_name!r}: use letters, digits and '_'")
-        over: dict[str, Any] = {}
-        _merge(over, _mapping(a.get("overrides"), f"{w}.overrides"), PipelineConfig, f"{w}.overrides")
-        wrong = sorted(set(over) - set(SECTIONS))
-        if wrong:
-            raise ConfigError(f"{w} ({arm_name}): section(s) {', '.join(wrong)} cannot be set for "
-                              f"an arm; use {', '.join(SECTIONS)}")
-        keys = _dotted(over, PipelineConfig)
-        shared = sorted(k for k in keys if k.startswith("collect.") or k in SHARED_EVAL)
-        if shared:
-            raise ConfigError(f"{w} ({arm_name}): {shared[0]} is shared by every arm (same demos, same "
-                              "evaluation); set it under base")
-        arms.append(Arm(arm_name, str(a.get("about", "")), over))
+    arms = [_read_arm(a, f"{where}: arms[{i}]") for i, a in enumerate(arms_doc)]
     names = [a.name for a in arms]
     if len(set(names)) != len(names):
         raise ConfigError(f"{where}: arms: names must be unique, got {names}")
+    return arms
+
+
+def _refuse_planned(base: dict[str, Any], arms: list[Arm], where: str) -> None:
+    """Neither base nor an arm may set a field the plan sets itself."""
     for label, keys in [("base", _dotted(base, PipelineConfig))] + [
             (f"arm {a.name}", _dotted(a.overrides, PipelineConfig)) for a in arms]:
         planned = sorted(keys & PLANNED)
@@ -209,6 +230,10 @@ def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> 
             raise ConfigError(f"{where}: {label}: {planned[0]} is set by the experiment plan "
                               "(paths from work_dir, train.seed from seeds, eval.suite/level from "
                               "conditions); remove it")
+
+
+def _control_and_roles(doc: dict[str, Any], names: list[str], where: str) -> tuple[str, dict[str, str]]:
+    """The control arm (the first by default) and the arms named for the claims' roles."""
     control = str(doc.get("control") or names[0])
     if control not in names:
         raise ConfigError(f"{where}: control: {control!r} is not an arm ({', '.join(names)})")
@@ -218,10 +243,19 @@ def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> 
             raise ConfigError(f"{where}: roles: unknown role {role!r}; use method, random_control")
         if arm_name not in names:
             raise ConfigError(f"{where}: roles.{role}: {arm_name!r} is not an arm")
+    return control, roles
+
+
+def _read_seeds(doc: dict[str, Any], where: str) -> tuple[int, ...]:
     seeds = doc.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds) \
             or len(set(seeds)) != len(seeds):
         raise ConfigError(f"{where}: seeds: need a list of distinct non-negative integers, got {seeds!r}")
+    return tuple(int(s) for s in seeds)
+
+
+def _read_conditions(doc: dict[str, Any], where: str) -> tuple[tuple[str, ...], int]:
+    """The perturbations every policy is evaluated under, and their level."""
     cond = _mapping(doc.get("conditions"), f"{where}: conditions")
     extra = sorted(set(cond) - {"perturbations", "level"})
     if extra:
@@ -234,13 +268,19 @@ def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> 
     level = cond.get("level", 2)
     if not isinstance(level, int) or not 1 <= level <= 5:
         raise ConfigError(f"{where}: conditions.level: need an integer 1..5, got {level!r}")
+    return perts, level
+
+
+def _read_analyses(doc: dict[str, Any], where: str) -> tuple[str, ...]:
     analyses = tuple(doc.get("analyses", list(ANALYSES)) or ())
     wrong = [a for a in analyses if a not in ANALYSES]
     if wrong:
         raise ConfigError(f"{where}: analyses: {wrong[0]!r} is not one of {', '.join(ANALYSES)}")
-    reference: dict[str, Any] = {}
-    _merge(reference, _mapping(doc.get("reference"), f"{where}: reference"),
-           type(PipelineConfig().extract), f"{where}: reference")
+    return analyses
+
+
+def _read_statistics(doc: dict[str, Any], where: str) -> tuple[int, Any]:
+    """The bootstrap's resample count and seed (as written)."""
     st = _mapping(doc.get("statistics"), f"{where}: statistics")
     extra = sorted(set(st) - {"bootstrap", "seed"})
     if extra:
@@ -248,14 +288,34 @@ def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> 
     boot = st.get("bootstrap", 4000)
     if not isinstance(boot, int) or boot < 200:
         raise ConfigError(f"{where}: statistics.bootstrap: need an integer >= 200, got {boot!r}")
+    return boot, st.get("seed", 0)
+
+
+def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> Experiment:
+    """Read and check an experiment file; every error names the file and the field."""
+    path = Path(path)
+    doc = _read_document(path)
+    where = str(path)
+    name = _experiment_name(doc, path, where)
+    base = _base_settings(doc, where)
+    arms = _read_arms(doc, where)
+    _refuse_planned(base, arms, where)
+    control, roles = _control_and_roles(doc, [a.name for a in arms], where)
+    seeds = _read_seeds(doc, where)
+    perts, level = _read_conditions(doc, where)
+    analyses = _read_analyses(doc, where)
+    reference: dict[str, Any] = {}
+    _merge(reference, _mapping(doc.get("reference"), f"{where}: reference"),
+           type(PipelineConfig().extract), f"{where}: reference")
+    boot, stats_seed = _read_statistics(doc, where)
     work = Path(doc.get("work_dir") or f"runs/compare/{name}")
     results = Path(results_dir or doc.get("results_dir") or f"results/{name}")
     exp = Experiment(path=path, name=name, description=str(doc.get("description", "")).strip(),
                      work_dir=work, results_dir=results, dataset=str(doc.get("dataset") or ""),
                      base=base, arms=tuple(arms), control=control, roles=roles,
-                     seeds=tuple(int(s) for s in seeds), perturbations=perts, level=level,
+                     seeds=seeds, perturbations=perts, level=level,
                      analyses=analyses, reference=reference, bootstrap=boot,
-                     stats_seed=int(st.get("seed", 0)), notes=str(doc.get("notes", "")).strip(),
+                     stats_seed=int(stats_seed), notes=str(doc.get("notes", "")).strip(),
                      raw=doc)
     for a in exp.arms:  # every arm must build: fail now, not after hours of other runs
         arm_config(exp, a)

@@ -309,77 +309,61 @@ class _Stage(Exception):
 
 
 # -- the job ----------------------------------------------------------------
-def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: bool = False,
-            overwrite: bool = False) -> Summary:
-    """Run (or resume) the extraction; returns the summary over all ranks."""
-    store = store or StoreConfig()
-    weights = cfg.teacher_args.get("weights")
-    check_apart(cfg.output, "extract.output", {"extract.dataset": cfg.dataset, **(
-        {"extract.teacher_args.weights": weights} if isinstance(weights, str) else {})})
-    start = time.perf_counter()
-    dist = _dist()
-    rank = int(os.environ.get("RANK", "0"))
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    plan = make_plan(cfg)
+def _prepare_output(cfg: ExtractConfig, store: StoreConfig, plan: Plan, *, resume: bool,
+                    overwrite: bool, world: int) -> None:
+    """Create (or reopen) the cache at ``cfg.output`` and write its records; rank 0 only."""
     out = Path(cfg.output)
-    record = match_dataset(plan, out) if resume else True
-
-    def prepare() -> None:
-        if has_content(out) and not (resume or overwrite):
-            raise Wam4dError(f"{out}: output already exists; pass --resume to finish it or "
-                             "--overwrite to start again")
-        if overwrite and (out / episode_locks.LOCK_NAME).is_file():  # never under a live writer
-            with episode_locks.all_claimed(out):
-                remove_output(out, "extract", inputs=[cfg.dataset])
-        elif overwrite:
+    if has_content(out) and not (resume or overwrite):
+        raise Wam4dError(f"{out}: output already exists; pass --resume to finish it or "
+                         "--overwrite to start again")
+    if overwrite and (out / episode_locks.LOCK_NAME).is_file():  # never under a live writer
+        with episode_locks.all_claimed(out):
             remove_output(out, "extract", inputs=[cfg.dataset])
-        fresh = not has_content(out)
-        records = [L.beside(out, name) for name in (L.EXTRACT_CONFIG, SUMMARY_FILE)]
-        strays = [str(r) for r in records if fresh and not overwrite and r.exists()]
-        if strays:  # another cache's records (or a user's files): not this command's to replace
-            raise Wam4dError(f"{out}: {', '.join(strays)} already exist(s) beside a new cache and "
-                             "would be replaced; move them away, or pass --overwrite if they are "
-                             "the records of an earlier cache at this path")
-        FeatureCache.create(out, provenance=plan.provenance, views=plan.views, grids=plan.grids,
-                            episode_lengths=plan.lengths, dtype=store.dtype, chunk_mib=store.chunk_mib,
-                            fsync=store.fsync)
-        if fresh:
-            claim_output(out, "extract")
-        if overwrite:  # the summary of the cache just removed (an output of ours, checked above)
-            L.beside(out, SUMMARY_FILE).unlink(missing_ok=True)
-        write_resolved_config(out, "extract", cfg, extra={"provenance": plan.provenance,
-                                                         "world_size": world},
-                              path=L.beside(out, L.EXTRACT_CONFIG))
-        for name in (L.EXTRACT_CONFIG, SUMMARY_FILE):  # where caches written before kept them
-            (out / name).unlink(missing_ok=True)
+    elif overwrite:
+        remove_output(out, "extract", inputs=[cfg.dataset])
+    fresh = not has_content(out)
+    records = [L.beside(out, name) for name in (L.EXTRACT_CONFIG, SUMMARY_FILE)]
+    strays = [str(r) for r in records if fresh and not overwrite and r.exists()]
+    if strays:  # another cache's records (or a user's files): not this command's to replace
+        raise Wam4dError(f"{out}: {', '.join(strays)} already exist(s) beside a new cache and "
+                         "would be replaced; move them away, or pass --overwrite if they are "
+                         "the records of an earlier cache at this path")
+    FeatureCache.create(out, provenance=plan.provenance, views=plan.views, grids=plan.grids,
+                        episode_lengths=plan.lengths, dtype=store.dtype, chunk_mib=store.chunk_mib,
+                        fsync=store.fsync)
+    if fresh:
+        claim_output(out, "extract")
+    if overwrite:  # the summary of the cache just removed (an output of ours, checked above)
+        L.beside(out, SUMMARY_FILE).unlink(missing_ok=True)
+    write_resolved_config(out, "extract", cfg, extra={"provenance": plan.provenance,
+                                                     "world_size": world},
+                          path=L.beside(out, L.EXTRACT_CONFIG))
+    for name in (L.EXTRACT_CONFIG, SUMMARY_FILE):  # where caches written before kept them
+        (out / name).unlink(missing_ok=True)
 
-    _rank0_first(dist, rank, prepare)
-    if rank == 0 and record:  # what `wam4d train` checks its dataset against
-        dataset_id.write_record(out / dataset_id.CACHE_RECORD, plan.identity)
-    cache = FeatureCache.open(out, expect_provenance=plan.provenance, fsync=store.fsync)
-    mine = [e for e in range(cache.num_episodes) if e % world == rank]
-    todo = set(cache.missing_episodes(rank, world))
-    summary = Summary(skipped=[e for e in mine if e not in todo], world_size=world)
-    progress = bar(total=cache.num_episodes, desc=f"extract {plan.teacher.name}", unit="ep",
-                   initial=len(cache.done_episodes()))
-    work_start = time.perf_counter()
+
+def _work_through(plan: Plan, cache: FeatureCache, out: Path, todo: set[int], summary: Summary,
+                  progress: Any) -> None:
+    """Extract this rank's missing episodes, each under its claim; one held elsewhere comes last."""
     queue = [(ep, False) for ep in sorted(todo)]
-    with fixed_threads(cfg.threads):  # the cache's numbers must not depend on the process's threads
-        while queue:
-            ep, wait = queue.pop(0)
-            with episode_locks.claimed(out, ep, wait=wait) as got:
-                if not got:  # another process is writing it: come back to it (and wait) at the end
-                    queue.append((ep, True))
-                    continue
-                if cache.is_done(ep):  # finished by another process meanwhile
-                    summary.skipped.append(ep)
-                else:
-                    _write_one(plan, cache, ep, summary)
-            progress.n = len(cache.done_episodes())
-            progress.set_postfix(failed=len(summary.failed), refresh=False)
-            progress.refresh()
-    summary.work_seconds = time.perf_counter() - work_start
-    summary.seconds = time.perf_counter() - start
+    while queue:
+        ep, wait = queue.pop(0)
+        with episode_locks.claimed(out, ep, wait=wait) as got:
+            if not got:  # another process is writing it: come back to it (and wait) at the end
+                queue.append((ep, True))
+                continue
+            if cache.is_done(ep):  # finished by another process meanwhile
+                summary.skipped.append(ep)
+            else:
+                _write_one(plan, cache, ep, summary)
+        progress.n = len(cache.done_episodes())
+        progress.set_postfix(failed=len(summary.failed), refresh=False)
+        progress.refresh()
+
+
+def _gather(dist: Any, rank: int, world: int, cache: FeatureCache, progress: Any,
+            summary: Summary) -> Summary:
+    """Wait for every rank (rank 0's bar follows them) and merge their summaries, sorted."""
     if dist is not None:  # rank 0's bar follows the other ranks until all are through
         waiting = dist.barrier(async_op=True)
         while rank == 0 and not waiting.is_completed():
@@ -398,6 +382,39 @@ def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: boo
     summary.done.sort()
     summary.skipped.sort()
     summary.failed.sort(key=lambda f: f.episode)
+    return summary
+
+
+def extract(cfg: ExtractConfig, *, store: StoreConfig | None = None, resume: bool = False,
+            overwrite: bool = False) -> Summary:
+    """Run (or resume) the extraction; returns the summary over all ranks."""
+    store = store or StoreConfig()
+    weights = cfg.teacher_args.get("weights")
+    check_apart(cfg.output, "extract.output", {"extract.dataset": cfg.dataset, **(
+        {"extract.teacher_args.weights": weights} if isinstance(weights, str) else {})})
+    start = time.perf_counter()
+    dist = _dist()
+    rank = int(os.environ.get("RANK", "0"))
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    plan = make_plan(cfg)
+    out = Path(cfg.output)
+    record = match_dataset(plan, out) if resume else True
+    _rank0_first(dist, rank, lambda: _prepare_output(cfg, store, plan, resume=resume,
+                                                     overwrite=overwrite, world=world))
+    if rank == 0 and record:  # what `wam4d train` checks its dataset against
+        dataset_id.write_record(out / dataset_id.CACHE_RECORD, plan.identity)
+    cache = FeatureCache.open(out, expect_provenance=plan.provenance, fsync=store.fsync)
+    mine = [e for e in range(cache.num_episodes) if e % world == rank]
+    todo = set(cache.missing_episodes(rank, world))
+    summary = Summary(skipped=[e for e in mine if e not in todo], world_size=world)
+    progress = bar(total=cache.num_episodes, desc=f"extract {plan.teacher.name}", unit="ep",
+                   initial=len(cache.done_episodes()))
+    work_start = time.perf_counter()
+    with fixed_threads(cfg.threads):  # the cache's numbers must not depend on the process's threads
+        _work_through(plan, cache, out, todo, summary, progress)
+    summary.work_seconds = time.perf_counter() - work_start
+    summary.seconds = time.perf_counter() - start
+    summary = _gather(dist, rank, world, cache, progress, summary)
     if rank == 0:
         write_json_atomic(L.beside(out, SUMMARY_FILE), asdict(summary))
     return summary
