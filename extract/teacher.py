@@ -71,7 +71,7 @@ class Clip:
 
 
 class Teacher(ABC):
-    """Base class of registered teachers (see ``wam4d.registry.TEACHERS``)."""
+    """Base class of the teachers registered in ``wam4d.extract.TEACHERS``."""
 
     name: ClassVar[str]
     Config: ClassVar[type]  # a frozen dataclass of the teacher's options

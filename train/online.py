@@ -1,7 +1,7 @@
 """Online alignment targets: the teacher runs inside the training step.
 
 The teacher is rebuilt from the arguments the cache records for it
-(``provenance.teacher.args``, via ``wam4d.registry.TEACHERS``) and must
+(``provenance.teacher.args``, via ``wam4d.extract.TEACHERS``) and must
 reproduce the rest of the recorded fingerprint (versions, sizes, precision,
 weights sha256). A weights file that moved since extraction is given as
 ``train.teacher_weights``; it is used only if its sha256 is the recorded one.
