@@ -1,6 +1,7 @@
 """The chunked zarr feature cache: teacher features per (view, feature, episode), crash-safe.
 
-One cache is one zarr v3 group (layout and measurements in store/README.md).
+One cache is one zarr v3 group (layout in store/README.md, measurements in
+results/bench_store/README.md).
 ``FeatureCache.create`` lays out every array once, from dataset metadata;
 writers then own disjoint episodes (one shard file per array and episode) and
 finish each with a done marker written atomically after the data. Readers

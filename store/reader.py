@@ -1,6 +1,6 @@
 """Fast, fork-safe window reads from a feature cache (what a DataLoader worker holds).
 
-Two strategies, chosen by measurement (store/README.md):
+Two strategies, chosen by measurement (results/bench_store/README.md):
 
 - ``auto`` (default): memory-map each episode's shard file and gather the
   requested frames directly. The operating system's page cache keeps whole

@@ -9,7 +9,7 @@ with inner chunks ``bytes`` (little endian) + ``crc32c``, index ``bytes`` +
 with chunks along the frame axis only, so an episode's frames lie contiguously
 in the file. Encoding it here (chunk views written as they are, checksums
 computed while a thread checks and writes) runs several times faster than
-zarr-python's generic write path (see store/README.md); zarr itself reads the
+zarr-python's generic write path (results/bench_store/README.md); zarr itself reads the
 files back, and the bytes equal what zarr writes (tested). Reading by
 memory map skips zarr's per-call overhead for training windows; ``verify`` and
 any irregular shard go through zarr.
