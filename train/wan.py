@@ -15,7 +15,7 @@ small transformer whose action tokens (after a state token) attend to each
 other and, by cross-attention, to the last Wan block's video tokens, or in the
 shared-attention expert of :mod:`wam4d.train.wan_expert` (``shared_attention``:
 one layer per Wan block over that block's video keys and values).
-train/README.md gives the equations of both and when to use which.
+train/README.md says when to use which.
 
 ``train.backbone_args``: ``pretrained: <diffusers folder>`` (``transformer/``
 and ``vae/`` subfolders, read with ``local_files_only``), or ``init: random``
