@@ -219,7 +219,7 @@ def probe_section(a: Analysis) -> str:
         return "_no finished probe runs yet_\n"
     forms = sorted({str((r.get("target") or {}).get("form", "cosine")) for r in a.res.probe.values()})
     out = ["Frozen WAM, probe MLP trained on held-out-split tokens of the probed block; targets from "
-           f"the reference cache ({', '.join(forms)}: see eval/README.md). Mean ± sd over training seeds; "
+           f"the reference cache ({', '.join(forms)}: see analysis/README.md). Mean ± sd over training seeds; "
            "Δ Top-1 to the control with the paired t interval over seeds. Moving sources: "
            f"{moving_rule(a)}. Baseline rows (italic) pool every finished run.\n"]
     for kind, title in (("f2f", "Frame-to-frame position prediction"), ("dest", "Destination prediction")):
