@@ -57,6 +57,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # state_dims: []  # indices of the state feature the model sees ([] = all); e.g. [0, 1, 2, 3] keeps Meta-World's hand xyz and gripper and drops the previous step's copy, whose velocity lets a policy copy its last action instead of looking (train/README.md)
   # image_size: 64  # model input height (px); width keeps the aspect ratio
   # patch: 8  # pixels per token side
+  # state_dropout: 0.0  # share of training windows whose state is replaced by the mean state (zeros after normalisation), so that the policy must find in the image what the state would tell it; 1 = the model never sees a state (its policy ignores the one it is given)
   # augment_shift: 0  # random-shift augmentation: each training window moves by up to this many pixels (model resolution) in x and y, edges replicated, its cached teacher tokens with it; 0 = off (validation windows are never shifted)
   # future_frames: 2  # predicted future video frames
   # frame_stride: 8  # dataset frames between video frames (window: future_frames * frame_stride)

@@ -63,3 +63,23 @@ def test_shifted_training_is_reproducible_resumable_and_differs(tmp_path, tiny_d
     runs["split"] = ck.load_checkpoint(tmp_path / "split")["model"]
     same = [all(torch.equal(runs["a"][k], runs[o][k]) for k in runs["a"]) for o in ("b", "split", "plain")]
     assert same == [True, True, False]
+
+
+def test_state_dropout_blanks_whole_windows_and_a_stateless_policy_ignores_its_state(tmp_path, tiny_dataset):
+    import numpy as np
+
+    from wam4d.train.augment import drop_state
+    from wam4d.train.policy import load_policy
+
+    state = torch.ones(400, 3)
+    dropped = drop_state({"state": state}, 0.25, torch.Generator().manual_seed(0))["state"]
+    blank = (dropped == 0).all(1)
+    assert ((dropped == 1) | blank[:, None]).all() and 0.18 < blank.float().mean() < 0.32
+    assert (drop_state({"state": state}, 1.0, torch.Generator())["state"] == 0).all()
+    Trainer(tiny_train_config(tmp_path / "blind", tiny_dataset, steps=2, state_dropout=1.0)).fit()
+    policy = load_policy(tmp_path / "blind")
+    assert policy.ignores_state
+    image = np.zeros((*policy.dataset_hw, 3), dtype=np.uint8)
+    acts = [policy.act(image, np.full(8, v, np.float32), policy.instructions[0], flow_steps=2, seed=1)
+            for v in (0.0, 3.0)]
+    assert np.array_equal(acts[0], acts[1])

@@ -1,4 +1,5 @@
-"""Random-shift image augmentation of training windows (DrQ's shift, Diffusion Policy's crop).
+"""Training-window augmentations: random image shifts (DrQ's shift, Diffusion Policy's crop)
+and state dropout.
 
 Every window of a batch is translated by its own whole-pixel offset of at most ``pad``
 pixels in each direction, edges replicated; the current and the future frames of a window
@@ -68,3 +69,12 @@ def random_shift(batch: dict[str, torch.Tensor], pad: int, generator: torch.Gene
             raise ValueError("cached teacher tokens need their grid to be shifted")
         out["teacher"] = shift_tokens(batch["teacher"], offsets, teacher_grid, tuple(frames.shape[-2:]))
     return out
+
+
+def drop_state(batch: dict[str, torch.Tensor], share: float, generator: torch.Generator
+               ) -> dict[str, torch.Tensor]:
+    """The batch with the normalised state of about ``share`` of its windows set to 0 (the mean
+    state), drawn per window; ``share`` 1: every window's."""
+    state = batch["state"]
+    keep = torch.rand(state.shape[0], generator=generator) >= share
+    return dict(batch, state=state * keep.to(state.device, state.dtype)[:, None])

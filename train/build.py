@@ -391,6 +391,7 @@ def run_meta(p: RunParts) -> dict[str, Any]:
         "model_hw": list(p.hw),
         "text": text_mod.fingerprint(TEXT_DIM),
         "mode": p.cfg.mode,
+        **({"state_dropout": p.cfg.state_dropout} if p.cfg.state_dropout else {}),
         "backbone": p.cfg.backbone,
         "model_config": dataclasses.asdict(p.model.cfg),
         "params": sum(x.numel() for x in p.model.parameters()),

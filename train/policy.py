@@ -60,6 +60,7 @@ class Policy:
         # the model may see only some of the state's values (train.state_dims); callers pass all
         self.state_index: list[int] = list(ds.get("state_dims") or [])
         self.state_dim = int(ds.get("state_size") or mcfg.state_dim)
+        self.ignores_state = float(meta.get("state_dropout", 0.0)) >= 1.0
         self.action_dim = mcfg.action_dim
         self.mode = meta["mode"]
         self.cache_fingerprint = (meta.get("cache") or {}).get("fingerprint")
@@ -94,6 +95,8 @@ class Policy:
             raise ValueError(f"policy expects a {self.state_dim}-d state, got {states.shape[1]}")
         if self.state_index:
             states = states[:, self.state_index]
+        if self.ignores_state:  # trained on the mean state only (train.state_dropout = 1)
+            states = np.broadcast_to(self.stats.state_mean, states.shape).astype(np.float32)
         state = torch.from_numpy(self.stats.norm_state(states)).to(self.device)
         text = torch.stack([self._text(s) for s in instructions]).to(self.device)
         return cond, state, text

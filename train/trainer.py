@@ -33,7 +33,7 @@ from wam4d.provenance import write_resolved_config
 from wam4d.threads import usable_cores, wait_policy_warning
 from wam4d.train import checkpoint as ck
 from wam4d.train import parallel
-from wam4d.train.augment import random_shift
+from wam4d.train.augment import drop_state, random_shift
 from wam4d.train.build import RunParts, build_run
 from wam4d.train.data import WindowDataset, WindowSampler, collate, worker_init
 from wam4d.train.logs import interrupts_deferred, mean_metrics, peak_memory_mb
@@ -296,6 +296,9 @@ class Trainer:
             w0 = time.perf_counter()
             batch = to_device(self._next_batch(), self.device)
             wait += time.perf_counter() - w0
+            if cfg.state_dropout:
+                gen = torch.Generator().manual_seed(noise_seed(cfg.seed, self.step_idx, micro, self.rank, stream=2))
+                batch = drop_state(batch, cfg.state_dropout, gen)
             if cfg.augment_shift:
                 gen = torch.Generator().manual_seed(noise_seed(cfg.seed, self.step_idx, micro, self.rank, stream=1))
                 batch = random_shift(batch, cfg.augment_shift, gen, self.objective.teacher_grid)

@@ -159,6 +159,11 @@ class TrainConfig:
         "policy copy its last action instead of looking (train/README.md)", result="unless-default")
     image_size: int = field(64, min=8, doc="model input height (px); width keeps the aspect ratio")
     patch: int = field(8, min=1, doc="pixels per token side")
+    state_dropout: float = field(
+        0.0, min=0.0, max=1.0, doc="share of training windows whose state is replaced by the mean state "
+        "(zeros after normalisation), so that the policy must find in the image what the state would "
+        "tell it; 1 = the model never sees a state (its policy ignores the one it is given)",
+        result="unless-default")
     augment_shift: int = field(
         0, min=0, max=64, doc="random-shift augmentation: each training window moves by up to this many "
         "pixels (model resolution) in x and y, edges replicated, its cached teacher tokens with it; "
