@@ -102,8 +102,8 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
     # projector_seed: 1234  # seed of the frozen teacher projector P_z
     # variant: paper  # loss form: the paper's equations or an official-release variant
     # tau_sim: 0.1  # destination similarity temperature
-    # lambda_motion: 0.4  # weight of L_motion (calibrated by the gradient-norm ratio of an aligned run, train/README.md; official 0.005)
-    # lambda_dest: 0.02  # weight of L_dest (calibrated with lambda_motion, train/README.md; official 0.01)
+    # lambda_motion: 0.4  # weight of L_motion (calibrated by the gradient-norm ratio of an aligned run, results/bench_train/README.md; official 0.005)
+    # lambda_dest: 0.02  # weight of L_dest (calibrated with lambda_motion, results/bench_train/README.md; official 0.01)
     # prenorm: null  # l2-normalise before frame differences; null = variant's
     # src_topk: null  # fraction of moving source tokens weighted; 0 = all; null = variant's
     # tau_src: null  # source-weight softmax temperature; null = variant's

@@ -41,6 +41,7 @@ from wam4d.errors import Wam4dError
 from wam4d.eval.episode import Episode, EpisodeRun, Settings, act_seed, decide, run_episode  # noqa: F401 (re-exported)
 from wam4d.eval.policies import PolicySpec
 from wam4d.eval.pool import run_pool
+from wam4d.eval.shards import read_jsonl
 from wam4d.eval.worker import (  # noqa: F401 (re-exported)
     VIDEO_FPS,
     Condition,
@@ -78,22 +79,9 @@ def video_path(cond_dir: str | Path, task: str, episode: int) -> Path:
     return Path(cond_dir) / "videos" / f"{task}_ep{episode:03d}.mp4"
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """The records of a JSON-lines file (a torn last line is ignored; none if it is missing)."""
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
-
-
 def read_episodes(cond_dir: str | Path) -> list[dict[str, Any]]:
     """Finished episode records of a condition (a torn last line is ignored)."""
-    return _read_jsonl(episodes_path(cond_dir))
+    return read_jsonl(episodes_path(cond_dir))
 
 
 def _append(path: Path, rec: dict[str, Any]) -> None:
@@ -152,7 +140,7 @@ def plan_video_jobs(conditions: list[Condition], tasks: tuple[str, ...], n_seeds
     jobs = []
     for cond in conditions:
         d = cond_dirs[cond.name]
-        made = {(r["task"], r["episode"]) for r in read_episodes(d) + _read_jsonl(videos_path(d))
+        made = {(r["task"], r["episode"]) for r in read_episodes(d) + read_jsonl(videos_path(d))
                 if r.get("video")}
         for task, picked in pick_videos(_finished(d, tasks, n_seeds), videos).items():
             jobs += [Job(cond, task, r["episode"], r["seed"], str(video_path(d, task, r["episode"])),
@@ -164,7 +152,7 @@ def condition_videos(cond_dir: Path, tasks: tuple[str, ...], n_seeds: int,
                      videos: int) -> list[dict[str, Any]]:
     """The picked episodes' videos with what they show (task, seed, outcome); a replayed one
     says whether it matched the recorded episode (``same_as_record``)."""
-    replays = {(r["task"], r["episode"]): r for r in _read_jsonl(videos_path(cond_dir))}
+    replays = {(r["task"], r["episode"]): r for r in read_jsonl(videos_path(cond_dir))}
     out = []
     for task, picked in pick_videos(_finished(cond_dir, tasks, n_seeds), videos).items():
         for rec in picked:

@@ -107,8 +107,8 @@ class AlignConfig:
     variant: Literal["paper", "official_fastwam", "official_lingbot"] = field(
         "paper", doc="loss form: the paper's equations or an official-release variant")
     tau_sim: float = field(0.1, min=1e-4, doc="destination similarity temperature")
-    lambda_motion: float = field(0.4, min=0.0, doc="weight of L_motion (calibrated by the gradient-norm ratio of an aligned run, train/README.md; official 0.005)")
-    lambda_dest: float = field(0.02, min=0.0, doc="weight of L_dest (calibrated with lambda_motion, train/README.md; official 0.01)")
+    lambda_motion: float = field(0.4, min=0.0, doc="weight of L_motion (calibrated by the gradient-norm ratio of an aligned run, results/bench_train/README.md; official 0.005)")
+    lambda_dest: float = field(0.02, min=0.0, doc="weight of L_dest (calibrated with lambda_motion, results/bench_train/README.md; official 0.01)")
     prenorm: bool | None = field(None, doc="l2-normalise before frame differences; null = variant's")
     src_topk: float | None = field(None, min=0.0, max=1.0,
                                    doc="fraction of moving source tokens weighted; 0 = all; null = variant's")
