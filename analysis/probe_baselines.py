@@ -145,9 +145,9 @@ def untrained_policy(policy: Any) -> tuple[Any, int]:
     """
     import torch
 
-    from wam4d.train import BACKBONES
-    from wam4d.train.checkpoint import load_checkpoint
-    from wam4d.train.policy import Policy
+    from wam4d.models import BACKBONES
+    from wam4d.models.checkpoint import load_checkpoint
+    from wam4d.models.policy import Policy
 
     state = load_checkpoint(policy.path, map_location="cpu")
     seed = int(state["config"]["seed"])

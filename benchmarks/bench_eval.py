@@ -178,7 +178,7 @@ def main() -> None:
     torch.set_num_threads(1)
     policy = None
     if args.checkpoint:
-        from wam4d.train.policy import load_policy
+        from wam4d.models.policy import load_policy
 
         policy = load_policy(args.checkpoint)
         args.size = int(policy.dataset_hw[0])

@@ -78,12 +78,13 @@ MODULES: dict[str, dict[str, str]] = {
              "synthetic": "wam4d.train.synthetic", "cost": "wam4d.bench.cost"},
     "wan_step": {"config": "wam4d.config", "configtools": "wam4d.configtools",
                  "synthetic": "wam4d.train.synthetic", "trainer": "wam4d.train.trainer",
-                 "data": "wam4d.train.data", "wan": "wam4d.train.wan"},
+                 "data": "wam4d.train.data", "inputs": "wam4d.models.inputs",
+                 "wan": "wam4d.models.wan"},
 }
 
 # What the third-party packages a module may import are for (for the error message).
 NEEDED_FOR = {"yaml": "reading YAML configs (PyYAML)", "tqdm": "progress bars",
-              "cv2": "resizing frames in wam4d.train.data (opencv-python-headless)",
+              "cv2": "resizing frames in wam4d.models.inputs (opencv-python-headless)",
               "numpy": "all array work", "zarr": "the on-disk feature cache",
               "lerobot": "reading LeRobot datasets", "google_crc32c": "cache shard checksums"}
 

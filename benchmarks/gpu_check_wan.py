@@ -104,7 +104,7 @@ def one_depth(m: Any, sizes: Any, wan: dict[str, Any], depth: int, train_config:
     build_s = time.perf_counter() - t0
     model = trainer.model
     batch = m.data.collate([trainer.train_set[i] for i in range(cfg.batch_size)])
-    frames = m.data.normalise_frames(batch["frames"]).to(trainer.device)
+    frames = m.inputs.normalise_frames(batch["frames"]).to(trainer.device)
     encode = []
     for _ in range(2):
         sync()

@@ -50,7 +50,7 @@ def main() -> None:
     ap.add_argument("--flow-steps", type=int, default=5)
     args = ap.parse_args()
     from wam4d.envs.metaworld import instruction
-    from wam4d.train.policy import load_policy
+    from wam4d.models.policy import load_policy
 
     policy = load_policy(args.checkpoint)
     camera = policy.camera.rsplit(".", 1)[-1]

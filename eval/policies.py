@@ -96,7 +96,7 @@ class PolicySpec:
         if self.kind == "expert":
             return EXPERTS[self.extra.get("benchmark", "metaworld")]()
         if self.kind == "checkpoint":
-            from wam4d.train.policy import load_policy
+            from wam4d.models.policy import load_policy
 
             return load_policy(self.path, device=self.device)
         if self.kind == "lerobot":

@@ -367,7 +367,7 @@ def open_analysis(ctx: Context, analysis: str, result: str, *, resume: bool,
 
 def aligned_block(ctx: Context, requested: int) -> int:
     """The block to probe: ``requested`` or the checkpoint's aligned block (or the default)."""
-    from wam4d.train.align import default_layer
+    from wam4d.models.blocks import default_layer
 
     depth = len(ctx.policy.model.blocks)
     if requested >= 0:

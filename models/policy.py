@@ -17,10 +17,11 @@ import numpy as np
 import torch
 
 from wam4d.fingerprint import digest
-from wam4d.train import rebuild_backbone
-from wam4d.train.checkpoint import file_sha256, load_verified, resolve
-from wam4d.train.data import Stats, normalise_frames, preprocess, resize_frames, to_uint8
-from wam4d.train.text import embed_text
+from wam4d.models import rebuild_backbone
+from wam4d.models.blocks import BlockCapture, block_names
+from wam4d.models.checkpoint import file_sha256, load_verified, resolve
+from wam4d.models.inputs import Stats, normalise_frames, preprocess, resize_frames, to_uint8
+from wam4d.models.text import embed_text
 
 
 class Policy:
@@ -148,8 +149,6 @@ class Policy:
         The future frames are ``future`` (uint8 [Ff, H, W, 3], e.g. the true
         frames) noised to flow time ``t``; by default pure noise (``t = 1``).
         """
-        from wam4d.train.align import BlockCapture, block_names
-
         names = block_names(self.model)
         bad = [b for b in blocks if not 0 <= b < len(names)]
         if bad:

@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from wam4d.configtools import ConfigError
-from wam4d.train.flow import FlowBackbone
+from wam4d.models.flow import FlowBackbone
 
 
 @dataclass(frozen=True)

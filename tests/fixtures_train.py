@@ -35,7 +35,7 @@ def tiny_wan_config(output: Path, dataset: Path, cache: Path | str = "", **overr
 def tiny_checkpoint(tmp_path_factory, tiny_dataset, tiny_cache) -> Path:
     """A run directory trained for 4 steps in cached mode on ``tiny_dataset`` + ``tiny_cache``.
 
-    Load it with ``wam4d.train.policy.load_policy(path)``. Treat it as read-only.
+    Load it with ``wam4d.models.policy.load_policy(path)``. Treat it as read-only.
     """
     from wam4d.train.trainer import train
 

@@ -183,7 +183,7 @@ def test_resume_refuses_a_model_retrained_at_the_same_path_and_step(tmp_path, ti
     import torch
 
     from wam4d.eval.analyses import rollouts
-    from wam4d.train import checkpoint as ck
+    from wam4d.models import checkpoint as ck
 
     run = tmp_path / "run"
     shutil.copytree(tiny_checkpoint, run)

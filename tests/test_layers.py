@@ -46,11 +46,14 @@ from import_graph import (
 ROOT = Path(__file__).resolve().parents[1]
 
 # Rank of every package; a module may import its own package or a lower rank only.
-# Packages of equal rank (eval and bench) may not import each other. The analyses read
-# the eval stage's runs (its context, output folders and rollouts), so they sit above it.
+# Packages of equal rank (store and models, eval and bench) may not import each other: the
+# networks (models) know nothing of the data on disk (store), and train and eval use both.
+# The analyses read the eval stage's runs (its context, output folders and rollouts), so
+# they sit above it.
 LAYERS = {
     "wam4d": 0,
     "wam4d.store": 1,
+    "wam4d.models": 1,
     "wam4d.envs": 2,
     "wam4d.collect": 3,
     "wam4d.extract": 4,

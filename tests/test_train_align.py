@@ -10,8 +10,9 @@ import torch.nn.functional as F
 
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
+from wam4d.models import blocks as B
+from wam4d.models.wam_dit import build_wam_dit
 from wam4d.train import align as A
-from wam4d.train.wam_dit import build_wam_dit
 
 
 def t(x):
@@ -252,12 +253,12 @@ def test_alignment_gradient_reaches_blocks_up_to_layer_only_wam_dit():
     model = build_wam_dit("tiny", image_h=16, image_w=16, patch=8, depth=4, future_frames=2,
                           action_chunk=2, text_dim=16)
     _randomise(model)
-    name = A.resolve_block(model, -1)
+    name = B.resolve_block(model, -1)
     assert name == "blocks.2"
     b, f, n = 2, model.cfg.video_frames, model.n_frame
     aligner = A.Aligner(model.cfg.width, 3, proj_dim=4, student_hidden=8, teacher_hidden=8,
                         projector_seed=0, options=A.LossOptions())
-    with A.BlockCapture(model, name, select=model.video_tokens) as cap:
+    with B.BlockCapture(model, name, select=model.video_tokens) as cap:
         model(torch.randn(b, n, model.patch_dim), torch.randn(b, 2, n, model.patch_dim),
               torch.randn(b, 2, 4), torch.randn(b, 8), torch.randn(b, 16), torch.rand(b))
         h = cap.pop()
@@ -275,11 +276,11 @@ def test_alignment_gradient_reaches_blocks_up_to_layer_only_wam_dit():
 def test_invalid_block_fails_listing_valid_ones():
     model = build_wam_dit("tiny", image_h=16, image_w=16, depth=3, text_dim=16)
     with pytest.raises(ConfigError, match="blocks.0, blocks.1, blocks.2"):
-        A.resolve_block(model, 3)
+        B.resolve_block(model, 3)
     with pytest.raises(ConfigError, match="blocks are: blocks.0"):
-        A.resolve_block(model, -1, "blocks.9")
-    assert A.resolve_block(model, 0) == "blocks.0"
-    assert A.resolve_block(model, -1, "blocks.1") == "blocks.1"
+        B.resolve_block(model, -1, "blocks.9")
+    assert B.resolve_block(model, 0) == "blocks.0"
+    assert B.resolve_block(model, -1, "blocks.1") == "blocks.1"
 
 
 def test_alignment_hook_on_tiny_diffusers_wan_transformer():
@@ -291,8 +292,8 @@ def test_alignment_hook_on_tiny_diffusers_wan_transformer():
                                 ffn_dim=64, num_layers=3, rope_max_seq_len=32)
     _randomise(wan)
     frames, rows, cols = 3, 4, 4
-    name = A.resolve_block(wan, 1)
-    assert name == "blocks.1" and A.block_names(wan) == ["blocks.0", "blocks.1", "blocks.2"]
+    name = B.resolve_block(wan, 1)
+    assert name == "blocks.1" and B.block_names(wan) == ["blocks.0", "blocks.1", "blocks.2"]
 
     def select(hidden):  # Wan blocks emit [B, F*(H/2)*(W/2), dim]
         return hidden.reshape(hidden.shape[0], frames, rows * cols, hidden.shape[-1])
@@ -300,7 +301,7 @@ def test_alignment_hook_on_tiny_diffusers_wan_transformer():
     aligner = A.Aligner(32, 5, proj_dim=4, student_hidden=8, teacher_hidden=8, projector_seed=0,
                         options=A.LossOptions())
     x = torch.randn(2, 4, frames, 2 * rows, 2 * cols)
-    with A.BlockCapture(wan, name, select=select) as cap:
+    with B.BlockCapture(wan, name, select=select) as cap:
         wan(hidden_states=x, timestep=torch.tensor([10, 500]),
             encoder_hidden_states=torch.randn(2, 7, 32), return_dict=False)
         h = cap.pop()
@@ -311,7 +312,7 @@ def test_alignment_hook_on_tiny_diffusers_wan_transformer():
            for b in wan.blocks]
     assert got == [True, True, False]
     with pytest.raises(ConfigError, match="blocks.0, blocks.1, blocks.2"):
-        A.resolve_block(wan, 5)
+        B.resolve_block(wan, 5)
 
 
 def test_exact_static_teachers_are_known_from_the_cache_record():

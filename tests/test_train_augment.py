@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 from fixtures_train import tiny_train_config
 
-from wam4d.train import checkpoint as ck
+from wam4d.models import checkpoint as ck
 from wam4d.train.augment import random_shift, shift_frames, shift_tokens
 from wam4d.train.trainer import Trainer
 
@@ -68,8 +68,8 @@ def test_shifted_training_is_reproducible_resumable_and_differs(tmp_path, tiny_d
 def test_state_dropout_blanks_whole_windows_and_a_stateless_policy_ignores_its_state(tmp_path, tiny_dataset):
     import numpy as np
 
+    from wam4d.models.policy import load_policy
     from wam4d.train.augment import drop_state
-    from wam4d.train.policy import load_policy
 
     state = torch.ones(400, 3)
     dropped = drop_state({"state": state}, 0.25, torch.Generator().manual_seed(0))["state"]

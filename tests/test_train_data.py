@@ -8,6 +8,7 @@ import torch
 from fixtures_train import tiny_train_config
 
 from wam4d.errors import Wam4dError
+from wam4d.models import inputs as I
 from wam4d.train import data as D
 
 # ----------------------------------------------------------------- windows
@@ -46,17 +47,17 @@ def test_sampler_is_seeded_resumable_and_splits_ranks():
 def test_stats_and_normalisation_roundtrip():
     arrays = D.EpisodeArrays({}, {0: np.array([[0.0, 1.0], [2.0, 1.0]], np.float32)},
                              {0: np.array([[1.0], [3.0]], np.float32)}, {0: "x"})
-    st = D.Stats.compute(arrays, [0])
+    st = I.Stats.compute(arrays, [0])
     assert st.state_mean.tolist() == [1.0, 1.0]
     assert st.state_std.tolist() == pytest.approx([1.0, 0.01])  # constant dim: floor
     assert st.norm_action(np.array([3.0], np.float32)).tolist() == [1.0]
-    back = D.Stats.from_dict(st.to_dict())
+    back = I.Stats.from_dict(st.to_dict())
     assert back.denorm_action(back.norm_action(np.array([2.5], np.float32))).tolist() == [2.5]
 
 
 def test_model_size_keeps_aspect_and_preprocess_matches_loader(tiny_dataset):
-    assert D.model_hw((128, 128), 64, 8) == (64, 64)
-    assert D.model_hw((480, 640), 48, 8) == (48, 64)
+    assert I.model_hw((128, 128), 64, 8) == (64, 64)
+    assert I.model_hw((480, 640), 48, 8) == (48, 64)
     info = D.inspect_dataset(tiny_dataset, "corner3", "observation.state", "action")
     assert info.camera == "observation.images.corner3" and info.frame_hw == (128, 128)
     assert info.tasks == ["reach-v3", "button-press-v3"] and info.fps == 80
@@ -65,12 +66,12 @@ def test_model_size_keeps_aspect_and_preprocess_matches_loader(tiny_dataset):
 
     raw = DatasetSource(tiny_dataset).frames(1, info.camera, np.array([5]))[0]
     assert raw.shape == (128, 128, 3)
-    via_policy = D.preprocess(raw, (32, 32))
-    via_loader = D.normalise_frames(torch.from_numpy(arrays.frames[1][5]))
+    via_policy = I.preprocess(raw, (32, 32))
+    via_loader = I.normalise_frames(torch.from_numpy(arrays.frames[1][5]))
     assert torch.equal(via_policy, via_loader) and via_policy.shape == (3, 32, 32)
     assert arrays.instruction[1] == "reach the goal position"
     assert arrays.state[1].shape == (info.episode_lengths[1], 8)
-    assert np.array_equal(D.to_uint8(via_loader), arrays.frames[1][5])
+    assert np.array_equal(I.to_uint8(via_loader), arrays.frames[1][5])
 
 
 def test_missing_camera_and_feature_fail_naming_what_exists(tiny_dataset):
@@ -126,7 +127,7 @@ def foreign_dataset(tmp_path_factory):
 def test_other_layout_trains_cached_with_pooling_and_acts(foreign_dataset, tmp_path):
     from wam4d.config import ExtractConfig
     from wam4d.extract.job import extract
-    from wam4d.train.policy import load_policy
+    from wam4d.models.policy import load_policy
     from wam4d.train.trainer import train
 
     info = D.inspect_dataset(foreign_dataset, "wrist", "observation.joints", "action")
@@ -154,7 +155,7 @@ def test_other_layout_trains_cached_with_pooling_and_acts(foreign_dataset, tmp_p
 
 
 def test_the_model_sees_only_the_state_values_asked_for(tmp_path, tiny_dataset):
-    from wam4d.train.policy import load_policy
+    from wam4d.models.policy import load_policy
     from wam4d.train.trainer import train
 
     with pytest.raises(Wam4dError, match=r"train.state_dims: \[0, 8\].*0: hand_x"):

@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from wam4d.train import checkpoint as ck
+from wam4d.models import checkpoint as ck
 from wam4d.train.align import module_hash
 
 SCRIPT = """
@@ -48,7 +48,7 @@ def test_torchrun_two_cpu_processes(tmp_path, tiny_dataset, train_cache):
     assert state["step"] == 3
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["step"] for x in lines] == [1, 2, 3]  # one writer, no duplicates
-    from wam4d.train import BACKBONES
+    from wam4d.models import BACKBONES
 
     model = BACKBONES.get("wam_dit")("default", **state["meta"]["model_config"])
     model.load_state_dict(state["model"])

@@ -21,10 +21,10 @@ from fixtures_train import tiny_train_config
 from wam4d.config import load_pipeline
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
-from wam4d.train import checkpoint as ck
+from wam4d.models import checkpoint as ck
+from wam4d.models.blocks import BlockCapture
+from wam4d.models.wam_dit import build_wam_dit
 from wam4d.train import parallel
-from wam4d.train.align import BlockCapture
-from wam4d.train.wam_dit import build_wam_dit
 
 KEYS = ("loss/total", "loss/latent", "loss/action", "loss/motion", "loss/dest", "grad_norm",
         "val/total", "val/motion", "val/dest")
@@ -128,7 +128,7 @@ def test_fsdp_resume_is_bit_exact_and_checkpoints_are_sharded(fsdp_runs):
 
 
 def test_fsdp_checkpoint_loads_as_a_policy(fsdp_runs):
-    from wam4d.train.policy import load_policy
+    from wam4d.models.policy import load_policy
 
     run = fsdp_runs / "split"
     policy = load_policy(run)

@@ -10,9 +10,9 @@ import torch
 from fixtures_train import tiny_train_config
 
 from wam4d.errors import Wam4dError
+from wam4d.models import checkpoint as ck
+from wam4d.models.policy import load_policy
 from wam4d.store import dataset_id
-from wam4d.train import checkpoint as ck
-from wam4d.train.policy import load_policy
 from wam4d.train.trainer import Trainer, train
 
 

@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from wam4d.configtools import ConfigError
-from wam4d.train import BACKBONES
-from wam4d.train import text as T
-from wam4d.train.wam_dit import PRESETS, WamDiT, WamDiTConfig, build_wam_dit
+from wam4d.models import BACKBONES
+from wam4d.models import text as T
+from wam4d.models.wam_dit import PRESETS, WamDiT, WamDiTConfig, build_wam_dit
 
 
 def _inputs(model, b=2, seed=0):
@@ -94,7 +94,7 @@ def test_target_rms_is_the_rms_of_the_change_over_the_window_frames():
 
 
 def test_rope_angles_cover_frame_row_col_and_leave_the_other_tokens_unrotated():
-    from wam4d.train.wam_dit import rope_angles
+    from wam4d.models.wam_dit import rope_angles
 
     ang = rope_angles(frames=2, rows=2, cols=3, n_extra=4, head_dim=16)  # 8 pairs: 2 time, 3 + 3
     assert ang.shape == (2 * 6 + 4, 8)
@@ -111,7 +111,7 @@ def test_rope_angles_cover_frame_row_col_and_leave_the_other_tokens_unrotated():
 
 
 def test_checkpoint_configs_from_before_the_new_fields_keep_their_behaviour():
-    from wam4d.train.wam_dit import config_from_checkpoint
+    from wam4d.models.wam_dit import config_from_checkpoint
 
     cfg = config_from_checkpoint({"image_h": 16, "image_w": 16, "text_dim": 16})
     assert (cfg.pos_embed, cfg.video_target, cfg.video_prediction) == ("sincos", "frame", "velocity")

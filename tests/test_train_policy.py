@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from wam4d.errors import Wam4dError
-from wam4d.train import checkpoint as ck
-from wam4d.train.policy import load_policy, to_uint8
+from wam4d.models import checkpoint as ck
+from wam4d.models.policy import load_policy, to_uint8
 
 
 @pytest.fixture(scope="module")

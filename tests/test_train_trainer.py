@@ -13,11 +13,11 @@ from fixtures_train import tiny_train_config
 from wam4d.config import AlignConfig
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
+from wam4d.models import checkpoint as ck
 from wam4d.outputs import claim_output
 from wam4d.store.cache import FeatureCache
 from wam4d.store.episodes import split_episodes
 from wam4d.store.reader import CorruptCacheError
-from wam4d.train import checkpoint as ck
 from wam4d.train.cli import sweep_configs
 from wam4d.train.logs import interrupts_deferred
 from wam4d.train.trainer import Trainer, lr_factor, train

@@ -12,9 +12,9 @@ from fixtures_train import TINY_WAN_ARGS, tiny_wan_config
 
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
+from wam4d.models import BACKBONES
+from wam4d.models import checkpoint as ck
 from wam4d.store.cache import FeatureCache
-from wam4d.train import BACKBONES
-from wam4d.train import checkpoint as ck
 from wam4d.train.align import Aligner, LossOptions, latent_frame_groups
 from wam4d.train.step import Objective, Weights, draw_noise
 from wam4d.train.trainer import Trainer, train
@@ -160,8 +160,8 @@ def test_resume_is_bit_exact(cached_run, tmp_path):
 
 
 def test_checkpoint_round_trip_through_load_policy(cached_run, tiny_dataset):
-    from wam4d.train.policy import load_policy
-    from wam4d.train.wan import WanWam
+    from wam4d.models.policy import load_policy
+    from wam4d.models.wan import WanWam
 
     out, _ = cached_run
     policy = load_policy(out)
@@ -210,7 +210,7 @@ def test_pretrained_folder_loads_locally_and_random_init_must_be_asked_for(tmp_p
 def test_fsdp_with_activation_checkpointing_matches_the_plain_run(cached_run, tmp_path):
     import torch.distributed as dist
 
-    from wam4d.train.policy import load_policy
+    from wam4d.models.policy import load_policy
 
     straight, cfg = cached_run
     run = dataclasses.replace(cfg, output=str(tmp_path / "fsdp"), parallel="fsdp",
@@ -271,7 +271,7 @@ def test_latents_encoded_once_train_as_per_batch_and_are_verified(cached_run, tm
     """store.latents: the VAE runs once per window before training, the curve is the per-batch
     one, a second run reuses the files, another window gets another folder, damage is refused."""
     from wam4d.config import StoreConfig
-    from wam4d.train.data import normalise_frames
+    from wam4d.models.inputs import normalise_frames
     from wam4d.train.latents import prepare_latents
 
     straight, cfg = cached_run
@@ -309,7 +309,7 @@ def test_latents_encoded_once_train_as_per_batch_and_are_verified(cached_run, tm
     with pytest.raises(Wam4dError, match=rf"(?s){damaged.name}: content differs.*delete each named file"):
         prepare_latents(p.model, p.info, p.arrays, p.spec, p.hw, episodes, tmp_path / "latents")
     with pytest.raises(ConfigError, match="store.latents: the WamDiT backbone has no learnt latent"):
-        from wam4d.train.wam_dit import build_wam_dit
+        from wam4d.models.wam_dit import build_wam_dit
 
         prepare_latents(build_wam_dit("tiny", image_h=16, image_w=16), p.info, p.arrays, p.spec,
                         p.hw, episodes, tmp_path / "latents")

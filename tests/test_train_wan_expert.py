@@ -13,10 +13,11 @@ import torch.nn.functional as F
 from fixtures_train import TINY_WAN_ARGS, tiny_wan_config
 
 from wam4d.configtools import ConfigError
-from wam4d.train import BACKBONES, parallel
-from wam4d.train import checkpoint as ck
+from wam4d.models import BACKBONES
+from wam4d.models import checkpoint as ck
+from wam4d.models.wan_expert import ExpertLayer, rotate
+from wam4d.train import parallel
 from wam4d.train.trainer import Trainer
-from wam4d.train.wan_expert import ExpertLayer, rotate
 
 DATA = dict(image_h=64, image_w=64, future_frames=4, action_dim=4, action_chunk=4, state_dim=8,
             text_dim=512)
@@ -110,7 +111,7 @@ def test_recomputed_blocks_give_the_same_gradients():
 
 
 def test_trains_resumes_and_acts(tmp_path, tiny_dataset, train_cache):
-    from wam4d.train.policy import load_policy
+    from wam4d.models.policy import load_policy
 
     cfg = tiny_wan_config(tmp_path / "run", tiny_dataset, train_cache, backbone_args=SHARED, ema=0.9)
     Trainer(cfg).fit()

@@ -18,7 +18,7 @@ import torch
 from fixtures_train import tiny_wan_config
 
 from wam4d.config import StoreConfig
-from wam4d.train import checkpoint as ck
+from wam4d.models import checkpoint as ck
 from wam4d.train.align import module_hash
 from wam4d.train.data import collate
 from wam4d.train.step import draw_noise, noise_seed

@@ -22,22 +22,22 @@ from wam4d.code_version import version
 from wam4d.config import TrainConfig
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
+from wam4d.models import BACKBONES
+from wam4d.models import text as text_mod
+from wam4d.models.blocks import resolve_block
+from wam4d.models.inputs import Stats, model_hw
 from wam4d.progress import bar, get_logger
 from wam4d.store import dataset_id
 from wam4d.store.identity import CacheMismatchError
-from wam4d.train import BACKBONES
-from wam4d.train import text as text_mod
-from wam4d.train.align import Aligner, pool_grid, resolve_block, resolve_options
+from wam4d.train.align import Aligner, pool_grid, resolve_options
 from wam4d.train.data import (
     DatasetInfo,
     EpisodeArrays,
-    Stats,
     WindowSpec,
     build_windows,
     evenly,
     inspect_dataset,
     load_episodes,
-    model_hw,
 )
 from wam4d.train.step import Objective, Weights
 
@@ -225,7 +225,7 @@ def latent_target_rms(model: nn.Module, arrays: EpisodeArrays, windows: list[tup
     over evenly spaced training windows: the pixel RMS says nothing about its latents."""
     import torch
 
-    from wam4d.train.data import normalise_frames
+    from wam4d.models.inputs import normalise_frames
 
     picked = evenly(windows, max_windows)
     total, count = 0.0, 0

@@ -40,8 +40,9 @@ from torch import nn
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
 from wam4d.fingerprint import digest
+from wam4d.models.inputs import normalise_frames
 from wam4d.progress import bar, get_logger
-from wam4d.train.data import DatasetInfo, EpisodeArrays, WindowSpec, normalise_frames, window_starts
+from wam4d.train.data import DatasetInfo, EpisodeArrays, WindowSpec, window_starts
 
 SCHEMA = 1
 log = get_logger("wam4d.train")

@@ -15,7 +15,7 @@ An fsdp run always has a process group (a single process gets a one-rank
 group in memory), so its checkpoints have one format at every size: the
 sharded state with DCP beside a consolidated ``.pt`` that every loader
 (policy, evaluation, cost bench) reads as it reads a ddp checkpoint
-(:mod:`wam4d.train.checkpoint`).
+(:mod:`wam4d.models.checkpoint`).
 
 Activation checkpointing recomputes each block in the backward pass
 (non-reentrant :func:`torch.utils.checkpoint.checkpoint`) *inside* the block's
@@ -40,9 +40,9 @@ from torch import nn
 
 from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
+from wam4d.models import checkpoint as ck
+from wam4d.models.blocks import block_names
 from wam4d.progress import get_logger
-from wam4d.train import checkpoint as ck
-from wam4d.train.align import block_names
 
 log = get_logger("wam4d.train")
 

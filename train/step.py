@@ -17,9 +17,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from wam4d.config import TrainConfig
-from wam4d.train.align import Aligner, BlockCapture, group_frames, latent_frame_groups, pool_grid
-from wam4d.train.data import normalise_frames
-from wam4d.train.flow import T_MIN
+from wam4d.models.blocks import BlockCapture
+from wam4d.models.flow import T_MIN
+from wam4d.models.inputs import normalise_frames
+from wam4d.train.align import Aligner, group_frames, latent_frame_groups, pool_grid
 
 _DEFAULTS = TrainConfig()
 
@@ -143,7 +144,7 @@ class Objective(nn.Module):
 
 def aligned_block_params(model: nn.Module, block: str) -> list[nn.Parameter]:
     """Trainable parameters of the blocks up to and including the aligned ``block``."""
-    from wam4d.train.align import block_names
+    from wam4d.models.blocks import block_names
 
     names = block_names(model)
     upto = names[: names.index(block) + 1] if block in names else [block]

@@ -26,9 +26,10 @@ from wam4d.config import TrainConfig
 from wam4d.errors import Wam4dError
 from wam4d.extract import TEACHERS
 from wam4d.extract.teacher import Clip, Teacher, clip_policy, split_clips
+from wam4d.models.inputs import model_hw, resize_frames
 from wam4d.store.identity import canonical
 from wam4d.train.build import RunParts, assemble_run, build_alignment, build_model, check_section
-from wam4d.train.data import DatasetInfo, EpisodeArrays, model_hw, resize_frames
+from wam4d.train.data import DatasetInfo, EpisodeArrays
 
 CAMERA = "observation.images.synthetic"
 INSTRUCTION = "synthetic task"

@@ -27,11 +27,11 @@ from wam4d.config import StoreConfig, TrainConfig
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
 from wam4d.fingerprint import resumable_fields
+from wam4d.models import checkpoint as ck
 from wam4d.outputs import check_apart, check_removable, claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_resolved_config
 from wam4d.threads import usable_cores, wait_policy_warning
-from wam4d.train import checkpoint as ck
 from wam4d.train import parallel
 from wam4d.train.augment import drop_state, random_shift
 from wam4d.train.build import RunParts, build_run

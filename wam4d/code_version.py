@@ -38,12 +38,14 @@ CODE_VERSIONS: dict[str, int] = {
 }
 
 # The packages whose code makes each stage's results (lower layers are covered by their own
-# stage's number through the upstream fingerprints). The analyses (probes, similarity, video
-# prediction) are results of ``wam4d eval``, made at eval's number.
+# stage's number through the upstream fingerprints). The networks (``wam4d.models``) are the
+# train stage's: a checkpoint is made by them and carries train's number to its evaluations.
+# The analyses (probes, similarity, video prediction) are results of ``wam4d eval``, made at
+# eval's number.
 SOURCES: dict[str, tuple[str, ...]] = {
     "collect": ("wam4d.collect", "wam4d.envs"),
     "extract": ("wam4d.extract", "wam4d.store"),
-    "train": ("wam4d.train",),
+    "train": ("wam4d.models", "wam4d.train"),
     "eval": ("wam4d.eval", "wam4d.analysis", "wam4d.envs"),
     "bench": ("wam4d.bench",),
 }
