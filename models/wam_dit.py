@@ -2,8 +2,10 @@
 
 One sequence holds the video tokens (the clean current frame followed by the
 noisy future frames, each patchified into ``rows x cols`` tokens), a task token
-(the instruction embedding), a state token (proprioception only) and the noisy
-action-chunk tokens. Every block is a pre-norm transformer block with adaLN-zero
+(the instruction embedding), a state token (proprioception only), optionally an
+observation token (``obs_token: keypoints``: the current frame's spatial-softmax
+keypoint coordinates, :mod:`wam4d.models.keypoints`) and the noisy action-chunk
+tokens. Every block is a pre-norm transformer block with adaLN-zero
 modulation from the flow time and the instruction; the video and the
 action/conditioning tokens have their own modulation and MLP weights (the
 attention is shared), in the spirit of a mixture-of-transformers WAM.
@@ -44,6 +46,7 @@ from torch import nn
 
 from wam4d.configtools import ConfigError
 from wam4d.models.flow import FlowBackbone
+from wam4d.models.keypoints import KeypointEncoder
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,9 @@ class WamDiTConfig:
     pos_embed: Literal["rope", "sincos"] = "rope"
     video_target: Literal["residual", "frame"] = "residual"
     video_prediction: Literal["x", "velocity"] = "x"
+    # "keypoints": one more conditioning token, the current frame's keypoint coordinates, so that
+    # the action tokens get object positions without finding them through attention.
+    obs_token: Literal["none", "keypoints"] = "none"
     # The generated target is divided by this so that it has unit RMS, like the noise it is
     # mixed with (a latent scaling factor); ``train.video_scale`` measures it on the data.
     target_scale: float = 1.0
@@ -257,15 +263,18 @@ class WamDiT(FlowBackbone, nn.Module):
         self.state_in = nn.Linear(cfg.state_dim, d)
         self.text_in = nn.Linear(cfg.text_dim, d)
         self.text_cond = nn.Linear(cfg.text_dim, d)
+        # conditioning tokens before the actions: task, state (, observation keypoints)
+        self.n_cond = 2 + (cfg.obs_token != "none")
+        self.obs_in = KeypointEncoder(cfg.channels, d) if cfg.obs_token == "keypoints" else None
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
-        self.pos_rest = nn.Parameter(torch.zeros(2 + cfg.action_chunk, d))
+        self.pos_rest = nn.Parameter(torch.zeros(self.n_cond + cfg.action_chunk, d))
         nn.init.normal_(self.pos_rest, std=0.02)
         if cfg.pos_embed == "sincos":  # absolute position added to every video token
             self.register_buffer("pos_spatial", sincos_2d(self.rows, self.cols, d), persistent=False)
             self.pos_frame = nn.Parameter(torch.zeros(cfg.video_frames, 1, d))
             nn.init.normal_(self.pos_frame, std=0.02)
         else:  # rotary positions inside attention only (as in Wan): no absolute code in the tokens
-            angles = rope_angles(cfg.video_frames, self.rows, self.cols, 2 + cfg.action_chunk,
+            angles = rope_angles(cfg.video_frames, self.rows, self.cols, self.n_cond + cfg.action_chunk,
                                  d // cfg.heads)
             self.register_buffer("rope_cos", angles.cos(), persistent=False)
             self.register_buffer("rope_sin", angles.sin(), persistent=False)
@@ -282,7 +291,7 @@ class WamDiT(FlowBackbone, nn.Module):
         cfg = self.cfg
         group = torch.cat([
             torch.arange(cfg.video_frames).repeat_interleave(self.n_frame),  # video frame f
-            torch.zeros(2, dtype=torch.long),  # task, state: with the current frame
+            torch.zeros(self.n_cond, dtype=torch.long),  # task, state (, obs): with the current frame
             torch.full((cfg.action_chunk,), cfg.video_frames),  # actions: after every frame
         ])
         return group[None, :] <= group[:, None]
@@ -299,7 +308,7 @@ class WamDiT(FlowBackbone, nn.Module):
 
     @property
     def num_tokens(self) -> int:
-        return self.n_video + 2 + self.cfg.action_chunk
+        return self.n_video + self.n_cond + self.cfg.action_chunk
 
     @property
     def video_noise_shape(self) -> tuple[int, int, int]:
@@ -350,8 +359,10 @@ class WamDiT(FlowBackbone, nn.Module):
             xv = xv + self.pos_frame + self.pos_spatial
         else:
             rope = (self.rope_cos, self.rope_sin)
-        rest = torch.cat([self.text_in(text)[:, None], self.state_in(state)[:, None],
-                          self.action_in(actions_t)], dim=1) + self.pos_rest
+        conds = [self.text_in(text)[:, None], self.state_in(state)[:, None]]
+        if self.obs_in is not None:
+            conds.append(self.obs_in(self.unpatchify(cond[:, None])[:, 0])[:, None])
+        rest = torch.cat([*conds, self.action_in(actions_t)], dim=1) + self.pos_rest
         xv = xv.reshape(b, self.n_video, -1)
         text_c = self.text_cond(text)
         c = self.time_mlp(timestep_embedding(t, self.cfg.width)) + text_c
@@ -363,7 +374,7 @@ class WamDiT(FlowBackbone, nn.Module):
         if self.cfg.video_prediction == "x":
             # the head predicts the clean target; the velocity follows from x_t = (1-t) x + t eps
             video = self.velocity_from_x(video_t, video, t)
-        action = self.action_out(rest[:, 2:], c_rest)
+        action = self.action_out(rest[:, self.n_cond:], c_rest)
         return video, action
 
 
@@ -378,7 +389,7 @@ def check_config(cfg: WamDiTConfig) -> None:
     if cfg.attention not in ("joint", "causal"):
         raise ConfigError(f"{where}: attention {cfg.attention!r} is not 'joint' or 'causal'")
     choices = {"pos_embed": ("rope", "sincos"), "video_target": ("residual", "frame"),
-               "video_prediction": ("x", "velocity")}
+               "video_prediction": ("x", "velocity"), "obs_token": ("none", "keypoints")}
     if not cfg.target_scale > 0:
         raise ConfigError(f"{where}: target_scale {cfg.target_scale} must be > 0")
     for name, valid in choices.items():
