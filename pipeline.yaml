@@ -75,6 +75,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # latent_weight: 1.0  # weight of L_latent
   # video_scale: 0.0  # the video target is divided by this (unit RMS like the noise); 0 = its RMS measured on the training windows, 1 = unscaled
   # time_shift: 3.0  # video flow times drawn as s*u/(1+(s-1)*u), u uniform (actions keep u); > 1 trains the video more at high noise
+  # action_time: paired  # the actions' flow time in training: paired = u, the draw the video's time is shifted from; independent = its own uniform draw, so that windows whose future video is noisier than their actions teach the actions to read the current frame instead of the future's (train/README.md; validation stays paired)
   # latent_loss: x  # L_latent on the velocity, or on the predicted clean target (x head only)
   # action_weight: 1.0  # weight of L_action
   # precision: auto  # auto = bf16 on GPU, fp32 on CPU

@@ -205,6 +205,22 @@ def test_text_embedding_is_stable_normalised_and_not_a_lookup():
     assert T.embed_text("", 16).tolist() == [0.0] * 16
 
 
+def test_independent_action_time_is_its_own_draw_and_leaves_the_rest_of_the_noise():
+    from wam4d.train.step import draw_noise
+
+    model = _randomised(future_frames=1)
+    paired = draw_noise(model, 64, 7, torch.device("cpu"), time_shift=3.0)
+    apart = draw_noise(model, 64, 7, torch.device("cpu"), time_shift=3.0, independent=True)
+    assert torch.equal(apart.t, paired.t) and torch.equal(apart.video, paired.video)
+    assert torch.equal(apart.action, paired.action)
+    assert apart.t_action.shape == (64,) and 0 <= apart.t_action.min() and apart.t_action.max() < 1
+    # uniform on its own: neither the video's time nor the draw it was shifted from
+    assert not torch.allclose(apart.t_action, paired.t_action)
+    assert (apart.t_action > paired.t).float().mean() > 0.2  # often less noisy than the video
+    again = draw_noise(model, 64, 7, torch.device("cpu"), time_shift=3.0, independent=True)
+    assert torch.equal(again.t_action, apart.t_action)  # seeded
+
+
 def test_time_shift_moves_only_the_video_time_and_sampling_runs_both_together():
     from wam4d.train.step import draw_noise, shift_time
 

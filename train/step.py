@@ -63,13 +63,14 @@ def shift_time(u: torch.Tensor, shift: float) -> torch.Tensor:
 
 
 def draw_noise(model: nn.Module, batch_size: int, seed: int, device: torch.device,
-               time_shift: float = 1.0) -> Noise:
+               time_shift: float = 1.0, independent: bool = False) -> Noise:
     """Flow times and Gaussian noise for both modalities, from one seed.
 
     One uniform time per sample; with ``time_shift != 1`` the video's time is that
     time shifted towards the noise end, while the actions keep the uniform one (a
     policy trained mostly at high noise loses its final denoising steps: measured,
-    clean success fell from 60 % to 15 %).
+    clean success fell from 60 % to 15 %). ``independent`` draws the actions' time
+    uniformly on its own (after the other draws, so the rest of the noise is unchanged).
     """
     cfg = model.cfg
     g = torch.Generator().manual_seed(seed)
@@ -77,6 +78,9 @@ def draw_noise(model: nn.Module, batch_size: int, seed: int, device: torch.devic
     video = torch.randn(batch_size, *model.video_noise_shape, generator=g)
     action = torch.randn(batch_size, cfg.action_chunk, cfg.action_dim, generator=g)
     t = shift_time(u, time_shift).to(device)
+    if independent:
+        return Noise(t, video.to(device), action.to(device),
+                     torch.rand(batch_size, generator=g).to(device))
     t_action = None if time_shift == 1.0 else u.to(device)
     return Noise(t, video.to(device), action.to(device), t_action)
 

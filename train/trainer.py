@@ -308,7 +308,7 @@ class Trainer:
             calls += n
             noise = draw_noise(self.model, batch["frames"].shape[0],
                                noise_seed(cfg.seed, self.step_idx, micro, self.rank), self.device,
-                               cfg.time_shift)
+                               cfg.time_shift, cfg.action_time == "independent")
             # fsdp reduce-scatters every micro-batch: skipping it would keep full gradients
             sync = (self.net.no_sync() if self.net is not self.objective
                     and micro < cfg.grad_accum - 1 else contextlib.nullcontext())

@@ -187,6 +187,11 @@ class TrainConfig:
         "measured on the training windows, 1 = unscaled")
     time_shift: float = field(3.0, min=0.1, max=20.0,
                               doc="video flow times drawn as s*u/(1+(s-1)*u), u uniform (actions keep u); > 1 trains the video more at high noise")
+    action_time: Literal["paired", "independent"] = field(
+        "paired", doc="the actions' flow time in training: paired = u, the draw the video's time is "
+        "shifted from; independent = its own uniform draw, so that windows whose future video is "
+        "noisier than their actions teach the actions to read the current frame instead of the "
+        "future's (train/README.md; validation stays paired)", result="unless-default")
     latent_loss: Literal["velocity", "x"] = field(
         "x", doc="L_latent on the velocity, or on the predicted clean target (x head only)")
     action_weight: float = field(1.0, min=0.0, doc="weight of L_action")
