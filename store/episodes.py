@@ -1,18 +1,22 @@
-"""Episodes of a LeRobotDataset (v3) as every stage reads them: frames and sidecar geometry.
+"""The one reader of a LeRobotDataset (v3): frames, state, action, task and sidecar geometry.
 
 :class:`DatasetSource` opens a local dataset once (never downloading: its
-layout is checked first) and decodes frames through lerobot's own
+layout is checked first). It decodes frames through lerobot's own
 ``decode_video_frames`` (pyav backend by default) at the timestamps the
-dataset records, image features from their stored PNG/JPEG bytes, and for
-simulator datasets the geometry sidecar slice of the same frames. The extract
-stage builds teacher clips from it, the trainer's windows and online mode and
-the eval stage's probes read through it.
+dataset records, image features from their stored PNG/JPEG bytes; it reads the
+per-frame values (state, action: :meth:`DatasetSource.steps`) and the task of
+every frame from the dataset's frame files with pyarrow, the episode index and
+task table through lerobot's public metadata, and for simulator datasets the
+geometry sidecar slice of the same frames. Every stage reads a dataset through
+it: the extract stage builds teacher clips from it, the trainer's windows (and
+the statistics computed from them), online mode and the analyses read through it.
 """
 
 from __future__ import annotations
 
 import io
 import warnings
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -83,8 +87,19 @@ def episode_files(root: str | Path, info: dict[str, Any]) -> dict[int, set[str]]
     return out
 
 
+@dataclass
+class EpisodeSteps:
+    """The per-frame values of one episode, in frame order."""
+
+    values: dict[str, np.ndarray]  # feature key -> float32 [length, ...]
+    task: str  # the episode's task string (its instruction); "" for an episode without frames
+
+    def __len__(self) -> int:
+        return len(next(iter(self.values.values()), ()))
+
+
 class DatasetSource:
-    """Read access to one LeRobotDataset for extraction (one per process)."""
+    """Read access to one LeRobotDataset (one per process)."""
 
     def __init__(self, root: str | Path, video_backend: str = "pyav"):
         self.root = Path(root)
@@ -226,6 +241,38 @@ class DatasetSource:
             raise Wam4dError(f"{self.root}: episode {episode} {key}: decoded {list(frames.shape)}, "
                              f"expected [{len(ids)}, {h}, {w}, 3]")
         return frames
+
+    # -- state, action, task ------------------------------------------------
+    @cached_property
+    def tasks(self) -> list[str]:
+        """The task strings (instructions) by task index, as ``meta/tasks.parquet`` lists them."""
+        return [str(t) for t in self.meta.tasks.index]
+
+    def steps(self, episodes: list[int], keys: list[str] | tuple[str, ...]) -> dict[int, EpisodeSteps]:
+        """The numeric per-frame features ``keys`` (state, action) and the task of each of
+        ``episodes``, in frame order, read once from the dataset's frame files (``data/``)."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        wanted = sorted({int(e) for e in episodes})
+        if not wanted:
+            return {}
+        columns = ["episode_index", "frame_index", "task_index", *keys]
+        paths = sorted((self.root / "data").glob("*/*.parquet"))
+        table = pa.concat_tables([pq.read_table(p, columns=columns, filters=[("episode_index", "in", wanted)])
+                                  for p in paths])  # data files in order, as lerobot reads them
+        ep_col = table.column("episode_index").to_numpy()
+        frame_col = table.column("frame_index").to_numpy()
+        task_col = table.column("task_index").to_numpy()
+        values = {k: np.stack(table.column(k).to_numpy(zero_copy_only=False)).astype(np.float32)
+                  if len(table) else np.zeros((0,), np.float32) for k in keys}
+        out: dict[int, EpisodeSteps] = {}
+        for ep in wanted:
+            rows = np.nonzero(ep_col == ep)[0]
+            rows = rows[np.argsort(frame_col[rows])]
+            task = self.tasks[int(task_col[rows[0]])] if len(rows) else ""
+            out[ep] = EpisodeSteps({k: v[rows] for k, v in values.items()}, task)
+        return out
 
 
 def split_episodes(episodes: list[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:

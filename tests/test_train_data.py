@@ -74,6 +74,26 @@ def test_model_size_keeps_aspect_and_preprocess_matches_loader(tiny_dataset):
     assert np.array_equal(I.to_uint8(via_loader), arrays.frames[1][5])
 
 
+def test_the_reader_gives_the_state_action_and_task_lerobot_gives(tiny_dataset):
+    """The store's reader reads the frame files itself (no private lerobot API); lerobot's own
+    dataset item is the reference."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from wam4d.store.episodes import DatasetSource
+
+    source = DatasetSource(tiny_dataset)
+    steps = source.steps([1, 0], ("observation.state", "action"))
+    assert sorted(steps) == [0, 1] and [len(steps[e]) for e in (0, 1)] == source.episode_lengths[:2]
+    assert steps[1].values["action"].dtype == np.float32
+    ds = LeRobotDataset("wam4d/metaworld", root=tiny_dataset, video_backend="pyav")
+    for i in (0, 7):
+        item = ds[source.episode_lengths[0] + i]
+        assert (int(item["episode_index"]), int(item["frame_index"])) == (1, i)
+        assert np.array_equal(steps[1].values["observation.state"][i], item["observation.state"].numpy())
+        assert np.array_equal(steps[1].values["action"][i], item["action"].numpy())
+        assert steps[1].task == item["task"]
+
+
 def test_missing_camera_and_feature_fail_naming_what_exists(tiny_dataset):
     with pytest.raises(Wam4dError, match="no camera 'wrist'.*observation.images.corner3"):
         D.inspect_dataset(tiny_dataset, "wrist", "observation.state", "action")

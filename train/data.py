@@ -1,5 +1,6 @@
 """Training windows: LeRobotDataset frames, state, action chunk and instruction, plus
-the cache window of the same frame ids.
+the cache window of the same frame ids; the dataset is read through the store's one reader,
+:class:`~wam4d.store.episodes.DatasetSource`.
 
 A window starting at dataset frame ``t`` of an episode holds the video frames
 ``t, t+s, ..., t+F*s`` (``s = train.frame_stride``, ``F = train.future_frames``;
@@ -25,7 +26,7 @@ from wam4d.errors import Wam4dError
 from wam4d.models.inputs import Stats, resize_frames
 from wam4d.models.text import embed_text
 from wam4d.progress import bar
-from wam4d.store.dataset_meta import camera_keys, read_collect_provenance
+from wam4d.store.episodes import DatasetSource
 
 # ----------------------------------------------------------------- dataset
 
@@ -54,17 +55,17 @@ class DatasetInfo:
 
 def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: str,
                     state_dims: tuple[int, ...] = ()) -> DatasetInfo:
-    """Read ``meta/info.json`` (+ wam4d collect provenance when present); check the keys.
-    ``state_dims``: the indices of the state feature the model sees (``()`` = all)."""
-    from wam4d.store.episodes import check_layout
-
+    """What training reads of the dataset at ``root`` (its ``meta/info.json``, episode index
+    and wam4d collect provenance when present); check the keys. ``state_dims``: the indices
+    of the state feature the model sees (``()`` = all)."""
     root = Path(root)
     try:
-        info = check_layout(root)  # before lerobot is called: it would try the Hub
+        source = DatasetSource(root)  # checks the layout before lerobot is called: it would try the Hub
     except FileNotFoundError as err:
         raise Wam4dError(f"train.dataset: {err}") from None
+    info = source.info
     feats = info["features"]
-    cams = camera_keys(info)
+    cams = source.camera_keys
     if not cams:
         raise Wam4dError(f"train.dataset: {root} has no image or video feature to train on")
     cam = camera or cams[0]
@@ -80,11 +81,12 @@ def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: s
                              f"{', '.join(k for k in feats if k not in cams)}")
     size = int(np.prod(feats[state_key]["shape"]))
     index = _state_index(state_dims, size, feats[state_key].get("names"), root)
-    shape = feats[cam]["shape"]
-    names = feats[cam].get("names") or ["height", "width", "channels"]
-    hw = (int(shape[0]), int(shape[1])) if names[0] == "height" else (int(shape[1]), int(shape[2]))
-    prov = read_collect_provenance(root)
-    lengths = _episode_lengths(root, info)
+    hw = source.frame_shape(cam)
+    prov = source.collect
+    lengths = source.episode_lengths
+    if len(lengths) != source.num_episodes:
+        raise Wam4dError(f"train.dataset: {root} lists {len(lengths)} episodes in meta/episodes but "
+                         f"{source.num_episodes} in meta/info.json; re-create or repair the dataset")
     tasks = list(prov["tasks"]) if prov else []
     return DatasetInfo(root=str(root), repo_id=str((prov or {}).get("repo_id", root.name)),
                        fps=float(info["fps"]), camera=cam, cameras=cams, frame_hw=hw,
@@ -110,24 +112,6 @@ def _state_index(dims: tuple[int, ...], size: int, names: Any, root: Path) -> tu
     return dims
 
 
-def _episode_lengths(root: Path, info: dict[str, Any]) -> list[int]:
-    from lerobot.datasets.utils import load_episodes
-
-    eps = load_episodes(root)
-    lengths = [int(n) for n in eps["length"]]
-    if len(lengths) != int(info["total_episodes"]):
-        raise Wam4dError(f"train.dataset: {root} lists {len(lengths)} episodes in meta/episodes but "
-                         f"{info['total_episodes']} in meta/info.json; re-create or repair the dataset")
-    return lengths
-
-
-def open_lerobot(root: str | Path, backend: str):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = Path(root)
-    return LeRobotDataset(root.name, root=root, video_backend=backend)
-
-
 @dataclass
 class EpisodeArrays:
     """In-memory data of the episodes used for training (frames at model size)."""
@@ -142,37 +126,26 @@ def load_episodes(info: DatasetInfo, episodes: list[int], hw: tuple[int, int],
                   backend: str = "pyav") -> EpisodeArrays:
     """Decode and resize the frames of ``episodes``; read their state, action and task.
 
-    Frames come from the extract stage's :class:`DatasetSource` -- the decoder
-    that produced the cache -- so model inputs and teacher inputs are the same pixels.
+    Everything comes from the store's :class:`DatasetSource`, frames through the
+    decoder that produced the cache, so model inputs and teacher inputs are the same pixels.
     """
-    from wam4d.store.episodes import DatasetSource
-
     source = DatasetSource(info.root, backend)
-    ds = open_lerobot(info.root, backend)
-    ds._ensure_hf_dataset_loaded()
-    table = ds.hf_dataset.data
-    ep_col = table.column("episode_index").to_numpy()
-    cols = {k: np.stack(table.column(k).to_numpy(zero_copy_only=False)).astype(np.float32)
-            for k in (info.state_key, info.action_key)}
-    task_col = table.column("task_index").to_numpy()
-    frame_col = table.column("frame_index").to_numpy()
-    task_names = list(ds.meta.tasks.index)
+    steps = source.steps(episodes, (info.state_key, info.action_key))
     out = EpisodeArrays({}, {}, {}, {})
     for ep in bar(episodes, desc="decode episodes", unit="ep"):
-        rows = np.nonzero(ep_col == ep)[0]
-        rows = rows[np.argsort(frame_col[rows])]
-        if len(rows) != info.episode_lengths[ep]:
-            raise Wam4dError(f"train.dataset: episode {ep} of {info.root} has {len(rows)} rows, "
+        n = len(steps[ep])
+        if n != info.episode_lengths[ep]:
+            raise Wam4dError(f"train.dataset: episode {ep} of {info.root} has {n} rows, "
                              f"its metadata says {info.episode_lengths[ep]}")
-        frames = source.frames(ep, info.camera, np.arange(len(rows)))
-        if len(frames) != len(rows):
+        frames = source.frames(ep, info.camera, np.arange(n))
+        if len(frames) != n:
             raise Wam4dError(f"train.dataset: episode {ep} camera {info.camera} decoded "
-                             f"{len(frames)} frames for {len(rows)} rows")
+                             f"{len(frames)} frames for {n} rows")
         out.frames[ep] = resize_frames(frames, hw)
-        state = cols[info.state_key][rows].reshape(len(rows), -1)
+        state = steps[ep].values[info.state_key].reshape(n, -1)
         out.state[ep] = state[:, list(info.state_index)] if info.state_index else state
-        out.action[ep] = cols[info.action_key][rows].reshape(len(rows), -1)
-        out.instruction[ep] = str(task_names[int(task_col[rows[0]])])
+        out.action[ep] = steps[ep].values[info.action_key].reshape(n, -1)
+        out.instruction[ep] = steps[ep].task
     return out
 
 
