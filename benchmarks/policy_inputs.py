@@ -9,6 +9,10 @@ image paired with every scene's state, all from the same noise. Reported per k a
 dimension: the spread of the policy's first action over images with the state fixed, over
 states with the image fixed, the expert's own spread over the scenes (what reading the scene
 must explain), and the correlation of the policy's action with the expert's.
+
+``--dataset ROOT`` asks the same of the training data instead: the first frame of every
+demonstration of TASK in the LeRobot dataset at ROOT (a policy that ignores these images
+underfits; one that reads them but not the simulator's has a rendering or codec gap).
 """
 
 from __future__ import annotations
@@ -41,6 +45,26 @@ def scenes(task: str, n: int, steps: int, camera: str, size: int) -> tuple[np.nd
     return np.stack(images), np.stack(states), np.stack(actions)
 
 
+def dataset_starts(root: str, task: str, camera: str) -> tuple[np.ndarray, ...]:
+    """First frame, state and action of every demonstration of ``task`` in a LeRobot dataset."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from wam4d.envs.metaworld import instruction
+
+    ds = LeRobotDataset("local/inputs", root=root)
+    images, states, actions = [], [], []
+    for start in ds.meta.episodes["dataset_from_index"]:
+        item = ds[int(start)]
+        if item["task"] != instruction(task):
+            continue
+        images.append((item[camera].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8))
+        states.append(item["observation.state"].numpy())
+        actions.append(item["action"].numpy())
+    if not images:
+        raise SystemExit(f"{root}: no demonstration of {task!r} ({instruction(task)!r})")
+    return np.stack(images), np.stack(states), np.stack(actions)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoint")
@@ -48,21 +72,24 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=16)
     ap.add_argument("--expert-steps", type=int, nargs="+", default=[0, 10])
     ap.add_argument("--flow-steps", type=int, default=5)
+    ap.add_argument("--dataset", default="", help="a LeRobot dataset root: its demonstrations' first frames")
     args = ap.parse_args()
     from wam4d.envs.metaworld import instruction
     from wam4d.models.policy import load_policy
 
     policy = load_policy(args.checkpoint)
     camera = policy.camera.rsplit(".", 1)[-1]
-    text = [instruction(args.task)] * args.scenes
     rows = []
-    for k in args.expert_steps:
-        images, states, expert = scenes(args.task, args.scenes, k, camera, policy.dataset_hw[0])
+    for k in [0] if args.dataset else args.expert_steps:
+        images, states, expert = (dataset_starts(args.dataset, args.task, policy.camera) if args.dataset
+                                  else scenes(args.task, args.scenes, k, camera, policy.dataset_hw[0]))
+        n = len(images)
         # grid[i, j]: state of scene i with the image of scene j, one noise for all
-        grid = np.stack([policy.act_batch(images, np.repeat(states[i:i + 1], args.scenes, 0), text,
-                                          flow_steps=args.flow_steps, seed=[0] * args.scenes)[:, 0]
-                         for i in range(args.scenes)])
-        own = grid[np.arange(args.scenes), np.arange(args.scenes)]
+        text = [instruction(args.task)] * n
+        grid = np.stack([policy.act_batch(images, np.repeat(states[i:i + 1], n, 0), text,
+                                          flow_steps=args.flow_steps, seed=[0] * n)[:, 0]
+                         for i in range(n)])
+        own = grid[np.arange(n), np.arange(n)]
         for d in range(expert.shape[1] - 1):  # the gripper is constant in these tasks' demos
             corr = np.corrcoef(own[:, d], expert[:, d])[0, 1] if own[:, d].std() > 0 else float("nan")
             rows.append({"expert_steps": k, "dim": "xyz"[d], "over_images": float(grid[:, :, d].std(1).mean()),
