@@ -47,22 +47,18 @@ def scenes(task: str, n: int, steps: int, camera: str, size: int) -> tuple[np.nd
 
 def dataset_starts(root: str, task: str, camera: str) -> tuple[np.ndarray, ...]:
     """First frame, state and action of every demonstration of ``task`` in a LeRobot dataset."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     from wam4d.envs.metaworld import instruction
+    from wam4d.store.episodes import DatasetSource
 
-    ds = LeRobotDataset("local/inputs", root=root)
-    images, states, actions = [], [], []
-    for start in ds.meta.episodes["dataset_from_index"]:
-        item = ds[int(start)]
-        if item["task"] != instruction(task):
-            continue
-        images.append((item[camera].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8))
-        states.append(item["observation.state"].numpy())
-        actions.append(item["action"].numpy())
-    if not images:
+    source = DatasetSource(root)
+    steps = source.steps(list(range(source.num_episodes)), ("observation.state", "action"))
+    picked = [ep for ep, s in steps.items() if s.task == instruction(task) and len(s)]
+    if not picked:
         raise SystemExit(f"{root}: no demonstration of {task!r} ({instruction(task)!r})")
-    return np.stack(images), np.stack(states), np.stack(actions)
+    images = np.stack([source.frames(ep, camera, np.array([0]))[0] for ep in picked])
+    states = np.stack([steps[ep].values["observation.state"][0] for ep in picked])
+    actions = np.stack([steps[ep].values["action"][0] for ep in picked])
+    return images, states, actions
 
 
 def main() -> None:
