@@ -58,6 +58,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # image_size: 64  # model input height (px); width keeps the aspect ratio
   # patch: 8  # pixels per token side
   # state_dropout: 0.0  # share of training windows whose state is replaced by the mean state (zeros after normalisation), so that the policy must find in the image what the state would tell it; 1 = the model never sees a state (its policy ignores the one it is given)
+  # action_norm: meanstd  # how actions are normalised for the flow: by the training split's mean and std, or min-max to [-1, 1] per dimension, as Diffusion Policy does (recorded in the checkpoint as the equivalent centre and half-range)
   # augment_shift: 0  # random-shift augmentation: each training window moves by up to this many pixels (model resolution) in x and y, edges replicated, its cached teacher tokens with it; 0 = off (validation windows are never shifted)
   # future_frames: 2  # predicted future video frames
   # frame_stride: 8  # dataset frames between video frames (window: future_frames * frame_stride)

@@ -52,7 +52,8 @@ def to_uint8(frames: torch.Tensor) -> np.ndarray:
 
 @dataclass
 class Stats:
-    """Per-dimension mean/std of state and action over the training split."""
+    """Per-dimension centre and scale of state and action over the training split (mean and std;
+    for actions optionally the min-max centre and half-range)."""
 
     state_mean: np.ndarray
     state_std: np.ndarray
@@ -60,12 +61,23 @@ class Stats:
     action_std: np.ndarray
 
     @classmethod
-    def compute(cls, arrays: Any, episodes: list[int], min_std: float = 1e-2) -> Stats:
-        """Over ``episodes`` of ``arrays`` (``state[e]``, ``action[e]``: train.data.EpisodeArrays)."""
+    def compute(cls, arrays: Any, episodes: list[int], min_std: float = 1e-2,
+                action_norm: str = "meanstd") -> Stats:
+        """Over ``episodes`` of ``arrays`` (``state[e]``, ``action[e]``: train.data.EpisodeArrays).
+
+        ``action_norm="minmax"`` maps each action dimension's training range onto [-1, 1]: the
+        centre and half-range take the places of mean and std, so inference is unchanged."""
         s = np.concatenate([arrays.state[e] for e in episodes]).astype(np.float64)
         a = np.concatenate([arrays.action[e] for e in episodes]).astype(np.float64)
+        if action_norm == "minmax":
+            lo, hi = a.min(0), a.max(0)
+            centre, spread = (hi + lo) / 2, (hi - lo) / 2
+        elif action_norm == "meanstd":
+            centre, spread = a.mean(0), a.std(0)
+        else:
+            raise ValueError(f"action_norm: {action_norm!r} is not one of 'meanstd', 'minmax'")
         return cls(s.mean(0).astype(np.float32), np.maximum(s.std(0), min_std).astype(np.float32),
-                   a.mean(0).astype(np.float32), np.maximum(a.std(0), min_std).astype(np.float32))
+                   centre.astype(np.float32), np.maximum(spread, min_std).astype(np.float32))
 
     def to_dict(self) -> dict[str, list[float]]:
         return {k: getattr(self, k).tolist() for k in ("state_mean", "state_std", "action_mean", "action_std")}

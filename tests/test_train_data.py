@@ -55,6 +55,19 @@ def test_stats_and_normalisation_roundtrip():
     assert back.denorm_action(back.norm_action(np.array([2.5], np.float32))).tolist() == [2.5]
 
 
+def test_minmax_action_norm_maps_the_training_range_onto_unit_interval():
+    actions = np.array([[-0.5, 1.0], [1.0, 1.0], [0.7, 1.0], [0.9, 1.0]], np.float32)
+    arrays = D.EpisodeArrays({}, {0: np.zeros((4, 1), np.float32)}, {0: actions}, {0: "x"})
+    st = I.Stats.compute(arrays, [0], action_norm="minmax")
+    normed = st.norm_action(actions)
+    assert normed[:, 0].min() == pytest.approx(-1.0) and normed[:, 0].max() == pytest.approx(1.0)
+    assert st.action_std[1] == pytest.approx(0.01)  # a constant dimension keeps the floor
+    meanstd = I.Stats.compute(arrays, [0])
+    assert not np.allclose(meanstd.norm_action(actions)[:, 0], normed[:, 0])
+    with pytest.raises(ValueError, match="action_norm"):
+        I.Stats.compute(arrays, [0], action_norm="range")
+
+
 def test_model_size_keeps_aspect_and_preprocess_matches_loader(tiny_dataset):
     assert I.model_hw((128, 128), 64, 8) == (64, 64)
     assert I.model_hw((480, 640), 48, 8) == (48, 64)

@@ -323,7 +323,7 @@ def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model
     ``cache`` is anything with the feature cache's ``frame_ids``/``clip_ids``/
     ``reader`` (and what :func:`run_meta` records); None for the baseline."""
     spec = WindowSpec(cfg.future_frames, cfg.frame_stride, cfg.action_chunk)
-    stats = Stats.compute(arrays, train_eps)
+    stats = Stats.compute(arrays, train_eps, action_norm=cfg.action_norm)
     lengths = dict(enumerate(info.episode_lengths))
     train_windows = build_windows(train_eps, lengths, spec, cache)
     val_windows = evenly(build_windows(val_eps, lengths, spec, cache), cfg.val_windows)

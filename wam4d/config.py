@@ -164,6 +164,10 @@ class TrainConfig:
         "(zeros after normalisation), so that the policy must find in the image what the state would "
         "tell it; 1 = the model never sees a state (its policy ignores the one it is given)",
         result="unless-default")
+    action_norm: Literal["meanstd", "minmax"] = field(
+        "meanstd", doc="how actions are normalised for the flow: by the training split's mean and std, "
+        "or min-max to [-1, 1] per dimension, as Diffusion Policy does (recorded in the checkpoint as "
+        "the equivalent centre and half-range)", result="unless-default")
     augment_shift: int = field(
         0, min=0, max=64, doc="random-shift augmentation: each training window moves by up to this many "
         "pixels (model resolution) in x and y, edges replicated, its cached teacher tokens with it; "
