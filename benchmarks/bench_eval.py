@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/bench_eval.py [--checkpoint RUN_DIR] [--steps 300] [--rounds 3]
     .venv/bin/python benchmarks/bench_eval.py --batch-envs 1 4 8 16 --checkpoint RUN_DIR \
         [--eval-tasks T ...] [--episodes-per-task 5] [--workers 0] [--horizon 200]
+    .venv/bin/python benchmarks/bench_eval.py --policy-batches 1 4 8 16 --checkpoint RUN_DIR
 
 Throughput (``--batch-envs``): the clean condition of ``wam4d eval`` on the checkpoint
 (or ``--expert``), once per ``eval.batch_envs`` value, each into a fresh folder: episodes
@@ -152,8 +153,43 @@ def throughput(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}")
 
 
+def policy_batches(args: argparse.Namespace) -> None:
+    """Seconds per batched policy call and per observation, at each ``--policy-batches`` size
+    and 10 and 5 flow steps (one torch thread, as in a rollout worker; median of 5 calls)."""
+    import torch
+
+    from wam4d.models.policy import load_policy
+
+    torch.set_num_threads(1)
+    policy = load_policy(args.checkpoint)
+    rng = np.random.default_rng(0)
+    rows = []
+    for flow in (10, 5):
+        for b in args.policy_batches:
+            images = rng.integers(0, 256, (b, *policy.dataset_hw, 3), dtype=np.uint8)
+            states = np.zeros((b, policy.state_dim), np.float32)
+            texts, seeds = ["open the drawer"] * b, list(range(b))
+            policy.act_batch(images, states, texts, flow_steps=flow, seed=seeds)  # warm-up
+            times = []
+            for _ in range(5):
+                start = time.perf_counter()
+                policy.act_batch(images, states, texts, flow_steps=flow, seed=seeds)
+                times.append(time.perf_counter() - start)
+            call = float(np.median(times))
+            rows.append({"flow_steps": flow, "batch": b, "s_per_call": round(call, 4),
+                         "s_per_observation": round(call / b, 4)})
+            print(f"flow {flow:2d}  batch {b:3d}  {call:.4f} s/call  {call / b:.4f} s/observation")
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w") as fh:
+        json.dump({"policy_batches": rows, "checkpoint": args.checkpoint, "load_average": os.getloadavg()},
+                  fh, indent=2)
+    print(f"wrote {args.out}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(allow_abbrev=False)
+    ap.add_argument("--policy-batches", type=int, nargs="+", default=[],
+                    help="time one batched policy call of --checkpoint at these batch sizes instead")
     ap.add_argument("--batch-envs", type=int, nargs="+", default=[],
                     help="measure evaluation throughput at these eval.batch_envs values instead")
     ap.add_argument("--expert", action="store_true", help="throughput of the scripted expert")
@@ -172,6 +208,9 @@ def main() -> None:
     warnings.filterwarnings("ignore")
     if args.batch_envs:
         throughput(args)
+        return
+    if args.policy_batches:
+        policy_batches(args)
         return
     import torch
 

@@ -68,7 +68,8 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "quick": {
         "collect": {"episodes_per_task": 20},
         "train": {"steps": 400, "batch_size": 32},
-        "eval": {"episodes_per_task": 5, "videos_per_condition": 2},
+        # lockstep: 1.44x the episodes per minute on 2 CPU cores, outcomes unchanged (results/bench_eval)
+        "eval": {"episodes_per_task": 5, "videos_per_condition": 2, "batch_envs": 4},
         "bench": {"warmup_steps": 2, "block_steps": 4, "blocks": 2, "memory_steps": 2},
     },
     "paper": {
