@@ -65,7 +65,7 @@ def open_cache(ctx: Any) -> tuple[Any, str, str, str]:
 
 def open_training_dataset(ctx: Any) -> tuple[str, Any]:
     """The root of the policy's training dataset and what the trainer's loader reads of it."""
-    from wam4d.train.data import inspect_dataset
+    from wam4d.store.episodes import inspect_dataset
 
     policy = ctx.policy
     root = ctx.cfg.dataset or ctx.info.dataset_root or policy.dataset_root

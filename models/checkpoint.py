@@ -37,7 +37,6 @@ import torch
 
 from wam4d.errors import Wam4dError
 from wam4d.progress import get_logger
-from wam4d.provenance import write_json_atomic
 
 log = get_logger("wam4d.train")
 
@@ -95,7 +94,7 @@ def save_checkpoint(run_dir: str | Path, step: int, state: dict[str, Any], keep:
     digest = file_sha256(tmp)
     os.replace(tmp, path)
     _write_text_atomic(hash_path(path), f"{digest}  {path.name}\n")
-    write_json_atomic(path.parent / LATEST, {"step": step, "file": path.name})
+    _write_text_atomic(path.parent / LATEST, json.dumps({"step": step, "file": path.name}, indent=2))
     for _, old in list_checkpoints(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
         hash_path(old).unlink(missing_ok=True)

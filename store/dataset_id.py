@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from wam4d.errors import Wam4dError
+from wam4d.progress import get_logger
 from wam4d.store.geometry import SIDECAR_NAME, episode_key
 
 IDENTITY_FILE = Path("meta") / "wam4d_identity.json"  # in the dataset (written by collect)
@@ -35,6 +36,7 @@ CACHE_RECORD = "dataset_identity.json"  # in a feature cache: the dataset it was
 COVERED = ("meta", "data", "videos", "images", SIDECAR_NAME)
 SCHEMA = 2
 COVERED_BY_SCHEMA = {1: ("meta", "data", "videos", "images"), 2: COVERED}
+log = get_logger("wam4d.store")
 
 
 def _files(root: Path) -> list[Path]:
@@ -192,3 +194,29 @@ def record(root: str | Path) -> dict[str, Any]:
     rec = compute(root)
     write_record(Path(root) / IDENTITY_FILE, rec)
     return rec
+
+
+def check_cache_source(cache: str | Path, root: str | Path, now: dict[str, Any] | None = None) -> None:
+    """Refuse the feature cache at ``cache`` when it was extracted from another dataset than the
+    one at ``root`` (or from this one before it changed); ``now``: the dataset's identity, when
+    already computed."""
+    cache = Path(cache)
+    had = read_record(cache / CACHE_RECORD)
+    if had is None:
+        log.warning("train.cache: %s was extracted before wam4d recorded dataset identities; it "
+                    "cannot be checked against %s beyond its episode lengths (rebuild it with "
+                    "`wam4d extract --overwrite` to have it checked)", cache, root)
+        return
+    now = now or identity(root, cache / CACHE_RECORD)
+    if unchecked := uncovered(had, now):
+        log.warning("train.cache: %s recorded its dataset before wam4d's identities covered %s; "
+                    "those files cannot be checked against it (rebuild the cache with `wam4d "
+                    "extract --overwrite` to have them checked)", cache, ", ".join(unchecked))
+    changed = changed_files(had, now)
+    if changed:
+        raise Wam4dError(
+            f"train.cache: {cache} was extracted from another dataset: {describe(had)}; "
+            f"train.dataset is {describe(now)} (re-collected or changed since: "
+            f"{len(changed)} file(s) differ, e.g. {', '.join(changed[:3])}); extract a cache from "
+            f"this dataset (`wam4d extract --extract.dataset={root} --extract.output=...`) or point "
+            "train.dataset / train.cache to a matching pair")

@@ -109,7 +109,8 @@ def _copy_frame_psnr(policy, max_windows: int) -> list[list[float]]:
     import cv2
     import pandas as pd
 
-    from wam4d.train.data import WindowSpec, build_windows, evenly, inspect_dataset
+    from wam4d.store.episodes import inspect_dataset
+    from wam4d.train.data import WindowSpec, build_windows, evenly
 
     info = inspect_dataset(policy.dataset_root, policy.camera, "observation.state", "action")
     spec = WindowSpec(policy.future_frames, policy.frame_stride, policy.action_chunk)

@@ -308,7 +308,6 @@ def test_the_geometry_sidecar_is_part_of_the_dataset_identity(tiny_dataset, tmp_
     import zarr
 
     from wam4d.store import dataset_id
-    from wam4d.train.build import check_dataset_identity
 
     data, out = tmp_path / "dataset", tmp_path / "cache"
     shutil.copytree(tiny_dataset, data)
@@ -328,21 +327,21 @@ def test_the_geometry_sidecar_is_part_of_the_dataset_identity(tiny_dataset, tmp_
     assert "--resume cannot mix datasets" in err and "geometry.zarr/episode_000001/" in err
     assert "finished episodes [1]" in err and FeatureCache.open(out).done_episodes() == [1, 2, 3]
     with pytest.raises(Wam4dError, match="was extracted from another dataset.*geometry.zarr/episode_000001"):
-        check_dataset_identity(FeatureCache.open(out), str(data))
+        dataset_id.check_cache_source(out, str(data))
 
     shutil.rmtree(data)
     shutil.copytree(tiny_dataset, data)
     change_depth(0)  # the unfinished episode's own geometry: re-extracted from the new one
     assert main(args) == 0 and FeatureCache.open(out).done_episodes() == [0, 1, 2, 3]
     assert "1 episodes written, 3 already done" in capsys.readouterr().out
-    check_dataset_identity(FeatureCache.open(out), str(data))  # the cache now records it
+    dataset_id.check_cache_source(out, str(data))  # the cache now records it
 
     old = {**record, "schema": 1, "files": {f: e for f, e in record["files"].items()
                                             if not f.startswith("geometry.zarr/")}}
     (out / dataset_id.CACHE_RECORD).write_text(json.dumps(old))  # as caches recorded it before
     logging.getLogger("wam4d").addHandler(caplog.handler)
     try:
-        check_dataset_identity(FeatureCache.open(out), str(data))
+        dataset_id.check_cache_source(out, str(data))
         FeatureCache.open(out).drop_marker(3)
         assert main(args) == 0
     finally:

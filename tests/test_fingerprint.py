@@ -16,7 +16,7 @@ from wam4d.fingerprint import (
     resume_checked,
     section_identity,
 )
-from wam4d.train.trainer import RESUMABLE
+from wam4d.train.resume import RESUMABLE
 
 
 def test_train_declarations_drive_resume_and_fingerprints():

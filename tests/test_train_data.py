@@ -9,6 +9,7 @@ from fixtures_train import tiny_train_config
 
 from wam4d.errors import Wam4dError
 from wam4d.models import inputs as I
+from wam4d.store.episodes import inspect_dataset
 from wam4d.train import data as D
 
 # ----------------------------------------------------------------- windows
@@ -71,7 +72,7 @@ def test_minmax_action_norm_maps_the_training_range_onto_unit_interval():
 def test_model_size_keeps_aspect_and_preprocess_matches_loader(tiny_dataset):
     assert I.model_hw((128, 128), 64, 8) == (64, 64)
     assert I.model_hw((480, 640), 48, 8) == (48, 64)
-    info = D.inspect_dataset(tiny_dataset, "corner3", "observation.state", "action")
+    info = inspect_dataset(tiny_dataset, "corner3", "observation.state", "action")
     assert info.camera == "observation.images.corner3" and info.frame_hw == (128, 128)
     assert info.tasks == ["reach-v3", "button-press-v3"] and info.fps == 80
     arrays = D.load_episodes(info, [1], (32, 32))
@@ -109,9 +110,9 @@ def test_the_reader_gives_the_state_action_and_task_lerobot_gives(tiny_dataset):
 
 def test_missing_camera_and_feature_fail_naming_what_exists(tiny_dataset):
     with pytest.raises(Wam4dError, match="no camera 'wrist'.*observation.images.corner3"):
-        D.inspect_dataset(tiny_dataset, "wrist", "observation.state", "action")
+        inspect_dataset(tiny_dataset, "wrist", "observation.state", "action")
     with pytest.raises(Wam4dError, match="train.state_key.*observation.joints"):
-        D.inspect_dataset(tiny_dataset, "", "observation.joints", "action")
+        inspect_dataset(tiny_dataset, "", "observation.joints", "action")
 
 
 def test_dataset_without_frames_fails_before_lerobot_looks_for_them(tiny_dataset, tmp_path):
@@ -119,9 +120,9 @@ def test_dataset_without_frames_fails_before_lerobot_looks_for_them(tiny_dataset
     shutil.copytree(tiny_dataset, data, ignore=shutil.ignore_patterns("geometry.zarr", "data"))
     with pytest.raises(Wam4dError, match=r"train.dataset: .*dataset: not a complete LeRobot v3 dataset, "
                                          r"missing: data/ .*never downloads"):
-        D.inspect_dataset(data, "", "observation.state", "action")
+        inspect_dataset(data, "", "observation.state", "action")
     with pytest.raises(Wam4dError, match=r"train.dataset: .*nope: no such dataset directory"):
-        D.inspect_dataset(tmp_path / "nope", "", "observation.state", "action")
+        inspect_dataset(tmp_path / "nope", "", "observation.state", "action")
 
 
 # --------------------------------------------------- a dataset shaped otherwise
@@ -163,7 +164,7 @@ def test_other_layout_trains_cached_with_pooling_and_acts(foreign_dataset, tmp_p
     from wam4d.models.policy import load_policy
     from wam4d.train.trainer import train
 
-    info = D.inspect_dataset(foreign_dataset, "wrist", "observation.joints", "action")
+    info = inspect_dataset(foreign_dataset, "wrist", "observation.joints", "action")
     assert (info.camera, info.frame_hw, info.fps, info.state_dim, info.action_dim) == (
         "observation.images.wrist", (48, 64), 30.0, 6, 7)
     assert info.tasks == [] and len(info.cameras) == 2

@@ -28,17 +28,10 @@ from wam4d.models.blocks import resolve_block
 from wam4d.models.inputs import Stats, model_hw
 from wam4d.progress import bar, get_logger
 from wam4d.store import dataset_id
+from wam4d.store.episodes import DatasetInfo, DatasetSource, inspect_dataset, split_episodes
 from wam4d.store.identity import CacheMismatchError
 from wam4d.train.align import Aligner, pool_grid, resolve_options
-from wam4d.train.data import (
-    DatasetInfo,
-    EpisodeArrays,
-    WindowSpec,
-    build_windows,
-    evenly,
-    inspect_dataset,
-    load_episodes,
-)
+from wam4d.train.data import EpisodeArrays, WindowSpec, build_windows, evenly, load_episodes
 from wam4d.train.step import Objective, Weights
 
 if TYPE_CHECKING:  # the zarr-backed cache is imported only where a cache is opened
@@ -71,8 +64,9 @@ class RunParts:
     block: str | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     # where online mode reads a clip's frames (``clip(ep, view, frame_ids, geometry=)``,
-    # ``has_geometry``); None = the dataset's own decoder (the extract stage's DatasetSource)
+    # ``has_geometry``): the dataset's DatasetSource (the extract stage's decoder)
     source: Any = None
+    text: dict[str, np.ndarray] = field(default_factory=dict)  # instruction -> its embedding
 
     def mean_frame(self) -> np.ndarray:
         """The per-pixel mean of the training episodes' frames (uint8 at the model size):
@@ -99,54 +93,93 @@ def check_section(cfg: TrainConfig) -> None:
         raise ConfigError(f"train.image_size {cfg.image_size} is not a multiple of train.patch {cfg.patch}")
 
 
-def open_cache(cfg: TrainConfig, info: DatasetInfo, ident: dict[str, Any] | None = None) -> FeatureCache:
-    """Open ``train.cache`` and check it against the config and the dataset (``ident``: the
-    dataset's identity, when already computed)."""
+@dataclass(frozen=True)
+class TeacherView:
+    """What alignment reads of a feature cache: one view's features (name -> width), its token
+    grid and the teacher's recorded fingerprint."""
+
+    view: str
+    features: dict[str, int]
+    grid: tuple[int, int]
+    teacher: dict[str, Any] | None = None
+
+
+@dataclass
+class RunData:
+    """What a run reads, opened and checked against each other (see :func:`open_data`)."""
+
+    info: DatasetInfo
+    source: DatasetSource  # the run's one reader of the dataset
+    hw: tuple[int, int]  # the model's input size
+    identity: dict[str, Any]  # the dataset's content identity (wam4d.store.dataset_id)
+    cache: FeatureCache | None
+    teacher: TeacherView | None  # the camera's view of the cache
+    train_eps: list[int]
+    val_eps: list[int]
+
+
+def open_data(cfg: TrainConfig) -> RunData:
+    """The dataset, every byte hashed (bit rot keeps a file's size and modification time, so no
+    shortcut can vouch for it), and, but in the baseline, ``train.cache``, checked against the
+    config and the dataset; the episode split, each of its episodes in the cache."""
     from wam4d.store.cache import FeatureCache
 
-    if not Path(cfg.cache).exists():
-        raise Wam4dError(f"train.cache: {cfg.cache} does not exist; build it with `wam4d extract` "
-                         "or train with --train.mode=baseline")
-    try:
-        cache = FeatureCache.open(cfg.cache, expect_fingerprint=cfg.cache_fingerprint or None)
-    except CacheMismatchError as err:
-        raise Wam4dError(f"train.cache_fingerprint {cfg.cache_fingerprint!r} does not match: {err}"
-                         ) from None
-    ds = cache.provenance.get("dataset", {})
-    check_dataset_identity(cache, info.root, ident)
-    lengths = ds.get("episode_lengths")
-    if lengths is not None and list(lengths) != info.episode_lengths:
-        raise Wam4dError(f"train.cache: {cfg.cache} was extracted from a dataset with episode lengths "
-                         f"{list(lengths)[:6]}..., but {info.root} has {info.episode_lengths[:6]}...; "
-                         "re-run `wam4d extract` on this dataset")
-    if info.camera not in cache.views:
-        raise Wam4dError(f"train.cache: {cfg.cache} has no features for camera {info.camera!r} "
-                         f"(views: {', '.join(cache.views)}); set train.camera or extract that view")
-    return cache
+    cache_dir = Path(cfg.cache) if cfg.mode != "baseline" else None
+    info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key, cfg.state_dims)
+    source = DatasetSource(info.root, cfg.video_backend)
+    hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
+    start = time.perf_counter()
+    ident = dataset_id.verify(info.root, *([cache_dir / dataset_id.CACHE_RECORD] if cache_dir else []))
+    log.info("train.dataset: %d files (%.1f MiB) verified in %.1f s", ident["num_files"],
+             ident["bytes"] / 2**20, time.perf_counter() - start)
+    cache = teacher = None
+    if cache_dir is not None:
+        if not cache_dir.exists():
+            raise Wam4dError(f"train.cache: {cfg.cache} does not exist; build it with `wam4d extract` "
+                             "or train with --train.mode=baseline")
+        try:
+            cache = FeatureCache.open(cfg.cache, expect_fingerprint=cfg.cache_fingerprint or None)
+        except CacheMismatchError as err:
+            raise Wam4dError(f"train.cache_fingerprint {cfg.cache_fingerprint!r} does not match: {err}"
+                             ) from None
+        dataset_id.check_cache_source(cache.path, info.root, ident)
+        lengths = cache.provenance.get("dataset", {}).get("episode_lengths")
+        if lengths is not None and list(lengths) != info.episode_lengths:
+            raise Wam4dError(f"train.cache: {cfg.cache} was extracted from a dataset with episode "
+                             f"lengths {list(lengths)[:6]}..., but {info.root} has "
+                             f"{info.episode_lengths[:6]}...; re-run `wam4d extract` on this dataset")
+        if info.camera not in cache.views:
+            raise Wam4dError(f"train.cache: {cfg.cache} has no features for camera {info.camera!r} "
+                             f"(views: {', '.join(cache.views)}); set train.camera or extract that view")
+        teacher = TeacherView(info.camera, cache.features(info.camera), cache.grid(info.camera),
+                              cache.provenance.get("teacher"))
+    train_eps, val_eps = split_episodes(list(range(len(info.episode_lengths))), cfg.val_fraction,
+                                        cfg.seed)
+    done = set(cache.done_episodes()) if cache is not None else None
+    if missing := [e for e in train_eps + val_eps if done is not None and e not in done]:
+        raise Wam4dError(f"train.cache: {cfg.cache} lacks episode(s) {missing[:10]} that the "
+                         f"train/val split needs ({len(missing)} missing); finish it with "
+                         "`wam4d extract --resume`")
+    return RunData(info, source, hw, ident, cache, teacher, train_eps, val_eps)
 
 
-def check_dataset_identity(cache: FeatureCache, root: str, now: dict[str, Any] | None = None) -> None:
-    """Refuse a cache extracted from another dataset (or from this one before it changed);
-    ``now``: the dataset's identity, when already computed."""
-    had = dataset_id.read_record(cache.path / dataset_id.CACHE_RECORD)
-    if had is None:
-        log.warning("train.cache: %s was extracted before wam4d recorded dataset identities; it "
-                    "cannot be checked against %s beyond its episode lengths (rebuild it with "
-                    "`wam4d extract --overwrite` to have it checked)", cache.path, root)
-        return
-    now = now or dataset_id.identity(root, cache.path / dataset_id.CACHE_RECORD)
-    if unchecked := dataset_id.uncovered(had, now):
-        log.warning("train.cache: %s recorded its dataset before wam4d's identities covered %s; "
-                    "those files cannot be checked against it (rebuild the cache with `wam4d "
-                    "extract --overwrite` to have them checked)", cache.path, ", ".join(unchecked))
-    changed = dataset_id.changed_files(had, now)
-    if changed:
-        raise Wam4dError(
-            f"train.cache: {cache.path} was extracted from another dataset: {dataset_id.describe(had)}; "
-            f"train.dataset is {dataset_id.describe(now)} (re-collected or changed since: "
-            f"{len(changed)} file(s) differ, e.g. {', '.join(changed[:3])}); extract a cache from "
-            f"this dataset (`wam4d extract --extract.dataset={root} --extract.output=...`) or point "
-            "train.dataset / train.cache to a matching pair")
+def build_run(cfg: TrainConfig) -> RunParts:
+    """Open, check and load everything; no step has run yet."""
+    check_section(cfg)
+    data = open_data(cfg)
+    # the model (and its blocks) is built and checked before the episodes are decoded
+    model = build_model(cfg, data.info, data.hw)
+    alignment = build_alignment(cfg, model, data.teacher)
+    episodes = data.train_eps + data.val_eps
+    if data.cache is not None and cfg.mode == "cached":
+        verify_cache_data(data.cache, episodes)
+    arrays = load_episodes(data.info, episodes, data.hw, source=data.source)
+    parts = assemble_run(cfg, data.info, data.hw, model, alignment, data.cache, data.train_eps,
+                         data.val_eps, arrays)
+    parts.source = data.source
+    parts.meta["dataset"]["identity"] = dataset_id.summary(data.identity)  # what --resume checks
+    parts.meta["code"] = {"train": version("train")}  # wam4d/code_version.py
+    return parts
 
 
 def verify_cache_data(cache: FeatureCache, episodes: list[int]) -> None:
@@ -172,30 +205,6 @@ def verify_cache_data(cache: FeatureCache, episodes: list[int]) -> None:
             cache.trust_shards(sorted(episodes))
     if problems:
         raise CorruptCacheError(cache.path, problems)
-
-
-def choose_feature(cfg: TrainConfig, cache: FeatureCache, view: str) -> str:
-    feats = cache.features(view)
-    name = cfg.align.feature or next(iter(feats))
-    if name not in feats:
-        raise ConfigError(f"train.align.feature: {name!r} is not in the cache; it has "
-                          f"{', '.join(feats)}")
-    return name
-
-
-def split(cfg: TrainConfig, info: DatasetInfo, cache: FeatureCache | None) -> tuple[list[int], list[int]]:
-    from wam4d.store.episodes import split_episodes
-
-    episodes = list(range(len(info.episode_lengths)))
-    train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.seed)
-    if cache is not None:
-        done = set(cache.done_episodes())
-        missing = [e for e in train_eps + val_eps if e not in done]
-        if missing:
-            raise Wam4dError(f"train.cache: {cfg.cache} lacks episode(s) {missing[:10]} that the "
-                             f"train/val split needs ({len(missing)} missing); finish it with "
-                             "`wam4d extract --resume`")
-    return train_eps, val_eps
 
 
 def target_rms(arrays: EpisodeArrays, windows: list[tuple[int, int]], spec: WindowSpec,
@@ -264,55 +273,24 @@ class Alignment:
     teacher_grid: tuple[int, int] | None = None
 
 
-def build_alignment(cfg: TrainConfig, model: nn.Module, cache: Any, view: str) -> Alignment:
-    """Aligner (P_h, seeded P_z), captured block, teacher feature and grid of ``view``.
-
-    ``cache`` is anything with the feature cache's ``features``/``grid``/
-    ``provenance``; None (the baseline) gives no alignment."""
-    if cache is None:
+def build_alignment(cfg: TrainConfig, model: nn.Module, teacher: TeacherView | None) -> Alignment:
+    """Aligner (P_h, seeded P_z), captured block, teacher feature and grid of the teacher's view;
+    None (the baseline) gives no alignment."""
+    if teacher is None:
         return Alignment()
-    feature = choose_feature(cfg, cache, view)
-    teacher_grid = cache.grid(view)
-    pool_grid_check(teacher_grid, model.cfg.grid)
-    block = resolve_block(model, cfg.align.layer, cfg.align.block)
     a = cfg.align
-    aligner = Aligner(model.cfg.width, cache.features(view)[feature], proj_dim=a.proj_dim,
+    feature = a.feature or next(iter(teacher.features))
+    if feature not in teacher.features:
+        raise ConfigError(f"train.align.feature: {feature!r} is not in the cache; it has "
+                          f"{', '.join(teacher.features)}")
+    exact_static = exact_static_teacher(teacher.teacher)
+    pool_grid_check(teacher.grid, model.cfg.grid)
+    options = resolve_options(a, exact_static=exact_static)
+    aligner = Aligner(model.cfg.width, teacher.features[feature], proj_dim=a.proj_dim,
                       student_hidden=a.student_hidden, teacher_hidden=a.teacher_hidden,
-                      projector_seed=a.projector_seed,
-                      options=resolve_options(
-                          a, exact_static=exact_static_teacher(cache.provenance.get("teacher"))))
-    return Alignment(aligner, block, view, feature, teacher_grid)
-
-
-def build_run(cfg: TrainConfig) -> RunParts:
-    """Inspect, check and load everything; no step has run yet."""
-    check_section(cfg)
-    info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key, cfg.state_dims)
-    hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
-    ident = verify_dataset(cfg, info)
-    cache = open_cache(cfg, info, ident) if cfg.mode != "baseline" else None
-    # the model (and its blocks) is built and checked before the episodes are decoded
-    model = build_model(cfg, info, hw)
-    alignment = build_alignment(cfg, model, cache, info.camera)
-    train_eps, val_eps = split(cfg, info, cache)
-    if cache is not None and cfg.mode == "cached":
-        verify_cache_data(cache, train_eps + val_eps)
-    arrays = load_episodes(info, train_eps + val_eps, hw, cfg.video_backend)
-    parts = assemble_run(cfg, info, hw, model, alignment, cache, train_eps, val_eps, arrays)
-    parts.meta["dataset"]["identity"] = dataset_id.summary(ident)  # what --resume checks
-    parts.meta["code"] = {"train": version("train")}  # wam4d/code_version.py
-    return parts
-
-
-def verify_dataset(cfg: TrainConfig, info: DatasetInfo) -> dict[str, Any]:
-    """Every byte of the training dataset hashed before training on it (bit rot keeps a file's
-    size and modification time, so no shortcut can vouch for it); its identity record."""
-    records = [Path(cfg.cache) / dataset_id.CACHE_RECORD] if cfg.mode != "baseline" else []
-    start = time.perf_counter()
-    ident = dataset_id.verify(info.root, *records)
-    log.info("train.dataset: %d files (%.1f MiB) verified in %.1f s", ident["num_files"],
-             ident["bytes"] / 2**20, time.perf_counter() - start)
-    return ident
+                      projector_seed=a.projector_seed, options=options)
+    block = resolve_block(model, a.layer, a.block)
+    return Alignment(aligner, block, teacher.view, feature, teacher.grid)
 
 
 def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model: nn.Module,
@@ -323,7 +301,6 @@ def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model
     ``cache`` is anything with the feature cache's ``frame_ids``/``clip_ids``/
     ``reader`` (and what :func:`run_meta` records); None for the baseline."""
     spec = WindowSpec(cfg.future_frames, cfg.frame_stride, cfg.action_chunk)
-    stats = Stats.compute(arrays, train_eps, action_norm=cfg.action_norm)
     lengths = dict(enumerate(info.episode_lengths))
     train_windows = build_windows(train_eps, lengths, spec, cache)
     val_windows = evenly(build_windows(val_eps, lengths, spec, cache), cfg.val_windows)
@@ -339,10 +316,14 @@ def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model
     model.cfg = dataclasses.replace(model.cfg, target_scale=float(scale))
     log.info("video target scale %.4f (%s)", scale, "train.video_scale" if cfg.video_scale else
              f"RMS of the training windows' target{'' if pixels else ' in latent space'}")
-    a = alignment
-    objective = Objective(model, a.aligner, a.block, Weights.from_config(cfg), a.teacher_grid)
+    a, weights = alignment, Weights.from_config(cfg)
+    objective = Objective(model, a.aligner, a.block, weights, a.teacher_grid)
+    stats = Stats.compute(arrays, train_eps, action_norm=cfg.action_norm)
+    instructions = sorted(set(arrays.instruction.values()))
+    text = {t: text_mod.embed_text(t, model.cfg.text_dim) for t in instructions}
     parts = RunParts(cfg, info, hw, spec, train_eps, val_eps, arrays, stats, train_windows,
-                     val_windows, model, objective, cache, a.view, a.feature, a.teacher_grid, a.block)
+                     val_windows, model, objective, cache, a.view, a.feature, a.teacher_grid, a.block,
+                     text=text)
     parts.meta = run_meta(parts)
     return parts
 

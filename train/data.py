@@ -15,8 +15,7 @@ index arrays and read the memory-mapped cache.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -24,92 +23,10 @@ import torch
 
 from wam4d.errors import Wam4dError
 from wam4d.models.inputs import Stats, resize_frames
-from wam4d.models.text import embed_text
 from wam4d.progress import bar
-from wam4d.store.episodes import DatasetSource
+from wam4d.store.episodes import DatasetInfo, DatasetSource
 
 # ----------------------------------------------------------------- dataset
-
-
-@dataclass
-class DatasetInfo:
-    """What training needs to know about a LeRobotDataset (from its own metadata)."""
-
-    root: str
-    repo_id: str
-    fps: float
-    camera: str
-    cameras: list[str]
-    frame_hw: tuple[int, int]
-    state_key: str
-    action_key: str
-    state_dim: int  # values the model sees (after state_index)
-    action_dim: int
-    episode_lengths: list[int]
-    tasks: list[str]  # task names (collect provenance) or instruction strings
-    codec: str = ""
-    collect: dict[str, Any] | None = field(default=None, repr=False)
-    state_index: tuple[int, ...] = ()  # the state values kept, of state_size; () = all
-    state_size: int = 0  # values of the dataset's state feature
-
-
-def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: str,
-                    state_dims: tuple[int, ...] = ()) -> DatasetInfo:
-    """What training reads of the dataset at ``root`` (its ``meta/info.json``, episode index
-    and wam4d collect provenance when present); check the keys. ``state_dims``: the indices
-    of the state feature the model sees (``()`` = all)."""
-    root = Path(root)
-    try:
-        source = DatasetSource(root)  # checks the layout before lerobot is called: it would try the Hub
-    except FileNotFoundError as err:
-        raise Wam4dError(f"train.dataset: {err}") from None
-    info = source.info
-    feats = info["features"]
-    cams = source.camera_keys
-    if not cams:
-        raise Wam4dError(f"train.dataset: {root} has no image or video feature to train on")
-    cam = camera or cams[0]
-    if cam not in cams:
-        short = [c for c in cams if c.rsplit(".", 1)[-1] == cam]
-        if len(short) != 1:
-            raise Wam4dError(f"train.camera: dataset {root} has no camera {cam!r}; "
-                             f"it has {', '.join(cams)}")
-        cam = short[0]
-    for name, key in (("state_key", state_key), ("action_key", action_key)):
-        if key not in feats:
-            raise Wam4dError(f"train.{name}: dataset {root} has no feature {key!r}; features: "
-                             f"{', '.join(k for k in feats if k not in cams)}")
-    size = int(np.prod(feats[state_key]["shape"]))
-    index = _state_index(state_dims, size, feats[state_key].get("names"), root)
-    hw = source.frame_shape(cam)
-    prov = source.collect
-    lengths = source.episode_lengths
-    if len(lengths) != source.num_episodes:
-        raise Wam4dError(f"train.dataset: {root} lists {len(lengths)} episodes in meta/episodes but "
-                         f"{source.num_episodes} in meta/info.json; re-create or repair the dataset")
-    tasks = list(prov["tasks"]) if prov else []
-    return DatasetInfo(root=str(root), repo_id=str((prov or {}).get("repo_id", root.name)),
-                       fps=float(info["fps"]), camera=cam, cameras=cams, frame_hw=hw,
-                       state_key=state_key, action_key=action_key,
-                       state_dim=len(index) if index else size, state_index=index, state_size=size,
-                       action_dim=int(np.prod(feats[action_key]["shape"])),
-                       episode_lengths=lengths, tasks=tasks,
-                       codec=str((prov or {}).get("codec", feats[cam].get("info", {}).get("video.codec", ""))),
-                       collect=prov)
-
-
-def _state_index(dims: tuple[int, ...], size: int, names: Any, root: Path) -> tuple[int, ...]:
-    """The checked ``train.state_dims`` (indices into a state of ``size`` values)."""
-    dims = tuple(int(d) for d in dims)
-    if not dims:
-        return ()
-    flat = list(names) if isinstance(names, list) and len(names) == size else [str(i) for i in range(size)]
-    bad = [d for d in dims if not 0 <= d < size]
-    if bad or len(set(dims)) != len(dims):
-        listing = ", ".join(f"{i}: {n}" for i, n in enumerate(flat))
-        raise Wam4dError(f"train.state_dims: {list(dims)} must be distinct indices of the {size}-value "
-                         f"state of {root} ({listing})")
-    return dims
 
 
 @dataclass
@@ -123,13 +40,14 @@ class EpisodeArrays:
 
 
 def load_episodes(info: DatasetInfo, episodes: list[int], hw: tuple[int, int],
-                  backend: str = "pyav") -> EpisodeArrays:
+                  backend: str = "pyav", source: DatasetSource | None = None) -> EpisodeArrays:
     """Decode and resize the frames of ``episodes``; read their state, action and task.
 
-    Everything comes from the store's :class:`DatasetSource`, frames through the
-    decoder that produced the cache, so model inputs and teacher inputs are the same pixels.
+    Everything comes from the store's :class:`DatasetSource` (``source``, else one opened
+    with ``backend``), frames through the decoder that produced the cache, so model inputs
+    and teacher inputs are the same pixels.
     """
-    source = DatasetSource(info.root, backend)
+    source = source if source is not None else DatasetSource(info.root, backend)
     steps = source.steps(episodes, (info.state_key, info.action_key))
     out = EpisodeArrays({}, {}, {}, {})
     for ep in bar(episodes, desc="decode episodes", unit="ep"):
@@ -187,7 +105,7 @@ class WindowDataset(torch.utils.data.Dataset):
     window latents."""
 
     def __init__(self, arrays: EpisodeArrays, windows: list[tuple[int, int]], spec: WindowSpec,
-                 stats: Stats, text_dim: int, cache_reader: Any = None, view: str = "",
+                 stats: Stats, text: dict[str, np.ndarray], cache_reader: Any = None, view: str = "",
                  feature: str = "", latents: Any = None):
         self.arrays = arrays
         self.windows = windows
@@ -196,8 +114,7 @@ class WindowDataset(torch.utils.data.Dataset):
         self.reader = cache_reader
         self.view, self.feature = view, feature
         self.latents = latents  # precomputed window latents (``window(ep, t)``), store.latents
-        texts = sorted(set(arrays.instruction.values()))
-        self.text = {t: embed_text(t, text_dim) for t in texts}
+        self.text = text  # instruction -> its embedding (every instruction of ``arrays``)
         self.clip_of: dict[int, dict[int, int]] = {}
 
     def __len__(self) -> int:

@@ -42,7 +42,8 @@ from wam4d.errors import Wam4dError
 from wam4d.fingerprint import digest
 from wam4d.models.inputs import normalise_frames
 from wam4d.progress import bar, get_logger
-from wam4d.train.data import DatasetInfo, EpisodeArrays, WindowSpec, window_starts
+from wam4d.store.episodes import DatasetInfo
+from wam4d.train.data import EpisodeArrays, WindowSpec, window_starts
 
 SCHEMA = 1
 log = get_logger("wam4d.train")
@@ -98,6 +99,10 @@ class LatentStore:
         self.digest = digest(identity, length=20)
         self.path = Path(root) / self.digest
         self.arrays: dict[int, np.ndarray] = {}
+
+    def record(self) -> dict[str, str]:
+        """What a checkpoint keeps of the store: its folder and digest."""
+        return {"path": str(self.path.resolve()), "digest": self.digest}
 
     def file(self, ep: int) -> Path:
         return self.path / f"episode_{ep:06d}.npy"
@@ -187,20 +192,18 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def prepare_latents(model: nn.Module, info: DatasetInfo, arrays: EpisodeArrays, spec: WindowSpec,
-                    hw: tuple[int, int], episodes: list[int], root: str | Path,
+def prepare_latents(model: nn.Module, info: DatasetInfo, dataset_digest: str, arrays: EpisodeArrays,
+                    spec: WindowSpec, hw: tuple[int, int], episodes: list[int], root: str | Path,
                     device: torch.device | None = None) -> LatentStore:
     """The run's latent store: encoded on ``device`` (where the model is) where missing (under
     torch.distributed each rank its share of the episodes), then every file of ``episodes``
-    verified and memory-mapped."""
+    verified and memory-mapped. ``dataset_digest``: the dataset's content identity (its
+    ``digest``, :mod:`wam4d.store.dataset_id`), which the run has verified."""
     import torch.distributed as dist
 
-    from wam4d.store import dataset_id
-
-    latent_encoder(model)  # a backbone without one is refused before the dataset is hashed
     device = device or torch.device("cpu")
-    ident = dataset_id.identity(info.root)
-    store = LatentStore(root, latent_identity(model, info, ident["digest"], spec, hw))
+    identity = latent_identity(model, info, dataset_digest, spec, hw)
+    store = LatentStore(root, identity)
     shared = dist.is_available() and dist.is_initialized()
     rank, world = (dist.get_rank(), dist.get_world_size()) if shared else (0, 1)
     todo = store.missing(sorted(episodes))

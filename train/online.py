@@ -123,11 +123,7 @@ class OnlineTargets:
 
     @classmethod
     def from_parts(cls, parts: Any, device: torch.device | None = None) -> OnlineTargets:
-        source = parts.source
-        if source is None:
-            from wam4d.store.episodes import DatasetSource
-
-            source = DatasetSource(parts.info.root, parts.cfg.video_backend)
+        source = parts.source  # the run's reader of the dataset (build_run)
         teacher = rebuild_teacher(parts.cache.provenance.get("teacher"), source.has_geometry,
                                   parts.cfg.teacher_weights, str(parts.cfg.cache))
         return cls(teacher, source, parts.cache, parts.view, parts.feature)

@@ -96,11 +96,11 @@ class Objective(nn.Module):
         self.weights = weights
         self.block = block
         self.teacher_grid = teacher_grid
-        self.capture = (BlockCapture(model, block, select=model.video_tokens)
-                        if aligner is not None and block else None)
         factor = int(getattr(model.latent, "temporal_factor", 1))
         self.groups = latent_frame_groups(model.cfg.future_frames + 1, 1) if factor == 1 else None
         self.temporal_factor = factor
+        self.capture = (BlockCapture(model, block, select=model.video_tokens)
+                        if aligner is not None and block else None)
 
     def match_teacher(self, z: torch.Tensor) -> torch.Tensor:
         """Teacher tokens of the window frames [B, F, Nt, D] -> the WAM's [B, F_lat, N, D]."""

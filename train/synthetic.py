@@ -27,9 +27,17 @@ from wam4d.errors import Wam4dError
 from wam4d.extract import TEACHERS
 from wam4d.extract.teacher import Clip, Teacher, clip_policy, split_clips
 from wam4d.models.inputs import model_hw, resize_frames
+from wam4d.store.episodes import DatasetInfo
 from wam4d.store.identity import canonical
-from wam4d.train.build import RunParts, assemble_run, build_alignment, build_model, check_section
-from wam4d.train.data import DatasetInfo, EpisodeArrays
+from wam4d.train.build import (
+    RunParts,
+    TeacherView,
+    assemble_run,
+    build_alignment,
+    build_model,
+    check_section,
+)
+from wam4d.train.data import EpisodeArrays
 
 CAMERA = "observation.images.synthetic"
 INSTRUCTION = "synthetic task"
@@ -199,7 +207,9 @@ def synthetic_run(cfg: TrainConfig, data: SyntheticData, teacher: str = "trace_a
     if cfg.mode != "baseline":
         cache = MemoryCache.build(TEACHERS.get(teacher).from_args(teacher_args or {}), arrays, data)
     model = build_model(cfg, info, hw)
-    alignment = build_alignment(cfg, model, cache, info.camera)
+    teacher = (TeacherView(info.camera, cache.features(info.camera), cache.grid(info.camera),
+                           cache.provenance.get("teacher")) if cache is not None else None)
+    alignment = build_alignment(cfg, model, teacher)
     parts = assemble_run(cfg, info, hw, model, alignment, cache, list(range(data.episodes)), [],
                          arrays)
     parts.source = MemorySource(arrays.frames)

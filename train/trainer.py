@@ -22,11 +22,9 @@ import torch
 import torch.distributed as dist
 
 from wam4d import writer_lock
-from wam4d.code_version import version
 from wam4d.config import StoreConfig, TrainConfig
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
-from wam4d.fingerprint import resumable_fields
 from wam4d.models import checkpoint as ck
 from wam4d.outputs import check_apart, check_removable, claim_output, has_content, remove_output
 from wam4d.progress import bar, get_logger
@@ -37,14 +35,10 @@ from wam4d.train.augment import drop_state, random_shift
 from wam4d.train.build import RunParts, build_run
 from wam4d.train.data import WindowDataset, WindowSampler, collate, worker_init
 from wam4d.train.logs import interrupts_deferred, mean_metrics, peak_memory_mb
+from wam4d.train.resume import ThisRun, load_resumable
 from wam4d.train.step import aligned_block_params, draw_noise, gradient_norms, noise_seed, to_device
 
 log = get_logger("wam4d.train")
-
-# Fields that may change between a run and its resumption (declared on TrainConfig).
-RESUMABLE = resumable_fields(TrainConfig)
-# What a run recorded before a field existed did (read as such on --resume).
-LEGACY_CONFIG = {"parallel": "ddp"}
 
 
 def lr_factor(step: int, total: int, warmup_frac: float, min_frac: float) -> float:
@@ -65,6 +59,7 @@ class Trainer:
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.device = self._device()
+        self.autocast = self._autocast()
         self.owns_group = parallel.init_process_group(self.world, self.device, cfg.parallel)
         # float32 sums split over another thread count round differently on some CPUs: a run
         # continues bit for bit only on the threads it had (recorded in every checkpoint)
@@ -73,10 +68,8 @@ class Trainer:
         if (why := wait_policy_warning()) and self.rank == 0:
             log.warning("%s", why)
         self.run_dir = Path(cfg.output)
-        check_apart(cfg.output, "train.output", self._inputs())  # before anything is written
-        if self.rank == 0 and self.run_dir.is_dir():  # a run there: no second writer, no delete under it
-            writer_lock.hold(self.run_dir, "train.output")
-        ckpt = self._prepare_dir(resume, overwrite)
+        resuming = self._prepare_dir(resume, overwrite)
+        self.config = to_dict(cfg)  # what every checkpoint records and --resume compares
         torch.manual_seed(cfg.seed)
         self.parts = parts or build_run(cfg)
         p = self.parts
@@ -100,15 +93,15 @@ class Trainer:
 
             self.online = OnlineTargets.from_parts(p, self.device)
         self.step_idx = 0
-        if ckpt is not None:
-            self._restore(ckpt)
+        if resuming:
+            self._restore()
         self.sampler = WindowSampler(len(p.train_windows), cfg.batch_size, cfg.seed, self.rank,
                                      self.world, start=self.step_idx * cfg.grad_accum)
         reader = p.cache.reader() if cfg.mode == "cached" else None
-        self.train_set = WindowDataset(p.arrays, p.train_windows, p.spec, p.stats,
-                                       p.model.cfg.text_dim, reader, p.view, p.feature, self.latents)
-        self.val_set = WindowDataset(p.arrays, p.val_windows, p.spec, p.stats, p.model.cfg.text_dim,
-                                     reader, p.view, p.feature, self.latents)
+        self.train_set = WindowDataset(p.arrays, p.train_windows, p.spec, p.stats, p.text, reader,
+                                       p.view, p.feature, self.latents)
+        self.val_set = WindowDataset(p.arrays, p.val_windows, p.spec, p.stats, p.text, reader,
+                                     p.view, p.feature, self.latents)
         self.loader = torch.utils.data.DataLoader(
             self.train_set, batch_sampler=self.sampler, num_workers=cfg.num_workers,
             collate_fn=collate, worker_init_fn=worker_init, prefetch_factor=4 if cfg.num_workers else None,
@@ -119,7 +112,6 @@ class Trainer:
         self._ratio_params = (aligned_block_params(self.model, obj.block)  # not under fsdp: setup()
                               if obj.aligner is not None and obj.block and self.sharded is None
                               else [])
-        self.autocast = self._autocast()
         self.metrics_path = self.run_dir / "metrics.jsonl"
         self._tb = None
 
@@ -144,9 +136,10 @@ class Trainer:
 
         p = self.parts
         root = store.latents_dir or default_root(self.cfg.cache, self.cfg.output)
-        latents = prepare_latents(self.model, p.info, p.arrays, p.spec, p.hw,
+        digest = p.meta["dataset"]["identity"]["digest"]  # verified by build_run
+        latents = prepare_latents(self.model, p.info, digest, p.arrays, p.spec, p.hw,
                                   p.train_eps + p.val_eps, root, self.device)
-        p.meta["latents"] = {"path": str(latents.path.resolve()), "digest": latents.digest}
+        p.meta["latents"] = latents.record()
         return latents
 
     def _autocast(self) -> contextlib.AbstractContextManager:
@@ -163,20 +156,28 @@ class Trainer:
         return {"train.dataset": c.dataset, **({"train.cache": c.cache} if c.mode != "baseline" else {}),
                 **({"train.teacher_weights": c.teacher_weights} if c.mode == "online" else {})}
 
-    def _prepare_dir(self, resume: bool, overwrite: bool) -> Path | None:
-        d, inputs = self.run_dir, [self.cfg.dataset, self.cfg.cache]
+    def _prepare_dir(self, resume: bool, overwrite: bool) -> bool:
+        """Check ``train.output`` before anything is written and hold it (a run there: no second
+        writer, no delete under it); empty it for --overwrite, refuse a used one without
+        --resume. Whether the run continues the one there."""
+        d = self.run_dir
+        inputs = self._inputs()
+        check_apart(self.cfg.output, "train.output", inputs)
+        if self.rank == 0 and d.is_dir():
+            writer_lock.hold(d, "train.output")
         used = has_content(d)
         if used and overwrite:
-            check_removable(d, "train", inputs)  # on every rank, so that all of them stop alike
+            paths = [self.cfg.dataset, self.cfg.cache]
+            check_removable(d, "train", paths)  # on every rank, so that all of them stop alike
             self._barrier()
             if self.rank == 0:
-                remove_output(d, "train", inputs)
+                remove_output(d, "train", paths)
             self._barrier()
-            return None
+            return False
         if used and not resume:
             raise Wam4dError(f"train.output: {d} already holds a run; pass --resume to continue it "
                              "or --overwrite to delete it first")
-        return ck.latest_checkpoint(d) if used else None
+        return used
 
     def _barrier(self) -> None:
         if self.world > 1 and dist.is_initialized():
@@ -186,7 +187,7 @@ class Trainer:
     def _run_state(self) -> dict[str, Any]:
         """What a checkpoint holds besides weights and optimiser (the same on every rank)."""
         return {"step": self.step_idx, "scheduler": self.sched.state_dict(), "rng": ck.rng_state(),
-                "config": to_dict(self.cfg), "meta": self.parts.meta,
+                "config": self.config, "meta": self.parts.meta,
                 "mean_frame": self._mean_frame, "threads": self.threads, "format": ck.FORMAT}
 
     def state(self) -> dict[str, Any]:
@@ -199,59 +200,24 @@ class Trainer:
     def save(self) -> Path | None:
         path = None
         if self.sharded is not None:  # every rank writes its shards
-            path = self.sharded.save(self.run_dir, self.step_idx, self.opt, self._run_state(),
-                                     self.cfg.keep_last)
+            state = self._run_state()
+            path = self.sharded.save(self.run_dir, self.step_idx, self.opt, state, self.cfg.keep_last)
         elif self.rank == 0:
-            path = ck.save_checkpoint(self.run_dir, self.step_idx, self.state(), self.cfg.keep_last)
+            state = self.state()
+            path = ck.save_checkpoint(self.run_dir, self.step_idx, state, self.cfg.keep_last)
         self._barrier()
         return path
 
-    def _restore(self, path: Path) -> None:
+    def _restore(self) -> None:
+        """Continue from the run's newest checkpoint, if it has one (checked: train/resume.py)."""
+        now = ThisRun(self.config, self.parts.meta, self.model.cfg.target_scale, self.threads,
+                      self.cfg.dataset)
         # fsdp reads its weights from the shards: the consolidated ones stay in the file
-        state = ck.load_checkpoint(path, map_location="cpu" if self.sharded else self.device,
-                                   mmap=self.sharded is not None)
-        saved, now = {**LEGACY_CONFIG, **state["config"]}, to_dict(self.cfg)
-        diffs = [k for k in now if k not in RESUMABLE and saved.get(k) != now[k]]
-        if diffs:
-            raise Wam4dError(f"--resume: {path} was trained with different "
-                             + "; ".join(f"train.{k}: {saved.get(k)!r} -> {now[k]!r}" for k in diffs)
-                             + "; use the same settings or start another run (--overwrite)")
-        old_fp = (state["meta"].get("cache") or {}).get("fingerprint")
-        new_fp = (self.parts.meta.get("cache") or {}).get("fingerprint")
-        if old_fp != new_fp:
-            raise Wam4dError(f"--resume: {path} was trained on cache {old_fp}, train.cache now has "
-                             f"{new_fp}; resume with the original cache")
-        had_code = (state["meta"].get("code") or {}).get("train", 1)  # 1: before versions existed
-        if had_code != version("train"):
-            raise Wam4dError(f"--resume: {path} was trained by train code version {had_code}, this "
-                             f"wam4d has version {version('train')} (wam4d/code_version.py): the run "
-                             "would mix two trainers; start another run (--overwrite), or resume with "
-                             "the wam4d that began it")
-        was = (state["meta"].get("dataset") or {}).get("identity")
-        now_id = self.parts.meta["dataset"].get("identity")
-        if was is None:
-            log.warning("--resume: %s recorded no dataset identity (written before checkpoints "
-                        "did): it cannot be checked that train.dataset is the data it was trained "
-                        "on", path)
-        elif now_id is not None and was.get("digest") != now_id.get("digest"):
-            raise Wam4dError(
-                f"--resume: {path} was trained on a dataset with identity {was.get('digest')} "
-                f"({was.get('num_files')} files), train.dataset {self.cfg.dataset} now has "
-                f"{now_id.get('digest')} ({now_id.get('num_files')} files): re-collected or changed "
-                "since; resume on the data it was trained on, or start another run (--overwrite)")
-        had = (state["meta"].get("model_config") or {}).get("target_scale", 1.0)
-        scale = self.model.cfg.target_scale
-        if abs(had - scale) > 1e-9 * max(1.0, abs(had)):
-            raise Wam4dError(f"--resume: {path} was trained with video target scale {had:.6g}, the "
-                             f"training windows now give {scale:.6g} (train.dataset changed?); resume on "
-                             "the data it was trained on, or start another run (--overwrite)")
-        had_threads = state.get("threads")
-        if had_threads is not None and had_threads != self.threads:
-            log.warning("--resume: %s was trained on %d thread(s) per process, this run has %d: on "
-                        "some CPUs the float32 sums then round differently, so the continuation "
-                        "matches an uninterrupted run only to rounding, not bit for bit; pass "
-                        "--train.threads=%d to keep it bitwise", path, had_threads, self.threads,
-                        had_threads)
+        found = load_resumable(self.run_dir, now, map_location="cpu" if self.sharded else self.device,
+                               mmap=self.sharded is not None)
+        if found is None:
+            return
+        path, state = found
         if self.sharded is not None:
             self.sharded.restore(path, state, self.opt)
         else:
@@ -296,19 +262,19 @@ class Trainer:
             w0 = time.perf_counter()
             batch = to_device(self._next_batch(), self.device)
             wait += time.perf_counter() - w0
+            # the micro-batch's seeds: 0 the noise, 1 the random shift, 2 the state dropout
+            seeds = [noise_seed(cfg.seed, self.step_idx, micro, self.rank, stream=k) for k in range(3)]
+            noise = draw_noise(self.model, batch["frames"].shape[0], seeds[0], self.device,
+                               cfg.time_shift, cfg.action_time == "independent")
             if cfg.state_dropout:
-                gen = torch.Generator().manual_seed(noise_seed(cfg.seed, self.step_idx, micro, self.rank, stream=2))
-                batch = drop_state(batch, cfg.state_dropout, gen)
+                batch = drop_state(batch, cfg.state_dropout, torch.Generator().manual_seed(seeds[2]))
             if cfg.augment_shift:
-                gen = torch.Generator().manual_seed(noise_seed(cfg.seed, self.step_idx, micro, self.rank, stream=1))
-                batch = random_shift(batch, cfg.augment_shift, gen, self.objective.teacher_grid)
+                batch = random_shift(batch, cfg.augment_shift, torch.Generator().manual_seed(seeds[1]),
+                                     self.objective.teacher_grid)
             w1 = time.perf_counter()
             z, n = self._targets(batch)
             targets_s += time.perf_counter() - w1
             calls += n
-            noise = draw_noise(self.model, batch["frames"].shape[0],
-                               noise_seed(cfg.seed, self.step_idx, micro, self.rank), self.device,
-                               cfg.time_shift, cfg.action_time == "independent")
             # fsdp reduce-scatters every micro-batch: skipping it would keep full gradients
             sync = (self.net.no_sync() if self.net is not self.objective
                     and micro < cfg.grad_accum - 1 else contextlib.nullcontext())
@@ -386,10 +352,10 @@ class Trainer:
             with scope:
                 for i, batch in enumerate(loader):
                     batch = to_device(batch, self.device)
-                    z, _ = self._targets(batch)
                     b = batch["frames"].shape[0]
                     noise = draw_noise(self.model, b, noise_seed(self.cfg.seed, 0, i, 0, stream=1),
                                        self.device, self.cfg.time_shift)
+                    z, _ = self._targets(batch)
                     with self.autocast:
                         losses = obj(batch, noise, z)
                     for k, v in losses.items():
@@ -407,10 +373,10 @@ class Trainer:
         stop = min(cfg.steps, until if until is not None else cfg.steps)
         if self.rank == 0:
             writer_lock.hold(self.run_dir, "train.output")  # (again, when --overwrite made it anew)
+            ck.trim_metrics(self.metrics_path, self.step_idx)
             if not has_content(self.run_dir):
                 claim_output(self.run_dir, "train")
             write_resolved_config(self.run_dir, "train", cfg, extra={"run": self.parts.meta})
-            ck.trim_metrics(self.metrics_path, self.step_idx)
         last: dict[str, float] = {}
         pbar = bar(total=cfg.steps, initial=self.step_idx, desc=f"train ({cfg.mode})", unit="step")
         window: list[dict[str, float]] = []

@@ -1,0 +1,93 @@
+"""``--resume``: a run's newest checkpoint, loaded and checked against the run that would
+continue it, every check in one place.
+
+Refused: a setting that defines the result changed (declared on ``TrainConfig``;
+the others may change), another feature cache, another train code version,
+another dataset (its content identity) or another video target scale. A
+different thread count is only a warning: the continuation then matches an
+uninterrupted run to rounding, not bit for bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from wam4d.code_version import version
+from wam4d.config import TrainConfig
+from wam4d.errors import Wam4dError
+from wam4d.fingerprint import resumable_fields
+from wam4d.models import checkpoint as ck
+from wam4d.progress import get_logger
+
+log = get_logger("wam4d.train")
+
+# Fields that may change between a run and its resumption (declared on TrainConfig).
+RESUMABLE = resumable_fields(TrainConfig)
+# What a run recorded before a field existed did (read as such on --resume).
+LEGACY_CONFIG = {"parallel": "ddp"}
+
+
+@dataclass(frozen=True)
+class ThisRun:
+    """What the continuing run records, held against what its checkpoint recorded."""
+
+    config: dict[str, Any]  # its train section (configtools.to_dict)
+    meta: dict[str, Any]  # its run metadata (RunParts.meta)
+    target_scale: float  # the video target scale its training windows give
+    threads: int  # torch threads per process
+    dataset: str  # train.dataset (named in the messages)
+
+
+def load_resumable(run_dir: str | Path, now: ThisRun, map_location: str | torch.device = "cpu",
+                   mmap: bool = False) -> tuple[Path, dict[str, Any]] | None:
+    """The newest checkpoint of ``run_dir`` and its state (None: it has none), refused with the
+    fix when it cannot continue as ``now``."""
+    path = ck.latest_checkpoint(run_dir)
+    if path is None:
+        return None
+    state = ck.load_checkpoint(path, map_location=map_location, mmap=mmap)
+    saved, meta = {**LEGACY_CONFIG, **state["config"]}, state["meta"]
+    diffs = [k for k in now.config if k not in RESUMABLE and saved.get(k) != now.config[k]]
+    if diffs:
+        raise Wam4dError(f"--resume: {path} was trained with different "
+                         + "; ".join(f"train.{k}: {saved.get(k)!r} -> {now.config[k]!r}" for k in diffs)
+                         + "; use the same settings or start another run (--overwrite)")
+    old_fp = (meta.get("cache") or {}).get("fingerprint")
+    new_fp = (now.meta.get("cache") or {}).get("fingerprint")
+    if old_fp != new_fp:
+        raise Wam4dError(f"--resume: {path} was trained on cache {old_fp}, train.cache now has "
+                         f"{new_fp}; resume with the original cache")
+    had_code = (meta.get("code") or {}).get("train", 1)  # 1: before versions existed
+    if had_code != version("train"):
+        raise Wam4dError(f"--resume: {path} was trained by train code version {had_code}, this "
+                         f"wam4d has version {version('train')} (wam4d/code_version.py): the run "
+                         "would mix two trainers; start another run (--overwrite), or resume with "
+                         "the wam4d that began it")
+    was, ident = (meta.get("dataset") or {}).get("identity"), now.meta["dataset"].get("identity")
+    if was is None:
+        log.warning("--resume: %s recorded no dataset identity (written before checkpoints "
+                    "did): it cannot be checked that train.dataset is the data it was trained "
+                    "on", path)
+    elif ident is not None and was.get("digest") != ident.get("digest"):
+        raise Wam4dError(
+            f"--resume: {path} was trained on a dataset with identity {was.get('digest')} "
+            f"({was.get('num_files')} files), train.dataset {now.dataset} now has "
+            f"{ident.get('digest')} ({ident.get('num_files')} files): re-collected or changed "
+            "since; resume on the data it was trained on, or start another run (--overwrite)")
+    had, scale = (meta.get("model_config") or {}).get("target_scale", 1.0), now.target_scale
+    if abs(had - scale) > 1e-9 * max(1.0, abs(had)):
+        raise Wam4dError(f"--resume: {path} was trained with video target scale {had:.6g}, the "
+                         f"training windows now give {scale:.6g} (train.dataset changed?); resume on "
+                         "the data it was trained on, or start another run (--overwrite)")
+    had_threads = state.get("threads")
+    if had_threads is not None and had_threads != now.threads:
+        log.warning("--resume: %s was trained on %d thread(s) per process, this run has %d: on "
+                    "some CPUs the float32 sums then round differently, so the continuation "
+                    "matches an uninterrupted run only to rounding, not bit for bit; pass "
+                    "--train.threads=%d to keep it bitwise", path, had_threads, now.threads,
+                    had_threads)
+    return path, state
