@@ -8,7 +8,9 @@ and only the image shows where the object is). The policy is then asked with eve
 image paired with every scene's state, all from the same noise. Reported per k and action
 dimension: the spread of the policy's first action over images with the state fixed, over
 states with the image fixed, the expert's own spread over the scenes (what reading the scene
-must explain), and the correlation of the policy's action with the expert's.
+must explain), the correlation of the policy's action with the expert's, and both actions'
+means over the scenes with their mean absolute difference (does the policy do what the expert
+does at this point of the task, e.g. pull once the hand holds the handle?).
 
 ``--dataset ROOT`` asks the same of the training data instead: the first frame of every
 demonstration of TASK in the LeRobot dataset at ROOT (a policy that ignores these images
@@ -90,11 +92,15 @@ def main() -> None:
             corr = np.corrcoef(own[:, d], expert[:, d])[0, 1] if own[:, d].std() > 0 else float("nan")
             rows.append({"expert_steps": k, "dim": "xyz"[d], "over_images": float(grid[:, :, d].std(1).mean()),
                          "over_states": float(grid[:, :, d].std(0).mean()),
-                         "expert": float(expert[:, d].std()), "corr": float(corr)})
-    print(f"{'k':>3} {'dim':>3} {'SD over images':>15} {'SD over states':>15} {'expert SD':>10} {'corr':>6}")
+                         "expert": float(expert[:, d].std()), "corr": float(corr),
+                         "policy_mean": float(own[:, d].mean()), "expert_mean": float(expert[:, d].mean()),
+                         "abs_error": float(np.abs(own[:, d] - expert[:, d]).mean())})
+    print(f"{'k':>3} {'dim':>3} {'SD over images':>15} {'SD over states':>15} {'expert SD':>10} {'corr':>6} "
+          f"{'policy mean':>12} {'expert mean':>12} {'|error|':>8}")
     for r in rows:
         print(f"{r['expert_steps']:3d} {r['dim']:>3} {r['over_images']:15.4f} {r['over_states']:15.4f} "
-              f"{r['expert']:10.4f} {r['corr']:6.2f}")
+              f"{r['expert']:10.4f} {r['corr']:6.2f} {r['policy_mean']:12.3f} {r['expert_mean']:12.3f} "
+              f"{r['abs_error']:8.3f}")
     print(json.dumps({"checkpoint": args.checkpoint, "task": args.task, "rows": rows}))
 
 
