@@ -113,3 +113,15 @@ def test_default_fingerprints_are_the_recorded_ones():
                 "train": TrainConfig(), **{k: EvalConfig() for k in ("suite", "videopred", "probe", "similarity")}}
     now = {kind: digest(section_identity(kind, s)) for kind, s in sections.items()}
     assert now == DEFAULT_IDENTITIES
+
+
+def test_a_checkpoint_recorded_before_an_unless_default_field_resumes_as_its_default():
+    from wam4d.configtools import to_dict
+    from wam4d.train.resume import recorded_config
+
+    now = to_dict(TrainConfig())
+    old = {k: v for k, v in now.items() if k not in ("action_norm", "state_dims", "action_time")}
+    filled = recorded_config(old)
+    assert [k for k in now if k not in RESUMABLE and filled.get(k) != now[k]] == []
+    changed = recorded_config({**old, "action_norm": "minmax"})
+    assert changed["action_norm"] == "minmax"  # a recorded value is kept, not overwritten

@@ -19,7 +19,7 @@ import torch
 from wam4d.code_version import version
 from wam4d.config import TrainConfig
 from wam4d.errors import Wam4dError
-from wam4d.fingerprint import resumable_fields
+from wam4d.fingerprint import resumable_fields, unless_default_values
 from wam4d.models import checkpoint as ck
 from wam4d.progress import get_logger
 
@@ -29,6 +29,12 @@ log = get_logger("wam4d.train")
 RESUMABLE = resumable_fields(TrainConfig)
 # What a run recorded before a field existed did (read as such on --resume).
 LEGACY_CONFIG = {"parallel": "ddp"}
+
+
+def recorded_config(saved: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's train section with the keys it predates filled in as what it did: the
+    legacy values, and the defaults of fields added as ``"unless-default"``."""
+    return {**LEGACY_CONFIG, **unless_default_values(TrainConfig), **saved}
 
 
 @dataclass(frozen=True)
@@ -50,7 +56,7 @@ def load_resumable(run_dir: str | Path, now: ThisRun, map_location: str | torch.
     if path is None:
         return None
     state = ck.load_checkpoint(path, map_location=map_location, mmap=mmap)
-    saved, meta = {**LEGACY_CONFIG, **state["config"]}, state["meta"]
+    saved, meta = recorded_config(state["config"]), state["meta"]
     diffs = [k for k in now.config if k not in RESUMABLE and saved.get(k) != now.config[k]]
     if diffs:
         raise Wam4dError(f"--resume: {path} was trained with different "

@@ -77,6 +77,13 @@ def resume_checked(cls: type, kind: str | None = None) -> list[str]:
     return out
 
 
+def unless_default_values(cls: type) -> dict[str, Any]:
+    """The plain defaults of the ``"unless-default"`` fields of ``cls``: what a config recorded
+    before such a field existed did (read as such when it lacks the key)."""
+    return {f.name: to_dict(_default(f)) for f in dataclasses.fields(cls)
+            if _declared(f)[0] == "unless-default"}
+
+
 def identity(section: Any, kind: str | None = None) -> dict[str, Any]:
     """The plain values of the fields of ``section`` that define its result (of ``kind``); an
     ``"unless-default"`` field only when it differs from its default."""
@@ -110,4 +117,4 @@ def _default(f: dataclasses.Field) -> Any:
 
 
 __all__ = ["IMAGE_DRAWS", "ROLLOUT_KINDS", "defines", "digest", "identity", "result_fields",
-           "resumable_fields", "resume_checked", "section_identity"]
+           "resumable_fields", "resume_checked", "section_identity", "unless_default_values"]
