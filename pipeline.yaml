@@ -145,6 +145,7 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   # videopred_flow_steps: 1  # 'videopred': denoising steps of predicted frames (1 = the mean prediction; 0 = flow_steps)
   # videopred_samples: 8  # 'videopred': noise draws averaged per prediction (the Monte-Carlo mean E[x | now])
   # videopred_source: sim  # 'videopred' targets: simulator frames in closed loop, or held-out demo frames
+  # videopred_dataset: ''  # 'videopred' with source 'dataset': score every episode of this collection (a fresh validation collection, never used to choose settings) instead of the training dataset's held-out episodes; gate.json gives the margin over copying with an interval over episodes
   # probe_layer: -1  # block probed; -1 = the checkpoint's aligned block
   # probe_hidden: 256  # probe MLP hidden width
   # probe_steps: 300  # probe optimisation steps

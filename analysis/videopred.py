@@ -18,6 +18,12 @@ on the pixels that do not move). Every score comes with two trivial predictors o
 current frame* (no motion at all) and *the per-pixel mean of the training
 frames* (recorded in the checkpoint). A model that does not beat the first
 at a horizon has learnt nothing about motion there.
+
+With ``eval.videopred_source=dataset`` the targets are demonstration frames: the training
+dataset's held-out episodes, or every episode of ``eval.videopred_dataset``, a fresh collection
+that was never used to choose settings (the world-model gate). The margin over copying then
+also gets an interval over episodes (each episode's mean margin per horizon, Student t), and
+``gate.json`` records it per horizon in frames.
 """
 
 from __future__ import annotations
@@ -63,6 +69,50 @@ def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def episode_margins(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """The margin over copying per horizon with an interval over episodes: each episode's mean
+    of (model PSNR - copy PSNR) over its pairs at that horizon, then a Student t interval
+    (``stats.CONFIDENCE``) over those means. Records without an ``episode`` key count as their
+    own episode."""
+    from wam4d.stats import CONFIDENCE, t_quantile
+
+    groups: dict[Any, list[dict[str, Any]]] = {}
+    for i, e in enumerate(episodes):
+        if e.get("videopred") and "copy_psnr_sum" in e["videopred"]:
+            groups.setdefault(e.get("episode", f"record{i}"), []).append(e["videopred"])
+    h = max((len(s["pairs"]) for g in groups.values() for s in g), default=0)
+    margin, ci, counts = [], [], []
+    for k in range(h):
+        per_episode = []
+        for scores in groups.values():
+            n = sum(s["pairs"][k] for s in scores if k < len(s["pairs"]))
+            if n:
+                diff = sum(s["psnr_sum"][k] - s["copy_psnr_sum"][k] for s in scores if k < len(s["pairs"]))
+                per_episode.append(diff / n)
+        m = len(per_episode)
+        mean = sum(per_episode) / m if m else float("nan")
+        if m > 1:
+            sd = (sum((x - mean) ** 2 for x in per_episode) / (m - 1)) ** 0.5
+            half = t_quantile(0.5 + CONFIDENCE / 2, m - 1) * sd / m ** 0.5
+        else:
+            half = float("nan")
+        margin.append(mean)
+        ci.append([mean - half, mean + half])
+        counts.append(m)
+    return {"margin_db": margin, "ci": ci, "episodes": counts, "confidence": CONFIDENCE}
+
+
+def gate_document(margins: dict[str, Any], stride: int, *, dataset: str, model: str) -> dict[str, Any]:
+    """``gate.json``: the margin over copying, its interval and its episode count per horizon
+    (keyed by frames ahead); it passes where every lower bound is above 0."""
+    horizons = {str((k + 1) * stride): {"margin_db": margins["margin_db"][k], "ci": margins["ci"][k],
+                                        "episodes": margins["episodes"][k]}
+                for k in range(len(margins["margin_db"]))}
+    passes = bool(horizons) and all(h["ci"][0] > 0 for h in horizons.values())
+    return {"horizons": horizons, "passes": passes, "confidence": margins["confidence"],
+            "dataset": dataset, "model": model}
+
+
 def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     """Rollouts with predictions under clean + every suite perturbation; JSON, table, plot."""
     from wam4d.eval.rollout import read_episodes
@@ -73,11 +123,13 @@ def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
         raise Wam4dError(f"eval.policy={ctx.cfg.policy}: videopred needs a policy that predicts video "
                          "(a `wam4d train` checkpoint), and this one predicts none")
     if ctx.cfg.videopred_source == "dataset":
-        out, done = open_analysis(ctx, "videopred-demos", "videopred.json", resume=resume,
+        folder = "videopred-fresh" if ctx.cfg.videopred_dataset else "videopred-demos"
+        out, done = open_analysis(ctx, folder, "videopred.json", resume=resume,
                                   overwrite=overwrite)
         if done is not None:
             return done
-        episodes = {"held-out demos": demo_predictions(ctx, out)}
+        name = "fresh demos" if ctx.cfg.videopred_dataset else "held-out demos"
+        episodes = {name: demo_predictions(ctx, out)}
         success: dict[str, float] = {}
     else:
         conds = single_conditions(ctx.cfg, ctx.cfg.suite)
@@ -90,7 +142,7 @@ def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     every = [e for eps in episodes.values() for e in eps]
     overall = aggregate(every)
     overall["pairs"] = sum(overall["pairs"])
-    perturbed = [e for name, eps in episodes.items() if name not in ("clean", "held-out demos")
+    perturbed = [e for name, eps in episodes.items() if name not in ("clean", "held-out demos", "fresh demos")
                  for e in eps]
     pert = aggregate(perturbed)
     if sum(pert["pairs"]):
@@ -101,6 +153,12 @@ def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
     doc = {"model": ctx.model, "source": ctx.cfg.videopred_source,
            "frame_stride": int(ctx.policy.frame_stride), "conditions": result, "overall": overall,
            "success": success}
+    if ctx.cfg.videopred_source == "dataset":
+        overall["margin_by_episode"] = episode_margins(every)
+        doc["dataset"] = demo_dataset(ctx)[0]
+        write_json_atomic(out / "gate.json", gate_document(
+            overall["margin_by_episode"], int(ctx.policy.frame_stride), dataset=doc["dataset"],
+            model=ctx.model))
     write_json_atomic(out / "videopred.json", doc)
     stride = int(ctx.policy.frame_stride)
     for metric in ("psnr", "ssim"):
@@ -143,14 +201,40 @@ def write_table(root: Path) -> None:
              "margin vs copy (dB)", "pairs"], rows))
 
 
-def demo_predictions(ctx: Any, out: Path) -> list[dict[str, Any]]:
-    """Predictions from held-out demonstration frames vs the frames that followed them."""
+def demo_dataset(ctx: Any) -> tuple[str, Any, list[int]]:
+    """The demonstrations ``videopred`` scores: (root, what the loader reads of it, episodes).
+
+    The training dataset's held-out split, or every episode of ``eval.videopred_dataset``, which
+    must be another collection than the one the policy was trained on."""
     from wam4d.analysis.windows import open_training_dataset
+    from wam4d.store.episodes import inspect_dataset
+
+    policy = ctx.policy
+    fresh = ctx.cfg.videopred_dataset
+    if not fresh:
+        root, info = open_training_dataset(ctx)
+        split = (policy.meta.get("split") or {}).get("val")
+        return root, info, list(split or range(len(info.episode_lengths)))
+    if not Path(fresh).exists():
+        raise Wam4dError(f"eval.videopred_dataset={fresh!r} does not exist; give a dataset that "
+                         "`wam4d collect` wrote with another collect.seed")
+    trained_on = policy.dataset_root
+    if trained_on and Path(trained_on).resolve() == Path(fresh).resolve():
+        raise Wam4dError(f"eval.videopred_dataset={fresh!r} is the dataset {ctx.model} was trained "
+                         "on; a fresh validation collection needs its own `wam4d collect` run")
+    ds_meta = policy.meta.get("dataset", {})
+    info = inspect_dataset(fresh, policy.camera, ds_meta.get("state_key", "observation.state"),
+                           ds_meta.get("action_key", "action"))
+    return fresh, info, list(range(len(info.episode_lengths)))
+
+
+def demo_predictions(ctx: Any, out: Path) -> list[dict[str, Any]]:
+    """Predictions from demonstration frames (see :func:`demo_dataset`) vs the frames that
+    followed them; each record names its episode."""
     from wam4d.train.data import WindowSpec, build_windows, evenly, load_episodes
 
     policy = ctx.policy
-    root, info = open_training_dataset(ctx)
-    held_out = list((policy.meta.get("split") or {}).get("val") or range(len(info.episode_lengths)))
+    root, info, held_out = demo_dataset(ctx)
     spec = WindowSpec(policy.future_frames, policy.frame_stride, policy.action_chunk)
     windows = evenly(build_windows(held_out, dict(enumerate(info.episode_lengths)), spec),
                      ctx.cfg.analysis_windows)
@@ -165,6 +249,6 @@ def demo_predictions(ctx: Any, out: Path) -> list[dict[str, Any]]:
                                     samples=ctx.cfg.videopred_samples,
                                     seed=ctx.cfg.seed + i)
         clip = list(frames[t: t + spec.span + 1])
-        records.append({"videopred": score_predictions(
+        records.append({"episode": int(ep), "videopred": score_predictions(
             clip, [(0, pred)], policy, out_dir=str(out) if i == 0 else "", name=f"episode{ep}_t{t}")})
     return records

@@ -102,6 +102,58 @@ def test_video_prediction_scores(tmp_path, tiny_checkpoint):
     assert sum(mean["pairs"]) == sum(res["pairs"]) and 0.0 < mean["psnr"] < 100.0
 
 
+def test_gate_on_a_fresh_collection(tmp_path, tiny_checkpoint, tiny_dataset):
+    """``eval.videopred_dataset``: every episode of another collection, an interval over episodes,
+    and gate.json; the training dataset itself is refused."""
+    import shutil
+
+    with pytest.raises(Wam4dError, match="is the dataset tiny was trained on"):
+        run_videopred(prepare(ckpt_cfg(tmp_path, tiny_checkpoint, videopred_source="dataset",
+                                       videopred_dataset=str(tiny_dataset))), resume=False, overwrite=False)
+    fresh = tmp_path / "fresh"
+    shutil.copytree(tiny_dataset, fresh)  # stands in for a collection with another seed
+    doc = run_videopred(prepare(ckpt_cfg(tmp_path, tiny_checkpoint, videopred_source="dataset",
+                                         videopred_dataset=str(fresh))), resume=False, overwrite=False)
+    assert doc["dataset"] == str(fresh) and set(doc["conditions"]) == {"fresh demos"}
+    out = tmp_path / "eval" / "videopred-fresh" / "tiny"
+    gate = json.loads((out / "gate.json").read_text())
+    stride = doc["frame_stride"]
+    assert set(gate["horizons"]) == {str(stride), str(2 * stride)}
+    by_episode = doc["overall"]["margin_by_episode"]
+    for k, h in enumerate(gate["horizons"].values()):
+        lo, hi = h["ci"]
+        assert lo <= h["margin_db"] <= hi and h["episodes"] == by_episode["episodes"][k] >= 2
+    assert gate["passes"] == all(h["ci"][0] > 0 for h in gate["horizons"].values())
+
+
+def test_episode_margins_against_scipy():
+    """The interval is a t interval over per-episode mean margins, not over pooled pairs."""
+    from scipy import stats as sps
+
+    from wam4d.analysis.videopred import episode_margins, gate_document
+
+    rng = np.random.default_rng(0)
+    records, expected = [], []
+    for ep in range(6):
+        diffs = []
+        for _ in range(int(rng.integers(1, 4))):  # windows of this episode, one pair per horizon
+            model, copy = rng.normal(27, 1, 2), rng.normal(26.8, 1, 2)
+            records.append({"episode": ep, "videopred": {"pairs": [1, 1], "psnr_sum": list(model),
+                                                           "copy_psnr_sum": list(copy)}})
+            diffs.append(model - copy)
+        expected.append(np.mean(diffs, axis=0))
+    expected = np.array(expected)
+    got = episode_margins(records)
+    for k in range(2):
+        x = expected[:, k]
+        lo, hi = sps.t.interval(got["confidence"], len(x) - 1, loc=x.mean(), scale=sps.sem(x))
+        assert got["margin_db"][k] == pytest.approx(x.mean())
+        assert got["ci"][k] == pytest.approx([lo, hi], rel=1e-6)
+        assert got["episodes"][k] == 6
+    gate = gate_document(got, 8, dataset="d", model="m")
+    assert set(gate["horizons"]) == {"8", "16"} and gate["horizons"]["16"]["episodes"] == 6
+
+
 def _copy_frame_psnr(policy, max_windows: int) -> list[list[float]]:
     """PSNR of "the frame now" against the frame k strides later, on the held-out windows,
     with its own decoding, resizing and PSNR formula."""

@@ -283,6 +283,11 @@ class EvalConfig:
         8, min=1, doc="'videopred': noise draws averaged per prediction (the Monte-Carlo mean E[x | now])", result=("videopred",))
     videopred_source: Literal["sim", "dataset"] = field(
         "sim", doc="'videopred' targets: simulator frames in closed loop, or held-out demo frames", result=False, resume=True)
+    videopred_dataset: str = field(
+        "", doc="'videopred' with source 'dataset': score every episode of this collection (a fresh "
+        "validation collection, never used to choose settings) instead of the training dataset's "
+        "held-out episodes; gate.json gives the margin over copying with an interval over episodes",
+        result="unless-default")
     probe_layer: int = field(-1, min=-1, doc="block probed; -1 = the checkpoint's aligned block", result=("probe",))
     probe_hidden: int = field(256, min=1, doc="probe MLP hidden width", result=("probe",))
     probe_steps: int = field(300, min=1, doc="probe optimisation steps", result=("probe",))
