@@ -24,7 +24,7 @@ from wam4d.configtools import ConfigError
 from wam4d.errors import Wam4dError
 from wam4d.models import BACKBONES
 from wam4d.models import text as text_mod
-from wam4d.models.blocks import resolve_block
+from wam4d.models.blocks import block_names, resolve_block
 from wam4d.models.inputs import Stats, model_hw
 from wam4d.progress import bar, get_logger
 from wam4d.store import dataset_id
@@ -32,7 +32,7 @@ from wam4d.store.episodes import DatasetInfo, DatasetSource, inspect_dataset, sp
 from wam4d.store.identity import CacheMismatchError
 from wam4d.train.align import Aligner, pool_grid, resolve_options
 from wam4d.train.data import EpisodeArrays, WindowSpec, build_windows, evenly, load_episodes
-from wam4d.train.step import Objective, Weights
+from wam4d.train.step import Objective, Weights, aligned_block_params
 
 if TYPE_CHECKING:  # the zarr-backed cache is imported only where a cache is opened
     from wam4d.store.cache import FeatureCache
@@ -62,22 +62,29 @@ class RunParts:
     feature: str = ""
     teacher_grid: tuple[int, int] | None = None
     block: str | None = None
+    blocks: list[str] = field(default_factory=list)  # the backbone's block names
+    # the trainable parameters up to the aligned block (the gradient-norm ratio's), or none
+    aligned_params: list[nn.Parameter] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
     # where online mode reads a clip's frames (``clip(ep, view, frame_ids, geometry=)``,
     # ``has_geometry``): the dataset's DatasetSource (the extract stage's decoder)
     source: Any = None
     text: dict[str, np.ndarray] = field(default_factory=dict)  # instruction -> its embedding
 
-    def mean_frame(self) -> np.ndarray:
-        """The per-pixel mean of the training episodes' frames (uint8 at the model size):
-        the trivial video predictor every video score is shown beside."""
-        total = np.zeros((*self.hw, 3), np.float64)
-        count = 0
-        for ep in self.train_eps:
-            frames = self.arrays.frames[ep]
-            total += frames.sum(axis=0, dtype=np.float64)
-            count += len(frames)
-        return np.round(total / max(count, 1)).astype(np.uint8)
+    # the per-pixel mean of the training episodes' frames (uint8 at the model size): the
+    # trivial video predictor every video score is shown beside (:func:`pixel_mean`)
+    mean_frame: np.ndarray | None = None
+
+
+def pixel_mean(arrays: EpisodeArrays, episodes: list[int], hw: tuple[int, int]) -> np.ndarray:
+    """The per-pixel mean of ``episodes``' frames (uint8 at the model size ``hw``)."""
+    total = np.zeros((*hw, 3), np.float64)
+    count = 0
+    for ep in episodes:
+        frames = arrays.frames[ep]
+        total += frames.sum(axis=0, dtype=np.float64)
+        count += len(frames)
+    return np.round(total / max(count, 1)).astype(np.uint8)
 
 
 def check_section(cfg: TrainConfig) -> None:
@@ -142,17 +149,17 @@ def open_data(cfg: TrainConfig) -> RunData:
         except CacheMismatchError as err:
             raise Wam4dError(f"train.cache_fingerprint {cfg.cache_fingerprint!r} does not match: {err}"
                              ) from None
+        teacher = (TeacherView(info.camera, cache.features(info.camera), cache.grid(info.camera),
+                               cache.provenance.get("teacher")) if info.camera in cache.views else None)
         dataset_id.check_cache_source(cache.path, info.root, ident)
         lengths = cache.provenance.get("dataset", {}).get("episode_lengths")
         if lengths is not None and list(lengths) != info.episode_lengths:
             raise Wam4dError(f"train.cache: {cfg.cache} was extracted from a dataset with episode "
                              f"lengths {list(lengths)[:6]}..., but {info.root} has "
                              f"{info.episode_lengths[:6]}...; re-run `wam4d extract` on this dataset")
-        if info.camera not in cache.views:
+        if teacher is None:
             raise Wam4dError(f"train.cache: {cfg.cache} has no features for camera {info.camera!r} "
                              f"(views: {', '.join(cache.views)}); set train.camera or extract that view")
-        teacher = TeacherView(info.camera, cache.features(info.camera), cache.grid(info.camera),
-                              cache.provenance.get("teacher"))
     train_eps, val_eps = split_episodes(list(range(len(info.episode_lengths))), cfg.val_fraction,
                                         cfg.seed)
     done = set(cache.done_episodes()) if cache is not None else None
@@ -170,12 +177,13 @@ def build_run(cfg: TrainConfig) -> RunParts:
     # the model (and its blocks) is built and checked before the episodes are decoded
     model = build_model(cfg, data.info, data.hw)
     alignment = build_alignment(cfg, model, data.teacher)
+    blocks = block_names(model)
     episodes = data.train_eps + data.val_eps
     if data.cache is not None and cfg.mode == "cached":
         verify_cache_data(data.cache, episodes)
     arrays = load_episodes(data.info, episodes, data.hw, source=data.source)
-    parts = assemble_run(cfg, data.info, data.hw, model, alignment, data.cache, data.train_eps,
-                         data.val_eps, arrays)
+    parts = assemble_run(cfg, data.info, data.hw, model, alignment, blocks, data.cache,
+                         data.train_eps, data.val_eps, arrays)
     parts.source = data.source
     parts.meta["dataset"]["identity"] = dataset_id.summary(data.identity)  # what --resume checks
     parts.meta["code"] = {"train": version("train")}  # wam4d/code_version.py
@@ -294,9 +302,10 @@ def build_alignment(cfg: TrainConfig, model: nn.Module, teacher: TeacherView | N
 
 
 def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model: nn.Module,
-                 alignment: Alignment, cache: Any, train_eps: list[int], val_eps: list[int],
-                 arrays: EpisodeArrays) -> RunParts:
-    """Windows, statistics, video target scale and objective of loaded episodes.
+                 alignment: Alignment, blocks: list[str], cache: Any, train_eps: list[int],
+                 val_eps: list[int], arrays: EpisodeArrays) -> RunParts:
+    """Windows, statistics, video target scale and objective of loaded episodes (``blocks``: the
+    model's block names).
 
     ``cache`` is anything with the feature cache's ``frame_ids``/``clip_ids``/
     ``reader`` (and what :func:`run_meta` records); None for the baseline."""
@@ -314,16 +323,19 @@ def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model
     scale = cfg.video_scale or (target_rms(arrays, train_windows, spec, cfg.video_target) if pixels
                                 else latent_target_rms(model, arrays, train_windows, spec))
     model.cfg = dataclasses.replace(model.cfg, target_scale=float(scale))
+    mean = pixel_mean(arrays, train_eps, hw)
     log.info("video target scale %.4f (%s)", scale, "train.video_scale" if cfg.video_scale else
              f"RMS of the training windows' target{'' if pixels else ' in latent space'}")
-    a, weights = alignment, Weights.from_config(cfg)
+    a = alignment
+    aligned = aligned_block_params(model, a.block, blocks) if a.aligner is not None and a.block else []
+    weights = Weights.from_config(cfg)
     objective = Objective(model, a.aligner, a.block, weights, a.teacher_grid)
     stats = Stats.compute(arrays, train_eps, action_norm=cfg.action_norm)
     instructions = sorted(set(arrays.instruction.values()))
     text = {t: text_mod.embed_text(t, model.cfg.text_dim) for t in instructions}
     parts = RunParts(cfg, info, hw, spec, train_eps, val_eps, arrays, stats, train_windows,
                      val_windows, model, objective, cache, a.view, a.feature, a.teacher_grid, a.block,
-                     text=text)
+                     blocks=blocks, aligned_params=aligned, text=text, mean_frame=mean)
     parts.meta = run_meta(parts)
     return parts
 

@@ -47,10 +47,11 @@ def load_episodes(info: DatasetInfo, episodes: list[int], hw: tuple[int, int],
     with ``backend``), frames through the decoder that produced the cache, so model inputs
     and teacher inputs are the same pixels.
     """
+    progress = bar(episodes, desc="decode episodes", unit="ep")
     source = source if source is not None else DatasetSource(info.root, backend)
     steps = source.steps(episodes, (info.state_key, info.action_key))
     out = EpisodeArrays({}, {}, {}, {})
-    for ep in bar(episodes, desc="decode episodes", unit="ep"):
+    for ep in progress:
         n = len(steps[ep])
         if n != info.episode_lengths[ep]:
             raise Wam4dError(f"train.dataset: episode {ep} of {info.root} has {n} rows, "

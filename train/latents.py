@@ -113,29 +113,31 @@ class LatentStore:
     def missing(self, episodes: list[int]) -> list[int]:
         return [ep for ep in episodes if not self.marker(ep).is_file()]
 
-    def encode(self, model: nn.Module, arrays: EpisodeArrays, spec: WindowSpec, episodes: list[int],
-               device: torch.device, batch: int = 8) -> None:
-        """Encode and write the latents of every window start of ``episodes``."""
+    def encode(self, model: nn.Module, arrays: EpisodeArrays, spec: WindowSpec,
+               starts: dict[int, np.ndarray], episodes: list[int], device: torch.device,
+               batch: int = 8) -> None:
+        """Encode and write the latents of every window start of ``episodes`` (``starts``: each
+        episode's, :func:`~wam4d.train.data.window_starts`)."""
         self.path.mkdir(parents=True, exist_ok=True)
         ident = self.path / "identity.json"
         if not ident.is_file():
             _write_atomic(ident, json.dumps(self.identity, indent=1, sort_keys=True).encode())
         for ep in bar(episodes, desc="encode latents", unit="ep"):
             frames = arrays.frames[ep]
-            starts = window_starts(len(frames), spec)
-            if len(starts) == 0:
+            mine = starts[ep]
+            if len(mine) == 0:
                 raise Wam4dError(f"store.latents: episode {ep} ({len(frames)} frames) holds no window "
                                  f"of {spec.span + 1} frames")
             out = []
             with torch.no_grad():
-                for i in range(0, len(starts), batch):
-                    ids = starts[i: i + batch, None] + spec.offsets[None]
+                for i in range(0, len(mine), batch):
+                    ids = mine[i: i + batch, None] + spec.offsets[None]
                     x = normalise_frames(torch.from_numpy(frames[ids])).to(device)
                     out.append(model.encode_frames(x).float().cpu().numpy())
             data = np.concatenate(out)
             buf = _npy_bytes(data)
             _write_atomic(self.file(ep), buf)
-            mark = {"episode": ep, "shape": list(data.shape), "starts": int(len(starts)),
+            mark = {"episode": ep, "shape": list(data.shape), "starts": int(len(mine)),
                     "bytes": len(buf), "sha256": hashlib.sha256(buf).hexdigest(), "digest": self.digest}
             _write_atomic(self.marker(ep), json.dumps(mark, sort_keys=True).encode())
 
@@ -155,8 +157,9 @@ class LatentStore:
                 problems.append(f"{f}: content differs from its marker {m.name} (changed or damaged)")
         return problems
 
-    def open(self, episodes: list[int], lengths: dict[int, int], spec: WindowSpec) -> None:
-        """Memory-map the latents of ``episodes`` (verified first; see :meth:`verify`)."""
+    def open(self, episodes: list[int], lengths: dict[int, int], starts: dict[int, np.ndarray]) -> None:
+        """Memory-map the latents of ``episodes`` (verified first; see :meth:`verify`); each file
+        holds a row for each of its episode's window ``starts``."""
         problems = self.verify(episodes)
         if problems:
             raise Wam4dError("store.latents: cached latents are damaged:\n  " + "\n  ".join(problems)
@@ -164,10 +167,10 @@ class LatentStore:
                              "those episodes again")
         for ep in episodes:
             arr = np.load(self.file(ep), mmap_mode="r")
-            if arr.shape[0] != len(window_starts(lengths[ep], spec)):
+            if arr.shape[0] != len(starts[ep]):
                 raise Wam4dError(f"store.latents: {self.file(ep)} holds {arr.shape[0]} window starts, "
                                  f"episode {ep} of {lengths[ep]} frames has "
-                                 f"{len(window_starts(lengths[ep], spec))}; delete it and its marker")
+                                 f"{len(starts[ep])}; delete it and its marker")
             self.arrays[ep] = arr
 
     def window(self, ep: int, t: int) -> np.ndarray:
@@ -204,15 +207,17 @@ def prepare_latents(model: nn.Module, info: DatasetInfo, dataset_digest: str, ar
     device = device or torch.device("cpu")
     identity = latent_identity(model, info, dataset_digest, spec, hw)
     store = LatentStore(root, identity)
+    lengths = dict(enumerate(info.episode_lengths))
+    starts = {ep: window_starts(lengths[ep], spec) for ep in episodes}  # all, whatever the split
     shared = dist.is_available() and dist.is_initialized()
     rank, world = (dist.get_rank(), dist.get_world_size()) if shared else (0, 1)
     todo = store.missing(sorted(episodes))
     if todo:
         log.info("store.latents: encoding %d of %d episodes into %s", len(todo), len(episodes), store.path)
-        store.encode(model, arrays, spec, todo[rank::world], device)
+        store.encode(model, arrays, spec, starts, todo[rank::world], device)
     else:
         log.info("store.latents: every episode's latents are in %s", store.path)
     if shared:
         dist.barrier()
-    store.open(sorted(episodes), dict(enumerate(info.episode_lengths)), spec)
+    store.open(sorted(episodes), lengths, starts)
     return store

@@ -82,10 +82,11 @@ def rebuild_teacher(recorded: Any, has_geometry: bool, weights: str = "",
     except ConfigError as err:
         raise Wam4dError(f"{where}: the recorded arguments of teacher {name} do "
                          f"not build it with this wam4d ({err}); re-extract the cache") from None
-    here = canonical(teacher.fingerprint())
-    want = canonical(recorded)
+    fingerprint = teacher.fingerprint()
     if path:
-        _check_hash(here, want, path)
+        _check_hash(fingerprint, recorded, path)
+    here, want = canonical(fingerprint), canonical(recorded)
+    if path:
         here["args"]["weights"] = want["args"]["weights"]  # the path may move, the content may not
     problems = diff(here, want, "teacher")
     if problems:

@@ -65,7 +65,11 @@ def init_process_group(world: int, device: torch.device, parallel: str) -> bool:
 
 def blocks_of(model: nn.Module, option: str) -> list[str]:
     """The backbone's block names, or a config error naming ``train.<option>``."""
-    names = block_names(model)
+    return need_blocks(block_names(model), model, option)
+
+
+def need_blocks(names: list[str], model: nn.Module, option: str) -> list[str]:
+    """``names`` (the backbone's blocks), or a config error naming ``train.<option>`` if none."""
     if not names:
         raise ConfigError(f"train.{option}: cannot find the blocks of {type(model).__name__} "
                           "(no block_names(), blocks, transformer_blocks or layers); give the "
@@ -85,8 +89,12 @@ def _recomputed(forward: Callable[..., Any]) -> Callable[..., Any]:
 def checkpoint_blocks(model: nn.Module) -> list[str]:
     """Recompute every block's activations in the backward pass (see the module docstring);
     returns the block names. Bit-identical results: the recomputation is the same arithmetic."""
-    names = blocks_of(model, "activation_checkpointing")
-    for name in names:
+    return recompute_blocks(model, blocks_of(model, "activation_checkpointing"))
+
+
+def recompute_blocks(model: nn.Module, names: list[str]) -> list[str]:
+    """:func:`checkpoint_blocks` of the blocks ``names``."""
+    for name in need_blocks(names, model, "activation_checkpointing"):
         block = model.get_submodule(name)
         block.forward = _recomputed(block.forward)
     return names
@@ -113,18 +121,19 @@ def as_float(value: torch.Tensor) -> float:
     return float(value.full_tensor() if hasattr(value, "full_tensor") else value)
 
 
-def setup(cfg: Any, objective: nn.Module, device: torch.device) -> tuple[nn.Module | None, Sharded | None]:
+def setup(cfg: Any, objective: nn.Module, device: torch.device,
+          blocks: list[str]) -> tuple[nn.Module | None, Sharded | None]:
     """The ddp EMA copy, or the sharded objective with its EMA (fsdp); activation checkpointing.
 
-    ``objective.model`` is the backbone. The ddp EMA is copied before the blocks are
-    wrapped for recomputation (it only runs without gradients).
+    ``objective.model`` is the backbone, ``blocks`` its block names. The ddp EMA is copied
+    before the blocks are wrapped for recomputation (it only runs without gradients).
     """
     model = objective.model
     ema = sharded = None
     if cfg.parallel == "fsdp":
         if cfg.activation_checkpointing:
-            checkpoint_blocks(model)
-        sharded = Sharded(objective, model, device, cfg.ema > 0)
+            recompute_blocks(model, blocks)
+        sharded = Sharded(objective, model, device, cfg.ema > 0, blocks)
         if objective.aligner is not None and dist.get_rank() == 0:
             log.warning("train.parallel: fsdp does not measure the gradient-norm ratio (grad/* "
                         "metrics): its extra backward passes would run FSDP's gradient hooks "
@@ -132,19 +141,57 @@ def setup(cfg: Any, objective: nn.Module, device: torch.device) -> tuple[nn.Modu
     else:
         ema = copy.deepcopy(model).requires_grad_(False) if cfg.ema > 0 else None
         if cfg.activation_checkpointing:
-            checkpoint_blocks(model)
+            recompute_blocks(model, blocks)
     return ema, sharded
+
+
+@torch.no_grad()
+def update_ema(ema: nn.Module | None, sharded: Sharded | None, model: nn.Module, rate: float,
+               step: int) -> None:
+    """One EMA update after optimiser step ``step``, where the EMA lives (the ddp copy ``ema`` of
+    ``model``, or the shards): ``ema <- decay * ema + (1 - decay) * weights`` with
+    ``decay = min(rate, (1 + step) / (10 + step))``; nothing for ``rate <= 0`` (no EMA)."""
+    if rate <= 0:
+        return
+    decay = min(rate, (1 + step) / (10 + step))
+    if sharded is not None:
+        sharded.update_ema(decay)
+        return
+    for e, p in zip(ema.parameters(), model.parameters(), strict=True):
+        e.lerp_(p.detach(), 1 - decay)
+
+
+@contextlib.contextmanager
+def ema_objective(objective: nn.Module, net: nn.Module, ema: nn.Module | None,
+                  sharded: Sharded | None) -> Iterator[nn.Module]:
+    """Inside: the objective that validation runs, with the EMA weights (the live ones without an
+    EMA): the sharded objective ``net`` with the EMA in its shards, or ``objective``'s parts
+    around the ddp copy ``ema`` (its block capture removed after)."""
+    if sharded is not None:
+        with sharded.ema_weights():
+            yield net
+        return
+    from wam4d.train.step import Objective
+
+    obj = Objective(ema if ema is not None else objective.model, objective.aligner, objective.block,
+                    objective.weights, objective.teacher_grid)
+    try:
+        yield obj
+    finally:
+        if obj.capture is not None:
+            obj.capture.remove()
 
 
 class Sharded:
     """The objective under FSDP2, its sharded EMA, and their checkpoints (train.parallel: fsdp)."""
 
-    def __init__(self, objective: nn.Module, model: nn.Module, device: torch.device, ema: bool):
+    def __init__(self, objective: nn.Module, model: nn.Module, device: torch.device, ema: bool,
+                 blocks: list[str]):
         from torch.distributed.device_mesh import init_device_mesh
         from torch.distributed.fsdp import fully_shard
 
         mesh = init_device_mesh(device.type, (dist.get_world_size(),))
-        for name in blocks_of(model, "parallel"):
+        for name in need_blocks(blocks, model, "parallel"):
             fully_shard(model.get_submodule(name), mesh=mesh)
         self.aligner = getattr(objective, "aligner", None)
         frozen = set(self.aligner.p_z.parameters()) if self.aligner is not None else set()
@@ -227,4 +274,4 @@ class Sharded:
 
 
 __all__ = ["Sharded", "as_float", "blocks_of", "checkpoint_blocks", "full_state",
-           "init_process_group", "setup"]
+           "ema_objective", "init_process_group", "need_blocks", "recompute_blocks", "setup", "update_ema"]

@@ -31,10 +31,14 @@ RESUMABLE = resumable_fields(TrainConfig)
 LEGACY_CONFIG = {"parallel": "ddp"}
 
 
+# What a checkpoint's train section reads for a key it predates (see :func:`recorded_config`).
+PREDATED = {**LEGACY_CONFIG, **unless_default_values(TrainConfig)}
+
+
 def recorded_config(saved: dict[str, Any]) -> dict[str, Any]:
     """A checkpoint's train section with the keys it predates filled in as what it did: the
     legacy values, and the defaults of fields added as ``"unless-default"``."""
-    return {**LEGACY_CONFIG, **unless_default_values(TrainConfig), **saved}
+    return {**PREDATED, **saved}
 
 
 @dataclass(frozen=True)
@@ -56,7 +60,7 @@ def load_resumable(run_dir: str | Path, now: ThisRun, map_location: str | torch.
     if path is None:
         return None
     state = ck.load_checkpoint(path, map_location=map_location, mmap=mmap)
-    saved, meta = recorded_config(state["config"]), state["meta"]
+    saved, meta = {**PREDATED, **state["config"]}, state["meta"]  # as recorded_config
     diffs = [k for k in now.config if k not in RESUMABLE and saved.get(k) != now.config[k]]
     if diffs:
         raise Wam4dError(f"--resume: {path} was trained with different "

@@ -50,6 +50,21 @@ class Noise:
     t_action: torch.Tensor | None = None  # [B] flow time of the actions (None = t)
 
 
+class NoTargets:
+    """The baseline's teacher tokens: none (``targets`` as :class:`~wam4d.train.online.OnlineTargets`)."""
+
+    def targets(self, batch: dict[str, torch.Tensor]) -> tuple[None, int]:
+        return None, 0
+
+
+class CachedTargets:
+    """The cached mode's teacher tokens: the batch's own, read from the feature cache by the
+    loader (``targets`` as :class:`~wam4d.train.online.OnlineTargets`)."""
+
+    def targets(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, int]:
+        return batch["teacher"], 0
+
+
 def noise_seed(seed: int, step: int, micro: int, rank: int, stream: int = 0) -> int:
     """A 63-bit seed for one micro-batch: resumable without saving a generator."""
     ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, stream, step, micro, rank])
@@ -146,11 +161,9 @@ class Objective(nn.Module):
         return out
 
 
-def aligned_block_params(model: nn.Module, block: str) -> list[nn.Parameter]:
-    """Trainable parameters of the blocks up to and including the aligned ``block``."""
-    from wam4d.models.blocks import block_names
-
-    names = block_names(model)
+def aligned_block_params(model: nn.Module, block: str, names: list[str]) -> list[nn.Parameter]:
+    """Trainable parameters of the blocks up to and including the aligned ``block`` (``names``:
+    the backbone's blocks, :func:`~wam4d.models.blocks.block_names`)."""
     upto = names[: names.index(block) + 1] if block in names else [block]
     return [p for name in upto for p in model.get_submodule(name).parameters() if p.requires_grad]
 
@@ -178,6 +191,29 @@ def gradient_norms(losses: dict[str, torch.Tensor], weights: Weights,
     n_main = norm(main)
     return {"grad/main": n_main, "grad/motion": norm(motion), "grad/dest": norm(dest),
             "grad/align_ratio": norm(align) / max(n_main, 1e-12)}
+
+
+@torch.no_grad()
+def validation_losses(obj: nn.Module, loader: Any, targets: Any, model: nn.Module, seed: int,
+                      time_shift: float, device: torch.device,
+                      autocast: Any) -> dict[str, float]:
+    """Mean losses (``val/<term>``, over samples) of ``obj`` on ``loader``'s batches, batch ``i``
+    with the fixed noise of seed ``seed`` (drawn for ``model``); teacher tokens from ``targets``
+    (``targets(batch)``), the forward pass under ``autocast``."""
+    obj.eval()
+    sums: dict[str, float] = {}
+    n = 0
+    for i, batch in enumerate(loader):
+        batch = to_device(batch, device)
+        b = batch["frames"].shape[0]
+        noise = draw_noise(model, b, noise_seed(seed, 0, i, 0, stream=1), device, time_shift)
+        z, _ = targets.targets(batch)
+        with autocast:
+            losses = obj(batch, noise, z)
+        for k, v in losses.items():
+            sums[k] = sums.get(k, 0.0) + float(v) * b
+        n += b
+    return {f"val/{k}": v / n for k, v in sums.items()}
 
 
 def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:

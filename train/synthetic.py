@@ -26,6 +26,7 @@ from wam4d.config import TrainConfig
 from wam4d.errors import Wam4dError
 from wam4d.extract import TEACHERS
 from wam4d.extract.teacher import Clip, Teacher, clip_policy, split_clips
+from wam4d.models.blocks import block_names
 from wam4d.models.inputs import model_hw, resize_frames
 from wam4d.store.episodes import DatasetInfo
 from wam4d.store.identity import canonical
@@ -210,7 +211,7 @@ def synthetic_run(cfg: TrainConfig, data: SyntheticData, teacher: str = "trace_a
     teacher = (TeacherView(info.camera, cache.features(info.camera), cache.grid(info.camera),
                            cache.provenance.get("teacher")) if cache is not None else None)
     alignment = build_alignment(cfg, model, teacher)
-    parts = assemble_run(cfg, info, hw, model, alignment, cache, list(range(data.episodes)), [],
-                         arrays)
+    parts = assemble_run(cfg, info, hw, model, alignment, block_names(model), cache,
+                         list(range(data.episodes)), [], arrays)
     parts.source = MemorySource(arrays.frames)
     return parts

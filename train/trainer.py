@@ -26,7 +26,7 @@ from wam4d.config import StoreConfig, TrainConfig
 from wam4d.configtools import to_dict
 from wam4d.errors import Wam4dError
 from wam4d.models import checkpoint as ck
-from wam4d.outputs import check_apart, check_removable, claim_output, has_content, remove_output
+from wam4d.outputs import claim_output, has_content, prepare_output
 from wam4d.progress import bar, get_logger
 from wam4d.provenance import write_resolved_config
 from wam4d.threads import usable_cores, wait_policy_warning
@@ -36,7 +36,15 @@ from wam4d.train.build import RunParts, build_run
 from wam4d.train.data import WindowDataset, WindowSampler, collate, worker_init
 from wam4d.train.logs import interrupts_deferred, mean_metrics, peak_memory_mb
 from wam4d.train.resume import ThisRun, load_resumable
-from wam4d.train.step import aligned_block_params, draw_noise, gradient_norms, noise_seed, to_device
+from wam4d.train.step import (
+    CachedTargets,
+    NoTargets,
+    draw_noise,
+    gradient_norms,
+    noise_seed,
+    to_device,
+    validation_losses,
+)
 
 log = get_logger("wam4d.train")
 
@@ -60,6 +68,7 @@ class Trainer:
         self.rank = int(os.environ.get("RANK", "0"))
         self.device = self._device()
         self.autocast = self._autocast()
+        inputs = self._inputs()
         self.owns_group = parallel.init_process_group(self.world, self.device, cfg.parallel)
         # float32 sums split over another thread count round differently on some CPUs: a run
         # continues bit for bit only on the threads it had (recorded in every checkpoint)
@@ -68,15 +77,35 @@ class Trainer:
         if (why := wait_policy_warning()) and self.rank == 0:
             log.warning("%s", why)
         self.run_dir = Path(cfg.output)
-        resuming = self._prepare_dir(resume, overwrite)
+        # train.output checked before anything is written, and held (wam4d/outputs.py)
+        resuming = prepare_output(cfg.output, "train.output", "train", inputs,
+                                  [cfg.dataset, cfg.cache], resume=resume, overwrite=overwrite,
+                                  writer=self.rank == 0, barrier=self._barrier)
         self.config = to_dict(cfg)  # what every checkpoint records and --resume compares
         torch.manual_seed(cfg.seed)
         self.parts = parts or build_run(cfg)
         p = self.parts
         self.model = p.model.to(self.device)
         self.objective = p.objective.to(self.device)
-        self.latents = self._latents(store or StoreConfig())  # before fsdp shards the encoder
-        self.ema, self.sharded = parallel.setup(cfg, self.objective, self.device)
+        store = store or StoreConfig()
+        self.latents = None
+        if store.latents:  # encoded once, before fsdp shards the encoder
+            from wam4d.train.latents import default_root, prepare_latents
+
+            root = store.latents_dir or default_root(cfg.cache, cfg.output)
+            digest = p.meta["dataset"]["identity"]["digest"]  # verified by build_run
+            self.latents = prepare_latents(self.model, p.info, digest, p.arrays, p.spec, p.hw,
+                                           p.train_eps + p.val_eps, root, self.device)
+            p.meta["latents"] = self.latents.record()
+        self.ema, self.sharded = parallel.setup(cfg, self.objective, self.device, p.blocks)
+        self.online = None  # the teacher run in the step (online mode)
+        if cfg.mode == "online":
+            from wam4d.train.online import OnlineTargets
+
+            self.online = OnlineTargets.from_parts(p, self.device)
+        # where the step's teacher tokens come from, chosen once: none, the cache or the teacher
+        self.targets = (self.online if self.online is not None
+                        else CachedTargets() if cfg.mode == "cached" else NoTargets())
         self.trainable = [x for x in self.objective.parameters() if x.requires_grad]
         decay = [x for x in self.trainable if x.ndim >= 2]
         no_decay = [x for x in self.trainable if x.ndim < 2]
@@ -87,14 +116,12 @@ class Trainer:
             self.opt, lambda s: lr_factor(s, cfg.steps, cfg.warmup_frac, cfg.min_lr_frac))
         self.net = (torch.nn.parallel.DistributedDataParallel(self.objective)
                     if self.world > 1 and self.sharded is None else self.objective)
-        self.online = None
-        if cfg.mode == "online":
-            from wam4d.train.online import OnlineTargets
-
-            self.online = OnlineTargets.from_parts(p, self.device)
         self.step_idx = 0
+        self.metrics_path = self.run_dir / "metrics.jsonl"
         if resuming:
             self._restore()
+            if self.rank == 0:  # the lines past the checkpoint are logged again
+                ck.trim_metrics(self.metrics_path, self.step_idx)
         self.sampler = WindowSampler(len(p.train_windows), cfg.batch_size, cfg.seed, self.rank,
                                      self.world, start=self.step_idx * cfg.grad_accum)
         reader = p.cache.reader() if cfg.mode == "cached" else None
@@ -106,13 +133,11 @@ class Trainer:
             self.train_set, batch_sampler=self.sampler, num_workers=cfg.num_workers,
             collate_fn=collate, worker_init_fn=worker_init, prefetch_factor=4 if cfg.num_workers else None,
             persistent_workers=False)
+        self.val_loader = torch.utils.data.DataLoader(self.val_set, batch_size=cfg.batch_size,
+                                                      collate_fn=collate, shuffle=False)
         self._iter = None
-        self._mean_frame = torch.from_numpy(p.mean_frame())
-        obj = self.objective
-        self._ratio_params = (aligned_block_params(self.model, obj.block)  # not under fsdp: setup()
-                              if obj.aligner is not None and obj.block and self.sharded is None
-                              else [])
-        self.metrics_path = self.run_dir / "metrics.jsonl"
+        self._mean_frame = torch.from_numpy(p.mean_frame)
+        self._ratio_params = p.aligned_params if self.sharded is None else []  # not under fsdp: setup()
         self._tb = None
 
     # ------------------------------------------------------------ setup
@@ -128,20 +153,6 @@ class Trainer:
             return torch.device("cuda", local)
         return torch.device(want)
 
-    def _latents(self, store: StoreConfig) -> Any:
-        """The window latents encoded once (``store.latents``, train/latents.py), or None."""
-        if not store.latents:
-            return None
-        from wam4d.train.latents import default_root, prepare_latents
-
-        p = self.parts
-        root = store.latents_dir or default_root(self.cfg.cache, self.cfg.output)
-        digest = p.meta["dataset"]["identity"]["digest"]  # verified by build_run
-        latents = prepare_latents(self.model, p.info, digest, p.arrays, p.spec, p.hw,
-                                  p.train_eps + p.val_eps, root, self.device)
-        p.meta["latents"] = latents.record()
-        return latents
-
     def _autocast(self) -> contextlib.AbstractContextManager:
         prec = self.cfg.precision
         if prec == "auto":
@@ -155,29 +166,6 @@ class Trainer:
         c = self.cfg
         return {"train.dataset": c.dataset, **({"train.cache": c.cache} if c.mode != "baseline" else {}),
                 **({"train.teacher_weights": c.teacher_weights} if c.mode == "online" else {})}
-
-    def _prepare_dir(self, resume: bool, overwrite: bool) -> bool:
-        """Check ``train.output`` before anything is written and hold it (a run there: no second
-        writer, no delete under it); empty it for --overwrite, refuse a used one without
-        --resume. Whether the run continues the one there."""
-        d = self.run_dir
-        inputs = self._inputs()
-        check_apart(self.cfg.output, "train.output", inputs)
-        if self.rank == 0 and d.is_dir():
-            writer_lock.hold(d, "train.output")
-        used = has_content(d)
-        if used and overwrite:
-            paths = [self.cfg.dataset, self.cfg.cache]
-            check_removable(d, "train", paths)  # on every rank, so that all of them stop alike
-            self._barrier()
-            if self.rank == 0:
-                remove_output(d, "train", paths)
-            self._barrier()
-            return False
-        if used and not resume:
-            raise Wam4dError(f"train.output: {d} already holds a run; pass --resume to continue it "
-                             "or --overwrite to delete it first")
-        return used
 
     def _barrier(self) -> None:
         if self.world > 1 and dist.is_initialized():
@@ -242,13 +230,6 @@ class Trainer:
             self._iter = iter(self.loader)
         return next(self._iter)
 
-    def _targets(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor | None, int]:
-        if self.cfg.mode == "baseline":
-            return None, 0
-        if self.cfg.mode == "cached":
-            return batch["teacher"], 0
-        return self.online.targets(batch)
-
     def step(self) -> dict[str, float]:
         """One optimisation step (grad_accum micro-batches); returns its metrics."""
         cfg = self.cfg
@@ -272,7 +253,7 @@ class Trainer:
                 batch = random_shift(batch, cfg.augment_shift, torch.Generator().manual_seed(seeds[1]),
                                      self.objective.teacher_grid)
             w1 = time.perf_counter()
-            z, n = self._targets(batch)
+            z, n = self.targets.targets(batch)
             targets_s += time.perf_counter() - w1
             calls += n
             # fsdp reduce-scatters every micro-batch: skipping it would keep full gradients
@@ -296,7 +277,7 @@ class Trainer:
         self.opt.zero_grad(set_to_none=True)
         lr = self.sched.get_last_lr()[0]
         self.sched.step()
-        self._update_ema()
+        parallel.update_ema(self.ema, self.sharded, self.model, cfg.ema, self.step_idx)
         self.step_idx += 1
         dt = time.perf_counter() - t0 - ratio_s  # a measurement, not part of training's cost
         out = {(f"align/{k}" if k == "motion_moving" else f"loss/{k}"): v for k, v in sums.items()}
@@ -318,54 +299,6 @@ class Trainer:
                              f"({', '.join(bad) or 'on another rank'}; episodes {eps[:8]}); lower "
                              f"train.lr (now {self.cfg.lr}) or check the data of those episodes")
 
-    @torch.no_grad()
-    def _update_ema(self) -> None:
-        if self.cfg.ema <= 0:
-            return
-        decay = min(self.cfg.ema, (1 + self.step_idx) / (10 + self.step_idx))
-        if self.sharded is not None:
-            self.sharded.update_ema(decay)
-            return
-        for e, p in zip(self.ema.parameters(), self.model.parameters(), strict=True):
-            e.lerp_(p.detach(), 1 - decay)
-
-    # ------------------------------------------------------------ validation
-    @torch.no_grad()
-    def validate(self) -> dict[str, float]:
-        """Mean losses of the EMA (else live) model on the held-out windows, fixed noise."""
-        if not len(self.val_set):
-            return {}
-        from wam4d.train.step import Objective
-
-        if self.sharded is not None:  # the sharded objective itself, the EMA in its shards
-            obj, scope = self.net, self.sharded.ema_weights()
-        else:
-            obj = Objective(self.ema if self.ema is not None else self.model, self.objective.aligner,
-                            self.objective.block, self.objective.weights, self.objective.teacher_grid)
-            scope = contextlib.nullcontext()
-        obj.eval()
-        loader = torch.utils.data.DataLoader(self.val_set, batch_size=self.cfg.batch_size,
-                                             collate_fn=collate, shuffle=False)
-        sums: dict[str, float] = {}
-        n = 0
-        try:
-            with scope:
-                for i, batch in enumerate(loader):
-                    batch = to_device(batch, self.device)
-                    b = batch["frames"].shape[0]
-                    noise = draw_noise(self.model, b, noise_seed(self.cfg.seed, 0, i, 0, stream=1),
-                                       self.device, self.cfg.time_shift)
-                    z, _ = self._targets(batch)
-                    with self.autocast:
-                        losses = obj(batch, noise, z)
-                    for k, v in losses.items():
-                        sums[k] = sums.get(k, 0.0) + float(v) * b
-                    n += b
-        finally:
-            if obj is not self.net and obj.capture is not None:
-                obj.capture.remove()
-        return {f"val/{k}": v / n for k, v in sums.items()}
-
     # ------------------------------------------------------------ the loop
     def fit(self, until: int | None = None) -> dict[str, float]:
         """Train to ``train.steps`` (or stop at step ``until``, checkpointing there)."""
@@ -373,7 +306,6 @@ class Trainer:
         stop = min(cfg.steps, until if until is not None else cfg.steps)
         if self.rank == 0:
             writer_lock.hold(self.run_dir, "train.output")  # (again, when --overwrite made it anew)
-            ck.trim_metrics(self.metrics_path, self.step_idx)
             if not has_content(self.run_dir):
                 claim_output(self.run_dir, "train")
             write_resolved_config(self.run_dir, "train", cfg, extra={"run": self.parts.meta})
@@ -392,8 +324,12 @@ class Trainer:
                 if s % cfg.log_every == 0 or s == cfg.steps or val_due:
                     last = mean_metrics(window)  # a validation step also closes the window
                     window = []
-                    if val_due:
-                        last.update(self.validate())
+                    if val_due and len(self.val_set):  # the EMA (else live) weights, fixed noise
+                        with parallel.ema_objective(self.objective, self.net, self.ema,
+                                                    self.sharded) as obj:
+                            last.update(validation_losses(obj, self.val_loader, self.targets,
+                                                          self.model, cfg.seed, cfg.time_shift,
+                                                          self.device, self.autocast))
                     self._log(s, last)
                 if s % cfg.ckpt_every == 0 or s == stop:
                     self.save()

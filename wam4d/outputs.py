@@ -19,10 +19,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from wam4d import writer_lock
 from wam4d.errors import Wam4dError
 from wam4d.provenance import write_json_atomic
 from wam4d.writer_lock import LOCK_NAME
@@ -226,3 +227,34 @@ def check_apart(output: str | Path, field: str, inputs: Mapping[str, str | Path]
             raise Wam4dError(f"{field}: {output} {how} {name} ({item}), which this command reads; "
                              f"a stage never writes into its own input: choose an output path apart "
                              f"from {item}")
+
+
+def prepare_output(output: str | Path, field: str, stage: str, inputs: Mapping[str, str | Path],
+                   removable: Iterable[str | Path], *, resume: bool, overwrite: bool,
+                   writer: bool = True, barrier: Callable[[], None] = lambda: None) -> bool:
+    """Check the output folder ``output`` (config ``field``) before ``wam4d <stage>`` writes
+    anything, and hold it; whether the run there continues.
+
+    It must lie apart from each of ``inputs`` (:func:`check_apart`). A folder there is held
+    with the writer lock by the process that writes (``writer``): no second writer, no delete
+    under it. ``overwrite`` empties a used one (:func:`check_removable` against ``removable`` on
+    every process, so that all of them stop alike; the writer deletes it between two
+    ``barrier`` calls); a used one is refused without ``resume``.
+    """
+    path = Path(output)
+    check_apart(output, field, inputs)
+    if writer and path.is_dir():
+        writer_lock.hold(path, field)
+    used = has_content(path)
+    if used and overwrite:
+        removable = list(removable)
+        check_removable(path, stage, removable)
+        barrier()
+        if writer:
+            remove_output(path, stage, removable)
+        barrier()
+        return False
+    if used and not resume:
+        raise Wam4dError(f"{field}: {path} already holds a run; pass --resume to continue it "
+                         "or --overwrite to delete it first")
+    return used
