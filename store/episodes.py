@@ -105,11 +105,16 @@ class DatasetSource:
         self.root = Path(root)
         self.info = check_layout(self.root)
         self.video_backend = video_backend
-        self.collect = read_collect_provenance(self.root)
         self._geometry_cache: tuple[tuple[int, str], Any] | None = None
         self._times: dict[int, np.ndarray] = {}
 
     # -- description --------------------------------------------------------
+    @cached_property
+    def collect(self) -> dict[str, Any] | None:
+        """The collect stage's provenance of the dataset (None for a foreign one), read when
+        first asked for."""
+        return read_collect_provenance(self.root)
+
     @cached_property
     def meta(self) -> Any:
         from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata

@@ -272,6 +272,7 @@ def test_latents_encoded_once_train_as_per_batch_and_are_verified(cached_run, tm
     one, a second run reuses the files, another window gets another folder, damage is refused."""
     from wam4d.config import StoreConfig
     from wam4d.models.inputs import normalise_frames
+    from wam4d.train.data import window_starts
     from wam4d.train.latents import prepare_latents
 
     straight, cfg = cached_run
@@ -298,22 +299,23 @@ def test_latents_encoded_once_train_as_per_batch_and_are_verified(cached_run, tm
     files = sorted(lat.path.glob("episode_*"))
     assert len(files) == 2 * len(episodes)  # one array and one marker per episode
     stamps = [f.stat().st_mtime_ns for f in files]
-    again = prepare_latents(p.model, p.info, digest, p.arrays, p.spec, p.hw, episodes, tmp_path / "latents")
+    again = prepare_latents(p.model, p.info, digest, p.arrays, p.spec, p.hw, p.starts, tmp_path / "latents")
     assert again.digest == lat.digest and [f.stat().st_mtime_ns for f in files] == stamps
     spec2 = dataclasses.replace(p.spec, frame_stride=2)
-    other = prepare_latents(p.model, p.info, digest, p.arrays, spec2, p.hw, episodes[:1], tmp_path / "latents")
+    starts2 = {ep: window_starts(p.info.episode_lengths[ep], spec2) for ep in episodes[:1]}
+    other = prepare_latents(p.model, p.info, digest, p.arrays, spec2, p.hw, starts2, tmp_path / "latents")
     assert other.digest != lat.digest
     damaged = lat.file(episodes[0])
     data = bytearray(damaged.read_bytes())
     data[-5] ^= 0xFF
     damaged.write_bytes(bytes(data))
     with pytest.raises(Wam4dError, match=rf"(?s){damaged.name}: content differs.*delete each named file"):
-        prepare_latents(p.model, p.info, digest, p.arrays, p.spec, p.hw, episodes, tmp_path / "latents")
+        prepare_latents(p.model, p.info, digest, p.arrays, p.spec, p.hw, p.starts, tmp_path / "latents")
     with pytest.raises(ConfigError, match="store.latents: the WamDiT backbone has no learnt latent"):
         from wam4d.models.wam_dit import build_wam_dit
 
         prepare_latents(build_wam_dit("tiny", image_h=16, image_w=16), p.info, digest, p.arrays,
-                        p.spec, p.hw, episodes, tmp_path / "latents")
+                        p.spec, p.hw, p.starts, tmp_path / "latents")
 
 
 def test_paper_gpu_has_the_fastwam_shaped_arms_on_the_trace_anything_cache(tmp_path):

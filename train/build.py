@@ -31,7 +31,17 @@ from wam4d.store import dataset_id
 from wam4d.store.episodes import DatasetInfo, DatasetSource, inspect_dataset, split_episodes
 from wam4d.store.identity import CacheMismatchError
 from wam4d.train.align import Aligner, pool_grid, resolve_options
-from wam4d.train.data import EpisodeArrays, WindowSpec, build_windows, evenly, load_episodes
+from wam4d.train.data import (
+    EpisodeArrays,
+    WindowSpec,
+    build_windows,
+    evenly,
+    latent_target_rms,
+    load_episodes,
+    pixel_mean,
+    target_rms,
+    window_starts,
+)
 from wam4d.train.step import Objective, Weights, aligned_block_params
 
 if TYPE_CHECKING:  # the zarr-backed cache is imported only where a cache is opened
@@ -63,6 +73,8 @@ class RunParts:
     teacher_grid: tuple[int, int] | None = None
     block: str | None = None
     blocks: list[str] = field(default_factory=list)  # the backbone's block names
+    # every window start of each episode of the split, whatever the cache's clips (the latents')
+    starts: dict[int, np.ndarray] = field(default_factory=dict)
     # the trainable parameters up to the aligned block (the gradient-norm ratio's), or none
     aligned_params: list[nn.Parameter] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
@@ -74,17 +86,6 @@ class RunParts:
     # the per-pixel mean of the training episodes' frames (uint8 at the model size): the
     # trivial video predictor every video score is shown beside (:func:`pixel_mean`)
     mean_frame: np.ndarray | None = None
-
-
-def pixel_mean(arrays: EpisodeArrays, episodes: list[int], hw: tuple[int, int]) -> np.ndarray:
-    """The per-pixel mean of ``episodes``' frames (uint8 at the model size ``hw``)."""
-    total = np.zeros((*hw, 3), np.float64)
-    count = 0
-    for ep in episodes:
-        frames = arrays.frames[ep]
-        total += frames.sum(axis=0, dtype=np.float64)
-        count += len(frames)
-    return np.round(total / max(count, 1)).astype(np.uint8)
 
 
 def check_section(cfg: TrainConfig) -> None:
@@ -128,17 +129,17 @@ class RunData:
 def open_data(cfg: TrainConfig) -> RunData:
     """The dataset, every byte hashed (bit rot keeps a file's size and modification time, so no
     shortcut can vouch for it), and, but in the baseline, ``train.cache``, checked against the
-    config and the dataset; the episode split, each of its episodes in the cache."""
+    config and the dataset; the episode split, each of its episodes in the cache. The cache is
+    opened first: a missing one, or one of another fingerprint, fails before the dataset is
+    hashed."""
     from wam4d.store.cache import FeatureCache
 
     cache_dir = Path(cfg.cache) if cfg.mode != "baseline" else None
     info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key, cfg.state_dims)
     source = DatasetSource(info.root, cfg.video_backend)
+    train_eps, val_eps = split_episodes(list(range(len(info.episode_lengths))), cfg.val_fraction,
+                                        cfg.seed)
     hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
-    start = time.perf_counter()
-    ident = dataset_id.verify(info.root, *([cache_dir / dataset_id.CACHE_RECORD] if cache_dir else []))
-    log.info("train.dataset: %d files (%.1f MiB) verified in %.1f s", ident["num_files"],
-             ident["bytes"] / 2**20, time.perf_counter() - start)
     cache = teacher = None
     if cache_dir is not None:
         if not cache_dir.exists():
@@ -151,23 +152,33 @@ def open_data(cfg: TrainConfig) -> RunData:
                              ) from None
         teacher = (TeacherView(info.camera, cache.features(info.camera), cache.grid(info.camera),
                                cache.provenance.get("teacher")) if info.camera in cache.views else None)
+    start = time.perf_counter()
+    ident = dataset_id.verify(info.root, *([cache_dir / dataset_id.CACHE_RECORD] if cache_dir else []))
+    log.info("train.dataset: %d files (%.1f MiB) verified in %.1f s", ident["num_files"],
+             ident["bytes"] / 2**20, time.perf_counter() - start)
+    if cache is not None:
         dataset_id.check_cache_source(cache.path, info.root, ident)
-        lengths = cache.provenance.get("dataset", {}).get("episode_lengths")
-        if lengths is not None and list(lengths) != info.episode_lengths:
-            raise Wam4dError(f"train.cache: {cfg.cache} was extracted from a dataset with episode "
-                             f"lengths {list(lengths)[:6]}..., but {info.root} has "
-                             f"{info.episode_lengths[:6]}...; re-run `wam4d extract` on this dataset")
-        if teacher is None:
-            raise Wam4dError(f"train.cache: {cfg.cache} has no features for camera {info.camera!r} "
-                             f"(views: {', '.join(cache.views)}); set train.camera or extract that view")
-    train_eps, val_eps = split_episodes(list(range(len(info.episode_lengths))), cfg.val_fraction,
-                                        cfg.seed)
-    done = set(cache.done_episodes()) if cache is not None else None
-    if missing := [e for e in train_eps + val_eps if done is not None and e not in done]:
-        raise Wam4dError(f"train.cache: {cfg.cache} lacks episode(s) {missing[:10]} that the "
+        check_cache_covers(cfg.cache, cache, info, teacher, train_eps + val_eps)
+    return RunData(info, source, hw, ident, cache, teacher, train_eps, val_eps)
+
+
+def check_cache_covers(path: str, cache: FeatureCache, info: DatasetInfo, teacher: TeacherView | None,
+                       episodes: list[int]) -> None:
+    """Refuse a cache (``train.cache`` ``path``) of other episode lengths than the dataset's,
+    without the camera's view (``teacher`` None) or without one of ``episodes``."""
+    lengths = cache.provenance.get("dataset", {}).get("episode_lengths")
+    if lengths is not None and list(lengths) != info.episode_lengths:
+        raise Wam4dError(f"train.cache: {path} was extracted from a dataset with episode "
+                         f"lengths {list(lengths)[:6]}..., but {info.root} has "
+                         f"{info.episode_lengths[:6]}...; re-run `wam4d extract` on this dataset")
+    if teacher is None:
+        raise Wam4dError(f"train.cache: {path} has no features for camera {info.camera!r} "
+                         f"(views: {', '.join(cache.views)}); set train.camera or extract that view")
+    done = set(cache.done_episodes())
+    if missing := [e for e in episodes if e not in done]:
+        raise Wam4dError(f"train.cache: {path} lacks episode(s) {missing[:10]} that the "
                          f"train/val split needs ({len(missing)} missing); finish it with "
                          "`wam4d extract --resume`")
-    return RunData(info, source, hw, ident, cache, teacher, train_eps, val_eps)
 
 
 def build_run(cfg: TrainConfig) -> RunParts:
@@ -182,8 +193,11 @@ def build_run(cfg: TrainConfig) -> RunParts:
     if data.cache is not None and cfg.mode == "cached":
         verify_cache_data(data.cache, episodes)
     arrays = load_episodes(data.info, episodes, data.hw, source=data.source)
+    stats = Stats.compute(arrays, data.train_eps, action_norm=cfg.action_norm)
+    text = {t: text_mod.embed_text(t, model.cfg.text_dim)
+            for t in sorted(set(arrays.instruction.values()))}
     parts = assemble_run(cfg, data.info, data.hw, model, alignment, blocks, data.cache,
-                         data.train_eps, data.val_eps, arrays)
+                         data.train_eps, data.val_eps, arrays, stats, text)
     parts.source = data.source
     parts.meta["dataset"]["identity"] = dataset_id.summary(data.identity)  # what --resume checks
     parts.meta["code"] = {"train": version("train")}  # wam4d/code_version.py
@@ -213,48 +227,6 @@ def verify_cache_data(cache: FeatureCache, episodes: list[int]) -> None:
             cache.trust_shards(sorted(episodes))
     if problems:
         raise CorruptCacheError(cache.path, problems)
-
-
-def target_rms(arrays: EpisodeArrays, windows: list[tuple[int, int]], spec: WindowSpec,
-               video_target: str, max_windows: int = 1024) -> float:
-    """RMS of the video target (normalised pixels) over evenly spaced training windows: the
-    change from the current frame (``residual``) or the future frames (``frame``).
-
-    The flow mixes the target with unit-variance noise; a residual of RMS ~0.1 would
-    otherwise be buried in it (signal-to-noise 1 : 76 at t = 0.5) and its loss would be
-    ~30x smaller than the action loss that shares the trunk."""
-    total, count = 0.0, 0
-    for ep, t in evenly(windows, max_windows):
-        frames = arrays.frames[ep]
-        now = frames[t].astype(np.float64) / 127.5 - 1.0
-        for k in range(1, spec.future_frames + 1):
-            future = frames[t + k * spec.frame_stride].astype(np.float64) / 127.5 - 1.0
-            x = future - now if video_target == "residual" else future
-            total += float(np.square(x).sum())
-            count += x.size
-    rms = (total / count) ** 0.5 if count else 1.0
-    return rms if rms > 1e-6 else 1.0
-
-
-def latent_target_rms(model: nn.Module, arrays: EpisodeArrays, windows: list[tuple[int, int]],
-                      spec: WindowSpec, max_windows: int = 64, batch: int = 8) -> float:
-    """RMS of the video target in the space of a learnt latent encoder (the VAE of ``wan``),
-    over evenly spaced training windows: the pixel RMS says nothing about its latents."""
-    import torch
-
-    from wam4d.models.inputs import normalise_frames
-
-    picked = evenly(windows, max_windows)
-    total, count = 0.0, 0
-    with torch.no_grad():
-        for i in range(0, len(picked), batch):
-            frames = np.stack([arrays.frames[ep][t + spec.offsets] for ep, t in picked[i: i + batch]])
-            z = model.encode_frames(normalise_frames(torch.from_numpy(frames)))
-            x = model.future_target(z[:, 0], z[:, 1:]) * model.cfg.target_scale
-            total += float(x.double().square().sum())
-            count += x.numel()
-    rms = (total / count) ** 0.5 if count else 1.0
-    return rms if rms > 1e-6 else 1.0
 
 
 def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int]) -> nn.Module:
@@ -303,9 +275,11 @@ def build_alignment(cfg: TrainConfig, model: nn.Module, teacher: TeacherView | N
 
 def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model: nn.Module,
                  alignment: Alignment, blocks: list[str], cache: Any, train_eps: list[int],
-                 val_eps: list[int], arrays: EpisodeArrays) -> RunParts:
-    """Windows, statistics, video target scale and objective of loaded episodes (``blocks``: the
-    model's block names).
+                 val_eps: list[int], arrays: EpisodeArrays, stats: Stats,
+                 text: dict[str, np.ndarray]) -> RunParts:
+    """Windows, video target scale and objective of loaded episodes (``blocks``: the model's
+    block names; ``stats``: the training episodes' statistics, ``text``: every instruction's
+    embedding).
 
     ``cache`` is anything with the feature cache's ``frame_ids``/``clip_ids``/
     ``reader`` (and what :func:`run_meta` records); None for the baseline."""
@@ -313,6 +287,7 @@ def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model
     lengths = dict(enumerate(info.episode_lengths))
     train_windows = build_windows(train_eps, lengths, spec, cache)
     val_windows = evenly(build_windows(val_eps, lengths, spec, cache), cfg.val_windows)
+    starts = {ep: window_starts(lengths[ep], spec) for ep in train_eps + val_eps}
     if not train_windows:
         raise Wam4dError(f"train.dataset: no training window fits ({spec.span + 1} frames"
                          f"{', within one teacher clip' if cache else ''}); lower train.frame_stride, "
@@ -330,12 +305,9 @@ def assemble_run(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int], model
     aligned = aligned_block_params(model, a.block, blocks) if a.aligner is not None and a.block else []
     weights = Weights.from_config(cfg)
     objective = Objective(model, a.aligner, a.block, weights, a.teacher_grid)
-    stats = Stats.compute(arrays, train_eps, action_norm=cfg.action_norm)
-    instructions = sorted(set(arrays.instruction.values()))
-    text = {t: text_mod.embed_text(t, model.cfg.text_dim) for t in instructions}
     parts = RunParts(cfg, info, hw, spec, train_eps, val_eps, arrays, stats, train_windows,
                      val_windows, model, objective, cache, a.view, a.feature, a.teacher_grid, a.block,
-                     blocks=blocks, aligned_params=aligned, text=text, mean_frame=mean)
+                     blocks=blocks, starts=starts, aligned_params=aligned, text=text, mean_frame=mean)
     parts.meta = run_meta(parts)
     return parts
 

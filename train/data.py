@@ -20,9 +20,10 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from wam4d.errors import Wam4dError
-from wam4d.models.inputs import Stats, resize_frames
+from wam4d.models.inputs import Stats, normalise_frames, resize_frames
 from wam4d.progress import bar
 from wam4d.store.episodes import DatasetInfo, DatasetSource
 
@@ -99,6 +100,59 @@ def window_starts(length: int, spec: WindowSpec, cached_ids: np.ndarray | None =
         if len(clips) == 1 and -1 not in clips:
             keep.append(t)
     return np.asarray(keep, dtype=np.int64)
+
+
+# ----------------------------------------------------------------- statistics
+# of the loaded episodes and their training windows, computed once by the run (train/build.py)
+
+
+def pixel_mean(arrays: EpisodeArrays, episodes: list[int], hw: tuple[int, int]) -> np.ndarray:
+    """The per-pixel mean of ``episodes``' frames (uint8 at the model size ``hw``)."""
+    total = np.zeros((*hw, 3), np.float64)
+    count = 0
+    for ep in episodes:
+        frames = arrays.frames[ep]
+        total += frames.sum(axis=0, dtype=np.float64)
+        count += len(frames)
+    return np.round(total / max(count, 1)).astype(np.uint8)
+
+
+def target_rms(arrays: EpisodeArrays, windows: list[tuple[int, int]], spec: WindowSpec,
+               video_target: str, max_windows: int = 1024) -> float:
+    """RMS of the video target (normalised pixels) over evenly spaced training windows: the
+    change from the current frame (``residual``) or the future frames (``frame``).
+
+    The flow mixes the target with unit-variance noise; a residual of RMS ~0.1 would
+    otherwise be buried in it (signal-to-noise 1 : 76 at t = 0.5) and its loss would be
+    ~30x smaller than the action loss that shares the trunk."""
+    total, count = 0.0, 0
+    for ep, t in evenly(windows, max_windows):
+        frames = arrays.frames[ep]
+        now = frames[t].astype(np.float64) / 127.5 - 1.0
+        for k in range(1, spec.future_frames + 1):
+            future = frames[t + k * spec.frame_stride].astype(np.float64) / 127.5 - 1.0
+            x = future - now if video_target == "residual" else future
+            total += float(np.square(x).sum())
+            count += x.size
+    rms = (total / count) ** 0.5 if count else 1.0
+    return rms if rms > 1e-6 else 1.0
+
+
+def latent_target_rms(model: nn.Module, arrays: EpisodeArrays, windows: list[tuple[int, int]],
+                      spec: WindowSpec, max_windows: int = 64, batch: int = 8) -> float:
+    """RMS of the video target in the space of a learnt latent encoder (the VAE of ``wan``),
+    over evenly spaced training windows: the pixel RMS says nothing about its latents."""
+    picked = evenly(windows, max_windows)
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for i in range(0, len(picked), batch):
+            frames = np.stack([arrays.frames[ep][t + spec.offsets] for ep, t in picked[i: i + batch]])
+            z = model.encode_frames(normalise_frames(torch.from_numpy(frames)))
+            x = model.future_target(z[:, 0], z[:, 1:]) * model.cfg.target_scale
+            total += float(x.double().square().sum())
+            count += x.numel()
+    rms = (total / count) ** 0.5 if count else 1.0
+    return rms if rms > 1e-6 else 1.0
 
 
 class WindowDataset(torch.utils.data.Dataset):

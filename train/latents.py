@@ -43,7 +43,7 @@ from wam4d.fingerprint import digest
 from wam4d.models.inputs import normalise_frames
 from wam4d.progress import bar, get_logger
 from wam4d.store.episodes import DatasetInfo
-from wam4d.train.data import EpisodeArrays, WindowSpec, window_starts
+from wam4d.train.data import EpisodeArrays, WindowSpec
 
 SCHEMA = 1
 log = get_logger("wam4d.train")
@@ -196,22 +196,23 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 
 def prepare_latents(model: nn.Module, info: DatasetInfo, dataset_digest: str, arrays: EpisodeArrays,
-                    spec: WindowSpec, hw: tuple[int, int], episodes: list[int], root: str | Path,
-                    device: torch.device | None = None) -> LatentStore:
+                    spec: WindowSpec, hw: tuple[int, int], starts: dict[int, np.ndarray],
+                    root: str | Path, device: torch.device | None = None) -> LatentStore:
     """The run's latent store: encoded on ``device`` (where the model is) where missing (under
-    torch.distributed each rank its share of the episodes), then every file of ``episodes``
-    verified and memory-mapped. ``dataset_digest``: the dataset's content identity (its
-    ``digest``, :mod:`wam4d.store.dataset_id`), which the run has verified."""
+    torch.distributed each rank its share of the episodes), then every file of the episodes of
+    ``starts`` (episode -> every window start, :func:`~wam4d.train.data.window_starts`; the
+    run's ``RunParts.starts``) verified and memory-mapped. ``dataset_digest``: the dataset's
+    content identity (its ``digest``, :mod:`wam4d.store.dataset_id`), which the run has
+    verified."""
     import torch.distributed as dist
 
     device = device or torch.device("cpu")
     identity = latent_identity(model, info, dataset_digest, spec, hw)
     store = LatentStore(root, identity)
-    lengths = dict(enumerate(info.episode_lengths))
-    starts = {ep: window_starts(lengths[ep], spec) for ep in episodes}  # all, whatever the split
+    episodes = sorted(starts)
     shared = dist.is_available() and dist.is_initialized()
     rank, world = (dist.get_rank(), dist.get_world_size()) if shared else (0, 1)
-    todo = store.missing(sorted(episodes))
+    todo = store.missing(episodes)
     if todo:
         log.info("store.latents: encoding %d of %d episodes into %s", len(todo), len(episodes), store.path)
         store.encode(model, arrays, spec, starts, todo[rank::world], device)
@@ -219,5 +220,5 @@ def prepare_latents(model: nn.Module, info: DatasetInfo, dataset_digest: str, ar
         log.info("store.latents: every episode's latents are in %s", store.path)
     if shared:
         dist.barrier()
-    store.open(sorted(episodes), lengths, starts)
+    store.open(episodes, dict(enumerate(info.episode_lengths)), starts)
     return store

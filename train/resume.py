@@ -12,9 +12,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
+from torch import nn
 
 from wam4d.code_version import version
 from wam4d.config import TrainConfig
@@ -22,6 +23,9 @@ from wam4d.errors import Wam4dError
 from wam4d.fingerprint import resumable_fields, unless_default_values
 from wam4d.models import checkpoint as ck
 from wam4d.progress import get_logger
+
+if TYPE_CHECKING:
+    from wam4d.train.parallel import Sharded
 
 log = get_logger("wam4d.train")
 
@@ -101,3 +105,36 @@ def load_resumable(run_dir: str | Path, now: ThisRun, map_location: str | torch.
                     "--train.threads=%d to keep it bitwise", path, had_threads, now.threads,
                     had_threads)
     return path, state
+
+
+def restore(run_dir: str | Path, now: ThisRun, model: nn.Module, ema: nn.Module | None,
+            aligner: Any, opt: torch.optim.Optimizer,
+            sched: torch.optim.lr_scheduler.LRScheduler, sharded: Sharded | None,
+            device: torch.device) -> int:
+    """Continue from the newest checkpoint of ``run_dir``, checked (:func:`load_resumable`):
+    weights, EMA, aligner and optimiser (from the shards under fsdp, ``sharded``), scheduler and
+    RNG; the step it was written at (0 when the run has no checkpoint)."""
+    # fsdp reads its weights from the shards: the consolidated ones stay in the file
+    found = load_resumable(run_dir, now, map_location="cpu" if sharded else device,
+                           mmap=sharded is not None)
+    if found is None:
+        return 0
+    path, state = found
+    if sharded is not None:
+        sharded.restore(path, state, opt)
+    else:
+        model.load_state_dict(state["model"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
+        if aligner is not None:
+            aligner.load_state_dict(state["aligner"])
+        opt.load_state_dict(state["optimizer"])
+    if aligner is not None:
+        want = state["meta"]["align"]["p_z_hash"]
+        if aligner.teacher_hash() != want:
+            raise Wam4dError(f"--resume: restored P_z hash differs from {want}")
+    sched.load_state_dict(state["scheduler"])
+    ck.set_rng_state(state["rng"])
+    step = int(state["step"])
+    log.info("resumed %s at step %d", path, step)
+    return step

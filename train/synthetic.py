@@ -27,7 +27,8 @@ from wam4d.errors import Wam4dError
 from wam4d.extract import TEACHERS
 from wam4d.extract.teacher import Clip, Teacher, clip_policy, split_clips
 from wam4d.models.blocks import block_names
-from wam4d.models.inputs import model_hw, resize_frames
+from wam4d.models.inputs import Stats, model_hw, resize_frames
+from wam4d.models.text import embed_text
 from wam4d.store.episodes import DatasetInfo
 from wam4d.store.identity import canonical
 from wam4d.train.build import (
@@ -211,7 +212,10 @@ def synthetic_run(cfg: TrainConfig, data: SyntheticData, teacher: str = "trace_a
     teacher = (TeacherView(info.camera, cache.features(info.camera), cache.grid(info.camera),
                            cache.provenance.get("teacher")) if cache is not None else None)
     alignment = build_alignment(cfg, model, teacher)
-    parts = assemble_run(cfg, info, hw, model, alignment, block_names(model), cache,
-                         list(range(data.episodes)), [], arrays)
+    episodes = list(range(data.episodes))
+    stats = Stats.compute(arrays, episodes, action_norm=cfg.action_norm)
+    text = {t: embed_text(t, model.cfg.text_dim) for t in sorted(set(arrays.instruction.values()))}
+    parts = assemble_run(cfg, info, hw, model, alignment, block_names(model), cache, episodes, [],
+                         arrays, stats, text)
     parts.source = MemorySource(arrays.frames)
     return parts

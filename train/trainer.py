@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import time
 from pathlib import Path
@@ -35,7 +34,8 @@ from wam4d.train.augment import drop_state, random_shift
 from wam4d.train.build import RunParts, build_run
 from wam4d.train.data import WindowDataset, WindowSampler, collate, worker_init
 from wam4d.train.logs import interrupts_deferred, mean_metrics, peak_memory_mb
-from wam4d.train.resume import ThisRun, load_resumable
+from wam4d.train.optim import lr_factor, optimiser
+from wam4d.train.resume import ThisRun, restore
 from wam4d.train.step import (
     CachedTargets,
     NoTargets,
@@ -47,15 +47,6 @@ from wam4d.train.step import (
 )
 
 log = get_logger("wam4d.train")
-
-
-def lr_factor(step: int, total: int, warmup_frac: float, min_frac: float) -> float:
-    """Linear warm-up to 1, then cosine down to ``min_frac`` at ``total``."""
-    warm = max(1, int(round(warmup_frac * total))) if warmup_frac > 0 else 0
-    if step < warm:
-        return (step + 1) / warm
-    progress = min(1.0, (step - warm) / max(1, total - warm))
-    return min_frac + (1 - min_frac) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
 class Trainer:
@@ -95,7 +86,7 @@ class Trainer:
             root = store.latents_dir or default_root(cfg.cache, cfg.output)
             digest = p.meta["dataset"]["identity"]["digest"]  # verified by build_run
             self.latents = prepare_latents(self.model, p.info, digest, p.arrays, p.spec, p.hw,
-                                           p.train_eps + p.val_eps, root, self.device)
+                                           p.starts, root, self.device)
             p.meta["latents"] = self.latents.record()
         self.ema, self.sharded = parallel.setup(cfg, self.objective, self.device, p.blocks)
         self.online = None  # the teacher run in the step (online mode)
@@ -107,19 +98,16 @@ class Trainer:
         self.targets = (self.online if self.online is not None
                         else CachedTargets() if cfg.mode == "cached" else NoTargets())
         self.trainable = [x for x in self.objective.parameters() if x.requires_grad]
-        decay = [x for x in self.trainable if x.ndim >= 2]
-        no_decay = [x for x in self.trainable if x.ndim < 2]
-        self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                                      {"params": no_decay, "weight_decay": 0.0}],
-                                     lr=cfg.lr, betas=tuple(cfg.betas), fused=True)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(
-            self.opt, lambda s: lr_factor(s, cfg.steps, cfg.warmup_frac, cfg.min_lr_frac))
+        self.opt, self.sched = optimiser(self.trainable, cfg)
         self.net = (torch.nn.parallel.DistributedDataParallel(self.objective)
                     if self.world > 1 and self.sharded is None else self.objective)
         self.step_idx = 0
         self.metrics_path = self.run_dir / "metrics.jsonl"
-        if resuming:
-            self._restore()
+        if resuming:  # continue from the run's newest checkpoint, if it has one (train/resume.py)
+            now = ThisRun(self.config, p.meta, self.model.cfg.target_scale, self.threads,
+                          cfg.dataset)
+            self.step_idx = restore(self.run_dir, now, self.model, self.ema, self.objective.aligner,
+                                    self.opt, self.sched, self.sharded, self.device)
             if self.rank == 0:  # the lines past the checkpoint are logged again
                 ck.trim_metrics(self.metrics_path, self.step_idx)
         self.sampler = WindowSampler(len(p.train_windows), cfg.batch_size, cfg.seed, self.rank,
@@ -195,34 +183,6 @@ class Trainer:
             path = ck.save_checkpoint(self.run_dir, self.step_idx, state, self.cfg.keep_last)
         self._barrier()
         return path
-
-    def _restore(self) -> None:
-        """Continue from the run's newest checkpoint, if it has one (checked: train/resume.py)."""
-        now = ThisRun(self.config, self.parts.meta, self.model.cfg.target_scale, self.threads,
-                      self.cfg.dataset)
-        # fsdp reads its weights from the shards: the consolidated ones stay in the file
-        found = load_resumable(self.run_dir, now, map_location="cpu" if self.sharded else self.device,
-                               mmap=self.sharded is not None)
-        if found is None:
-            return
-        path, state = found
-        if self.sharded is not None:
-            self.sharded.restore(path, state, self.opt)
-        else:
-            self.model.load_state_dict(state["model"])
-            if self.ema is not None:
-                self.ema.load_state_dict(state["ema"])
-            if self.objective.aligner is not None:
-                self.objective.aligner.load_state_dict(state["aligner"])
-            self.opt.load_state_dict(state["optimizer"])
-        if self.objective.aligner is not None:
-            want = state["meta"]["align"]["p_z_hash"]
-            if self.objective.aligner.teacher_hash() != want:
-                raise Wam4dError(f"--resume: restored P_z hash differs from {want}")
-        self.sched.load_state_dict(state["scheduler"])
-        ck.set_rng_state(state["rng"])
-        self.step_idx = int(state["step"])
-        log.info("resumed %s at step %d", path, self.step_idx)
 
     # ------------------------------------------------------------ the step
     def _next_batch(self) -> dict[str, torch.Tensor]:
