@@ -25,7 +25,7 @@ from typing import Any
 
 from wam4d import writer_lock
 from wam4d.errors import Wam4dError
-from wam4d.provenance import write_json_atomic
+from wam4d.provenance import write_text_atomic
 from wam4d.writer_lock import LOCK_NAME
 
 MARKER = "wam4d_output.json"
@@ -44,7 +44,8 @@ def claim_output(path: str | Path, stage: str, *, final: str | Path | None = Non
     the marker records that path, so that it vouches for the folder only there.
     """
     path = Path(path)
-    write_json_atomic(path / MARKER, {"stage": stage, "path": str(Path(final or path).resolve())})
+    marker = {"stage": stage, "path": str(Path(final or path).resolve())}
+    write_text_atomic(path / MARKER, json.dumps(marker, indent=2))
 
 
 def read_marker(path: str | Path) -> dict[str, Any] | None:

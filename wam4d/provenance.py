@@ -116,11 +116,19 @@ def write_resolved_config(out_dir: str | Path, stage: str, section: Any,
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> None:
+    """``obj`` (its plain form, :func:`~wam4d.configtools.to_dict`) as indented JSON at ``path``,
+    atomically (:func:`write_text_atomic`)."""
+    write_text_atomic(path, json.dumps(to_dict(obj), indent=2, sort_keys=False))
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary name beside it, synced, then renamed: a
+    reader sees the old file or the whole new one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_name(path)
     with open(tmp, "w") as fh:
-        json.dump(to_dict(obj), fh, indent=2, sort_keys=False)
+        fh.write(text)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
