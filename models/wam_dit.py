@@ -5,7 +5,8 @@ noisy future frames, each patchified into ``rows x cols`` tokens), a task token
 (the instruction embedding), a state token (proprioception only), optionally an
 observation token (``obs_token: keypoints``: the current frame's spatial-softmax
 keypoint coordinates, :mod:`wam4d.models.keypoints`) and the noisy action-chunk
-tokens. Every block is a pre-norm transformer block with adaLN-zero
+tokens (``obs_cond: keypoints`` adds such keypoint features to the action side's modulation
+instead). Every block is a pre-norm transformer block with adaLN-zero
 modulation from the flow time and the instruction; the video and the
 action/conditioning tokens have their own modulation and MLP weights (the
 attention is shared), in the spirit of a mixture-of-transformers WAM.
@@ -73,6 +74,10 @@ class WamDiTConfig:
     # "keypoints": one more conditioning token, the current frame's keypoint coordinates, so that
     # the action tokens get object positions without finding them through attention.
     obs_token: Literal["none", "keypoints"] = "none"
+    # "keypoints": the current frame's keypoint features are added to the conditioning that
+    # modulates the action and conditioning tokens in every block (FiLM, as Diffusion Policy
+    # conditions its U-Net), a path from the image to the actions that needs no attention.
+    obs_cond: Literal["none", "keypoints"] = "none"
     # The generated target is divided by this so that it has unit RMS, like the noise it is
     # mixed with (a latent scaling factor); ``train.video_scale`` measures it on the data.
     target_scale: float = 1.0
@@ -266,6 +271,7 @@ class WamDiT(FlowBackbone, nn.Module):
         # conditioning tokens before the actions: task, state (, observation keypoints)
         self.n_cond = 2 + (cfg.obs_token != "none")
         self.obs_in = KeypointEncoder(cfg.channels, d) if cfg.obs_token == "keypoints" else None
+        self.obs_film = KeypointEncoder(cfg.channels, d) if cfg.obs_cond == "keypoints" else None
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.pos_rest = nn.Parameter(torch.zeros(self.n_cond + cfg.action_chunk, d))
         nn.init.normal_(self.pos_rest, std=0.02)
@@ -368,6 +374,8 @@ class WamDiT(FlowBackbone, nn.Module):
         c = self.time_mlp(timestep_embedding(t, self.cfg.width)) + text_c
         c_rest = (c if t_action is None or t_action is t
                   else self.time_mlp(timestep_embedding(t_action, self.cfg.width)) + text_c)
+        if self.obs_film is not None:
+            c_rest = c_rest + self.obs_film(self.unpatchify(cond[:, None])[:, 0])
         for block in self.blocks:
             xv, rest = block(xv, rest, c, self.attn_mask, rope, c_rest)
         video = self.video_out(xv[:, self.n_frame:], c).reshape(video_t.shape)
@@ -389,7 +397,8 @@ def check_config(cfg: WamDiTConfig) -> None:
     if cfg.attention not in ("joint", "causal"):
         raise ConfigError(f"{where}: attention {cfg.attention!r} is not 'joint' or 'causal'")
     choices = {"pos_embed": ("rope", "sincos"), "video_target": ("residual", "frame"),
-               "video_prediction": ("x", "velocity"), "obs_token": ("none", "keypoints")}
+               "video_prediction": ("x", "velocity"), "obs_token": ("none", "keypoints"),
+               "obs_cond": ("none", "keypoints")}
     if not cfg.target_scale > 0:
         raise ConfigError(f"{where}: target_scale {cfg.target_scale} must be > 0")
     for name, valid in choices.items():

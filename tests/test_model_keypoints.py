@@ -54,3 +54,28 @@ def test_wam_dit_observation_token():
     causal = build_wam_dit("tiny", image_h=16, image_w=16, patch=8, action_chunk=4,
                            obs_token="keypoints", attention="causal")
     assert causal.attn_mask.shape == (causal.num_tokens, causal.num_tokens)
+
+
+def test_wam_dit_observation_film():
+    """``obs_cond: keypoints`` adds no token; the frame reaches the actions through the modulation."""
+    from wam4d.models.wam_dit import build_wam_dit
+
+    torch.manual_seed(0)
+    plain = build_wam_dit("tiny", image_h=16, image_w=16, patch=8, action_chunk=4)
+    model = build_wam_dit("tiny", image_h=16, image_w=16, patch=8, action_chunk=4, obs_cond="keypoints")
+    assert model.num_tokens == plain.num_tokens and model.n_cond == 2
+    assert any(k.startswith("obs_film") for k in model.state_dict())
+    b, n, p = 2, model.n_frame, model.patch_dim
+    cond, video = torch.randn(b, n, p), torch.randn(b, *model.video_noise_shape)
+    actions, state = torch.randn(b, 4, model.cfg.action_dim), torch.randn(b, model.cfg.state_dim)
+    text, t = torch.randn(b, model.cfg.text_dim), torch.full((b,), 0.5)
+    for name, param in model.named_parameters():
+        if "ada" in name or "action_out" in name:
+            torch.nn.init.normal_(param, std=0.1)
+    video_v, act = model(cond, video, actions, state, text, t)
+    model.obs_film.proj.weight.data.zero_()
+    model.obs_film.proj.bias.data.zero_()
+    video_v0, act0 = model(cond, video, actions, state, text, t)
+    assert (act - act0).abs().max() > 1e-4
+    # the video tokens' own modulation does not see it (only through attention to the rest)
+    assert video_v.shape == video_v0.shape
