@@ -16,6 +16,7 @@ import json
 import os
 import shutil
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -24,10 +25,11 @@ import zarr
 from zarr.codecs import Crc32cCodec
 
 from wam4d.errors import Wam4dError
+from wam4d.progress import bar
 from wam4d.store import episode_locks
 from wam4d.store import layout as L
 from wam4d.store.identity import CacheMismatchError, canonical, diff, fingerprint
-from wam4d.store.reader import CacheReader
+from wam4d.store.reader import CacheReader, CorruptCacheError
 from wam4d.store.shards import (
     PARTIAL_SUFFIX,
     NonFiniteError,
@@ -297,6 +299,26 @@ class FeatureCache:
         The readers this cache makes later do not read a verified shard again.
         """
         return self.reader().verify(episodes, progress)
+
+    def verify_shared(self, episodes: list[int], rank: int = 0, world: int = 1,
+                      gather: Callable[[list], list[list]] | None = None) -> None:
+        """Check every shard of ``episodes`` before a job reads them, or raise
+        :class:`~wam4d.store.reader.CorruptCacheError` naming each damaged one.
+
+        The ``world`` processes of one job share the work: this one (``rank``) checks every
+        ``world``-th episode, ``gather`` hands each process every process's problems, and with
+        none the shards of all ``episodes`` count as verified (:meth:`trust_shards`); this
+        process's readers do not read them again unless their files change.
+        """
+        mine = sorted(episodes)[rank::world]
+        with bar(total=len(mine), desc="verify cache", unit="ep") as progress:
+            problems = self.verify_shards(mine, progress.update)
+        if world > 1 and gather is not None:
+            problems = [p for part in gather(problems) for p in part]
+            if not problems:
+                self.trust_shards(sorted(episodes))
+        if problems:
+            raise CorruptCacheError(self.path, problems)
 
     def trust_shards(self, episodes: list[int]) -> None:
         """Count the shards of ``episodes`` as verified as they are now (another process just

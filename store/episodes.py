@@ -378,18 +378,3 @@ def split_episodes(episodes: list[int], val_fraction: float, seed: int) -> tuple
     val = sorted(eps[i] for i in order[:n_val])
     chosen = set(val)
     return [e for e in eps if e not in chosen], val
-
-
-# Fewer held-out episodes than this and a validation figure says more about which episodes
-# were drawn than about the model (with 80 demonstrations, the default 10 % gives 8).
-MIN_VAL_EPISODES = 4
-
-
-def small_split(n_episodes: int, n_val: int, val_fraction: float, key: str = "val_fraction") -> str:
-    """Why the held-out part of a split is too small to rely on ('' when it is not, or when no
-    split was asked for); ``key`` names the setting in the advice."""
-    if val_fraction <= 0 or n_val >= MIN_VAL_EPISODES:
-        return ""
-    return (f"{n_val} of {n_episodes} episodes held out ({key} {val_fraction:g}), fewer than "
-            f"{MIN_VAL_EPISODES}: the validation figures depend on which episodes were drawn; "
-            f"collect more episodes or raise {key}")

@@ -7,8 +7,14 @@ import logging
 import pytest
 from fixtures_train import tiny_train_config
 
-from wam4d.store.episodes import MIN_VAL_EPISODES, small_split
-from wam4d.train.checks import MIN_VAL_WINDOWS, read_metrics, run_warnings, split_warnings
+from wam4d.train.checks import (
+    MIN_VAL_EPISODES,
+    MIN_VAL_WINDOWS,
+    read_metrics,
+    run_warnings,
+    small_split,
+    split_warnings,
+)
 from wam4d.train.trainer import train
 
 

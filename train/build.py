@@ -26,10 +26,11 @@ from wam4d.models import BACKBONES
 from wam4d.models import text as text_mod
 from wam4d.models.blocks import block_names, resolve_block
 from wam4d.models.inputs import Stats, model_hw
-from wam4d.progress import bar, get_logger
+from wam4d.progress import get_logger
 from wam4d.store import dataset_id
 from wam4d.store.episodes import DatasetInfo, DatasetSource, inspect_dataset, split_episodes
 from wam4d.store.identity import CacheMismatchError
+from wam4d.train import parallel
 from wam4d.train.align import Aligner, pool_grid, resolve_options
 from wam4d.train.data import (
     EpisodeArrays,
@@ -190,8 +191,9 @@ def build_run(cfg: TrainConfig) -> RunParts:
     alignment = build_alignment(cfg, model, data.teacher)
     blocks = block_names(model)
     episodes = data.train_eps + data.val_eps
-    if data.cache is not None and cfg.mode == "cached":
-        verify_cache_data(data.cache, episodes)
+    if data.cache is not None and cfg.mode == "cached":  # every shard it reads, checked now:
+        rank, world = parallel.share()  # under torch.distributed each rank checks its share
+        data.cache.verify_shared(episodes, rank, world, parallel.gather)
     arrays = load_episodes(data.info, episodes, data.hw, source=data.source)
     stats = Stats.compute(arrays, data.train_eps, action_norm=cfg.action_norm)
     text = {t: text_mod.embed_text(t, model.cfg.text_dim)
@@ -202,31 +204,6 @@ def build_run(cfg: TrainConfig) -> RunParts:
     parts.meta["dataset"]["identity"] = dataset_id.summary(data.identity)  # what --resume checks
     parts.meta["code"] = {"train": version("train")}  # wam4d/code_version.py
     return parts
-
-
-def verify_cache_data(cache: FeatureCache, episodes: list[int]) -> None:
-    """Check the checksums of every cached shard training will read, before the first step.
-
-    Under torch.distributed each rank checks its share and all learn every result;
-    the shards are not read again by this process's loaders unless their files change.
-    """
-    import torch.distributed as dist
-
-    from wam4d.store.reader import CorruptCacheError
-
-    shared = dist.is_available() and dist.is_initialized()
-    rank, world = (dist.get_rank(), dist.get_world_size()) if shared else (0, 1)
-    mine = sorted(episodes)[rank::world]
-    with bar(total=len(mine), desc="verify cache", unit="ep") as progress:
-        problems = cache.verify_shards(mine, progress.update)
-    if world > 1:
-        parts: list[Any] = [None] * world
-        dist.all_gather_object(parts, problems)
-        problems = [p for part in parts for p in part]
-        if not problems:
-            cache.trust_shards(sorted(episodes))
-    if problems:
-        raise CorruptCacheError(cache.path, problems)
 
 
 def build_model(cfg: TrainConfig, info: DatasetInfo, hw: tuple[int, int]) -> nn.Module:

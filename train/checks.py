@@ -6,7 +6,7 @@ logs them as warnings (the split before the first step, the curves when it
 finishes) and the run report shows the same ones:
 
 - **small split**: fewer than ``MIN_VAL_EPISODES`` held-out episodes
-  (:func:`wam4d.store.episodes.small_split`) or fewer than
+  (:func:`small_split`) or fewer than
   :data:`MIN_VAL_WINDOWS` validation windows;
 - **alignment loss does not move**: for ``loss/motion`` and ``loss/dest``, the
   relative change between the first and the last logged line (each the mean
@@ -24,12 +24,24 @@ import json
 from pathlib import Path
 from typing import Any
 
-from wam4d.store.episodes import small_split
-
 MIN_VAL_WINDOWS = 32  # fewer validation windows and the validation loss is a handful of samples
 FLAT_CHANGE = 0.05  # relative change of an alignment loss, first to last logging window
 VAL_FACTOR = 2.0  # validation loss over training loss of the same term
 ALIGN_TERMS = ("loss/motion", "loss/dest")
+
+# Fewer held-out episodes than this and a validation figure says more about which episodes
+# were drawn than about the model (with 80 demonstrations, the default 10 % gives 8).
+MIN_VAL_EPISODES = 4
+
+
+def small_split(n_episodes: int, n_val: int, val_fraction: float, key: str = "val_fraction") -> str:
+    """Why the held-out part of a split is too small to rely on ('' when it is not, or when no
+    split was asked for); ``key`` names the setting in the advice."""
+    if val_fraction <= 0 or n_val >= MIN_VAL_EPISODES:
+        return ""
+    return (f"{n_val} of {n_episodes} episodes held out ({key} {val_fraction:g}), fewer than "
+            f"{MIN_VAL_EPISODES}: the validation figures depend on which episodes were drawn; "
+            f"collect more episodes or raise {key}")
 
 
 def split_warnings(meta: dict[str, Any], val_fraction: float) -> list[str]:

@@ -44,6 +44,7 @@ from wam4d.models.inputs import normalise_frames
 from wam4d.progress import bar, get_logger
 from wam4d.store.episodes import DatasetInfo
 from wam4d.train.data import EpisodeArrays, WindowSpec
+from wam4d.train.parallel import share
 
 SCHEMA = 1
 log = get_logger("wam4d.train")
@@ -210,15 +211,14 @@ def prepare_latents(model: nn.Module, info: DatasetInfo, dataset_digest: str, ar
     identity = latent_identity(model, info, dataset_digest, spec, hw)
     store = LatentStore(root, identity)
     episodes = sorted(starts)
-    shared = dist.is_available() and dist.is_initialized()
-    rank, world = (dist.get_rank(), dist.get_world_size()) if shared else (0, 1)
+    rank, world = share()
     todo = store.missing(episodes)
     if todo:
         log.info("store.latents: encoding %d of %d episodes into %s", len(todo), len(episodes), store.path)
         store.encode(model, arrays, spec, starts, todo[rank::world], device)
     else:
         log.info("store.latents: every episode's latents are in %s", store.path)
-    if shared:
+    if world > 1:
         dist.barrier()
     store.open(episodes, dict(enumerate(info.episode_lengths)), starts)
     return store

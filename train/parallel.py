@@ -63,6 +63,20 @@ def init_process_group(world: int, device: torch.device, parallel: str) -> bool:
     return True
 
 
+def share() -> tuple[int, int]:
+    """(rank, world) of this process in its job: (0, 1) outside torch.distributed."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def gather(obj: Any) -> list[Any]:
+    """Every process's ``obj``, in rank order (the process group's ``all_gather_object``)."""
+    parts: list[Any] = [None] * dist.get_world_size()
+    dist.all_gather_object(parts, obj)
+    return parts
+
+
 def blocks_of(model: nn.Module, option: str) -> list[str]:
     """The backbone's block names, or a config error naming ``train.<option>``."""
     return need_blocks(block_names(model), model, option)
@@ -273,5 +287,6 @@ class Sharded:
                        optim_state_dict=sharded["optim"])
 
 
-__all__ = ["Sharded", "as_float", "blocks_of", "checkpoint_blocks", "full_state",
-           "ema_objective", "init_process_group", "need_blocks", "recompute_blocks", "setup", "update_ema"]
+__all__ = ["Sharded", "as_float", "blocks_of", "checkpoint_blocks", "full_state", "ema_objective",
+           "gather", "init_process_group", "need_blocks", "recompute_blocks", "setup", "share",
+           "update_ema"]
