@@ -213,6 +213,8 @@ def prepare_latents(model: nn.Module, info: DatasetInfo, dataset_digest: str, ar
     episodes = sorted(starts)
     rank, world = share()
     todo = store.missing(episodes)
+    if world > 1:  # every rank lists what is missing before any rank writes, so the shares agree
+        dist.barrier()
     if todo:
         log.info("store.latents: encoding %d of %d episodes into %s", len(todo), len(episodes), store.path)
         store.encode(model, arrays, spec, starts, todo[rank::world], device)
