@@ -102,7 +102,8 @@ def episode_margins(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     return {"margin_db": margin, "ci": ci, "episodes": counts, "confidence": CONFIDENCE}
 
 
-def gate_document(margins: dict[str, Any], stride: int, *, dataset: str, model: str) -> dict[str, Any]:
+def gate_document(margins: dict[str, Any], stride: int, *, dataset: str, model: str,
+                  sha256: str = "") -> dict[str, Any]:
     """``gate.json``: the margin over copying, its interval and its episode count per horizon
     (keyed by frames ahead); it passes where every lower bound is above 0."""
     horizons = {str((k + 1) * stride): {"margin_db": margins["margin_db"][k], "ci": margins["ci"][k],
@@ -110,7 +111,7 @@ def gate_document(margins: dict[str, Any], stride: int, *, dataset: str, model: 
                 for k in range(len(margins["margin_db"]))}
     passes = bool(horizons) and all(h["ci"][0] > 0 for h in horizons.values())
     return {"horizons": horizons, "passes": passes, "confidence": margins["confidence"],
-            "dataset": dataset, "model": model}
+            "dataset": dataset, "model": model, "checkpoint_sha256": sha256}
 
 
 def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
@@ -129,7 +130,8 @@ def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
         if done is not None:
             return done
         name = "fresh demos" if ctx.cfg.videopred_dataset else "held-out demos"
-        episodes = {name: demo_predictions(ctx, out)}
+        demo_root, records = demo_predictions(ctx, out)
+        episodes = {name: records}
         success: dict[str, float] = {}
     else:
         conds = single_conditions(ctx.cfg, ctx.cfg.suite)
@@ -155,10 +157,10 @@ def run_videopred(ctx: Any, *, resume: bool, overwrite: bool) -> dict[str, Any]:
            "success": success}
     if ctx.cfg.videopred_source == "dataset":
         overall["margin_by_episode"] = episode_margins(every)
-        doc["dataset"] = demo_dataset(ctx)[0]
+        doc["dataset"] = demo_root
         write_json_atomic(out / "gate.json", gate_document(
             overall["margin_by_episode"], int(ctx.policy.frame_stride), dataset=doc["dataset"],
-            model=ctx.model))
+            model=ctx.model, sha256=getattr(ctx.policy, "sha256", "")))
     write_json_atomic(out / "videopred.json", doc)
     stride = int(ctx.policy.frame_stride)
     for metric in ("psnr", "ssim"):
@@ -228,9 +230,9 @@ def demo_dataset(ctx: Any) -> tuple[str, Any, list[int]]:
     return fresh, info, list(range(len(info.episode_lengths)))
 
 
-def demo_predictions(ctx: Any, out: Path) -> list[dict[str, Any]]:
+def demo_predictions(ctx: Any, out: Path) -> tuple[str, list[dict[str, Any]]]:
     """Predictions from demonstration frames (see :func:`demo_dataset`) vs the frames that
-    followed them; each record names its episode."""
+    followed them, with the dataset's root; each record names its episode."""
     from wam4d.train.data import WindowSpec, build_windows, evenly, load_episodes
 
     policy = ctx.policy
@@ -251,4 +253,4 @@ def demo_predictions(ctx: Any, out: Path) -> list[dict[str, Any]]:
         clip = list(frames[t: t + spec.span + 1])
         records.append({"episode": int(ep), "videopred": score_predictions(
             clip, [(0, pred)], policy, out_dir=str(out) if i == 0 else "", name=f"episode{ep}_t{t}")})
-    return records
+    return root, records

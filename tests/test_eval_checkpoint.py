@@ -124,6 +124,7 @@ def test_gate_on_a_fresh_collection(tmp_path, tiny_checkpoint, tiny_dataset):
         lo, hi = h["ci"]
         assert lo <= h["margin_db"] <= hi and h["episodes"] == by_episode["episodes"][k] >= 2
     assert gate["passes"] == all(h["ci"][0] > 0 for h in gate["horizons"].values())
+    assert len(gate["checkpoint_sha256"]) == 64 and gate["dataset"] == str(fresh)
 
 
 def test_episode_margins_against_scipy():
