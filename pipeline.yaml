@@ -44,6 +44,8 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # output: runs/default/train  # run directory (checkpoints, logs)
   # mode: cached  # alignment target source
   # teacher_weights: ''  # online mode: the teacher's weights file if it moved since extraction (loaded only if its sha256 is the cache's); empty = extract.teacher_args.weights if extract.output is train.cache, else the cache's path
+  # trainer: wam4d  # 'wam4d': the world action model; 'lerobot': LeRobot's own Diffusion Policy trained by lerobot-train on the same dataset, camera, state, steps, batch size and seed, the privileged state left out (an anchor; train/README.md)
+  # lerobot_args: {}  # trainer=lerobot: lerobot-train options over the anchor's CPU-sized defaults (train/lerobot_anchor.py), e.g. {policy.down_dims: [64, 128, 256]}
   # backbone: wam_dit  # backbone name (wam_dit, wan)
   # preset: default  # backbone size preset (wam_dit: tiny, small, default, base, large, xl)
   # backbone_args: {}  # backbone-specific options, validated by the backbone (wan: pretrained: <diffusers folder>, or init: random with transformer / vae / action_head configs; train/README.md)

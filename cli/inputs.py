@@ -50,7 +50,7 @@ def inputs_of(command: str, cfg: PipelineConfig, args: argparse.Namespace) -> li
         t = cfg.train
         swept = {s.split("=", 1)[0].removeprefix("train.") for s in getattr(args, "sweep", None) or []}
         out = [] if "dataset" in swept else [_dataset("train.dataset", t.dataset)]
-        if t.mode != "baseline" and not swept & {"cache", "mode"}:
+        if t.mode != "baseline" and t.trainer != "lerobot" and not swept & {"cache", "mode"}:
             out.append(_cache("train.cache", t.cache, f"train.mode={t.mode} reads its alignment "
                               "targets there: ", "train without alignment (--train.mode=baseline)"))
         return out

@@ -73,6 +73,7 @@ class Arm:
     name: str
     about: str
     overrides: dict[str, Any]
+    seeds: tuple[int, ...] = ()  # the experiment's seeds this arm trains (() = all of them)
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,14 @@ class Experiment:
 
     def arm(self, name: str) -> Arm:
         return next(a for a in self.arms if a.name == name)
+
+    def trains(self, arm: Arm, seed: int) -> bool:
+        """Whether ``arm`` has a run for training seed ``seed``."""
+        return not arm.seeds or seed in arm.seeds
+
+    def first_run(self, arm: Arm) -> str:
+        """The run key (``arm-s<seed>``) of the arm's first training seed."""
+        return f"{arm.name}-s{next(s for s in self.seeds if self.trains(arm, s))}"
 
 
 def _merge(raw: dict[str, Any], overrides: dict[str, Any], cls: type, where: str) -> None:
@@ -189,9 +198,10 @@ def _base_settings(doc: dict[str, Any], where: str) -> dict[str, Any]:
 def _read_arm(a: Any, w: str) -> Arm:
     """One arm: a name and overrides of the stage sections that arms may differ in."""
     a = _mapping(a, w)
-    extra = sorted(set(a) - {"name", "about", "overrides"})
+    extra = sorted(set(a) - {"name", "about", "overrides", "seeds"})
     if extra:
-        raise ConfigError(f"{w}: unknown key(s) {', '.join(extra)}; an arm has name, about, overrides")
+        raise ConfigError(f"{w}: unknown key(s) {', '.join(extra)}; an arm has name, about, overrides, "
+                          "seeds")
     arm_name = str(a.get("name", ""))
     if not re.fullmatch(r"[A-Za-z0-9_]+", arm_name):
         raise ConfigError(f"{w}: name {arm_name!r}: use letters, digits and '_'")
@@ -206,7 +216,11 @@ def _read_arm(a: Any, w: str) -> Arm:
     if shared:
         raise ConfigError(f"{w} ({arm_name}): {shared[0]} is shared by every arm (same demos, same "
                           "evaluation); set it under base")
-    return Arm(arm_name, str(a.get("about", "")), over)
+    seeds = a.get("seeds") or []
+    if not isinstance(seeds, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds):
+        raise ConfigError(f"{w} ({arm_name}): seeds: a list of integers (some of the experiment's seeds), "
+                          f"got {seeds!r}")
+    return Arm(arm_name, str(a.get("about", "")), over, tuple(seeds))
 
 
 def _read_arms(doc: dict[str, Any], where: str) -> list[Arm]:
@@ -302,6 +316,10 @@ def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> 
     _refuse_planned(base, arms, where)
     control, roles = _control_and_roles(doc, [a.name for a in arms], where)
     seeds = _read_seeds(doc, where)
+    for a in arms:
+        if not set(a.seeds) <= set(seeds):
+            raise ConfigError(f"{where}: arm {a.name}: seeds {list(a.seeds)} are not all among the "
+                              f"experiment's seeds {list(seeds)}")
     perts, level = _read_conditions(doc, where)
     analyses = _read_analyses(doc, where)
     reference: dict[str, Any] = {}
@@ -327,7 +345,8 @@ def arm_config(exp: Experiment, arm: Arm) -> PipelineConfig:
     raw = copy.deepcopy(exp.base)
     _merge(raw, arm.overrides, PipelineConfig, f"{exp.path}: arm {arm.name}")
     cfg = build(PipelineConfig, raw, f"{exp.path}: arm {arm.name}")
-    ev = dataclasses.replace(cfg.eval, suite=exp.perturbations, level=exp.level, policy="checkpoint")
+    policy = "lerobot" if cfg.train.trainer == "lerobot" else "checkpoint"
+    ev = dataclasses.replace(cfg.eval, suite=exp.perturbations, level=exp.level, policy=policy)
     return dataclasses.replace(cfg, eval=ev)
 
 

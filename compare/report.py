@@ -72,11 +72,13 @@ def setup_section(a: Analysis) -> str:
         rows.append([f"`{arm.name}`", role, arm.about, f"`{over}`"])
     ds = res.dataset
     ev = a.plan.sections[next(iter(a.plan.sections))]["eval"]
-    tr = {n: a.plan.sections[f"{n}-s{exp.seeds[0]}"]["train"] for n in a.arms}
+    tr = {arm.name: a.plan.sections[exp.first_run(arm)]["train"] for arm in exp.arms}
     t0 = tr[exp.control]
     text = [md_table(["arm", "role", "what it is", "overrides of the base"], rows)]
-    text.append(f"- Training seeds: {list(exp.seeds)} (every arm; seed s also fixes initialisation, "
-                "data order and noise, so arms with the same seed differ only by their settings).")
+    own = "; ".join(f"`{arm.name}` trains {list(arm.seeds)} only" for arm in exp.arms if arm.seeds)
+    text.append(f"- Training seeds: {list(exp.seeds)} ({own or 'every arm'}; seed s also fixes "
+                "initialisation, data order and noise, so arms with the same seed differ only by their "
+                "settings).")
     caveat = control_caveat(exp, tr)
     if caveat:
         text.append(f"- **Caution:** {caveat}")
@@ -87,6 +89,15 @@ def setup_section(a: Analysis) -> str:
     text.append(f"- Model: `{t0['backbone']}` preset `{t0['preset']}`, {t0['image_size']} px, "
                 f"{t0['future_frames']} future frames (stride {t0['frame_stride']}), action chunk "
                 f"{t0['action_chunk']}; {t0['steps']} steps of batch {t0['batch_size']}, lr {t0['lr']}.")
+    for name, t in tr.items():
+        if t.get("trainer") == "lerobot":
+            from wam4d.train.lerobot_anchor import anchor_options
+
+            opts = ", ".join(f"{k.removeprefix('policy.')} {v}"
+                             for k, v in anchor_options(t.get("lerobot_args")).items())
+            text.append(f"- `{name}`: LeRobot's own policy trained by `lerobot-train` "
+                        f"(`train.trainer: lerobot`, camera and `observation.state` as its only inputs), "
+                        f"{t['steps']} steps of batch {t['batch_size']}; {opts}.")
     text.append(f"- Evaluation: {ev['episodes_per_task']} episodes per task per condition (seeds "
                 f"{ev['seed']}..{ev['seed'] + ev['episodes_per_task'] - 1}, the same for every arm and "
                 f"training seed), horizon {ev['horizon']}, {ev['flow_steps']} flow steps, "

@@ -159,13 +159,16 @@ def build_plan(exp: Experiment) -> Plan:
             caches[path], cache_fp[path] = key, fp
         return path
 
-    arm_cache = {n: cache_for(c.extract, c.store) for n, c in cfgs.items() if c.train.mode != "baseline"}
+    arm_cache = {n: cache_for(c.extract, c.store) for n, c in cfgs.items()
+                 if c.train.mode != "baseline" and c.train.trainer != "lerobot"}
     ref = ""
     if {"probe", "similarity"} & set(exp.analyses):
         ref = cache_for(reference_extract(exp, control), control.store)
     runs, sections = [], {}
     for seed in exp.seeds:
         for arm in exp.arms:
+            if not exp.trains(arm, seed):
+                continue
             cfg = cfgs[arm.name]
             name = run_key(arm.name, seed)
             cache = arm_cache.get(arm.name, "")
@@ -179,7 +182,9 @@ def build_plan(exp: Experiment) -> Plan:
             # still evaluates (the record holds the absolute path it was trained on)
             ev = dataclasses.replace(cfg.eval, checkpoint=tr.output, output=str(work / "eval"),
                                      name=name, dataset=str(root), cache="")
-            kinds = ["suite"] + [a for a in ("probe", "similarity", "videopred") if a in exp.analyses]
+            # the analyses read a wam4d checkpoint's layers and video: a LeRobot anchor has the suite
+            kinds = ["suite"] + [a for a in ("probe", "similarity", "videopred")
+                                 if a in exp.analyses and cfg.train.trainer != "lerobot"]
             for kind in kinds:
                 e = dataclasses.replace(ev, cache=ref) if kind in ("probe", "similarity") else ev
                 up = [tr_fp, cache_fp[ref]] if kind in ("probe", "similarity") else [tr_fp]
@@ -294,8 +299,7 @@ def run_experiment(exp: Experiment, *, command: str, commit: bool = False) -> di
     from wam4d.compare.report import write_report
 
     plan = build_plan(exp)
-    caveat = control_caveat(exp, {arm.name: plan.sections[run_key(arm.name, exp.seeds[0])]["train"]
-                                  for arm in exp.arms})
+    caveat = control_caveat(exp, {arm.name: plan.sections[exp.first_run(arm)]["train"] for arm in exp.arms})
     if caveat:
         log.warning("%s: %s", exp.path, caveat)
     work = exp.work_dir

@@ -42,7 +42,8 @@ PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
 TRAIN_CONFIG_FILE = "train_config.json"
 
 FOLDER_HINT = ("a LeRobot pretrained-policy folder: lerobot-train writes it as "
-               "<output_dir>/checkpoints/<step>/pretrained_model (or checkpoints/last/pretrained_model)")
+               "<output_dir>/checkpoints/<step>/pretrained_model (or checkpoints/last/pretrained_model); "
+               "a `wam4d train --train.trainer=lerobot` run folder holds it under lerobot/")
 
 
 def resolve_folder(path: str | Path) -> Path:
@@ -51,7 +52,9 @@ def resolve_folder(path: str | Path) -> Path:
     path = Path(path)
     if not path.exists():
         raise Wam4dError(f"eval.checkpoint: {path} not found; set it to {FOLDER_HINT}")
-    for folder in (path, path / "pretrained_model", path / "checkpoints" / "last" / "pretrained_model"):
+    last = Path("checkpoints") / "last" / "pretrained_model"
+    # the folder, a step folder, a lerobot-train output_dir, a `wam4d train --train.trainer=lerobot` run
+    for folder in (path, path / "pretrained_model", path / last, path / "lerobot" / last):
         if (folder / CONFIG_FILE).is_file():
             break
     else:
@@ -74,6 +77,8 @@ def model_folder_name(path: Path) -> str:
         parts.pop()
     if len(parts) >= 3 and parts[-2] == "checkpoints":
         run, step = parts[-3], parts[-1]
+        if run == "lerobot" and len(parts) >= 4:  # inside a wam4d run folder: that folder's name
+            run = parts[-4]
         return run if step == "last" else f"{run}-{step}"
     return parts[-1] if parts else "model"
 

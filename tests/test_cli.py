@@ -320,6 +320,7 @@ def test_the_early_check_asks_only_for_what_the_configuration_reads():
     fields = lambda cmd, *over: [i.field for i in inputs_of(cmd, load_pipeline(None, list(over)), ns)]  # noqa: E731
     assert fields("train") == ["train.dataset", "train.cache"]
     assert fields("train", "--train.mode=baseline") == ["train.dataset"]
+    assert fields("train", "--train.trainer=lerobot") == ["train.dataset"]  # the anchor reads no cache
     assert fields("eval") == ["eval.checkpoint"]
     assert fields("eval", "--eval.policy=expert") == []
     assert fields("eval", "--eval.cache=c", "--eval.dataset=d") == [

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from fixtures_lerobot import TINY_LEROBOT_ARGS
 
 import wam4d.compare.run as compare
 import wam4d.eval.rollout as rollout
@@ -185,6 +186,46 @@ def test_control_caveat_flags_a_control_on_other_batches(tmp_path, tiny_dataset)
     doc["arms"][0]["overrides"] = {"train.align.lambda_motion": 0.0, "train.align.lambda_dest": 0.0}
     path.write_text(yaml.safe_dump(doc))
     assert caveat() == ""
+
+
+def test_an_anchor_arm_trains_with_lerobot_on_its_own_seeds(tmp_path, tiny_dataset):
+    """A LeRobot Diffusion Policy arm (train.trainer=lerobot) on one of the two seeds: trained by
+    lerobot-train, evaluated in the same suite with eval.policy=lerobot, without the analyses
+    (they read a wam4d checkpoint), kept and reported beside the control."""
+    from wam4d.configtools import ConfigError
+
+    path = tiny_experiment(tmp_path, tiny_dataset)
+    doc = yaml.safe_load(path.read_text())
+    doc["arms"][1] = {"name": "anchor", "about": "LeRobot's Diffusion Policy", "seeds": [1],
+                      "overrides": {"train": {"trainer": "lerobot", "steps": 2,
+                                              "lerobot_args": TINY_LEROBOT_ARGS}}}
+    doc.update(roles={}, analyses=["videopred"])
+    path.write_text(yaml.safe_dump(doc))
+    exp = load_experiment(path)
+    plan = compare.build_plan(exp)
+    keys = [s.key for s in plan.steps]
+    assert [k for k in keys if "anchor" in k] == ["train/anchor/s1", "suite/anchor/s1"]
+    assert "videopred/baseline/s1" in keys and not any(k.startswith("extract") for k in keys)
+    anchor_suite = plan.step("suite/anchor/s1").section
+    assert anchor_suite.policy == "lerobot" and anchor_suite.checkpoint == plan.step("train/anchor/s1").output
+    assert plan.step("suite/baseline/s1").section.policy == "checkpoint"
+    assert plan.runs == [("baseline", 0), ("baseline", 1), ("anchor", 1)]
+
+    compare.run_experiment(exp, command=f"wam4d compare {path}")
+    kept = tmp_path / "results" / "data" / "per_run" / "anchor-s1"
+    rows = list(csv.DictReader((kept / "suite.csv").open()))
+    assert {r["condition"] for r in rows} == {"clean", "noise"} and len(rows) == 4
+    train_rec = json.loads((kept / "train.json").read_text())
+    assert train_rec["steps"] == 2 and [c["step"] for c in train_rec["curve"]][-1] == 2
+    report = (tmp_path / "results" / "report.md").read_text()
+    assert "**Status: complete**" in report and "| `anchor` |" in report
+    assert "`anchor`: LeRobot's own policy trained by `lerobot-train`" in report
+    assert "`anchor` trains [1] only" in report
+
+    doc["arms"][1]["seeds"] = [2]
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError, match=r"arm anchor: seeds \[2\] are not all among"):
+        load_experiment(path)
 
 
 def test_an_experiment_name_cannot_make_its_folders_escape(tmp_path, tiny_dataset):

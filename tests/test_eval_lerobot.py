@@ -1,33 +1,33 @@
-"""eval.policy=lerobot: a tiny Diffusion Policy trained by `lerobot-train` itself on a tiny wam4d
-dataset (camera + proprioception, no privileged state), run through wam4d's rollouts and
-perturbation suite: records, identity, same seed -> same episodes, clear refusals."""
+"""train.trainer=lerobot and eval.policy=lerobot: a tiny Diffusion Policy trained by `lerobot-train`
+itself on a tiny wam4d dataset (camera + proprioception, no privileged state), run through wam4d's
+rollouts and perturbation suite: the run's record and resume, identity, same seed -> same
+episodes, clear refusals."""
 
 import copy
 import hashlib
 import json
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fixtures_collect import tiny_collect_config
+from fixtures_lerobot import TINY_LEROBOT_ARGS
 
 from wam4d.analysis.run import evaluate
 from wam4d.cli.commands import main
-from wam4d.config import EvalConfig
+from wam4d.config import EvalConfig, TrainConfig
 from wam4d.errors import Wam4dError
 from wam4d.eval.episode import act_seed
 from wam4d.eval.lerobot_policy import (
-    anchor_features_json,
     load_lerobot_policy,
     model_folder_name,
     training_dataset,
 )
 from wam4d.eval.rollout import read_episodes
 from wam4d.eval.runner import prepare
+from wam4d.train.trainer import train
 
 CAM = "observation.images.corner3"
 SIZE = 64
@@ -35,30 +35,85 @@ SIZE = 64
 CLOCKS = ("seconds", "policy_seconds")
 
 
+def anchor_config(dataset: Path, output: Path, **kw) -> TrainConfig:
+    base = dict(trainer="lerobot", dataset=str(dataset), output=str(output), steps=2, batch_size=4,
+                num_workers=0, ckpt_every=2, log_every=1, seed=0, lerobot_args=TINY_LEROBOT_ARGS)
+    return TrainConfig(**{**base, **kw})
+
+
+def pretrained(run: Path) -> Path:
+    return run / "lerobot" / "checkpoints" / "last" / "pretrained_model"
+
+
 @pytest.fixture(scope="module")
-def anchor(tmp_path_factory) -> Path:
-    """A lerobot-train output directory: 2 optimisation steps of a tiny U-Net on one reach-v3 demo."""
+def tiny_dataset(tmp_path_factory) -> Path:
     from wam4d.collect.job import collect
 
-    root = tmp_path_factory.mktemp("lerobot")
-    dataset = root / "dataset"
+    dataset = tmp_path_factory.mktemp("lerobot") / "dataset"
     collect(tiny_collect_config(dataset, tasks=("reach-v3",), episodes_per_task=1, image_size=SIZE,
                                 workers=1, sidecar=False, horizon=60))
-    out = root / "anchor"
-    cmd = [str(Path(sys.executable).with_name("lerobot-train")), "--policy.type=diffusion",
-           "--dataset.repo_id=wam4d/metaworld", f"--dataset.root={dataset}", "--dataset.video_backend=pyav",
-           f"--policy.input_features={anchor_features_json(CAM, [3, SIZE, SIZE], 8)}",
-           "--policy.vision_backbone=resnet18", "--policy.crop_shape=[56,56]",
-           "--policy.down_dims=[32,64]", "--policy.diffusion_step_embed_dim=32",
-           "--policy.spatial_softmax_num_keypoints=8", "--policy.horizon=8", "--policy.n_action_steps=4",
-           "--policy.drop_n_last_frames=3", "--policy.noise_scheduler_type=DDIM",
-           "--policy.num_inference_steps=3", "--policy.device=cpu", "--policy.push_to_hub=false",
-           "--wandb.enable=false", "--batch_size=4", "--num_workers=0", "--steps=2", "--save_freq=2",
-           "--eval_freq=0", "--seed=0", f"--output_dir={out}"]
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
+    return dataset
+
+
+@pytest.fixture(scope="module")
+def anchor(tiny_dataset) -> Path:
+    """A `wam4d train --train.trainer=lerobot` run: lerobot-train itself, 2 optimisation steps of a
+    tiny U-Net on one reach-v3 demo (camera + proprioception, no privileged state)."""
+    out = tiny_dataset.parent / "anchor"
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    train(anchor_config(tiny_dataset, out))
     return out
+
+
+def test_anchor_run_records_what_lerobot_train_was_given(tmp_path, tiny_dataset, anchor):
+    record = json.loads((anchor / "anchor.json").read_text())
+    cmd = record["sittings"][0]["command"]
+    assert Path(cmd[0]).name == "lerobot-train" and "--steps=2" in cmd and "--seed=0" in cmd
+    assert "--policy.down_dims=[32, 64]" in cmd and "--policy.vision_backbone=resnet18" in cmd
+    assert set(record["inputs"]) == {CAM, "observation.state"}  # the privileged state stays out
+    assert record["inputs"][CAM]["shape"] == [3, SIZE, SIZE] and record["steps"] == 2
+    from safetensors.torch import load_file
+
+    weights = load_file(str(pretrained(anchor) / "model.safetensors"))
+    assert record["parameters"] == sum(t.numel() for t in weights.values()) > 0
+    metrics = [json.loads(x) for x in (anchor / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in metrics] == [1, 2] and all(m["loss/action"] > 0 for m in metrics)
+    assert "stage: train" in (anchor / "train_config.yaml").read_text()
+
+    # finished: a resume runs nothing more; without --resume the used folder is refused
+    before = (anchor / "anchor.json").read_text()
+    assert train(anchor_config(tiny_dataset, anchor), resume=True) == {}
+    assert (anchor / "anchor.json").read_text() == before
+    with pytest.raises(Wam4dError, match="already holds a run; pass --resume"):
+        train(anchor_config(tiny_dataset, anchor))
+
+    # the run's own options are planned from train.*; a subset of the state cannot be fed
+    for bad, match in [({"lerobot_args": {"policy.device": "cuda"}}, "train.lerobot_args: policy.device "
+                        "is set from train"),
+                       ({"lerobot_args": {"steps": 9}}, "train.lerobot_args: steps is set from train"),
+                       ({"state_dims": (0, 1, 2, 3)}, "train.state_dims: .* cannot be given to lerobot-train")]:
+        with pytest.raises(Wam4dError, match=match):
+            train(anchor_config(tiny_dataset, tmp_path / "bad", **bad))
+
+
+def test_anchor_continues_from_its_last_checkpoint(tmp_path, tiny_dataset):
+    out = tmp_path / "run"
+    train(anchor_config(tiny_dataset, out, steps=1, ckpt_every=1))
+    step_json = out / "lerobot" / "checkpoints" / "last" / "training_state" / "training_step.json"
+    assert json.loads(step_json.read_text())["step"] == 1
+    # --resume with more steps: lerobot-train continues from step 1 (its optimiser and schedule)
+    train(anchor_config(tiny_dataset, out, steps=2, ckpt_every=1), resume=True)
+    record = json.loads((out / "anchor.json").read_text())
+    assert [s["from_step"] for s in record["sittings"]] == [0, 1]
+    assert record["sittings"][1]["command"][1:] == [
+        f"--config_path={pretrained(out) / 'train_config.json'}", "--resume=true", "--steps=2"]
+    assert json.loads(step_json.read_text())["step"] == 2
+    assert [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2]
+    # a start that left no checkpoint begins again, in place of its own lerobot folder
+    shutil.rmtree(out / "lerobot" / "checkpoints")
+    train(anchor_config(tiny_dataset, out, steps=1, ckpt_every=1), resume=True)
+    assert json.loads(step_json.read_text())["step"] == 1
+    assert json.loads((out / "anchor.json").read_text())["sittings"][-1]["from_step"] == 0
 
 
 def lerobot_cfg(tmp_path: Path, checkpoint: Path, **kw) -> EvalConfig:
@@ -75,7 +130,7 @@ def records(out: Path, model: str) -> list[dict]:
 
 
 def test_lerobot_policy_runs_the_suite_reproducibly(tmp_path, anchor, capsys):
-    folder = anchor / "checkpoints" / "last" / "pretrained_model"
+    folder = pretrained(anchor)
     config = json.loads((folder / "config.json").read_text())
     assert set(config["input_features"]) == {CAM, "observation.state"}  # no privileged state
     assert model_folder_name(folder) == model_folder_name(anchor) == "anchor"
@@ -125,7 +180,7 @@ def test_lerobot_actions_follow_the_seed(anchor):
 
 
 def test_privileged_inputs_and_missing_files_are_refused(tmp_path, anchor, capsys):
-    folder = anchor / "checkpoints" / "last" / "pretrained_model"
+    folder = pretrained(anchor)
     privileged = tmp_path / "privileged"
     shutil.copytree(folder, privileged)
     doc = json.loads((privileged / "config.json").read_text())

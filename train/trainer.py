@@ -331,6 +331,10 @@ def train(cfg: TrainConfig, *, store: StoreConfig | None = None, resume: bool = 
     ``store.latents``); returns the last logged metrics."""
     from wam4d.train.checks import curve_warnings, read_metrics, split_warnings
 
+    if cfg.trainer == "lerobot":  # LeRobot's Diffusion Policy as an anchor (lerobot_anchor.py)
+        from wam4d.train.lerobot_anchor import train_lerobot
+
+        return train_lerobot(cfg, resume=resume, overwrite=overwrite)
     trainer = Trainer(cfg, resume=resume, overwrite=overwrite, store=store)
     for warning in split_warnings(trainer.parts.meta, cfg.val_fraction) if trainer.rank == 0 else ():
         log.warning(warning)

@@ -137,6 +137,13 @@ class TrainConfig:
         "", doc="online mode: the teacher's weights file if it moved since extraction (loaded only if "
         "its sha256 is the cache's); empty = extract.teacher_args.weights if extract.output is "
         "train.cache, else the cache's path", result=False, resume=True)
+    trainer: Literal["wam4d", "lerobot"] = field(
+        "wam4d", doc="'wam4d': the world action model; 'lerobot': LeRobot's own Diffusion Policy "
+        "trained by lerobot-train on the same dataset, camera, state, steps, batch size and seed, the "
+        "privileged state left out (an anchor; train/README.md)", result="unless-default")
+    lerobot_args: dict[str, Any] = field(
+        {}, doc="trainer=lerobot: lerobot-train options over the anchor's CPU-sized defaults "
+        "(train/lerobot_anchor.py), e.g. {policy.down_dims: [64, 128, 256]}", result="unless-default")
     backbone: str = field("wam_dit", doc="backbone name (wam_dit, wan)")
     preset: str = field("default", doc="backbone size preset (wam_dit: tiny, small, default, base, large, xl)")
     backbone_args: dict[str, Any] = field(
