@@ -70,6 +70,10 @@ def test_anchor_run_records_what_lerobot_train_was_given(tmp_path, tiny_dataset,
     cmd = record["sittings"][0]["command"]
     assert Path(cmd[0]).name == "lerobot-train" and "--steps=2" in cmd and "--seed=0" in cmd
     assert "--policy.down_dims=[32, 64]" in cmd and "--policy.vision_backbone=resnet18" in cmd
+    # resized to the WAM's input (train.image_size, 64 by default), then cropped to 7/8 of it
+    assert "--policy.resize_shape=[64, 64]" in cmd and "--policy.crop_ratio=0.875" in cmd
+    config = json.loads((pretrained(anchor) / "config.json").read_text())
+    assert config["resize_shape"] == [64, 64] and config["crop_shape"] == [56, 56]
     assert set(record["inputs"]) == {CAM, "observation.state"}  # the privileged state stays out
     assert record["inputs"][CAM]["shape"] == [3, SIZE, SIZE] and record["steps"] == 2
     from safetensors.torch import load_file

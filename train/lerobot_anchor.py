@@ -40,12 +40,13 @@ LEROBOT_DIR = "lerobot"
 LOG_FILE = "lerobot_train.log"
 RECORD_FILE = "anchor.json"
 # Diffusion Policy sized for a 2-core CPU (its default U-Net and encoder have 265 M parameters, a
-# step of batch 8 takes 5.4 s here): a ResNet-18 encoder on 56-px crops, a three-level U-Net,
-# DDIM with 10 steps at inference, a short warm-up.
+# step of batch 8 takes 5.4 s here): a ResNet-18 encoder on crops of 7/8 of the image (56 px of
+# the 64 px the WAM sees; the image is first resized to train.image_size, as the WAM's is), a
+# three-level U-Net, DDIM with 10 steps at inference, a short warm-up.
 ANCHOR_DEFAULTS: dict[str, Any] = {
     "policy.type": "diffusion",
     "policy.vision_backbone": "resnet18",
-    "policy.crop_shape": [56, 56],
+    "policy.crop_ratio": 0.875,
     "policy.down_dims": [64, 128, 256],
     "policy.diffusion_step_embed_dim": 64,
     "policy.noise_scheduler_type": "DDIM",
@@ -82,6 +83,12 @@ def anchor_options(lerobot_args: dict[str, Any] | None) -> dict[str, Any]:
     return {**base, **{k.removeprefix("--"): v for k, v in given.items()}}
 
 
+def resize_shape(cfg: TrainConfig, frame_hw: tuple[int, int]) -> list[int]:
+    """The image size the WAM of ``cfg`` sees: ``train.image_size`` high, the aspect kept."""
+    h, w = frame_hw
+    return [cfg.image_size, max(1, round(cfg.image_size * w / h))]
+
+
 def _value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -90,9 +97,9 @@ def _value(v: Any) -> str:
     return str(v)
 
 
-def dataset_inputs(cfg: TrainConfig) -> tuple[str, str]:
-    """The dataset's repo id and ``--policy.input_features``: the run's camera (at the dataset's
-    resolution) and the whole state feature, nothing else."""
+def dataset_inputs(cfg: TrainConfig) -> tuple[str, str, list[int]]:
+    """The dataset's repo id, ``--policy.input_features`` (the run's camera at the dataset's
+    resolution and the whole state feature, nothing else) and the size the image is resized to."""
     from wam4d.eval.lerobot_policy import anchor_features_json
     from wam4d.store.episodes import inspect_dataset
 
@@ -101,7 +108,8 @@ def dataset_inputs(cfg: TrainConfig) -> tuple[str, str]:
                          "which feeds the whole state feature; use [] with train.trainer=lerobot")
     info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key)
     h, w = info.frame_hw
-    return info.repo_id, anchor_features_json(info.camera, [3, h, w], info.state_dim)
+    return info.repo_id, anchor_features_json(info.camera, [3, h, w], info.state_dim), \
+        resize_shape(cfg, info.frame_hw)
 
 
 def command(cfg: TrainConfig, out: Path, *, resume_from: Path | None = None) -> list[str]:
@@ -114,14 +122,17 @@ def command(cfg: TrainConfig, out: Path, *, resume_from: Path | None = None) -> 
         # lerobot's own record of the run, with train.steps (which --resume may raise) over it
         return [str(exe), f"--config_path={resume_from}", "--resume=true", f"--steps={cfg.steps}"]
     device = cfg.device if cfg.device != "auto" else ("cuda" if _cuda() else "cpu")
-    repo_id, features = dataset_inputs(cfg)
+    repo_id, features, size = dataset_inputs(cfg)
+    # a Diffusion Policy is resized to the WAM's input size unless lerobot_args say otherwise
+    given = lerobot_args(cfg)
+    options = {**({"policy.resize_shape": size} if given["policy.type"] == "diffusion" else {}), **given}
     planned = {"dataset.repo_id": repo_id, "dataset.root": str(Path(cfg.dataset).resolve()),
                "dataset.video_backend": cfg.video_backend, "policy.input_features": features,
                "policy.device": device, "policy.push_to_hub": False, "steps": cfg.steps,
                "batch_size": cfg.batch_size, "seed": cfg.seed, "num_workers": cfg.num_workers,
                "save_freq": min(cfg.ckpt_every, cfg.steps), "log_freq": cfg.log_every, "eval_freq": 0,
                "wandb.enable": False, "output_dir": str(out / LEROBOT_DIR), "job_name": out.name}
-    return [str(exe), *(f"--{k}={_value(v)}" for k, v in {**lerobot_args(cfg), **planned}.items())]
+    return [str(exe), *(f"--{k}={_value(v)}" for k, v in {**options, **planned}.items())]
 
 
 def _cuda() -> bool:
@@ -216,7 +227,8 @@ def train_lerobot(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = F
 
     record.update({"lerobot": version("lerobot"), "parameters": parameter_count(out), "steps": cfg.steps,
                    "seconds": round(sum(s["seconds"] for s in record["sittings"]), 1),
-                   "inputs": json.loads(dataset_inputs(cfg)[1]), "lerobot_args": lerobot_args(cfg)})
+                   "inputs": json.loads(dataset_inputs(cfg)[1]), "resize_shape": dataset_inputs(cfg)[2],
+                   "lerobot_args": lerobot_args(cfg)})
     write_json_atomic(record_path, record)
     return last
 
