@@ -388,7 +388,9 @@ def control_caveat(exp: Experiment, train_sections: dict[str, dict[str, Any]]) -
     online arm only on the windows inside one teacher clip: the two see different
     batches, so their difference is not the alignment's alone.
     """
-    modes = {name: d.get("mode") for name, d in train_sections.items()}
+    # a LeRobot anchor (train.trainer: lerobot) reads no teacher clips: it counts as baseline here
+    modes = {name: "baseline" if d.get("trainer") == "lerobot" else d.get("mode")
+             for name, d in train_sections.items()}
     if modes.get(exp.control) != "baseline":
         return ""
     aligned = sorted(n for n, m in modes.items() if m != "baseline")

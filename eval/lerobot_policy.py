@@ -75,6 +75,8 @@ def model_folder_name(path: Path) -> str:
     parts = list(path.parts)
     if parts and parts[-1] == "pretrained_model":
         parts.pop()
+    if len(parts) >= 2 and parts[-1] == "lerobot":  # the lerobot folder of a wam4d run: the run's name
+        parts.pop()
     if len(parts) >= 3 and parts[-2] == "checkpoints":
         run, step = parts[-3], parts[-1]
         if run == "lerobot" and len(parts) >= 4:  # inside a wam4d run folder: that folder's name

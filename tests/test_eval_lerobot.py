@@ -27,6 +27,7 @@ from wam4d.eval.lerobot_policy import (
 )
 from wam4d.eval.rollout import read_episodes
 from wam4d.eval.runner import prepare
+from wam4d.outputs import claim_output
 from wam4d.train.trainer import train
 
 CAM = "observation.images.corner3"
@@ -91,10 +92,26 @@ def test_anchor_run_records_what_lerobot_train_was_given(tmp_path, tiny_dataset,
     with pytest.raises(Wam4dError, match="already holds a run; pass --resume"):
         train(anchor_config(tiny_dataset, anchor))
 
+    # a setting that defines the result cannot change on --resume; nothing is written then
+    with pytest.raises(Wam4dError, match=r"--resume: .* train.seed: 0 -> 1"):
+        train(anchor_config(tiny_dataset, anchor, seed=1), resume=True)
+    assert (anchor / "anchor.json").read_text() == before
+
+    # a run folder of the WAM is not continued (nor emptied) as an anchor
+    wam_run = tmp_path / "wam_run"
+    claim_output(wam_run, "train")
+    (wam_run / "train_config.yaml").write_text("stage: train\nconfig: {}\nrun: {}\n")
+    (wam_run / "metrics.jsonl").write_text('{"step": 20}\n')
+    with pytest.raises(Wam4dError, match="cannot be continued as a train.trainer=lerobot run"):
+        train(anchor_config(tiny_dataset, wam_run), resume=True)
+    assert (wam_run / "metrics.jsonl").read_text() == '{"step": 20}\n'
+
     # the run's own options are planned from train.*; a subset of the state cannot be fed
     for bad, match in [({"lerobot_args": {"policy.device": "cuda"}}, "train.lerobot_args: policy.device "
                         "is set from train"),
                        ({"lerobot_args": {"steps": 9}}, "train.lerobot_args: steps is set from train"),
+                       ({"lerobot_args": {"rename_map": {"observation.environment_state": "observation.state"}}},
+                        "train.lerobot_args: rename_map is not an option of the policy"),
                        ({"state_dims": (0, 1, 2, 3)}, "train.state_dims: .* cannot be given to lerobot-train")]:
         with pytest.raises(Wam4dError, match=match):
             train(anchor_config(tiny_dataset, tmp_path / "bad", **bad))
@@ -109,8 +126,9 @@ def test_anchor_continues_from_its_last_checkpoint(tmp_path, tiny_dataset):
     train(anchor_config(tiny_dataset, out, steps=2, ckpt_every=1), resume=True)
     record = json.loads((out / "anchor.json").read_text())
     assert [s["from_step"] for s in record["sittings"]] == [0, 1]
-    assert record["sittings"][1]["command"][1:] == [
-        f"--config_path={pretrained(out) / 'train_config.json'}", "--resume=true", "--steps=2"]
+    resumed = record["sittings"][1]["command"]
+    assert resumed[1:3] == [f"--config_path={pretrained(out) / 'train_config.json'}", "--resume=true"]
+    assert "--steps=2" in resumed and f"--output_dir={(out / 'lerobot').resolve()}" in resumed
     assert json.loads(step_json.read_text())["step"] == 2
     assert [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2]
     # a start that left no checkpoint begins again, in place of its own lerobot folder

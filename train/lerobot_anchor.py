@@ -58,7 +58,9 @@ PLANNED = {"dataset.repo_id", "dataset.root", "dataset.video_backend", "policy.i
            "policy.device", "policy.push_to_hub", "steps", "batch_size", "seed", "num_workers",
            "save_freq", "log_freq", "eval_freq", "output_dir", "resume", "config_path", "job_name",
            "wandb.enable"}
-_METRIC = re.compile(r"\b(loss|grdn|lr|updt_s|data_s):([-+0-9.eE]+)")
+# lerobot-train options the anchor may set (others could feed it other inputs, e.g. rename_map)
+ALLOWED = ("policy.", "optimizer.", "scheduler.", "use_policy_training_preset")
+_METRIC = re.compile(r"\b(loss|grdn|lr|updt_s|data_s):(-?inf|nan|[-+0-9.eE]+)")
 
 
 def lerobot_args(cfg: TrainConfig) -> dict[str, Any]:
@@ -74,13 +76,18 @@ def anchor_options(lerobot_args: dict[str, Any] | None) -> dict[str, Any]:
         if not isinstance(key, str) or not re.fullmatch(r"[A-Za-z_][\w.]*", key):
             raise Wam4dError(f"train.lerobot_args: {key!r} is not a lerobot-train option "
                              "(dotted names such as policy.down_dims)")
-    planned = sorted(k.removeprefix("--") for k in given if k.removeprefix("--") in PLANNED)
+    planned = sorted(k for k in given if k in PLANNED)
     if planned:
         raise Wam4dError(f"train.lerobot_args: {planned[0]} is set from train.* (dataset, camera, "
                          "steps, batch_size, seed, num_workers, ckpt_every, output); remove it")
+    other = sorted(k for k in given if not k.startswith(ALLOWED))
+    if other:
+        raise Wam4dError(f"train.lerobot_args: {other[0]} is not an option of the policy, optimiser or "
+                         "scheduler (policy.*, optimizer.*, scheduler.*); the anchor's data and inputs "
+                         "are set from train.*")
     kind = str(given.get("policy.type", "diffusion"))
     base = ANCHOR_DEFAULTS if kind == "diffusion" else {"policy.type": kind}
-    return {**base, **{k.removeprefix("--"): v for k, v in given.items()}}
+    return {**base, **given}
 
 
 def resize_shape(cfg: TrainConfig, frame_hw: tuple[int, int]) -> list[int]:
@@ -118,20 +125,22 @@ def command(cfg: TrainConfig, out: Path, *, resume_from: Path | None = None) -> 
     if not exe.exists():
         raise Wam4dError(f"train.trainer=lerobot: {exe} not found; install the project with "
                          "`make setup` (lerobot is a dependency)")
-    if resume_from is not None:
-        # lerobot's own record of the run, with train.steps (which --resume may raise) over it
-        return [str(exe), f"--config_path={resume_from}", "--resume=true", f"--steps={cfg.steps}"]
     device = cfg.device if cfg.device != "auto" else ("cuda" if _cuda() else "cpu")
+    # what --resume may change (train.* fields declared resumable), given again on a resume
+    resumable = {"policy.device": device, "steps": cfg.steps, "num_workers": cfg.num_workers,
+                 "save_freq": min(cfg.ckpt_every, cfg.steps), "log_freq": cfg.log_every,
+                 "output_dir": str((out / LEROBOT_DIR).resolve())}
+    if resume_from is not None:  # lerobot's own record of the run, those settings over it
+        return [str(exe), f"--config_path={resume_from}", "--resume=true",
+                *(f"--{k}={_value(v)}" for k, v in resumable.items())]
     repo_id, features, size = dataset_inputs(cfg)
     # a Diffusion Policy is resized to the WAM's input size unless lerobot_args say otherwise
     given = lerobot_args(cfg)
     options = {**({"policy.resize_shape": size} if given["policy.type"] == "diffusion" else {}), **given}
     planned = {"dataset.repo_id": repo_id, "dataset.root": str(Path(cfg.dataset).resolve()),
                "dataset.video_backend": cfg.video_backend, "policy.input_features": features,
-               "policy.device": device, "policy.push_to_hub": False, "steps": cfg.steps,
-               "batch_size": cfg.batch_size, "seed": cfg.seed, "num_workers": cfg.num_workers,
-               "save_freq": min(cfg.ckpt_every, cfg.steps), "log_freq": cfg.log_every, "eval_freq": 0,
-               "wandb.enable": False, "output_dir": str(out / LEROBOT_DIR), "job_name": out.name}
+               "policy.push_to_hub": False, "batch_size": cfg.batch_size, "seed": cfg.seed,
+               "eval_freq": 0, "wandb.enable": False, "job_name": out.name, **resumable}
     return [str(exe), *(f"--{k}={_value(v)}" for k, v in {**options, **planned}.items())]
 
 
@@ -178,9 +187,9 @@ def _run(cmd: list[str], out: Path, cfg: TrainConfig, start_step: int) -> dict[s
         for line in proc.stdout:
             logf.write(line)
             found = dict(_METRIC.findall(line)) if "step:" in line else {}
-            if "loss" in found:
-                step = min(cfg.steps, step + cfg.log_every)
-                last = {"loss/action": float(found["loss"]),
+            if "loss" in found:  # lerobot logs the steps that are multiples of log_every
+                step = min(cfg.steps, (step // cfg.log_every + 1) * cfg.log_every)
+                last = {"loss/total": float(found["loss"]), "loss/action": float(found["loss"]),
                         "time/step_s": float(found.get("updt_s", 0)) + float(found.get("data_s", 0))}
                 metrics.write(json.dumps({"step": step, **last}) + "\n")
                 metrics.flush()
@@ -193,6 +202,39 @@ def _run(cmd: list[str], out: Path, cfg: TrainConfig, start_step: int) -> dict[s
     return last
 
 
+def continuation(out: Path, cfg: TrainConfig) -> int:
+    """The step the anchor run in ``out`` continues from (0: its start saved no checkpoint);
+    refused, before anything is written, for a folder that is not such a run, for settings that
+    differ from the run's, and for checkpoints without lerobot's ``last`` link."""
+    import yaml
+
+    from wam4d.configtools import to_dict
+    from wam4d.outputs import marker_problem
+    from wam4d.train.resume import RESUMABLE, recorded_config
+
+    record = out / "train_config.yaml"
+    doc = yaml.safe_load(record.read_text()) if record.is_file() else None
+    why = marker_problem(out, "train") or (
+        None if isinstance(doc, dict) and (doc.get("run") or {}).get("trainer") == "lerobot"
+        else "its train_config.yaml does not record a lerobot anchor")
+    if why:
+        raise Wam4dError(f"train.output: {out} cannot be continued as a train.trainer=lerobot run: {why}; "
+                         "choose another train.output (or --overwrite a run of this trainer)")
+    saved, now = recorded_config(doc.get("config") or {}), to_dict(cfg)
+    diffs = [k for k in now if k not in RESUMABLE and saved.get(k) != now[k]]
+    if diffs:
+        raise Wam4dError(f"--resume: {out} was trained with different "
+                         + "; ".join(f"train.{k}: {saved.get(k)!r} -> {now[k]!r}" for k in diffs)
+                         + "; use the same settings or start another run (--overwrite)")
+    done = finished_step(out)
+    steps_dir = out / LEROBOT_DIR / "checkpoints"
+    if not done and steps_dir.is_dir() and any(steps_dir.iterdir()):
+        raise Wam4dError(f"--resume: {steps_dir} holds checkpoints but no `last` link to the newest "
+                         "(lerobot stopped while saving); link `last` to the newest complete one, or "
+                         "--overwrite")
+    return done
+
+
 def train_lerobot(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False) -> dict[str, float]:
     """Train (or continue) the anchor of ``cfg``; returns the last logged metrics."""
     lerobot_args(cfg), dataset_inputs(cfg)  # bad settings fail before anything is written
@@ -201,16 +243,16 @@ def train_lerobot(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = F
                                 [cfg.dataset], resume=resume, overwrite=overwrite)
     from wam4d.store import dataset_id
 
+    done = continuation(out, cfg) if continuing else 0
     ident = dataset_id.verify(cfg.dataset)  # lerobot reads only bytes verified against the record
     log.info("train.dataset: %d files verified", ident["num_files"])
     claim_output(out, "train")
-    done = finished_step(out) if continuing else 0
+    write_resolved_config(out, "train", cfg, extra={"run": {"trainer": "lerobot", "dataset": ident}})
     if continuing and not done and (out / LEROBOT_DIR).exists():
-        shutil.rmtree(out / LEROBOT_DIR)  # a start without any checkpoint: begin again
+        shutil.rmtree(out / LEROBOT_DIR)  # its own start that saved no checkpoint: begin again
     if done >= cfg.steps:
         log.info("%s: lerobot-train finished all %d steps earlier", out, cfg.steps)
         return {}
-    write_resolved_config(out, "train", cfg, extra={"run": {"trainer": "lerobot", "dataset": ident}})
     resume_from = (out / LEROBOT_DIR / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
                    if done else None)
     cmd = command(cfg, out, resume_from=resume_from)
