@@ -10,7 +10,7 @@ name: metaworld_cpu_v3_recipe
 description: >
   The recipe of the v3 study, over six training seeds. The default WAM (wam_dit preset
   `default`: width 128, 4 blocks, 64 px) with 16-pixel patches (4 x 4 per frame, 58 tokens),
-  actions normalised to [-1, 1] by min-max, 4,000 steps of batch 32, trained without alignment
+  actions normalised to [-1, 1] by min-max, 4,000 steps of batch 64, trained without alignment
   on scripted Meta-World demonstrations of button-press and drawer-open (40 each, as the v2
   study collects them). Every run is evaluated on the same 50 episodes per task, clean and
   under the v2 study's four perturbation dimensions at level 2.
@@ -26,7 +26,6 @@ base:
     patch: 16
     action_norm: minmax
     steps: 4000
-    batch_size: 32
     ckpt_every: 500
     val_every: 500
   eval:
@@ -60,10 +59,11 @@ notes: |
   clean, <= 20 min of training per seed on the idle 2-core CPU, and the perturbed average
   beside it.
 
-  **Why 4,000 steps of batch 32.** At batch 64, 2,000 steps gave 87 / 73 / 89 % over three
-  seeds (no task below 72 %) and 4,000 steps 100 and 98 % over two (README.md, fourth round). A
-  step of batch 64 took 0.30-0.42 s on the idle machine (medians in four sittings), so 4,000 of
-  them take 20-28 min, over the budget, and 3,000 take 15-21 min. A step of batch 32 costs 0.58
-  of one of batch 64 (0.178 against 0.305 s, measured together): 4,000 steps of batch 32 take
-  12-17 min. They keep the number of updates of the 4,000-step runs, which is what let seed 2
-  find the button (its attention on the object grows with every update), with half the samples.
+  **Why 4,000 steps of batch 64.** At batch 64, 2,000 steps gave 87 / 73 / 89 % over three
+  seeds (no task below 72 %) and 4,000 steps 100 and 98 % over seeds 2 and 1 (README.md, fourth
+  round). 4,000 steps of batch 32, the cheaper schedule tried first in this experiment, gave
+  97 % on seed 0 but 66 % on seed 1 (drawer-open 40 %): half the samples lose the hard seed
+  (README.md, fifth round; its runs are kept in levers/batch32_4000/). A step of batch 64 took
+  0.29-0.42 s on the idle machine in five sittings (the machine's speed varies by that much
+  from one sitting to the next), so 4,000 steps take 19-28 min against the 20-min budget; the
+  train step times of every run are in the report.
