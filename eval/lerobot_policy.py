@@ -31,6 +31,7 @@ import numpy as np
 
 from wam4d.errors import Wam4dError
 from wam4d.store.dataset_meta import IMAGE_PREFIX
+from wam4d.train.lerobot_anchor import anchor_features_json
 
 PRIVILEGED_KEY = "observation.environment_state"
 STATE_KEY = "observation.state"
@@ -87,14 +88,6 @@ def model_folder_name(path: Path) -> str:
 
 def _features(doc: dict[str, Any], name: str) -> dict[str, dict[str, Any]]:
     return {str(k): dict(v) for k, v in (doc.get(name) or {}).items()}
-
-
-def anchor_features_json(image_key: str, shape: list[int], state_dim: int) -> str:
-    """The ``--policy.input_features`` value that gives lerobot-train only the camera and the
-    proprioceptive state (eval/README.md)."""
-    feats = {image_key: {"type": "VISUAL", "shape": list(shape)},
-             STATE_KEY: {"type": "STATE", "shape": [state_dim]}}
-    return json.dumps(feats)
 
 
 def check_features(doc: dict[str, Any], where: Path) -> tuple[str, list[int], int, int]:

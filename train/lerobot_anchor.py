@@ -104,10 +104,17 @@ def _value(v: Any) -> str:
     return str(v)
 
 
+def anchor_features_json(image_key: str, shape: list[int], state_dim: int) -> str:
+    """The ``--policy.input_features`` value that gives lerobot-train only the camera and the
+    proprioceptive state (the policy inputs ``eval.policy=lerobot`` accepts)."""
+    feats = {image_key: {"type": "VISUAL", "shape": list(shape)},
+             "observation.state": {"type": "STATE", "shape": [state_dim]}}
+    return json.dumps(feats)
+
+
 def dataset_inputs(cfg: TrainConfig) -> tuple[str, str, list[int]]:
     """The dataset's repo id, ``--policy.input_features`` (the run's camera at the dataset's
     resolution and the whole state feature, nothing else) and the size the image is resized to."""
-    from wam4d.eval.lerobot_policy import anchor_features_json
     from wam4d.store.episodes import inspect_dataset
 
     if cfg.state_dims:
@@ -275,4 +282,4 @@ def train_lerobot(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = F
     return last
 
 
-__all__ = ["ANCHOR_DEFAULTS", "anchor_options", "command", "lerobot_args", "parameter_count", "train_lerobot"]
+__all__ = ["ANCHOR_DEFAULTS", "anchor_features_json", "anchor_options", "command", "lerobot_args", "parameter_count", "train_lerobot"]
