@@ -244,7 +244,8 @@ def continuation(out: Path, cfg: TrainConfig) -> int:
 
 def train_lerobot(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = False) -> dict[str, float]:
     """Train (or continue) the anchor of ``cfg``; returns the last logged metrics."""
-    lerobot_args(cfg), dataset_inputs(cfg)  # bad settings fail before anything is written
+    lerobot_args(cfg)  # bad settings fail before anything is written
+    _, features, size = dataset_inputs(cfg)
     out = Path(cfg.output)
     continuing = prepare_output(cfg.output, "train.output", "train", {"train.dataset": cfg.dataset},
                                 [cfg.dataset], resume=resume, overwrite=overwrite)
@@ -276,7 +277,7 @@ def train_lerobot(cfg: TrainConfig, *, resume: bool = False, overwrite: bool = F
 
     record.update({"lerobot": version("lerobot"), "parameters": parameter_count(out), "steps": cfg.steps,
                    "seconds": round(sum(s["seconds"] for s in record["sittings"]), 1),
-                   "inputs": json.loads(dataset_inputs(cfg)[1]), "resize_shape": dataset_inputs(cfg)[2],
+                   "inputs": json.loads(features), "resize_shape": size,
                    "lerobot_args": lerobot_args(cfg)})
     write_json_atomic(record_path, record)
     return last
