@@ -41,6 +41,7 @@ import numpy as np
 
 from wam4d.collect.recording import Recording
 from wam4d.config import CollectConfig
+from wam4d.envs.simulators import STATE_CONVENTIONS, STATE_CONVENTIONS_BEFORE_RECORDED
 from wam4d.errors import Wam4dError
 from wam4d.outputs import (
     check_removable,
@@ -203,7 +204,7 @@ def _prepare_output(cfg: CollectConfig, resume: bool, overwrite: bool) -> tuple[
             if diff:
                 raise Wam4dError(f"{parts}: cannot resume, collect.{diff[0]} changed "
                                  f"({old.get(diff[0])!r} -> {mine.get(diff[0])!r}); use --overwrite")
-            _check_demo_scenes(parts, old, mine["demo_scenes"])
+            _check_recorded(parts, old, mine)
     if not has_content(parts):
         claim_output(parts, "collect")
     write_json_atomic(parts / "collect_config.json", _parts_config(cfg))
@@ -212,26 +213,40 @@ def _prepare_output(cfg: CollectConfig, resume: bool, overwrite: bool) -> tuple[
 
 def _parts_config(cfg: CollectConfig) -> dict[str, Any]:
     """What the parts folder records about how its episodes were made (checked on resume)."""
-    return {**asdict(cfg), "demo_scenes": benchmark(cfg).DEMO_SCENES}
+    bench = benchmark(cfg)
+    return {**asdict(cfg), "demo_scenes": bench.DEMO_SCENES, **_state_record(bench.NAME)}
 
 
-# Where parts recorded without a ``demo_scenes`` field started their episodes: Meta-World has
-# always used one scene per seed; LIBERO parts that old started in the fixed evaluation scenes.
+def _state_record(name: str) -> dict[str, str]:
+    """The state convention, recorded where it is not what an unrecorded dataset of the benchmark
+    has (so Meta-World datasets stay byte-identical to those made before the field existed)."""
+    mine = STATE_CONVENTIONS[name]
+    return {"state_convention": mine} if mine != STATE_CONVENTIONS_BEFORE_RECORDED[name] else {}
+
+
+# What parts recorded before a field existed did: Meta-World has always used one scene per
+# seed; LIBERO parts that old started in the fixed evaluation scenes. The states' conventions
+# are envs/simulators.py's.
 _DEMO_SCENES_BEFORE_RECORDED = {"metaworld": "seeded", "libero": "init"}
 
 
-def _check_demo_scenes(parts: Path, old: dict[str, Any], mine: str) -> None:
-    """Refuse to resume parts whose episodes started in other scenes than new ones would:
-    the assembled dataset records one ``demo_scenes`` for all of its episodes."""
-    recorded = "demo_scenes" in old
-    theirs = old["demo_scenes"] if recorded else _DEMO_SCENES_BEFORE_RECORDED.get(old["benchmark"])
-    if theirs != mine:
-        where = (f"its episodes started in {theirs!r} scenes" if recorded else
-                 f"its collect_config.json does not record where its episodes started ({old['benchmark']} "
-                 f"parts that old started in {theirs!r} scenes)")
-        raise Wam4dError(f"{parts}: cannot resume, {where} and new ones start in {mine!r} scenes (a "
-                         "dataset records one demo_scenes for all episodes); use --overwrite to record "
-                         "them all again")
+def _check_recorded(parts: Path, old: dict[str, Any], mine: dict[str, Any]) -> None:
+    """Refuse to resume parts whose episodes were made otherwise than new ones would be (where
+    they started, how their state is computed): the assembled dataset records one value of
+    each for all of its episodes."""
+    before = {"demo_scenes": _DEMO_SCENES_BEFORE_RECORDED,
+              "state_convention": STATE_CONVENTIONS_BEFORE_RECORDED}
+    for field, assumed in before.items():
+        recorded = field in old
+        theirs = old[field] if recorded else assumed.get(old["benchmark"])
+        new = mine.get(field, assumed.get(mine["benchmark"]))
+        if theirs != new:
+            where = (f"its episodes have {field} {theirs!r}" if recorded else
+                     f"its collect_config.json does not record {field} ({old['benchmark']} parts that "
+                     f"old have {theirs!r})")
+            raise Wam4dError(f"{parts}: cannot resume, {where} and new ones would have {new!r} (a "
+                             f"dataset records one {field} for all episodes); use --overwrite to record "
+                             "them all again")
 
 
 def remove_outputs(cfg: CollectConfig) -> None:
@@ -325,7 +340,7 @@ def provenance(cfg: CollectConfig, markers: list[dict[str, Any]], episodes: list
         "cameras": cams, "image_size": cfg.image_size, "codec": cfg.codec, "fps": fps,
         "image_orientation": bench.ORIENTATION, "state": bench.STATE_DOC,
         "episodes": episodes, "demo_seeds": demo_seeds, "tried_seeds": tried_seeds,
-        "demo_scenes": bench.DEMO_SCENES,
+        "demo_scenes": bench.DEMO_SCENES, **_state_record(bench.NAME),
         "failed_attempts": failed, "expert_success": expert,
         "unsolved_tasks": [t for t in cfg.tasks if not demo_seeds[t]],
         "sidecar": SIDECAR_NAME if cfg.sidecar else None,

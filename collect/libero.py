@@ -22,7 +22,8 @@ evaluation uses, as LIBERO's own demonstrations were recorded apart from its
 evaluation scenes; the provenance records this as ``demo_scenes``.
 
 The dataset keeps ``observation.state`` = end-effector position, axis-angle
-orientation and both gripper fingers (8-d, as LeRobot's LIBERO datasets) and
+orientation (robosuite's ``quat2axisangle``, recorded as ``state_convention``)
+and both gripper fingers (8-d, as LeRobot's LIBERO datasets) and
 the 7-d delta end-effector ``action``; there is no environment-state column
 (the simulator state's size differs between scenes). The task of every frame
 is the env's instruction.

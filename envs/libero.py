@@ -184,14 +184,17 @@ def scene_ids(seeds: list[int] | tuple[int, ...], source: str = "init",
     return {f"sampled:{int(s)}" for s in seeds}
 
 
-def _axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Axis-angle vector of a unit quaternion (x, y, z, w), angle in [0, pi]."""
+def axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a unit quaternion (x, y, z, w), as robosuite's ``quat2axisangle``
+    and LeRobot's LIBERO processor compute it: angle ``2 acos(w)`` in [0, 2 pi], the quaternion
+    taken as given (no flip to w >= 0, which would make the state jump where w changes sign, as
+    it does for a gripper pointing down)."""
     q = np.asarray(quat_xyzw, dtype=np.float64)
-    q = q * (1.0 if q[3] >= 0 else -1.0)
-    s = float(np.linalg.norm(q[:3]))
-    if s < 1e-9:
+    w = float(np.clip(q[3], -1.0, 1.0))
+    den = float(np.sqrt(1.0 - w * w))
+    if den < 1e-9:
         return np.zeros(3)
-    return q[:3] / s * 2.0 * np.arctan2(s, q[3])
+    return q[:3] * (2.0 * np.arccos(w)) / den
 
 
 class LiberoTask:
@@ -296,7 +299,7 @@ class LiberoTask:
         if self._raw is None:
             raise RuntimeError("call reset() first")
         raw = self._raw
-        return np.concatenate([raw["robot0_eef_pos"], _axis_angle(raw["robot0_eef_quat"]),
+        return np.concatenate([raw["robot0_eef_pos"], axis_angle(raw["robot0_eef_quat"]),
                                raw["robot0_gripper_qpos"]]).astype(np.float32)
 
     # -- rendering --------------------------------------------------------

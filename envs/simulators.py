@@ -24,6 +24,13 @@ BENCHMARKS = ("metaworld", "libero")
 ACTION_DIMS = {"metaworld": 4, "libero": 7}
 LABELS = {"metaworld": "Meta-World", "libero": "LIBERO"}
 
+# How each benchmark's 8-d state is computed, recorded by ``wam4d collect`` in the dataset's
+# provenance (``state_convention``). LIBERO's orientation is robosuite's / LeRobot's axis-angle
+# (envs/libero.py: axis_angle). Datasets recorded before the field existed flipped LIBERO's
+# quaternion to w >= 0 first, so their state jumps where a gripper pointing down sits.
+STATE_CONVENTIONS = {"metaworld": "hand-gripper", "libero": "robosuite-axis-angle"}
+STATE_CONVENTIONS_BEFORE_RECORDED = {"metaworld": "hand-gripper", "libero": "w-positive-axis-angle"}
+
 
 def check(benchmark: str) -> str:
     if benchmark not in BENCHMARKS:
@@ -117,3 +124,26 @@ def of_dataset(provenance: dict[str, Any] | None, action_dim: int, where: str) -
                          f"({', '.join(f'{LABELS[b]}: {d}' for b, d in ACTION_DIMS.items())}); "
                          "set eval.dataset to the training dataset (its provenance names the benchmark)")
     return by_dim[0]
+
+
+def state_convention(provenance: dict[str, Any], benchmark: str) -> str:
+    """How the state of a dataset of ``benchmark`` was computed: recorded, else what collect did
+    before it recorded it."""
+    return str(provenance.get("state_convention") or STATE_CONVENTIONS_BEFORE_RECORDED[benchmark])
+
+
+def check_state_convention(provenance: dict[str, Any] | None, dataset: str, where: str) -> None:
+    """Refuse a dataset whose state is computed otherwise than its simulator computes it now (a
+    policy trained on it would be fed states it never saw); one without provenance, or of no
+    benchmark known here, passes."""
+    prov = provenance or {}
+    benchmark = prov.get("benchmark") or prov.get("source")
+    if benchmark not in BENCHMARKS:
+        return
+    theirs, mine = state_convention(prov, benchmark), STATE_CONVENTIONS[benchmark]
+    if theirs != mine:
+        raise Wam4dError(
+            f"{where}: dataset {dataset} holds {LABELS[benchmark]} states of convention {theirs!r}, the "
+            f"simulator now gives {mine!r} (the end-effector orientation as robosuite's and LeRobot's "
+            "axis-angle, without the old flip to w >= 0); a policy trained on it would see states it "
+            "never learnt: collect the dataset again (wam4d collect --overwrite) and train on that")

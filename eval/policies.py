@@ -198,9 +198,10 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
     for attr in ("step", "sha256", "fingerprint", "mode"):
         if getattr(policy, attr, None) is not None:
             identity[attr] = getattr(policy, attr)
-    from wam4d.envs.simulators import of_dataset
+    from wam4d.envs.simulators import check_state_convention, of_dataset
 
     benchmark = of_dataset(prov, int(getattr(policy, "action_dim", 0) or 0), path)
+    check_state_convention(prov, dataset, f"eval.checkpoint {path}")
     return PolicyInfo(tasks=tuple(policy.tasks), camera=camera_name(key, prov), camera_key=key,
                       image_size=size, dataset_root=dataset if prov is not None else "",
                       codec=codec, demo_seeds=seeds, identity=identity, benchmark=benchmark,
@@ -210,7 +211,7 @@ def checkpoint_info(policy: Any, path: str, dataset_override: str = "") -> Polic
 def lerobot_info(policy: Any, path: str, dataset_override: str = "") -> PolicyInfo:
     """Facts about a loaded LeRobot policy, its training data read from ``train_config.json``
     and the dataset's wam4d collect provenance (``eval.dataset`` overrides the dataset)."""
-    from wam4d.envs.simulators import of_dataset
+    from wam4d.envs.simulators import check_state_convention, of_dataset
     from wam4d.eval.lerobot_policy import STATE_KEY, identity, training_dataset
     from wam4d.store.dataset_meta import read_info
 
@@ -236,6 +237,7 @@ def lerobot_info(policy: Any, path: str, dataset_override: str = "") -> PolicyIn
             raise Wam4dError(f"{where}: the policy's {STATE_KEY} has {policy.state_dim} values, dataset "
                              f"{dataset}'s {state[0]}; set eval.dataset to its training dataset")
     benchmark = of_dataset(prov, policy.action_dim, where)
+    check_state_convention(prov, dataset, where)
     return PolicyInfo(tasks=tuple((prov or {}).get("tasks", ())),
                       camera=camera_name(policy.image_key, prov), camera_key=policy.image_key,
                       image_size=h, dataset_root=dataset if prov is not None else "",

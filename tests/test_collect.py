@@ -154,22 +154,30 @@ def test_resume_after_interruption_equals_uninterrupted(tiny_dataset, tmp_path):
 def test_resume_refuses_parts_that_started_in_other_scenes(tiny_dataset, tmp_path):
     """Parts whose episodes started elsewhere (e.g. LIBERO's fixed scenes, before demonstrations
     moved to sampled ones) are not mixed into one dataset that records a single demo_scenes."""
-    from wam4d.collect.job import _check_demo_scenes, collect
+    from wam4d.collect.job import _check_recorded, collect
 
     parts = tmp_path / "dataset.parts"
     shutil.copytree(tiny_dataset.with_name("dataset.parts"), parts)
     recorded = json.loads((parts / "collect_config.json").read_text())
     assert recorded["demo_scenes"] == "seeded"
+    assert "state_convention" not in recorded  # Meta-World's is what it always was
     (parts / "collect_config.json").write_text(json.dumps({**recorded, "demo_scenes": "init"}))
     before = sorted(p.name for p in parts.iterdir())
-    with pytest.raises(Wam4dError, match="started in 'init' scenes and new ones start in 'seeded'"):
+    with pytest.raises(Wam4dError, match="episodes have demo_scenes 'init' and new ones would have 'seeded'"):
         collect(tiny_collect_config(tmp_path / "dataset"), resume=True)
     assert sorted(p.name for p in parts.iterdir()) == before  # nothing removed or added
     assert not (tmp_path / "dataset").exists()
-    # parts recorded before the field existed: Meta-World's were seeded, LIBERO's the fixed scenes
-    _check_demo_scenes(parts, {"benchmark": "metaworld"}, "seeded")
-    with pytest.raises(Wam4dError, match="does not record where its episodes started"):
-        _check_demo_scenes(parts, {"benchmark": "libero"}, "sampled")
+    # parts recorded before the fields existed: Meta-World's were seeded, LIBERO's the fixed
+    # scenes, with the quaternion flipped to w >= 0
+    mw = {"benchmark": "metaworld", "demo_scenes": "seeded"}
+    _check_recorded(parts, {"benchmark": "metaworld"}, mw)
+    new_libero = {"benchmark": "libero", "demo_scenes": "sampled",
+                  "state_convention": "robosuite-axis-angle"}
+    with pytest.raises(Wam4dError, match="does not record demo_scenes"):
+        _check_recorded(parts, {"benchmark": "libero"}, new_libero)
+    with pytest.raises(Wam4dError, match="does not record state_convention .*'w-positive-axis-angle'"):
+        _check_recorded(parts, {"benchmark": "libero", "demo_scenes": "sampled"}, new_libero)
+    _check_recorded(parts, new_libero, new_libero)
 
 
 def test_collect_records_a_content_identity(tiny_dataset, tmp_path):

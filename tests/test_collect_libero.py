@@ -78,6 +78,7 @@ def test_libero_demos_reopen_with_lerobot(libero_dataset):
     assert action[0, 6] == -1.0 and (action[:, 6] == 1.0).any()  # open at first, then grasped
     prov = read_collect_provenance(libero_dataset)
     assert prov["source"] == "libero" and prov["fps"] == 20
+    assert prov["state_convention"] == "robosuite-axis-angle"  # robosuite's and LeRobot's orientation
     assert prov["expert_success"][TASK] == {"successes": 2, "attempts": 2, "rate": 1.0}
     assert prov["unsolved_tasks"] == [] and prov["demo_seeds"][TASK] == [0, 1]
     assert prov["demo_scenes"] == "sampled"  # never one of the fixed evaluation scenes

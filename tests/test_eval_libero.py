@@ -56,7 +56,8 @@ def _write_dataset(task, root: Path) -> Path:
     prov = {"schema": 1, "source": "libero", "benchmark": "libero", "tasks": [TASK],
             "instructions": {TASK: task.instruction}, "image_size": SIZE, "codec": "png",
             "cameras": {"agentview": {"key": "observation.images.agentview"}}, "fps": task.fps,
-            "demo_seeds": {TASK: [0]}, "tried_seeds": {TASK: [0]}, "demo_scenes": "sampled"}
+            "demo_seeds": {TASK: [0]}, "tried_seeds": {TASK: [0]}, "demo_scenes": "sampled",
+            "state_convention": "robosuite-axis-angle"}
     (root / "meta" / "wam4d_collect.json").write_text(json.dumps(prov))
     return root
 
@@ -198,6 +199,30 @@ def test_checkpoint_on_the_wrong_benchmark(checkpoint, tmp_path):
         prepare(_cfg(checkpoint, tmp_path, tasks=("libero_spatial/12",)))
     ctx = prepare(_cfg(checkpoint, tmp_path))
     assert ctx.info.benchmark == "libero" and ctx.tasks == (TASK,) and ctx.settings().action_dim == 7
+
+
+def test_a_dataset_of_the_old_libero_state_is_refused(checkpoint, tmp_path):
+    """A LIBERO dataset that does not record its state convention was made with the quaternion
+    flipped to w >= 0: training on it, and evaluating a policy trained on it, fail naming the fix."""
+    import shutil
+
+    from fixtures_train import tiny_train_config
+
+    from wam4d.eval.runner import prepare
+    from wam4d.train.trainer import train
+
+    old = tmp_path / "dataset"
+    shutil.copytree(checkpoint.parent / "dataset", old)
+    prov_path = old / "meta" / "wam4d_collect.json"
+    prov = json.loads(prov_path.read_text())
+    del prov["state_convention"]
+    prov_path.write_text(json.dumps(prov))
+    fix = "convention 'w-positive-axis-angle'.*'robosuite-axis-angle'.*wam4d collect --overwrite"
+    with pytest.raises(Wam4dError, match=f"eval.checkpoint .*{fix}"):
+        prepare(_cfg(checkpoint, tmp_path / "eval", dataset=str(old)))
+    with pytest.raises(Wam4dError, match=f"train.dataset: dataset {old} holds LIBERO states of {fix}"):
+        train(tiny_train_config(tmp_path / "train", old, image_size=32, val_fraction=0.5))
+    assert not (tmp_path / "train").exists()  # refused before anything was written
 
 
 def test_scripted_expert_through_the_eval_loop(checkpoint, tmp_path):

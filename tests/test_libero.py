@@ -99,3 +99,34 @@ def test_libero_not_installed_names_the_fix(monkeypatch):
             lib.LiberoTask("libero_spatial", 0)
     finally:
         lib._libero.cache_clear()
+
+
+# Quaternions (x, y, z, w) where the old w >= 0 flip changed the state: near w = 0 (a gripper
+# pointing down, where pick-and-place spends its time), w < 0, and ordinary ones.
+QUATS = [(0.999, 0.0, 0.04, -0.02), (0.999, 0.0, 0.04, 0.02), (0.7071, 0.7071, 0.0, 0.0),
+         (0.0, 0.0, 0.0, 1.0), (0.1, -0.2, 0.3, -0.9), (0.5, 0.5, -0.5, 0.5), (0.6, 0.0, 0.0, -0.8)]
+
+
+@pytest.mark.parametrize("quat", QUATS)
+def test_axis_angle_is_robosuites_and_lerobots(quat):
+    """The state's orientation equals robosuite's quat2axisangle and LeRobot's LIBERO processor
+    on the same quaternion, including near w = 0 and for w < 0, where the two signs of one
+    rotation give vectors 2 pi apart in angle."""
+    import torch
+    from lerobot.processor.env_processor import LiberoProcessorStep
+    from robosuite.utils.transform_utils import quat2axisangle
+
+    q = np.asarray(quat, dtype=np.float64)
+    q = q / np.linalg.norm(q)
+    ours = lib.axis_angle(q)
+    np.testing.assert_allclose(ours, quat2axisangle(q.copy()), atol=1e-6)
+    theirs = LiberoProcessorStep()._quat2axisangle(torch.tensor(q[None], dtype=torch.float32))[0]
+    np.testing.assert_allclose(ours, theirs.numpy(), atol=1e-4)
+
+
+def test_axis_angle_is_continuous_where_w_changes_sign():
+    """Crossing w = 0 along one rotation moves the state a little, not by 2 pi."""
+    a = lib.axis_angle(np.array([0.9998, 0.0, 0.0, 0.02]))
+    b = lib.axis_angle(np.array([0.9998, 0.0, 0.0, -0.02]))
+    assert np.linalg.norm(a - b) < 0.1
+    assert np.linalg.norm(a) == pytest.approx(np.pi - 0.04, abs=1e-3)

@@ -21,6 +21,7 @@ from torch import nn
 from wam4d.code_version import version
 from wam4d.config import TrainConfig
 from wam4d.configtools import ConfigError
+from wam4d.envs.simulators import check_state_convention
 from wam4d.errors import Wam4dError
 from wam4d.models import BACKBONES
 from wam4d.models import text as text_mod
@@ -138,6 +139,7 @@ def open_data(cfg: TrainConfig) -> RunData:
     cache_dir = Path(cfg.cache) if cfg.mode != "baseline" else None
     info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key, cfg.state_dims)
     source = DatasetSource(info.root, cfg.video_backend)
+    check_state_convention(source.collect, info.root, "train.dataset")
     train_eps, val_eps = split_episodes(list(range(len(info.episode_lengths))), cfg.val_fraction,
                                         cfg.seed)
     hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
