@@ -70,7 +70,17 @@ CONFIG_DIR=$(cd "$CONFIG_DIR" && pwd)
 
 PLUS_DIR="$DEST/liberoplus/liberoplus"
 [ -d "$PLUS_DIR" ] || { echo "[libero] $PLUS_DIR missing after install" >&2; exit 1; }
-ln -sfn "$ASSETS" "$PLUS_DIR/assets"
+# LIBERO_PLUS_ASSETS=DIR: the assets folder of LIBERO-Plus's own assets.zip (unpacked; its authors
+# publish it apart from the package), whose new objects, light and scene files the light,
+# background and added-object variants load (envs/libero_plus.py: assets_present).
+PLUS_ASSETS=$ASSETS
+if [ -n "${LIBERO_PLUS_ASSETS:-}" ]; then
+  PLUS_ASSETS=$(cd "$LIBERO_PLUS_ASSETS" && pwd)
+  for need in new_objects scenes/lights; do
+    [ -d "$PLUS_ASSETS/$need" ] || { echo "[libero] LIBERO_PLUS_ASSETS=$PLUS_ASSETS has no $need folder: point it at the assets folder unpacked from LIBERO-Plus's assets.zip" >&2; exit 1; }
+  done
+fi
+ln -sfn "$PLUS_ASSETS" "$PLUS_DIR/assets"
 PLUS_CONFIG="$VENV/liberoplus"
 write_config "$PLUS_CONFIG" "$PLUS_DIR" "$DEST/liberoplus/datasets"
 PLUS_CONFIG=$(cd "$PLUS_CONFIG" && pwd)

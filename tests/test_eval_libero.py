@@ -92,7 +92,7 @@ def test_variants_by_name_and_level():
     lay = lp.choose("layout", "libero_spatial", 0, 3, 7)
     assert lay.layout[0] == 3 and lay.name == f"{name}_level3_sample{lay.layout[1]}"
     noise = [lp.choose("noise", "libero_spatial", 0, lv, s) for lv in (1, 5) for s in range(4)]
-    assert all(v.noise_kind != "fog" for v in noise)  # fog cannot run on numpy 2
+    assert all(v.noise_kind != "fog" for v in noise)  # band mode keeps its draws of before fog ran
     assert max(v.noise_severity for v in noise[:4]) < min(v.noise_severity for v in noise[4:])
     assert lp.env_name(name, [cam, lay]) == f"{lay.name}_view_{cam.view}_initstate_0"
     lang = lp.choose("language", "libero_spatial", 0, 1, 0)
@@ -118,13 +118,11 @@ def test_variant_errors():
     with pytest.raises(Wam4dError, match=r"unknown LIBERO-Plus variant 'nope'.*_view_"):
         lp.find("libero_spatial", 0, "nope")
     name = lib.suite_tasks("libero_spatial")[0][0]
-    with pytest.raises(Wam4dError, match="light, background and added-object"):
-        lp.parse("libero_spatial", name, name + "_light_3")
+    with pytest.raises(Wam4dError, match="no camera, robot, language, light, background, noise or layout"):
+        lp.parse("libero_spatial", name, name + "_shadow_3")
+    # band mode draws only what it drew before: no asset-bound dimension, no fog
     with pytest.raises(Wam4dError, match="unknown LIBERO-Plus dimension 'light'.*camera, robot"):
         lp.choose("light", "libero_spatial", 0, 1, 0)
-    fog = lp.Variant("libero_spatial", name, name + "_noise_33", "noise", noise=33)
-    with pytest.raises(Wam4dError, match="fog.*np.float_"):
-        lp.corrupt(np.zeros((SIZE, SIZE, 3), np.uint8), fog, 0)
     from wam4d.eval.perturb import build
 
     with pytest.raises(KeyError, match="unknown perturbation 'libero/shadow'.*libero/camera"):
