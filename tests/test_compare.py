@@ -245,6 +245,12 @@ def test_an_experiment_name_cannot_make_its_folders_escape(tmp_path, tiny_datase
     assert load_experiment(path).name == "tiny.v2"
 
 
+def _claims_table(report):
+    section = report[report.index("## The paper's claims"):report.index("## Budget and notes")]
+    return [[c.strip() for c in x.strip("|").split("|")] for x in section.splitlines()
+            if x.startswith("| ") and not x.startswith("| claim |")]
+
+
 def _claims_row(report, comparison, claim):
     line = next(x for x in report.splitlines() if x.startswith(f"| {claim}") and f"| {comparison} |" in x)
     return [c.strip() for c in line.strip("|").split("|")]
@@ -266,15 +272,28 @@ def test_committed_reports_rebuild_from_their_kept_data(tmp_path, name, results,
     report = (out / "report.md").read_text()
     assert f"**Status: complete** — {runs} runs" in report
     committed = (ROOT / "results" / results / "report.md").read_text()
-    claims = report[report.index("## The paper's claims"):report.index("## Budget and notes")]
-    assert claims == committed[committed.index("## The paper's claims"):committed.index("## Budget and notes")]
+    # the claims' numbers are the committed ones; the table now also says which benchmark each
+    # result is (column 3) and labels the Meta-World analogues, whose verdicts say so
+    rebuilt, kept = (_claims_table(r) for r in (report, committed))
+    assert len(rebuilt) == len(kept) > 10
+    for new, old in zip(rebuilt, kept, strict=True):
+        if len(old) == 8:  # the committed report already has the "measured on" column
+            assert new == old
+            continue
+        assert new[:2] + new[3:5] + new[6:] == old[:4] + old[5:], (new, old)
+        if new[1].startswith("not tested"):
+            assert new[2] == "Meta-World perturbations" and new[5] == old[4]
+        else:
+            assert new[2] in ("Meta-World (indirect)", "Meta-World perturbations (indirect)"), new
+            assert new[5].startswith("Meta-World analogue, indirect: ") or new[5] == old[4] == \
+                "not measured yet", new
     if name == "metaworld_cpu":
         assert f"wam4d compare experiments/{name}.yaml --report-only\n```" in report
         assert "fingerprint differently today" in report
         return
     row = _claims_row(report, "`geometric` − `shuffled`", "The gain needs the 4D teacher")
-    lo, hi = (float(x) for x in row[3].split("[")[1].rstrip("]").split(","))
-    assert hi - lo >= 22 and row[3].startswith("-13.4 [-26.6, -0.267]"), row
-    assert row[5].startswith("-13.5 [-22.8, -5.05]")  # the crossed bootstrap: secondary only
-    assert "paired t over seed means (4 df, p = 0.047 unadjusted)" in row[6]
+    lo, hi = (float(x) for x in row[4].split("[")[1].rstrip("]").split(","))
+    assert hi - lo >= 22 and row[4].startswith("-13.4 [-26.6, -0.267]"), row
+    assert row[6].startswith("-13.5 [-22.8, -5.05]")  # the crossed bootstrap: secondary only
+    assert "paired t over seed means (4 df, p = 0.047 unadjusted)" in row[7]
     assert "Paired differences to the null `shuffled`" in report

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from wam4d import stats
-from wam4d.compare.claims import CLAIMS, _detectable, verdict
+from wam4d.compare.claims import CLAIMS, _detectable, match, verdict
 from wam4d.compare.plan import load_experiment, step_status
 from wam4d.compare.run import build_plan, load_state
 from wam4d.configtools import ConfigError
@@ -214,17 +214,18 @@ def test_seeds_needed_uses_t_and_the_components_split_the_variance():
 
 def test_claim_verdicts_read_the_interval():
     claim = next(c for c in CLAIMS if c.key == "shift_average")  # paper: +8.8 points
+    m = match(claim, "LIBERO-Plus")  # its own benchmark (tests/test_claims.py: the others)
     up = stats.Difference(0.05, 0.01, 0.09, 0.01, 3, 200, "x")
     down = stats.Difference(-0.05, -0.09, -0.01, 0.01, 3, 200, "x")
     small = stats.Difference(0.0, -0.03, 0.04, 0.8, 3, 200, "x")
     wide = stats.Difference(0.0, -0.2, 0.2, 0.8, 3, 200, "x")
-    assert verdict(up, claim).startswith("**supports**")
-    assert verdict(down, claim).startswith("**contradicts**")
-    assert "excludes an effect as large as the paper's" in verdict(small, claim)
-    assert "is inside it too" in verdict(wide, claim)
-    assert verdict(None, claim) == "not measured yet"
+    assert verdict(up, claim, m).startswith("**supports**")
+    assert verdict(down, claim, m).startswith("**contradicts**")
+    assert "excludes an effect as large as the paper's" in verdict(small, claim, m)
+    assert "is inside it too" in verdict(wide, claim, m)
+    assert verdict(None, claim, m) == "not measured yet"
     floor = stats.Difference(0.0, 0.0, 0.0, 1.0, 2, 10, "x")  # both arms 0/10 on every seed
-    assert "no width" in verdict(floor, claim) and "excludes" not in verdict(floor, claim)
+    assert "no width" in verdict(floor, claim, m) and "excludes" not in verdict(floor, claim, m)
     assert _detectable(floor, claim) == "no interval to size the design from"  # not "≈ 0 points"
     assert _detectable(small, claim).endswith("≈ 5 points")  # half-width 3.5 points x 1.43
 
