@@ -211,6 +211,25 @@ class FeatureCache:
         done = set(self.done_markers())
         return [e for e in range(self.num_episodes) if e % world == rank and e not in done]
 
+    def check_covers(self, name: str | Path, dataset: str | Path, episode_lengths: list[int],
+                     view: str, episodes: list[int]) -> None:
+        """Refuse this cache (``train.cache`` ``name``) for a dataset (at ``dataset``, of
+        ``episode_lengths``) when it was extracted from other episode lengths, has no ``view`` or
+        lacks one of ``episodes``."""
+        lengths = self.provenance.get("dataset", {}).get("episode_lengths")
+        if lengths is not None and list(lengths) != list(episode_lengths):
+            raise Wam4dError(f"train.cache: {name} was extracted from a dataset with episode "
+                             f"lengths {list(lengths)[:6]}..., but {dataset} has "
+                             f"{episode_lengths[:6]}...; re-run `wam4d extract` on this dataset")
+        if view not in self.views:
+            raise Wam4dError(f"train.cache: {name} has no features for camera {view!r} "
+                             f"(views: {', '.join(self.views)}); set train.camera or extract that view")
+        done = set(self.done_episodes())
+        if missing := [e for e in episodes if e not in done]:
+            raise Wam4dError(f"train.cache: {name} lacks episode(s) {missing[:10]} that the "
+                             f"train/val split needs ({len(missing)} missing); finish it with "
+                             "`wam4d extract --resume`")
+
     def _write_marker(self, ep: int, marker: dict[str, Any]) -> None:
         path = self.marker_path(ep)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -116,12 +116,11 @@ class TeacherView:
 
 @dataclass
 class RunData:
-    """What a run reads, opened and checked against each other (see :func:`open_data`)."""
+    """What a run reads, opened and checked against the config (see :func:`open_data`)."""
 
     info: DatasetInfo
     source: DatasetSource  # the run's one reader of the dataset
     hw: tuple[int, int]  # the model's input size
-    identity: dict[str, Any]  # the dataset's content identity (wam4d.store.dataset_id)
     cache: FeatureCache | None
     teacher: TeacherView | None  # the camera's view of the cache
     train_eps: list[int]
@@ -129,17 +128,15 @@ class RunData:
 
 
 def open_data(cfg: TrainConfig) -> RunData:
-    """The dataset, every byte hashed (bit rot keeps a file's size and modification time, so no
-    shortcut can vouch for it), and, but in the baseline, ``train.cache``, checked against the
-    config and the dataset; the episode split, each of its episodes in the cache. The cache is
-    opened first: a missing one, or one of another fingerprint, fails before the dataset is
-    hashed."""
+    """The dataset and, but in the baseline, ``train.cache``, opened and checked against the
+    config, and the episode split; nothing is hashed or decoded yet (:func:`build_run` verifies
+    every byte later). A missing cache, one of another fingerprint, or a dataset whose state is
+    not its simulator's fails here."""
     from wam4d.store.cache import FeatureCache
 
     cache_dir = Path(cfg.cache) if cfg.mode != "baseline" else None
     info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key, cfg.state_dims)
     source = DatasetSource(info.root, cfg.video_backend)
-    check_state_convention(source.collect, info.root, "train.dataset")
     train_eps, val_eps = split_episodes(list(range(len(info.episode_lengths))), cfg.val_fraction,
                                         cfg.seed)
     hw = model_hw(info.frame_hw, cfg.image_size, cfg.patch)
@@ -155,55 +152,42 @@ def open_data(cfg: TrainConfig) -> RunData:
                              ) from None
         teacher = (TeacherView(info.camera, cache.features(info.camera), cache.grid(info.camera),
                                cache.provenance.get("teacher")) if info.camera in cache.views else None)
-    start = time.perf_counter()
-    ident = dataset_id.verify(info.root, *([cache_dir / dataset_id.CACHE_RECORD] if cache_dir else []))
-    log.info("train.dataset: %d files (%.1f MiB) verified in %.1f s", ident["num_files"],
-             ident["bytes"] / 2**20, time.perf_counter() - start)
-    if cache is not None:
-        dataset_id.check_cache_source(cache.path, info.root, ident)
-        check_cache_covers(cfg.cache, cache, info, teacher, train_eps + val_eps)
-    return RunData(info, source, hw, ident, cache, teacher, train_eps, val_eps)
-
-
-def check_cache_covers(path: str, cache: FeatureCache, info: DatasetInfo, teacher: TeacherView | None,
-                       episodes: list[int]) -> None:
-    """Refuse a cache (``train.cache`` ``path``) of other episode lengths than the dataset's,
-    without the camera's view (``teacher`` None) or without one of ``episodes``."""
-    lengths = cache.provenance.get("dataset", {}).get("episode_lengths")
-    if lengths is not None and list(lengths) != info.episode_lengths:
-        raise Wam4dError(f"train.cache: {path} was extracted from a dataset with episode "
-                         f"lengths {list(lengths)[:6]}..., but {info.root} has "
-                         f"{info.episode_lengths[:6]}...; re-run `wam4d extract` on this dataset")
-    if teacher is None:
-        raise Wam4dError(f"train.cache: {path} has no features for camera {info.camera!r} "
-                         f"(views: {', '.join(cache.views)}); set train.camera or extract that view")
-    done = set(cache.done_episodes())
-    if missing := [e for e in episodes if e not in done]:
-        raise Wam4dError(f"train.cache: {path} lacks episode(s) {missing[:10]} that the "
-                         f"train/val split needs ({len(missing)} missing); finish it with "
-                         "`wam4d extract --resume`")
+    check_state_convention(source.collect, info.root, "train.dataset")
+    return RunData(info, source, hw, cache, teacher, train_eps, val_eps)
 
 
 def build_run(cfg: TrainConfig) -> RunParts:
-    """Open, check and load everything; no step has run yet."""
+    """Open, check and load everything; no step has run yet. The phases: the inputs opened and
+    checked against the config (:func:`open_data`); the model and its alignment built and
+    checked; every byte the run reads verified (the dataset hashed: bit rot keeps a file's size
+    and modification time, so no shortcut can vouch for it; the cache's source, its episodes
+    and, in cached mode, every shard); the episodes decoded."""
     check_section(cfg)
     data = open_data(cfg)
-    # the model (and its blocks) is built and checked before the episodes are decoded
     model = build_model(cfg, data.info, data.hw)
     alignment = build_alignment(cfg, model, data.teacher)
     blocks = block_names(model)
+    info, cache = data.info, data.cache
     episodes = data.train_eps + data.val_eps
-    if data.cache is not None and cfg.mode == "cached":  # every shard it reads, checked now:
-        rank, world = parallel.share()  # under torch.distributed each rank checks its share
-        data.cache.verify_shared(episodes, rank, world, parallel.gather)
-    arrays = load_episodes(data.info, episodes, data.hw, source=data.source)
+    start = time.perf_counter()
+    records = [Path(cfg.cache) / dataset_id.CACHE_RECORD] if cache is not None else []
+    identity = dataset_id.verify(info.root, *records)
+    log.info("train.dataset: %d files (%.1f MiB) verified in %.1f s", identity["num_files"],
+             identity["bytes"] / 2**20, time.perf_counter() - start)
+    if cache is not None:
+        dataset_id.check_cache_source(cache.path, info.root, identity)
+        cache.check_covers(cfg.cache, info.root, info.episode_lengths, info.camera, episodes)
+        if cfg.mode == "cached":  # every shard it reads: under torch.distributed each rank its share
+            rank, world = parallel.share()
+            cache.verify_shared(episodes, rank, world, parallel.gather)
+    arrays = load_episodes(info, episodes, data.hw, source=data.source)
     stats = Stats.compute(arrays, data.train_eps, action_norm=cfg.action_norm)
     text = {t: text_mod.embed_text(t, model.cfg.text_dim)
             for t in sorted(set(arrays.instruction.values()))}
-    parts = assemble_run(cfg, data.info, data.hw, model, alignment, blocks, data.cache,
+    parts = assemble_run(cfg, info, data.hw, model, alignment, blocks, cache,
                          data.train_eps, data.val_eps, arrays, stats, text)
     parts.source = data.source
-    parts.meta["dataset"]["identity"] = dataset_id.summary(data.identity)  # what --resume checks
+    parts.meta["dataset"]["identity"] = dataset_id.summary(identity)  # what --resume checks
     parts.meta["code"] = {"train": version("train")}  # wam4d/code_version.py
     return parts
 
