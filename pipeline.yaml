@@ -134,11 +134,15 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   # execute_steps: 4  # actions executed per predicted chunk
   # flow_steps: 10  # denoising steps per chunk
   # perturbations: [camera, robot, language, light, background, noise, layout]  # 'rollouts': clean plus one condition per listed perturbation ([] = clean only)
-  # suite: [camera, robot, language, light, background, noise, layout]  # 'suite': the perturbation dimensions (table columns)
+  # suite: [camera, robot, language, light, background, noise, layout]  # 'suite': the perturbation dimensions (table columns; 'libero-plus': the dimensions run)
   # randomize: [camera, robot, language, light, background, noise, layout]  # 'clean2rand': perturbations switched on together
   # level: 2  # perturbation level (1 mild ... 5 severe)
   # perturbation_seed: 0  # seed of the perturbation draws
   # videos_per_condition: 2  # rollout mp4s per task in each condition: the first success and the first failure, then the second of each (0 = none)
+  # libero_plus_classification: ''  # 'libero-plus': LIBERO-Plus's task_classification.json (your copy: its repository's libero/libero/benchmark/); it gives every variant's dimension and difficulty level
+  # libero_plus_protocol: upstream  # 'libero-plus': every classified variant of the policy's tasks once, as LIBERO-Plus's authors run it (upstream), or libero_plus_per_cell of each (dimension, level) drawn with perturbation_seed (stratified, for CPU-sized runs)
+  # libero_plus_per_cell: 2  # 'libero-plus' stratified: variants per (dimension, level)
+  # libero_plus_instruction: clean  # 'libero-plus': the instruction fed: the task's own, as the training data has it (language variants: their rewritten one), or upstream's Task.language (the variant file name's words, e.g. '... view 0 0 100 2 352 initstate 0')
   # workers: 0  # rollout worker processes; 0 = one per core
   # batch_envs: 1  # environments each rollout worker steps together, with one batched policy call for their observations (eval/README.md: how outcomes depend on it)
   # policy_host: auto  # where the policy runs with worker processes: a copy in each ('worker'), or one in the main process answering every worker's environments in one batched call ('main'); auto = main on a CUDA device

@@ -45,11 +45,16 @@ class NativeVariant(Perturbation):
     levels_doc = ("a LIBERO-Plus variant of the task from the level-th fifth of its variants "
                   "ordered by magnitude, drawn with eval.perturbation_seed")
 
+    pinned: Any = None  # a variant given by name (``wam4d eval libero-plus``) instead of drawn
+
     def variant(self, task: str) -> Any:
-        """The :class:`~wam4d.envs.libero_plus.Variant` of task ``task`` (``suite/id``)."""
+        """The :class:`~wam4d.envs.libero_plus.Variant` of task ``task`` (``suite/id``): the pinned
+        one, else drawn from the band of the level."""
         from wam4d.envs import libero_plus
         from wam4d.envs.simulators import libero_task
 
+        if self.pinned is not None:
+            return self.pinned
         suite, tid = libero_task(task)
         return libero_plus.choose(self.name, suite, tid, self.level, self.seed)
 
@@ -98,6 +103,25 @@ class NativeNoise(NativeVariant):
         v = self._chosen
         self.applied.update(kind=v.noise_kind, severity=v.noise_severity)
         return corrupt(image, v, int(rng.integers(0, 2**31 - 1)))
+
+
+class NativeLight(NativeVariant):
+    """LIBERO-Plus's own light scene (``_light_N``); needs its assets.zip, so it runs pinned only."""
+
+    name = "light"
+    fields = "LIBERO-Plus light variant (_light_N): the scene's lights"
+    scene_variant = True
+
+
+class NativeBackground(NativeVariant):
+    """LIBERO-Plus's own table and floor textures (``_table_N``, ``_tb_N``); needs its assets.zip."""
+
+    name = "background"
+    fields = "LIBERO-Plus background variant (_table_N / _tb_N): table and floor textures"
+    scene_variant = True
+
+
+NATIVE_SCENES = {"light": NativeLight, "background": NativeBackground}
 
 
 class LiberoLighting(Lighting):

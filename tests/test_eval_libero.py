@@ -223,6 +223,47 @@ def test_a_dataset_of_the_old_libero_state_is_refused(checkpoint, tmp_path):
     assert not (tmp_path / "train").exists()  # refused before anything was written
 
 
+def test_libero_plus_runs_each_classified_variant_once(checkpoint, tmp_path):
+    """The authors' protocol: every classified variant of the policy's task once, one episode
+    from the first scene, tabled per dimension and level; light runs approximated without
+    assets.zip, another task's variant is not run, and a resume runs nothing again."""
+    from test_libero_plus_protocol import SHARED
+
+    from wam4d.analysis.run import evaluate
+    from wam4d.eval.shards import read_jsonl
+
+    rows = json.loads(SHARED.read_text())["libero_spatial"]
+    name = lib.suite_tasks("libero_spatial")[0][0]
+    other = lib.suite_tasks("libero_spatial")[5][0]
+    pick = [next(r for r in rows if r["name"].startswith(name + "_") and r["category"] == c)
+            for c in ("Language Instructions", "Light Conditions", "Sensor Noise")]
+    pick.append(next(r for r in rows if r["name"].startswith(other + "_") and r["category"] == "Sensor Noise"))
+    classification = tmp_path / "task_classification.json"
+    classification.write_text(json.dumps({"libero_spatial": pick}))
+    cfg = _cfg(checkpoint, tmp_path, suite=("language", "light", "noise"),
+               libero_plus_classification=str(classification), libero_plus_instruction="upstream")
+    summary = evaluate(cfg, "libero-plus")
+    sel = summary["selection"]
+    assert sel["protocol"] == "upstream" and sel["variants"] == 3 == summary["total"]["runs"]
+    in_order = sorted(pick[:3], key=lambda r: r["id"])  # upstream's order; not task 5's
+    assert [v["name"] for v in summary["variants"]] == [r["name"] for r in in_order]
+    assert sel["approximated"] == ["light"] and not sel["assets"]
+    assert {v["dimension"]: v["native"] for v in summary["variants"]} == {
+        "language": True, "light": False, "noise": True}
+    (out,) = (tmp_path / "libero-plus").iterdir()  # the model's folder
+    records = [r for d in out.iterdir() if d.is_dir() for r in read_jsonl(d / "episodes.jsonl")]
+    assert len(records) == 3 and {r["seed"] for r in records} == {cfg.seed}
+    noise = next(r for r in records if r["condition"].startswith("noise-"))
+    assert noise["instruction"] == " ".join(pick[2]["name"].split("_"))  # upstream's Task.language
+    lang = next(r for r in records if r["condition"].startswith("language-"))
+    assert lang["instruction"] == lp.variant_instruction(lp.parse("libero_spatial", name, pick[0]["name"]))
+    table = (out / "libero_plus.md").read_text()
+    assert "light (approx.)" in table and "average without approx." in table
+    again = evaluate(cfg, "libero-plus", resume=True)
+    assert again["variants"] == summary["variants"]
+    assert sum(len(read_jsonl(d / "episodes.jsonl")) for d in out.iterdir() if d.is_dir()) == 3
+
+
 def test_scripted_expert_through_the_eval_loop(checkpoint, tmp_path):
     """eval.policy=expert on LIBERO: the demonstrations' expert, on a fixed evaluation scene."""
     from wam4d.eval.analyses import rollouts

@@ -239,7 +239,7 @@ class EvalConfig:
         "checkpoint", doc="'checkpoint': a wam4d checkpoint; 'lerobot': a LeRobot pretrained-policy folder "
         "(lerobot-train's checkpoints/<step>/pretrained_model, eval/README.md); 'expert' runs the "
         "benchmark's scripted expert through the same loop (sanity check and reference row)",
-        result=("rollouts", "suite", "clean2rand", "videopred"))
+        result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus"))
     checkpoint: str = field("runs/default/train", doc="run directory or checkpoint file; with "
                             "policy=lerobot a pretrained_model folder (or a lerobot-train output_dir: "
                             "its checkpoints/last)", result=False)
@@ -250,26 +250,40 @@ class EvalConfig:
     cache: str = field("", doc="feature cache for probe/similarity; empty = the checkpoint's", result=False, resume=True)
     output: str = field("runs/default/eval", doc="evaluation output directory", result=False, resume=True)
     name: str = field("", doc="model name in tables; empty = the checkpoint's directory name", result=False, resume=True)
-    device: str = field("cpu", doc="torch device for policy inference", result=("rollouts", "suite", "clean2rand", "videopred", "probe", "similarity"), resume=True)
-    tasks: tuple[str, ...] = field([], doc="tasks to evaluate; empty = the checkpoint's tasks", result=("rollouts", "suite", "clean2rand", "videopred"))
-    camera: str = field("", doc="camera; empty = the checkpoint's (anything else is an error)", result=("rollouts", "suite", "clean2rand", "videopred"))
+    device: str = field("cpu", doc="torch device for policy inference", result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus", "probe", "similarity"), resume=True)
+    tasks: tuple[str, ...] = field([], doc="tasks to evaluate; empty = the checkpoint's tasks", result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus"))
+    camera: str = field("", doc="camera; empty = the checkpoint's (anything else is an error)", result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus"))
     episodes_per_task: int = field(20, min=1, doc="episodes per task per condition", result=False, resume=True)
-    seed: int = field(100000, min=0, doc="first evaluation seed (checked disjoint from demo seeds)", result=("rollouts", "suite", "clean2rand", "videopred", "probe", "similarity"))
-    horizon: int = field(200, min=1, doc="env steps per episode at most", result=("rollouts", "suite", "clean2rand", "videopred"))
-    execute_steps: int = field(4, min=1, doc="actions executed per predicted chunk", result=("rollouts", "suite", "clean2rand", "videopred"))
-    flow_steps: int = field(10, min=1, doc="denoising steps per chunk", result=("rollouts", "suite", "clean2rand", "videopred"))
+    seed: int = field(100000, min=0, doc="first evaluation seed (checked disjoint from demo seeds)", result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus", "probe", "similarity"))
+    horizon: int = field(200, min=1, doc="env steps per episode at most", result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus"))
+    execute_steps: int = field(4, min=1, doc="actions executed per predicted chunk", result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus"))
+    flow_steps: int = field(10, min=1, doc="denoising steps per chunk", result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus"))
     perturbations: tuple[str, ...] = field(
         list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,
         doc="'rollouts': clean plus one condition per listed perturbation ([] = clean only)", result=("rollouts",), resume=True)
     suite: tuple[str, ...] = field(list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,
-                                   doc="'suite': the perturbation dimensions (table columns)", result=("suite", "videopred"), resume=True)
+                                   doc="'suite': the perturbation dimensions (table columns; 'libero-plus': the dimensions run)",
+                                   result=("suite", "videopred", "libero-plus"), resume=True)
     randomize: tuple[str, ...] = field(list(PERTURBATION_NAMES), choices=PERTURBATION_NAMES,
                                        doc="'clean2rand': perturbations switched on together", result=("clean2rand",), resume=True)
-    level: int = field(2, min=1, max=5, doc="perturbation level (1 mild ... 5 severe)", result=("rollouts", "suite", "clean2rand", "videopred"))
-    perturbation_seed: int = field(0, min=0, doc="seed of the perturbation draws", result=("rollouts", "suite", "clean2rand", "videopred"))
+    level: int = field(2, min=1, max=5, doc="perturbation level (1 mild ... 5 severe)", result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus"))
+    perturbation_seed: int = field(0, min=0, doc="seed of the perturbation draws", result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus"))
     videos_per_condition: int = field(
         2, min=0, doc="rollout mp4s per task in each condition: the first success and the first failure, "
         "then the second of each (0 = none)", result=False, resume=True)
+    libero_plus_classification: str = field(
+        "", doc="'libero-plus': LIBERO-Plus's task_classification.json (your copy: its repository's "
+        "libero/libero/benchmark/); it gives every variant's dimension and difficulty level", result=False)
+    libero_plus_protocol: Literal["upstream", "stratified"] = field(
+        "upstream", doc="'libero-plus': every classified variant of the policy's tasks once, as LIBERO-Plus's "
+        "authors run it (upstream), or libero_plus_per_cell of each (dimension, level) drawn with "
+        "perturbation_seed (stratified, for CPU-sized runs)", result=("libero-plus",))
+    libero_plus_per_cell: int = field(2, min=1, doc="'libero-plus' stratified: variants per (dimension, level)",
+                                      result=("libero-plus",))
+    libero_plus_instruction: Literal["clean", "upstream"] = field(
+        "clean", doc="'libero-plus': the instruction fed: the task's own, as the training data has it "
+        "(language variants: their rewritten one), or upstream's Task.language (the variant file name's "
+        "words, e.g. '... view 0 0 100 2 352 initstate 0')", result=("libero-plus",))
     workers: int = field(0, min=0, doc="rollout worker processes; 0 = one per core", result=False, resume=True)
     batch_envs: int = field(
         1, min=1, doc="environments each rollout worker steps together, with one batched policy call for "

@@ -34,7 +34,7 @@ from wam4d.configtools import to_dict
 # 2 = one generator per (episode, step); 1 (before) drew from one generator per episode in render
 # order, so a filmed episode (rendered every step) saw other noise than an unfilmed one.
 IMAGE_DRAWS = 2
-ROLLOUT_KINDS = ("rollouts", "suite", "clean2rand", "videopred")  # analyses that roll policies out
+ROLLOUT_KINDS = ("rollouts", "suite", "clean2rand", "videopred", "libero-plus")  # analyses that roll policies out
 
 
 def digest(obj: Any, *, length: int = 16, compact: bool = False) -> str:
