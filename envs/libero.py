@@ -166,8 +166,22 @@ def bddl_problem(suite: str, task_id: int) -> dict[str, Any]:
     return robosuite_parse_problem(path)
 
 
-def max_steps(suite: str) -> int:
-    """LeRobot's episode budget for the suite (longest training demo plus a margin)."""
+# The episode budgets per suite of the OpenVLA-style LIBERO evaluation scripts (``max_steps`` of
+# run_libero_eval.py: the longest training demonstration plus a margin), which LIBERO-Plus's own
+# evaluation follows; LeRobot 0.4.4's (lerobot.envs.libero.TASK_SUITE_MAX_STEPS) differ on
+# libero_spatial (280 there).
+OPENVLA_MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300,
+                     "libero_10": 520, "libero_90": 400}
+BUDGETS = ("lerobot", "openvla")
+
+
+def max_steps(suite: str, budget: str = "lerobot") -> int:
+    """The episode budget of ``suite``: LeRobot's (``lerobot``) or the OpenVLA-style scripts'
+    (``openvla``)."""
+    if budget not in BUDGETS:
+        raise Wam4dError(f"unknown LIBERO episode budget {budget!r}; available: {', '.join(BUDGETS)}")
+    if budget == "openvla":
+        return OPENVLA_MAX_STEPS.get(suite, 500)
     from lerobot.envs.libero import TASK_SUITE_MAX_STEPS
 
     return int(TASK_SUITE_MAX_STEPS.get(suite, 500))
@@ -202,7 +216,7 @@ class LiberoTask:
 
     def __init__(self, suite: str, task_id: int, image_size: int = 128,
                  cameras: tuple[str, ...] = CAMERAS, shadows: bool = False,
-                 settle_steps: int = SETTLE_STEPS, make_env: Any = None):
+                 settle_steps: int = SETTLE_STEPS, make_env: Any = None, budget: str = "lerobot"):
         libero_pkg = _libero()
         check_assets(Path(libero_pkg.__file__).parent)
         check_task(suite, task_id)
@@ -219,7 +233,7 @@ class LiberoTask:
         self.image_size = int(image_size)
         self.cameras = tuple(cameras)
         self.settle_steps = int(settle_steps)
-        self.max_steps = max_steps(suite)
+        self.max_steps = max_steps(suite, budget)
         bddl = os.path.join(libero_pkg.get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
         # No per-step camera observations and no robosuite render context:
         # images come from render() only. ``make_env`` builds another scene

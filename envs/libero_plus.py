@@ -383,7 +383,7 @@ class LiberoPlusTask(lib.LiberoTask):
 
     def __init__(self, suite: str, task_id: int, name: str, image_size: int = 128,
                  cameras: tuple[str, ...] = lib.CAMERAS, shadows: bool = False,
-                 settle_steps: int = lib.SETTLE_STEPS):
+                 settle_steps: int = lib.SETTLE_STEPS, budget: str = "lerobot"):
         envs = _envs()
         lib.check_assets(Path(_package().__file__).parent)
         lib.check_task(suite, task_id)
@@ -398,7 +398,7 @@ class LiberoPlusTask(lib.LiberoTask):
                          make_env=lambda: envs.OffScreenRenderEnv(
                              bddl_file_name=str(_path("bddl_files") / suite / f"{name}.bddl"),
                              use_camera_obs=False, has_offscreen_renderer=False, hard_reset=True,
-                             camera_names=list(cameras)))
+                             camera_names=list(cameras)), budget=budget)
         layout = next((v for v in self.variants if v.dimension == "layout"), None)
         if layout is not None:
             path = _path("init_states") / "libero_newobj" / suite / f"{layout.name}.pruned_init"

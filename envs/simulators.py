@@ -76,8 +76,9 @@ def check_tasks(benchmark: str, tasks: tuple[str, ...] | list[str], where: str =
 
 
 def make_task(benchmark: str, task: str, image_size: int, cameras: tuple[str, ...],
-              scene: str = "") -> Any:
-    """The task ``task`` rendered at ``image_size``; ``scene`` names a LIBERO-Plus scene variant."""
+              scene: str = "", budget: str = "lerobot") -> Any:
+    """The task ``task`` rendered at ``image_size``; ``scene`` names a LIBERO-Plus scene variant,
+    ``budget`` LIBERO's episode budget (envs/libero.py: max_steps)."""
     if benchmark == "metaworld":
         if scene:
             raise Wam4dError(f"Meta-World task {task} has no scene variant {scene!r}")
@@ -88,10 +89,10 @@ def make_task(benchmark: str, task: str, image_size: int, cameras: tuple[str, ..
     if scene:
         from wam4d.envs.libero_plus import LiberoPlusTask
 
-        return LiberoPlusTask(suite, tid, scene, image_size, cameras)
+        return LiberoPlusTask(suite, tid, scene, image_size, cameras, budget=budget)
     from wam4d.envs.libero import LiberoTask
 
-    return LiberoTask(suite, tid, image_size, cameras)
+    return LiberoTask(suite, tid, image_size, cameras, budget=budget)
 
 
 def proprio(benchmark: str, obs: np.ndarray) -> np.ndarray:

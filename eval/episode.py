@@ -40,6 +40,7 @@ class Settings:
     action_dim: int = 4  # the benchmark's action size (a policy's chunk must match it)
     batch_envs: int = 1  # environments a worker steps together (one policy call for all of them)
     policy_host: str = "worker"  # where worker processes' policy runs: 'worker' or 'main' (eval/pool.py)
+    libero_budget: str = "lerobot"  # LIBERO's episode budget per suite (envs/libero.py: max_steps)
 
 
 @dataclass

@@ -27,7 +27,7 @@ from typing import Any
 from wam4d.errors import Wam4dError
 from wam4d.eval.perturb import Perturbation
 from wam4d.eval.rollout import Job, read_episodes, run_jobs
-from wam4d.eval.runner import Context, by_scene, open_run
+from wam4d.eval.runner import Context, by_scene, episode_limits, open_run
 from wam4d.eval.worker import Condition
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic
@@ -146,7 +146,7 @@ def run_libero_plus(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str,
              policy=ctx.policy)
     rows = [(e, bool(read_episodes(dirs[c.name])[0]["success"])) for e, c in pairs]
     summary = {"model": ctx.model, "policy": ctx.info.identity, "tasks": list(ctx.tasks),
-               "episode_seed": ctx.cfg.seed, "selection": report, **proto.summarise(rows),
+               "episode_seed": ctx.cfg.seed, **episode_limits(ctx), "selection": report, **proto.summarise(rows),
                "variants": [{"name": e.name, "id": e.id, "dimension": e.dimension, "level": e.level,
                              "task": c.task, "native": c.native, "success": ok}
                             for (e, c), (_, ok) in zip(pairs, rows, strict=True)]}
@@ -172,7 +172,8 @@ def table_md(summary: dict[str, Any]) -> str:
     avg_native = f"{100 * sum(native) / len(native):.1f}" if native else "–"
     lines = [f"# LIBERO-Plus ({sel['protocol']} protocol): {summary['model']}", "",
              f"{sel['variants']} variants of {len(summary['tasks'])} tasks, one episode each "
-             f"(episode seed {summary['episode_seed']}); instruction: {sel['instruction']}." +
+             f"(episode seed {summary['episode_seed']}); instruction: {sel['instruction']}; episode "
+             f"budget: {summary['episode_budget']} ({_steps(summary['episode_limit'])})." +
              (f" Stratified: {sel['per_cell']} per (dimension, level), seed {sel['seed']}." if sel["per_cell"] else ""),
              "", "Success % (successes / runs).", "",
              "| " + " | ".join([*head, "total", "dimension average", "average without approx."]) + " |",
@@ -188,3 +189,8 @@ def table_md(summary: dict[str, Any]) -> str:
         lines.append(f"Left out: {sel['left_out_needing_assets']} added- or swapped-object layout variants, "
                      "which need LIBERO-Plus's assets.zip.")
     return "\n".join(lines) + "\n"
+
+
+def _steps(limits: dict[str, int]) -> str:
+    values = sorted(set(limits.values()))
+    return " / ".join(map(str, values)) + " steps at most"

@@ -74,7 +74,8 @@ class Context:
                         videopred_flow_steps=c.videopred_flow_steps or c.flow_steps,
                         videopred_samples=c.videopred_samples, benchmark=self.info.benchmark,
                         action_dim=self.info.action_dim, batch_envs=c.batch_envs,
-                        policy_host=policy_host(c.policy, c.policy_host, c.device, videopred))
+                        policy_host=policy_host(c.policy, c.policy_host, c.device, videopred),
+                        libero_budget=c.libero_budget)
 
 
 def model_name(cfg: EvalConfig) -> str:
@@ -328,9 +329,21 @@ def summarize_run(ctx: Context, conditions: list[Condition], dirs: dict[str, Pat
         conds[cond.name] = {"condition": asdict(cond), "tasks": per_task, "overall": summarize(eps),
                             "videos": clips}
     return {"model": ctx.model, "policy": ctx.info.identity, "benchmark": ctx.info.benchmark,
-            "tasks": list(ctx.tasks),
+            "tasks": list(ctx.tasks), **episode_limits(ctx),
             "episodes_per_task": n_seeds, "eval_seeds": ctx.seeds(n_seeds),
             "training_codec": ctx.info.codec, "conditions": conds}
+
+
+def episode_limits(ctx: Context) -> dict[str, Any]:
+    """LIBERO: the steps an episode of each task may take (the suite's budget, capped by
+    eval.horizon) and which budget that is; nothing for Meta-World (eval.horizon)."""
+    if ctx.info.benchmark != "libero":
+        return {}
+    from wam4d.envs.libero import max_steps
+
+    budget = ctx.cfg.libero_budget
+    limits = {t: min(ctx.cfg.horizon, max_steps(t.partition("/")[0], budget)) for t in ctx.tasks}
+    return {"episode_budget": budget, "episode_limit": limits}
 
 
 def collect_models(root: Path) -> dict[str, dict[str, Any]]:

@@ -81,7 +81,8 @@ def _task_env(task: str, scene: str = "", slot: int = 0) -> Any:
         for key in [k for k in envs if k[:2] == (slot, task)]:
             envs.pop(key).close()
         s: Settings = _WORKER["settings"]
-        envs[slot, task, scene] = make_task(s.benchmark, task, s.image_size, (s.camera,), scene)
+        envs[slot, task, scene] = make_task(s.benchmark, task, s.image_size, (s.camera,), scene,
+                                            budget=s.libero_budget)
     return envs[slot, task, scene]
 
 

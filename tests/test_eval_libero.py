@@ -240,9 +240,10 @@ def test_libero_plus_runs_each_classified_variant_once(checkpoint, tmp_path):
     pick.append(next(r for r in rows if r["name"].startswith(other + "_") and r["category"] == "Sensor Noise"))
     classification = tmp_path / "task_classification.json"
     classification.write_text(json.dumps({"libero_spatial": pick}))
-    cfg = _cfg(checkpoint, tmp_path, suite=("language", "light", "noise"),
+    cfg = _cfg(checkpoint, tmp_path, suite=("language", "light", "noise"), libero_budget="openvla",
                libero_plus_classification=str(classification), libero_plus_instruction="upstream")
     summary = evaluate(cfg, "libero-plus")
+    assert summary["episode_budget"] == "openvla" and summary["episode_limit"] == {TASK: 4}  # horizon 4
     sel = summary["selection"]
     assert sel["protocol"] == "upstream" and sel["variants"] == 3 == summary["total"]["runs"]
     in_order = sorted(pick[:3], key=lambda r: r["id"])  # upstream's order; not task 5's

@@ -130,3 +130,11 @@ def test_axis_angle_is_continuous_where_w_changes_sign():
     b = lib.axis_angle(np.array([0.9998, 0.0, 0.0, -0.02]))
     assert np.linalg.norm(a - b) < 0.1
     assert np.linalg.norm(a) == pytest.approx(np.pi - 0.04, abs=1e-3)
+
+
+def test_episode_budgets_of_lerobot_and_the_openvla_scripts():
+    assert lib.max_steps("libero_spatial") == 280 == lib.max_steps("libero_spatial", "lerobot")
+    assert lib.max_steps("libero_spatial", "openvla") == 220
+    assert [lib.max_steps(s, "openvla") for s in ("libero_object", "libero_goal", "libero_10")] == [280, 300, 520]
+    with pytest.raises(Wam4dError, match="unknown LIBERO episode budget 'oft'.*lerobot, openvla"):
+        lib.max_steps("libero_spatial", "oft")

@@ -271,6 +271,10 @@ class EvalConfig:
     videos_per_condition: int = field(
         2, min=0, doc="rollout mp4s per task in each condition: the first success and the first failure, "
         "then the second of each (0 = none)", result=False, resume=True)
+    libero_budget: Literal["lerobot", "openvla"] = field(
+        "lerobot", doc="LIBERO's episode budget per suite, capped by horizon: LeRobot 0.4.4's (libero_spatial "
+        "280) or the OpenVLA-style scripts' that LIBERO-Plus's evaluation uses (libero_spatial 220, object "
+        "280, goal 300, libero_10 520); the 4D-WAM paper does not say which", result="unless-default")
     libero_plus_classification: str = field(
         "", doc="'libero-plus': LIBERO-Plus's task_classification.json (your copy: its repository's "
         "libero/libero/benchmark/); it gives every variant's dimension and difficulty level", result=False)
