@@ -376,7 +376,11 @@ class LiberoPlusTask(lib.LiberoTask):
     Built by LIBERO-Plus's own environment code. The initial scenes are the
     original task's (a layout variant has its own single one); a robot variant
     then puts the arm at its model's start joints, since the recorded scenes
-    hold the original arm pose. The instruction stays the original task's, as
+    hold the original arm pose. LIBERO-Plus's own evaluation re-applies nothing
+    after ``set_init_state``, so its arm starts at the recorded pose whatever the
+    variant (measured by benchmarks/libero_plus_robot_start.py, in
+    results/bench_libero/README.md): wam4d's robot dimension is the variant's
+    intended start, and harsher than upstream's as run. The instruction stays the original task's, as
     the training data has it (a scene variant's BDDL words it differently:
     "Pick the akita black bowl ..." for "pick up the black bowl ...").
     """

@@ -80,7 +80,9 @@ def model_tables(root: Path, analysis: str, columns: list[str], title: str,
         rows[model] = {rename.get(c, c): v for c, v in rates.items()}
         errs[model] = {rename.get(c, c): v for c, v in cis.items()}
     cols = [rename.get(c, c) for c in columns]
-    md = f"# {title}\n\nSuccess rates (%), overall across tasks.\n\n" + model_table(rows, cols, average=average)
+    approx = [c for c in cols if c.endswith("(approx.)")]
+    md = (f"# {title}\n\nSuccess rates (%), overall across tasks.\n\n"
+          + model_table(rows, cols, average=average, approximated=approx))
     (root / f"{analysis}.md").write_text(md + (f"\n{note}\n" if note else ""))
     # where clean is no column of its own (the suite), each model's clean rate is a line
     reference = {m: r["clean"] for m, r in rows.items() if "clean" in r and "clean" not in cols}

@@ -167,7 +167,7 @@ def test_suite_on_libero_with_native_variants(checkpoint, task, tmp_path):
     assert table["columns"] == [f"{d} ({'approx.' if d in ('light', 'background') else 'native'})"
                                 for d in SUITE]
     md = (out / "suite" / "suite.md").read_text()
-    assert "LIBERO-Plus perturbation suite" in md and "| Average |" in md
+    assert "LIBERO-Plus perturbation suite" in md and "| Average | Average without approx. |" in md
     assert "Camera (native)" in md and "Light (approx.)" in md and "approximation" in md
     run = out / "suite" / "train"
     summary = json.loads((run / "summary.json").read_text())

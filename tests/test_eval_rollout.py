@@ -252,3 +252,14 @@ def test_suite_bars_have_a_clean_reference_and_the_legend_covers_nothing(tmp_pat
     assert legend.x0 >= axes.x1  # right of the plotting area: it covers no bar, line or curve
     saved = fig.get_tightbbox(renderer)  # what bbox_inches="tight" keeps, in inches
     assert saved.x1 * fig.dpi >= legend.x1 - 1  # the legend is in the picture
+
+
+def test_a_model_table_averages_with_and_without_approximated_columns():
+    from wam4d.figures import model_table
+
+    rows = {"m": {"camera (native)": 0.5, "light (approx.)": 1.0, "noise (native)": 0.3}}
+    md = model_table(rows, list(rows["m"]), approximated=["light (approx.)"])
+    header, _, body = md.strip().splitlines()[:3]
+    assert header.endswith("| Average | Average without approx. |")
+    assert body.rstrip(" |").split("|")[-2:] == [" 60.0 ", " 40.0"]
+    assert "without approx." not in model_table(rows, list(rows["m"]))

@@ -78,9 +78,12 @@ def rollout_table(summary: dict[str, Any]) -> str:
 
 
 def model_table(rows: dict[str, dict[str, float]], columns: Sequence[str], *, average: bool = True,
-                title: str = "Model") -> str:
-    """Rows = models, columns = conditions (success %), with an Average column."""
-    header = [title, *[c.capitalize() for c in columns]] + (["Average"] if average else [])
+                title: str = "Model", approximated: Sequence[str] = ()) -> str:
+    """Rows = models, columns = conditions (success %), with an Average column, and one without
+    the ``approximated`` columns when there are any."""
+    approx = [c for c in columns if c in approximated] if average else []
+    header = ([title, *[c.capitalize() for c in columns]] + (["Average"] if average else [])
+              + (["Average without approx."] if approx else []))
     body = []
     best = {c: max((r.get(c, float("nan")) for r in rows.values()), default=float("nan")) for c in columns}
     for model, vals in rows.items():
@@ -89,8 +92,8 @@ def model_table(rows: dict[str, dict[str, float]], columns: Sequence[str], *, av
             v = vals.get(c, float("nan"))
             cell = _fmt(v, True)
             cells.append(f"**{cell}**" if len(rows) > 1 and not math.isnan(v) and v == best[c] else cell)
-        if average:
-            present = [vals[c] for c in columns if c in vals and not math.isnan(vals[c])]
+        for skip in ([()] if average else []) + ([approx] if approx else []):
+            present = [vals[c] for c in columns if c in vals and c not in skip and not math.isnan(vals[c])]
             cells.append(_fmt(float(np.mean(present)) if present else float("nan"), True))
         body.append([model, *cells])
     return markdown_table(header, body)
