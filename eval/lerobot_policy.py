@@ -31,10 +31,9 @@ import numpy as np
 
 from wam4d.errors import Wam4dError
 from wam4d.store.dataset_meta import IMAGE_PREFIX
-from wam4d.train.lerobot_anchor import anchor_features_json
+from wam4d.train.lerobot_anchor import STATE_KEY, anchor_features_json
 
 PRIVILEGED_KEY = "observation.environment_state"
-STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 # The files of a pretrained-policy folder that wam4d reads (lerobot 0.4: processors saved beside).
 CONFIG_FILE = "config.json"

@@ -112,7 +112,9 @@ def test_anchor_run_records_what_lerobot_train_was_given(tmp_path, tiny_dataset,
                        ({"lerobot_args": {"steps": 9}}, "train.lerobot_args: steps is set from train"),
                        ({"lerobot_args": {"rename_map": {"observation.environment_state": "observation.state"}}},
                         "train.lerobot_args: rename_map is not an option of the policy"),
-                       ({"state_dims": (0, 1, 2, 3)}, "train.state_dims: .* cannot be given to lerobot-train")]:
+                       ({"state_dims": (0, 1, 2, 3)}, "train.state_dims: .* cannot be given to lerobot-train"),
+                       ({"state_key": "observation.environment_state"},
+                        "train.state_key: 'observation.environment_state' cannot be given to lerobot-train")]:
         with pytest.raises(Wam4dError, match=match):
             train(anchor_config(tiny_dataset, tmp_path / "bad", **bad))
 

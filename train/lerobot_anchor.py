@@ -37,6 +37,7 @@ from wam4d.provenance import write_json_atomic, write_resolved_config
 log = get_logger("wam4d.train")
 
 LEROBOT_DIR = "lerobot"
+STATE_KEY = "observation.state"  # the state feature LeRobot policies read (and eval gives them)
 LOG_FILE = "lerobot_train.log"
 RECORD_FILE = "anchor.json"
 # Diffusion Policy sized for a 2-core CPU (its default U-Net and encoder have 265 M parameters, a
@@ -108,7 +109,7 @@ def anchor_features_json(image_key: str, shape: list[int], state_dim: int) -> st
     """The ``--policy.input_features`` value that gives lerobot-train only the camera and the
     proprioceptive state (the policy inputs ``eval.policy=lerobot`` accepts)."""
     feats = {image_key: {"type": "VISUAL", "shape": list(shape)},
-             "observation.state": {"type": "STATE", "shape": [state_dim]}}
+             STATE_KEY: {"type": "STATE", "shape": [state_dim]}}
     return json.dumps(feats)
 
 
@@ -120,6 +121,10 @@ def dataset_inputs(cfg: TrainConfig) -> tuple[str, str, list[int]]:
     if cfg.state_dims:
         raise Wam4dError(f"train.state_dims: {list(cfg.state_dims)} cannot be given to lerobot-train, "
                          "which feeds the whole state feature; use [] with train.trainer=lerobot")
+    if cfg.state_key != STATE_KEY:
+        raise Wam4dError(f"train.state_key: {cfg.state_key!r} cannot be given to lerobot-train, whose "
+                         f"policies read the state from {STATE_KEY!r} (and wam4d's rollouts give it there); "
+                         f"use {STATE_KEY} with train.trainer=lerobot")
     info = inspect_dataset(cfg.dataset, cfg.camera, cfg.state_key, cfg.action_key)
     h, w = info.frame_hw
     return info.repo_id, anchor_features_json(info.camera, [3, h, w], info.state_dim), \
