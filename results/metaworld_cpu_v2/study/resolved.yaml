@@ -11,6 +11,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/baseline/s0
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -21,8 +23,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -41,6 +47,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -118,11 +125,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -143,6 +159,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
   geometric-s0:
     train:
@@ -152,6 +169,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/geometric/s0
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -162,8 +181,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -182,6 +205,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -259,11 +283,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -284,6 +317,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
   oracle-s0:
     train:
@@ -293,6 +327,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/oracle/s0
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -303,8 +339,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -323,6 +363,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -400,11 +441,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -425,6 +475,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/oracle-db333be9
   shuffled-s0:
     train:
@@ -434,6 +485,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/shuffled/s0
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -444,8 +497,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -464,6 +521,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -541,11 +599,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -569,6 +636,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/shuffled-96610eae
   baseline-s1:
     train:
@@ -578,6 +646,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/baseline/s1
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -588,8 +658,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -608,6 +682,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -685,11 +760,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -710,6 +794,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
   geometric-s1:
     train:
@@ -719,6 +804,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/geometric/s1
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -729,8 +816,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -749,6 +840,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -826,11 +918,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -851,6 +952,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
   oracle-s1:
     train:
@@ -860,6 +962,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/oracle/s1
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -870,8 +974,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -890,6 +998,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -967,11 +1076,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -992,6 +1110,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/oracle-db333be9
   shuffled-s1:
     train:
@@ -1001,6 +1120,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/shuffled/s1
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -1011,8 +1132,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -1031,6 +1156,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -1108,11 +1234,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -1136,6 +1271,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/shuffled-96610eae
   baseline-s2:
     train:
@@ -1145,6 +1281,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/baseline/s2
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -1155,8 +1293,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -1175,6 +1317,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -1252,11 +1395,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -1277,6 +1429,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
   geometric-s2:
     train:
@@ -1286,6 +1439,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/geometric/s2
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -1296,8 +1451,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -1316,6 +1475,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -1393,11 +1553,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -1418,6 +1587,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
   oracle-s2:
     train:
@@ -1427,6 +1597,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/oracle/s2
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -1437,8 +1609,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -1457,6 +1633,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -1534,11 +1711,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -1559,6 +1745,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/oracle-db333be9
   shuffled-s2:
     train:
@@ -1568,6 +1755,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/shuffled/s2
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -1578,8 +1767,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -1598,6 +1791,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -1675,11 +1869,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -1703,6 +1906,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/shuffled-96610eae
   baseline-s3:
     train:
@@ -1712,6 +1916,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/baseline/s3
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -1722,8 +1928,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -1742,6 +1952,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -1819,11 +2030,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -1844,6 +2064,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
   geometric-s3:
     train:
@@ -1853,6 +2074,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/geometric/s3
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -1863,8 +2086,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -1883,6 +2110,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -1960,11 +2188,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -1985,6 +2222,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
   oracle-s3:
     train:
@@ -1994,6 +2232,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/oracle/s3
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -2004,8 +2244,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -2024,6 +2268,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -2101,11 +2346,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -2126,6 +2380,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/oracle-db333be9
   shuffled-s3:
     train:
@@ -2135,6 +2390,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/shuffled/s3
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -2145,8 +2402,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -2165,6 +2426,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -2242,11 +2504,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -2270,6 +2541,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/shuffled-96610eae
   baseline-s4:
     train:
@@ -2279,6 +2551,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/baseline/s4
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -2289,8 +2563,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -2309,6 +2587,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -2386,11 +2665,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -2411,6 +2699,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
   geometric-s4:
     train:
@@ -2420,6 +2709,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/geometric/s4
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -2430,8 +2721,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -2450,6 +2745,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -2527,11 +2823,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -2552,6 +2857,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/geometric-53f7162c
   oracle-s4:
     train:
@@ -2561,6 +2867,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/oracle/s4
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -2571,8 +2879,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -2591,6 +2903,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -2668,11 +2981,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -2693,6 +3015,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/oracle-db333be9
   shuffled-s4:
     train:
@@ -2702,6 +3025,8 @@ runs:
       output: runs/compare/metaworld_cpu_v2/train/shuffled/s4
       mode: cached
       teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
       backbone: wam_dit
       preset: default
       backbone_args: {}
@@ -2712,8 +3037,12 @@ runs:
       camera: ''
       state_key: observation.state
       action_key: action
+      state_dims: []
       image_size: 64
       patch: 8
+      state_dropout: 0.0
+      action_norm: meanstd
+      augment_shift: 0
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
@@ -2732,6 +3061,7 @@ runs:
       latent_weight: 1.0
       video_scale: 0.0
       time_shift: 3.0
+      action_time: paired
       latent_loss: x
       action_weight: 1.0
       precision: auto
@@ -2809,11 +3139,20 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
+      batch_envs: 1
+      policy_host: auto
+      shard: ''
       videopred_episodes: 2
       videopred_flow_steps: 1
       videopred_samples: 8
       videopred_source: sim
+      videopred_dataset: ''
       probe_layer: -1
       probe_hidden: 256
       probe_steps: 300
@@ -2837,6 +3176,7 @@ runs:
       clip_frames: 32
       frame_stride: 1
       video_backend: pyav
+      threads: 1
     cache: runs/compare/metaworld_cpu_v2/caches/shuffled-96610eae
 caches:
   geometric-53f7162c:
@@ -2849,6 +3189,7 @@ caches:
     clip_frames: 32
     frame_stride: 1
     video_backend: pyav
+    threads: 1
   oracle-db333be9:
     dataset: runs/compare/metaworld_cpu_v2/dataset
     output: runs/compare/metaworld_cpu_v2/caches/oracle-db333be9
@@ -2859,6 +3200,7 @@ caches:
     clip_frames: 32
     frame_stride: 1
     video_backend: pyav
+    threads: 1
   shuffled-96610eae:
     dataset: runs/compare/metaworld_cpu_v2/dataset
     output: runs/compare/metaworld_cpu_v2/caches/shuffled-96610eae
@@ -2872,3 +3214,4 @@ caches:
     clip_frames: 32
     frame_stride: 1
     video_backend: pyav
+    threads: 1
