@@ -256,6 +256,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "writes <bench.output>/cost.json and cost.md")
     p.set_defaults(target="wam4d.bench.cost:cli_bench", section="bench")
 
+    p = _command(sub, "export", "write a checkpoint as a LeRobot pretrained-policy folder", [
+        "wam4d export runs/default/train --to runs/default/lerobot_policy",
+        "wam4d export runs/default/train/checkpoints/step_0002000.pt --to DIR --n-action-steps 4"],
+        details="LeRobot evaluates it through the plugin lerobot_policy_wam4d:\n"
+                "  lerobot-eval --policy.path=DIR --policy.discover_packages_path=lerobot_policy_wam4d "
+                "--env.type=...")
+    p.add_argument("checkpoint", type=Path, help="a run folder (its latest checkpoint) or a step_*.pt")
+    p.add_argument("--to", type=Path, required=True, help="the folder to write")
+    p.add_argument("--overwrite", action="store_true", help="replace a folder wam4d export wrote")
+    p.add_argument("--n-action-steps", type=int, default=0,
+                   help="actions of a chunk run before the next prediction (default 0: all)")
+    p.add_argument("--flow-steps", type=int, default=10, help="flow integration steps per chunk")
+    p.set_defaults(target="wam4d.cli.export:cli_export", section=None)
+
     p = _command(sub, "run", "the whole pipeline on pipeline.yaml, skipping finished stages", [
         "wam4d run",
         "wam4d run --from train          # redo training and everything after it",

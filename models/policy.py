@@ -20,6 +20,8 @@ from wam4d.fingerprint import digest
 from wam4d.models import rebuild_backbone
 from wam4d.models.blocks import BlockCapture, block_names
 from wam4d.models.checkpoint import file_sha256, load_verified, resolve
+from wam4d.models.exported import WEIGHTS_FILE as EXPORTED_WEIGHTS
+from wam4d.models.exported import is_exported, load_exported
 from wam4d.models.inputs import Stats, normalise_frames, preprocess, resize_frames, to_uint8
 from wam4d.models.text import embed_text
 
@@ -35,8 +37,9 @@ class Policy:
         self.device = torch.device(device)
         self.model = rebuild_backbone(meta.get("backbone", "wam_dit"), meta["model_config"])
         mcfg = self.model.cfg
-        weights = state["ema"] if state.get("ema") is not None else state["model"]
-        self.model.load_state_dict(weights)
+        weights = state["ema"] if state.get("ema") is not None else state.get("model")
+        if weights is not None:  # None: weights loaded into ``self.model`` later (lerobot_policy_wam4d)
+            self.model.load_state_dict(weights)
         self.model.to(self.device).eval()
         self.cfg = mcfg
         mean = state.get("mean_frame")  # absent in checkpoints written before it was recorded
@@ -176,7 +179,12 @@ class Policy:
 
 
 def load_policy(path: str | Path, device: str = "cpu") -> Policy:
-    """A :class:`Policy` from a run directory (its latest checkpoint) or a checkpoint file."""
+    """A :class:`Policy` from a run directory (its latest checkpoint), a checkpoint file or a
+    folder ``wam4d export`` wrote (named by the SHA-256 of its weights file)."""
+    if is_exported(path):
+        folder = Path(path)
+        return Policy(load_exported(folder, device), folder, device,
+                      file_sha256(folder / EXPORTED_WEIGHTS))
     ckpt = resolve(path)
     state, sha256 = load_verified(ckpt, map_location=device)
     return Policy(state, ckpt, device, sha256)

@@ -243,7 +243,7 @@ def _parsers():
 
 def test_every_subcommand_has_a_description_its_own_examples_and_help_for_every_argument():
     parsers = _parsers()
-    assert len(parsers) == 11  # 8 commands, extract viz, cache info / verify
+    assert len(parsers) == 12  # 9 commands, extract viz, cache info / verify
     for parser, listed in parsers:
         assert listed and parser.description, parser.prog
         examples = parser.epilog.split("examples:\n", 1)[1].split("\n\n")[0].splitlines()

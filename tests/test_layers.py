@@ -63,6 +63,7 @@ LAYERS = {
     "wam4d.analysis": 7,
     "wam4d.compare": 8,
     "wam4d.cli": 9,
+    "lerobot_policy_wam4d": 6,  # wam4d's policy for LeRobot: reads models, store and envs
 }
 HEAVY = ("torch", "mujoco", "lerobot", "diffusers", "metaworld", "robosuite", "open3d", "pycolmap")
 STARTUP = ("wam4d.cli.commands", "wam4d.config")  # what the CLI loads before a stage runs
