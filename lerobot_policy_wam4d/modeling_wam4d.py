@@ -35,6 +35,17 @@ def checkpoint_state(record: dict[str, Any]) -> dict[str, Any]:
             "config": {"frame_stride": int(record["frame_stride"])}}
 
 
+def wam4d_images(pixels: Tensor, transform: str, hw: tuple[int, int]) -> np.ndarray:
+    """LeRobot's frames (float [B, 3, H, W] in [0, 1]) as wam4d's: uint8 [B, h, w, 3], turned
+    by ``transform`` (:data:`IMAGE_TRANSFORMS`) and resized to ``hw``."""
+    pixels = pixels.detach().to("cpu", torch.float32)
+    images = (pixels.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    flips = IMAGE_TRANSFORMS[transform]
+    if flips:
+        images = np.flip(images, tuple(1 + a for a in flips))
+    return resize_frames(np.ascontiguousarray(images), hw)
+
+
 class Wam4dPolicy(PreTrainedPolicy):
     """wam4d's :class:`Policy` as a LeRobot policy (inference only)."""
 
@@ -92,12 +103,8 @@ class Wam4dPolicy(PreTrainedPolicy):
     def observation(self, batch: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """wam4d's inputs: uint8 [B, H, W, 3] at the training dataset's resolution in wam4d's
         orientation, the state [B, D] in its layout, the instructions."""
-        pixels = batch[self.config.image_key].detach().to("cpu", torch.float32)
-        images = (pixels.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
-        flips = IMAGE_TRANSFORMS[self.config.image_transform]
-        if flips:
-            images = np.flip(images, tuple(1 + a for a in flips))
-        images = resize_frames(np.ascontiguousarray(images), self.wam.dataset_hw)
+        images = wam4d_images(batch[self.config.image_key], self.config.image_transform,
+                              self.wam.dataset_hw)
         state = self._current_state(batch)
         if self.config.state_previous:
             previous = state if self._previous is None else self._previous
