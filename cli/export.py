@@ -12,5 +12,5 @@ def cli_export(section: Any, args: argparse.Namespace) -> int:
     to = export(args.checkpoint, args.to, overwrite=args.overwrite,
                 n_action_steps=args.n_action_steps, flow_steps=args.flow_steps)
     print(f"wrote {to}\n  lerobot-eval --policy.path={to} "
-          "--policy.discover_packages_path=lerobot_policy_wam4d --env.type=...")
+          "--env.discover_packages_path=lerobot_policy_wam4d --env.type=...")
     return 0

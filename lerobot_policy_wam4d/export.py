@@ -162,6 +162,6 @@ def export(checkpoint: str | Path, to: str | Path, *, overwrite: bool = False,
         shutil.rmtree(to)
     os.replace(tmp, to)
     log.info("exported %s (step %d) to %s: lerobot-eval --policy.path=%s "
-             "--policy.discover_packages_path=lerobot_policy_wam4d", source, config.checkpoint["step"],
+             "--env.discover_packages_path=lerobot_policy_wam4d", source, config.checkpoint["step"],
              to, to)
     return to

@@ -188,3 +188,31 @@ def test_load_policy_refuses_another_policy_type(tmp_path):
     (folder / "config.json").write_text(json.dumps({"type": "act"}))
     with pytest.raises(Wam4dError, match="not one that `wam4d export` wrote"):
         load_policy(folder)
+
+
+def test_lerobot_evals_command_line_reads_the_folder(exported, monkeypatch):
+    """The arguments the README gives lerobot-eval, parsed by lerobot's own parser. The plugin is
+    named as ``--env.discover_packages_path``: lerobot 0.4.4's EvalPipelineConfig hands every
+    ``--policy.*`` argument of sys.argv to the policy config read from ``--policy.path``, so
+    ``--policy.discover_packages_path`` is refused there as an unknown field."""
+    from lerobot.configs import parser
+    from lerobot.configs.eval import EvalPipelineConfig
+
+    from lerobot_policy_wam4d.configuration_wam4d import Wam4dConfig
+
+    @parser.wrap()
+    def parse(cfg: EvalPipelineConfig) -> EvalPipelineConfig:
+        return cfg
+
+    args = [f"--policy.path={exported}", "--policy.n_action_steps=2", "--env.type=metaworld",
+            "--env.task=reach-v3", "--eval.n_episodes=1", "--eval.batch_size=1"]
+    monkeypatch.setattr("sys.argv", ["lerobot-eval", *args,
+                                     "--env.discover_packages_path=lerobot_policy_wam4d"])
+    cfg = parse()
+    assert isinstance(cfg.policy, Wam4dConfig) and Path(cfg.policy.pretrained_path) == exported
+    assert cfg.policy.n_action_steps == 2 and cfg.policy.image_transform == "rot180"
+    assert cfg.env.task == "reach-v3"
+    monkeypatch.setattr("sys.argv", ["lerobot-eval", *args,
+                                     "--policy.discover_packages_path=lerobot_policy_wam4d"])
+    with pytest.raises(SystemExit):  # lerobot 0.4.4: see above
+        parse()
