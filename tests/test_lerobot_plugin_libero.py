@@ -15,10 +15,6 @@ from wam4d.envs import libero as lib
 SIZE = 128
 
 
-if not lib.available():
-    pytest.skip("needs the libero extra (make libero)", allow_module_level=True)
-
-
 @pytest.fixture(scope="module")
 def scenes():
     """Scene 0 of libero_spatial task 0 in LeRobot's environment, as lerobot-eval's rollout
