@@ -95,7 +95,7 @@ class NativeLanguage(NativeVariant):
 
 class NativeNoise(NativeVariant):
     name = "noise"
-    fields = "LIBERO-Plus noise variant (_noise_N): blur / zoom / glass corruption of the image"
+    fields = "LIBERO-Plus noise variant (_noise_N): blur / zoom / fog / glass corruption of the image"
 
     def image(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         from wam4d.envs.libero_plus import corrupt
