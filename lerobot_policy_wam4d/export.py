@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -148,8 +149,9 @@ def export(checkpoint: str | Path, to: str | Path, *, overwrite: bool = False,
     policy.model.load_state_dict(weights)
     if state.get("mean_frame") is not None:
         policy.mean_frame.copy_(torch.as_tensor(state["mean_frame"]))
-    tmp = to.with_name(to.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)  # left by an export that was stopped
+    to.parent.mkdir(parents=True, exist_ok=True)
+    # a folder of this export's own (never a name someone else may hold), renamed when complete
+    tmp = Path(tempfile.mkdtemp(dir=to.parent, prefix=f".{to.name}.partial-"))
     try:
         policy.save_pretrained(tmp)
         for pipeline in processors():
