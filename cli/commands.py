@@ -382,7 +382,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted; re-run with --resume to continue", file=sys.stderr)
+        how = ("re-run with --resume to continue" if hasattr(args, "resume")
+               else "re-run the same command to continue")
+        print(f"{prog}: interrupted; {how}", file=sys.stderr)
         return 130
     return int(result or 0)
 

@@ -373,3 +373,17 @@ def test_usage_errors_and_stage_errors_have_one_prefix(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--from", "nothing"])
     assert "wam4d run: error: argument --from: invalid choice" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, hint", [
+    (["compare", "experiments/metaworld_cpu.yaml"], "re-run the same command to continue"),
+    (["collect"], "re-run with --resume to continue"),
+])
+def test_an_interrupt_names_how_that_command_continues(argv, hint, monkeypatch, capsys):
+    """compare resumes by itself and has no --resume; collect needs the flag."""
+    def interrupted(*_args):
+        raise KeyboardInterrupt
+    monkeypatch.setattr("wam4d.cli.commands._handler", lambda target: interrupted)
+    monkeypatch.setattr("wam4d.cli.commands.check_inputs", lambda *a: None)
+    assert main(argv) == 130
+    assert f"interrupted; {hint}" in capsys.readouterr().err
