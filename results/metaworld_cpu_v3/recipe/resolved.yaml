@@ -125,11 +125,6 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
-      libero_budget: lerobot
-      libero_plus_classification: ''
-      libero_plus_protocol: upstream
-      libero_plus_per_cell: 2
-      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -273,11 +268,6 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
-      libero_budget: lerobot
-      libero_plus_classification: ''
-      libero_plus_protocol: upstream
-      libero_plus_per_cell: 2
-      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -421,11 +411,6 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
-      libero_budget: lerobot
-      libero_plus_classification: ''
-      libero_plus_protocol: upstream
-      libero_plus_per_cell: 2
-      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -569,11 +554,6 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
-      libero_budget: lerobot
-      libero_plus_classification: ''
-      libero_plus_protocol: upstream
-      libero_plus_per_cell: 2
-      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -717,11 +697,6 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
-      libero_budget: lerobot
-      libero_plus_classification: ''
-      libero_plus_protocol: upstream
-      libero_plus_per_cell: 2
-      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -865,11 +840,6 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
-      libero_budget: lerobot
-      libero_plus_classification: ''
-      libero_plus_protocol: upstream
-      libero_plus_per_cell: 2
-      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -1013,11 +983,6 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
-      libero_budget: lerobot
-      libero_plus_classification: ''
-      libero_plus_protocol: upstream
-      libero_plus_per_cell: 2
-      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -1161,11 +1126,6 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
-      libero_budget: lerobot
-      libero_plus_classification: ''
-      libero_plus_protocol: upstream
-      libero_plus_per_cell: 2
-      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -1309,11 +1269,6 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
-      libero_budget: lerobot
-      libero_plus_classification: ''
-      libero_plus_protocol: upstream
-      libero_plus_per_cell: 2
-      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
