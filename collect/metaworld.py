@@ -3,7 +3,8 @@
 The benchmark side of collect (``collect/job.py`` runs the slots, writes and
 merges): Meta-World's bundled scripted policies act on the full 39-d
 observation; the dataset keeps proprioception as ``observation.state`` and
-the privileged observation apart as ``observation.environment_state``.
+the privileged observation apart as ``privileged.environment_state`` (outside LeRobot's
+observation namespace, so no stock LeRobot policy takes it as an input).
 """
 
 from __future__ import annotations

@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 
 from wam4d.config import CollectConfig
-from wam4d.store.dataset_meta import camera_key
+from wam4d.store.dataset_meta import PRIVILEGED_STATE_KEY, camera_key
 
 STATE_KEY = "observation.state"
-ENV_STATE_KEY = "observation.environment_state"
+ENV_STATE_KEY = PRIVILEGED_STATE_KEY  # the privileged observation, outside ``observation.*``
 ACTION_KEY = "action"
 
 

@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 
 from wam4d.errors import Wam4dError
-from wam4d.store.dataset_meta import IMAGE_PREFIX
+from wam4d.store.dataset_meta import IMAGE_PREFIX, LEGACY_PRIVILEGED_KEY
 from wam4d.train.lerobot_anchor import STATE_KEY, anchor_features_json
 
-PRIVILEGED_KEY = "observation.environment_state"
+PRIVILEGED_KEY = LEGACY_PRIVILEGED_KEY  # where older wam4d datasets kept the privileged state
 ACTION_KEY = "action"
 # The files of a pretrained-policy folder that wam4d reads (lerobot 0.4: processors saved beside).
 CONFIG_FILE = "config.json"

@@ -32,6 +32,12 @@ def read_info(root: str | Path) -> dict[str, Any]:
 
 
 IMAGE_PREFIX = "observation.images."
+# The simulator's privileged state (object and goal positions): outside LeRobot's ``observation.*``
+# namespace, so that a stock LeRobot policy trained on a wam4d dataset never takes it as an input
+# (lerobot's ``dataset_to_policy_features`` skips keys that are neither observation nor action).
+PRIVILEGED_STATE_KEY = "privileged.environment_state"
+# Where datasets collected before that kept it: LeRobot reads this key as an ENV input.
+LEGACY_PRIVILEGED_KEY = "observation.environment_state"
 
 
 def camera_key(name: str) -> str:

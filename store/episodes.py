@@ -24,10 +24,20 @@ from typing import Any
 import numpy as np
 
 from wam4d.errors import Wam4dError
-from wam4d.store.dataset_meta import camera_keys, camera_name, read_collect_provenance, read_info
+from wam4d.progress import get_logger
+from wam4d.store.dataset_meta import (
+    LEGACY_PRIVILEGED_KEY,
+    PRIVILEGED_STATE_KEY,
+    camera_keys,
+    camera_name,
+    read_collect_provenance,
+    read_info,
+)
 from wam4d.store.geometry import SIDECAR_NAME, ClipGeometry
 
 TOLERANCE_S = 1e-4  # lerobot's default frame-timestamp tolerance
+
+log = get_logger("wam4d.store")
 
 
 def check_layout(root: str | Path) -> dict[str, Any]:
@@ -329,6 +339,7 @@ def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: s
         if key not in feats:
             raise Wam4dError(f"train.{name}: dataset {root} has no feature {key!r}; features: "
                              f"{', '.join(k for k in feats if k not in cams)}")
+    note_legacy_privileged_state(root, feats)
     size = int(np.prod(feats[state_key]["shape"]))
     index = _state_index(state_dims, size, feats[state_key].get("names"), root)
     hw = source.frame_shape(cam)
@@ -346,6 +357,24 @@ def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: s
                        episode_lengths=lengths, tasks=tasks,
                        codec=str((prov or {}).get("codec", feats[cam].get("info", {}).get("video.codec", ""))),
                        collect=prov)
+
+
+def note_legacy_privileged_state(root: Path, features: dict[str, Any]) -> bool:
+    """Say (once per dataset) when ``root`` keeps the simulator's privileged state in LeRobot's
+    observation namespace, as datasets collected before it moved did. wam4d reads such a dataset
+    as before and never feeds that key to a policy; a stock LeRobot policy trained on it would."""
+    if LEGACY_PRIVILEGED_KEY not in features:
+        return False
+    if str(root) not in _NOTED:
+        _NOTED.add(str(root))
+        log.warning("%s: the simulator's privileged state is stored as %s, which a stock LeRobot "
+                    "policy trained on this dataset takes as an input (wam4d never does); "
+                    "`wam4d collect --overwrite` records it again as %s", root,
+                    LEGACY_PRIVILEGED_KEY, PRIVILEGED_STATE_KEY)
+    return True
+
+
+_NOTED: set[str] = set()
 
 
 def _state_index(dims: tuple[int, ...], size: int, names: Any, root: Path) -> tuple[int, ...]:

@@ -32,7 +32,7 @@ def test_dataset_reopens_with_lerobot_and_decodes(tiny_dataset):
     assert tuple(item[CAM].shape) == (3, 128, 128)
     assert float(item[CAM].max()) > 0.2  # a real image, not a black frame
     assert tuple(item["observation.state"].shape) == (8,)
-    assert tuple(item["observation.environment_state"].shape) == (39,)
+    assert tuple(item["privileged.environment_state"].shape) == (39,)
     assert tuple(item["action"].shape) == (4,)
     assert item["task"] == "reach the goal position"
     prov = read_collect_provenance(tiny_dataset)
@@ -44,7 +44,7 @@ def test_dataset_reopens_with_lerobot_and_decodes(tiny_dataset):
 def test_state_is_proprioception_only(tiny_dataset):
     ds = open_dataset(tiny_dataset)
     item = ds[5]
-    state, env_state = item["observation.state"].numpy(), item["observation.environment_state"].numpy()
+    state, env_state = item["observation.state"].numpy(), item["privileged.environment_state"].numpy()
     np.testing.assert_allclose(state[:4], env_state[:4], atol=1e-6)  # hand xyz + gripper
     np.testing.assert_allclose(state[4:], env_state[18:22], atol=1e-6)  # previous hand + gripper
     goal = env_state[36:39]
@@ -93,7 +93,7 @@ def test_same_seed_same_episode_different_seed_different_scene():
         task.close()
     np.testing.assert_array_equal(np.stack(a.columns["action"]), np.stack(b.columns["action"]))
     np.testing.assert_array_equal(np.stack(a.images["corner3"]), np.stack(b.images["corner3"]))
-    env = "observation.environment_state"
+    env = "privileged.environment_state"
     obj_a, obj_c = a.columns[env][0][4:7], c.columns[env][0][4:7]
     assert np.linalg.norm(obj_a - obj_c) > 1e-3
 

@@ -1,5 +1,6 @@
 """Training windows, sampler, statistics, preprocessing; a dataset in another layout."""
 
+import json
 import shutil
 
 import numpy as np
@@ -123,6 +124,37 @@ def test_dataset_without_frames_fails_before_lerobot_looks_for_them(tiny_dataset
         inspect_dataset(data, "", "observation.state", "action")
     with pytest.raises(Wam4dError, match=r"train.dataset: .*nope: no such dataset directory"):
         inspect_dataset(tmp_path / "nope", "", "observation.state", "action")
+
+
+def test_privileged_state_is_outside_lerobots_inputs_and_an_old_dataset_reads_with_a_note(
+        tiny_dataset, tmp_path, caplog):
+    """A stock LeRobot policy takes every observation.* feature as an input: the privileged
+    state is kept out of that namespace; a dataset that still has it there reads as before."""
+    from lerobot.configs.types import FeatureType
+    from lerobot.datasets.utils import dataset_to_policy_features
+
+    info = json.loads((tiny_dataset / "meta" / "info.json").read_text())
+    inputs = dataset_to_policy_features(info["features"])
+    assert "privileged.environment_state" in info["features"]
+    assert "privileged.environment_state" not in inputs
+    assert not [k for k, f in inputs.items() if f.type is FeatureType.ENV]
+    with caplog.at_level("WARNING", logger="wam4d.store"):
+        inspect_dataset(tiny_dataset, "", "observation.state", "action")
+    assert "privileged state" not in caplog.text
+
+    old = tmp_path / "old"
+    shutil.copytree(tiny_dataset, old, ignore=shutil.ignore_patterns("geometry.zarr"))
+    feats = info["features"]
+    info["features"] = {("observation.environment_state" if k == "privileged.environment_state"
+                         else k): v for k, v in feats.items()}
+    (old / "meta" / "info.json").write_text(json.dumps(info))
+    assert dataset_to_policy_features(info["features"])["observation.environment_state"].type \
+        is FeatureType.ENV
+    with caplog.at_level("WARNING", logger="wam4d.store"):
+        got = inspect_dataset(old, "", "observation.state", "action")
+    assert got.state_dim == 8 and got.episode_lengths
+    assert caplog.text.count("observation.environment_state") == 1
+    assert "wam4d collect --overwrite" in caplog.text
 
 
 # --------------------------------------------------- a dataset shaped otherwise

@@ -4,7 +4,8 @@ An anchor that no one here wrote: ``lerobot-train`` (lerobot's trainer, model an
 runs on the run's dataset with its steps, batch size, seed and loader workers. The policy sees
 the run's camera at the dataset's resolution and the proprioceptive state: lerobot-train gets
 ``--policy.input_features`` naming those two alone, so the simulator's privileged object state
-that wam4d datasets record (``observation.environment_state``) is never an input, and
+that wam4d datasets record (``privileged.environment_state``; ``observation.environment_state``
+in datasets collected before it moved) is never an input, and
 ``eval.policy=lerobot`` refuses a policy that reads it. The WAM's own settings (preset, lr,
 schedule, EMA) do not apply: the anchor keeps LeRobot's Diffusion Policy preset (AdamW 1e-4,
 cosine schedule) apart from the CPU-sized network below, which ``train.lerobot_args`` overrides.
