@@ -371,6 +371,17 @@ def command_line(args: argparse.Namespace) -> str:
     return " ".join(parts)
 
 
+def reproduce_command(experiment: str | Path) -> str:
+    """What a rebuilt report tells a reader to run: the experiment file given (relative to the
+    working folder when inside it), without ``--out``: the experiment's own results folder."""
+    path = Path(experiment)
+    try:
+        path = path.resolve().relative_to(Path.cwd().resolve())
+    except ValueError:
+        pass
+    return f"wam4d compare {path}"
+
+
 def cli_compare(section: Any, args: argparse.Namespace) -> int:
     """Handler of ``wam4d compare EXPERIMENT.yaml [--out DIR] [--dry-run | --report-only |
     --power-from RESULTS_DIR [--effect POINTS]]``."""
@@ -395,6 +406,7 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
         plan = build_plan(exp)
         if (exp.work_dir / STATE_FILE).exists():
             state = load_state(exp.work_dir)
+            state["command"] = reproduce_command(args.experiment)  # the experiment given here
             for s in plan.steps:
                 if step_status(s, state) == "done" and not state["steps"][s.key].get("kept"):
                     harvest(plan, s, state)
@@ -412,7 +424,7 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
                             "report is rebuilt from the record in %s", exp.path, stale, command,
                             exp.results_dir)
                 plan = kept_plan(exp, stale)
-        state.setdefault("command", command)
+        state["command"] = reproduce_command(args.experiment)
         print(f"report: {write_report(plan, state)}")
         return 0
     run_experiment(exp, command=command, commit=bool(getattr(args, "commit", False)))

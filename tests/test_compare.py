@@ -147,6 +147,11 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     shutil.rmtree(work)
     assert main(["compare", str(path), "--report-only"]) == 0
     assert "Status: complete" in (results / "report.md").read_text()
+    again = path.with_name("again.yaml")  # the report reproduces the file it was rebuilt from
+    again.write_text(path.read_text())
+    assert main(["compare", str(again), "--report-only"]) == 0
+    assert f"```bash\nwam4d compare {again}\n```" in (results / "report.md").read_text()
+    assert json.loads((results / "status.json").read_text())["command"] == f"wam4d compare {again}"
 
     # a later sitting without the work folder (a fresh clone) keeps the runs the results
     # folder holds and redoes only the one whose data is missing, with the cache it needs
