@@ -180,5 +180,5 @@ bench:  # The cached-vs-online training cost benchmark.
 
 run:  # The end-to-end job `wam4d run`.
   # root: runs/default  # where every stage writes
-  # profile: quick  # sizes for fields left at defaults
+  # profile: quick  # settings for fields left at defaults (quick: 4 tasks, the recipe, ~15 min)
   # extract_ranks: 0  # extraction processes (torchrun); 0 = one per core

@@ -51,9 +51,10 @@ log = get_logger("wam4d.run")
 
 STAGES = ("collect", "extract", "train", "eval", "bench", "report")
 
-# Sizes per profile, applied to the fields neither pipeline.yaml nor the command line sets. "quick" is the
-# README's main job (15 minutes on a 2-core CPU); "tiny" is for tests (seconds
-# per stage); "paper" uses the full counts and levels (hours; never in CI).
+# Settings per profile, applied to the fields neither pipeline.yaml nor the command line sets. "quick"
+# is the README's main job (15 minutes on a 2-core CPU: four tasks, the recipe's levers); "tiny" is
+# for tests (seconds per stage); "paper" uses the full counts and levels (hours; never in CI).
+QUICK_TASKS = ("button-press-v3", "drawer-open-v3", "door-open-v3", "handle-press-v3")
 PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "tiny": {
         "collect": {"tasks": ["reach-v3"], "episodes_per_task": 2, "horizon": 100, "image_size": 64},
@@ -66,10 +67,16 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "bench": {"warmup_steps": 1, "block_steps": 2, "blocks": 1, "memory_steps": 1},
     },
     "quick": {
-        "collect": {"episodes_per_task": 20},
-        "train": {"steps": 400, "batch_size": 32},
-        # lockstep: 1.44x the episodes per minute on 2 CPU cores, outcomes unchanged (results/bench_eval)
-        "eval": {"episodes_per_task": 5, "videos_per_condition": 2, "batch_envs": 4},
+        # Tasks whose target the 64-px camera shows: reach-v3's and push-v3's goal markers (the
+        # defaults' other two) cover 1-4 pixels and are not in the state, so no policy can see
+        # where to go (results/pipeline_run/README.md).
+        "collect": {"episodes_per_task": 20, "tasks": list(QUICK_TASKS)},
+        # the v3 recipe's levers (results/metaworld_cpu_v3/recipe), at the steps 15 minutes allow
+        "train": {"steps": 1200, "batch_size": 32, "patch": 16, "action_norm": "minmax"},
+        # lockstep: 1.44x the episodes per minute on 2 CPU cores, outcomes unchanged (results/bench_eval);
+        # horizon 1.4x the longest demonstration (door-open-v3, 106 steps)
+        "eval": {"episodes_per_task": 5, "videos_per_condition": 2, "batch_envs": 4,
+                 "flow_steps": 5, "horizon": 150},
         "bench": {"warmup_steps": 2, "block_steps": 4, "blocks": 2, "memory_steps": 2},
     },
     "paper": {

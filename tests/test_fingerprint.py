@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 from wam4d.cli.run import fingerprint as run_fingerprint
-from wam4d.cli.run import resolve
+from wam4d.cli.run import QUICK_TASKS, resolve
 from wam4d.config import EvalConfig, PipelineConfig, TrainConfig, given_keys, load_pipeline
 from wam4d.fingerprint import (
     digest,
@@ -63,7 +63,11 @@ def test_profile_leaves_explicit_values_even_when_they_equal_the_default(tmp_pat
     assert resolved.train.steps == 2000 and resolved.eval.episodes_per_task == 20
     assert resolved.train.batch_size == 32 and resolved.collect.episodes_per_task == 20  # profile
     untouched = resolve(PipelineConfig())
-    assert untouched.train.steps == 400  # nothing given: the profile's size
+    assert untouched.train.steps == 1200  # nothing given: the profile's size
+    assert untouched.collect.tasks == QUICK_TASKS and "reach-v3" not in untouched.collect.tasks
+    assert (untouched.train.patch, untouched.train.action_norm) == (16, "minmax")  # the recipe's
+    assert resolve(load_pipeline(spec, ["--collect.tasks=[reach-v3]"]),
+                   given_keys(spec, ["--collect.tasks=[reach-v3]"])).collect.tasks == ("reach-v3",)
 
 
 def test_run_says_when_it_replaces_a_given_value(tmp_path, caplog):
@@ -81,7 +85,7 @@ def test_the_shipped_pipeline_yaml_gives_nothing_so_profiles_apply():
 
     spec = Path(__file__).resolve().parents[1] / "pipeline.yaml"
     assert given_keys(spec) == frozenset()
-    assert resolve(load_pipeline(spec), given_keys(spec)).train.steps == 400  # the quick profile
+    assert resolve(load_pipeline(spec), given_keys(spec)).train.steps == 1200  # the quick profile
 
 
 def test_a_field_added_with_the_old_behaviour_as_default_keeps_fingerprints():

@@ -356,7 +356,7 @@ class RunConfig:
     """The end-to-end job `wam4d run`."""
 
     root: str = field("runs/default", doc="where every stage writes")
-    profile: Literal["quick", "paper", "tiny"] = field("quick", doc="sizes for fields left at defaults")
+    profile: Literal["quick", "paper", "tiny"] = field("quick", doc="settings for fields left at defaults (quick: 4 tasks, the recipe, ~15 min)")
     extract_ranks: int = field(0, min=0, doc="extraction processes (torchrun); 0 = one per core")
 
 
