@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from wam4d.cli.run import fingerprint as run_fingerprint
 from wam4d.cli.run import QUICK_TASKS, resolve
+from wam4d.cli.run import fingerprint as run_fingerprint
 from wam4d.config import EvalConfig, PipelineConfig, TrainConfig, given_keys, load_pipeline
 from wam4d.fingerprint import (
     digest,
