@@ -129,6 +129,15 @@ def simulator(plan: Any) -> str:
     return str(name) if name in BENCHMARKS else ""
 
 
+def aligns(exp: Any, arm: str) -> bool:
+    """Whether ``arm`` trains the WAM with an alignment loss (the claims are about that)."""
+    from wam4d.compare.plan import arm_config
+
+    train = arm_config(exp, exp.arm(arm)).train
+    weights = (train.align.lambda_motion, train.align.lambda_dest)
+    return train.trainer == "wam4d" and train.mode != "baseline" and max(weights) > 0
+
+
 def result_benchmark(claim: Claim, sim: str, perturbations: tuple[str, ...]) -> str:
     """The benchmark of the result ``claim`` is measured on, in an experiment on ``sim``."""
     if claim.kind == "success":
@@ -280,7 +289,9 @@ def claims_section(a: Any, complete: bool) -> str:
 
     exp = a.exp
     method = exp.roles.get("method", "")
-    order = ([method] if method in a.others else []) + [x for x in a.others if x != method]
+    unaligned = [x for x in a.others if not aligns(exp, x)]
+    order = ([method] if method in a.others else []) + [x for x in a.others
+                                                         if x != method and x not in unaligned]
     sim = simulator(a.plan)
     approx = [p for p in exp.perturbations if p in ("light", "background")] if sim == "libero" else []
     rows = []
@@ -310,6 +321,10 @@ def claims_section(a: Any, complete: bool) -> str:
                          _cell(secondary(a, claim, arm, other), _scale(claim)), _why(a, claim, d)])
     note = ("" if complete else "**Provisional**: the experiment is not finished; these verdicts use "
             "the finished runs only and may change.\n\n")
+    if unaligned:
+        note += ("Arms that align no layer to a teacher (`train.mode: baseline`, both alignment "
+                 "weights 0, or another trainer) test no claim about alignment and are not compared with the claims: "
+                 f"{', '.join(f'`{x}`' for x in unaligned)}.\n\n")
     return (note + "Verdicts come from the 95 % t intervals over training seeds alone (S − 1 degrees "
             "of freedom; the p-values, Holm's adjustment and the detectable differences use the same "
             "interval). The crossed bootstrap is shown for comparison only: at few seeds it is too "

@@ -15,6 +15,7 @@ from wam4d.compare.claims import (
     CLAIMS,
     CrossBenchmark,
     Match,
+    aligns,
     claims_section,
     match,
     measure,
@@ -145,3 +146,24 @@ def test_the_report_labels_analogues_and_refuses_a_clean_result_for_a_libero_plu
                                   "is Meta-World, neither that benchmark nor a declared analogue")
     assert "supports" not in video[0][5] and "contradicts" not in video[0][5]
     assert _rows(section, CLAIM["probe_dest"])[0][2] == "Meta-World (indirect)"
+
+
+def test_an_arm_that_aligns_nothing_is_not_judged_against_the_claims():
+    """The v3 recipe sets LeRobot's Diffusion Policy beside the unaligned WAM: a difference between
+    them says nothing about alignment, so no claim row compares them (the v2 study's aligned and
+    null arms keep theirs)."""
+    v2 = load_experiment(ROOT / "experiments" / "metaworld_cpu_v2.yaml")
+    assert [aligns(v2, x) for x in ("baseline", "geometric", "shuffled")] == [False, True, True]
+    exp = load_experiment(ROOT / "experiments" / "metaworld_cpu_v3_recipe.yaml")
+    assert not aligns(exp, "lerobot_dp")
+    plan = build_plan(exp)
+    state = json.loads((exp.results_dir / "data" / "state.json").read_text())
+    a = Analysis(plan, load_results(plan, finished_keys(plan, state)))
+    assert "lerobot_dp" in a.others and a.seeds(a.res.suite, "lerobot_dp")  # its runs are there
+    section = claims_section(a, True)
+    assert "`lerobot_dp` − `baseline`" not in section
+    assert "are not compared with the claims: `lerobot_dp`." in section
+    _, v2_section = _section(load_experiment(
+        ROOT / "experiments" / "metaworld_cpu_v2.yaml",
+        results_dir=ROOT / "results" / "metaworld_cpu_v2" / "study"))
+    assert "`geometric` − `baseline`" in v2_section and "not compared with the claims" not in v2_section
