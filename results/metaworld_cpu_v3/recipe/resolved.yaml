@@ -125,6 +125,11 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -268,6 +273,11 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -411,6 +421,11 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -554,6 +569,11 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -697,6 +717,11 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -840,6 +865,11 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -983,6 +1013,11 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -1126,6 +1161,11 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
@@ -1269,6 +1309,11 @@ runs:
       level: 2
       perturbation_seed: 0
       videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
       workers: 0
       batch_envs: 4
       policy_host: auto
