@@ -14,6 +14,7 @@ the statistics computed from them), online mode and the analyses read through it
 
 from __future__ import annotations
 
+import functools
 import io
 import warnings
 from dataclasses import dataclass, field
@@ -339,7 +340,8 @@ def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: s
         if key not in feats:
             raise Wam4dError(f"train.{name}: dataset {root} has no feature {key!r}; features: "
                              f"{', '.join(k for k in feats if k not in cams)}")
-    note_legacy_privileged_state(root, feats)
+    if source.collect is not None and LEGACY_PRIVILEGED_KEY in feats:  # wam4d's, collected earlier
+        _note_legacy_privileged_state(str(root))
     size = int(np.prod(feats[state_key]["shape"]))
     index = _state_index(state_dims, size, feats[state_key].get("names"), root)
     hw = source.frame_shape(cam)
@@ -359,22 +361,16 @@ def inspect_dataset(root: str | Path, camera: str, state_key: str, action_key: s
                        collect=prov)
 
 
-def note_legacy_privileged_state(root: Path, features: dict[str, Any]) -> bool:
-    """Say (once per dataset) when ``root`` keeps the simulator's privileged state in LeRobot's
-    observation namespace, as datasets collected before it moved did. wam4d reads such a dataset
-    as before and never feeds that key to a policy; a stock LeRobot policy trained on it would."""
-    if LEGACY_PRIVILEGED_KEY not in features:
-        return False
-    if str(root) not in _NOTED:
-        _NOTED.add(str(root))
-        log.warning("%s: the simulator's privileged state is stored as %s, which a stock LeRobot "
-                    "policy trained on this dataset takes as an input (wam4d never does); "
-                    "`wam4d collect --overwrite` records it again as %s", root,
-                    LEGACY_PRIVILEGED_KEY, PRIVILEGED_STATE_KEY)
-    return True
-
-
-_NOTED: set[str] = set()
+@functools.cache  # once per dataset and process
+def _note_legacy_privileged_state(root: str) -> None:
+    """Say that a dataset wam4d collected before the privileged state moved keeps it in LeRobot's
+    observation namespace. wam4d reads it as before and never feeds that key to a policy; a stock
+    LeRobot policy trained on it would. (In a dataset wam4d did not collect, the key is the
+    dataset's own choice, and nothing is said.)"""
+    log.warning("%s: the simulator's privileged state is stored as %s, which a stock LeRobot "
+                "policy trained on this dataset takes as an input (wam4d never does); "
+                "`wam4d collect --overwrite` records it again as %s", root,
+                LEGACY_PRIVILEGED_KEY, PRIVILEGED_STATE_KEY)
 
 
 def _state_index(dims: tuple[int, ...], size: int, names: Any, root: Path) -> tuple[int, ...]:

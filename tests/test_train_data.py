@@ -155,6 +155,11 @@ def test_privileged_state_is_outside_lerobots_inputs_and_an_old_dataset_reads_wi
     assert got.state_dim == 8 and got.episode_lengths
     assert caplog.text.count("observation.environment_state") == 1
     assert "wam4d collect --overwrite" in caplog.text
+    caplog.clear()  # a dataset wam4d did not collect chose the key itself: nothing to say
+    (old / "meta" / "wam4d_collect.json").unlink()
+    with caplog.at_level("WARNING", logger="wam4d.store"):
+        inspect_dataset(old, "", "observation.state", "action")
+    assert "privileged state" not in caplog.text
 
 
 # --------------------------------------------------- a dataset shaped otherwise
