@@ -323,8 +323,8 @@ def claims_section(a: Any, complete: bool) -> str:
             "the finished runs only and may change.\n\n")
     if unaligned:
         note += ("Arms that align no layer to a teacher (`train.mode: baseline`, both alignment "
-                 "weights 0, or another trainer) test no claim about alignment and are not compared with the claims: "
-                 f"{', '.join(f'`{x}`' for x in unaligned)}.\n\n")
+                 "weights 0, or another trainer) test no claim about alignment and are not "
+                 f"compared with the claims: {', '.join(f'`{x}`' for x in unaligned)}.\n\n")
     return (note + "Verdicts come from the 95 % t intervals over training seeds alone (S − 1 degrees "
             "of freedom; the p-values, Holm's adjustment and the detectable differences use the same "
             "interval). The crossed bootstrap is shown for comparison only: at few seeds it is too "

@@ -403,10 +403,9 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
     if getattr(args, "report_only", False):
         from wam4d.compare.kept import redo_count
 
-        plan = build_plan(exp)
+        plan, shown = build_plan(exp), reproduce_command(args.experiment)  # the file given here
         if (exp.work_dir / STATE_FILE).exists():
-            state = load_state(exp.work_dir)
-            state["command"] = reproduce_command(args.experiment)  # the experiment given here
+            state = {**load_state(exp.work_dir), "command": shown}
             for s in plan.steps:
                 if step_status(s, state) == "done" and not state["steps"][s.key].get("kept"):
                     harvest(plan, s, state)
@@ -415,7 +414,7 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
             if not kept.exists():
                 raise Wam4dError(f"{exp.work_dir / STATE_FILE} and {kept} are missing: nothing "
                                  f"to report; run `{command}` first")
-            state = {"started": {}, **json.loads(kept.read_text())}
+            state = {"started": {}, **json.loads(kept.read_text()), "command": shown}
             stale = redo_count(plan, state)
             if stale:  # made by earlier code: report from the record, not from today's plan
                 from wam4d.compare.kept import kept_plan
@@ -424,7 +423,6 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
                             "report is rebuilt from the record in %s", exp.path, stale, command,
                             exp.results_dir)
                 plan = kept_plan(exp, stale)
-        state["command"] = reproduce_command(args.experiment)
         print(f"report: {write_report(plan, state)}")
         return 0
     run_experiment(exp, command=command, commit=bool(getattr(args, "commit", False)))
