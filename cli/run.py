@@ -74,7 +74,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         # the v3 recipe's levers (results/metaworld_cpu_v3/recipe), at the steps 15 minutes allow
         "train": {"steps": 1200, "batch_size": 32, "patch": 16, "action_norm": "minmax"},
         # lockstep: 1.44x the episodes per minute on 2 CPU cores, outcomes unchanged (results/bench_eval);
-        # horizon 1.4x the longest demonstration (door-open-v3, 106 steps)
+        # horizon 1.4x the longest demonstration (door-open-v3, 107 steps)
         "eval": {"episodes_per_task": 5, "videos_per_condition": 2, "batch_envs": 4,
                  "flow_steps": 5, "horizon": 150},
         "bench": {"warmup_steps": 2, "block_steps": 4, "blocks": 2, "memory_steps": 2},
