@@ -9,7 +9,7 @@ export TOKENIZERS_PARALLELISM ?= false
 
 .PHONY: setup libero run test lint bench clean
 
-$(STAMP): pyproject.toml scripts/setup.sh
+$(STAMP): pyproject.toml lerobot_policy_wam4d/pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
 
 setup: $(STAMP)

@@ -259,9 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "export", "write a checkpoint as a LeRobot pretrained-policy folder", [
         "wam4d export runs/default/train --to runs/default/lerobot_policy",
         "wam4d export runs/default/train/checkpoints/step_0002000.pt --to DIR --n-action-steps 4"],
-        details="LeRobot evaluates it through the plugin lerobot_policy_wam4d:\n"
-                "  lerobot-eval --policy.path=DIR --env.discover_packages_path=lerobot_policy_wam4d "
-                "--env.type=...")
+        details="LeRobot evaluates it through the plugin lerobot_policy_wam4d, which it finds "
+                "by itself:\n  lerobot-eval --policy.path=DIR --env.type=...")
     p.add_argument("checkpoint", type=Path, help="a run folder (its latest checkpoint) or a step_*.pt")
     p.add_argument("--to", type=Path, required=True, help="the folder to write")
     p.add_argument("--overwrite", action="store_true", help="replace a folder wam4d export wrote")

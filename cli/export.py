@@ -5,12 +5,19 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from wam4d.errors import Wam4dError
+
 
 def cli_export(section: Any, args: argparse.Namespace) -> int:
-    from lerobot_policy_wam4d.export import export
-
+    try:
+        from lerobot_policy_wam4d.export import export
+    except ModuleNotFoundError as err:
+        if err.name != "lerobot_policy_wam4d":
+            raise
+        raise Wam4dError("wam4d export: the plugin distribution lerobot_policy_wam4d is not "
+                         "installed; run `make setup`, or `pip install -e lerobot_policy_wam4d` "
+                         "from the project root") from None
     to = export(args.checkpoint, args.to, overwrite=args.overwrite,
                 n_action_steps=args.n_action_steps, flow_steps=args.flow_steps)
-    print(f"wrote {to}\n  lerobot-eval --policy.path={to} "
-          "--env.discover_packages_path=lerobot_policy_wam4d --env.type=...")
+    print(f"wrote {to}\n  lerobot-eval --policy.path={to} --env.type=...")
     return 0

@@ -30,5 +30,8 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip
 echo "[setup] installing wam4d and its dependencies (first time: several minutes, ~5 GB)"
 .venv/bin/python -m pip install -q -e ".[dev]"
+# the LeRobot policy plugin, a distribution of its own so that lerobot finds it by its name
+# (lerobot_policy_wam4d/pyproject.toml); its one dependency, wam4d, was installed just above
+.venv/bin/python -m pip install -q --no-deps -e lerobot_policy_wam4d
 touch .venv/.installed
 echo "[setup] done"

@@ -26,23 +26,28 @@ class Project:
 
 
 def read_project(root: Path) -> Project:
-    """Every module of the packages ``root``'s pyproject installs (its package-dir)."""
-    setuptools = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
-    folders = {p: root / f for p, f in setuptools["package-dir"].items()}
-    project = Project(root, {}, {}, folders)
-    for package in sorted(set(setuptools.get("packages", folders)) ^ set(folders)):
-        project.problems.append(f"package {package} is in only one of pyproject's package-dir and "
-                                f"packages: {WHERE}")
-    for package, folder in folders.items():
+    """Every module of the packages ``root``'s pyprojects install (their package-dir): the
+    project's own, and those of distributions in its top-level folders (the LeRobot plugin)."""
+    project = Project(root, {}, {}, {})
+    for pyproject in [root / "pyproject.toml", *sorted(root.glob("*/pyproject.toml"))]:
+        setuptools = tomllib.loads(pyproject.read_text())["tool"]["setuptools"]
+        folders = {p: pyproject.parent / f for p, f in setuptools["package-dir"].items()}
+        project.folders.update(folders)
+        for package in sorted(set(setuptools.get("packages", folders)) ^ set(folders)):
+            project.problems.append(f"package {package} is in only one of package-dir and "
+                                    f"packages of {pyproject.relative_to(root)}: {WHERE}")
+    for package, folder in project.folders.items():
         for path in sorted(folder.glob("*.py")):
             module = package if path.stem == "__init__" else f"{package}.{path.stem}"
             project.files[module], project.package[module] = path, package
+    folders = project.folders
     installed = {f.resolve() for f in folders.values()}
     found = [p.parent for p in root.glob("*/__init__.py")]
     found += [d for f in folders.values() for d in f.iterdir() if d.is_dir() and any(d.glob("*.py"))]
     for folder in sorted(set(found)):
         if folder.resolve() not in installed:
-            project.problems.append(f"package folder {folder.relative_to(root)}/ is not installed: {WHERE}")
+            project.problems.append(f"package folder {folder.relative_to(root)}/ is not installed: "
+                                    f"{WHERE}")
     return project
 
 

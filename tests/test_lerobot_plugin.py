@@ -190,6 +190,44 @@ def test_load_policy_refuses_another_policy_type(tmp_path):
         load_policy(folder)
 
 
+DISCOVER = """
+import sys
+import lerobot.configs.policies as policies
+from lerobot.configs import parser
+from lerobot.configs.eval import EvalPipelineConfig
+from lerobot.utils.import_utils import register_third_party_plugins
+assert "wam4d" not in policies.PreTrainedConfig.get_known_choices()
+register_third_party_plugins()  # what lerobot-eval's main() runs before it parses
+sys.argv = ["lerobot-eval", "--policy.path=" + sys.argv[1], "--env.type=metaworld",
+            "--env.task=reach-v3", "--eval.n_episodes=1", "--eval.batch_size=1"]
+
+
+@parser.wrap()
+def parse(cfg: EvalPipelineConfig) -> EvalPipelineConfig:
+    return cfg
+
+
+cfg = parse()
+print("PARSED", type(cfg.policy).__module__, type(cfg.policy).__name__)
+"""
+
+
+def test_lerobot_finds_the_installed_plugin_by_itself(exported, tmp_path):
+    """The README's ``lerobot-eval`` line without any discover argument, in a fresh interpreter:
+    the distribution ``lerobot_policy_wam4d`` is installed, and LeRobot's own plugin discovery
+    imports it and registers the ``wam4d`` type before the folder is parsed."""
+    import importlib.metadata
+    import subprocess
+    import sys
+
+    assert importlib.metadata.distribution("lerobot_policy_wam4d").metadata["Name"] == (
+        "lerobot_policy_wam4d")
+    out = subprocess.run([sys.executable, "-c", DISCOVER, str(exported)], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "PARSED lerobot_policy_wam4d.configuration_wam4d Wam4dConfig" in out.stdout
+
+
 def test_lerobot_evals_command_line_reads_the_folder(exported, monkeypatch):
     """The arguments the README gives lerobot-eval, parsed by lerobot's own parser. The plugin is
     named as ``--env.discover_packages_path``: lerobot 0.4.4's EvalPipelineConfig hands every
