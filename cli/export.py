@@ -14,9 +14,9 @@ def cli_export(section: Any, args: argparse.Namespace) -> int:
     except ModuleNotFoundError as err:
         if err.name != "lerobot_policy_wam4d":
             raise
-        raise Wam4dError("wam4d export: the plugin distribution lerobot_policy_wam4d is not "
-                         "installed; run `make setup`, or `pip install -e lerobot_policy_wam4d` "
-                         "from the project root") from None
+        raise Wam4dError("the plugin distribution lerobot_policy_wam4d is not installed, "
+                         "which writes LeRobot policy folders; run `make setup`, or `pip install "
+                         "-e lerobot_policy_wam4d` from the project root") from None
     to = export(args.checkpoint, args.to, overwrite=args.overwrite,
                 n_action_steps=args.n_action_steps, flow_steps=args.flow_steps)
     print(f"wrote {to}\n  lerobot-eval --policy.path={to} --env.type=...")
