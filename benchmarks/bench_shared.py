@@ -1,6 +1,7 @@
 """A training step on a machine that is not idle: alone, beside other busy processes, two at once.
 
     .venv/bin/python benchmarks/bench_shared.py [--steps 12] [--out results/bench_shared/bench_shared.json]
+        [--policies spin passive spincount:N ...] [--beside alone python torch1 pair] [--set train.KEY=V]
 
 Each row is the median default-preset ``baseline`` training step (batch 32, threads = usable
 cores) of a fresh process, measured in one of these surroundings:
@@ -10,9 +11,12 @@ cores) of a fresh process, measured in one of these surroundings:
 * ``torch1``: beside a single-threaded torch matrix-product loop;
 * ``pair``: beside a second, identical training (both are reported; the slower is kept).
 
-Every surrounding runs under two OpenMP wait policies: ``spin``, the runtime's default (torch
-imported before wam4d can set anything), and ``passive``, what ``import wam4d`` sets before
-torch loads. The slowdown is each row's step over the same policy's ``alone`` step. Run it on
+Every surrounding runs under the OpenMP wait policies of ``--policies``: ``spin``, the runtime's
+default (torch imported before wam4d can set anything), ``passive``, what ``import wam4d`` sets
+before torch loads, and ``spincount:N``, GNU OpenMP spinning N times before it sleeps
+(``GOMP_SPINCOUNT``, which overrides the policy; 0 is passive). ``--set train.KEY=VALUE`` changes
+the timed configuration (e.g. ``--set train.patch=16``, the v3 recipe's cheaper step, where
+passive waits cost more alone: ``results/metaworld_cpu_v3/recipe/README.md``). The slowdown is each row's step over the same policy's ``alone`` step. Run it on
 an otherwise idle machine: the ``load`` column (1-minute load average before each row) shows
 whether it was.
 """
@@ -44,12 +48,17 @@ BUSY = {
 def child_cmd(args: argparse.Namespace, policy: str, tag: str) -> list[str]:
     cmd = [sys.executable, __file__, "--child", tag, "--dataset", args.dataset, "--cache", args.cache,
            "--work", str(args.work), "--steps", str(args.steps), "--warmup", str(args.warmup)]
+    cmd += [f"--set={s}" for s in args.set]
     return cmd + (["--torch-first"] if policy == "spin" else [])
 
 
 def child_env(policy: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
     env.update(WAM4D_QUIET="1", HF_HUB_OFFLINE="1")
+    if policy.startswith("spincount:"):  # wam4d still sets PASSIVE; the spin count overrides it
+        env["GOMP_SPINCOUNT"] = str(int(policy.split(":", 1)[1]))
+    elif policy not in ("spin", "passive"):
+        raise SystemExit(f"--policies: unknown policy {policy!r}; use spin, passive or spincount:N")
     return env
 
 
@@ -69,7 +78,9 @@ def measure(args: argparse.Namespace, policy: str, beside: str) -> dict:
             steps = sorted(r["step_s"] for r in results)
             result = {**results[0], "step_s": steps[-1], "both_step_s": steps}
         else:
-            result = run_child(child_cmd(args, policy, beside), beside)
+            # its own environment: this process may have imported wam4d (building the inputs),
+            # which set OMP_WAIT_POLICY=PASSIVE here, and a spin row must not inherit that
+            result = run_child(child_cmd(args, policy, beside), beside, env=child_env(policy))
     finally:
         if busy is not None:
             busy.kill()
@@ -85,7 +96,9 @@ def main() -> None:
     ap.add_argument("--work", default="runs/bench_train")
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--warmup", type=int, default=3)
-    ap.add_argument("--policies", nargs="+", default=["spin", "passive"])
+    ap.add_argument("--policies", nargs="+", default=["spin", "passive"],
+                    help="spin, passive and/or spincount:N (GNU OpenMP spins N times, then sleeps)")
+    ap.add_argument("--set", action="append", default=[], help="extra --train.KEY=VALUE overrides")
     ap.add_argument("--beside", nargs="+", default=["alone", "python", "torch1", "pair"])
     ap.add_argument("--out", default="results/bench_shared/bench_shared.json")
     ap.add_argument("--child", help=argparse.SUPPRESS)
@@ -94,11 +107,15 @@ def main() -> None:
     args.work = Path(args.work)
     args.work.mkdir(parents=True, exist_ok=True)
     if args.child:  # one measured training in this process
-        args.mode, args.set, args.online_steps = "baseline", [f"--train.output={args.work}/run_{args.child}"], 0
+        args.mode, args.online_steps = "baseline", 0
+        args.set = [f"--train.output={args.work}/run_{args.child}", *args.set]
         row = one_mode(args)
         import wam4d
 
-        row["openmp_waits"] = "spin (torch loaded first)" if wam4d.LATE_WAIT_POLICY else os.environ["OMP_WAIT_POLICY"]
+        row["openmp_waits"] = ("spin (torch loaded first)" if wam4d.LATE_WAIT_POLICY
+                               else os.environ["OMP_WAIT_POLICY"])
+        if "GOMP_SPINCOUNT" in os.environ:
+            row["openmp_waits"] += f", GOMP_SPINCOUNT={os.environ['GOMP_SPINCOUNT']}"
         row["torch_threads"] = __import__("torch").get_num_threads()
         print("RESULT " + json.dumps(row))
         return

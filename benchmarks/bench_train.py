@@ -40,9 +40,10 @@ def build_inputs(work: Path) -> tuple[Path, Path]:
     return dataset, cache
 
 
-def run_child(cmd: list[str], name: str) -> dict:
-    """Run one measurement in a fresh process; its result is the last ``RESULT {json}`` line."""
-    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+def run_child(cmd: list[str], name: str, env: dict[str, str] | None = None) -> dict:
+    """Run one measurement in a fresh process (``env``: its environment, else this one's); its
+    result is the last ``RESULT {json}`` line."""
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
     line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
     if res.returncode or not line:
         sys.exit(f"{name} failed:\n{res.stderr[-3000:]}")
