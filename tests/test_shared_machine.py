@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 PROBE = ("import os, multiprocessing as mp\n"
          "{first}"
          "import wam4d\n"
@@ -43,3 +45,21 @@ def test_torch_loaded_before_wam4d_is_reported_as_too_late(tmp_path):
     (policy, late, _), warning = _probe(tmp_path, first="import torch\n")
     assert late == "True"  # the runtime read the environment before wam4d could set it
     assert "imported before wam4d" in warning and "OMP_WAIT_POLICY=PASSIVE" in warning
+
+
+def test_each_benchmark_row_gets_its_own_wait_policy(monkeypatch):
+    """benchmarks/bench_shared.py: a row's child must not inherit the PASSIVE policy that the
+    benchmark's own process took on when it imported wam4d to build its inputs."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import bench_shared
+
+    monkeypatch.setenv("OMP_WAIT_POLICY", "PASSIVE")
+    monkeypatch.setenv("GOMP_SPINCOUNT", "7")
+    spin, passive = bench_shared.child_env("spin"), bench_shared.child_env("passive")
+    assert "OMP_WAIT_POLICY" not in spin and "GOMP_SPINCOUNT" not in spin
+    assert "OMP_WAIT_POLICY" not in passive  # the child's own `import wam4d` sets it
+    assert bench_shared.child_env("spincount:1000")["GOMP_SPINCOUNT"] == "1000"
+    with pytest.raises(SystemExit, match="unknown policy 'spinning'"):
+        bench_shared.child_env("spinning")
