@@ -1,9 +1,10 @@
 """A training step on a machine that is not idle: alone, beside other busy processes, two at once.
 
     .venv/bin/python benchmarks/bench_shared.py [--steps 12] [--out results/bench_shared/bench_shared.json]
-        [--policies spin passive spincount:N ...] [--beside alone python torch1 pair] [--set train.KEY=V]
+        [--policies spin passive spincount:N ...] [--beside alone python torch1 pair]
+        [--set train.KEY=VALUE ...]
 
-Each row is the median default-preset ``baseline`` training step (batch 32, threads = usable
+Each row is the median default-preset ``baseline`` training step (batch 64, threads = usable
 cores) of a fresh process, measured in one of these surroundings:
 
 * ``alone``: nothing else runs;
@@ -16,9 +17,9 @@ default (torch imported before wam4d can set anything), ``passive``, what ``impo
 before torch loads, and ``spincount:N``, GNU OpenMP spinning N times before it sleeps
 (``GOMP_SPINCOUNT``, which overrides the policy; 0 is passive). ``--set train.KEY=VALUE`` changes
 the timed configuration (e.g. ``--set train.patch=16``, the v3 recipe's cheaper step, where
-passive waits cost more alone: ``results/metaworld_cpu_v3/recipe/README.md``). The slowdown is each row's step over the same policy's ``alone`` step. Run it on
-an otherwise idle machine: the ``load`` column (1-minute load average before each row) shows
-whether it was.
+passive waits cost more alone: ``results/metaworld_cpu_v3/recipe/README.md``). The slowdown is
+each row's step over the same policy's ``alone`` step. Run it on an otherwise idle machine:
+the ``load`` column (1-minute load average before each row) shows whether it was.
 """
 
 from __future__ import annotations

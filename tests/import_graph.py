@@ -40,10 +40,10 @@ def read_project(root: Path) -> Project:
         for path in sorted(folder.glob("*.py")):
             module = package if path.stem == "__init__" else f"{package}.{path.stem}"
             project.files[module], project.package[module] = path, package
-    folders = project.folders
-    installed = {f.resolve() for f in folders.values()}
+    installed = {f.resolve() for f in project.folders.values()}
     found = [p.parent for p in root.glob("*/__init__.py")]
-    found += [d for f in folders.values() for d in f.iterdir() if d.is_dir() and any(d.glob("*.py"))]
+    found += [d for f in project.folders.values() for d in f.iterdir()
+              if d.is_dir() and any(d.glob("*.py"))]
     for folder in sorted(set(found)):
         if folder.resolve() not in installed:
             project.problems.append(f"package folder {folder.relative_to(root)}/ is not installed: "

@@ -10,8 +10,9 @@ __version__ = "0.1.0"
 # 2 cores then run 10-20x slower each (results/bench_shared). Passive waiting makes an idle
 # thread sleep: shared it keeps the slowdown near the cores' fair share; alone it costs a
 # model with many short parallel regions some speed (the v3 recipe's 58-token step: about
-# 18 %, results/metaworld_cpu_v3/recipe/README.md), a price worth a tenfold saving. The OpenMP runtime reads this once, when torch loads, so it is set here,
-# before any wam4d module imports torch; an explicit OMP_WAIT_POLICY is kept. The policy
+# 18 %, results/metaworld_cpu_v3/recipe/README.md), a price worth a tenfold saving. The
+# OpenMP runtime reads this once, when torch loads, so it is set here, before any wam4d
+# module imports torch; an explicit OMP_WAIT_POLICY is kept. The policy
 # changes when threads sleep, never what they compute.
 #: True when torch was loaded before wam4d with no wait policy: the setting below came too late.
 LATE_WAIT_POLICY = "torch" in _sys.modules and "OMP_WAIT_POLICY" not in _os.environ
