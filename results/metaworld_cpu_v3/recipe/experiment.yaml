@@ -10,7 +10,7 @@ name: metaworld_cpu_v3_recipe
 description: >
   The recipe of the v3 study, over six training seeds. The default WAM (wam_dit preset
   `default`: width 128, 4 blocks, 64 px) with 16-pixel patches (4 x 4 per frame, 58 tokens),
-  actions normalised to [-1, 1] by min-max, 2,500 steps of batch 64, trained without alignment
+  actions normalised to [-1, 1] by min-max, 4,000 steps of batch 64, trained without alignment
   on scripted Meta-World demonstrations of button-press and drawer-open (40 each, as the v2
   study collects them). Every run is evaluated on the same 50 episodes per task, clean and
   under the v2 study's four perturbation dimensions at level 2.
@@ -25,7 +25,7 @@ base:
     preset: default
     patch: 16
     action_norm: minmax
-    steps: 2500
+    steps: 4000
     ckpt_every: 500
     val_every: 500
   eval:
@@ -59,13 +59,17 @@ notes: |
   clean, <= 20 min of training per seed on the idle 2-core CPU, and the perturbed average
   beside it.
 
-  **Why 2,500 steps of batch 64.** At batch 64, 2,000 steps gave 87 / 73 / 89 % over three
-  seeds (no task below 72 %; README.md, fourth round), and 4,000 steps 98.7 % over six seeds
-  (SD 2.4, no task below 88 %), but 22-29 min of training per seed against the 20-min budget
-  (those six runs and their report are kept in levers/batch64_4000/). 4,000 steps of batch 32
-  gave 97 % on seed 0 and 66 % on seed 1 (drawer-open 40 %): half the samples lose the hard
-  seed (levers/batch32_4000/). So the budget is met by fewer steps of the same batch. A step
-  took 0.28-0.45 s on the idle machine over its sittings (0.397 s on 2026-12-24, when this
-  schedule was chosen), and a run adds about 75 s of start-up, validation and checkpoints:
-  3,000 steps would take 15-24 min, 2,500 steps 13-20 min. The train step times of every run
-  are in the report.
+  **Why 4,000 steps of batch 64.** At batch 64, 2,000 steps gave 87 / 73 / 89 % over three
+  seeds (no task below 72 %) and 4,000 steps 100 and 98 % over seeds 2 and 1 (README.md, fourth
+  round). 4,000 steps of batch 32, the cheaper schedule tried first in this experiment, gave
+  97 % on seed 0 but 66 % on seed 1 (drawer-open 40 %): half the samples lose the hard seed
+  (README.md, fifth round; its runs are kept in levers/batch32_4000/). A step of batch 64 took
+  0.29-0.42 s on the idle machine in five sittings (the machine's speed varies by that much
+  from one sitting to the next), so 4,000 steps take 19-28 min against the 20-min budget; the
+  train step times of every run are in the report.
+
+  **Fewer steps do not keep the recipe competent.** 2,500 steps of batch 64, the most that fit
+  the 20-min budget at the 0.41-0.42 s step of 2026-12-24 (17.4-17.9 min per seed), gave 88 / 83
+  / 75 % clean over seeds 0-2 (mean 82.0, SD 6.6; button-press 62 % on seed 2), against 100 / 98
+  / 100 % at 4,000 steps on the same seeds (README.md, ninth round; the runs are kept in
+  levers/batch64_2500/). The experiment keeps 4,000 steps, and the time goal stays unmet.

@@ -32,7 +32,7 @@ runs:
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
-      steps: 2500
+      steps: 4000
       batch_size: 64
       grad_accum: 1
       lr: 0.001
@@ -328,7 +328,7 @@ runs:
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
-      steps: 2500
+      steps: 4000
       batch_size: 64
       grad_accum: 1
       lr: 0.001
@@ -624,7 +624,7 @@ runs:
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
-      steps: 2500
+      steps: 4000
       batch_size: 64
       grad_accum: 1
       lr: 0.001
@@ -920,7 +920,7 @@ runs:
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
-      steps: 2500
+      steps: 4000
       batch_size: 64
       grad_accum: 1
       lr: 0.001
@@ -1068,7 +1068,7 @@ runs:
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
-      steps: 2500
+      steps: 4000
       batch_size: 64
       grad_accum: 1
       lr: 0.001
@@ -1216,7 +1216,7 @@ runs:
       future_frames: 2
       frame_stride: 8
       action_chunk: 8
-      steps: 2500
+      steps: 4000
       batch_size: 64
       grad_accum: 1
       lr: 0.001
