@@ -68,7 +68,7 @@ notes: |
   from one sitting to the next), so 4,000 steps take 19-28 min against the 20-min budget; the
   train step times of every run are in the report.
 
-  **Fewer steps do not keep the recipe competent.** 2,500 steps of batch 64, the most that fit
+  **Fewer steps do not keep the recipe competent.** 2,500 steps of batch 64, which fit
   the 20-min budget at the 0.41-0.42 s step of 2026-12-24 (17.4-17.9 min per seed), gave 88 / 83
   / 75 % clean over seeds 0-2 (mean 82.0, SD 6.6; button-press 62 % on seed 2), against 100 / 98
   / 100 % at 4,000 steps on the same seeds (README.md, ninth round; the runs are kept in
