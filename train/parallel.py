@@ -39,7 +39,6 @@ import torch.distributed as dist
 from torch import nn
 
 from wam4d.configtools import ConfigError
-from wam4d.errors import Wam4dError
 from wam4d.models import checkpoint as ck
 from wam4d.models.blocks import block_names
 from wam4d.progress import get_logger
@@ -248,7 +247,8 @@ class Sharded:
         shadow = dict(zip(self.names, self.ema or [], strict=False))
         return {k: shadow.get(k, v) for k, v in self.model.state_dict().items()}
 
-    def _sharded_state(self, opt: torch.optim.Optimizer) -> dict[str, Any]:
+    def state_template(self, opt: torch.optim.Optimizer) -> dict[str, Any]:
+        """This rank's model, optimiser and EMA state as DCP saves it and loads into it."""
         from torch.distributed.checkpoint.state_dict import get_state_dict
 
         model, optim = get_state_dict(self.net, opt)
@@ -261,7 +261,7 @@ class Sharded:
              keep: int) -> Path | None:
         """Every rank: the sharded state with DCP, then (rank 0) the consolidated ``.pt``:
         ``extra`` plus full model, EMA and aligner weights, no optimiser."""
-        hashes = ck.save_sharded(run_dir, step, self._sharded_state(opt))
+        hashes = ck.save_sharded(run_dir, step, self.state_template(opt))
         weights = {"model": full_state(self.model.state_dict()),
                    "ema": full_state(self._ema_state()) if self.ema is not None else None,
                    "aligner": (full_state(self.aligner.state_dict())
@@ -272,20 +272,6 @@ class Sharded:
         state = {**extra, **weights, "optimizer": None,
                  "sharded": {"dir": where, "sha256": hashes, "world": dist.get_world_size()}}
         return ck.save_checkpoint(run_dir, step, state, keep)
-
-    def restore(self, path: Path, state: dict[str, Any], opt: torch.optim.Optimizer) -> None:
-        """Every rank: model, aligner, optimiser and EMA from checkpoint ``path``'s sharded state."""
-        from torch.distributed.checkpoint.state_dict import set_state_dict
-
-        info = state.get("sharded")
-        if not info:
-            raise Wam4dError(f"--resume: {path} holds no sharded state (it was not written with "
-                             "train.parallel: fsdp); resume with the run's own train.parallel")
-        sharded = self._sharded_state(opt)
-        ck.load_sharded(path, info["sha256"], sharded)
-        set_state_dict(self.net, opt, model_state_dict=sharded["model"],
-                       optim_state_dict=sharded["optim"])
-
 
 __all__ = ["Sharded", "as_float", "blocks_of", "checkpoint_blocks", "full_state", "ema_objective",
            "gather", "init_process_group", "need_blocks", "recompute_blocks", "setup", "share",

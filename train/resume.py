@@ -114,14 +114,24 @@ def restore(run_dir: str | Path, now: ThisRun, model: nn.Module, ema: nn.Module 
     """Continue from the newest checkpoint of ``run_dir``, checked (:func:`load_resumable`):
     weights, EMA, aligner and optimiser (from the shards under fsdp, ``sharded``), scheduler and
     RNG; the step it was written at (0 when the run has no checkpoint)."""
-    # fsdp reads its weights from the shards: the consolidated ones stay in the file
+    # fsdp reads its weights from the shards (DCP loads them into this rank's own state): the
+    # consolidated ones stay in the file
+    template = sharded.state_template(opt) if sharded is not None else None
     found = load_resumable(run_dir, now, map_location="cpu" if sharded else device,
                            mmap=sharded is not None)
     if found is None:
         return 0
     path, state = found
     if sharded is not None:
-        sharded.restore(path, state, opt)
+        info = state.get("sharded")
+        if not info:
+            raise Wam4dError(f"--resume: {path} holds no sharded state (it was not written with "
+                             "train.parallel: fsdp); resume with the run's own train.parallel")
+        from torch.distributed.checkpoint.state_dict import set_state_dict
+
+        ck.load_sharded(path, info["sha256"], template)
+        set_state_dict(sharded.net, opt, model_state_dict=template["model"],
+                       optim_state_dict=template["optim"])
     else:
         model.load_state_dict(state["model"])
         if ema is not None:
