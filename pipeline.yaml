@@ -56,7 +56,7 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # camera: ''  # camera key; empty = the dataset's first camera
   # state_key: observation.state  # dataset feature fed as proprio state
   # action_key: action  # dataset feature predicted as actions
-  # state_dims: []  # indices of the state feature the model sees ([] = all); e.g. [0, 1, 2, 3] keeps Meta-World's hand xyz and gripper and drops the previous step's copy, whose velocity lets a policy copy its last action instead of looking (train/README.md)
+  # state_dims: []  # indices of the state feature the model sees ([] = all); e.g. [0, 1, 2, 3] keeps Meta-World's hand xyz and gripper and drops the previous step's copy, whose velocity lets a policy copy its last action instead of looking; [0, 1, 2, 6, 7] drops LIBERO's orientation, which wam4d's expert never turns, so that it shows only the controller's wobble (train/README.md)
   # image_size: 64  # model input height (px); width keeps the aspect ratio
   # patch: 8  # pixels per token side
   # state_dropout: 0.0  # share of training windows whose state is replaced by the mean state (zeros after normalisation), so that the policy must find in the image what the state would tell it; 1 = the model never sees a state (its policy ignores the one it is given)

@@ -163,7 +163,9 @@ class TrainConfig:
     state_dims: tuple[int, ...] = field(
         [], doc="indices of the state feature the model sees ([] = all); e.g. [0, 1, 2, 3] keeps "
         "Meta-World's hand xyz and gripper and drops the previous step's copy, whose velocity lets a "
-        "policy copy its last action instead of looking (train/README.md)", result="unless-default")
+        "policy copy its last action instead of looking; [0, 1, 2, 6, 7] drops LIBERO's orientation, which "
+        "wam4d's expert never turns, so that it shows only the controller's wobble (train/README.md)",
+        result="unless-default")
     image_size: int = field(64, min=8, doc="model input height (px); width keeps the aspect ratio")
     patch: int = field(8, min=1, doc="pixels per token side")
     state_dropout: float = field(
