@@ -30,6 +30,10 @@ LABELS = {"metaworld": "Meta-World", "libero": "LIBERO"}
 # quaternion to w >= 0 first, so their state jumps where a gripper pointing down sits.
 STATE_CONVENTIONS = {"metaworld": "hand-gripper", "libero": "robosuite-axis-angle"}
 STATE_CONVENTIONS_BEFORE_RECORDED = {"metaworld": "hand-gripper", "libero": "w-positive-axis-angle"}
+# Columns of a benchmark's collected state that wam4d's expert never commands: the LIBERO expert
+# holds the hand's orientation, so the axis-angle columns move only by the controller's wobble,
+# which follows the expert's own past moves (results/libero_spatial_cpu_v2/README.md).
+EXPERT_HELD_STATE = {"libero": (3, 4, 5)}
 
 
 def check(benchmark: str) -> str:
@@ -148,3 +152,21 @@ def check_state_convention(provenance: dict[str, Any] | None, dataset: str, wher
             f"simulator now gives {mine!r} (the end-effector orientation as robosuite's and LeRobot's "
             "axis-angle, without the old flip to w >= 0); a policy trained on it would see states it "
             "never learnt: collect the dataset again (wam4d collect --overwrite) and train on that")
+
+
+def held_state_advice(provenance: dict[str, Any] | None, state_key: str, state_index: tuple[int, ...],
+                      state_size: int, dataset: str) -> str:
+    """Why a policy should not see the state columns that a wam4d collection's expert never
+    commands, and the setting that drops them ('' when it sees none, or the data is not such a
+    collection)."""
+    prov = provenance or {}
+    held = EXPERT_HELD_STATE.get(prov.get("benchmark") or prov.get("source"), ())
+    seen = [c for c in held if c < state_size and (not state_index or c in state_index)]
+    if state_key != "observation.state" or not seen:
+        return ""
+    keep = [c for c in (state_index or range(state_size)) if c not in held]
+    return (f"train.state_dims: dataset {dataset} was collected by wam4d's "
+            f"{LABELS[prov.get('benchmark') or prov.get('source')]} expert, which never turns the "
+            f"hand, and the policy sees its state columns {seen} (the orientation): they move only by "
+            "the controller's wobble, which tells the policy where in a demonstration it is, so it "
+            f"loses its place in closed loop; train with --train.state_dims='{keep}'")

@@ -223,6 +223,36 @@ def test_a_dataset_of_the_old_libero_state_is_refused(checkpoint, tmp_path):
     assert not (tmp_path / "train").exists()  # refused before anything was written
 
 
+def test_training_on_the_experts_held_orientation_is_warned_about(checkpoint, caplog):
+    """A wam4d LIBERO collection's orientation columns show only the controller's wobble: a
+    training that feeds them is told which columns and the state_dims that drop them; one that
+    drops them, or data of another origin, hears nothing."""
+    import logging
+
+    from fixtures_train import tiny_train_config
+
+    from wam4d.envs.simulators import held_state_advice
+    from wam4d.train.build import open_data
+
+    data = checkpoint.parent / "dataset"
+    logging.getLogger("wam4d").addHandler(caplog.handler)
+    try:
+        open_data(tiny_train_config(checkpoint.parent / "unused", data))
+        assert "columns [3, 4, 5]" in caplog.text
+        assert "--train.state_dims='[0, 1, 2, 6, 7]'" in caplog.text
+        caplog.clear()
+        open_data(tiny_train_config(checkpoint.parent / "unused", data, state_dims=(0, 1, 2, 6, 7)))
+        assert "state_dims" not in caplog.text
+    finally:
+        logging.getLogger("wam4d").removeHandler(caplog.handler)
+    libero = {"source": "libero"}
+    assert "[3, 5]" in held_state_advice(libero, "observation.state", (0, 1, 3, 5), 8, "d")
+    assert "'[0, 1]'" in held_state_advice(libero, "observation.state", (0, 1, 3, 5), 8, "d")
+    assert held_state_advice({"source": "metaworld"}, "observation.state", (), 8, "d") == ""
+    assert held_state_advice(None, "observation.state", (), 8, "d") == ""  # not a wam4d collection
+    assert held_state_advice(libero, "observation.other", (), 8, "d") == ""  # another feature
+
+
 def test_libero_plus_runs_each_classified_variant_once(checkpoint, tmp_path):
     """The authors' protocol: every classified variant of the policy's task once, one episode
     from the first scene, tabled per dimension and level; light runs approximated without

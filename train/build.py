@@ -21,7 +21,7 @@ from torch import nn
 from wam4d.code_version import version
 from wam4d.config import TrainConfig
 from wam4d.configtools import ConfigError
-from wam4d.envs.simulators import check_state_convention
+from wam4d.envs.simulators import check_state_convention, held_state_advice
 from wam4d.errors import Wam4dError
 from wam4d.models import BACKBONES
 from wam4d.models import text as text_mod
@@ -153,6 +153,10 @@ def open_data(cfg: TrainConfig) -> RunData:
         teacher = (TeacherView(info.camera, cache.features(info.camera), cache.grid(info.camera),
                                cache.provenance.get("teacher")) if info.camera in cache.views else None)
     check_state_convention(source.collect, info.root, "train.dataset")
+    advice = held_state_advice(source.collect, info.state_key, info.state_index, info.state_size,
+                               str(info.root))
+    if advice:
+        log.warning(advice)
     return RunData(info, source, hw, cache, teacher, train_eps, val_eps)
 
 
