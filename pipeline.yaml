@@ -138,7 +138,7 @@ eval:  # Stage 3: closed-loop rollouts, perturbations and analyses.
   # randomize: [camera, robot, language, light, background, noise, layout]  # 'clean2rand': perturbations switched on together
   # level: 2  # perturbation level (1 mild ... 5 severe)
   # perturbation_seed: 0  # seed of the perturbation draws
-  # videos_per_condition: 2  # rollout mp4s per task in each condition: the first success and the first failure, then the second of each (0 = none)
+  # videos_per_condition: 2  # rollout mp4s per task in each condition: the first success and the first failure, then the second of each (libero-plus: per dimension; 0 = none)
   # libero_budget: lerobot  # LIBERO's episode budget per suite, capped by horizon: LeRobot 0.4.4's (libero_spatial 280) or the OpenVLA-style scripts' that LIBERO-Plus's evaluation uses (libero_spatial 220, object 280, goal 300, libero_10 520); the 4D-WAM paper does not say which
   # libero_plus_classification: ''  # 'libero-plus': LIBERO-Plus's task_classification.json (your copy: its repository's libero/libero/benchmark/); it gives every variant's dimension and difficulty level
   # libero_plus_protocol: upstream  # 'libero-plus': every classified variant of the policy's tasks once, as LIBERO-Plus's authors run it (upstream), or libero_plus_per_cell of each (dimension, level) drawn with perturbation_seed (stratified, for CPU-sized runs)

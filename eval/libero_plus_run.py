@@ -16,7 +16,10 @@ mod 50``, scene 0 by default, as upstream's one trial per variant).
 - added- and swapped-object layouts need those assets; without them they are
   left out and counted as such;
 - the table gives success per dimension, per difficulty level and in total, and
-  the average over the dimensions with and without the approximated ones.
+  the average over the dimensions with and without the approximated ones;
+- ``eval.videos_per_condition`` videos per dimension, the first success and the first
+  failure (in the table's order) before the second of each, replayed once the outcomes are
+  known, as the rollouts' are per task.
 """
 
 from __future__ import annotations
@@ -26,8 +29,9 @@ from typing import Any
 
 from wam4d.errors import Wam4dError
 from wam4d.eval.perturb import Perturbation
-from wam4d.eval.rollout import Job, read_episodes, run_jobs
+from wam4d.eval.rollout import Job, pick_videos, read_episodes, run_jobs, video_path, videos_path
 from wam4d.eval.runner import Context, by_scene, episode_limits, open_run
+from wam4d.eval.shards import read_jsonl
 from wam4d.eval.worker import Condition
 from wam4d.progress import get_logger
 from wam4d.provenance import write_json_atomic
@@ -145,15 +149,52 @@ def run_libero_plus(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str,
     run_jobs(by_scene(todo, "libero"), ctx.spec, ctx.settings(), dirs, ctx.cfg.workers, desc=ANALYSIS,
              policy=ctx.policy)
     rows = [(e, bool(read_episodes(dirs[c.name])[0]["success"])) for e, c in pairs]
+    videos = []
+    if ctx.cfg.videos_per_condition:  # outcomes are known now: replay the picked variants
+        videos = pick_variant_videos(pairs, rows, dirs, ctx.cfg.videos_per_condition)
+        replays = [Job(c, c.task, 0, ctx.cfg.seed, v["video"], str(dirs[c.name]), replay=True)
+                   for v, c in videos if not v["made"]]
+        log.info("%s: %d variants replayed for their videos", ANALYSIS, len(replays))
+        run_jobs(by_scene(replays, "libero"), ctx.spec, ctx.settings(), dirs, ctx.cfg.workers,
+                 desc=f"{ANALYSIS} videos", policy=ctx.policy)
     summary = {"model": ctx.model, "policy": ctx.info.identity, "tasks": list(ctx.tasks),
                "episode_seed": ctx.cfg.seed, **episode_limits(ctx), "selection": report, **proto.summarise(rows),
                "variants": [{"name": e.name, "id": e.id, "dimension": e.dimension, "level": e.level,
                              "task": c.task, "native": c.native, "success": ok}
-                            for (e, c), (_, ok) in zip(pairs, rows, strict=True)]}
+                            for (e, c), (_, ok) in zip(pairs, rows, strict=True)],
+               "videos": [shown_video(v, dirs[c.name]) for v, c in videos]}
     write_json_atomic(out / "summary.json", summary)
     (out / "libero_plus.md").write_text(table_md(summary))
     print((out / "libero_plus.md").read_text())
     return summary
+
+
+def pick_variant_videos(pairs: list[tuple[Any, VariantCondition]], rows: list[tuple[Any, bool]],
+                        dirs: dict[str, Any], per_dimension: int) -> list[tuple[dict[str, Any], VariantCondition]]:
+    """The variants that get a video: ``per_dimension`` of each dimension, picked as the rollouts
+    pick theirs per task (:func:`~wam4d.eval.rollout.pick_videos`), with whether it is made."""
+    records, order = [], {}
+    for (e, c), (_, ok) in zip(pairs, rows, strict=True):
+        order[e.dimension] = order.get(e.dimension, -1) + 1
+        records.append({"task": e.dimension, "episode": order[e.dimension], "success": ok, "cond": c})
+    out = []
+    for picked in pick_videos(records, per_dimension).values():
+        for r in picked:
+            c = r["cond"]
+            path = video_path(dirs[c.name], c.task, 0)
+            made = any(v.get("video") for v in read_jsonl(videos_path(dirs[c.name])))
+            out.append(({"video": str(path), "made": made}, c))
+    return out
+
+
+def shown_video(video: dict[str, Any], cond_dir: Any) -> dict[str, Any]:
+    """A picked variant's video and what it shows; ``same_as_record``: the replay's outcome and
+    length are the recorded episode's."""
+    rec = read_episodes(cond_dir)[0]
+    replay = next((v for v in read_jsonl(videos_path(cond_dir)) if v.get("video")), None)
+    return {"video": video["video"], "variant": rec["condition"], "success": rec["success"],
+            "length": rec["length"], "made": replay is not None,
+            "same_as_record": replay is not None and all(replay[k] == rec[k] for k in ("success", "length"))}
 
 
 def table_md(summary: dict[str, Any]) -> str:
@@ -185,6 +226,10 @@ def table_md(summary: dict[str, Any]) -> str:
     if approx:
         lines.append(f"approx.: {', '.join(sorted(approx))} ran as this project's runtime edits at the "
                      "variant's level; LIBERO-Plus's own need its assets.zip (envs/libero_plus.py).")
+    if summary.get("videos"):
+        same = sum(v["same_as_record"] for v in summary["videos"])
+        lines.append(f"Videos: {len(summary['videos'])} (per dimension the first success and the first failure, "
+                     f"replayed; {same} replay the recorded outcome and length), `<variant>/videos/`.")
     if sel["left_out_needing_assets"]:
         lines.append(f"Left out: {sel['left_out_needing_assets']} added- or swapped-object layout variants, "
                      "which need LIBERO-Plus's assets.zip.")

@@ -8,6 +8,7 @@ condition once, one short episode each.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -290,9 +291,17 @@ def test_libero_plus_runs_each_classified_variant_once(checkpoint, tmp_path):
     assert lang["instruction"] == lp.variant_instruction(lp.parse("libero_spatial", name, pick[0]["name"]))
     table = (out / "libero_plus.md").read_text()
     assert "light (approx.)" in table and "average without approx." in table
-    again = evaluate(cfg, "libero-plus", resume=True)
+    assert summary["videos"] == [] and "Videos:" not in table
+    # resumed with videos asked for: no episode runs again, each dimension's variant is replayed
+    again = evaluate(dataclasses.replace(cfg, videos_per_condition=1), "libero-plus", resume=True)
     assert again["variants"] == summary["variants"]
     assert sum(len(read_jsonl(d / "episodes.jsonl")) for d in out.iterdir() if d.is_dir()) == 3
+    shown = {v["variant"].split("-")[0]: v for v in again["videos"]}
+    assert set(shown) == {"language", "light", "noise"}
+    for v in shown.values():
+        assert Path(v["video"]).stat().st_size > 0 and v["made"] and v["same_as_record"], v
+        assert Path(v["video"]).is_relative_to(out / v["variant"] / "videos")
+    assert "Videos: 3" in (out / "libero_plus.md").read_text()
 
 
 def test_scripted_expert_through_the_eval_loop(checkpoint, tmp_path):

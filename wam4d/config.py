@@ -272,7 +272,7 @@ class EvalConfig:
     perturbation_seed: int = field(0, min=0, doc="seed of the perturbation draws", result=("rollouts", "suite", "clean2rand", "videopred", "libero-plus"))
     videos_per_condition: int = field(
         2, min=0, doc="rollout mp4s per task in each condition: the first success and the first failure, "
-        "then the second of each (0 = none)", result=False, resume=True)
+        "then the second of each (libero-plus: per dimension; 0 = none)", result=False, resume=True)
     libero_budget: Literal["lerobot", "openvla"] = field(
         "lerobot", doc="LIBERO's episode budget per suite, capped by horizon: LeRobot 0.4.4's (libero_spatial "
         "280) or the OpenVLA-style scripts' that LIBERO-Plus's evaluation uses (libero_spatial 220, object "
