@@ -1,0 +1,151 @@
+stage: eval
+config:
+  policy: checkpoint
+  checkpoint: runs/libero_v2/train_pos
+  benchmark: ''
+  dataset: ''
+  cache: ''
+  output: runs/libero_v2/eval_clean_pos
+  name: ''
+  device: cpu
+  tasks: []
+  camera: ''
+  episodes_per_task: 50
+  seed: 100000
+  horizon: 220
+  execute_steps: 4
+  flow_steps: 5
+  perturbations: []
+  suite:
+  - camera
+  - robot
+  - language
+  - light
+  - background
+  - noise
+  - layout
+  randomize:
+  - camera
+  - robot
+  - language
+  - light
+  - background
+  - noise
+  - layout
+  level: 2
+  perturbation_seed: 0
+  videos_per_condition: 2
+  libero_budget: openvla
+  libero_plus_classification: ''
+  libero_plus_protocol: upstream
+  libero_plus_per_cell: 2
+  libero_plus_instruction: clean
+  workers: 2
+  batch_envs: 1
+  policy_host: auto
+  shard: ''
+  videopred_episodes: 4
+  videopred_flow_steps: 1
+  videopred_samples: 8
+  videopred_source: sim
+  videopred_dataset: ''
+  probe_layer: -1
+  probe_hidden: 256
+  probe_steps: 300
+  probe_lr: 0.003
+  probe_tau: 0.1
+  probe_moving_share: 0.1
+  probe_target: auto
+  analysis_windows: 64
+  feature_t: 0.0
+  val_fraction: 0.25
+environment:
+  time_utc: '2026-12-24T23:46:17+00:00'
+  host: vm
+  platform: Linux-7.3.0-fc-v793-x86_64-with-glibc2.36
+  python: 3.11.7
+  cpu_count: 2
+  git_commit: eda91c451d4fe15fa6bde8ce751bfd0295d6313f-dirty
+  packages:
+    wam4d: 0.1.0
+    torch: 2.10.0
+    lerobot: 0.4.4
+    zarr: 3.1.6
+    numpy: 2.2.6
+    mujoco: 3.3.0
+    metaworld: 3.1.1
+    opencv-python-headless: 4.12.0.88
+    pycolmap: 4.2.1
+    open3d: 0.20.0
+    diffusers: 0.35.2
+analysis: rollouts
+model: train_pos
+policy:
+  kind: checkpoint
+  path: /work/main/runs/libero_v2/train_pos/checkpoints/step_0004000.pt
+  step: 4000
+  sha256: 2bae13dc965dedc293558b341b1426bff9f981ae81ef7c1778aeda7d38f6d39c
+  fingerprint: 27c5c8db90633647
+  mode: baseline
+dataset: /work/main/runs/libero_v2/dataset
+camera: observation.images.agentview
+image_size: 128
+training_codec: h264
+codec_gap: training frames were h264-compressed, rollouts feed uncompressed renders;
+  collect with collect.codec=png for a lossless dataset
+eval_seeds:
+- 100000
+- 100001
+- 100002
+- 100003
+- 100004
+- 100005
+- 100006
+- 100007
+- 100008
+- 100009
+- 100010
+- 100011
+- 100012
+- 100013
+- 100014
+- 100015
+- 100016
+- 100017
+- 100018
+- 100019
+- 100020
+- 100021
+- 100022
+- 100023
+- 100024
+- 100025
+- 100026
+- 100027
+- 100028
+- 100029
+- 100030
+- 100031
+- 100032
+- 100033
+- 100034
+- 100035
+- 100036
+- 100037
+- 100038
+- 100039
+- 100040
+- 100041
+- 100042
+- 100043
+- 100044
+- 100045
+- 100046
+- 100047
+- 100048
+- 100049
+tasks:
+- libero_spatial/0
+- libero_spatial/1
+world_size: 1
+launcher: ''

@@ -1,0 +1,361 @@
+stage: train
+config:
+  dataset: runs/libero_v2/dataset
+  cache: runs/default/cache
+  cache_fingerprint: ''
+  output: runs/libero_v2/train_pos
+  mode: baseline
+  teacher_weights: ''
+  trainer: wam4d
+  lerobot_args: {}
+  backbone: wam_dit
+  preset: default
+  backbone_args: {}
+  attention: joint
+  pos_embed: rope
+  video_target: residual
+  video_prediction: x
+  camera: ''
+  state_key: observation.state
+  action_key: action
+  state_dims:
+  - 0
+  - 1
+  - 2
+  - 6
+  - 7
+  image_size: 64
+  patch: 16
+  state_dropout: 0.0
+  action_norm: minmax
+  augment_shift: 0
+  future_frames: 2
+  frame_stride: 8
+  action_chunk: 8
+  steps: 4000
+  batch_size: 64
+  grad_accum: 1
+  lr: 0.001
+  weight_decay: 0.01
+  betas:
+  - 0.9
+  - 0.95
+  warmup_frac: 0.05
+  min_lr_frac: 0.01
+  grad_clip: 1.0
+  ema: 0.999
+  latent_weight: 1.0
+  video_scale: 0.0
+  time_shift: 3.0
+  action_time: paired
+  latent_loss: x
+  action_weight: 1.0
+  precision: auto
+  device: auto
+  parallel: ddp
+  activation_checkpointing: false
+  threads: 0
+  seed: 0
+  val_fraction: 0.1
+  val_every: 500
+  val_windows: 256
+  num_workers: 2
+  video_backend: pyav
+  log_every: 20
+  grad_ratio_every: 0
+  ckpt_every: 500
+  keep_last: 2
+  align:
+    layer: -1
+    block: ''
+    feature: ''
+    proj_dim: 128
+    student_hidden: 128
+    teacher_hidden: 128
+    projector_seed: 1234
+    variant: paper
+    tau_sim: 0.1
+    lambda_motion: 0.4
+    lambda_dest: 0.02
+    prenorm: null
+    src_topk: null
+    tau_src: null
+    dest_prior: null
+    tau_dest: null
+    dest_scale: null
+    motion_mask: null
+    motion_threshold: null
+environment:
+  time_utc: '2026-12-24T23:16:31+00:00'
+  host: vm
+  platform: Linux-7.3.0-fc-v793-x86_64-with-glibc2.36
+  python: 3.11.7
+  cpu_count: 2
+  git_commit: eda91c451d4fe15fa6bde8ce751bfd0295d6313f-dirty
+  packages:
+    wam4d: 0.1.0
+    torch: 2.10.0
+    lerobot: 0.4.4
+    zarr: 3.1.6
+    numpy: 2.2.6
+    mujoco: 3.3.0
+    metaworld: 3.1.1
+    opencv-python-headless: 4.12.0.88
+    pycolmap: 4.2.1
+    open3d: 0.20.0
+    diffusers: 0.35.2
+run:
+  dataset:
+    root: /work/main/runs/libero_v2/dataset
+    repo_id: dataset
+    fps: 20.0
+    camera: observation.images.agentview
+    frame_hw:
+    - 128
+    - 128
+    codec: h264
+    state_key: observation.state
+    action_key: action
+    state_dims:
+    - 0
+    - 1
+    - 2
+    - 6
+    - 7
+    state_size: 8
+    episodes: 100
+    identity:
+      digest: 13ff506eaf733b30cb7f
+      num_files: 2719
+      bytes: 116337001
+  tasks:
+  - libero_spatial/0
+  - libero_spatial/1
+  instructions:
+  - pick up the black bowl between the plate and the ramekin and place it on the plate
+  - pick up the black bowl next to the ramekin and place it on the plate
+  split:
+    train:
+    - 0
+    - 1
+    - 2
+    - 3
+    - 4
+    - 6
+    - 7
+    - 8
+    - 9
+    - 10
+    - 11
+    - 12
+    - 13
+    - 14
+    - 15
+    - 17
+    - 18
+    - 19
+    - 21
+    - 22
+    - 23
+    - 24
+    - 25
+    - 26
+    - 27
+    - 28
+    - 29
+    - 30
+    - 31
+    - 32
+    - 33
+    - 34
+    - 35
+    - 37
+    - 38
+    - 39
+    - 40
+    - 41
+    - 42
+    - 43
+    - 44
+    - 45
+    - 46
+    - 47
+    - 48
+    - 49
+    - 50
+    - 51
+    - 53
+    - 54
+    - 55
+    - 56
+    - 57
+    - 58
+    - 59
+    - 60
+    - 61
+    - 62
+    - 63
+    - 64
+    - 65
+    - 66
+    - 67
+    - 68
+    - 69
+    - 70
+    - 71
+    - 73
+    - 74
+    - 75
+    - 76
+    - 77
+    - 78
+    - 79
+    - 80
+    - 81
+    - 83
+    - 84
+    - 85
+    - 86
+    - 87
+    - 88
+    - 89
+    - 91
+    - 92
+    - 95
+    - 96
+    - 97
+    - 98
+    - 99
+    val:
+    - 5
+    - 16
+    - 20
+    - 36
+    - 52
+    - 72
+    - 82
+    - 90
+    - 93
+    - 94
+  windows:
+    train: 8699
+    val: 256
+  stats:
+    state_mean:
+    - -0.06798726320266724
+    - 0.2210586667060852
+    - 1.0332146883010864
+    - 0.018510062247514725
+    - -0.018416667357087135
+    state_std:
+    - 0.10430527478456497
+    - 0.09450321644544601
+    - 0.06926344335079193
+    - 0.017407435923814774
+    - 0.01724194921553135
+    action_mean:
+    - 0.3375493884086609
+    - 0.0
+    - 0.0
+    - 0.0
+    - 0.0
+    - 0.0
+    - 0.0
+    action_std:
+    - 0.6624506115913391
+    - 1.0
+    - 1.0
+    - 0.009999999776482582
+    - 0.009999999776482582
+    - 0.009999999776482582
+    - 1.0
+  model_hw:
+  - 64
+  - 64
+  text:
+    kind: hashed_ngrams_blake2b
+    dim: 512
+    stopwords:
+    - a
+    - an
+    - and
+    - are
+    - at
+    - be
+    - by
+    - from
+    - in
+    - into
+    - is
+    - it
+    - its
+    - of
+    - 'on'
+    - onto
+    - or
+    - please
+    - robot
+    - that
+    - the
+    - then
+    - this
+    - to
+    - with
+    canonical:
+      anticlockwise: counter clockwise
+      ccw: counter clockwise
+      closed: close
+      closing: close
+      counterclockwise: counter clockwise
+      cw: clockwise
+      drag: pull
+      drop: place
+      grab: pick
+      grasp: pick
+      hit: press
+      lift: pick
+      nudge: push
+      opened: open
+      opening: open
+      pressing: press
+      put: place
+      set: place
+      shove: push
+      shut: close
+      spin: rotate
+      take: pick
+      target: goal
+      towards: toward
+      tug: pull
+      turn: rotate
+      twist: rotate
+    weights:
+    - 1.0
+    - 0.5
+    - 1.0
+  mode: baseline
+  backbone: wam_dit
+  model_config:
+    image_h: 64
+    image_w: 64
+    channels: 3
+    patch: 16
+    future_frames: 2
+    action_dim: 7
+    action_chunk: 8
+    state_dim: 5
+    text_dim: 512
+    width: 128
+    depth: 4
+    heads: 2
+    mlp_ratio: 4.0
+    attention: joint
+    pos_embed: rope
+    video_target: residual
+    video_prediction: x
+    obs_token: none
+    obs_cond: none
+    target_scale: 0.20603041367585895
+  params: 2542343
+  code:
+    train: 1
