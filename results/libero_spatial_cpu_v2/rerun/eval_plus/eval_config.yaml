@@ -47,7 +47,7 @@ config:
   libero_plus_protocol: stratified
   libero_plus_per_cell: 4
   libero_plus_instruction: clean
-  workers: 2
+  workers: 1
   batch_envs: 1
   policy_host: auto
   shard: ''
@@ -67,12 +67,12 @@ config:
   feature_t: 0.0
   val_fraction: 0.25
 environment:
-  time_utc: '2026-12-24T23:56:58+00:00'
+  time_utc: '2026-12-25T00:50:47+00:00'
   host: vm
   platform: Linux-7.3.0-fc-v793-x86_64-with-glibc2.36
   python: 3.11.7
   cpu_count: 2
-  git_commit: eda91c451d4fe15fa6bde8ce751bfd0295d6313f-dirty
+  git_commit: 444c8760f9a9a8607bc58104f83416f1e4486319
   packages:
     wam4d: 0.1.0
     torch: 2.10.0
