@@ -151,9 +151,9 @@ def run_libero_plus(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str,
     rows = [(e, bool(read_episodes(dirs[c.name])[0]["success"])) for e, c in pairs]
     videos = []
     if ctx.cfg.videos_per_condition:  # outcomes are known now: replay the picked variants
-        videos = pick_variant_videos(pairs, rows, dirs, ctx.cfg.videos_per_condition)
-        replays = [Job(c, c.task, 0, ctx.cfg.seed, v["video"], str(dirs[c.name]), replay=True)
-                   for v, c in videos if not v["made"]]
+        videos = pick_variant_videos(pairs, rows, ctx.cfg.videos_per_condition)
+        replays = [Job(c, c.task, 0, ctx.cfg.seed, str(video_path(dirs[c.name], c.task, 0)),
+                       str(dirs[c.name]), replay=True) for c in videos if not _replay(dirs[c.name])]
         log.info("%s: %d variants replayed for their videos", ANALYSIS, len(replays))
         run_jobs(by_scene(replays, "libero"), ctx.spec, ctx.settings(), dirs, ctx.cfg.workers,
                  desc=f"{ANALYSIS} videos", policy=ctx.policy)
@@ -162,7 +162,7 @@ def run_libero_plus(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str,
                "variants": [{"name": e.name, "id": e.id, "dimension": e.dimension, "level": e.level,
                              "task": c.task, "native": c.native, "success": ok}
                             for (e, c), (_, ok) in zip(pairs, rows, strict=True)],
-               "videos": [shown_video(v, dirs[c.name]) for v, c in videos]}
+               "videos": [shown_video(dirs[c.name], c.task) for c in videos]}
     write_json_atomic(out / "summary.json", summary)
     (out / "libero_plus.md").write_text(table_md(summary))
     print((out / "libero_plus.md").read_text())
@@ -170,30 +170,27 @@ def run_libero_plus(ctx: Context, *, resume: bool, overwrite: bool) -> dict[str,
 
 
 def pick_variant_videos(pairs: list[tuple[Any, VariantCondition]], rows: list[tuple[Any, bool]],
-                        dirs: dict[str, Any], per_dimension: int) -> list[tuple[dict[str, Any], VariantCondition]]:
+                        per_dimension: int) -> list[VariantCondition]:
     """The variants that get a video: ``per_dimension`` of each dimension, picked as the rollouts
-    pick theirs per task (:func:`~wam4d.eval.rollout.pick_videos`), with whether it is made."""
+    pick theirs per task (:func:`~wam4d.eval.rollout.pick_videos`), in the table's order."""
     records, order = [], {}
     for (e, c), (_, ok) in zip(pairs, rows, strict=True):
         order[e.dimension] = order.get(e.dimension, -1) + 1
         records.append({"task": e.dimension, "episode": order[e.dimension], "success": ok, "cond": c})
-    out = []
-    for picked in pick_videos(records, per_dimension).values():
-        for r in picked:
-            c = r["cond"]
-            path = video_path(dirs[c.name], c.task, 0)
-            made = any(v.get("video") for v in read_jsonl(videos_path(dirs[c.name])))
-            out.append(({"video": str(path), "made": made}, c))
-    return out
+    return [r["cond"] for picked in pick_videos(records, per_dimension).values() for r in picked]
 
 
-def shown_video(video: dict[str, Any], cond_dir: Any) -> dict[str, Any]:
+def _replay(cond_dir: Any) -> dict[str, Any] | None:
+    """The variant's replay record that wrote its video, if any."""
+    return next((v for v in read_jsonl(videos_path(cond_dir)) if v.get("video")), None)
+
+
+def shown_video(cond_dir: Any, task: str) -> dict[str, Any]:
     """A picked variant's video and what it shows; ``same_as_record``: the replay's outcome and
     length are the recorded episode's."""
-    rec = read_episodes(cond_dir)[0]
-    replay = next((v for v in read_jsonl(videos_path(cond_dir)) if v.get("video")), None)
-    return {"video": video["video"], "variant": rec["condition"], "success": rec["success"],
-            "length": rec["length"], "made": replay is not None,
+    rec, replay = read_episodes(cond_dir)[0], _replay(cond_dir)
+    return {"video": str(video_path(cond_dir, task, 0)), "variant": rec["condition"],
+            "success": rec["success"], "length": rec["length"], "made": replay is not None,
             "same_as_record": replay is not None and all(replay[k] == rec[k] for k in ("success", "length"))}
 
 
@@ -228,8 +225,9 @@ def table_md(summary: dict[str, Any]) -> str:
                      "variant's level; LIBERO-Plus's own need its assets.zip (envs/libero_plus.py).")
     if summary.get("videos"):
         same = sum(v["same_as_record"] for v in summary["videos"])
-        lines.append(f"Videos: {len(summary['videos'])} (per dimension the first success and the first failure, "
-                     f"replayed; {same} replay the recorded outcome and length), `<variant>/videos/`.")
+        lines.append(f"Videos: {len(summary['videos'])}, per dimension chosen as the rollouts choose theirs per "
+                     f"task (first success and first failure before the second of each); {same} replays kept "
+                     "the recorded outcome and length; `<variant>/videos/`.")
     if sel["left_out_needing_assets"]:
         lines.append(f"Left out: {sel['left_out_needing_assets']} added- or swapped-object layout variants, "
                      "which need LIBERO-Plus's assets.zip.")

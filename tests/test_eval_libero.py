@@ -301,7 +301,7 @@ def test_libero_plus_runs_each_classified_variant_once(checkpoint, tmp_path):
     for v in shown.values():
         assert Path(v["video"]).stat().st_size > 0 and v["made"] and v["same_as_record"], v
         assert Path(v["video"]).is_relative_to(out / v["variant"] / "videos")
-    assert "Videos: 3" in (out / "libero_plus.md").read_text()
+    assert "Videos: 3," in (out / "libero_plus.md").read_text()
 
 
 def test_scripted_expert_through_the_eval_loop(checkpoint, tmp_path):
