@@ -2,9 +2,11 @@
 
     .venv/bin/python benchmarks/bench_train.py [--dataset D --cache C] [--steps 8]
         [--online-steps 2] [--modes baseline cached online] [--set train.KEY=VALUE ...]
+        [--compile MODE]
 
 Each mode runs in its own process (so peak memory is its own): a few warm-up
-steps, then timed steps of the one trainer step. Reported per mode: median
+steps, then timed steps of the one trainer step (``--compile``: with the objective under
+``torch.compile`` in that mode, compiled during the warm-up). Reported per mode: median
 step time, steps/s, samples/s, data-wait share, time getting alignment
 targets (the teacher, online), teacher calls per step, peak RSS. Without
 ``--dataset``/``--cache`` a small dataset (2 tasks x 4 episodes, 128 px) and its
@@ -58,9 +60,14 @@ def one_mode(args: argparse.Namespace) -> dict:
     overrides = [f"--train.mode={args.mode}", f"--train.dataset={args.dataset}",
                  f"--train.cache={args.cache}", f"--train.output={args.work}/run_{args.mode}",
                  f"--train.steps={args.warmup + steps}", "--train.val_every=100000",
-                 "--train.ckpt_every=100000", *args.set]
+                 "--train.ckpt_every=100000",
+                 *(x if x.startswith("--") else f"--{x}" for x in args.set)]
     cfg = load_pipeline(None, overrides).train
     trainer = Trainer(cfg, overwrite=True)
+    if args.compile:
+        import torch
+
+        trainer.net = torch.compile(trainer.objective, mode=args.compile)
     for _ in range(args.warmup):
         trainer.step()
     ms = [trainer.step() for _ in range(steps)]
@@ -76,7 +83,8 @@ def one_mode(args: argparse.Namespace) -> dict:
             "targets_share": sum(m["time/targets_s"] for m in ms) / total,
             "teacher_calls_per_step": statistics.mean(m["teacher_calls"] for m in ms),
             "peak_rss_mb": max(m["memory/peak_mb"] for m in ms), "threads": cfg.threads,
-            "workers": cfg.num_workers, "loadavg_1m": os.getloadavg()[0]}
+            "workers": cfg.num_workers, "compile": args.compile or "eager",
+            "precision": cfg.precision, "loadavg_1m": os.getloadavg()[0]}
 
 
 def main() -> None:
@@ -89,6 +97,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--online-steps", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], help="extra --train.KEY=VALUE overrides")
+    ap.add_argument("--compile", default="", help="time the step under torch.compile in this mode "
+                    "(default, reduce-overhead, max-autotune-no-cudagraphs)")
     ap.add_argument("--mode", help=argparse.SUPPRESS)
     ap.add_argument("--out", default="")
     args = ap.parse_args()
@@ -103,9 +113,9 @@ def main() -> None:
     for mode in args.modes:
         cmd = [sys.executable, __file__, "--mode", mode, "--dataset", args.dataset, "--cache",
                args.cache, "--work", str(work), "--warmup", str(args.warmup), "--steps",
-               str(args.steps), "--online-steps", str(args.online_steps)]
+               str(args.steps), "--online-steps", str(args.online_steps), "--compile", args.compile]
         for s in args.set:
-            cmd += ["--set", s]
+            cmd.append(f"--set={s}")
         rows.append(run_child(cmd, mode))
     print(f"{'mode':9} {'step s':>8} {'steps/s':>8} {'samples/s':>10} {'data wait':>10} "
           f"{'targets':>8} {'teacher/step':>12} {'peak MiB':>9} {'load':>5}")
