@@ -300,6 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--effect", type=float, default=8.8, metavar="POINTS",
                    help="with --power-from: the success difference to detect, in points (default "
                         "8.8, the paper's LIBERO-Plus average gain)")
+    p.add_argument("--stand-in", nargs=2, default=None, metavar=("ARM", "OTHER"),
+                   help="with --power-from: size every contrast from these two arms of the source, "
+                        "whose expected difference is 0 (for a design whose arms have no runs yet)")
     p.add_argument("--commit", action="store_true",
                    help="git-commit the results folder after every finished evaluation step")
     p.set_defaults(target="wam4d.compare.run:cli_compare", section=None)

@@ -8,6 +8,11 @@ and episodes per task that detect a given difference at 80 % power with the
 same test the report uses: t over the seed means, S - 1 degrees of freedom. A
 seed SD measured on few seeds is itself uncertain, so its 95 % interval is
 printed, with the seeds needed if the SD is at the interval's top.
+
+A design whose arms have no runs yet (a new recipe) is sized from a stand-in
+pair (``--stand-in ARM OTHER``): two arms of the source whose expected outcomes
+are the same, so that their paired difference carries the variance of two
+independently trained arms and no effect; every contrast is sized from it.
 """
 
 from __future__ import annotations
@@ -87,10 +92,15 @@ def contrasts(exp: Experiment, arms: set[str]) -> list[tuple[str, str]]:
     return [(a, b) for a, b in out if a in arms and b in arms]
 
 
-def power_report(exp: Experiment, results: Path, effect: float) -> str:
-    """The planner's text: variance components per contrast and condition, seeds and episodes."""
+def power_report(exp: Experiment, results: Path, effect: float,
+                 stand_in: tuple[str, str] | None = None) -> str:
+    """The planner's text: variance components per contrast and condition, seeds and episodes;
+    with ``stand_in``, every contrast is sized from that pair of the source's arms."""
     suites = load_suites(Path(results))
     arms = {n.rsplit("-s", 1)[0] for n in suites}
+    if stand_in is not None and not set(stand_in) <= arms:
+        raise Wam4dError(f"--stand-in {' '.join(stand_in)}: {results} has kept runs of "
+                         f"{', '.join(sorted(arms))} only; name two of them")
     have = {r["condition"] for rows in suites.values() for r in rows}
     perts = [c for c in exp.perturbations if c in have]
     conds: list[tuple[str, list[str]]] = [("clean", ["clean"])] if "clean" in have else []
@@ -100,8 +110,8 @@ def power_report(exp: Experiment, results: Path, effect: float) -> str:
         conds.append(("camera", ["camera"]))
     ev = arm_config(exp, exp.arm(exp.control)).eval
     n_plan, e_plan = len(exp.seeds), int(ev.episodes_per_task)
-    pairs = contrasts(exp, arms)
-    missing = sorted({a.name for a in exp.arms} - arms)
+    pairs = contrasts(exp, arms if stand_in is None else {a.name for a in exp.arms})
+    missing = sorted({a.name for a in exp.arms} - arms) if stand_in is None else []
     lines = [f"Power of {exp.path} ({n_plan} seeds, {e_plan} episodes per task) from the runs kept in "
              f"{results}: paired t over seed means (S - 1 df), two-sided 5 %, "
              f"{100 * stats.POWER:.0f} % power, to detect {effect:g} points.",
@@ -110,6 +120,11 @@ def power_report(exp: Experiment, results: Path, effect: float) -> str:
              "episode's SD: seed-mean SD² = seed SD² + episode SD² / episodes. Unlimited episodes "
              "leave the seed term alone.",
              ""]
+    if stand_in is not None:
+        lines[-1:] = [f"Every contrast ({', '.join(f'{a} − {b}' for a, b in pairs)}) is sized from the "
+                      f"stand-in pair {stand_in[0]} − {stand_in[1]}, whose expected difference is "
+                      "0: its variance is that of two independently trained arms.", ""]
+        pairs = [stand_in]
     if missing:
         lines.append(f"Arms of the experiment without kept runs there (not sized): {', '.join(missing)}.\n")
     header = ["contrast", "condition", "seeds", "Δ (points)", "seed-mean SD [95 %]", "seed SD",

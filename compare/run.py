@@ -384,7 +384,7 @@ def reproduce_command(experiment: str | Path) -> str:
 
 def cli_compare(section: Any, args: argparse.Namespace) -> int:
     """Handler of ``wam4d compare EXPERIMENT.yaml [--out DIR] [--dry-run | --report-only |
-    --power-from RESULTS_DIR [--effect POINTS]]``."""
+    --power-from RESULTS_DIR [--effect POINTS] [--stand-in ARM OTHER]]``."""
     from wam4d.compare.data import harvest
     from wam4d.compare.report import write_report
 
@@ -393,7 +393,9 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
     if getattr(args, "power_from", None):
         from wam4d.compare.power import power_report
 
-        print(power_report(exp, args.power_from, float(args.effect)))
+        stand_in = getattr(args, "stand_in", None)
+        print(power_report(exp, args.power_from, float(args.effect),
+                           tuple(stand_in) if stand_in else None))
         return 0
     if getattr(args, "dry_run", False):
         plan, state = build_plan(exp), load_state(exp.work_dir)

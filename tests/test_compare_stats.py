@@ -417,3 +417,20 @@ def test_power_from_a_one_seed_pilot_warns(capsys):
     assert "WARNING: some variances come from fewer than 5 seeds" in out
     assert _row(out, "oracle − baseline", "average")[4:6] == ["– (one seed)", "unknown"]
     assert "without kept runs there (not sized): geometric" in out
+
+
+def test_power_from_a_stand_in_pair(capsys):
+    """``--stand-in A B`` sizes every contrast of the design from one pair of the source: the
+    rows are that pair's own rows, and the header names the contrasts they stand in for."""
+    from wam4d.cli.commands import main
+
+    exp, study = ROOT / "experiments" / "metaworld_cpu_v2.yaml", ROOT / "results" / "metaworld_cpu_v2" / "study"
+    assert main(["compare", str(exp), "--power-from", str(study)]) == 0
+    plain = _row(capsys.readouterr().out, "oracle − shuffled", "average")
+    assert main(["compare", str(exp), "--power-from", str(study), "--stand-in", "oracle", "shuffled"]) == 0
+    out = capsys.readouterr().out
+    assert _row(out, "oracle − shuffled", "average") == plain
+    assert "sized from the stand-in pair oracle − shuffled" in out and "geometric − baseline" in out
+    assert not any(x.startswith("| geometric − baseline |") for x in out.splitlines())
+    assert main(["compare", str(exp), "--power-from", str(study), "--stand-in", "oracle", "nope"]) != 0
+    assert "kept runs of baseline, geometric, oracle, shuffled only" in capsys.readouterr().err
