@@ -81,7 +81,8 @@ train:  # Stage 2: train the world action model (baseline, cached or online).
   # action_time: paired  # the actions' flow time in training: paired = u, the draw the video's time is shifted from; independent = its own uniform draw, so that windows whose future video is noisier than their actions teach the actions to read the current frame instead of the future's (train/README.md; validation stays paired)
   # latent_loss: x  # L_latent on the velocity, or on the predicted clean target (x head only)
   # action_weight: 1.0  # weight of L_action
-  # precision: auto  # auto = bf16 on GPU, fp32 on CPU
+  # precision: auto  # auto = bf16 on GPU, fp32 on CPU; bf16 on a CPU with bf16 instructions (avx512_bf16, AMX) takes about 2/3 of the fp32 step (results/bench_train/README.md)
+  # compile: false  # run the training forward and backward under torch.compile (inductor; on a CPU it needs a C++ compiler): the first steps compile (about a minute), later ones fuse the element-wise work; with bf16 on a 2-core CPU the default preset's step takes about half the time (results/bench_train/README.md)
   # device: auto  # auto = cuda when available, else cpu
   # parallel: ddp  # several processes (torchrun): ddp = a full model per process, gradients averaged; fsdp = parameters, gradients, optimiser state and EMA sharded per block (FSDP2), for models beyond one GPU's memory; fixed for a run (not changeable on --resume)
   # activation_checkpointing: false  # recompute each block's activations in the backward pass (less memory, about one more forward pass of compute; same results)

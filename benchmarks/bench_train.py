@@ -67,7 +67,7 @@ def one_mode(args: argparse.Namespace) -> dict:
     if args.compile:
         import torch
 
-        trainer.net = torch.compile(trainer.objective, mode=args.compile)
+        trainer.forward = torch.compile(trainer.net, mode=args.compile)
     for _ in range(args.warmup):
         trainer.step()
     ms = [trainer.step() for _ in range(steps)]

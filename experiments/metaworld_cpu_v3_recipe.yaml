@@ -46,6 +46,14 @@ arms:
     seeds: [0, 1, 2]
     overrides:
       train: {trainer: lerobot, steps: 1000, batch_size: 32, ckpt_every: 500}
+  - name: bf16_compiled
+    about: >
+      the recipe with its matrix products in bfloat16 (train.precision bf16: torch.autocast on the
+      CPU; weights, optimiser state and losses stay float32) and the training step under
+      torch.compile (train.compile): the same 4,000 steps of batch 64 in about half the time on a
+      CPU with bfloat16 instructions (avx512_bf16), the lever for the 20-min goal
+    overrides:
+      train: {precision: bf16, compile: true}
 control: baseline
 seeds: [0, 1, 2, 3, 4, 5]
 conditions:

@@ -101,6 +101,8 @@ class Trainer:
         self.opt, self.sched = optimiser(self.trainable, cfg)
         self.net = (torch.nn.parallel.DistributedDataParallel(self.objective)
                     if self.world > 1 and self.sharded is None else self.objective)
+        # what the step calls: ``net``, compiled with train.compile (validation stays eager)
+        self.forward = torch.compile(self.net) if cfg.compile else self.net
         self.step_idx = 0
         self.metrics_path = self.run_dir / "metrics.jsonl"
         if resuming:  # continue from the run's newest checkpoint, if it has one (train/resume.py)
@@ -221,7 +223,7 @@ class Trainer:
                     and micro < cfg.grad_accum - 1 else contextlib.nullcontext())
             with sync:
                 with self.autocast:
-                    losses = self.net(batch, noise, z)
+                    losses = self.forward(batch, noise, z)
                 self._check_finite(losses, batch)
                 if micro == 0 and self._ratio_params and (self.step_idx + 1) % (
                         cfg.grad_ratio_every or cfg.log_every) == 0:

@@ -208,7 +208,14 @@ class TrainConfig:
     latent_loss: Literal["velocity", "x"] = field(
         "x", doc="L_latent on the velocity, or on the predicted clean target (x head only)")
     action_weight: float = field(1.0, min=0.0, doc="weight of L_action")
-    precision: Literal["auto", "fp32", "bf16"] = field("auto", doc="auto = bf16 on GPU, fp32 on CPU")
+    precision: Literal["auto", "fp32", "bf16"] = field(
+        "auto", doc="auto = bf16 on GPU, fp32 on CPU; bf16 on a CPU with bf16 instructions "
+        "(avx512_bf16, AMX) takes about 2/3 of the fp32 step (results/bench_train/README.md)")
+    compile: bool = field(
+        False, doc="run the training forward and backward under torch.compile (inductor; on a CPU "
+        "it needs a C++ compiler): the first steps compile (about a minute), later ones fuse the "
+        "element-wise work; with bf16 on a 2-core CPU the default preset's step takes about half "
+        "the time (results/bench_train/README.md)", result="unless-default")
     device: str = field("auto", doc="auto = cuda when available, else cpu", resume=True)
     parallel: Literal["ddp", "fsdp"] = field(
         "ddp", doc="several processes (torchrun): ddp = a full model per process, gradients averaged; "
