@@ -15,7 +15,9 @@ An experiment is a YAML file::
       - {name: baseline, about: no alignment (same batches),
          overrides: {train.align.lambda_motion: 0, train.align.lambda_dest: 0}}
       - {name: geometric, overrides: {extract.teacher: geometric}}
-    control: baseline      # the arm every other arm is compared with
+    control: baseline      # the arm every other arm is compared with (an arm may name its
+                           # own null: ``null: ARM``; ``primary``: the contrasts fixed before
+                           # any run, compare/primary.py)
     roles: {method: geometric, random_control: random}   # for the claims of the report
     seeds: [0, 1, 2]       # training seeds (train.seed), the same for every arm
     conditions: {perturbations: [camera, noise], level: 2}   # clean is always evaluated
@@ -46,6 +48,7 @@ from typing import Any
 
 from wam4d.analysis import ANALYSES as EVAL_ANALYSES
 from wam4d.code_version import code_identity
+from wam4d.compare.primary import read_nulls, read_primary
 from wam4d.config import PERTURBATION_NAMES, PipelineConfig
 from wam4d.configtools import ConfigError, build, load_yaml, path_component, to_dict
 from wam4d.fingerprint import digest, section_identity
@@ -55,7 +58,8 @@ from wam4d.fingerprint import digest, section_identity
 ANALYSES = tuple(a for a in EVAL_ANALYSES.names() if a in ("probe", "similarity", "videopred"))
 SECTIONS = ("collect", "store", "extract", "train", "eval")
 TOP_KEYS = {"name", "description", "work_dir", "results_dir", "dataset", "base", "arms", "control",
-            "roles", "seeds", "conditions", "analyses", "reference", "statistics", "notes"}
+            "roles", "seeds", "conditions", "analyses", "reference", "statistics", "notes",
+            "primary"}
 # Set by the plan: an experiment that sets them is refused.
 PLANNED = {"collect.output", "extract.dataset", "extract.output", "train.dataset", "train.cache",
            "train.output", "train.seed", "eval.checkpoint", "eval.output", "eval.cache",
@@ -74,6 +78,7 @@ class Arm:
     about: str
     overrides: dict[str, Any]
     seeds: tuple[int, ...] = ()  # the experiment's seeds this arm trains (() = all of them)
+    null: str = ""  # the arm's own null (same losses, no correspondence), compare/primary.py
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,8 @@ class Experiment:
     stats_seed: int = 0
     notes: str = ""
     raw: dict[str, Any] = field(default_factory=dict)
+    primary: tuple[tuple[str, str], ...] = ()  # (arm, other) fixed before any run
+    primary_condition: str = "average"
 
     def arm(self, name: str) -> Arm:
         return next(a for a in self.arms if a.name == name)
@@ -198,10 +205,10 @@ def _base_settings(doc: dict[str, Any], where: str) -> dict[str, Any]:
 def _read_arm(a: Any, w: str) -> Arm:
     """One arm: a name and overrides of the stage sections that arms may differ in."""
     a = _mapping(a, w)
-    extra = sorted(set(a) - {"name", "about", "overrides", "seeds"})
+    extra = sorted(set(a) - {"name", "about", "overrides", "seeds", "null"})
     if extra:
         raise ConfigError(f"{w}: unknown key(s) {', '.join(extra)}; an arm has name, about, overrides, "
-                          "seeds")
+                          "seeds, null")
     arm_name = str(a.get("name", ""))
     if not re.fullmatch(r"[A-Za-z0-9_]+", arm_name):
         raise ConfigError(f"{w}: name {arm_name!r}: use letters, digits and '_'")
@@ -220,7 +227,7 @@ def _read_arm(a: Any, w: str) -> Arm:
     if not isinstance(seeds, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds):
         raise ConfigError(f"{w} ({arm_name}): seeds: a list of integers (some of the experiment's seeds), "
                           f"got {seeds!r}")
-    return Arm(arm_name, str(a.get("about", "")), over, tuple(seeds))
+    return Arm(arm_name, str(a.get("about", "")), over, tuple(seeds), str(a.get("null") or ""))
 
 
 def _read_arms(doc: dict[str, Any], where: str) -> list[Arm]:
@@ -321,6 +328,8 @@ def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> 
             raise ConfigError(f"{where}: arm {a.name}: seeds {list(a.seeds)} are not all among the "
                               f"experiment's seeds {list(seeds)}")
     perts, level = _read_conditions(doc, where)
+    read_nulls(arms, where)
+    primary_condition, primary = read_primary(doc.get("primary"), [a.name for a in arms], perts, where)
     analyses = _read_analyses(doc, where)
     reference: dict[str, Any] = {}
     _merge(reference, _mapping(doc.get("reference"), f"{where}: reference"),
@@ -334,7 +343,7 @@ def load_experiment(path: str | Path, results_dir: str | Path | None = None) -> 
                      seeds=seeds, perturbations=perts, level=level,
                      analyses=analyses, reference=reference, bootstrap=boot,
                      stats_seed=int(stats_seed), notes=str(doc.get("notes", "")).strip(),
-                     raw=doc)
+                     raw=doc, primary=primary, primary_condition=primary_condition)
     for a in exp.arms:  # every arm must build: fail now, not after hours of other runs
         arm_config(exp, a)
     return exp

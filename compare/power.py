@@ -27,6 +27,7 @@ import numpy as np
 from wam4d import stats
 from wam4d.compare.data import AVERAGE, KEPT_FILES, RUN_DIR, outcome_matrix, read_rows, units_of
 from wam4d.compare.plan import Experiment, arm_config
+from wam4d.compare.primary import own_nulls
 from wam4d.errors import Wam4dError
 
 MIN_SEEDS = 5        # fewer seeds than this: the seed variance is too uncertain to plan on
@@ -85,10 +86,14 @@ def _count(n: int) -> str:
 
 
 def contrasts(exp: Experiment, arms: set[str]) -> list[tuple[str, str]]:
-    """The report's contrasts: every arm against the control, the others against the null."""
+    """The report's contrasts: the primary family when there is one; else every arm against the
+    control, the others against the null and each against its own null."""
     null = exp.roles.get("random_control", "")
-    out = [(a.name, exp.control) for a in exp.arms if a.name != exp.control]
-    out += [(a.name, null) for a in exp.arms if null and a.name not in (exp.control, null)]
+    out = list(exp.primary)
+    if not out:
+        out = [(a.name, exp.control) for a in exp.arms if a.name != exp.control]
+        out += [(a.name, null) for a in exp.arms if null and a.name not in (exp.control, null)]
+        out += [x for x in own_nulls(exp) if x not in out]
     return [(a, b) for a, b in out if a in arms and b in arms]
 
 

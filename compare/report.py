@@ -28,6 +28,7 @@ from wam4d.compare.data import (
 )
 from wam4d.compare.plan import control_caveat, finished_keys
 from wam4d.compare.plots import difference_plot, similarity_plot, success_plot, training_plot
+from wam4d.compare.primary import own_nulls, primary_section
 from wam4d.configtools import to_dict
 from wam4d.provenance import environment, write_json_atomic
 
@@ -68,7 +69,8 @@ def setup_section(a: Analysis) -> str:
     for arm in exp.arms:
         over = json.dumps(arm.overrides, sort_keys=True) if arm.overrides else "(base)"
         role = "control" if arm.name == exp.control else ", ".join(
-            r for r, n in exp.roles.items() if n == arm.name)
+            [r for r, n in exp.roles.items() if n == arm.name]
+            + [f"null of `{x.name}`" for x in exp.arms if x.null == arm.name])
         rows.append([f"`{arm.name}`", role, arm.about, f"`{over}`"])
     ds = res.dataset
     ev = a.plan.sections[next(iter(a.plan.sections))]["eval"]
@@ -169,6 +171,9 @@ def success_section(a: Analysis) -> str:
             out.append(f"\nPaired differences to the null `{null}` (the random control; same "
                        "interval):\n")
             out.append(_contrast_table(a, against, null))
+        for arm, own in own_nulls(exp):
+            out.append(f"\nPaired differences of `{arm}` to its own null `{own}` (same interval):\n")
+            out.append(_contrast_table(a, [arm], own))
     return "\n".join(out)
 
 
@@ -362,6 +367,7 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
              "Experiment file: `experiment.yaml` (a copy), resolved sections of every run: "
              "`resolved.yaml`, software and hardware: `environment.json`.\n"]),
              "\n## Setup\n", setup_section(a),
+             *(["\n## Primary contrasts\n", primary_section(a)] if exp.primary else []),
              "\n## Success rates\n", success_section(a),
              "\n![success](plots/success.png)\n\n![differences](plots/differences.png)\n",
              "\n## Trajectory probes\n", probe_section(a),

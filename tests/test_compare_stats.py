@@ -2,6 +2,7 @@
 experiment file: validation errors, shared caches, fingerprints that redo only what changed."""
 
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -264,6 +265,16 @@ def write(tmp_path, doc, name="exp.yaml"):
     ({"arms": [{"name": "a"}, {"name": "b", "overrides": {"trian.steps": 3}}]}, "'trian' is not a section"),
     ({"arms": [{"name": "a"}, {"name": "b", "overrides": {"bench.blocks": 3}}]}, "section(s) bench cannot"),
     ({"arms": [{"name": "a"}, {"name": "b b"}]}, "use letters, digits and '_'"),
+    ({"arms": [{"name": "a"}, {"name": "b", "null": "c"}]}, "arm b: null 'c' is not another arm (a)"),
+    ({"arms": [{"name": "a"}, {"name": "b", "null": "b"}]}, "arm b: null 'b' is not another arm"),
+    ({"arms": [{"name": "a", "null": "b"}, {"name": "b", "null": "a"}]}, "names a null of its own"),
+    ({"primary": {"contrasts": ["geo - nope"]}}, "'geo - nope' is not 'ARM - OTHER'"),
+    ({"primary": {"contrasts": ["geo - geo"]}}, "'geo - geo' is not 'ARM - OTHER'"),
+    ({"primary": {"contrasts": ["geo - baseline", "geo - baseline"]}}, "names a contrast twice"),
+    ({"primary": {"condition": "light", "contrasts": ["geo - baseline"]}},
+     "primary.condition: 'light' is not one of clean, camera, average"),
+    ({"primary": {"contrasts": []}}, "primary.contrasts: a list of 'ARM - OTHER'"),
+    ({"primary": {"contrast": ["geo - baseline"]}}, "primary: a mapping with condition and contrasts"),
 ])
 def test_bad_experiment_files_name_the_field(tmp_path, change, message):
     doc = {**BASE, **change}
@@ -434,3 +445,39 @@ def test_power_from_a_stand_in_pair(capsys):
     assert not any(x.startswith("| geometric − baseline |") for x in out.splitlines())
     assert main(["compare", str(exp), "--power-from", str(study), "--stand-in", "oracle", "nope"]) != 0
     assert "kept runs of baseline, geometric, oracle, shuffled only" in capsys.readouterr().err
+
+
+def test_own_nulls_and_the_primary_family(tmp_path, capsys):
+    """An arm's own null and the primary family, on the committed v2 study's kept runs: the
+    report gives the family first, Holm-adjusted over it alone, and each arm against its own
+    null; the planner sizes the family and nothing else."""
+    from wam4d.cli.commands import main
+
+    doc = yaml.safe_load((ROOT / "experiments" / "metaworld_cpu_v2.yaml").read_text())
+    for arm in doc["arms"]:
+        if arm["name"] in ("geometric", "oracle"):
+            arm["null"] = "shuffled"
+    doc["primary"] = {"condition": "average", "contrasts": ["geometric - shuffled", "oracle - baseline"]}
+    exp = load_experiment(write(tmp_path, doc, "v2.yaml"))
+    assert exp.primary == (("geometric", "shuffled"), ("oracle", "baseline"))
+    assert exp.arm("oracle").null == "shuffled" and not exp.arm("baseline").null
+    out = tmp_path / "results"
+    shutil.copytree(ROOT / "results" / "metaworld_cpu_v2" / "study", out)
+    assert main(["compare", str(tmp_path / "v2.yaml"), "--out", str(out), "--report-only"]) == 0
+    report = (out / "report.md").read_text()
+    section = report.split("## Primary contrasts\n", 1)[1].split("\n## ", 1)[0]
+    rows = [[c.strip() for c in x.strip("|").split("|")] for x in section.splitlines()
+            if x.startswith("| `")]
+    assert [r[0] for r in rows] == ["`geometric` − `shuffled`", "`oracle` − `baseline`"]
+    geo = rows[0]  # the same t interval as the claims' row (test_compare.py), p = 0.047
+    assert geo[1] == "5" and geo[2].startswith("-13.4 [-26.6, -0.3]") and geo[3] == "0.047"
+    assert geo[4] == "no"  # 0.047 > 0.05 / 2: not distinguishable after Holm over the family
+    assert "Holm's adjustment over this family only" in section
+    assert report.index("## Primary contrasts") < report.index("## Success rates")
+    assert "Paired differences of `oracle` to its own null `shuffled`" in report
+    assert "| `shuffled` | random_control, null of `geometric`, null of `oracle` |" in report
+    capsys.readouterr()
+    assert main(["compare", str(tmp_path / "v2.yaml"), "--power-from", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    planned = [x.split("|")[1].strip() for x in lines if x.startswith("| ") and "−" in x]
+    assert planned == ["geometric − shuffled"] * 3 + ["oracle − baseline"] * 3  # clean, average, camera
