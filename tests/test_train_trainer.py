@@ -5,6 +5,7 @@ import json
 import logging
 import math
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -312,3 +313,40 @@ def test_resume_refuses_a_changed_video_target_scale(cached_run, tmp_path):
     ck.save_checkpoint(run, state["step"], state, 1)
     with pytest.raises(Wam4dError, match="video target scale .* the data it was trained on"):
         Trainer(dataclasses.replace(cfg, output=str(run)), resume=True)
+
+
+def test_compiled_step_follows_the_eager_one(tmp_path, tiny_dataset, train_cache):
+    """train.compile: the step runs compiled (validation stays eager); from the same weights its
+    losses and gradient norm are the eager step's to float rounding; the checkpoint keeps the
+    eager keys. L_motion compares frame differences of nearly equal student features (a tiny
+    model at initialisation on near-static frames), which turn rounding into 0.1 % of the loss,
+    so it gets a looser bound; later steps part further (Adam scales rounding-sized gradient
+    differences up)."""
+    runs = {}
+    for name, on in (("eager", False), ("compiled", True)):
+        trainer = Trainer(tiny_train_config(tmp_path / name, tiny_dataset, train_cache, steps=2,
+                                            compile=on))
+        assert (trainer.forward is trainer.net) != on
+        runs[name] = [trainer.step() for _ in range(2)]
+        trainer.save()
+    first_e, first_c = runs["eager"][0], runs["compiled"][0]
+    loose = {"loss/motion": 1e-2, "loss/total": 1e-3}
+    for k in LOSS_KEYS:
+        assert first_c[k] == pytest.approx(first_e[k], rel=loose.get(k, 1e-4), abs=1e-6), k
+    assert all(math.isfinite(runs["compiled"][1][k]) for k in LOSS_KEYS)
+    eager, compiled = (ck.load_checkpoint(tmp_path / n)["model"] for n in ("eager", "compiled"))
+    assert list(compiled) == list(eager)
+
+
+def test_bf16_on_a_cpu_without_bf16_units_warns(tmp_path, tiny_dataset, monkeypatch, caplog):
+    """The probe agrees with the kernel's CPU flags; bf16 where it is emulated is named slower."""
+    from wam4d.train import trainer as trainer_module
+
+    flags = Path("/proc/cpuinfo").read_text().split()
+    assert trainer_module.cpu_has_bf16() == ("avx512_bf16" in flags or "amx_bf16" in flags)
+    for native in (False, True):
+        monkeypatch.setattr(trainer_module, "cpu_has_bf16", lambda native=native: native)
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="wam4d.train"):
+            Trainer(tiny_train_config(tmp_path / f"bf16_{native}", tiny_dataset, precision="bf16"))
+        assert ("without bf16 instructions" in caplog.text) != native

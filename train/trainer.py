@@ -102,7 +102,14 @@ class Trainer:
         self.net = (torch.nn.parallel.DistributedDataParallel(self.objective)
                     if self.world > 1 and self.sharded is None else self.objective)
         # what the step calls: ``net``, compiled with train.compile (validation stays eager)
-        self.forward = torch.compile(self.net) if cfg.compile else self.net
+        self.forward = self.net
+        if cfg.compile:
+            import torch._functorch.config as functorch_config
+
+            # the gradient-ratio probe differentiates the losses once more (retain_graph), which a
+            # compiled backward that donates its buffers refuses
+            functorch_config.donated_buffer = False
+            self.forward = torch.compile(self.net)
         self.step_idx = 0
         self.metrics_path = self.run_dir / "metrics.jsonl"
         if resuming:  # continue from the run's newest checkpoint, if it has one (train/resume.py)
@@ -148,6 +155,10 @@ class Trainer:
         if prec == "auto":
             prec = "bf16" if self.device.type == "cuda" else "fp32"
         if prec == "bf16":
+            if self.device.type == "cpu" and not cpu_has_bf16() and self.rank == 0:
+                log.warning("train.precision=bf16 on a CPU without bf16 instructions (avx512_bf16, "
+                            "AMX): its products are emulated, slower than fp32's; use "
+                            "--train.precision=fp32 here")
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
@@ -325,6 +336,13 @@ class Trainer:
         for k, v in metrics.items():
             self._tb.add_scalar(k, v, step)
         self._tb.flush()
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX), as PyTorch sees it."""
+    cpu = getattr(torch._C, "_cpu", None)
+    probes = [getattr(cpu, n, None) for n in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(bool(p()) for p in probes if p is not None)
 
 
 def train(cfg: TrainConfig, *, store: StoreConfig | None = None, resume: bool = False,
