@@ -16,7 +16,7 @@ An experiment is a YAML file::
          overrides: {train.align.lambda_motion: 0, train.align.lambda_dest: 0}}
       - {name: geometric, overrides: {extract.teacher: geometric}}
     control: baseline      # the arm every other arm is compared with (an arm may name its
-                           # own null: ``null: ARM``; ``primary``: the contrasts fixed before
+                           # own null: ``own_null: ARM``; ``primary``: the contrasts fixed before
                            # any run, compare/primary.py)
     roles: {method: geometric, random_control: random}   # for the claims of the report
     seeds: [0, 1, 2]       # training seeds (train.seed), the same for every arm
@@ -205,10 +205,10 @@ def _base_settings(doc: dict[str, Any], where: str) -> dict[str, Any]:
 def _read_arm(a: Any, w: str) -> Arm:
     """One arm: a name and overrides of the stage sections that arms may differ in."""
     a = _mapping(a, w)
-    extra = sorted(set(a) - {"name", "about", "overrides", "seeds", "null"})
-    if extra:
+    extra = sorted(map(str, set(a) - {"name", "about", "overrides", "seeds", "own_null"}))
+    if extra:  # (YAML reads a bare ``null:`` key as None)
         raise ConfigError(f"{w}: unknown key(s) {', '.join(extra)}; an arm has name, about, overrides, "
-                          "seeds, null")
+                          "seeds, own_null")
     arm_name = str(a.get("name", ""))
     if not re.fullmatch(r"[A-Za-z0-9_]+", arm_name):
         raise ConfigError(f"{w}: name {arm_name!r}: use letters, digits and '_'")
@@ -227,7 +227,7 @@ def _read_arm(a: Any, w: str) -> Arm:
     if not isinstance(seeds, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds):
         raise ConfigError(f"{w} ({arm_name}): seeds: a list of integers (some of the experiment's seeds), "
                           f"got {seeds!r}")
-    return Arm(arm_name, str(a.get("about", "")), over, tuple(seeds), str(a.get("null") or ""))
+    return Arm(arm_name, str(a.get("about", "")), over, tuple(seeds), str(a.get("own_null") or ""))
 
 
 def _read_arms(doc: dict[str, Any], where: str) -> list[Arm]:

@@ -1,6 +1,6 @@
 """Contrasts fixed before any run: each arm's own null, and the experiment's primary family.
 
-An arm may name its own null (``null: shuffled_geometric``: the same losses on
+An arm may name its own null (``own_null: shuffled_geometric``: the same losses on
 targets without correspondence), so that a design with several teachers sets
 each against a null of its own statistics instead of one shared random
 control. ``primary`` names the contrasts the experiment is built to answer, on
@@ -23,13 +23,13 @@ from wam4d.configtools import ConfigError
 
 
 def read_nulls(arms: list[Any], where: str) -> None:
-    """Each ``null`` names another arm, which has no null of its own."""
+    """Each ``own_null`` names another arm, which has no null of its own."""
     names = {a.name: a for a in arms}
     for a in arms:
         if not a.null:
             continue
         if a.null not in names or a.null == a.name:
-            raise ConfigError(f"{where}: arm {a.name}: null {a.null!r} is not another arm "
+            raise ConfigError(f"{where}: arm {a.name}: own_null {a.null!r} is not another arm "
                               f"({', '.join(n for n in names if n != a.name)})")
         if names[a.null].null:
             raise ConfigError(f"{where}: arm {a.name}: its null {a.null} names a null of its own; "

@@ -265,9 +265,10 @@ def write(tmp_path, doc, name="exp.yaml"):
     ({"arms": [{"name": "a"}, {"name": "b", "overrides": {"trian.steps": 3}}]}, "'trian' is not a section"),
     ({"arms": [{"name": "a"}, {"name": "b", "overrides": {"bench.blocks": 3}}]}, "section(s) bench cannot"),
     ({"arms": [{"name": "a"}, {"name": "b b"}]}, "use letters, digits and '_'"),
-    ({"arms": [{"name": "a"}, {"name": "b", "null": "c"}]}, "arm b: null 'c' is not another arm (a)"),
-    ({"arms": [{"name": "a"}, {"name": "b", "null": "b"}]}, "arm b: null 'b' is not another arm"),
-    ({"arms": [{"name": "a", "null": "b"}, {"name": "b", "null": "a"}]}, "names a null of its own"),
+    ({"arms": [{"name": "a"}, {"name": "b", "own_null": "c"}]}, "arm b: own_null 'c' is not another arm (a)"),
+    ({"arms": [{"name": "a"}, {"name": "b", "own_null": "b"}]}, "arm b: own_null 'b' is not another arm"),
+    ({"arms": [{"name": "a", "own_null": "b"}, {"name": "b", "own_null": "a"}]}, "names a null of its own"),
+    ({"arms": [{"name": "a"}, {"name": "b", None: "a"}]}, "unknown key(s) None; an arm has name, about"),
     ({"primary": {"contrasts": ["geo - nope"]}}, "'geo - nope' is not 'ARM - OTHER'"),
     ({"primary": {"contrasts": ["geo - geo"]}}, "'geo - geo' is not 'ARM - OTHER'"),
     ({"primary": {"contrasts": ["geo - baseline", "geo - baseline"]}}, "names a contrast twice"),
@@ -456,7 +457,7 @@ def test_own_nulls_and_the_primary_family(tmp_path, capsys):
     doc = yaml.safe_load((ROOT / "experiments" / "metaworld_cpu_v2.yaml").read_text())
     for arm in doc["arms"]:
         if arm["name"] in ("geometric", "oracle"):
-            arm["null"] = "shuffled"
+            arm["own_null"] = "shuffled"
     doc["primary"] = {"condition": "average", "contrasts": ["geometric - shuffled", "oracle - baseline"]}
     exp = load_experiment(write(tmp_path, doc, "v2.yaml"))
     assert exp.primary == (("geometric", "shuffled"), ("oracle", "baseline"))
