@@ -155,14 +155,14 @@ def test_an_arm_that_aligns_nothing_is_not_judged_against_the_claims():
     v2 = load_experiment(ROOT / "experiments" / "metaworld_cpu_v2.yaml")
     assert [aligns(v2, x) for x in ("baseline", "geometric", "shuffled")] == [False, True, True]
     exp = load_experiment(ROOT / "experiments" / "metaworld_cpu_v3_recipe.yaml")
-    assert not aligns(exp, "lerobot_dp")
+    assert not aligns(exp, "lerobot_dp") and not aligns(exp, "bf16_compiled")
     plan = build_plan(exp)
     state = json.loads((exp.results_dir / "data" / "state.json").read_text())
     a = Analysis(plan, load_results(plan, finished_keys(plan, state)))
     assert "lerobot_dp" in a.others and a.seeds(a.res.suite, "lerobot_dp")  # its runs are there
     section = claims_section(a, True)
     assert "`lerobot_dp` − `baseline`" not in section
-    assert "are not compared with the claims: `lerobot_dp`." in section
+    assert "are not compared with the claims: `lerobot_dp`, `bf16_compiled`." in section
     _, v2_section = _section(load_experiment(
         ROOT / "experiments" / "metaworld_cpu_v2.yaml",
         results_dir=ROOT / "results" / "metaworld_cpu_v2" / "study"))

@@ -46,6 +46,14 @@ arms:
     seeds: [0, 1, 2]
     overrides:
       train: {trainer: lerobot, steps: 1000, batch_size: 32, ckpt_every: 500}
+  - name: bf16_compiled
+    about: >
+      the recipe with its matrix products in bfloat16 (train.precision bf16: torch.autocast on the
+      CPU; weights, optimiser state and losses stay float32) and the training step under
+      torch.compile (train.compile): the same 4,000 steps of batch 64 in about half the time on a
+      CPU with bfloat16 instructions (avx512_bf16), the lever for the 20-min goal
+    overrides:
+      train: {precision: bf16, compile: true}
 control: baseline
 seeds: [0, 1, 2, 3, 4, 5]
 conditions:
@@ -72,4 +80,10 @@ notes: |
   the 20-min budget at the 0.41-0.42 s step of 2026-12-24 (17.4-17.9 min per seed), gave 88 / 83
   / 75 % clean over seeds 0-2 (mean 82.0, SD 6.6; button-press 62 % on seed 2), against 100 / 98
   / 100 % at 4,000 steps on the same seeds (README.md, ninth round; the runs are kept in
-  levers/batch64_2500/). The experiment keeps 4,000 steps, and the time goal stays unmet.
+  levers/batch64_2500/). The experiment keeps 4,000 steps.
+
+  **The recipe's final configuration: bf16 under torch.compile** (arm bf16_compiled, added
+  2026-12-25 after the other arms had finished; README.md, tenth round). The same 4,000 steps
+  took 10.2-15.0 min per seed on a host with bf16 instructions (AMD EPYC family 26), where the
+  fp32 step was 0.31-0.37 s and the compiled bf16 step 0.15-0.22 s. On a host without them
+  bf16 is emulated and slower, and the fp32 arm's 22-29 min stand.

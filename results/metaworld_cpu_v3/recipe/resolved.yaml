@@ -51,6 +51,7 @@ runs:
       latent_loss: x
       action_weight: 1.0
       precision: auto
+      compile: false
       device: auto
       parallel: ddp
       activation_checkpointing: false
@@ -199,6 +200,7 @@ runs:
       latent_loss: x
       action_weight: 1.0
       precision: auto
+      compile: false
       device: auto
       parallel: ddp
       activation_checkpointing: false
@@ -241,6 +243,155 @@ runs:
       cache: ''
       output: runs/compare/metaworld_cpu_v3_recipe/eval
       name: lerobot_dp-s0
+      device: cpu
+      tasks: []
+      camera: ''
+      episodes_per_task: 50
+      seed: 100000
+      horizon: 120
+      execute_steps: 4
+      flow_steps: 5
+      perturbations:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      suite:
+      - camera
+      - light
+      - noise
+      - layout
+      randomize:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      level: 2
+      perturbation_seed: 0
+      videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
+      workers: 0
+      batch_envs: 4
+      policy_host: auto
+      shard: ''
+      videopred_episodes: 4
+      videopred_flow_steps: 1
+      videopred_samples: 8
+      videopred_source: sim
+      videopred_dataset: ''
+      probe_layer: -1
+      probe_hidden: 256
+      probe_steps: 300
+      probe_lr: 0.003
+      probe_tau: 0.1
+      probe_moving_share: 0.1
+      probe_target: auto
+      analysis_windows: 64
+      feature_t: 0.0
+      val_fraction: 0.25
+    extract: null
+    cache: ''
+  bf16_compiled-s0:
+    train:
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      cache_fingerprint: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s0
+      mode: baseline
+      teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
+      backbone: wam_dit
+      preset: default
+      backbone_args: {}
+      attention: joint
+      pos_embed: rope
+      video_target: residual
+      video_prediction: x
+      camera: ''
+      state_key: observation.state
+      action_key: action
+      state_dims: []
+      image_size: 64
+      patch: 16
+      state_dropout: 0.0
+      action_norm: minmax
+      augment_shift: 0
+      future_frames: 2
+      frame_stride: 8
+      action_chunk: 8
+      steps: 4000
+      batch_size: 64
+      grad_accum: 1
+      lr: 0.001
+      weight_decay: 0.01
+      betas:
+      - 0.9
+      - 0.95
+      warmup_frac: 0.05
+      min_lr_frac: 0.01
+      grad_clip: 1.0
+      ema: 0.999
+      latent_weight: 1.0
+      video_scale: 0.0
+      time_shift: 3.0
+      action_time: paired
+      latent_loss: x
+      action_weight: 1.0
+      precision: bf16
+      compile: true
+      device: auto
+      parallel: ddp
+      activation_checkpointing: false
+      threads: 0
+      seed: 0
+      val_fraction: 0.1
+      val_every: 500
+      val_windows: 256
+      num_workers: 2
+      video_backend: pyav
+      log_every: 20
+      grad_ratio_every: 0
+      ckpt_every: 500
+      keep_last: 2
+      align:
+        layer: -1
+        block: ''
+        feature: ''
+        proj_dim: 128
+        student_hidden: 128
+        teacher_hidden: 128
+        projector_seed: 1234
+        variant: paper
+        tau_sim: 0.1
+        lambda_motion: 0.4
+        lambda_dest: 0.02
+        prenorm: null
+        src_topk: null
+        tau_src: null
+        dest_prior: null
+        tau_dest: null
+        dest_scale: null
+        motion_mask: null
+        motion_threshold: null
+    eval:
+      policy: checkpoint
+      checkpoint: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s0
+      benchmark: ''
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/eval
+      name: bf16_compiled-s0
       device: cpu
       tasks: []
       camera: ''
@@ -347,6 +498,7 @@ runs:
       latent_loss: x
       action_weight: 1.0
       precision: auto
+      compile: false
       device: auto
       parallel: ddp
       activation_checkpointing: false
@@ -495,6 +647,7 @@ runs:
       latent_loss: x
       action_weight: 1.0
       precision: auto
+      compile: false
       device: auto
       parallel: ddp
       activation_checkpointing: false
@@ -537,6 +690,155 @@ runs:
       cache: ''
       output: runs/compare/metaworld_cpu_v3_recipe/eval
       name: lerobot_dp-s1
+      device: cpu
+      tasks: []
+      camera: ''
+      episodes_per_task: 50
+      seed: 100000
+      horizon: 120
+      execute_steps: 4
+      flow_steps: 5
+      perturbations:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      suite:
+      - camera
+      - light
+      - noise
+      - layout
+      randomize:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      level: 2
+      perturbation_seed: 0
+      videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
+      workers: 0
+      batch_envs: 4
+      policy_host: auto
+      shard: ''
+      videopred_episodes: 4
+      videopred_flow_steps: 1
+      videopred_samples: 8
+      videopred_source: sim
+      videopred_dataset: ''
+      probe_layer: -1
+      probe_hidden: 256
+      probe_steps: 300
+      probe_lr: 0.003
+      probe_tau: 0.1
+      probe_moving_share: 0.1
+      probe_target: auto
+      analysis_windows: 64
+      feature_t: 0.0
+      val_fraction: 0.25
+    extract: null
+    cache: ''
+  bf16_compiled-s1:
+    train:
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      cache_fingerprint: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s1
+      mode: baseline
+      teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
+      backbone: wam_dit
+      preset: default
+      backbone_args: {}
+      attention: joint
+      pos_embed: rope
+      video_target: residual
+      video_prediction: x
+      camera: ''
+      state_key: observation.state
+      action_key: action
+      state_dims: []
+      image_size: 64
+      patch: 16
+      state_dropout: 0.0
+      action_norm: minmax
+      augment_shift: 0
+      future_frames: 2
+      frame_stride: 8
+      action_chunk: 8
+      steps: 4000
+      batch_size: 64
+      grad_accum: 1
+      lr: 0.001
+      weight_decay: 0.01
+      betas:
+      - 0.9
+      - 0.95
+      warmup_frac: 0.05
+      min_lr_frac: 0.01
+      grad_clip: 1.0
+      ema: 0.999
+      latent_weight: 1.0
+      video_scale: 0.0
+      time_shift: 3.0
+      action_time: paired
+      latent_loss: x
+      action_weight: 1.0
+      precision: bf16
+      compile: true
+      device: auto
+      parallel: ddp
+      activation_checkpointing: false
+      threads: 0
+      seed: 1
+      val_fraction: 0.1
+      val_every: 500
+      val_windows: 256
+      num_workers: 2
+      video_backend: pyav
+      log_every: 20
+      grad_ratio_every: 0
+      ckpt_every: 500
+      keep_last: 2
+      align:
+        layer: -1
+        block: ''
+        feature: ''
+        proj_dim: 128
+        student_hidden: 128
+        teacher_hidden: 128
+        projector_seed: 1234
+        variant: paper
+        tau_sim: 0.1
+        lambda_motion: 0.4
+        lambda_dest: 0.02
+        prenorm: null
+        src_topk: null
+        tau_src: null
+        dest_prior: null
+        tau_dest: null
+        dest_scale: null
+        motion_mask: null
+        motion_threshold: null
+    eval:
+      policy: checkpoint
+      checkpoint: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s1
+      benchmark: ''
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/eval
+      name: bf16_compiled-s1
       device: cpu
       tasks: []
       camera: ''
@@ -643,6 +945,7 @@ runs:
       latent_loss: x
       action_weight: 1.0
       precision: auto
+      compile: false
       device: auto
       parallel: ddp
       activation_checkpointing: false
@@ -791,6 +1094,7 @@ runs:
       latent_loss: x
       action_weight: 1.0
       precision: auto
+      compile: false
       device: auto
       parallel: ddp
       activation_checkpointing: false
@@ -833,6 +1137,155 @@ runs:
       cache: ''
       output: runs/compare/metaworld_cpu_v3_recipe/eval
       name: lerobot_dp-s2
+      device: cpu
+      tasks: []
+      camera: ''
+      episodes_per_task: 50
+      seed: 100000
+      horizon: 120
+      execute_steps: 4
+      flow_steps: 5
+      perturbations:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      suite:
+      - camera
+      - light
+      - noise
+      - layout
+      randomize:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      level: 2
+      perturbation_seed: 0
+      videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
+      workers: 0
+      batch_envs: 4
+      policy_host: auto
+      shard: ''
+      videopred_episodes: 4
+      videopred_flow_steps: 1
+      videopred_samples: 8
+      videopred_source: sim
+      videopred_dataset: ''
+      probe_layer: -1
+      probe_hidden: 256
+      probe_steps: 300
+      probe_lr: 0.003
+      probe_tau: 0.1
+      probe_moving_share: 0.1
+      probe_target: auto
+      analysis_windows: 64
+      feature_t: 0.0
+      val_fraction: 0.25
+    extract: null
+    cache: ''
+  bf16_compiled-s2:
+    train:
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      cache_fingerprint: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s2
+      mode: baseline
+      teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
+      backbone: wam_dit
+      preset: default
+      backbone_args: {}
+      attention: joint
+      pos_embed: rope
+      video_target: residual
+      video_prediction: x
+      camera: ''
+      state_key: observation.state
+      action_key: action
+      state_dims: []
+      image_size: 64
+      patch: 16
+      state_dropout: 0.0
+      action_norm: minmax
+      augment_shift: 0
+      future_frames: 2
+      frame_stride: 8
+      action_chunk: 8
+      steps: 4000
+      batch_size: 64
+      grad_accum: 1
+      lr: 0.001
+      weight_decay: 0.01
+      betas:
+      - 0.9
+      - 0.95
+      warmup_frac: 0.05
+      min_lr_frac: 0.01
+      grad_clip: 1.0
+      ema: 0.999
+      latent_weight: 1.0
+      video_scale: 0.0
+      time_shift: 3.0
+      action_time: paired
+      latent_loss: x
+      action_weight: 1.0
+      precision: bf16
+      compile: true
+      device: auto
+      parallel: ddp
+      activation_checkpointing: false
+      threads: 0
+      seed: 2
+      val_fraction: 0.1
+      val_every: 500
+      val_windows: 256
+      num_workers: 2
+      video_backend: pyav
+      log_every: 20
+      grad_ratio_every: 0
+      ckpt_every: 500
+      keep_last: 2
+      align:
+        layer: -1
+        block: ''
+        feature: ''
+        proj_dim: 128
+        student_hidden: 128
+        teacher_hidden: 128
+        projector_seed: 1234
+        variant: paper
+        tau_sim: 0.1
+        lambda_motion: 0.4
+        lambda_dest: 0.02
+        prenorm: null
+        src_topk: null
+        tau_src: null
+        dest_prior: null
+        tau_dest: null
+        dest_scale: null
+        motion_mask: null
+        motion_threshold: null
+    eval:
+      policy: checkpoint
+      checkpoint: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s2
+      benchmark: ''
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/eval
+      name: bf16_compiled-s2
       device: cpu
       tasks: []
       camera: ''
@@ -939,6 +1392,7 @@ runs:
       latent_loss: x
       action_weight: 1.0
       precision: auto
+      compile: false
       device: auto
       parallel: ddp
       activation_checkpointing: false
@@ -981,6 +1435,155 @@ runs:
       cache: ''
       output: runs/compare/metaworld_cpu_v3_recipe/eval
       name: baseline-s3
+      device: cpu
+      tasks: []
+      camera: ''
+      episodes_per_task: 50
+      seed: 100000
+      horizon: 120
+      execute_steps: 4
+      flow_steps: 5
+      perturbations:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      suite:
+      - camera
+      - light
+      - noise
+      - layout
+      randomize:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      level: 2
+      perturbation_seed: 0
+      videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
+      workers: 0
+      batch_envs: 4
+      policy_host: auto
+      shard: ''
+      videopred_episodes: 4
+      videopred_flow_steps: 1
+      videopred_samples: 8
+      videopred_source: sim
+      videopred_dataset: ''
+      probe_layer: -1
+      probe_hidden: 256
+      probe_steps: 300
+      probe_lr: 0.003
+      probe_tau: 0.1
+      probe_moving_share: 0.1
+      probe_target: auto
+      analysis_windows: 64
+      feature_t: 0.0
+      val_fraction: 0.25
+    extract: null
+    cache: ''
+  bf16_compiled-s3:
+    train:
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      cache_fingerprint: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s3
+      mode: baseline
+      teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
+      backbone: wam_dit
+      preset: default
+      backbone_args: {}
+      attention: joint
+      pos_embed: rope
+      video_target: residual
+      video_prediction: x
+      camera: ''
+      state_key: observation.state
+      action_key: action
+      state_dims: []
+      image_size: 64
+      patch: 16
+      state_dropout: 0.0
+      action_norm: minmax
+      augment_shift: 0
+      future_frames: 2
+      frame_stride: 8
+      action_chunk: 8
+      steps: 4000
+      batch_size: 64
+      grad_accum: 1
+      lr: 0.001
+      weight_decay: 0.01
+      betas:
+      - 0.9
+      - 0.95
+      warmup_frac: 0.05
+      min_lr_frac: 0.01
+      grad_clip: 1.0
+      ema: 0.999
+      latent_weight: 1.0
+      video_scale: 0.0
+      time_shift: 3.0
+      action_time: paired
+      latent_loss: x
+      action_weight: 1.0
+      precision: bf16
+      compile: true
+      device: auto
+      parallel: ddp
+      activation_checkpointing: false
+      threads: 0
+      seed: 3
+      val_fraction: 0.1
+      val_every: 500
+      val_windows: 256
+      num_workers: 2
+      video_backend: pyav
+      log_every: 20
+      grad_ratio_every: 0
+      ckpt_every: 500
+      keep_last: 2
+      align:
+        layer: -1
+        block: ''
+        feature: ''
+        proj_dim: 128
+        student_hidden: 128
+        teacher_hidden: 128
+        projector_seed: 1234
+        variant: paper
+        tau_sim: 0.1
+        lambda_motion: 0.4
+        lambda_dest: 0.02
+        prenorm: null
+        src_topk: null
+        tau_src: null
+        dest_prior: null
+        tau_dest: null
+        dest_scale: null
+        motion_mask: null
+        motion_threshold: null
+    eval:
+      policy: checkpoint
+      checkpoint: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s3
+      benchmark: ''
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/eval
+      name: bf16_compiled-s3
       device: cpu
       tasks: []
       camera: ''
@@ -1087,6 +1690,7 @@ runs:
       latent_loss: x
       action_weight: 1.0
       precision: auto
+      compile: false
       device: auto
       parallel: ddp
       activation_checkpointing: false
@@ -1129,6 +1733,155 @@ runs:
       cache: ''
       output: runs/compare/metaworld_cpu_v3_recipe/eval
       name: baseline-s4
+      device: cpu
+      tasks: []
+      camera: ''
+      episodes_per_task: 50
+      seed: 100000
+      horizon: 120
+      execute_steps: 4
+      flow_steps: 5
+      perturbations:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      suite:
+      - camera
+      - light
+      - noise
+      - layout
+      randomize:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      level: 2
+      perturbation_seed: 0
+      videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
+      workers: 0
+      batch_envs: 4
+      policy_host: auto
+      shard: ''
+      videopred_episodes: 4
+      videopred_flow_steps: 1
+      videopred_samples: 8
+      videopred_source: sim
+      videopred_dataset: ''
+      probe_layer: -1
+      probe_hidden: 256
+      probe_steps: 300
+      probe_lr: 0.003
+      probe_tau: 0.1
+      probe_moving_share: 0.1
+      probe_target: auto
+      analysis_windows: 64
+      feature_t: 0.0
+      val_fraction: 0.25
+    extract: null
+    cache: ''
+  bf16_compiled-s4:
+    train:
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      cache_fingerprint: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s4
+      mode: baseline
+      teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
+      backbone: wam_dit
+      preset: default
+      backbone_args: {}
+      attention: joint
+      pos_embed: rope
+      video_target: residual
+      video_prediction: x
+      camera: ''
+      state_key: observation.state
+      action_key: action
+      state_dims: []
+      image_size: 64
+      patch: 16
+      state_dropout: 0.0
+      action_norm: minmax
+      augment_shift: 0
+      future_frames: 2
+      frame_stride: 8
+      action_chunk: 8
+      steps: 4000
+      batch_size: 64
+      grad_accum: 1
+      lr: 0.001
+      weight_decay: 0.01
+      betas:
+      - 0.9
+      - 0.95
+      warmup_frac: 0.05
+      min_lr_frac: 0.01
+      grad_clip: 1.0
+      ema: 0.999
+      latent_weight: 1.0
+      video_scale: 0.0
+      time_shift: 3.0
+      action_time: paired
+      latent_loss: x
+      action_weight: 1.0
+      precision: bf16
+      compile: true
+      device: auto
+      parallel: ddp
+      activation_checkpointing: false
+      threads: 0
+      seed: 4
+      val_fraction: 0.1
+      val_every: 500
+      val_windows: 256
+      num_workers: 2
+      video_backend: pyav
+      log_every: 20
+      grad_ratio_every: 0
+      ckpt_every: 500
+      keep_last: 2
+      align:
+        layer: -1
+        block: ''
+        feature: ''
+        proj_dim: 128
+        student_hidden: 128
+        teacher_hidden: 128
+        projector_seed: 1234
+        variant: paper
+        tau_sim: 0.1
+        lambda_motion: 0.4
+        lambda_dest: 0.02
+        prenorm: null
+        src_topk: null
+        tau_src: null
+        dest_prior: null
+        tau_dest: null
+        dest_scale: null
+        motion_mask: null
+        motion_threshold: null
+    eval:
+      policy: checkpoint
+      checkpoint: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s4
+      benchmark: ''
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/eval
+      name: bf16_compiled-s4
       device: cpu
       tasks: []
       camera: ''
@@ -1235,6 +1988,7 @@ runs:
       latent_loss: x
       action_weight: 1.0
       precision: auto
+      compile: false
       device: auto
       parallel: ddp
       activation_checkpointing: false
@@ -1277,6 +2031,155 @@ runs:
       cache: ''
       output: runs/compare/metaworld_cpu_v3_recipe/eval
       name: baseline-s5
+      device: cpu
+      tasks: []
+      camera: ''
+      episodes_per_task: 50
+      seed: 100000
+      horizon: 120
+      execute_steps: 4
+      flow_steps: 5
+      perturbations:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      suite:
+      - camera
+      - light
+      - noise
+      - layout
+      randomize:
+      - camera
+      - robot
+      - language
+      - light
+      - background
+      - noise
+      - layout
+      level: 2
+      perturbation_seed: 0
+      videos_per_condition: 1
+      libero_budget: lerobot
+      libero_plus_classification: ''
+      libero_plus_protocol: upstream
+      libero_plus_per_cell: 2
+      libero_plus_instruction: clean
+      workers: 0
+      batch_envs: 4
+      policy_host: auto
+      shard: ''
+      videopred_episodes: 4
+      videopred_flow_steps: 1
+      videopred_samples: 8
+      videopred_source: sim
+      videopred_dataset: ''
+      probe_layer: -1
+      probe_hidden: 256
+      probe_steps: 300
+      probe_lr: 0.003
+      probe_tau: 0.1
+      probe_moving_share: 0.1
+      probe_target: auto
+      analysis_windows: 64
+      feature_t: 0.0
+      val_fraction: 0.25
+    extract: null
+    cache: ''
+  bf16_compiled-s5:
+    train:
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      cache_fingerprint: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s5
+      mode: baseline
+      teacher_weights: ''
+      trainer: wam4d
+      lerobot_args: {}
+      backbone: wam_dit
+      preset: default
+      backbone_args: {}
+      attention: joint
+      pos_embed: rope
+      video_target: residual
+      video_prediction: x
+      camera: ''
+      state_key: observation.state
+      action_key: action
+      state_dims: []
+      image_size: 64
+      patch: 16
+      state_dropout: 0.0
+      action_norm: minmax
+      augment_shift: 0
+      future_frames: 2
+      frame_stride: 8
+      action_chunk: 8
+      steps: 4000
+      batch_size: 64
+      grad_accum: 1
+      lr: 0.001
+      weight_decay: 0.01
+      betas:
+      - 0.9
+      - 0.95
+      warmup_frac: 0.05
+      min_lr_frac: 0.01
+      grad_clip: 1.0
+      ema: 0.999
+      latent_weight: 1.0
+      video_scale: 0.0
+      time_shift: 3.0
+      action_time: paired
+      latent_loss: x
+      action_weight: 1.0
+      precision: bf16
+      compile: true
+      device: auto
+      parallel: ddp
+      activation_checkpointing: false
+      threads: 0
+      seed: 5
+      val_fraction: 0.1
+      val_every: 500
+      val_windows: 256
+      num_workers: 2
+      video_backend: pyav
+      log_every: 20
+      grad_ratio_every: 0
+      ckpt_every: 500
+      keep_last: 2
+      align:
+        layer: -1
+        block: ''
+        feature: ''
+        proj_dim: 128
+        student_hidden: 128
+        teacher_hidden: 128
+        projector_seed: 1234
+        variant: paper
+        tau_sim: 0.1
+        lambda_motion: 0.4
+        lambda_dest: 0.02
+        prenorm: null
+        src_topk: null
+        tau_src: null
+        dest_prior: null
+        tau_dest: null
+        dest_scale: null
+        motion_mask: null
+        motion_threshold: null
+    eval:
+      policy: checkpoint
+      checkpoint: runs/compare/metaworld_cpu_v3_recipe/train/bf16_compiled/s5
+      benchmark: ''
+      dataset: runs/compare/metaworld_cpu_v3_recipe/dataset
+      cache: ''
+      output: runs/compare/metaworld_cpu_v3_recipe/eval
+      name: bf16_compiled-s5
       device: cpu
       tasks: []
       camera: ''
