@@ -72,9 +72,12 @@ class FeatureCache:
             raise Wam4dError(f"{path}: provenance must be a dict, got {type(provenance).__name__}")
         fp = fingerprint(prov, layout)
         if not _is_cache(path):
-            if path.exists() and any(path.iterdir()):
+            occupied = path.exists() and any(path.iterdir())
+            # a concurrent creator may have renamed its finished cache into place since the check
+            if occupied and not _is_cache(path):
                 raise Wam4dError(f"{path}: exists and is not a feature cache; remove it or choose "
                                  "another output path")
+        if not _is_cache(path):
             max_frames = max(layout["episode_lengths"])
             specs = L.plan_arrays(views, grids, max_frames, dtype, chunk_mib)
             meta = {"schema": L.SCHEMA, "fingerprint": fp, "provenance": prov, "layout": layout,

@@ -247,3 +247,25 @@ def test_large_episode_threaded_writer_validates_and_round_trips(tmp_path):
     bits = (x[[0, 97, 139]].view(np.uint32) + 0x7FFF + ((x[[0, 97, 139]].view(np.uint32) >> 16) & 1)) >> 16
     np.testing.assert_array_equal(got.view(np.uint32) >> 16, bits)
     assert verify_cache(cache).ok == [0]
+
+
+def test_a_cache_renamed_in_by_a_concurrent_creator_is_opened_not_refused(tmp_path, monkeypatch):
+    """Two creators of one cache: the second may find no cache, then a full folder, because the
+    first renamed its finished cache into place between the two looks. It opens that cache."""
+    from wam4d.store import cache as cache_module
+
+    path = tmp_path / "cache.zarr"
+    first = new_cache(path)
+    real, calls = cache_module._is_cache, []
+
+    def late(p):  # the second creator's first look happened before the rename
+        calls.append(p)
+        return False if len(calls) == 1 else real(p)
+
+    monkeypatch.setattr(cache_module, "_is_cache", late)
+    second = new_cache(path)
+    assert second.fingerprint == first.fingerprint and len(calls) >= 2
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("x")
+    with pytest.raises(Wam4dError, match="exists and is not a feature cache"):
+        new_cache(tmp_path / "other")
