@@ -71,11 +71,16 @@ class GeometricConfig(FieldConfig):
     seed: int = field(0, min=0, doc="RANSAC seed")
 
 
+REMAP_ROWS = 32_000  # cv2.remap refuses maps of SHRT_MAX (32,767) rows or more
+
+
 def sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``image [H, W, C]`` at ``uv [..., 2]`` (border replicated)."""
+    """Bilinear samples of ``image [H, W, C]`` at ``uv [..., 2]`` (border replicated); any number
+    of points (a whole episode's tracks exceed what one remap call takes)."""
     flat = uv.reshape(-1, 1, 2).astype(np.float32)
-    out = cv2.remap(image, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(*uv.shape[:-1], -1)
+    parts = [cv2.remap(image, c[..., 0], c[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+             for c in np.array_split(flat, max(1, -(-len(flat) // REMAP_ROWS)))]
+    return np.concatenate(parts).reshape(*uv.shape[:-1], -1)
 
 
 def changed(a: np.ndarray, b: np.ndarray, threshold: float, radius: int) -> np.ndarray:

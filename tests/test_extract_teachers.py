@@ -156,3 +156,22 @@ def test_random_teacher_is_deterministic_and_seeded(tiny_clips):
     c = RandomTeacher.from_args({"dim": 8, "seed": 1}).encode(clip)["random"]
     assert a.shape == (len(clip), 64, 8) and a.dtype == np.float32
     assert np.array_equal(a, b) and not np.allclose(a, c)
+
+
+def test_bilinear_sampling_takes_more_points_than_one_remap_call():
+    """A whole episode's tracks exceed cv2.remap's SHRT_MAX rows; the samples are the same as
+    when taken in pieces small enough for one call each, and match the pixel values exactly at
+    pixel centres."""
+    import numpy as np
+
+    from wam4d.extract.geometric import REMAP_ROWS, sample
+
+    rng = np.random.default_rng(0)
+    image = rng.random((16, 24, 3), dtype=np.float32)
+    uv = rng.uniform(0, 20, size=(3, REMAP_ROWS, 2)).astype(np.float32)  # 96,000 points
+    got = sample(image, uv)
+    assert got.shape == (3, REMAP_ROWS, 3)
+    pieces = np.stack([sample(image, uv[k]) for k in range(3)])
+    np.testing.assert_array_equal(got, pieces)
+    grid = np.stack(np.meshgrid(np.arange(24), np.arange(16)), -1).astype(np.float32)
+    np.testing.assert_allclose(sample(image, grid), image, atol=1e-6)
