@@ -16,6 +16,7 @@ every other table is secondary.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from wam4d.compare.data import AVERAGE
@@ -82,7 +83,7 @@ def primary_section(a: Any) -> str:
         pvals.append(d.p if d is not None else float("nan"))
     keep = stats.holm(pvals)
     for row, k, p in zip(rows, keep, pvals, strict=True):
-        row.append("yes" if k else ("no" if p == p else "–"))
+        row.append("yes" if k else ("no" if math.isfinite(p) else "–"))
     where = "the perturbed average" if exp.primary_condition == AVERAGE else exp.primary_condition
     head = (f"The {len(rows)} contrasts this experiment was designed to answer, fixed before its "
             f"first run, on {where} (success points, 95 % t interval over training seeds, S − 1 "
