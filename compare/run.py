@@ -390,6 +390,8 @@ def cli_compare(section: Any, args: argparse.Namespace) -> int:
 
     exp = load_experiment(args.experiment, getattr(args, "out", None))
     command = command_line(args)
+    if getattr(args, "stand_in", None) and not getattr(args, "power_from", None):
+        raise Wam4dError("--stand-in sizes a design from a source's runs: give --power-from RESULTS_DIR too")
     if getattr(args, "power_from", None):
         from wam4d.compare.power import power_report
 

@@ -446,6 +446,8 @@ def test_power_from_a_stand_in_pair(capsys):
     assert not any(x.startswith("| geometric − baseline |") for x in out.splitlines())
     assert main(["compare", str(exp), "--power-from", str(study), "--stand-in", "oracle", "nope"]) != 0
     assert "kept runs of baseline, geometric, oracle, shuffled only" in capsys.readouterr().err
+    assert main(["compare", str(exp), "--dry-run", "--stand-in", "oracle", "shuffled"]) != 0
+    assert "give --power-from RESULTS_DIR too" in capsys.readouterr().err
 
 
 def test_own_nulls_and_the_primary_family(tmp_path, capsys):
