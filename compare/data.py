@@ -135,6 +135,8 @@ def _harvest_cache(step: Any, data: Path) -> None:
 
 
 def _harvest_train(step: Any, out: Path) -> None:
+    from wam4d.provenance import host_hardware
+
     run = Path(step.output)
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
     keep = ("loss/total", "loss/latent", "loss/action", "loss/motion", "loss/dest", "val/total",
@@ -145,7 +147,8 @@ def _harvest_train(step: Any, out: Path) -> None:
     val = [c for c in curve if "val/total" in c]
     write_json_atomic(out / KEPT_FILES["train"], {
         "steps": step.section.steps, "mode": step.section.mode, "final": final,
-        "last_val": val[-1] if val else {}, "curve": curve})
+        "last_val": val[-1] if val else {}, "curve": curve,
+        "host": host_hardware()})  # harvested as the step finishes: the machine it trained on
 
 
 @dataclass

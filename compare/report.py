@@ -348,7 +348,7 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
     res = load_results(plan, done)
     a = Analysis(plan, res)
     status, complete = status_section(plan, state, done)
-    status += code_note(plan, state, done)
+    status += code_note(plan, state, done) + host_note(res.train)
     curves = similarity_curves(a)
     plots = results / "plots"
     success_plot(a, plots / "success.png")
@@ -410,6 +410,27 @@ def code_note(plan: Any, state: dict[str, Any], done: set[str]) -> str:
             for s, vs in sorted(mixed.items())) + ": results made by different code are compared in "
             "one statistic here.\n")
     return "\n" + line
+
+
+def host_note(train: dict[str, dict[str, Any]]) -> str:
+    """Which machines the finished runs trained on (a study may span sittings on several); a
+    warning when they differ, since float results differ across CPU generations."""
+    from wam4d.provenance import describe_hardware
+
+    if not train:
+        return ""
+    hosts: dict[str, int] = {}
+    for record in train.values():
+        host = record.get("host")
+        name = describe_hardware(host) if host else "not recorded (runs harvested before hosts were)"
+        hosts[name] = hosts.get(name, 0) + 1
+    line = "\nTraining hosts of the finished runs: " + "; ".join(
+        f"{h}: {n} run{'s' * (n != 1)}" for h, n in sorted(hosts.items())) + ".\n"
+    if len(hosts) > 1:
+        line += ("\n**Mixed hosts.** The same seed gives different floats on different CPU "
+                 "generations, so one seed's arms may not share a machine; each run is still one draw of "
+                 "its arm and seed.\n")
+    return line
 
 
 def _stale_note(plan: Any, command: str, results: Path) -> list[str]:

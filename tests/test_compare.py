@@ -4,6 +4,7 @@ the missing work is done; the report holds every table and its numbers match the
 
 import csv
 import json
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -133,6 +134,9 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
         assert f"| {k}/{len(rows)} |" in line
     status = json.loads((results / "status.json").read_text())
     assert status["complete"] and status["finished_steps"] == 21
+    host = json.loads((results / "data" / "per_run" / "rand-s1" / "train.json").read_text())["host"]
+    assert host["cpu_model"] and host["cores"] == os.cpu_count()
+    assert "Training hosts of the finished runs: " in report and ": 4 runs." in report
     env = json.loads((results / "environment.json").read_text())
     assert env["packages"]["torch"] and env["cpu_count"]
     assert yaml.safe_load((results / "resolved.yaml").read_text())["runs"]["rand-s1"]["train"]["seed"] == 1
@@ -172,6 +176,20 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     report = (results / "report.md").read_text()
     assert "Status: complete" in report
     assert (results / "data" / "per_run" / "rand-s1" / "suite.csv").exists()
+
+
+def test_host_note_names_each_machine_and_warns_when_they_differ():
+    from wam4d.compare.report import host_note
+
+    zen5 = {"cpu_model": "AMD EPYC", "cores": 2, "cpu_family": "26", "cpu_bf16": True}
+    older = {**zen5, "cpu_family": "25", "cpu_bf16": False}
+    one = host_note({"a-s0": {"host": zen5}, "b-s0": {"host": zen5}})
+    assert "AMD EPYC (family 26, bf16 instructions), 2 cores; no GPU: 2 runs." in one
+    assert "Mixed hosts" not in one
+    mixed = host_note({"a-s0": {"host": zen5}, "b-s0": {"host": older}, "c-s0": {}})
+    assert "AMD EPYC (family 25), 2 cores; no GPU: 1 run;" in mixed
+    assert "not recorded" in mixed and "**Mixed hosts.**" in mixed
+    assert host_note({}) == ""
 
 
 def test_control_caveat_flags_a_control_on_other_batches(tmp_path, tiny_dataset):

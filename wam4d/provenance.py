@@ -70,6 +70,12 @@ def host_hardware() -> dict[str, Any]:
     """CPU model, cores (all, and those this process may use) and RAM of this machine."""
     hw: dict[str, Any] = {"cpu_model": _proc_field("/proc/cpuinfo", "model name") or platform.processor()
                           or platform.machine(), "cores": os.cpu_count()}
+    family = _proc_field("/proc/cpuinfo", "cpu family")
+    if family:  # one model name covers several generations here; floats differ across them
+        hw["cpu_family"] = family
+    flags = _proc_field("/proc/cpuinfo", "flags").split()
+    if flags:  # whether bf16 products run natively (train.precision=bf16 is emulated without)
+        hw["cpu_bf16"] = "avx512_bf16" in flags or "amx_bf16" in flags
     if hasattr(os, "sched_getaffinity"):
         hw["usable_cores"] = len(os.sched_getaffinity(0))
     mem = _proc_field("/proc/meminfo", "MemTotal").split()
@@ -81,6 +87,8 @@ def host_hardware() -> dict[str, Any]:
 def describe_hardware(hw: dict[str, Any]) -> str:
     """One readable line from a recorded hardware dict (older records name fewer fields)."""
     cpu = hw.get("cpu_model") or hw.get("cpu") or "unknown CPU"
+    if hw.get("cpu_family"):
+        cpu += f" (family {hw['cpu_family']}" + (", bf16 instructions" if hw.get("cpu_bf16") else "") + ")"
     cores = hw.get("cores")
     parts = [f"{cpu}, {cores} cores" if cores else cpu]
     if hw.get("usable_cores") not in (None, cores):
