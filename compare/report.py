@@ -29,6 +29,7 @@ from wam4d.compare.data import (
 from wam4d.compare.plan import control_caveat, finished_keys
 from wam4d.compare.plots import difference_plot, similarity_plot, success_plot, training_plot
 from wam4d.compare.primary import own_nulls, primary_section
+from wam4d.compare.training import host_note, training_section
 from wam4d.configtools import to_dict
 from wam4d.provenance import environment, write_json_atomic
 
@@ -374,7 +375,8 @@ def write_report(plan: Any, state: dict[str, Any]) -> Path:
              "\n## Video prediction\n", videopred_section(a),
              "\n## Layer similarity to the teacher\n", similarity_section(a, curves),
              "\n![similarity](plots/similarity.png)\n",
-             "\n## Training\n", "Loss curves of every finished run: `plots/training.png`.\n",
+             "\n## Training\n", training_section(a),
+             "\nLoss curves of every finished run: `plots/training.png`.\n",
              "\n![training](plots/training.png)\n",
              "\n## The paper's claims\n", claims_section(a, complete)]
     if exp.notes:
@@ -410,27 +412,6 @@ def code_note(plan: Any, state: dict[str, Any], done: set[str]) -> str:
             for s, vs in sorted(mixed.items())) + ": results made by different code are compared in "
             "one statistic here.\n")
     return "\n" + line
-
-
-def host_note(train: dict[str, dict[str, Any]]) -> str:
-    """Which machines the finished runs trained on (a study may span sittings on several); a
-    warning when they differ, since float results differ across CPU generations."""
-    from wam4d.provenance import describe_hardware
-
-    if not train:
-        return ""
-    hosts: dict[str, int] = {}
-    for record in train.values():
-        host = record.get("host")
-        name = describe_hardware(host) if host else "not recorded (runs harvested before hosts were)"
-        hosts[name] = hosts.get(name, 0) + 1
-    line = "\nTraining hosts of the finished runs: " + "; ".join(
-        f"{h}: {n} run{'s' * (n != 1)}" for h, n in sorted(hosts.items())) + ".\n"
-    if len(hosts) > 1:
-        line += ("\n**Mixed hosts.** The same seed gives different floats on different CPU "
-                 "generations, so one seed's arms may not share a machine; each run is still one draw of "
-                 "its arm and seed.\n")
-    return line
 
 
 def _stale_note(plan: Any, command: str, results: Path) -> list[str]:

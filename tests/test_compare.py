@@ -137,6 +137,12 @@ def test_compare_resumes_after_interruptions_and_reports_every_table(tmp_path, t
     host = json.loads((results / "data" / "per_run" / "rand-s1" / "train.json").read_text())["host"]
     assert host["cpu_model"] and host["cores"] == os.cpu_count()
     assert "Training hosts of the finished runs: " in report and ": 4 runs." in report
+    training = report.split("\n## Training\n")[1].split("\n## ")[0]
+    base_row = next(x for x in training.splitlines() if x.startswith("| `baseline` |"))
+    rand_row = next(x for x in training.splitlines() if x.startswith("| `rand` |"))
+    assert base_row.split("|")[2].strip() == "2" and "— (λ = 0)" in base_row
+    ratio = rand_row.strip("|").split("|")[-1].strip()
+    assert float(ratio.split()[0]) > 0, rand_row  # the aligned arm's share of the gradient
     env = json.loads((results / "environment.json").read_text())
     assert env["packages"]["torch"] and env["cpu_count"]
     assert yaml.safe_load((results / "resolved.yaml").read_text())["runs"]["rand-s1"]["train"]["seed"] == 1
