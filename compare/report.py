@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import platform
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +30,7 @@ from wam4d.compare.plots import difference_plot, similarity_plot, success_plot, 
 from wam4d.compare.primary import own_nulls, primary_section
 from wam4d.compare.training import host_note, training_section
 from wam4d.configtools import to_dict
-from wam4d.provenance import environment, write_json_atomic
+from wam4d.provenance import environment, host_hardware, write_json_atomic
 
 SATURATED = 0.95     # probe Top-1 at or above which the probe task is called saturated
 
@@ -425,16 +424,6 @@ def _stale_note(plan: Any, command: str, results: Path) -> list[str]:
             "copy), software and hardware of this rebuild: `environment.json`.\n"]
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def _write_plan_records(plan: Any, results: Path) -> None:
     """The experiment file's copy and the resolved sections of every run."""
     exp = plan.exp
@@ -450,7 +439,7 @@ def _write_records(plan: Any, state: dict[str, Any], done: set[str], results: Pa
     if not plan.stale:  # a plan read back from the record leaves the record as it is
         _write_plan_records(plan, results)
     env_path = results / "environment.json"
-    env["cpu_model"] = _cpu_model()
+    env["cpu_model"] = host_hardware()["cpu_model"]
     try:
         mem = next(x for x in Path("/proc/meminfo").read_text().splitlines() if x.startswith("MemTotal"))
         env["memory_gib"] = round(int(mem.split()[1]) / 2**20, 1)
